@@ -1,0 +1,3 @@
+fn main() {
+    panic!("benches/ipc.rs: benchmark not implemented yet");
+}

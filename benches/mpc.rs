@@ -1,0 +1,3 @@
+fn main() {
+    panic!("benches/mpc.rs: benchmark not implemented yet");
+}

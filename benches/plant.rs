@@ -1,0 +1,3 @@
+fn main() {
+    panic!("benches/plant.rs: benchmark not implemented yet");
+}

@@ -1,0 +1,3 @@
+fn main() {
+    panic!("benches/policy.rs: benchmark not implemented yet");
+}

@@ -1,0 +1,120 @@
+//! The `ac3` command line: one module per subcommand, each with its `Args` and `run`.
+//!
+//! Exit codes: 0 success, 1 a run that failed, 2 bad input (arguments, configs, problem files,
+//! checkpoints). Errors are one line on stderr, never a panic or a backtrace.
+
+use std::path::{Path, PathBuf};
+
+use clap::{Parser, Subcommand};
+
+use crate::config::{self, ConfigError};
+
+pub mod calibrate;
+pub mod sim;
+pub mod solve;
+pub mod terrain;
+pub mod train;
+
+/// ac3: AC3MPC controller toolkit: plant simulator, MPC solver, PPO training and the services.
+#[derive(Debug, Parser)]
+#[command(name = "ac3", version, about, long_about = None)]
+pub struct Cli {
+    /// Directory of config files (default: $AC3_CONFIG_DIR, else ./configs, else the shipped ones).
+    #[arg(long, global = true, value_name = "DIR")]
+    pub config: Option<PathBuf>,
+
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Wheel-soil quantities (sinkage, resistance, traction) for one wheel of the vehicle.
+    Terrain(terrain::Args),
+    /// Open-loop plant run with a constant command.
+    Sim(sim::Args),
+    /// Fit the MPC's acceleration gain from open-loop runs on rigid ground (T0).
+    Calibrate(calibrate::Args),
+    /// Solve one MPC optimal control problem.
+    Solve(solve::Args),
+    /// Train a PPO agent.
+    Train(train::Args),
+}
+
+/// What every subcommand gets besides its own arguments.
+#[derive(Debug, Clone)]
+pub struct Context {
+    /// Where the config files live.
+    pub config_dir: PathBuf,
+}
+
+impl Context {
+    /// Path of one config file, e.g. `ctx.config_file("vehicle.toml")`.
+    pub fn config_file(&self, name: &str) -> PathBuf {
+        self.config_dir.join(name)
+    }
+}
+
+/// A failed subcommand, with the exit code it maps to.
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    /// Bad input: a config, a problem file, a checkpoint or an argument value (exit 2).
+    #[error("{0}")]
+    Config(#[from] ConfigError),
+    /// Bad input that is not a file's field: an unknown name, inconsistent arguments (exit 2).
+    #[error("{0}")]
+    Usage(String),
+    /// The run itself failed (exit 1).
+    #[error("{0}")]
+    Failed(String),
+    /// Not built yet: fails loudly rather than pretending (exit 1).
+    #[error("`ac3 {0}` is not implemented yet")]
+    Unimplemented(&'static str),
+}
+
+impl CliError {
+    /// The process exit code for this error.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            CliError::Config(_) | CliError::Usage(_) => 2,
+            CliError::Failed(_) | CliError::Unimplemented(_) => 1,
+        }
+    }
+}
+
+/// Parses nothing: dispatches an already parsed command line.
+pub fn run(cli: Cli) -> Result<(), CliError> {
+    let ctx = Context {
+        config_dir: config::config_dir(cli.config.as_deref()),
+    };
+    match &cli.command {
+        Command::Terrain(args) => terrain::run(args, &ctx),
+        Command::Sim(args) => sim::run(args, &ctx),
+        Command::Calibrate(args) => calibrate::run(args, &ctx),
+        Command::Solve(args) => solve::run(args, &ctx),
+        Command::Train(args) => train::run(args, &ctx),
+    }
+}
+
+/// Writes `text` to `path` atomically (temporary file in the same directory, then rename), so
+/// an interrupted run never leaves a half-written output behind.
+pub fn write_atomic(path: &Path, text: &[u8]) -> Result<(), CliError> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .ok_or_else(|| CliError::Usage(format!("{}: not a file path", path.display())))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    std::fs::write(&tmp, text)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            CliError::Failed(format!("{}: cannot write: {e}", path.display()))
+        })
+}

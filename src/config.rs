@@ -1,0 +1,356 @@
+//! Typed configuration files and their validation.
+//!
+//! Every config file of ac3mpc is a TOML document deserialised into a typed struct with
+//! `#[serde(deny_unknown_fields)]`, then checked by its [`Validate`] impl. Every failure is a
+//! [`ConfigError`] that names the file, the field (as a dotted path such as `engine.idle_rpm`)
+//! and the rule that was broken, so an operator can fix the file without reading code. The CLI
+//! maps these errors to exit code 2.
+//!
+//! The same machinery parses JSON inputs (`ac3 solve --problem`), so problem files get the same
+//! quality of error messages.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+
+/// A configuration or input file that could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read at all.
+    #[error("{file}: cannot read: {source}")]
+    Io {
+        file: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The text is not valid for the schema: syntax error, unknown field, missing field, wrong type.
+    #[error("{file}: {field}: {message}")]
+    Schema {
+        file: PathBuf,
+        field: String,
+        message: String,
+    },
+    /// A numeric field lies outside its documented bounds.
+    #[error("{file}: {field} = {value} is out of range: must be {rule}")]
+    OutOfRange {
+        file: PathBuf,
+        field: String,
+        value: String,
+        rule: String,
+    },
+    /// A field is well-typed but inconsistent (unknown name, inconsistent lengths, ...).
+    #[error("{file}: {field}: {message}")]
+    Invalid {
+        file: PathBuf,
+        field: String,
+        message: String,
+    },
+}
+
+impl ConfigError {
+    /// The file the error refers to.
+    pub fn file(&self) -> &Path {
+        match self {
+            ConfigError::Io { file, .. }
+            | ConfigError::Schema { file, .. }
+            | ConfigError::OutOfRange { file, .. }
+            | ConfigError::Invalid { file, .. } => file,
+        }
+    }
+}
+
+/// Checks a deserialised value against its bounds. Implemented by every config struct.
+pub trait Validate {
+    /// Returns the first broken rule. `check` carries the file name for the error message;
+    /// `prefix` is the dotted path of `self` inside the file (empty at the top level).
+    fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError>;
+}
+
+/// Context for [`Validate`]: the file being checked and the path of the value inside it.
+#[derive(Debug, Clone)]
+pub struct Check<'a> {
+    file: &'a Path,
+    prefix: String,
+}
+
+impl<'a> Check<'a> {
+    /// A check at the top level of `file`.
+    pub fn new(file: &'a Path) -> Self {
+        Self {
+            file,
+            prefix: String::new(),
+        }
+    }
+
+    /// A check for the nested table `name` (e.g. `engine` inside `vehicle.toml`).
+    pub fn nested(&self, name: impl fmt::Display) -> Check<'a> {
+        Check {
+            file: self.file,
+            prefix: self.path(&name.to_string()),
+        }
+    }
+
+    /// The file under check.
+    pub fn file(&self) -> &Path {
+        self.file
+    }
+
+    /// The dotted path of `field` inside the file.
+    pub fn path(&self, field: &str) -> String {
+        if self.prefix.is_empty() {
+            field.to_string()
+        } else if field.is_empty() {
+            self.prefix.clone()
+        } else {
+            format!("{}.{}", self.prefix, field)
+        }
+    }
+
+    /// `lo <= value <= hi`, and finite.
+    pub fn range(&self, field: &str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+        if value.is_finite() && value >= lo && value <= hi {
+            Ok(())
+        } else {
+            Err(self.out_of_range(field, value, format!("in [{lo}, {hi}]")))
+        }
+    }
+
+    /// `value > 0`, and finite.
+    pub fn positive(&self, field: &str, value: f64) -> Result<(), ConfigError> {
+        if value.is_finite() && value > 0.0 {
+            Ok(())
+        } else {
+            Err(self.out_of_range(field, value, "a finite number > 0".into()))
+        }
+    }
+
+    /// `value >= 0`, and finite.
+    pub fn non_negative(&self, field: &str, value: f64) -> Result<(), ConfigError> {
+        if value.is_finite() && value >= 0.0 {
+            Ok(())
+        } else {
+            Err(self.out_of_range(field, value, "a finite number >= 0".into()))
+        }
+    }
+
+    /// Any finite number.
+    pub fn finite(&self, field: &str, value: f64) -> Result<(), ConfigError> {
+        if value.is_finite() {
+            Ok(())
+        } else {
+            Err(self.out_of_range(field, value, "a finite number".into()))
+        }
+    }
+
+    /// `lo <= value <= hi` for integers.
+    pub fn int_range(&self, field: &str, value: i64, lo: i64, hi: i64) -> Result<(), ConfigError> {
+        if value >= lo && value <= hi {
+            Ok(())
+        } else {
+            Err(self.out_of_range(field, value, format!("in [{lo}, {hi}]")))
+        }
+    }
+
+    /// `lo < hi` for a pair of bounds given as `[lo, hi]`.
+    pub fn ordered(&self, field: &str, lo: f64, hi: f64) -> Result<(), ConfigError> {
+        if lo.is_finite() && hi.is_finite() && lo < hi {
+            Ok(())
+        } else {
+            Err(self.invalid(
+                field,
+                format!("bounds [{lo}, {hi}] must be finite with lower < upper"),
+            ))
+        }
+    }
+
+    /// An out-of-range error for `field`.
+    pub fn out_of_range(&self, field: &str, value: impl fmt::Display, rule: String) -> ConfigError {
+        ConfigError::OutOfRange {
+            file: self.file.to_path_buf(),
+            field: self.path(field),
+            value: value.to_string(),
+            rule,
+        }
+    }
+
+    /// An inconsistency error for `field`.
+    pub fn invalid(&self, field: &str, message: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid {
+            file: self.file.to_path_buf(),
+            field: self.path(field),
+            message: message.into(),
+        }
+    }
+}
+
+/// Text formats the loader understands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    Toml,
+    Json,
+}
+
+/// Parses `text` (labelled `file` in errors) into `T` and validates it.
+pub fn parse_str<T: DeserializeOwned + Validate>(
+    text: &str,
+    file: &Path,
+    format: Format,
+) -> Result<T, ConfigError> {
+    let value: T = deserialize(text, file, format)?;
+    value.validate(&Check::new(file))?;
+    Ok(value)
+}
+
+/// Deserialises without validation (for documents that are validated in pieces).
+pub fn deserialize<T: DeserializeOwned>(
+    text: &str,
+    file: &Path,
+    format: Format,
+) -> Result<T, ConfigError> {
+    let schema = |field: String, message: String| ConfigError::Schema {
+        file: file.to_path_buf(),
+        field,
+        message,
+    };
+    match format {
+        Format::Toml => {
+            let de = toml::Deserializer::parse(text)
+                .map_err(|e| schema("(syntax)".into(), one_line(e.message())))?;
+            serde_path_to_error::deserialize(de).map_err(|e| {
+                let field = field_path(e.path());
+                schema(field, one_line(e.inner().message()))
+            })
+        }
+        Format::Json => {
+            let mut de = serde_json::Deserializer::from_str(text);
+            serde_path_to_error::deserialize(&mut de).map_err(|e| {
+                let field = field_path(e.path());
+                schema(field, one_line(&e.inner().to_string()))
+            })
+        }
+    }
+}
+
+/// Reads, parses and validates one file; the format follows the extension (`.json` or TOML).
+pub fn load_file<T: DeserializeOwned + Validate>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        file: path.to_path_buf(),
+        source,
+    })?;
+    let format = if path.extension().is_some_and(|e| e == "json") {
+        Format::Json
+    } else {
+        Format::Toml
+    };
+    parse_str(&text, path, format)
+}
+
+fn field_path(path: &serde_path_to_error::Path) -> String {
+    let s = path.to_string();
+    if s.is_empty() || s == "." {
+        "(top level)".into()
+    } else {
+        s
+    }
+}
+
+fn one_line(message: &str) -> String {
+    message.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// The directory holding `vehicle.toml`, `terrains.toml`, `mpc.toml`, ...
+///
+/// Resolution order: the explicit `--config DIR`, then `$AC3_CONFIG_DIR`, then `./configs` if it
+/// exists, then the `configs/` shipped next to this crate's sources.
+pub fn config_dir(explicit: Option<&Path>) -> PathBuf {
+    if let Some(dir) = explicit {
+        return dir.to_path_buf();
+    }
+    if let Some(dir) = std::env::var_os("AC3_CONFIG_DIR") {
+        return PathBuf::from(dir);
+    }
+    let local = PathBuf::from("configs");
+    if local.is_dir() {
+        return local;
+    }
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::Deserialize;
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Inner {
+        mass_kg: f64,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Outer {
+        name: String,
+        inner: Inner,
+    }
+
+    impl Validate for Outer {
+        fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
+            check
+                .nested("inner")
+                .positive("mass_kg", self.inner.mass_kg)
+        }
+    }
+
+    fn parse(text: &str) -> Result<Outer, ConfigError> {
+        parse_str(text, Path::new("x.toml"), Format::Toml)
+    }
+
+    #[test]
+    fn valid_document_parses() {
+        let v = parse("name = \"a\"\n[inner]\nmass_kg = 3.0\n").unwrap();
+        assert_eq!(v.name, "a");
+        assert_eq!(v.inner.mass_kg, 3.0);
+    }
+
+    #[test]
+    fn unknown_field_names_file_and_path() {
+        let e = parse("name = \"a\"\n[inner]\nmass_kg = 3.0\nmas = 1\n").unwrap_err();
+        let s = e.to_string();
+        assert!(s.starts_with("x.toml: inner"), "{s}");
+        assert!(s.contains("unknown field `mas`"), "{s}");
+    }
+
+    #[test]
+    fn missing_field_is_reported() {
+        let s = parse("name = \"a\"\n[inner]\n").unwrap_err().to_string();
+        assert!(
+            s.contains("x.toml") && s.contains("missing field `mass_kg`"),
+            "{s}"
+        );
+    }
+
+    #[test]
+    fn out_of_range_names_the_bound() {
+        let s = parse("name = \"a\"\n[inner]\nmass_kg = -1.0\n")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            s,
+            "x.toml: inner.mass_kg = -1 is out of range: must be a finite number > 0"
+        );
+    }
+
+    #[test]
+    fn json_errors_carry_the_path() {
+        let e = parse_str::<Outer>(
+            r#"{"name": "a", "inner": {"mass_kg": "x"}}"#,
+            Path::new("p.json"),
+            Format::Json,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.starts_with("p.json: inner.mass_kg:"), "{e}");
+    }
+}

@@ -1,0 +1,1 @@
+//! Inter-process messages and iceoryx2 services.

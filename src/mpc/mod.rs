@@ -1,0 +1,1 @@
+//! Nonlinear MPC: OCP definition, RTI and SQP on clarabel.

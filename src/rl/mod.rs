@@ -1,0 +1,1 @@
+//! Reinforcement learning: environments, candle actor-critic, PPO, checkpoints, allocation-free inference.
