@@ -11,12 +11,16 @@
 //! - [`mpc`]: the nonlinear MPC (vanilla and cooperative OCP) on clarabel.
 //! - [`rl`]: environments, PPO actor-critic on candle, checkpoints, real-time inference.
 //! - [`ipc`]: message layouts and iceoryx2 services shared by the three processes.
+//! - [`reference`]: reference speed profiles over distance (constant, tables, seeded random).
+//! - [`eval`]: the paper's metrics (δV_rms, average jerk) and the trajectory hash.
 //! - [`cli`]: the `ac3` command line.
 
 pub mod cli;
 pub mod config;
+pub mod eval;
 pub mod ipc;
 pub mod mpc;
 pub mod plant;
+pub mod reference;
 pub mod rl;
 pub mod vehicle;

@@ -1,0 +1,4 @@
+//! Evaluation: the paper's tracking metrics and the trajectory hash that proves two runs equal.
+
+pub mod metrics;
+pub mod trajectory_hash;
