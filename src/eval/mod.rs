@@ -1,4 +1,6 @@
-//! Evaluation: the paper's tracking metrics and the trajectory hash that proves two runs equal.
+//! Evaluation: scenarios, the paper's tracking metrics and the trajectory hash that proves two
+//! runs equal.
 
 pub mod metrics;
+pub mod scenario;
 pub mod trajectory_hash;
