@@ -23,6 +23,7 @@
 
 pub mod actuator;
 pub mod brakes;
+pub mod calibration;
 pub mod config;
 pub mod dynamics;
 pub mod open_loop;

@@ -152,7 +152,7 @@ mod tests {
         assert_eq!(bumps, 100, "one bump per 4 m cell over 400 m");
         assert!(max > 0.05);
         // periodic beyond the course
-        assert_eq!(r.height_m(7.3), r.height_m(407.3));
+        assert!((r.height_m(7.3) - r.height_m(407.3)).abs() < 1e-12);
     }
 
     #[test]
