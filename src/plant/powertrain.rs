@@ -30,7 +30,8 @@ pub struct EngineMap {
 #[inline]
 fn interpolate(table: &[[f64; 2]], x: f64) -> f64 {
     let first = table[0];
-    if !(x > first[0]) {
+    // also catches NaN: the first value
+    if x.is_nan() || x <= first[0] {
         return first[1];
     }
     for w in table.windows(2) {

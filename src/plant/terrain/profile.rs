@@ -94,7 +94,8 @@ impl TerrainProfile {
     #[inline]
     pub fn patch_index(&self, distance_m: f64) -> usize {
         let mut i = self.patches.len() - 1;
-        while i > 0 && !(distance_m >= self.patches[i].start_m) {
+        // NaN compares false and falls through to the first patch
+        while i > 0 && (distance_m.is_nan() || distance_m < self.patches[i].start_m) {
             i -= 1;
         }
         i

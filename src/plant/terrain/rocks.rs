@@ -98,7 +98,7 @@ impl Rocks {
     pub fn height_m(&self, distance_m: f64) -> f64 {
         let s = &self.settings;
         let rel = distance_m - s.start_m;
-        if !(rel >= 0.0) {
+        if rel.is_nan() || rel < 0.0 {
             return 0.0;
         }
         let cell_f = (rel / s.spacing_m).floor();
