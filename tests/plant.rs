@@ -565,3 +565,24 @@ fn cli_calibrate_prints_the_gain() {
     assert!(v["accel_gain"].as_f64().unwrap() > 0.0);
     assert!(v["residual_rms_mps2"].as_f64().is_some());
 }
+
+#[test]
+fn plant_rejects_bad_settings_and_parameters_built_in_code() {
+    let t0 = catalog().get("T0").unwrap();
+    let bad_dt = PlantSettings {
+        physics_dt_s: 0.0,
+        ..PlantSettings::default()
+    };
+    assert!(Plant::new(&vehicle(), t0.clone(), bad_dt).is_err());
+    let bad_noise = PlantSettings {
+        sensor_noise_std_mps: f64::NAN,
+        ..PlantSettings::default()
+    };
+    assert!(Plant::new(&vehicle(), t0.clone(), bad_noise).is_err());
+    let mut v = vehicle();
+    v.transmission.gear_ratios.clear();
+    let e = Plant::new(&v, t0, PlantSettings::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("transmission.gear_ratios"), "{e}");
+}

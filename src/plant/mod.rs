@@ -34,6 +34,7 @@ pub mod vehicle_params;
 
 pub use vehicle_params::{GRAVITY_MPS2, VehicleParams};
 
+use crate::config::{Check, Validate};
 use actuator::FirstOrderLag;
 use dynamics::{axle_loads_n, faded_resistance, regularised_slip, wheel_step};
 use powertrain::{EngineMap, Transmission};
@@ -71,6 +72,9 @@ pub enum PlantError {
     PhysicsStep(f64),
     #[error("sensor_noise_std_mps = {0} must be finite and >= 0")]
     SensorNoise(f64),
+    /// The vehicle parameters break a rule of `vehicle.toml` (built in code, not loaded).
+    #[error("vehicle parameters: {0}")]
+    Vehicle(String),
 }
 
 /// One control command, held for a control period.
@@ -166,8 +170,8 @@ pub struct Plant {
 }
 
 impl Plant {
-    /// A plant at rest at the origin in first gear. `vehicle` is expected validated (as
-    /// [`config::load_vehicle`] returns it).
+    /// A plant at rest at the origin in first gear. `vehicle` is validated again (cheap), so
+    /// parameters built in code get the same checks as a loaded `vehicle.toml`.
     pub fn new(
         vehicle: &VehicleParams,
         profile: TerrainProfile,
@@ -181,6 +185,9 @@ impl Plant {
         if !(noise.is_finite() && noise >= 0.0) {
             return Err(PlantError::SensorNoise(noise));
         }
+        vehicle
+            .validate(&Check::new(std::path::Path::new("(vehicle parameters)")))
+            .map_err(|e| PlantError::Vehicle(e.to_string()))?;
         let ch = &vehicle.chassis;
         let pitch_tau = vehicle.numerics.pitch_time_constant_s;
         let geo = Geometry {
