@@ -1,0 +1,312 @@
+//! The Gauss–Newton QP of one SQP iteration, with a fixed sparsity pattern.
+//!
+//! The pattern (every entry that can ever be nonzero, including entries that are zero at the
+//! current linearisation point, e.g. `∂ẏaw/∂δ` at v = 0) is built once; each linearisation
+//! rewrites values in place through precomputed positions, so clarabel's data-update API can
+//! be used and its symbolic factorisation is reused for the life of the controller.
+//!
+//! With the cost an exact linear least-squares term, the Gauss–Newton Hessian is constant:
+//! `P` never changes. `A` and `b` change with the linearisation point, `q` with the references.
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::SupportedConeT;
+
+use crate::mpc::ocp::{INPUT_ROWS, Layout, Ocp, SLACKS, STATE_ROWS};
+use crate::vehicle::{A_MPC, DELTA, Input, NU, NX, OMEGA, State, StepSensitivity, V};
+
+/// Collects `(row, col)` entries and compresses them to CSC, remembering where each went.
+struct PatternBuilder {
+    rows: Vec<usize>,
+    cols: Vec<usize>,
+    values: Vec<f64>,
+}
+
+impl PatternBuilder {
+    fn push(&mut self, row: usize, col: usize, value: f64) -> usize {
+        self.rows.push(row);
+        self.cols.push(col);
+        self.values.push(value);
+        self.rows.len() - 1
+    }
+
+    /// The CSC matrix and, for every pushed entry id, its position in `nzval`.
+    fn compress(self, m: usize, n: usize) -> (CscMatrix<f64>, Vec<usize>) {
+        let mut order: Vec<usize> = (0..self.rows.len()).collect();
+        order.sort_by_key(|&e| (self.cols[e], self.rows[e]));
+        let mut colptr = vec![0usize; n + 1];
+        let mut rowval = Vec::with_capacity(order.len());
+        let mut nzval = Vec::with_capacity(order.len());
+        let mut position = vec![0usize; order.len()];
+        for (nz, &e) in order.iter().enumerate() {
+            if nz > 0 {
+                let prev = order[nz - 1];
+                assert!(
+                    (self.cols[prev], self.rows[prev]) != (self.cols[e], self.rows[e]),
+                    "duplicate QP pattern entry ({}, {})",
+                    self.rows[e],
+                    self.cols[e]
+                );
+            }
+            colptr[self.cols[e] + 1] += 1;
+            rowval.push(self.rows[e]);
+            nzval.push(self.values[e]);
+            position[e] = nz;
+        }
+        for j in 0..n {
+            colptr[j + 1] += colptr[j];
+        }
+        (CscMatrix::new(m, n, colptr, rowval, nzval), position)
+    }
+}
+
+/// Positions in `A.nzval` of the entries of one stage's dynamics Jacobian.
+#[derive(Debug, Clone, Copy)]
+struct DynamicsSlots {
+    a: [[usize; NX]; NX],
+    b: [[usize; NU]; NX],
+    g: [usize; NX],
+}
+
+/// Positions of the linearised lateral-acceleration rows of one stage.
+#[derive(Debug, Clone, Copy)]
+struct LateralSlots {
+    upper_v: usize,
+    upper_delta: usize,
+    lower_v: usize,
+    lower_delta: usize,
+}
+
+/// QP data `min ½wᵀPw + qᵀw  s.t.  A w + s = b, s ∈ {0}^{n_eq} × R₊^{n_ineq}`, unscaled.
+#[derive(Debug, Clone)]
+pub struct QpData {
+    layout: Layout,
+    p: CscMatrix<f64>,
+    q: Vec<f64>,
+    a: CscMatrix<f64>,
+    b: Vec<f64>,
+    dynamics: Vec<DynamicsSlots>,
+    lateral: Vec<LateralSlots>,
+}
+
+impl QpData {
+    /// The pattern for `ocp`, with the constant entries filled and the varying ones zero.
+    pub fn new(ocp: &Ocp) -> Self {
+        let l = ocp.layout;
+        let n = l.horizon();
+        let mut pb = PatternBuilder {
+            rows: Vec::new(),
+            cols: Vec::new(),
+            values: Vec::new(),
+        };
+        let mut dyn_ids = Vec::with_capacity(n);
+        for j in 0..NX {
+            pb.push(l.row_x0(j), l.x(0) + j, 1.0);
+        }
+        for i in 0..n {
+            let mut ids = DynamicsSlots {
+                a: [[0; NX]; NX],
+                b: [[0; NU]; NX],
+                g: [0; NX],
+            };
+            for r in 0..NX {
+                let row = l.row_dyn(i, r);
+                for c in 0..NX {
+                    ids.a[r][c] = pb.push(row, l.x(i) + c, 0.0);
+                }
+                for c in 0..NU {
+                    ids.b[r][c] = pb.push(row, l.u(i) + c, 0.0);
+                }
+                ids.g[r] = pb.push(row, l.lambda(), 0.0);
+                pb.push(row, l.x(i + 1) + r, 1.0);
+            }
+            dyn_ids.push(ids);
+        }
+        pb.push(l.row_lambda(), l.lambda(), 1.0);
+        for i in 0..n {
+            pb.push(l.row_input(i, 0), l.u(i) + A_MPC, 1.0);
+            pb.push(l.row_input(i, 1), l.u(i) + A_MPC, -1.0);
+            pb.push(l.row_input(i, 2), l.u(i) + OMEGA, 1.0);
+            pb.push(l.row_input(i, 3), l.u(i) + OMEGA, -1.0);
+        }
+        let mut lat_ids = Vec::with_capacity(n);
+        for k in 1..=n {
+            let (xv, xd) = (l.x(k) + V, l.x(k) + DELTA);
+            let s = |j| l.slack(k, j);
+            pb.push(l.row_state(k, 0), xv, -1.0);
+            pb.push(l.row_state(k, 0), s(0), -1.0);
+            pb.push(l.row_state(k, 1), xd, 1.0);
+            pb.push(l.row_state(k, 1), s(1), -1.0);
+            pb.push(l.row_state(k, 2), xd, -1.0);
+            pb.push(l.row_state(k, 2), s(1), -1.0);
+            let upper_v = pb.push(l.row_state(k, 3), xv, 0.0);
+            let upper_delta = pb.push(l.row_state(k, 3), xd, 0.0);
+            pb.push(l.row_state(k, 3), s(2), -1.0);
+            let lower_v = pb.push(l.row_state(k, 4), xv, 0.0);
+            let lower_delta = pb.push(l.row_state(k, 4), xd, 0.0);
+            pb.push(l.row_state(k, 4), s(2), -1.0);
+            for j in 0..SLACKS {
+                pb.push(l.row_state(k, 5 + j), s(j), -1.0);
+            }
+            lat_ids.push((upper_v, upper_delta, lower_v, lower_delta));
+        }
+        debug_assert_eq!(STATE_ROWS, 5 + SLACKS);
+        debug_assert_eq!(INPUT_ROWS, 4);
+        let (a, position) = pb.compress(l.n_rows(), l.n_var());
+        let dynamics = dyn_ids
+            .iter()
+            .map(|ids| DynamicsSlots {
+                a: ids.a.map(|r| r.map(|e| position[e])),
+                b: ids.b.map(|r| r.map(|e| position[e])),
+                g: ids.g.map(|e| position[e]),
+            })
+            .collect();
+        let lateral = lat_ids
+            .iter()
+            .map(|&(uv, ud, lv, ld)| LateralSlots {
+                upper_v: position[uv],
+                upper_delta: position[ud],
+                lower_v: position[lv],
+                lower_delta: position[ld],
+            })
+            .collect();
+
+        // P: the constant Gauss–Newton Hessian, diagonal, every diagonal entry stored (slacks
+        // and λ carry structural zeros so the pattern never depends on the weights).
+        let nv = l.n_var();
+        let mut diag = vec![0.0; nv];
+        for i in 0..=n {
+            let w = if i < n { &ocp.q } else { &ocp.p };
+            for j in 0..NX {
+                diag[l.x(i) + j] = 2.0 * w[j];
+            }
+            if i < n {
+                for j in 0..NU {
+                    diag[l.u(i) + j] = 2.0 * ocp.r[j];
+                }
+            }
+        }
+        let p = CscMatrix::new(nv, nv, (0..=nv).collect(), (0..nv).collect(), diag);
+
+        Self {
+            layout: l,
+            p,
+            q: vec![0.0; nv],
+            a,
+            b: vec![0.0; l.n_rows()],
+            dynamics,
+            lateral,
+        }
+    }
+
+    /// The layout.
+    pub fn layout(&self) -> &Layout {
+        &self.layout
+    }
+    /// P (upper triangle, CSC).
+    pub fn p(&self) -> &CscMatrix<f64> {
+        &self.p
+    }
+    /// q.
+    pub fn q(&self) -> &[f64] {
+        &self.q
+    }
+    /// A (CSC).
+    pub fn a(&self) -> &CscMatrix<f64> {
+        &self.a
+    }
+    /// b.
+    pub fn b(&self) -> &[f64] {
+        &self.b
+    }
+    /// clarabel's cone description of the rows.
+    pub fn cones(&self) -> [SupportedConeT<f64>; 2] {
+        [
+            SupportedConeT::ZeroConeT(self.layout.n_eq()),
+            SupportedConeT::NonnegativeConeT(self.layout.n_ineq()),
+        ]
+    }
+
+    /// Writes the Jacobians of the dynamics of stage i.
+    pub(crate) fn set_dynamics(&mut self, i: usize, sens: &StepSensitivity) {
+        let slots = &self.dynamics[i];
+        let nz = &mut self.a.nzval;
+        for r in 0..NX {
+            for c in 0..NX {
+                nz[slots.a[r][c]] = -sens.a[r][c];
+            }
+            for c in 0..NU {
+                nz[slots.b[r][c]] = -sens.b[r][c];
+            }
+            nz[slots.g[r]] = -sens.g[r];
+        }
+    }
+
+    /// Writes the gradient `(∂a_l/∂v, ∂a_l/∂δ)` of stage k (1..=N).
+    pub(crate) fn set_lateral(&mut self, k: usize, d_v: f64, d_delta: f64) {
+        let s = self.lateral[k - 1];
+        let nz = &mut self.a.nzval;
+        nz[s.upper_v] = d_v;
+        nz[s.upper_delta] = d_delta;
+        nz[s.lower_v] = -d_v;
+        nz[s.lower_delta] = -d_delta;
+    }
+
+    /// `b = A·w̄ − c(w̄)`: the linearisation of `c(w) ≤ 0 / = 0` at `w̄` as `A w ≤ b / = b`.
+    /// `c` holds the NLP constraints at `w̄` with zero parameters (x0 = 0, λ = 0), so the x0
+    /// and λ rows of `b` are left at zero for [`QpData::set_parameters`].
+    pub(crate) fn set_rhs(&mut self, w_bar: &[f64], c: &[f64]) {
+        self.b.copy_from_slice(c);
+        for v in self.b.iter_mut() {
+            *v = -*v;
+        }
+        let a = &self.a;
+        for col in 0..a.n {
+            let wj = w_bar[col];
+            for nz in a.colptr[col]..a.colptr[col + 1] {
+                self.b[a.rowval[nz]] += a.nzval[nz] * wj;
+            }
+        }
+    }
+
+    /// Inserts the parameters: the measured state and the agent's λ.
+    pub(crate) fn set_parameters(&mut self, x0: &State, lambda: f64) {
+        for j in 0..NX {
+            self.b[self.layout.row_x0(j)] = x0[j];
+        }
+        self.b[self.layout.row_lambda()] = lambda;
+    }
+
+    /// `q` for the references χ, μ: `−2Qχ`, `−2Rμ`, `−2Pχ_N`, and ρ on every slack.
+    pub(crate) fn set_linear_cost(&mut self, ocp: &Ocp, x_ref: &[State], u_ref: &[Input]) {
+        let l = self.layout;
+        let n = l.horizon();
+        for i in 0..=n {
+            let w = if i < n { &ocp.q } else { &ocp.p };
+            for j in 0..NX {
+                self.q[l.x(i) + j] = -2.0 * w[j] * x_ref[i][j];
+            }
+            if i < n {
+                for j in 0..NU {
+                    self.q[l.u(i) + j] = -2.0 * ocp.r[j] * u_ref[i][j];
+                }
+            }
+        }
+        for k in 1..=n {
+            for j in 0..SLACKS {
+                self.q[l.slack(k, j)] = ocp.slack_penalty;
+            }
+        }
+        self.q[l.lambda()] = 0.0;
+    }
+}
+
+impl QpData {
+    /// q as the `Vec` clarabel's update API takes.
+    pub(crate) fn q_vec(&self) -> &Vec<f64> {
+        &self.q
+    }
+    /// b as the `Vec` clarabel's update API takes.
+    pub(crate) fn b_vec(&self) -> &Vec<f64> {
+        &self.b
+    }
+}

@@ -1,0 +1,318 @@
+//! Typed `configs/mpc.toml`: horizon, discretisation, nominal model, weights, bounds and solver
+//! settings, with documented defaults and SI-unit bounds.
+//!
+//! Every field has a default (the values shipped in `configs/mpc.toml`), so a file may set only
+//! what it changes; every value is validated with the bound named in the error.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{self, Check, ConfigError, Validate};
+use crate::vehicle::{BicycleParams, NU, NX};
+
+/// Which algorithm a control step runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum SolveMode {
+    /// Real-time iteration: one Gauss–Newton QP per control step, split into a preparation
+    /// and a feedback phase. The default, because its work per step is bounded and small.
+    #[default]
+    Rti,
+    /// Sequential quadratic programming to convergence (verification and offline use).
+    Sqp,
+}
+
+/// Box constraints of the OCP (paper eq. 4b–4f).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Bounds {
+    /// `[lo, hi]` of the MPC's longitudinal command (unit command). Hard. Default `[-1, 1]`, the
+    /// full actuation range: the MPC is the primary controller.
+    pub a_mpc: [f64; 2],
+    /// `[lo, hi]` of the steering rate ω (rad/s). Hard. Default `[-0.6, 0.6]`.
+    pub omega: [f64; 2],
+    /// `[lo, hi]` of the steering angle δ (rad). Soft (slack). Default `[-0.6, 0.6]`.
+    pub delta: [f64; 2],
+    /// `[lo, hi]` of the lateral acceleration `v²·tan(δ)/L` (m/s²). Soft. Default `[-4, 4]`.
+    pub lat_accel: [f64; 2],
+    /// Lower bound of the speed (m/s). Soft. Default 0: the vehicle does not reverse.
+    pub v_min: f64,
+}
+
+impl Default for Bounds {
+    fn default() -> Self {
+        Self {
+            a_mpc: [-1.0, 1.0],
+            omega: [-0.6, 0.6],
+            delta: [-0.6, 0.6],
+            lat_accel: [-4.0, 4.0],
+            v_min: 0.0,
+        }
+    }
+}
+
+/// Settings of the SQP/RTI iteration and of the clarabel QP solver.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SolverSettings {
+    /// `rti` (default) or `sqp`.
+    pub mode: SolveMode,
+    /// SQP iteration cap (`sqp` mode). Default 20.
+    pub max_sqp_iterations: u32,
+    /// SQP stops when the ∞-norm of the step in (x, u) is below this. Default 1e-8.
+    pub sqp_step_tolerance: f64,
+    /// Interior-point iteration cap per QP: bounds the work of one feedback phase. Default 50.
+    pub max_qp_iterations: u32,
+    /// clarabel's gap and feasibility tolerances (`tol_gap_abs`, `tol_gap_rel`, `tol_feas`).
+    /// Default 1e-7: loose enough to save interior-point iterations, tight enough that the
+    /// controls are exact to far below actuator resolution.
+    pub qp_tolerance: f64,
+    /// Wall-clock budget of one solve (s): clarabel's `time_limit` per QP and the limit of a
+    /// whole SQP solve. Default 0.02 s, a fifth of the 0.1 s control period.
+    pub time_budget_s: f64,
+    /// Ruiz equilibration of the QP data (computed once at construction, reused by every data
+    /// update). Default false: measured slower and not needed for this well-scaled problem
+    /// (see docs/mpc.md).
+    pub equilibrate: bool,
+}
+
+impl Default for SolverSettings {
+    fn default() -> Self {
+        Self {
+            mode: SolveMode::Rti,
+            max_sqp_iterations: 20,
+            sqp_step_tolerance: 1e-8,
+            max_qp_iterations: 50,
+            qp_tolerance: 1e-7,
+            time_budget_s: 0.02,
+            equilibrate: false,
+        }
+    }
+}
+
+/// The whole of `configs/mpc.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MpcSettings {
+    /// Prediction horizon N (stages). Default 20.
+    pub horizon: usize,
+    /// Control period and shooting interval Ts (s). Default 0.1.
+    pub ts_s: f64,
+    /// RK4 sub-intervals per shooting interval. Default 2.
+    pub substeps: usize,
+    /// Wheelbase L of the nominal model (m). Default 2.715 (Polaris MRZR class).
+    pub wheelbase_m: f64,
+    /// Rear axle to centre of gravity L_r (m). Default 1.075.
+    pub rear_axle_to_cg_m: f64,
+    /// a_gain (m/s² per unit command) in `v̇ = a_gain·(a_mpc − a_rl)`. Default 3.0; `ac3
+    /// calibrate` fits it from plant runs on rigid ground (T0).
+    pub accel_gain: f64,
+    /// Diagonal of Q, stage state weight, order `[s_x, s_y, yaw, delta, v, a_rl]`.
+    pub q: [f64; NX],
+    /// Diagonal of R, input weight, order `[a_mpc, omega]`. Must be > 0 (R ≻ 0).
+    pub r: [f64; NU],
+    /// Diagonal of P, terminal state weight.
+    pub p: [f64; NX],
+    /// Exact L1 penalty ρ per unit of slack on the soft state constraints. Default 1e4.
+    pub slack_penalty: f64,
+    /// Constraint bounds.
+    pub bounds: Bounds,
+    /// Solver settings.
+    pub solver: SolverSettings,
+}
+
+impl Default for MpcSettings {
+    fn default() -> Self {
+        Self {
+            horizon: 20,
+            ts_s: 0.1,
+            substeps: 2,
+            wheelbase_m: 2.715,
+            rear_axle_to_cg_m: 1.075,
+            accel_gain: 3.0,
+            q: [0.0, 1.0, 1.0, 0.0, 10.0, 0.0],
+            r: [1.0, 1.0],
+            p: [0.0, 1.0, 1.0, 0.0, 10.0, 0.0],
+            slack_penalty: 1e4,
+            bounds: Bounds::default(),
+            solver: SolverSettings::default(),
+        }
+    }
+}
+
+impl MpcSettings {
+    /// Reads and validates an `mpc.toml` (or `.json`) file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        config::load_file(path)
+    }
+
+    /// A builder starting from the documented defaults.
+    pub fn builder() -> MpcSettingsBuilder {
+        MpcSettingsBuilder {
+            settings: Self::default(),
+        }
+    }
+
+    /// The nominal model parameters.
+    pub fn bicycle(&self) -> BicycleParams {
+        BicycleParams {
+            wheelbase_m: self.wheelbase_m,
+            rear_axle_to_cg_m: self.rear_axle_to_cg_m,
+            accel_gain: self.accel_gain,
+        }
+    }
+
+    /// Validates against the bounds, labelling errors with `file`.
+    pub fn check(&self, file: &Path) -> Result<(), ConfigError> {
+        self.validate(&Check::new(file))
+    }
+}
+
+impl Validate for MpcSettings {
+    fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
+        check.int_range("horizon", self.horizon as i64, 1, 200)?;
+        check.range("ts_s", self.ts_s, 1e-3, 1.0)?;
+        check.int_range("substeps", self.substeps as i64, 1, 50)?;
+        check.range("wheelbase_m", self.wheelbase_m, 0.5, 10.0)?;
+        check.range(
+            "rear_axle_to_cg_m",
+            self.rear_axle_to_cg_m,
+            0.0,
+            self.wheelbase_m,
+        )?;
+        check.range("accel_gain", self.accel_gain, 0.01, 50.0)?;
+        for (i, w) in self.q.iter().enumerate() {
+            check.range(&format!("q[{i}]"), *w, 0.0, 1e6)?;
+        }
+        for (i, w) in self.r.iter().enumerate() {
+            check.range(&format!("r[{i}]"), *w, 1e-6, 1e6)?;
+        }
+        for (i, w) in self.p.iter().enumerate() {
+            check.range(&format!("p[{i}]"), *w, 0.0, 1e6)?;
+        }
+        check.range("slack_penalty", self.slack_penalty, 1e-3, 1e8)?;
+        self.bounds.validate(&check.nested("bounds"))?;
+        self.solver.validate(&check.nested("solver"))
+    }
+}
+
+fn check_pair(check: &Check<'_>, field: &str, b: [f64; 2], lo: f64, hi: f64) -> Result<(), ConfigError> {
+    check.range(&format!("{field}[0]"), b[0], lo, hi)?;
+    check.range(&format!("{field}[1]"), b[1], lo, hi)?;
+    check.ordered(field, b[0], b[1])
+}
+
+impl Validate for Bounds {
+    fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
+        check_pair(check, "a_mpc", self.a_mpc, -1.0, 1.0)?;
+        check_pair(check, "omega", self.omega, -10.0, 10.0)?;
+        check_pair(check, "delta", self.delta, -1.4, 1.4)?;
+        check_pair(check, "lat_accel", self.lat_accel, -50.0, 50.0)?;
+        check.range("v_min", self.v_min, 0.0, 50.0)
+    }
+}
+
+impl Validate for SolverSettings {
+    fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
+        check.int_range("max_sqp_iterations", self.max_sqp_iterations as i64, 1, 1000)?;
+        check.range("sqp_step_tolerance", self.sqp_step_tolerance, 1e-14, 1.0)?;
+        check.int_range("max_qp_iterations", self.max_qp_iterations as i64, 1, 1000)?;
+        check.range("qp_tolerance", self.qp_tolerance, 1e-12, 1e-2)?;
+        check.range("time_budget_s", self.time_budget_s, 1e-5, 10.0)
+    }
+}
+
+/// Builds [`MpcSettings`] from the documented defaults; `build` validates.
+#[derive(Debug, Clone)]
+pub struct MpcSettingsBuilder {
+    settings: MpcSettings,
+}
+
+macro_rules! setter {
+    ($(#[$doc:meta] $name:ident : $ty:ty),* $(,)?) => {
+        $(#[$doc] pub fn $name(mut self, value: $ty) -> Self { self.settings.$name = value; self })*
+    };
+}
+
+impl MpcSettingsBuilder {
+    setter! {
+        /// Prediction horizon N.
+        horizon: usize,
+        /// Shooting interval (s).
+        ts_s: f64,
+        /// RK4 sub-intervals per shooting interval.
+        substeps: usize,
+        /// Wheelbase (m).
+        wheelbase_m: f64,
+        /// Rear axle to centre of gravity (m).
+        rear_axle_to_cg_m: f64,
+        /// Longitudinal gain (m/s² per unit command).
+        accel_gain: f64,
+        /// Stage state weights.
+        q: [f64; NX],
+        /// Input weights.
+        r: [f64; NU],
+        /// Terminal state weights.
+        p: [f64; NX],
+        /// Exact L1 slack penalty.
+        slack_penalty: f64,
+        /// Constraint bounds.
+        bounds: Bounds,
+        /// Solver settings.
+        solver: SolverSettings,
+    }
+
+    /// Sets the solve mode.
+    pub fn mode(mut self, mode: SolveMode) -> Self {
+        self.settings.solver.mode = mode;
+        self
+    }
+
+    /// Validates and returns the settings.
+    pub fn build(self) -> Result<MpcSettings, ConfigError> {
+        self.settings.check(Path::new("(MpcSettings builder)"))?;
+        Ok(self.settings)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Format, parse_str};
+
+    #[test]
+    fn defaults_are_valid() {
+        MpcSettings::builder().build().unwrap();
+    }
+
+    #[test]
+    fn shipped_file_equals_documented_defaults() {
+        let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/mpc.toml"));
+        assert_eq!(MpcSettings::load(path).unwrap(), MpcSettings::default());
+    }
+
+    #[test]
+    fn bad_values_name_field_and_bound() {
+        let e = parse_str::<MpcSettings>("horizon = 0\n", Path::new("mpc.toml"), Format::Toml)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "mpc.toml: horizon = 0 is out of range: must be in [1, 200]");
+        let e = parse_str::<MpcSettings>(
+            "[bounds]\nomega = [0.5, -0.5]\n",
+            Path::new("mpc.toml"),
+            Format::Toml,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.starts_with("mpc.toml: bounds.omega:"), "{e}");
+        let e = parse_str::<MpcSettings>("r = [1.0, 0.0]\n", Path::new("mpc.toml"), Format::Toml)
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("mpc.toml: r[1] = 0"), "{e}");
+        let e = parse_str::<MpcSettings>("[solver]\nmode = \"ipopt\"\n", Path::new("m"), Format::Toml)
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("m: solver.mode:"), "{e}");
+    }
+}

@@ -1,0 +1,603 @@
+//! The controller: RTI (prepare / feedback) and full SQP on clarabel, warm-started by shifting.
+//!
+//! One clarabel solver is built at construction and kept for the controller's life; every QP
+//! afterwards goes through `update_A` (prepare), `update_q` / `update_b` (feedback) and
+//! `solve`, so the symbolic factorisation, the workspace and every buffer here are allocated
+//! once. See docs/mpc.md for what clarabel itself allocates during `solve` (measured).
+
+use std::time::Instant;
+
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
+};
+
+use crate::config::ConfigError;
+use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, SLACKS};
+use crate::mpc::qp::QpData;
+use crate::mpc::settings::{MpcSettings, SolveMode};
+use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, State, V};
+
+/// A controller that could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum MpcError {
+    /// The settings break a documented bound.
+    #[error(transparent)]
+    Settings(#[from] ConfigError),
+    /// clarabel rejected the problem or its settings at construction.
+    #[error("clarabel setup failed: {0}")]
+    Solver(String),
+    /// The references do not fit the horizon.
+    #[error("references: {0}")]
+    References(String),
+}
+
+/// Why clarabel did not deliver a usable QP solution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QpFailure {
+    /// The QP was reported primal infeasible (cannot happen with soft state constraints
+    /// unless the hard input bounds are inconsistent).
+    PrimalInfeasible,
+    /// The QP was reported dual infeasible (unbounded).
+    DualInfeasible,
+    /// The interior-point iteration cap was hit.
+    MaxIterations,
+    /// clarabel's time limit (the solve's time budget) was hit.
+    MaxTime,
+    /// Numerical trouble or insufficient progress.
+    Numerical,
+    /// The solution contained a non-finite number.
+    NonFinite,
+    /// A data update was rejected.
+    DataUpdate,
+}
+
+/// Outcome of one solve. Every status leaves a finite plan in [`Solution`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SolveStatus {
+    /// Not solved yet.
+    Unsolved,
+    /// The QP (RTI) or the SQP converged.
+    Solved,
+    /// clarabel reported reduced accuracy for the (last) QP; the plan is used.
+    SolvedInaccurate,
+    /// SQP stopped at its iteration cap; the plan is the last QP solution.
+    MaxSqpIterations,
+    /// SQP stopped at the time budget; the plan is the last QP solution.
+    TimeBudgetExceeded,
+    /// The (first) QP failed: the plan is the shifted previous plan.
+    QpFailed(QpFailure),
+    /// x0 or λ was not finite: the plan is the shifted previous plan.
+    InvalidInput,
+}
+
+impl SolveStatus {
+    /// Whether the plan is the shifted previous plan rather than a fresh solution.
+    pub fn is_fallback(&self) -> bool {
+        matches!(
+            self,
+            SolveStatus::QpFailed(_) | SolveStatus::InvalidInput | SolveStatus::Unsolved
+        )
+    }
+
+    /// A stable name for telemetry and JSON output.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            SolveStatus::Unsolved => "unsolved",
+            SolveStatus::Solved => "solved",
+            SolveStatus::SolvedInaccurate => "solved_inaccurate",
+            SolveStatus::MaxSqpIterations => "max_sqp_iterations",
+            SolveStatus::TimeBudgetExceeded => "time_budget_exceeded",
+            SolveStatus::QpFailed(QpFailure::PrimalInfeasible) => "qp_primal_infeasible",
+            SolveStatus::QpFailed(QpFailure::DualInfeasible) => "qp_dual_infeasible",
+            SolveStatus::QpFailed(QpFailure::MaxIterations) => "qp_max_iterations",
+            SolveStatus::QpFailed(QpFailure::MaxTime) => "qp_max_time",
+            SolveStatus::QpFailed(QpFailure::Numerical) => "qp_numerical_error",
+            SolveStatus::QpFailed(QpFailure::NonFinite) => "qp_non_finite",
+            SolveStatus::QpFailed(QpFailure::DataUpdate) => "qp_data_update_rejected",
+            SolveStatus::InvalidInput => "invalid_input",
+        }
+    }
+}
+
+/// The plan of one solve. All buffers are sized at construction.
+#[derive(Debug, Clone)]
+pub struct Solution {
+    /// Outcome.
+    pub status: SolveStatus,
+    /// The input to apply now, `u_0 = [a_mpc, ω]`.
+    pub u0: Input,
+    /// J + ρ·Σ(minimal slacks of the predicted states): equals J when no soft constraint is
+    /// violated.
+    pub cost: f64,
+    /// QPs solved (1 for RTI).
+    pub iterations: u32,
+    /// Interior-point iterations over all QPs.
+    pub qp_iterations: u32,
+    /// Wall-clock time of the solve (s): the feedback phase for RTI, everything for SQP.
+    pub solve_time_s: f64,
+    /// Largest soft-constraint violation of the predicted states.
+    pub max_slack: f64,
+    x: Vec<State>,
+    u: Vec<Input>,
+    a_mpc: Vec<f64>,
+    speed: Vec<f64>,
+}
+
+impl Solution {
+    fn new(horizon: usize) -> Self {
+        Self {
+            status: SolveStatus::Unsolved,
+            u0: [0.0; NU],
+            cost: 0.0,
+            iterations: 0,
+            qp_iterations: 0,
+            solve_time_s: 0.0,
+            max_slack: 0.0,
+            x: vec![[0.0; NX]; horizon + 1],
+            u: vec![[0.0; NU]; horizon],
+            a_mpc: vec![0.0; horizon],
+            speed: vec![0.0; horizon + 1],
+        }
+    }
+    /// Predicted states x_0..=x_N.
+    pub fn x(&self) -> &[State] {
+        &self.x
+    }
+    /// Planned inputs u_0..u_{N−1}.
+    pub fn u(&self) -> &[Input] {
+        &self.u
+    }
+    /// The predicted MPC command sequence û_mpc (unit command), observed by the agent.
+    pub fn predicted_a_mpc(&self) -> &[f64] {
+        &self.a_mpc
+    }
+    /// The predicted speeds v_0..=v_N (m/s).
+    pub fn predicted_speed_mps(&self) -> &[f64] {
+        &self.speed
+    }
+}
+
+/// Nonlinear MPC of paper eq. 4 on clarabel.
+pub struct Mpc {
+    settings: MpcSettings,
+    ocp: Ocp,
+    qp: QpData,
+    solver: DefaultSolver<f64>,
+    refs: References,
+    /// The linearisation point w̄ (the shifted previous solution in RTI).
+    guess: Vec<f64>,
+    /// The last solution's variable vector.
+    last: Vec<f64>,
+    /// Scratch for the NLP constraint values.
+    constraint: Vec<f64>,
+    x_ref: Vec<State>,
+    u_ref: Vec<Input>,
+    solution: Solution,
+    /// A solution newer than the guess exists (shift it at the next prepare).
+    fresh: bool,
+    prepared: bool,
+}
+
+impl std::fmt::Debug for Mpc {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Mpc")
+            .field("settings", &self.settings)
+            .field("kind", &self.ocp.kind)
+            .field("status", &self.solution.status)
+            .finish_non_exhaustive()
+    }
+}
+
+/// clarabel settings tuned for a small, well-scaled, repeatedly solved QP.
+fn clarabel_settings(s: &MpcSettings) -> DefaultSettings<f64> {
+    let tol = s.solver.qp_tolerance;
+    DefaultSettingsBuilder::default()
+        .verbose(false)
+        .presolve_enable(false)
+        .input_sparse_dropzeros(false)
+        .equilibrate_enable(s.solver.equilibrate)
+        .direct_solve_method("qdldl".to_string())
+        .max_iter(s.solver.max_qp_iterations)
+        .time_limit(s.solver.time_budget_s)
+        .tol_gap_abs(tol)
+        .tol_gap_rel(tol)
+        .tol_feas(tol)
+        .max_threads(1)
+        .build()
+        .expect("clarabel settings from validated MpcSettings")
+}
+
+impl Mpc {
+    /// A controller for `settings` (validated here) solving the `kind` OCP.
+    pub fn new(settings: &MpcSettings, kind: OcpKind) -> Result<Self, MpcError> {
+        settings.check(std::path::Path::new("(MpcSettings)"))?;
+        let ocp = Ocp::new(settings, kind);
+        let layout = ocp.layout;
+        let n = layout.horizon();
+        let mut mpc_qp = QpData::new(&ocp);
+        let refs = References::constant(n, 0.0);
+        let mut x_ref = vec![[0.0; NX]; n + 1];
+        let mut u_ref = vec![[0.0; NU]; n];
+        ocp.references(&refs, &[0.0; NX], 0.0, &mut x_ref, &mut u_ref);
+        mpc_qp.set_linear_cost(&ocp, &x_ref, &u_ref);
+        let guess = vec![0.0; layout.n_var()];
+        let mut constraint = vec![0.0; layout.n_rows()];
+        linearise(&ocp, &mut mpc_qp, &guess, &mut constraint);
+        let solver = DefaultSolver::new(
+            mpc_qp.p(),
+            mpc_qp.q(),
+            mpc_qp.a(),
+            mpc_qp.b(),
+            &mpc_qp.cones(),
+            clarabel_settings(settings),
+        )
+        .map_err(|e| MpcError::Solver(e.to_string()))?;
+        if !solver.is_data_update_allowed() {
+            return Err(MpcError::Solver(
+                "clarabel does not allow data updates for this problem".into(),
+            ));
+        }
+        Ok(Self {
+            settings: settings.clone(),
+            ocp,
+            qp: mpc_qp,
+            solver,
+            refs,
+            last: guess.clone(),
+            guess,
+            constraint,
+            x_ref,
+            u_ref,
+            solution: Solution::new(n),
+            fresh: false,
+            prepared: true,
+        })
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &MpcSettings {
+        &self.settings
+    }
+    /// The OCP (model, weights, bounds, layout).
+    pub fn ocp(&self) -> &Ocp {
+        &self.ocp
+    }
+    /// The current QP data (unscaled), as last prepared and fed back.
+    pub fn qp(&self) -> &QpData {
+        &self.qp
+    }
+    /// The variable vector of the last solution (layout: [`Layout`]).
+    pub fn last_variables(&self) -> &[f64] {
+        &self.last
+    }
+    /// The current linearisation point w̄.
+    pub fn linearisation_point(&self) -> &[f64] {
+        &self.guess
+    }
+    /// The dual variables `z` of the last QP, one per row of A (clarabel convention:
+    /// `P w + q + Aᵀ z = 0`, `z ≥ 0` on the inequalities).
+    pub fn qp_duals(&self) -> &[f64] {
+        &self.solver.solution.z
+    }
+    /// The state references χ_0..=χ_N of the last feedback.
+    pub fn x_ref(&self) -> &[State] {
+        &self.x_ref
+    }
+    /// The input references μ_0..μ_{N−1} of the last feedback.
+    pub fn u_ref(&self) -> &[Input] {
+        &self.u_ref
+    }
+    /// The last solution.
+    pub fn solution(&self) -> &Solution {
+        &self.solution
+    }
+    /// The layout of the variable vector.
+    pub fn layout(&self) -> &Layout {
+        &self.ocp.layout
+    }
+
+    /// Replaces the linearisation point by the nominal rollout from `x0` holding the
+    /// equilibrium input `[a_rl, 0]` (clamped to the bounds), and forgets the previous plan.
+    /// Used for the first step and for repeatable benchmarks.
+    pub fn reset_guess(&mut self, x0: &State, lambda: f64) {
+        let (a_rl0, lambda) = self.ocp.effective_compensation(x0[A_RL], lambda);
+        let l = self.ocp.layout;
+        let ts = self.ocp.rk4.ts_s();
+        let b = &self.ocp.bounds;
+        let mut x = *x0;
+        x[A_RL] = a_rl0;
+        for i in 0..=l.horizon() {
+            self.guess[l.x(i)..l.x(i) + NX].copy_from_slice(&x);
+            if i < l.horizon() {
+                let hold = (a_rl0 + lambda * ts * (i as f64 + 0.5)).clamp(b.a_mpc[0], b.a_mpc[1]);
+                let u = [hold, 0.0];
+                self.guess[l.u(i)..l.u(i) + NU].copy_from_slice(&u);
+                x = self.ocp.rk4.step(&x, &u, lambda);
+                let s = self.ocp.minimal_slacks(&x);
+                for (j, sj) in s.iter().enumerate() {
+                    self.guess[l.slack(i + 1, j)] = *sj;
+                }
+            }
+        }
+        self.guess[l.lambda()] = lambda;
+        self.fresh = false;
+        self.prepared = false;
+    }
+
+    /// RTI preparation phase: shift the previous solution (if there is a newer one than the
+    /// linearisation point), linearise around it and hand `A` to clarabel. Runs before the
+    /// state arrives. Bounded work, no allocation.
+    pub fn prepare(&mut self, refs: &References) -> Result<(), MpcError> {
+        self.set_references(refs)?;
+        if self.fresh {
+            shift(&self.ocp, &self.last, &mut self.guess);
+            self.fresh = false;
+        }
+        self.linearise_guess()
+    }
+
+    fn set_references(&mut self, refs: &References) -> Result<(), MpcError> {
+        let n = self.ocp.layout.horizon();
+        if refs.v_ref_mps.len() != n + 1 {
+            return Err(MpcError::References(format!(
+                "v_ref_mps has {} values, the horizon needs N + 1 = {}",
+                refs.v_ref_mps.len(),
+                n + 1
+            )));
+        }
+        if let Some(bad) = refs.v_ref_mps.iter().find(|v| !v.is_finite()) {
+            return Err(MpcError::References(format!("v_ref_mps contains {bad}")));
+        }
+        self.refs.v_ref_mps.copy_from_slice(&refs.v_ref_mps);
+        self.refs.path = refs.path;
+        Ok(())
+    }
+
+    fn linearise_guess(&mut self) -> Result<(), MpcError> {
+        linearise(&self.ocp, &mut self.qp, &self.guess, &mut self.constraint);
+        self.solver
+            .update_A(&self.qp.a().nzval)
+            .map_err(|e| MpcError::Solver(e.to_string()))?;
+        self.prepared = true;
+        Ok(())
+    }
+
+    /// RTI feedback phase: insert the measured state `x0` (with `x0[5] = a_rl[0]` from the
+    /// agent) and the agent's rate λ, solve the prepared QP and return the plan. If the
+    /// preparation was skipped it is done here (same work, just later).
+    pub fn feedback(&mut self, x0: &State, lambda: f64) -> &Solution {
+        let start = Instant::now();
+        if !self.prepared && self.linearise_guess().is_err() {
+            self.fallback(SolveStatus::QpFailed(QpFailure::DataUpdate), start);
+            return &self.solution;
+        }
+        self.prepared = false;
+        let Some((x0, lambda)) = self.effective_parameters(x0, lambda) else {
+            self.fallback(SolveStatus::InvalidInput, start);
+            return &self.solution;
+        };
+        match self.solve_qp(&x0, lambda) {
+            Ok(status) => {
+                self.last.copy_from_slice(&self.solver.solution.x);
+                self.solution.iterations = 1;
+                self.solution.qp_iterations = self.solver.solution.iterations;
+                self.publish(status, start);
+            }
+            Err(failure) => self.fallback(SolveStatus::QpFailed(failure), start),
+        }
+        &self.solution
+    }
+
+    /// Full SQP: iterate Gauss–Newton QPs from the (shifted) previous solution until the step
+    /// is below `sqp_step_tolerance`, the iteration cap or the time budget.
+    pub fn solve_sqp(&mut self, refs: &References, x0: &State, lambda: f64) -> &Solution {
+        let start = Instant::now();
+        if self.set_references(refs).is_err() {
+            self.fallback(SolveStatus::InvalidInput, start);
+            return &self.solution;
+        }
+        if self.fresh {
+            shift(&self.ocp, &self.last, &mut self.guess);
+            self.fresh = false;
+        }
+        let Some((x0, lambda)) = self.effective_parameters(x0, lambda) else {
+            self.fallback(SolveStatus::InvalidInput, start);
+            return &self.solution;
+        };
+        let l = self.ocp.layout;
+        self.guess[l.x(0)..l.x(0) + NX].copy_from_slice(&x0);
+        self.guess[l.lambda()] = lambda;
+        let mut qp_iterations = 0;
+        let mut status = SolveStatus::MaxSqpIterations;
+        let mut solved = 0;
+        for _ in 0..self.settings.solver.max_sqp_iterations {
+            if self.linearise_guess().is_err() {
+                status = SolveStatus::QpFailed(QpFailure::DataUpdate);
+                break;
+            }
+            self.prepared = false;
+            match self.solve_qp(&x0, lambda) {
+                Ok(qp_status) => {
+                    solved += 1;
+                    qp_iterations += self.solver.solution.iterations;
+                    let w = &self.solver.solution.x;
+                    let step = (0..l.x(l.horizon()) + NX)
+                        .map(|k| (w[k] - self.guess[k]).abs())
+                        .fold(0.0, f64::max);
+                    self.guess.copy_from_slice(w);
+                    self.last.copy_from_slice(w);
+                    if step <= self.settings.solver.sqp_step_tolerance {
+                        status = qp_status;
+                        break;
+                    }
+                    if start.elapsed().as_secs_f64() > self.settings.solver.time_budget_s {
+                        status = SolveStatus::TimeBudgetExceeded;
+                        break;
+                    }
+                }
+                Err(failure) => {
+                    status = SolveStatus::QpFailed(failure);
+                    break;
+                }
+            }
+        }
+        self.solution.iterations = solved;
+        self.solution.qp_iterations = qp_iterations;
+        if solved == 0 {
+            self.fallback(status, start);
+        } else {
+            // A failure after a successful iterate keeps that iterate as the plan.
+            if let SolveStatus::QpFailed(_) = status {
+                status = SolveStatus::MaxSqpIterations;
+            }
+            self.publish(status, start);
+        }
+        &self.solution
+    }
+
+    /// Runs the configured mode for one control step: RTI (prepare + feedback) or SQP.
+    pub fn step(&mut self, refs: &References, x0: &State, lambda: f64) -> &Solution {
+        match self.settings.solver.mode {
+            SolveMode::Rti => {
+                if self.prepare(refs).is_err() {
+                    let start = Instant::now();
+                    self.fallback(SolveStatus::InvalidInput, start);
+                    return &self.solution;
+                }
+                self.feedback(x0, lambda)
+            }
+            SolveMode::Sqp => self.solve_sqp(refs, x0, lambda),
+        }
+    }
+
+    fn effective_parameters(&self, x0: &State, lambda: f64) -> Option<(State, f64)> {
+        if !x0.iter().all(|v| v.is_finite()) || !lambda.is_finite() {
+            return None;
+        }
+        let (a_rl0, lambda) = self.ocp.effective_compensation(x0[A_RL], lambda);
+        let mut x = *x0;
+        x[A_RL] = a_rl0;
+        Some((x, lambda))
+    }
+
+    /// Inserts the parameters and references into clarabel and solves the current QP.
+    fn solve_qp(&mut self, x0: &State, lambda: f64) -> Result<SolveStatus, QpFailure> {
+        self.ocp
+            .references(&self.refs, x0, lambda, &mut self.x_ref, &mut self.u_ref);
+        self.qp.set_linear_cost(&self.ocp, &self.x_ref, &self.u_ref);
+        self.qp.set_parameters(x0, lambda);
+        self.solver
+            .update_q(self.qp.q_vec())
+            .and_then(|_| self.solver.update_b(self.qp.b_vec()))
+            .map_err(|_| QpFailure::DataUpdate)?;
+        self.solver.solve();
+        let status = match self.solver.solution.status {
+            SolverStatus::Solved => SolveStatus::Solved,
+            SolverStatus::AlmostSolved => SolveStatus::SolvedInaccurate,
+            SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+                return Err(QpFailure::PrimalInfeasible);
+            }
+            SolverStatus::DualInfeasible | SolverStatus::AlmostDualInfeasible => {
+                return Err(QpFailure::DualInfeasible);
+            }
+            SolverStatus::MaxIterations => return Err(QpFailure::MaxIterations),
+            SolverStatus::MaxTime => return Err(QpFailure::MaxTime),
+            _ => return Err(QpFailure::Numerical),
+        };
+        if !self.solver.solution.x.iter().all(|v| v.is_finite()) {
+            return Err(QpFailure::NonFinite);
+        }
+        Ok(status)
+    }
+
+    /// Publishes the shifted previous plan (the linearisation point) with `status`.
+    fn fallback(&mut self, status: SolveStatus, start: Instant) {
+        self.last.copy_from_slice(&self.guess);
+        if status != SolveStatus::InvalidInput {
+            self.solution.iterations = 0;
+            self.solution.qp_iterations = self.solver.solution.iterations;
+        } else {
+            self.solution.iterations = 0;
+            self.solution.qp_iterations = 0;
+        }
+        self.publish(status, start);
+    }
+
+    /// Fills the [`Solution`] from `self.last`.
+    fn publish(&mut self, status: SolveStatus, start: Instant) {
+        let l = self.ocp.layout;
+        let n = l.horizon();
+        let mut penalty = 0.0;
+        let mut max_slack: f64 = 0.0;
+        for i in 0..=n {
+            let x = l.state(&self.last, i);
+            self.solution.x[i] = x;
+            self.solution.speed[i] = x[V];
+            if i < n {
+                let u = l.input(&self.last, i);
+                self.solution.u[i] = u;
+                self.solution.a_mpc[i] = u[A_MPC];
+            }
+            if i > 0 {
+                for s in self.ocp.minimal_slacks(&x) {
+                    penalty += s;
+                    max_slack = max_slack.max(s);
+                }
+            }
+        }
+        self.solution.u0 = self.solution.u[0];
+        self.solution.cost = self.ocp.tracking_cost(&self.last, &self.x_ref, &self.u_ref)
+            + self.ocp.slack_penalty * penalty;
+        self.solution.max_slack = max_slack;
+        self.solution.status = status;
+        self.fresh = true;
+        self.solution.solve_time_s = start.elapsed().as_secs_f64();
+    }
+}
+
+/// Writes A and b of the QP linearised at `w_bar` (x0 and λ rows left for the feedback).
+fn linearise(ocp: &Ocp, qp: &mut QpData, w_bar: &[f64], constraint: &mut [f64]) {
+    let l = ocp.layout;
+    let lambda = w_bar[l.lambda()];
+    for i in 0..l.horizon() {
+        let sens = ocp
+            .rk4
+            .step_with_sensitivity(&l.state(w_bar, i), &l.input(w_bar, i), lambda);
+        qp.set_dynamics(i, &sens);
+    }
+    for k in 1..=l.horizon() {
+        let (_, d_v, d_delta) = ocp.rk4.model().lateral_accel_with_gradient(&l.state(w_bar, k));
+        qp.set_lateral(k, d_v, d_delta);
+    }
+    ocp.constraints(w_bar, &[0.0; NX], 0.0, constraint);
+    qp.set_rhs(w_bar, constraint);
+}
+
+/// `guess ← last` advanced by one stage: x_i ← x_{i+1}, u_i ← u_{i+1}, the last input kept
+/// and the last state extrapolated through the model. Slacks shift with their states.
+fn shift(ocp: &Ocp, last: &[f64], guess: &mut [f64]) {
+    let l = ocp.layout;
+    let n = l.horizon();
+    let lambda = last[l.lambda()];
+    for i in 0..n {
+        let (src, dst) = (l.x(i + 1), l.x(i));
+        guess[dst..dst + NX].copy_from_slice(&last[src..src + NX]);
+        let src_u = l.u((i + 1).min(n - 1));
+        guess[l.u(i)..l.u(i) + NU].copy_from_slice(&last[src_u..src_u + NU]);
+    }
+    let x_end = ocp
+        .rk4
+        .step(&l.state(last, n), &l.input(last, n - 1), lambda);
+    guess[l.x(n)..l.x(n) + NX].copy_from_slice(&x_end);
+    for k in 1..=n {
+        let src = (k + 1).min(n);
+        for j in 0..SLACKS {
+            guess[l.slack(k, j)] = last[l.slack(src, j)];
+        }
+    }
+    let s = ocp.minimal_slacks(&x_end);
+    for (j, sj) in s.iter().enumerate() {
+        guess[l.slack(n, j)] = *sj;
+    }
+    guess[l.lambda()] = lambda;
+}
