@@ -1,12 +1,329 @@
-//! `ac3 solve`.
+//! `ac3 solve --problem FILE|- [--json] [--repeat K]`: solves one MPC optimal control problem.
+//!
+//! The problem file is JSON:
+//!
+//! ```json
+//! { "x0": [0, 0, 0, 0, 3.0, 0.1], "lambda": 0.02, "v_ref": 5.0, "mode": "rti",
+//!   "config": { "horizon": 30, "bounds": { "lat_accel": [-3, 3] } } }
+//! ```
+//!
+//! `v_ref` is one number or N + 1 numbers (m/s); `mode` is `rti` (one Gauss–Newton QP from
+//! the nominal rollout, the controller's per-step work) or `sqp` (to convergence); `config`
+//! overrides keys of `configs/mpc.toml` (merged over the file, then validated); optional `ocp`
+//! is `cooperative` (default) or `vanilla`. The output echoes every parameter that defines the
+//! OCP, so another tool can rebuild it, and the solution.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use hdrhistogram::Histogram;
+use serde::Deserialize;
+use serde_json::{Map, Value, json};
 
 use super::{CliError, Context};
+use crate::config::{self, Check, ConfigError, Format, Validate};
+use crate::mpc::{Mpc, MpcSettings, OcpKind, References, Solution, SolveMode};
+use crate::vehicle::NX;
 
 /// Arguments of `ac3 solve`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Problem file (JSON), or `-` to read it from stdin.
+    #[arg(long, value_name = "FILE|-")]
+    pub problem: String,
+    /// Print the problem and solution as JSON (default: a short summary).
+    #[arg(long)]
+    pub json: bool,
+    /// Solve the identical problem K times from the same initial guess and report solve-time
+    /// percentiles (`rti`: the feedback phase; `sqp`: the whole solve).
+    #[arg(long, value_name = "K", value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    pub repeat: Option<u32>,
+}
+
+/// The speed reference: one value for every stage, or one per stage 0..=N.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+enum SpeedReference {
+    Constant(f64),
+    Profile(Vec<f64>),
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Default, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+enum OcpName {
+    #[default]
+    Cooperative,
+    Vanilla,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProblemFile {
+    x0: [f64; NX],
+    lambda: f64,
+    v_ref: SpeedReference,
+    mode: SolveMode,
+    #[serde(default)]
+    ocp: OcpName,
+    #[serde(default)]
+    config: Option<Map<String, Value>>,
+}
+
+/// Upper bound of a speed reference (m/s), far above any off-road vehicle.
+const V_REF_MAX_MPS: f64 = 100.0;
+
+impl ProblemFile {
+    fn validate(&self, check: &Check<'_>, horizon: usize) -> Result<Vec<f64>, ConfigError> {
+        for (i, v) in self.x0.iter().enumerate() {
+            check.finite(&format!("x0[{i}]"), *v)?;
+        }
+        check.finite("lambda", self.lambda)?;
+        let profile = match &self.v_ref {
+            SpeedReference::Constant(v) => {
+                check.range("v_ref", *v, 0.0, V_REF_MAX_MPS)?;
+                vec![*v; horizon + 1]
+            }
+            SpeedReference::Profile(values) => {
+                if values.len() != horizon + 1 {
+                    return Err(check.invalid(
+                        "v_ref",
+                        format!(
+                            "has {} values; the horizon N = {horizon} needs one number or N + 1 = {}",
+                            values.len(),
+                            horizon + 1
+                        ),
+                    ));
+                }
+                for (i, v) in values.iter().enumerate() {
+                    check.range(&format!("v_ref[{i}]"), *v, 0.0, V_REF_MAX_MPS)?;
+                }
+                values.clone()
+            }
+        };
+        Ok(profile)
+    }
+}
+
+/// Merges `overrides` into `base`: objects key by key, anything else replaced.
+fn merge(base: &mut Value, overrides: &Map<String, Value>) {
+    if let Value::Object(target) = base {
+        for (key, value) in overrides {
+            match (target.get_mut(key), value) {
+                (Some(existing @ Value::Object(_)), Value::Object(inner)) => merge(existing, inner),
+                _ => {
+                    target.insert(key.clone(), value.clone());
+                }
+            }
+        }
+    }
+}
+
+/// The settings of `mpc.toml` with the problem's `config` overrides applied and validated;
+/// errors name the problem file and `config.<key>`.
+fn merged_settings(
+    base: &MpcSettings,
+    overrides: Option<&Map<String, Value>>,
+    file: &Path,
+) -> Result<MpcSettings, ConfigError> {
+    let Some(overrides) = overrides else {
+        return Ok(base.clone());
+    };
+    let mut value = serde_json::to_value(base).expect("MpcSettings serialises");
+    merge(&mut value, overrides);
+    let settings: MpcSettings = serde_path_to_error::deserialize(value).map_err(|e| {
+        let path = e.path().to_string();
+        ConfigError::Schema {
+            file: file.to_path_buf(),
+            field: if path.is_empty() || path == "." {
+                "config".into()
+            } else {
+                format!("config.{path}")
+            },
+            message: e.inner().to_string(),
+        }
+    })?;
+    settings.validate(&Check::new(file).nested("config"))?;
+    Ok(settings)
+}
+
+fn read_problem(source: &str) -> Result<(String, PathBuf), CliError> {
+    if source == "-" {
+        let mut text = String::new();
+        std::io::stdin()
+            .read_to_string(&mut text)
+            .map_err(|e| CliError::Usage(format!("<stdin>: cannot read: {e}")))?;
+        Ok((text, PathBuf::from("<stdin>")))
+    } else {
+        let path = PathBuf::from(source);
+        let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Io {
+            file: path.clone(),
+            source,
+        })?;
+        Ok((text, path))
+    }
+}
+
+fn rows<const K: usize>(rows: &[[f64; K]]) -> Value {
+    Value::Array(rows.iter().map(|r| json!(r.to_vec())).collect())
+}
 
 /// Runs `ac3 solve`.
-pub fn run(_args: &Args, _ctx: &Context) -> Result<(), CliError> {
-    Err(CliError::Unimplemented("solve"))
+pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
+    let (text, file) = read_problem(&args.problem)?;
+    let problem: ProblemFile = config::deserialize(&text, &file, Format::Json)?;
+    let base = MpcSettings::load(&ctx.config_file("mpc.toml"))?;
+    let mut settings = merged_settings(&base, problem.config.as_ref(), &file)?;
+    settings.solver.mode = problem.mode;
+    let v_ref = problem.validate(&Check::new(&file), settings.horizon)?;
+    let kind = match problem.ocp {
+        OcpName::Cooperative => OcpKind::Cooperative,
+        OcpName::Vanilla => OcpKind::Vanilla,
+    };
+    let mut mpc = Mpc::new(&settings, kind).map_err(|e| CliError::Failed(e.to_string()))?;
+    let refs = References {
+        v_ref_mps: v_ref,
+        path: Default::default(),
+    };
+    let (a_rl0, lambda) = mpc.ocp().effective_compensation(problem.x0[5], problem.lambda);
+    let mut x0 = problem.x0;
+    x0[5] = a_rl0;
+
+    let repeat = args.repeat.unwrap_or(1);
+    let mut histogram = Histogram::<u64>::new_with_bounds(1, 100_000_000_000, 3)
+        .map_err(|e| CliError::Failed(format!("histogram: {e}")))?;
+    let mut first: Option<Solution> = None;
+    for _ in 0..repeat {
+        mpc.reset_guess(&x0, lambda);
+        let solution = match settings.solver.mode {
+            SolveMode::Rti => {
+                mpc.prepare(&refs)
+                    .map_err(|e| CliError::Failed(e.to_string()))?;
+                mpc.feedback(&x0, lambda)
+            }
+            SolveMode::Sqp => mpc.solve_sqp(&refs, &x0, lambda),
+        };
+        histogram.saturating_record((solution.solve_time_s * 1e9).round().max(1.0) as u64);
+        if first.is_none() {
+            first = Some(solution.clone());
+        }
+    }
+    let solution = first.expect("at least one solve");
+
+    let problem_json = json!({
+        "ocp": match kind { OcpKind::Cooperative => "cooperative", OcpKind::Vanilla => "vanilla" },
+        "mode": match settings.solver.mode { SolveMode::Rti => "rti", SolveMode::Sqp => "sqp" },
+        "horizon": settings.horizon,
+        "ts_s": settings.ts_s,
+        "substeps": settings.substeps,
+        "wheelbase_m": settings.wheelbase_m,
+        "rear_axle_to_cg_m": settings.rear_axle_to_cg_m,
+        "accel_gain": settings.accel_gain,
+        "q": settings.q.to_vec(),
+        "r": settings.r.to_vec(),
+        "p": settings.p.to_vec(),
+        "slack_penalty": settings.slack_penalty,
+        "bounds": {
+            "a_mpc": settings.bounds.a_mpc.to_vec(),
+            "omega": settings.bounds.omega.to_vec(),
+            "delta": settings.bounds.delta.to_vec(),
+            "lat_accel": settings.bounds.lat_accel.to_vec(),
+            "v_min": settings.bounds.v_min,
+        },
+        "solver": serde_json::to_value(&settings.solver).expect("solver settings serialise"),
+        "x0": x0.to_vec(),
+        "lambda": lambda,
+        "x_ref": rows(mpc.x_ref()),
+        "u_ref": rows(mpc.u_ref()),
+    });
+    let solution_json = json!({
+        "status": solution.status.as_str(),
+        "cost": solution.cost,
+        "u0": solution.u0.to_vec(),
+        "x": rows(solution.x()),
+        "u": rows(solution.u()),
+        "iterations": solution.iterations,
+        "qp_iterations": solution.qp_iterations,
+        "max_slack": solution.max_slack,
+        "solve_time_s": solution.solve_time_s,
+    });
+    let mut out = json!({ "problem": problem_json, "solution": solution_json });
+    let percentile = |q: f64| histogram.value_at_quantile(q) as f64 / 1000.0;
+    if args.repeat.is_some() {
+        out["solve_us"] = json!({
+            "repeat": repeat,
+            "p50": percentile(0.5),
+            "p99": percentile(0.99),
+            "p999": percentile(0.999),
+            "max": histogram.max() as f64 / 1000.0,
+        });
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&out).expect("JSON output serialises")
+        );
+    } else {
+        println!(
+            "status {}  cost {:.6}  u0 = [a_mpc {:.6}, omega {:.6} rad/s]  iterations {} (QP iterations {})  solve {:.1} us",
+            solution.status.as_str(),
+            solution.cost,
+            solution.u0[0],
+            solution.u0[1],
+            solution.iterations,
+            solution.qp_iterations,
+            solution.solve_time_s * 1e6
+        );
+        let speeds: Vec<String> = solution
+            .predicted_speed_mps()
+            .iter()
+            .map(|v| format!("{v:.3}"))
+            .collect();
+        println!("predicted speed (m/s): {}", speeds.join(" "));
+        if args.repeat.is_some() {
+            println!(
+                "solve_us over {repeat} solves: p50 {:.1}  p99 {:.1}  p999 {:.1}  max {:.1}",
+                percentile(0.5),
+                percentile(0.99),
+                percentile(0.999),
+                histogram.max() as f64 / 1000.0
+            );
+        }
+    }
+    if solution.status.is_fallback() {
+        return Err(CliError::Failed(format!(
+            "solve failed: {} (the plan printed is the initial guess)",
+            solution.status.as_str()
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_merge_into_nested_tables() {
+        let base = MpcSettings::default();
+        let overrides: Map<String, Value> =
+            serde_json::from_str(r#"{"horizon": 30, "bounds": {"v_min": 1.0}}"#).unwrap();
+        let s = merged_settings(&base, Some(&overrides), Path::new("p.json")).unwrap();
+        assert_eq!(s.horizon, 30);
+        assert_eq!(s.bounds.v_min, 1.0);
+        assert_eq!(s.bounds.a_mpc, base.bounds.a_mpc);
+    }
+
+    #[test]
+    fn bad_overrides_name_the_config_field() {
+        let base = MpcSettings::default();
+        let o: Map<String, Value> = serde_json::from_str(r#"{"horizon": 0}"#).unwrap();
+        let e = merged_settings(&base, Some(&o), Path::new("p.json")).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "p.json: config.horizon = 0 is out of range: must be in [1, 200]"
+        );
+        let o: Map<String, Value> = serde_json::from_str(r#"{"bounds": {"vmin": 1}}"#).unwrap();
+        let e = merged_settings(&base, Some(&o), Path::new("p.json")).unwrap_err();
+        assert!(e.to_string().starts_with("p.json: config.bounds"), "{e}");
+    }
 }

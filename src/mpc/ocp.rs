@@ -48,12 +48,13 @@ impl References {
 
 /// Variable and row indices of the QP (and of the NLP it linearises).
 ///
-/// Variables: `[x_0, u_0, x_1, u_1, …, x_{N−1}, u_{N−1}, x_N, σ_1 … σ_N, λ]`, with three slacks
-/// per stage `σ_k = [speed, steering, lateral accel]` (k = 1..=N; stage 0 is fixed by x0) and λ
-/// a parameter variable pinned by an equality row, so that x0 and λ enter only through `b`.
+/// Variables: `[x_0, u_0, x_1, u_1, …, x_{N−1}, u_{N−1}, x_N, σ_1 … σ_N]`, with three slacks
+/// per stage `σ_k = [speed, steering, lateral accel]` (k = 1..=N; stage 0 is fixed by x0).
+/// x0 and λ are parameters: x0 enters `b` through the rows `x_0 = x0`, λ through the
+/// dynamics rows' right-hand side (`∂F/∂λ · Δλ`), so neither changes A.
 ///
 /// Rows (clarabel `A w + s = b`): first the equalities (zero cone): `x_0 = x0` (6), the
-/// dynamics `x_{i+1} = F(x_i, u_i, λ)` (6 per stage), `λ = λ_given` (1); then the inequalities
+/// dynamics `x_{i+1} = F(x_i, u_i, λ)` (6 per stage); then the inequalities
 /// (nonnegative cone, `A w ≤ b`): 4 input bounds per stage, then 8 rows per stage k = 1..=N:
 /// `v ≥ v_min`, `δ ≤ hi`, `δ ≥ lo`, `a_l ≤ hi`, `a_l ≥ lo` (each relaxed by its slack) and
 /// `σ ≥ 0` (3).
@@ -80,7 +81,7 @@ impl Layout {
     }
     /// Number of QP variables.
     pub fn n_var(&self) -> usize {
-        (NX + NU) * self.horizon + NX + SLACKS * self.horizon + 1
+        (NX + NU) * self.horizon + NX + SLACKS * self.horizon
     }
     /// First index of `x_i`, i in 0..=N.
     pub fn x(&self, i: usize) -> usize {
@@ -94,13 +95,9 @@ impl Layout {
     pub fn slack(&self, k: usize, j: usize) -> usize {
         (NX + NU) * self.horizon + NX + SLACKS * (k - 1) + j
     }
-    /// Index of the λ parameter variable.
-    pub fn lambda(&self) -> usize {
-        self.n_var() - 1
-    }
     /// Number of equality rows.
     pub fn n_eq(&self) -> usize {
-        NX * self.horizon + NX + 1
+        NX * self.horizon + NX
     }
     /// Number of inequality rows.
     pub fn n_ineq(&self) -> usize {
@@ -117,10 +114,6 @@ impl Layout {
     /// Row of the dynamics of stage i, component j.
     pub fn row_dyn(&self, i: usize, j: usize) -> usize {
         NX + NX * i + j
-    }
-    /// Row of `λ = λ_given`.
-    pub fn row_lambda(&self) -> usize {
-        NX * self.horizon + NX
     }
     /// Row j (0..4) of the input bounds of stage i.
     pub fn row_input(&self, i: usize, j: usize) -> usize {
@@ -286,17 +279,15 @@ impl Ocp {
         let l = &self.layout;
         let n = l.horizon;
         let b = &self.bounds;
-        let lam_w = w[l.lambda()];
         for j in 0..NX {
             out[l.row_x0(j)] = w[l.x(0) + j] - x0[j];
         }
         for i in 0..n {
-            let next = self.rk4.step(&l.state(w, i), &l.input(w, i), lam_w);
+            let next = self.rk4.step(&l.state(w, i), &l.input(w, i), lambda);
             for j in 0..NX {
                 out[l.row_dyn(i, j)] = w[l.x(i + 1) + j] - next[j];
             }
         }
-        out[l.row_lambda()] = lam_w - lambda;
         for i in 0..n {
             let u = l.input(w, i);
             out[l.row_input(i, 0)] = u[A_MPC] - b.a_mpc[1];

@@ -12,7 +12,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::SupportedConeT;
 
 use crate::mpc::ocp::{INPUT_ROWS, Layout, Ocp, SLACKS, STATE_ROWS};
-use crate::vehicle::{A_MPC, DELTA, Input, NU, NX, OMEGA, State, StepSensitivity, V};
+use crate::vehicle::{A_MPC, DELTA, Input, NU, NX, OMEGA, Rk4, State, StepSensitivity, V};
 
 /// Collects `(row, col)` entries and compresses them to CSC, remembering where each went.
 struct PatternBuilder {
@@ -59,12 +59,15 @@ impl PatternBuilder {
     }
 }
 
-/// Positions in `A.nzval` of the entries of one stage's dynamics Jacobian.
+/// Marks an entry that is structurally zero (not in the pattern).
+const ABSENT: usize = usize::MAX;
+
+/// Positions in `A.nzval` of the entries of one stage's dynamics Jacobian (`ABSENT` for the
+/// structural zeros of [`Rk4::sensitivity_pattern`]).
 #[derive(Debug, Clone, Copy)]
 struct DynamicsSlots {
     a: [[usize; NX]; NX],
     b: [[usize; NU]; NX],
-    g: [usize; NX],
 }
 
 /// Positions of the linearised lateral-acceleration rows of one stage.
@@ -84,6 +87,12 @@ pub struct QpData {
     q: Vec<f64>,
     a: CscMatrix<f64>,
     b: Vec<f64>,
+    /// `b` as linearised at λ̄, before the x0 and λ parameters are inserted.
+    b_base: Vec<f64>,
+    /// `∂F/∂λ` per stage, for inserting λ into the dynamics rows of `b`.
+    g: Vec<[f64; NX]>,
+    /// The λ̄ of the linearisation.
+    lambda_bar: f64,
     dynamics: Vec<DynamicsSlots>,
     lateral: Vec<LateralSlots>,
 }
@@ -98,30 +107,32 @@ impl QpData {
             cols: Vec::new(),
             values: Vec::new(),
         };
+        let (pat_a, pat_b, _) = Rk4::sensitivity_pattern();
         let mut dyn_ids = Vec::with_capacity(n);
         for j in 0..NX {
             pb.push(l.row_x0(j), l.x(0) + j, 1.0);
         }
         for i in 0..n {
             let mut ids = DynamicsSlots {
-                a: [[0; NX]; NX],
-                b: [[0; NU]; NX],
-                g: [0; NX],
+                a: [[ABSENT; NX]; NX],
+                b: [[ABSENT; NU]; NX],
             };
             for r in 0..NX {
                 let row = l.row_dyn(i, r);
                 for c in 0..NX {
-                    ids.a[r][c] = pb.push(row, l.x(i) + c, 0.0);
+                    if pat_a[r][c] {
+                        ids.a[r][c] = pb.push(row, l.x(i) + c, 0.0);
+                    }
                 }
                 for c in 0..NU {
-                    ids.b[r][c] = pb.push(row, l.u(i) + c, 0.0);
+                    if pat_b[r][c] {
+                        ids.b[r][c] = pb.push(row, l.u(i) + c, 0.0);
+                    }
                 }
-                ids.g[r] = pb.push(row, l.lambda(), 0.0);
                 pb.push(row, l.x(i + 1) + r, 1.0);
             }
             dyn_ids.push(ids);
         }
-        pb.push(l.row_lambda(), l.lambda(), 1.0);
         for i in 0..n {
             pb.push(l.row_input(i, 0), l.u(i) + A_MPC, 1.0);
             pb.push(l.row_input(i, 1), l.u(i) + A_MPC, -1.0);
@@ -154,10 +165,12 @@ impl QpData {
         let (a, position) = pb.compress(l.n_rows(), l.n_var());
         let dynamics = dyn_ids
             .iter()
-            .map(|ids| DynamicsSlots {
-                a: ids.a.map(|r| r.map(|e| position[e])),
-                b: ids.b.map(|r| r.map(|e| position[e])),
-                g: ids.g.map(|e| position[e]),
+            .map(|ids| {
+                let at = |e: usize| if e == ABSENT { ABSENT } else { position[e] };
+                DynamicsSlots {
+                    a: ids.a.map(|r| r.map(at)),
+                    b: ids.b.map(|r| r.map(at)),
+                }
             })
             .collect();
         let lateral = lat_ids
@@ -171,7 +184,7 @@ impl QpData {
             .collect();
 
         // P: the constant Gauss–Newton Hessian, diagonal, every diagonal entry stored (slacks
-        // and λ carry structural zeros so the pattern never depends on the weights).
+        // carry explicit zeros so the pattern never depends on the weights).
         let nv = l.n_var();
         let mut diag = vec![0.0; nv];
         for i in 0..=n {
@@ -193,6 +206,9 @@ impl QpData {
             q: vec![0.0; nv],
             a,
             b: vec![0.0; l.n_rows()],
+            b_base: vec![0.0; l.n_rows()],
+            g: vec![[0.0; NX]; n],
+            lambda_bar: 0.0,
             dynamics,
             lateral,
         }
@@ -232,13 +248,23 @@ impl QpData {
         let nz = &mut self.a.nzval;
         for r in 0..NX {
             for c in 0..NX {
-                nz[slots.a[r][c]] = -sens.a[r][c];
+                let pos = slots.a[r][c];
+                if pos != ABSENT {
+                    nz[pos] = -sens.a[r][c];
+                } else {
+                    debug_assert_eq!(sens.a[r][c], 0.0, "A[{r}][{c}] outside the pattern");
+                }
             }
             for c in 0..NU {
-                nz[slots.b[r][c]] = -sens.b[r][c];
+                let pos = slots.b[r][c];
+                if pos != ABSENT {
+                    nz[pos] = -sens.b[r][c];
+                } else {
+                    debug_assert_eq!(sens.b[r][c], 0.0, "B[{r}][{c}] outside the pattern");
+                }
             }
-            nz[slots.g[r]] = -sens.g[r];
         }
+        self.g[i] = sens.g;
     }
 
     /// Writes the gradient `(∂a_l/∂v, ∂a_l/∂δ)` of stage k (1..=N).
@@ -252,28 +278,39 @@ impl QpData {
     }
 
     /// `b = A·w̄ − c(w̄)`: the linearisation of `c(w) ≤ 0 / = 0` at `w̄` as `A w ≤ b / = b`.
-    /// `c` holds the NLP constraints at `w̄` with zero parameters (x0 = 0, λ = 0), so the x0
-    /// and λ rows of `b` are left at zero for [`QpData::set_parameters`].
-    pub(crate) fn set_rhs(&mut self, w_bar: &[f64], c: &[f64]) {
-        self.b.copy_from_slice(c);
-        for v in self.b.iter_mut() {
+    /// `c` holds the NLP constraints at `w̄` for x0 = 0 and λ = `lambda_bar`; the x0 rows are
+    /// then zero and the λ correction is zero until [`QpData::set_parameters`].
+    pub(crate) fn set_rhs(&mut self, w_bar: &[f64], c: &[f64], lambda_bar: f64) {
+        self.lambda_bar = lambda_bar;
+        self.b_base.copy_from_slice(c);
+        for v in self.b_base.iter_mut() {
             *v = -*v;
         }
         let a = &self.a;
         for col in 0..a.n {
             let wj = w_bar[col];
             for nz in a.colptr[col]..a.colptr[col + 1] {
-                self.b[a.rowval[nz]] += a.nzval[nz] * wj;
+                self.b_base[a.rowval[nz]] += a.nzval[nz] * wj;
             }
         }
+        self.b.copy_from_slice(&self.b_base);
     }
 
-    /// Inserts the parameters: the measured state and the agent's λ.
+    /// Inserts the parameters: the measured state x0 (rows `x_0 = x0`) and the agent's λ
+    /// (first order in `λ − λ̄` on the dynamics rows, exact when λ = λ̄ as in every SQP
+    /// iteration after the first).
     pub(crate) fn set_parameters(&mut self, x0: &State, lambda: f64) {
+        let l = self.layout;
         for j in 0..NX {
-            self.b[self.layout.row_x0(j)] = x0[j];
+            self.b[l.row_x0(j)] = x0[j];
         }
-        self.b[self.layout.row_lambda()] = lambda;
+        let dl = lambda - self.lambda_bar;
+        for (i, g) in self.g.iter().enumerate() {
+            for j in 0..NX {
+                let row = l.row_dyn(i, j);
+                self.b[row] = self.b_base[row] + g[j] * dl;
+            }
+        }
     }
 
     /// `q` for the references χ, μ: `−2Qχ`, `−2Rμ`, `−2Pχ_N`, and ρ on every slack.
@@ -296,7 +333,6 @@ impl QpData {
                 self.q[l.slack(k, j)] = ocp.slack_penalty;
             }
         }
-        self.q[l.lambda()] = 0.0;
     }
 }
 

@@ -71,9 +71,11 @@ pub struct SolverSettings {
     /// Wall-clock budget of one solve (s): clarabel's `time_limit` per QP and the limit of a
     /// whole SQP solve. Default 0.02 s, a fifth of the 0.1 s control period.
     pub time_budget_s: f64,
+    /// Cap on clarabel's iterative refinement steps per KKT solve; 0 disables refinement.
+    /// Each step costs about one extra triangular solve. Default 1 (see docs/mpc.md).
+    pub qp_refinement_steps: u32,
     /// Ruiz equilibration of the QP data (computed once at construction, reused by every data
-    /// update). Default false: measured slower and not needed for this well-scaled problem
-    /// (see docs/mpc.md).
+    /// update). Default true: measured fewer interior-point iterations (see docs/mpc.md).
     pub equilibrate: bool,
 }
 
@@ -86,7 +88,8 @@ impl Default for SolverSettings {
             max_qp_iterations: 50,
             qp_tolerance: 1e-7,
             time_budget_s: 0.02,
-            equilibrate: false,
+            qp_refinement_steps: 1,
+            equilibrate: true,
         }
     }
 }
@@ -219,7 +222,8 @@ impl Validate for SolverSettings {
         check.range("sqp_step_tolerance", self.sqp_step_tolerance, 1e-14, 1.0)?;
         check.int_range("max_qp_iterations", self.max_qp_iterations as i64, 1, 1000)?;
         check.range("qp_tolerance", self.qp_tolerance, 1e-12, 1e-2)?;
-        check.range("time_budget_s", self.time_budget_s, 1e-5, 10.0)
+        check.range("time_budget_s", self.time_budget_s, 1e-5, 10.0)?;
+        check.int_range("qp_refinement_steps", self.qp_refinement_steps as i64, 0, 50)
     }
 }
 

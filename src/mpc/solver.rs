@@ -166,6 +166,10 @@ pub struct Mpc {
     refs: References,
     /// The linearisation point w̄ (the shifted previous solution in RTI).
     guess: Vec<f64>,
+    /// The λ̄ of the linearisation point (the previous step's λ in RTI).
+    guess_lambda: f64,
+    /// The λ of the last solution.
+    last_lambda: f64,
     /// The last solution's variable vector.
     last: Vec<f64>,
     /// Scratch for the NLP constraint values.
@@ -189,7 +193,7 @@ impl std::fmt::Debug for Mpc {
 }
 
 /// clarabel settings tuned for a small, well-scaled, repeatedly solved QP.
-fn clarabel_settings(s: &MpcSettings) -> DefaultSettings<f64> {
+pub fn clarabel_settings(s: &MpcSettings) -> DefaultSettings<f64> {
     let tol = s.solver.qp_tolerance;
     DefaultSettingsBuilder::default()
         .verbose(false)
@@ -203,6 +207,8 @@ fn clarabel_settings(s: &MpcSettings) -> DefaultSettings<f64> {
         .tol_gap_rel(tol)
         .tol_feas(tol)
         .max_threads(1)
+        .iterative_refinement_enable(s.solver.qp_refinement_steps > 0)
+        .iterative_refinement_max_iter(s.solver.qp_refinement_steps.max(1))
         .build()
         .expect("clarabel settings from validated MpcSettings")
 }
@@ -222,7 +228,7 @@ impl Mpc {
         mpc_qp.set_linear_cost(&ocp, &x_ref, &u_ref);
         let guess = vec![0.0; layout.n_var()];
         let mut constraint = vec![0.0; layout.n_rows()];
-        linearise(&ocp, &mut mpc_qp, &guess, &mut constraint);
+        linearise(&ocp, &mut mpc_qp, &guess, 0.0, &mut constraint);
         let solver = DefaultSolver::new(
             mpc_qp.p(),
             mpc_qp.q(),
@@ -245,6 +251,8 @@ impl Mpc {
             refs,
             last: guess.clone(),
             guess,
+            guess_lambda: 0.0,
+            last_lambda: 0.0,
             constraint,
             x_ref,
             u_ref,
@@ -319,7 +327,7 @@ impl Mpc {
                 }
             }
         }
-        self.guess[l.lambda()] = lambda;
+        self.guess_lambda = lambda;
         self.fresh = false;
         self.prepared = false;
     }
@@ -330,7 +338,8 @@ impl Mpc {
     pub fn prepare(&mut self, refs: &References) -> Result<(), MpcError> {
         self.set_references(refs)?;
         if self.fresh {
-            shift(&self.ocp, &self.last, &mut self.guess);
+            shift(&self.ocp, &self.last, self.last_lambda, &mut self.guess);
+            self.guess_lambda = self.last_lambda;
             self.fresh = false;
         }
         self.linearise_guess()
@@ -354,7 +363,13 @@ impl Mpc {
     }
 
     fn linearise_guess(&mut self) -> Result<(), MpcError> {
-        linearise(&self.ocp, &mut self.qp, &self.guess, &mut self.constraint);
+        linearise(
+            &self.ocp,
+            &mut self.qp,
+            &self.guess,
+            self.guess_lambda,
+            &mut self.constraint,
+        );
         self.solver
             .update_A(&self.qp.a().nzval)
             .map_err(|e| MpcError::Solver(e.to_string()))?;
@@ -379,6 +394,7 @@ impl Mpc {
         match self.solve_qp(&x0, lambda) {
             Ok(status) => {
                 self.last.copy_from_slice(&self.solver.solution.x);
+                self.last_lambda = lambda;
                 self.solution.iterations = 1;
                 self.solution.qp_iterations = self.solver.solution.iterations;
                 self.publish(status, start);
@@ -397,7 +413,8 @@ impl Mpc {
             return &self.solution;
         }
         if self.fresh {
-            shift(&self.ocp, &self.last, &mut self.guess);
+            shift(&self.ocp, &self.last, self.last_lambda, &mut self.guess);
+            self.guess_lambda = self.last_lambda;
             self.fresh = false;
         }
         let Some((x0, lambda)) = self.effective_parameters(x0, lambda) else {
@@ -406,7 +423,7 @@ impl Mpc {
         };
         let l = self.ocp.layout;
         self.guess[l.x(0)..l.x(0) + NX].copy_from_slice(&x0);
-        self.guess[l.lambda()] = lambda;
+        self.guess_lambda = lambda;
         let mut qp_iterations = 0;
         let mut status = SolveStatus::MaxSqpIterations;
         let mut solved = 0;
@@ -426,6 +443,7 @@ impl Mpc {
                         .fold(0.0, f64::max);
                     self.guess.copy_from_slice(w);
                     self.last.copy_from_slice(w);
+                    self.last_lambda = lambda;
                     if step <= self.settings.solver.sqp_step_tolerance {
                         status = qp_status;
                         break;
@@ -513,6 +531,7 @@ impl Mpc {
     /// Publishes the shifted previous plan (the linearisation point) with `status`.
     fn fallback(&mut self, status: SolveStatus, start: Instant) {
         self.last.copy_from_slice(&self.guess);
+        self.last_lambda = self.guess_lambda;
         if status != SolveStatus::InvalidInput {
             self.solution.iterations = 0;
             self.solution.qp_iterations = self.solver.solution.iterations;
@@ -555,10 +574,9 @@ impl Mpc {
     }
 }
 
-/// Writes A and b of the QP linearised at `w_bar` (x0 and λ rows left for the feedback).
-fn linearise(ocp: &Ocp, qp: &mut QpData, w_bar: &[f64], constraint: &mut [f64]) {
+/// Writes A and b of the QP linearised at `(w_bar, lambda)` (x0 and λ inserted at feedback).
+fn linearise(ocp: &Ocp, qp: &mut QpData, w_bar: &[f64], lambda: f64, constraint: &mut [f64]) {
     let l = ocp.layout;
-    let lambda = w_bar[l.lambda()];
     for i in 0..l.horizon() {
         let sens = ocp
             .rk4
@@ -569,16 +587,15 @@ fn linearise(ocp: &Ocp, qp: &mut QpData, w_bar: &[f64], constraint: &mut [f64]) 
         let (_, d_v, d_delta) = ocp.rk4.model().lateral_accel_with_gradient(&l.state(w_bar, k));
         qp.set_lateral(k, d_v, d_delta);
     }
-    ocp.constraints(w_bar, &[0.0; NX], 0.0, constraint);
-    qp.set_rhs(w_bar, constraint);
+    ocp.constraints(w_bar, &[0.0; NX], lambda, constraint);
+    qp.set_rhs(w_bar, constraint, lambda);
 }
 
 /// `guess ← last` advanced by one stage: x_i ← x_{i+1}, u_i ← u_{i+1}, the last input kept
 /// and the last state extrapolated through the model. Slacks shift with their states.
-fn shift(ocp: &Ocp, last: &[f64], guess: &mut [f64]) {
+fn shift(ocp: &Ocp, last: &[f64], lambda: f64, guess: &mut [f64]) {
     let l = ocp.layout;
     let n = l.horizon();
-    let lambda = last[l.lambda()];
     for i in 0..n {
         let (src, dst) = (l.x(i + 1), l.x(i));
         guess[dst..dst + NX].copy_from_slice(&last[src..src + NX]);
@@ -599,5 +616,4 @@ fn shift(ocp: &Ocp, last: &[f64], guess: &mut [f64]) {
     for (j, sj) in s.iter().enumerate() {
         guess[l.slack(n, j)] = *sj;
     }
-    guess[l.lambda()] = lambda;
 }

@@ -110,6 +110,27 @@ impl Bicycle {
         (f, fx, fu, fl)
     }
 
+    /// Which entries of `∂f/∂x`, `∂f/∂u`, `∂f/∂λ` can ever be nonzero (the structure of the
+    /// formulas above; a unit test checks the Jacobians are exactly zero elsewhere).
+    #[allow(clippy::type_complexity)]
+    pub fn jacobian_pattern() -> ([[bool; NX]; NX], [[bool; NU]; NX], [bool; NX]) {
+        let mut fx = [[false; NX]; NX];
+        let mut fu = [[false; NU]; NX];
+        let mut fl = [false; NX];
+        for row in [SX, SY] {
+            fx[row][YAW] = true;
+            fx[row][DELTA] = true;
+            fx[row][V] = true;
+        }
+        fx[YAW][DELTA] = true;
+        fx[YAW][V] = true;
+        fu[DELTA][OMEGA] = true;
+        fu[V][A_MPC] = true;
+        fx[V][A_RL] = true;
+        fl[A_RL] = true;
+        (fx, fu, fl)
+    }
+
     /// Lateral acceleration `a_l = v²·tan(δ)/L` (m/s²), the algebraic output of the OCP.
     pub fn lateral_accel(&self, x: &State) -> f64 {
         x[V] * x[V] * x[DELTA].tan() / self.params.wheelbase_m
@@ -182,6 +203,16 @@ mod tests {
         let (p, q) = (m.derivative(&x, &u, lambda + h), m.derivative(&x, &u, lambda - h));
         for i in 0..NX {
             assert!(((p[i] - q[i]) / (2.0 * h) - fl[i]).abs() < 1e-7, "fl[{i}]");
+        }
+        let (px, pu, pl) = Bicycle::jacobian_pattern();
+        for i in 0..NX {
+            for j in 0..NX {
+                assert!(px[i][j] || fx[i][j] == 0.0, "fx[{i}][{j}] outside the pattern");
+            }
+            for j in 0..NU {
+                assert!(pu[i][j] || fu[i][j] == 0.0, "fu[{i}][{j}] outside the pattern");
+            }
+            assert!(pl[i] || fl[i] == 0.0, "fl[{i}] outside the pattern");
         }
         let (_, dv, dd) = m.lateral_accel_with_gradient(&x);
         let mut xp = x;

@@ -58,6 +58,43 @@ impl Rk4 {
         self.substeps
     }
 
+    /// Which entries of `∂F/∂x`, `∂F/∂u`, `∂F/∂λ` can ever be nonzero: the identity plus the
+    /// transitive closure of the continuous model's dependency graph (RK4 chains at least four
+    /// evaluations of f, more than the longest dependency chain ω → δ → yaw → s_x).
+    #[allow(clippy::type_complexity)]
+    pub fn sensitivity_pattern() -> ([[bool; NX]; NX], [[bool; NU]; NX], [bool; NX]) {
+        let (fx, fu, fl) = Bicycle::jacobian_pattern();
+        // reach[i][j]: F_i depends on parameter j of p = [x, u, λ].
+        let mut reach = [[false; NP]; NX];
+        for (i, row) in reach.iter_mut().enumerate() {
+            row[i] = true;
+            row[..NX].iter_mut().zip(fx[i]).for_each(|(r, f)| *r |= f);
+            row[NX..NX + NU].iter_mut().zip(fu[i]).for_each(|(r, f)| *r |= f);
+            row[NX + NU] |= fl[i];
+        }
+        for _ in 0..NX {
+            let prev = reach;
+            for i in 0..NX {
+                for l in 0..NX {
+                    if fx[i][l] {
+                        for j in 0..NP {
+                            reach[i][j] |= prev[l][j];
+                        }
+                    }
+                }
+            }
+        }
+        let mut a = [[false; NX]; NX];
+        let mut b = [[false; NU]; NX];
+        let mut g = [false; NX];
+        for i in 0..NX {
+            a[i].copy_from_slice(&reach[i][..NX]);
+            b[i].copy_from_slice(&reach[i][NX..NX + NU]);
+            g[i] = reach[i][NX + NU];
+        }
+        (a, b, g)
+    }
+
     /// `F(x, u, λ)`: the state one control period later.
     pub fn step(&self, x: &State, u: &Input, lambda: f64) -> State {
         let h = self.ts_s / self.substeps as f64;
@@ -227,6 +264,20 @@ mod tests {
             let (p, m) = (d.step(&x, &u, lambda + h), d.step(&x, &u, lambda - h));
             for i in 0..NX {
                 assert!(((p[i] - m[i]) / (2.0 * h) - sens.g[i]).abs() < 1e-7, "G[{i}]");
+            }
+            let (pa, pb, pg) = Rk4::sensitivity_pattern();
+            for i in 0..NX {
+                for j in 0..NX {
+                    assert!(pa[i][j] || sens.a[i][j] == 0.0, "A[{i}][{j}] outside pattern");
+                    // Every pattern entry is really used at a generic point.
+                    assert!(!pa[i][j] || sens.a[i][j] != 0.0, "A[{i}][{j}] never nonzero");
+                }
+                for j in 0..NU {
+                    assert!(pb[i][j] || sens.b[i][j] == 0.0, "B[{i}][{j}] outside pattern");
+                    assert!(!pb[i][j] || sens.b[i][j] != 0.0, "B[{i}][{j}] never nonzero");
+                }
+                assert!(pg[i] || sens.g[i] == 0.0, "G[{i}] outside pattern");
+                assert!(!pg[i] || sens.g[i] != 0.0, "G[{i}] never nonzero");
             }
         }
     }
