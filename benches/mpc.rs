@@ -157,7 +157,9 @@ fn main() {
             allocs_feedback += ALLOCS.load(Ordering::Relaxed);
             feedback.record(t_fb.as_nanos() as u64).unwrap();
             one_shot.record(t_os.as_nanos() as u64).unwrap();
-            one_shot_default.record(t_os_default.as_nanos() as u64).unwrap();
+            one_shot_default
+                .record(t_os_default.as_nanos() as u64)
+                .unwrap();
             prepare.record(t_prep.as_nanos() as u64).unwrap();
             fb_iters.push(fb_it);
             os_iters.push(fresh.solution.iterations);

@@ -184,7 +184,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         v_ref_mps: v_ref,
         path: Default::default(),
     };
-    let (a_rl0, lambda) = mpc.ocp().effective_compensation(problem.x0[5], problem.lambda);
+    let (a_rl0, lambda) = mpc
+        .ocp()
+        .effective_compensation(problem.x0[5], problem.lambda);
     let mut x0 = problem.x0;
     x0[5] = a_rl0;
 

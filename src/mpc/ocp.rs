@@ -5,9 +5,7 @@
 //! the QP's data against finite differences of the NLP it is supposed to linearise.
 
 use crate::mpc::settings::{Bounds, MpcSettings};
-use crate::vehicle::{
-    A_MPC, A_RL, Bicycle, DELTA, Input, NU, NX, OMEGA, Rk4, SX, SY, State, V,
-};
+use crate::vehicle::{A_MPC, A_RL, Bicycle, DELTA, Input, NU, NX, OMEGA, Rk4, SX, SY, State, V};
 
 /// Which OCP the MPC solves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -223,12 +221,7 @@ impl Ocp {
     }
 
     /// The tracking cost J of paper eq. 4a (no slack term).
-    pub fn tracking_cost(
-        &self,
-        w: &[f64],
-        x_ref: &[State],
-        u_ref: &[Input],
-    ) -> f64 {
+    pub fn tracking_cost(&self, w: &[f64], x_ref: &[State], u_ref: &[Input]) -> f64 {
         let l = &self.layout;
         let n = l.horizon;
         let mut j = 0.0;

@@ -8,6 +8,9 @@
 //! With the cost an exact linear least-squares term, the Gauss–Newton Hessian is constant:
 //! `P` never changes. `A` and `b` change with the linearisation point, `q` with the references.
 
+// Index loops mirror the matrix and stage notation of the formulas (docs/mpc.md).
+#![allow(clippy::needless_range_loop)]
+
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::SupportedConeT;
 

@@ -200,7 +200,13 @@ impl Validate for MpcSettings {
     }
 }
 
-fn check_pair(check: &Check<'_>, field: &str, b: [f64; 2], lo: f64, hi: f64) -> Result<(), ConfigError> {
+fn check_pair(
+    check: &Check<'_>,
+    field: &str,
+    b: [f64; 2],
+    lo: f64,
+    hi: f64,
+) -> Result<(), ConfigError> {
     check.range(&format!("{field}[0]"), b[0], lo, hi)?;
     check.range(&format!("{field}[1]"), b[1], lo, hi)?;
     check.ordered(field, b[0], b[1])
@@ -218,12 +224,22 @@ impl Validate for Bounds {
 
 impl Validate for SolverSettings {
     fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
-        check.int_range("max_sqp_iterations", self.max_sqp_iterations as i64, 1, 1000)?;
+        check.int_range(
+            "max_sqp_iterations",
+            self.max_sqp_iterations as i64,
+            1,
+            1000,
+        )?;
         check.range("sqp_step_tolerance", self.sqp_step_tolerance, 1e-14, 1.0)?;
         check.int_range("max_qp_iterations", self.max_qp_iterations as i64, 1, 1000)?;
         check.range("qp_tolerance", self.qp_tolerance, 1e-12, 1e-2)?;
         check.range("time_budget_s", self.time_budget_s, 1e-5, 10.0)?;
-        check.int_range("qp_refinement_steps", self.qp_refinement_steps as i64, 0, 50)
+        check.int_range(
+            "qp_refinement_steps",
+            self.qp_refinement_steps as i64,
+            0,
+            50,
+        )
     }
 }
 
@@ -301,7 +317,10 @@ mod tests {
         let e = parse_str::<MpcSettings>("horizon = 0\n", Path::new("mpc.toml"), Format::Toml)
             .unwrap_err()
             .to_string();
-        assert_eq!(e, "mpc.toml: horizon = 0 is out of range: must be in [1, 200]");
+        assert_eq!(
+            e,
+            "mpc.toml: horizon = 0 is out of range: must be in [1, 200]"
+        );
         let e = parse_str::<MpcSettings>(
             "[bounds]\nomega = [0.5, -0.5]\n",
             Path::new("mpc.toml"),
@@ -314,9 +333,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.starts_with("mpc.toml: r[1] = 0"), "{e}");
-        let e = parse_str::<MpcSettings>("[solver]\nmode = \"ipopt\"\n", Path::new("m"), Format::Toml)
-            .unwrap_err()
-            .to_string();
+        let e =
+            parse_str::<MpcSettings>("[solver]\nmode = \"ipopt\"\n", Path::new("m"), Format::Toml)
+                .unwrap_err()
+                .to_string();
         assert!(e.starts_with("m: solver.mode:"), "{e}");
     }
 }

@@ -584,7 +584,10 @@ fn linearise(ocp: &Ocp, qp: &mut QpData, w_bar: &[f64], lambda: f64, constraint:
         qp.set_dynamics(i, &sens);
     }
     for k in 1..=l.horizon() {
-        let (_, d_v, d_delta) = ocp.rk4.model().lateral_accel_with_gradient(&l.state(w_bar, k));
+        let (_, d_v, d_delta) = ocp
+            .rk4
+            .model()
+            .lateral_accel_with_gradient(&l.state(w_bar, k));
         qp.set_lateral(k, d_v, d_delta);
     }
     ocp.constraints(w_bar, &[0.0; NX], lambda, constraint);

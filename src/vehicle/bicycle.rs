@@ -187,7 +187,11 @@ mod tests {
             let (p, q) = (m.derivative(&xp, &u, lambda), m.derivative(&xm, &u, lambda));
             for i in 0..NX {
                 let fd = (p[i] - q[i]) / (2.0 * h);
-                assert!((fd - fx[i][j]).abs() < 1e-7, "fx[{i}][{j}] {fd} vs {}", fx[i][j]);
+                assert!(
+                    (fd - fx[i][j]).abs() < 1e-7,
+                    "fx[{i}][{j}] {fd} vs {}",
+                    fx[i][j]
+                );
             }
         }
         for j in 0..NU {
@@ -200,17 +204,26 @@ mod tests {
                 assert!((fd - fu[i][j]).abs() < 1e-7, "fu[{i}][{j}]");
             }
         }
-        let (p, q) = (m.derivative(&x, &u, lambda + h), m.derivative(&x, &u, lambda - h));
+        let (p, q) = (
+            m.derivative(&x, &u, lambda + h),
+            m.derivative(&x, &u, lambda - h),
+        );
         for i in 0..NX {
             assert!(((p[i] - q[i]) / (2.0 * h) - fl[i]).abs() < 1e-7, "fl[{i}]");
         }
         let (px, pu, pl) = Bicycle::jacobian_pattern();
         for i in 0..NX {
             for j in 0..NX {
-                assert!(px[i][j] || fx[i][j] == 0.0, "fx[{i}][{j}] outside the pattern");
+                assert!(
+                    px[i][j] || fx[i][j] == 0.0,
+                    "fx[{i}][{j}] outside the pattern"
+                );
             }
             for j in 0..NU {
-                assert!(pu[i][j] || fu[i][j] == 0.0, "fu[{i}][{j}] outside the pattern");
+                assert!(
+                    pu[i][j] || fu[i][j] == 0.0,
+                    "fu[{i}][{j}] outside the pattern"
+                );
             }
             assert!(pl[i] || fl[i] == 0.0, "fl[{i}] outside the pattern");
         }

@@ -5,6 +5,9 @@
 //! sensitivities here are the exact derivatives of the constraint the solver sees (not of the
 //! continuous model), which is what makes the SQP fixed point a KKT point of the NLP.
 
+// Index loops mirror the matrix and stage notation of the formulas (docs/mpc.md).
+#![allow(clippy::needless_range_loop)]
+
 use super::{Bicycle, Input, NU, NX, State};
 
 /// Number of parameters the sensitivity is taken against: x (6), u (2), λ (1).
@@ -69,7 +72,10 @@ impl Rk4 {
         for (i, row) in reach.iter_mut().enumerate() {
             row[i] = true;
             row[..NX].iter_mut().zip(fx[i]).for_each(|(r, f)| *r |= f);
-            row[NX..NX + NU].iter_mut().zip(fu[i]).for_each(|(r, f)| *r |= f);
+            row[NX..NX + NU]
+                .iter_mut()
+                .zip(fu[i])
+                .for_each(|(r, f)| *r |= f);
             row[NX + NU] |= fl[i];
         }
         for _ in 0..NX {
@@ -263,18 +269,33 @@ mod tests {
             }
             let (p, m) = (d.step(&x, &u, lambda + h), d.step(&x, &u, lambda - h));
             for i in 0..NX {
-                assert!(((p[i] - m[i]) / (2.0 * h) - sens.g[i]).abs() < 1e-7, "G[{i}]");
+                assert!(
+                    ((p[i] - m[i]) / (2.0 * h) - sens.g[i]).abs() < 1e-7,
+                    "G[{i}]"
+                );
             }
             let (pa, pb, pg) = Rk4::sensitivity_pattern();
             for i in 0..NX {
                 for j in 0..NX {
-                    assert!(pa[i][j] || sens.a[i][j] == 0.0, "A[{i}][{j}] outside pattern");
+                    assert!(
+                        pa[i][j] || sens.a[i][j] == 0.0,
+                        "A[{i}][{j}] outside pattern"
+                    );
                     // Every pattern entry is really used at a generic point.
-                    assert!(!pa[i][j] || sens.a[i][j] != 0.0, "A[{i}][{j}] never nonzero");
+                    assert!(
+                        !pa[i][j] || sens.a[i][j] != 0.0,
+                        "A[{i}][{j}] never nonzero"
+                    );
                 }
                 for j in 0..NU {
-                    assert!(pb[i][j] || sens.b[i][j] == 0.0, "B[{i}][{j}] outside pattern");
-                    assert!(!pb[i][j] || sens.b[i][j] != 0.0, "B[{i}][{j}] never nonzero");
+                    assert!(
+                        pb[i][j] || sens.b[i][j] == 0.0,
+                        "B[{i}][{j}] outside pattern"
+                    );
+                    assert!(
+                        !pb[i][j] || sens.b[i][j] != 0.0,
+                        "B[{i}][{j}] never nonzero"
+                    );
                 }
                 assert!(pg[i] || sens.g[i] == 0.0, "G[{i}] outside pattern");
                 assert!(!pg[i] || sens.g[i] != 0.0, "G[{i}] never nonzero");

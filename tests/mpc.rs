@@ -1,0 +1,778 @@
+//! Correctness of the MPC (issue 3): SQP KKT conditions, QP data against finite differences of
+//! the NLP, dynamics consistency and bounds of the SQP solution, closed-loop tracking on the
+//! exact model, RTI against SQP, cooperative compensation, fallbacks, allocations in the
+//! feedback phase, and the `ac3 solve` command.
+
+// Index loops mirror the matrix and stage notation of the formulas (docs/mpc.md).
+#![allow(clippy::needless_range_loop)]
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::path::Path;
+use std::process::Command;
+
+use ac3mpc::mpc::{Mpc, MpcSettings, OcpKind, QpFailure, References, SolveMode, SolveStatus};
+use ac3mpc::vehicle::{A_MPC, DELTA, NX, OMEGA, State, V};
+
+// ---------------------------------------------------------------------------------------------
+// A counting allocator (per thread, so parallel tests do not disturb each other).
+
+struct Counting;
+
+thread_local! {
+    static COUNT: Cell<bool> = const { Cell::new(false) };
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+    static BYTES: Cell<u64> = const { Cell::new(0) };
+}
+
+fn note(size: usize) {
+    let _ = COUNT.try_with(|c| {
+        if c.get() {
+            ALLOCS.with(|a| a.set(a.get() + 1));
+            BYTES.with(|b| b.set(b.get() + size as u64));
+        }
+    });
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note(layout.size());
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note(new_size);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Allocations (count, bytes) made by `f` on this thread.
+fn allocations<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
+    ALLOCS.with(|a| a.set(0));
+    BYTES.with(|b| b.set(0));
+    COUNT.with(|c| c.set(true));
+    let r = f();
+    COUNT.with(|c| c.set(false));
+    (r, ALLOCS.with(|a| a.get()), BYTES.with(|b| b.get()))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Helpers.
+
+const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs");
+
+/// The shipped settings, with the wall-clock budget raised: the budget is a real-time
+/// safeguard, and on a shared test machine it must not decide a correctness test.
+fn settings() -> MpcSettings {
+    let mut s = MpcSettings::load(Path::new(CONFIG).join("mpc.toml").as_path()).unwrap();
+    s.solver.time_budget_s = 5.0;
+    s
+}
+
+/// Settings for verification: tight QP tolerances, SQP to 1e-10, no wall-clock limit in play.
+fn tight(mode: SolveMode) -> MpcSettings {
+    let mut s = settings();
+    s.solver.mode = mode;
+    s.solver.qp_tolerance = 1e-10;
+    s.solver.qp_refinement_steps = 10;
+    s.solver.sqp_step_tolerance = 1e-10;
+    s.solver.max_sqp_iterations = 50;
+    s.solver.max_qp_iterations = 200;
+    s.solver.time_budget_s = 5.0;
+    s
+}
+
+fn gradient(f: impl Fn(&[f64]) -> f64, w: &[f64]) -> Vec<f64> {
+    let h = 1e-6;
+    let mut w = w.to_vec();
+    (0..w.len())
+        .map(|j| {
+            let orig = w[j];
+            w[j] = orig + h;
+            let p = f(&w);
+            w[j] = orig - h;
+            let m = f(&w);
+            w[j] = orig;
+            (p - m) / (2.0 * h)
+        })
+        .collect()
+}
+
+/// Central-difference Jacobian (rows × cols) of the NLP constraints at `w`.
+fn constraint_jacobian(mpc: &Mpc, w: &[f64], x0: &State, lambda: f64) -> Vec<Vec<f64>> {
+    let rows = mpc.layout().n_rows();
+    let h = 1e-6;
+    let mut jac = vec![vec![0.0; w.len()]; rows];
+    let (mut cp, mut cm) = (vec![0.0; rows], vec![0.0; rows]);
+    let mut w = w.to_vec();
+    for j in 0..w.len() {
+        let orig = w[j];
+        w[j] = orig + h;
+        mpc.ocp().constraints(&w, x0, lambda, &mut cp);
+        w[j] = orig - h;
+        mpc.ocp().constraints(&w, x0, lambda, &mut cm);
+        w[j] = orig;
+        for i in 0..rows {
+            jac[i][j] = (cp[i] - cm[i]) / (2.0 * h);
+        }
+    }
+    jac
+}
+
+fn dense(a: &clarabel::algebra::CscMatrix<f64>) -> Vec<Vec<f64>> {
+    let mut d = vec![vec![0.0; a.n]; a.m];
+    for col in 0..a.n {
+        for nz in a.colptr[col]..a.colptr[col + 1] {
+            d[a.rowval[nz]][col] = a.nzval[nz];
+        }
+    }
+    d
+}
+
+fn max_abs(v: impl IntoIterator<Item = f64>) -> f64 {
+    v.into_iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+/// A scenario with active constraints: lateral offset under a tight lateral-acceleration
+/// bound, a speed reference far above the current speed (a_mpc saturates), a_rl and λ > 0.
+fn active_scenario() -> (MpcSettings, State, f64, References) {
+    let mut s = tight(SolveMode::Sqp);
+    s.bounds.lat_accel = [-1.0, 1.0];
+    let x0 = [0.0, 1.0, 0.0, 0.0, 6.0, 0.1];
+    let refs = References::constant(s.horizon, 9.0);
+    (s, x0, 0.05, refs)
+}
+
+// ---------------------------------------------------------------------------------------------
+// SQP: KKT conditions, QP data against the NLP, dynamics consistency and bounds.
+
+#[test]
+fn sqp_converges_to_a_kkt_point_of_the_nlp() {
+    let (s, x0, lambda, refs) = active_scenario();
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    mpc.reset_guess(&x0, lambda);
+    let status = mpc.solve_sqp(&refs, &x0, lambda).status;
+    assert_eq!(status, SolveStatus::Solved);
+    assert!(mpc.solution().iterations >= 2);
+
+    let w = mpc.last_variables().to_vec();
+    let z = mpc.qp_duals().to_vec();
+    let (x_ref, u_ref) = (mpc.x_ref().to_vec(), mpc.u_ref().to_vec());
+    let l = *mpc.layout();
+    let rows = l.n_rows();
+
+    // Stationarity of the Lagrangian, all derivatives by finite differences of the NLP.
+    let grad = gradient(|w| mpc.ocp().objective(w, &x_ref, &u_ref), &w);
+    let jac = constraint_jacobian(&mpc, &w, &x0, lambda);
+    let stationarity: Vec<f64> = (0..w.len())
+        .map(|j| grad[j] + (0..rows).map(|i| jac[i][j] * z[i]).sum::<f64>())
+        .collect();
+    let scale = 1.0 + max_abs(z.iter().copied()) + max_abs(grad.iter().copied());
+    let res = max_abs(stationarity);
+    assert!(
+        res <= 1e-6 * scale,
+        "stationarity residual {res} (scale {scale})"
+    );
+
+    // Primal feasibility, dual feasibility, complementarity.
+    let mut c = vec![0.0; rows];
+    mpc.ocp().constraints(&w, &x0, lambda, &mut c);
+    let eq = max_abs(c[..l.n_eq()].iter().copied());
+    assert!(eq <= 1e-8, "equality residual {eq}");
+    for i in l.n_eq()..rows {
+        assert!(c[i] <= 1e-8, "inequality row {i} violated by {}", c[i]);
+        assert!(z[i] >= -1e-12, "negative multiplier z[{i}] = {}", z[i]);
+        assert!(
+            (z[i] * c[i]).abs() <= 1e-6,
+            "complementarity row {i}: {}",
+            z[i] * c[i]
+        );
+    }
+    // The scenario really has active constraints: a_mpc at its upper bound and the lateral
+    // acceleration bound somewhere along the horizon.
+    let a_upper_active = (0..l.horizon()).any(|i| z[l.row_input(i, 0)] > 1e-3);
+    let lat_active =
+        (1..=l.horizon()).any(|k| z[l.row_state(k, 3)] > 1e-3 || z[l.row_state(k, 4)] > 1e-3);
+    assert!(a_upper_active, "a_mpc upper bound never active");
+    assert!(lat_active, "lateral acceleration bound never active");
+}
+
+#[test]
+fn qp_data_equals_the_linearisation_of_the_nlp() {
+    let s = settings();
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    // A generic point: turning, off the path, a_rl ramping.
+    let x0 = [1.0, 0.5, 0.2, 0.1, 4.0, 0.1];
+    let lambda = 0.03;
+    let mut refs = References::constant(s.horizon, 6.0);
+    for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
+        *v += 0.1 * i as f64;
+    }
+    mpc.reset_guess(&x0, lambda);
+    mpc.prepare(&refs).unwrap();
+    mpc.feedback(&x0, lambda);
+    let w_bar = mpc.linearisation_point().to_vec();
+    let qp = mpc.qp();
+    let l = *mpc.layout();
+
+    // A = ∂c/∂w at w̄, entry by entry (the pattern holds every nonzero of the FD Jacobian).
+    let a = dense(qp.a());
+    let jac = constraint_jacobian(&mpc, &w_bar, &x0, lambda);
+    for i in 0..l.n_rows() {
+        for j in 0..l.n_var() {
+            assert!(
+                (a[i][j] - jac[i][j]).abs() <= 1e-6 * (1.0 + jac[i][j].abs()),
+                "A[{i}][{j}] = {} vs finite difference {}",
+                a[i][j],
+                jac[i][j]
+            );
+        }
+    }
+    // b = A w̄ − c(w̄): the QP's constraints are the first-order expansion of the NLP's.
+    let mut c = vec![0.0; l.n_rows()];
+    mpc.ocp().constraints(&w_bar, &x0, lambda, &mut c);
+    for i in 0..l.n_rows() {
+        let aw: f64 = (0..l.n_var()).map(|j| a[i][j] * w_bar[j]).sum();
+        let expected = aw - c[i];
+        assert!(
+            (qp.b()[i] - expected).abs() <= 1e-9 * (1.0 + expected.abs()),
+            "b[{i}] = {} vs {expected}",
+            qp.b()[i]
+        );
+    }
+    // P w̄ + q = ∇(J + ρΣσ) at w̄ (the cost is exactly quadratic, so also its Hessian is P).
+    let (x_ref, u_ref) = (mpc.x_ref().to_vec(), mpc.u_ref().to_vec());
+    let grad = gradient(|w| mpc.ocp().objective(w, &x_ref, &u_ref), &w_bar);
+    let p = dense(qp.p());
+    for j in 0..l.n_var() {
+        let pw: f64 = (0..l.n_var()).map(|k| p[j][k] * w_bar[k]).sum();
+        let g = pw + qp.q()[j];
+        assert!(
+            (g - grad[j]).abs() <= 1e-6 * (1.0 + grad[j].abs()),
+            "gradient[{j}]: {g} vs {}",
+            grad[j]
+        );
+    }
+
+    // λ enters b to first order: with λ ≠ λ̄ the dynamics rows differ from the exact
+    // expansion only at second order in λ − λ̄.
+    mpc.reset_guess(&x0, lambda);
+    mpc.prepare(&refs).unwrap();
+    let lambda2 = lambda + 1e-3;
+    mpc.feedback(&x0, lambda2);
+    mpc.ocp().constraints(&w_bar, &x0, lambda2, &mut c);
+    let b = mpc.qp().b();
+    for i in 0..l.n_eq() {
+        let aw: f64 = (0..l.n_var()).map(|j| a[i][j] * w_bar[j]).sum();
+        assert!(
+            (b[i] - (aw - c[i])).abs() <= 1e-7,
+            "dynamics row {i} with λ − λ̄ = 1e-3"
+        );
+    }
+}
+
+#[test]
+fn sqp_solution_matches_its_own_rk4_rollout_and_respects_the_bounds() {
+    let (s, x0, lambda, refs) = active_scenario();
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    mpc.reset_guess(&x0, lambda);
+    let sol = mpc.solve_sqp(&refs, &x0, lambda).clone();
+    assert_eq!(sol.status, SolveStatus::Solved);
+    let rk4 = mpc.ocp().rk4;
+    let mut x = x0;
+    let mut worst: f64 = 0.0;
+    for i in 0..s.horizon {
+        for j in 0..NX {
+            worst = worst.max((sol.x()[i][j] - x[j]).abs());
+        }
+        x = rk4.step(&x, &sol.u()[i], lambda);
+    }
+    for j in 0..NX {
+        worst = worst.max((sol.x()[s.horizon][j] - x[j]).abs());
+    }
+    assert!(
+        worst <= 1e-8,
+        "state differs from the RK4 rollout of the inputs by {worst}"
+    );
+
+    let b = &s.bounds;
+    let eps = 1e-8;
+    for u in sol.u() {
+        assert!(
+            u[A_MPC] >= b.a_mpc[0] - eps && u[A_MPC] <= b.a_mpc[1] + eps,
+            "{u:?}"
+        );
+        assert!(
+            u[OMEGA] >= b.omega[0] - eps && u[OMEGA] <= b.omega[1] + eps,
+            "{u:?}"
+        );
+    }
+    let model = rk4.model();
+    for x in &sol.x()[1..] {
+        assert!(x[V] >= b.v_min - eps);
+        assert!(x[DELTA] >= b.delta[0] - eps && x[DELTA] <= b.delta[1] + eps);
+        let al = model.lateral_accel(x);
+        assert!(
+            al >= b.lat_accel[0] - eps && al <= b.lat_accel[1] + eps,
+            "a_l = {al}"
+        );
+    }
+    assert!(sol.max_slack <= eps);
+    // With every slack zero the reported cost is J.
+    let j = mpc
+        .ocp()
+        .tracking_cost(mpc.last_variables(), mpc.x_ref(), mpc.u_ref());
+    assert!(
+        (sol.cost - j).abs() <= 1e-9 * j,
+        "cost {} vs J {j}",
+        sol.cost
+    );
+}
+
+#[test]
+fn soft_constraints_keep_an_infeasible_start_solvable() {
+    // x0 violates the steering bound and the lateral-acceleration bound: hard constraints
+    // would make the QP infeasible; the slacks absorb it and the cost carries the penalty.
+    let mut s = tight(SolveMode::Sqp);
+    s.bounds.lat_accel = [-1.0, 1.0];
+    let x0 = [0.0, 0.0, 0.0, 0.59, 8.0, 0.0];
+    let mut mpc = Mpc::new(&s, OcpKind::Vanilla).unwrap();
+    mpc.reset_guess(&x0, 0.0);
+    let sol = mpc
+        .solve_sqp(&References::constant(s.horizon, 8.0), &x0, 0.0)
+        .clone();
+    assert!(!sol.status.is_fallback(), "{:?}", sol.status);
+    assert!(
+        sol.max_slack > 0.1,
+        "the start is infeasible, slack {}",
+        sol.max_slack
+    );
+    let j = mpc
+        .ocp()
+        .tracking_cost(mpc.last_variables(), mpc.x_ref(), mpc.u_ref());
+    assert!(sol.cost > j);
+    assert!(sol.x().iter().flatten().all(|v| v.is_finite()));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Closed loop on the exact kinematic model.
+
+struct ClosedLoop {
+    speeds: Vec<f64>,
+    refs: Vec<f64>,
+    cost: f64,
+    a_mpc: Vec<f64>,
+}
+
+/// Runs `steps` control steps on the exact nominal model (no mismatch). The plant's a_rl is
+/// `a_rl0 + λ t` (the agent's compensation); the MPC is told a_rl and λ.
+fn closed_loop(
+    s: &MpcSettings,
+    kind: OcpKind,
+    v0: f64,
+    a_rl0: f64,
+    lambda: f64,
+    steps: usize,
+    v_ref: impl Fn(f64) -> f64,
+) -> ClosedLoop {
+    let mut mpc = Mpc::new(s, kind).unwrap();
+    let rk4 = mpc.ocp().rk4;
+    let mut x: State = [0.0, 0.0, 0.0, 0.0, v0, a_rl0];
+    let mut refs = References::constant(s.horizon, 0.0);
+    let mut out = ClosedLoop {
+        speeds: Vec::new(),
+        refs: Vec::new(),
+        cost: 0.0,
+        a_mpc: Vec::new(),
+    };
+    mpc.reset_guess(&x, lambda);
+    for k in 0..steps {
+        let t = k as f64 * s.ts_s;
+        for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
+            *v = v_ref(t + i as f64 * s.ts_s);
+        }
+        let sol = mpc.step(&refs, &x, lambda);
+        assert!(!sol.status.is_fallback(), "step {k}: {:?}", sol.status);
+        let u = sol.u0;
+        let (xr, ur) = (mpc.x_ref()[0], mpc.u_ref()[0]);
+        let o = mpc.ocp();
+        out.cost += (0..NX)
+            .map(|j| o.q[j] * (x[j] - xr[j]).powi(2))
+            .sum::<f64>()
+            + (0..2).map(|j| o.r[j] * (u[j] - ur[j]).powi(2)).sum::<f64>();
+        out.speeds.push(x[V]);
+        out.refs.push(refs.v_ref_mps[0]);
+        out.a_mpc.push(u[A_MPC]);
+        let plant_lambda = lambda;
+        x = rk4.step(&x, &u, plant_lambda);
+    }
+    out
+}
+
+#[test]
+fn closed_loop_tracks_a_constant_speed_without_steady_state_error() {
+    let s = settings();
+    let run = closed_loop(&s, OcpKind::Vanilla, 0.0, 0.0, 0.0, 120, |_| 5.0);
+    for (k, v) in run.speeds.iter().enumerate().skip(90) {
+        assert!((v - 5.0).abs() < 1e-4, "step {k}: v = {v}");
+    }
+    assert!(run.a_mpc.iter().all(|a| (-1.0..=1.0).contains(a)));
+}
+
+fn plateaus(t: f64) -> f64 {
+    match t {
+        t if t < 10.0 => 3.0,
+        t if t < 20.0 => 7.0,
+        _ => 4.0,
+    }
+}
+
+#[test]
+fn closed_loop_tracks_a_varying_speed_profile() {
+    let s = settings();
+    let run = closed_loop(&s, OcpKind::Vanilla, 0.0, 0.0, 0.0, 300, plateaus);
+    // No steady-state error at the end of every plateau (before the horizon of 2 s sees the
+    // next step and the MPC starts anticipating it).
+    for end in [75, 175, 299] {
+        let e = run.speeds[end] - run.refs[end];
+        assert!(e.abs() < 1e-3, "end of plateau at step {end}: error {e}");
+    }
+    // A smooth profile is followed closely once the start-up transient is over.
+    let sine = |t: f64| 6.0 + 2.0 * (0.3 * t).sin();
+    let run = closed_loop(&s, OcpKind::Vanilla, 6.0, 0.0, 0.0, 250, sine);
+    let err = max_abs((50..250).map(|k| run.speeds[k] - run.refs[k]));
+    assert!(
+        err < 0.05,
+        "max tracking error on the sine profile {err} m/s"
+    );
+}
+
+#[test]
+fn rti_closed_loop_cost_is_within_one_percent_of_sqp() {
+    let rti = settings();
+    let mut sqp = settings();
+    sqp.solver.mode = SolveMode::Sqp;
+    let a = closed_loop(&rti, OcpKind::Cooperative, 1.0, 0.1, 0.0, 300, plateaus);
+    let b = closed_loop(&sqp, OcpKind::Cooperative, 1.0, 0.1, 0.0, 300, plateaus);
+    let rel = (a.cost - b.cost).abs() / b.cost;
+    assert!(
+        rel <= 0.01,
+        "RTI {} vs SQP {}: {:.3} %",
+        a.cost,
+        b.cost,
+        100.0 * rel
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Cooperative compensation.
+
+#[test]
+fn cooperative_mpc_raises_a_mpc_to_cancel_a_known_a_rl() {
+    let s = tight(SolveMode::Sqp);
+    let refs = References::constant(s.horizon, 5.0);
+    let x0 = [0.0, 0.0, 0.0, 0.0, 5.0, 0.2];
+    let mut coop = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    coop.reset_guess(&x0, 0.0);
+    let c = coop.solve_sqp(&refs, &x0, 0.0).clone();
+    let mut vanilla = Mpc::new(&s, OcpKind::Vanilla).unwrap();
+    vanilla.reset_guess(&x0, 0.0);
+    let v = vanilla.solve_sqp(&refs, &x0, 0.0).clone();
+    assert_eq!(c.status, SolveStatus::Solved);
+    assert!(
+        (c.u0[A_MPC] - 0.2).abs() < 1e-6,
+        "cooperative a_mpc {}",
+        c.u0[A_MPC]
+    );
+    assert!(v.u0[A_MPC].abs() < 1e-6, "vanilla a_mpc {}", v.u0[A_MPC]);
+    assert!(max_abs(c.predicted_speed_mps().iter().map(|v| v - 5.0)) < 1e-6);
+
+    // With λ > 0 the compensation grows over the horizon: the planned a_mpc grows with it
+    // and the predicted speed still tracks.
+    let lambda = 0.1;
+    coop.reset_guess(&x0, lambda);
+    let c = coop.solve_sqp(&refs, &x0, lambda).clone();
+    let plan = c.predicted_a_mpc();
+    assert!(plan.windows(2).all(|w| w[1] >= w[0] - 1e-9), "{plan:?}");
+    assert!(plan[plan.len() - 1] > plan[0] + 0.1);
+    assert!(max_abs(c.predicted_speed_mps().iter().map(|v| v - 5.0)) < 1e-3);
+
+    // In closed loop, the plant carries the same a_rl: the cooperative MPC has no steady-state
+    // error and settles at a_mpc = a_rl.
+    let run = closed_loop(
+        &settings(),
+        OcpKind::Cooperative,
+        3.0,
+        0.2,
+        0.0,
+        100,
+        |_| 5.0,
+    );
+    assert!(
+        (run.speeds[99] - 5.0).abs() < 1e-4,
+        "v = {}",
+        run.speeds[99]
+    );
+    assert!(
+        (run.a_mpc[99] - 0.2).abs() < 1e-3,
+        "a_mpc = {}",
+        run.a_mpc[99]
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Failures, fallbacks, allocations.
+
+#[test]
+fn failures_return_a_status_and_the_shifted_previous_plan() {
+    let s = settings();
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    let refs = References::constant(s.horizon, 5.0);
+    let x0 = [0.0, 0.0, 0.0, 0.0, 2.0, 0.0];
+    mpc.reset_guess(&x0, 0.0);
+    mpc.prepare(&refs).unwrap();
+    let prev = mpc.feedback(&x0, 0.0).clone();
+    assert_eq!(prev.status, SolveStatus::Solved);
+    mpc.prepare(&refs).unwrap();
+    let bad = mpc
+        .feedback(&[f64::NAN, 0.0, 0.0, 0.0, 2.0, 0.0], 0.0)
+        .clone();
+    assert_eq!(bad.status, SolveStatus::InvalidInput);
+    for i in 0..s.horizon {
+        assert_eq!(bad.x()[i], prev.x()[i + 1]);
+        assert_eq!(bad.u()[i], prev.u()[(i + 1).min(s.horizon - 1)]);
+    }
+    assert_eq!(bad.u0, prev.u()[1]);
+
+    // A QP that cannot finish within its iteration cap falls back to the initial guess.
+    let mut capped = s.clone();
+    capped.solver.max_qp_iterations = 1;
+    let mut mpc = Mpc::new(&capped, OcpKind::Cooperative).unwrap();
+    mpc.reset_guess(&x0, 0.0);
+    let guess = mpc.linearisation_point().to_vec();
+    mpc.prepare(&refs).unwrap();
+    let sol = mpc.feedback(&x0, 0.0).clone();
+    assert_eq!(sol.status, SolveStatus::QpFailed(QpFailure::MaxIterations));
+    assert!(sol.status.is_fallback());
+    assert_eq!(sol.x()[3], mpc.layout().state(&guess, 3));
+    assert!(
+        sol.x()
+            .iter()
+            .flatten()
+            .chain(sol.u().iter().flatten())
+            .all(|v| v.is_finite())
+    );
+    assert!(sol.cost.is_finite());
+}
+
+#[test]
+fn preparation_does_not_allocate_and_feedback_allocates_only_inside_clarabel() {
+    let s = settings();
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    let rk4 = mpc.ocp().rk4;
+    let mut x: State = [0.0, 0.0, 0.0, 0.0, 1.0, 0.1];
+    let mut refs = References::constant(s.horizon, 5.0);
+    mpc.reset_guess(&x, 0.02);
+    let (mut prep_allocs, mut fb_allocs, mut fb_bytes) = (0, 0, 0);
+    let steps = 40;
+    for k in 0..steps + 5 {
+        for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
+            *v = 5.0 + 0.05 * (k + i) as f64;
+        }
+        let (r, a, _) = allocations(|| mpc.prepare(&refs));
+        r.unwrap();
+        let (u, fa, fbytes) = allocations(|| mpc.feedback(&x, 0.02).u0);
+        if k >= 5 {
+            prep_allocs += a;
+            fb_allocs += fa;
+            fb_bytes += fbytes;
+        }
+        x = rk4.step(&x, &u, 0.02);
+    }
+    assert_eq!(prep_allocs, 0, "prepare allocated");
+    // clarabel 0.11's solve() rebuilds one hash table of its internal timers per call (seen
+    // in a backtrace: Timers::start_as_current). Everything else in the feedback phase,
+    // ours and clarabel's data updates, is allocation-free.
+    assert!(
+        fb_allocs <= steps as u64,
+        "{fb_allocs} allocations in {steps} feedbacks"
+    );
+    assert!(
+        fb_bytes <= 512 * steps as u64,
+        "{fb_bytes} bytes in {steps} feedbacks"
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// `ac3 solve`.
+
+fn ac3_solve(args: &[&str], stdin: Option<&str>) -> (i32, String, String) {
+    use std::io::Write;
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_ac3"));
+    cmd.arg("--config").arg(CONFIG).arg("solve").args(args);
+    cmd.stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    let mut child = cmd.spawn().unwrap();
+    let mut input = child.stdin.take().unwrap();
+    input.write_all(stdin.unwrap_or("").as_bytes()).unwrap();
+    drop(input);
+    let out = child.wait_with_output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8(out.stdout).unwrap(),
+        String::from_utf8(out.stderr).unwrap(),
+    )
+}
+
+#[test]
+fn ac3_solve_json_round_trips_through_its_problem_echo() {
+    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/problems/example.json");
+    for mode in ["rti", "sqp"] {
+        let text = std::fs::read_to_string(example)
+            .unwrap()
+            .replace("\"rti\"", &format!("\"{mode}\""));
+        let (code, out, err) = ac3_solve(&["--problem", "-", "--json"], Some(&text));
+        assert_eq!(code, 0, "{err}");
+        let first: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let p = &first["problem"];
+        let n = p["horizon"].as_u64().unwrap() as usize;
+        assert_eq!(p["x_ref"].as_array().unwrap().len(), n + 1);
+        assert_eq!(p["u_ref"].as_array().unwrap().len(), n);
+        assert_eq!(first["solution"]["x"].as_array().unwrap().len(), n + 1);
+        assert_eq!(first["solution"]["u"].as_array().unwrap().len(), n);
+        assert_eq!(first["solution"]["status"], "solved");
+
+        // Rebuild the problem from the echo alone and solve it again: identical solution.
+        let v_ref: Vec<f64> = p["x_ref"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r[V].as_f64().unwrap())
+            .collect();
+        let mut config = serde_json::Map::new();
+        for key in [
+            "horizon",
+            "ts_s",
+            "substeps",
+            "wheelbase_m",
+            "rear_axle_to_cg_m",
+            "accel_gain",
+            "q",
+            "r",
+            "p",
+            "slack_penalty",
+            "bounds",
+            "solver",
+        ] {
+            config.insert(key.into(), p[key].clone());
+        }
+        let rebuilt = serde_json::json!({
+            "x0": p["x0"], "lambda": p["lambda"], "v_ref": v_ref, "mode": p["mode"],
+            "ocp": p["ocp"], "config": config,
+        });
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("rebuilt.json");
+        std::fs::write(&file, rebuilt.to_string()).unwrap();
+        let (code, out, err) = ac3_solve(&["--problem", file.to_str().unwrap(), "--json"], None);
+        assert_eq!(code, 0, "{err}");
+        let second: serde_json::Value = serde_json::from_str(&out).unwrap();
+        for key in ["x", "u", "cost", "status", "iterations"] {
+            assert_eq!(
+                first["solution"][key], second["solution"][key],
+                "{mode}: {key}"
+            );
+        }
+        assert_eq!(first["problem"]["x_ref"], second["problem"]["x_ref"]);
+
+        // The same problem through the library gives the same numbers.
+        let mut s = settings();
+        s.bounds.lat_accel = [-3.0, 3.0];
+        s.solver.mode = if mode == "rti" {
+            SolveMode::Rti
+        } else {
+            SolveMode::Sqp
+        };
+        let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+        let x0 = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
+        mpc.reset_guess(&x0, 0.02);
+        let sol = mpc.step(&References::constant(s.horizon, 5.0), &x0, 0.02);
+        assert_eq!(first["solution"]["u"][0][0].as_f64().unwrap(), sol.u0[0]);
+        assert_eq!(first["solution"]["cost"].as_f64().unwrap(), sol.cost);
+    }
+}
+
+#[test]
+fn ac3_solve_repeat_reports_percentiles() {
+    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/problems/example.json");
+    let (code, out, err) = ac3_solve(&["--problem", example, "--json", "--repeat", "20"], None);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let t = &v["solve_us"];
+    let (p50, p99, p999, max) = (
+        t["p50"].as_f64().unwrap(),
+        t["p99"].as_f64().unwrap(),
+        t["p999"].as_f64().unwrap(),
+        t["max"].as_f64().unwrap(),
+    );
+    assert!(
+        p50 > 0.0 && p50 <= p99 && p99 <= p999 && p999 <= max * 1.001,
+        "{t}"
+    );
+    // The human-readable form works too.
+    let (code, out, _) = ac3_solve(&["--problem", example], None);
+    assert_eq!(code, 0);
+    assert!(out.starts_with("status solved"), "{out}");
+}
+
+#[test]
+fn ac3_solve_rejects_bad_input_with_exit_2_naming_the_field() {
+    let ok = r#""x0": [0, 0, 0, 0, 1, 0], "lambda": 0, "v_ref": 3, "mode": "rti""#;
+    let cases: [(String, &str); 8] = [
+        (
+            r#"{"x0": [0, 0, 0, 0, 1], "lambda": 0, "v_ref": 3, "mode": "rti"}"#.into(),
+            "x0",
+        ),
+        (
+            r#"{"x0": [0, 0, 0, 0, 1, 0], "v_ref": 3, "mode": "rti"}"#.into(),
+            "lambda",
+        ),
+        (
+            r#"{"x0": [0, 0, 0, 0, 1, 0], "lambda": 0, "v_ref": [1, 2], "mode": "rti"}"#.into(),
+            "v_ref",
+        ),
+        (
+            r#"{"x0": [0, 0, 0, 0, 1, 0], "lambda": 0, "v_ref": -1, "mode": "rti"}"#.into(),
+            "v_ref",
+        ),
+        (
+            r#"{"x0": [0, 0, 0, 0, 1, 0], "lambda": 0, "v_ref": 3, "mode": "ipopt"}"#.into(),
+            "mode",
+        ),
+        (
+            format!(r#"{{{ok}, "config": {{"horizon": 0}}}}"#),
+            "config.horizon",
+        ),
+        (
+            format!(r#"{{{ok}, "config": {{"bounds": {{"omega": [1, -1]}}}}}}"#),
+            "config.bounds.omega",
+        ),
+        (format!(r#"{{{ok}, "extra": 1}}"#), "extra"),
+    ];
+    for (text, field) in &cases {
+        let (code, out, err) = ac3_solve(&["--problem", "-", "--json"], Some(text));
+        assert_eq!(code, 2, "{text}: {err}");
+        assert!(out.is_empty(), "{out}");
+        assert!(err.starts_with("ac3: error: <stdin>: "), "{err}");
+        assert!(err.contains(field), "{text}: {err} does not name {field}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    }
+    let (code, _, err) = ac3_solve(&["--problem", "/nonexistent/problem.json"], None);
+    assert_eq!(code, 2);
+    assert!(err.contains("/nonexistent/problem.json"), "{err}");
+}
