@@ -1,12 +1,150 @@
-//! `ac3 train`.
+//! `ac3 train`: PPO training of an agent, with checkpoints, an episode log and a final
+//! deterministic evaluation.
+//!
+//! Outputs in `--out DIR` (default `runs/<env>-seed<S>`): `final.safetensors` (the checkpoint)
+//! and `episodes.csv` (one row per finished training episode). Progress goes to stderr; with
+//! `--json` the last stdout line is one JSON object with the run's result.
 
-use super::{CliError, Context};
+use std::path::PathBuf;
+
+use crate::rl::checkpoint::Checkpoint;
+use crate::rl::config::PpoFile;
+use crate::rl::pendulum::Pendulum;
+use crate::rl::trainer::{ConsoleProgress, Trainer, evaluate};
+
+use super::{CliError, Context, write_atomic};
+
+/// Environments `ac3 train --env` accepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EnvName {
+    /// gymnasium's Pendulum-v1 (the validation benchmark).
+    Pendulum,
+}
+
+/// The paper's learnt controllers (trained on the T1 terrain).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ControllerName {
+    /// PPO alone (the full command).
+    Ac,
+    /// Vanilla MPC + unaware PPO compensation.
+    Ac2mpc,
+    /// Cooperative MPC + PPO compensation.
+    Ac3mpc,
+}
 
 /// Arguments of `ac3 train`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Environment to train on.
+    #[arg(long, value_enum, conflicts_with = "controller")]
+    pub env: Option<EnvName>,
+    /// Controller of the paper to train (not available yet: needs the controller envs).
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerName>,
+    /// Env steps to train (rounded up to whole rollouts of n_envs × n_steps).
+    #[arg(long)]
+    pub steps: u64,
+    /// Seed of weights, sampling and episodes.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print one JSON line with the result as the last line of stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Output directory (default runs/<env>-seed<S>).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Continue training from this checkpoint.
+    #[arg(long, value_name = "CKPT")]
+    pub resume: Option<PathBuf>,
+}
 
 /// Runs `ac3 train`.
-pub fn run(_args: &Args, _ctx: &Context) -> Result<(), CliError> {
-    Err(CliError::Unimplemented("train"))
+pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
+    if let Some(c) = args.controller {
+        return Err(CliError::Failed(format!(
+            "--controller {}: not available yet (the controller environments are not built); use --env pendulum",
+            match c {
+                ControllerName::Ac => "ac",
+                ControllerName::Ac2mpc => "ac2mpc",
+                ControllerName::Ac3mpc => "ac3mpc",
+            }
+        )));
+    }
+    let env = args
+        .env
+        .ok_or_else(|| CliError::Usage("give --env pendulum (or --controller)".into()))?;
+    let env_name = match env {
+        EnvName::Pendulum => "pendulum",
+    };
+    if args.steps == 0 {
+        return Err(CliError::Usage("--steps must be > 0".into()));
+    }
+    let cfg_path = ctx.config_file("ppo.toml");
+    let file = PpoFile::load(&cfg_path)?;
+    let cfg = file.section(&cfg_path, env_name)?.clone();
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{env_name}-seed{}", args.seed)));
+    std::fs::create_dir_all(&out)
+        .map_err(|e| CliError::Failed(format!("{}: cannot create: {e}", out.display())))?;
+
+    let envs = vec![Pendulum::new(); cfg.n_envs];
+    let failed = |e: crate::rl::RlError| CliError::Failed(e.to_string());
+    let mut trainer = match &args.resume {
+        None => Trainer::new(env_name, &cfg, args.seed, envs).map_err(failed)?,
+        Some(path) => {
+            let ckpt = Checkpoint::load(path).map_err(|e| CliError::Usage(e.to_string()))?;
+            if ckpt.env != env_name {
+                return Err(CliError::Usage(format!(
+                    "{}: checkpoint is for env `{}`, not `{env_name}`",
+                    path.display(),
+                    ckpt.env
+                )));
+            }
+            Trainer::resume(env_name, &cfg, args.seed, envs, &ckpt, path).map_err(|e| match e {
+                crate::rl::RlError::Checkpoint(c) => CliError::Usage(c.to_string()),
+                other => CliError::Failed(other.to_string()),
+            })?
+        }
+    };
+    let start = trainer.steps_trained();
+    let rollout = cfg.rollout_steps() as u64;
+    let target = start + args.steps.div_ceil(rollout) * rollout;
+    let mut progress = ConsoleProgress::new(start, target);
+    let summary = trainer.train(args.steps, &mut progress).map_err(failed)?;
+
+    let ckpt_path = out.join("final.safetensors");
+    trainer
+        .checkpoint()
+        .map_err(failed)?
+        .save(&ckpt_path)
+        .map_err(|e| CliError::Failed(e.to_string()))?;
+    write_atomic(&out.join("episodes.csv"), trainer.episodes_csv().as_bytes())?;
+
+    let mut policy = trainer.policy().map_err(failed)?;
+    let mut eval_env = Pendulum::new();
+    let eval = evaluate(&mut policy, &mut eval_env, cfg.eval_episodes, args.seed);
+    eprintln!(
+        "trained {} steps ({} total) in {:.1} s ({:.0} steps/s); eval mean return over {} episodes: {:.1}; checkpoint {}",
+        summary.steps_this_run,
+        summary.steps_trained,
+        summary.seconds,
+        summary.steps_per_s,
+        cfg.eval_episodes,
+        eval,
+        ckpt_path.display()
+    );
+    if args.json {
+        // Fixed key order and spacing, as documented; numbers through serde_json (NaN → null).
+        let num = |x: f64| serde_json::to_string(&x).unwrap_or_else(|_| "null".into());
+        println!(
+            "{{\"env\": \"{env_name}\", \"steps\": {}, \"seed\": {}, \"final_eval_mean_return\": {}, \"steps_per_s\": {}}}",
+            summary.steps_trained,
+            args.seed,
+            num(eval),
+            num(summary.steps_per_s)
+        );
+    }
+    Ok(())
 }

@@ -1,0 +1,467 @@
+//! Checkpoints: one safetensors file with the actor, the critic, the normalisers and the
+//! optimiser state, plus metadata in the header's `__metadata__` map.
+//!
+//! Metadata keys (all strings; lists and objects as JSON): `format` (= [`FORMAT`]),
+//! `format_version`, `env`, `observation_names`, `observation_low`, `observation_high`,
+//! `action_names`, `action_low`, `action_high`, `policy` (the [`PolicyConfig`]), `steps_trained`,
+//! `config_hash` (hex of [`TrainConfig::hash`](super::config::TrainConfig::hash)), `seed`,
+//! `obs_norm` (enabled, clip, epsilon, count), `ret_norm_count`, `adam_step`.
+//!
+//! Tensors: the model parameters under their names (`actor.0.weight`, ..., F32),
+//! `obs_norm.mean`/`obs_norm.var` (F64), optionally `ret_norm.mean`/`ret_norm.var` (F64) and
+//! `adam.m`/`adam.v` (F32, the flat parameter order).
+//!
+//! A checkpoint only makes sense for the observation layout it was trained on: loading it for an
+//! environment with other names, order or bounds is refused with an error naming the file and
+//! the first difference. Files are written atomically (temporary file, then rename).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, TensorView};
+use serde::{Deserialize, Serialize};
+
+use super::config::PolicyConfig;
+use super::env::Space;
+use super::inference::Policy;
+use super::normalizer::{ObsNormalizer, RunningMeanStd};
+use super::policy::{NamedParam, policy_net_from_params};
+use super::ppo::Adam;
+
+/// Value of the `format` metadata key.
+pub const FORMAT: &str = "ac3mpc-ppo";
+/// Value of the `format_version` metadata key this code writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// A checkpoint that cannot be written, read or used.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// The file could not be read or written.
+    #[error("{file}: {action}: {source}")]
+    Io {
+        file: PathBuf,
+        action: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not a valid checkpoint of this format.
+    #[error("{file}: not a valid {FORMAT} checkpoint: {message}")]
+    Format { file: PathBuf, message: String },
+    /// The checkpoint was trained for another observation or action layout.
+    #[error("{file}: {what} mismatch: checkpoint has {checkpoint}, expected {expected}")]
+    LayoutMismatch {
+        file: PathBuf,
+        what: String,
+        checkpoint: String,
+        expected: String,
+    },
+}
+
+/// Normaliser settings stored as JSON metadata.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ObsNormMeta {
+    enabled: bool,
+    clip: f32,
+    epsilon: f64,
+    count: f64,
+}
+
+/// Everything a checkpoint holds.
+#[derive(Debug, Clone)]
+pub struct Checkpoint {
+    /// Name of the environment (the `ppo.toml` section).
+    pub env: String,
+    /// Observation layout and bounds.
+    pub observation: Space,
+    /// Action layout and bounds.
+    pub action: Space,
+    /// Network architecture.
+    pub policy: PolicyConfig,
+    /// Env steps trained so far.
+    pub steps_trained: u64,
+    /// Hash of the training config.
+    pub config_hash: u64,
+    /// Seed of the run that wrote it.
+    pub seed: u64,
+    /// Model parameters, in the model's order.
+    pub params: Vec<NamedParam>,
+    /// Observation normaliser.
+    pub obs_norm: ObsNormalizer,
+    /// Return statistics of the reward normaliser, if used.
+    pub ret_norm: Option<RunningMeanStd>,
+    /// Optimiser state, to resume training.
+    pub adam: Option<Adam>,
+}
+
+fn f32_bytes(x: &[f32]) -> Vec<u8> {
+    x.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn f64_bytes(x: &[f64]) -> Vec<u8> {
+    x.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn json<T: Serialize>(v: &T) -> String {
+    serde_json::to_string(v).expect("metadata serialises")
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let io = |source| CheckpointError::Io {
+        file: path.to_path_buf(),
+        action: "cannot write",
+        source,
+    };
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path.file_name().ok_or_else(|| {
+        io(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a file path",
+        ))
+    })?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    std::fs::write(&tmp, bytes)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            io(e)
+        })
+}
+
+impl Checkpoint {
+    /// Serialises to safetensors bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, safetensors::SafeTensorError> {
+        let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+        for p in &self.params {
+            owned.push((
+                p.name.clone(),
+                Dtype::F32,
+                p.shape.clone(),
+                f32_bytes(&p.data),
+            ));
+        }
+        let d = self.obs_norm.stats.dim();
+        owned.push((
+            "obs_norm.mean".into(),
+            Dtype::F64,
+            vec![d],
+            f64_bytes(&self.obs_norm.stats.mean),
+        ));
+        owned.push((
+            "obs_norm.var".into(),
+            Dtype::F64,
+            vec![d],
+            f64_bytes(&self.obs_norm.stats.var),
+        ));
+        if let Some(r) = &self.ret_norm {
+            owned.push((
+                "ret_norm.mean".into(),
+                Dtype::F64,
+                vec![1],
+                f64_bytes(&r.mean),
+            ));
+            owned.push((
+                "ret_norm.var".into(),
+                Dtype::F64,
+                vec![1],
+                f64_bytes(&r.var),
+            ));
+        }
+        if let Some(a) = &self.adam {
+            owned.push((
+                "adam.m".into(),
+                Dtype::F32,
+                vec![a.m.len()],
+                f32_bytes(&a.m),
+            ));
+            owned.push((
+                "adam.v".into(),
+                Dtype::F32,
+                vec![a.v.len()],
+                f32_bytes(&a.v),
+            ));
+        }
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), FORMAT.to_string());
+        meta.insert("format_version".into(), FORMAT_VERSION.to_string());
+        meta.insert("env".into(), self.env.clone());
+        meta.insert("observation_names".into(), json(&self.observation.names));
+        meta.insert("observation_low".into(), json(&self.observation.low));
+        meta.insert("observation_high".into(), json(&self.observation.high));
+        meta.insert("action_names".into(), json(&self.action.names));
+        meta.insert("action_low".into(), json(&self.action.low));
+        meta.insert("action_high".into(), json(&self.action.high));
+        meta.insert("policy".into(), json(&self.policy));
+        meta.insert("steps_trained".into(), self.steps_trained.to_string());
+        meta.insert("config_hash".into(), format!("{:016x}", self.config_hash));
+        meta.insert("seed".into(), self.seed.to_string());
+        meta.insert(
+            "obs_norm".into(),
+            json(&ObsNormMeta {
+                enabled: self.obs_norm.enabled,
+                clip: self.obs_norm.clip,
+                epsilon: self.obs_norm.epsilon,
+                count: self.obs_norm.stats.count,
+            }),
+        );
+        if let Some(r) = &self.ret_norm {
+            meta.insert("ret_norm_count".into(), json(&r.count));
+        }
+        if let Some(a) = &self.adam {
+            meta.insert("adam_step".into(), a.t.to_string());
+            meta.insert("adam_hyper".into(), json(&[a.beta1, a.beta2, a.eps]));
+        }
+        let views = owned
+            .iter()
+            .map(|(n, dt, shape, bytes)| {
+                Ok((n.clone(), TensorView::new(*dt, shape.clone(), bytes)?))
+            })
+            .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+        safetensors::serialize(views, Some(meta))
+    }
+
+    /// Writes the checkpoint atomically to `path`.
+    pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
+        let bytes = self.to_bytes().map_err(|e| CheckpointError::Format {
+            file: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        write_atomic(path, &bytes)
+    }
+
+    /// Reads and checks a checkpoint file.
+    pub fn load(path: &Path) -> Result<Self, CheckpointError> {
+        let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+            file: path.to_path_buf(),
+            action: "cannot read",
+            source,
+        })?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses safetensors bytes (`path` labels errors).
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, CheckpointError> {
+        let bad = |message: String| CheckpointError::Format {
+            file: path.to_path_buf(),
+            message,
+        };
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
+        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
+        let meta = header
+            .metadata()
+            .clone()
+            .ok_or_else(|| bad("no __metadata__ in the header".into()))?;
+        let get = |k: &str| -> Result<&String, CheckpointError> {
+            meta.get(k)
+                .ok_or_else(|| bad(format!("metadata key `{k}` missing")))
+        };
+        fn parse<T: serde::de::DeserializeOwned>(
+            s: &str,
+            key: &str,
+            bad: &dyn Fn(String) -> CheckpointError,
+        ) -> Result<T, CheckpointError> {
+            serde_json::from_str(s).map_err(|e| bad(format!("metadata `{key}`: {e}")))
+        }
+        let pj =
+            |k: &str| -> Result<serde_json::Value, CheckpointError> { parse(get(k)?, k, &bad) };
+        if get("format")? != FORMAT {
+            return Err(bad(format!("format is `{}`", get("format")?)));
+        }
+        let version: u32 = parse(get("format_version")?, "format_version", &bad)?;
+        if version != FORMAT_VERSION {
+            return Err(bad(format!(
+                "format_version {version}, this build reads {FORMAT_VERSION}"
+            )));
+        }
+        let space = |prefix: &str| -> Result<Space, CheckpointError> {
+            let names: Vec<String> = parse(get(&format!("{prefix}_names"))?, prefix, &bad)?;
+            let low: Vec<f32> = parse(get(&format!("{prefix}_low"))?, prefix, &bad)?;
+            let high: Vec<f32> = parse(get(&format!("{prefix}_high"))?, prefix, &bad)?;
+            Space::new(names, low, high).ok_or_else(|| bad(format!("inconsistent {prefix} space")))
+        };
+        let observation = space("observation")?;
+        let action = space("action")?;
+        let policy: PolicyConfig = serde_json::from_value(pj("policy")?)
+            .map_err(|e| bad(format!("metadata `policy`: {e}")))?;
+        let steps_trained: u64 = parse(get("steps_trained")?, "steps_trained", &bad)?;
+        let config_hash = u64::from_str_radix(get("config_hash")?, 16)
+            .map_err(|e| bad(format!("metadata `config_hash`: {e}")))?;
+        let seed: u64 = parse(get("seed")?, "seed", &bad)?;
+        let norm_meta: ObsNormMeta = parse(get("obs_norm")?, "obs_norm", &bad)?;
+
+        let tensor = |name: &str, dtype: Dtype| -> Result<(Vec<usize>, Vec<u8>), CheckpointError> {
+            let t = st
+                .tensor(name)
+                .map_err(|_| bad(format!("tensor `{name}` missing")))?;
+            if t.dtype() != dtype {
+                return Err(bad(format!(
+                    "tensor `{name}` is {:?}, expected {dtype:?}",
+                    t.dtype()
+                )));
+            }
+            Ok((t.shape().to_vec(), t.data().to_vec()))
+        };
+        let f32s = |b: &[u8]| -> Vec<f32> {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect()
+        };
+        let f64s = |b: &[u8]| -> Vec<f64> {
+            b.chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect()
+        };
+
+        let od = observation.dim();
+        let ad = action.dim();
+        let mut params = Vec::new();
+        for prefix in ["actor", "critic"] {
+            let n_layers = policy.hidden_sizes.len() + 1;
+            for k in 0..n_layers {
+                for part in ["weight", "bias"] {
+                    let name = format!("{prefix}.{k}.{part}");
+                    let (shape, data) = tensor(&name, Dtype::F32)?;
+                    params.push(NamedParam {
+                        name,
+                        shape,
+                        data: f32s(&data),
+                    });
+                }
+            }
+            if prefix == "actor" {
+                let (shape, data) = tensor("actor.log_std", Dtype::F32)?;
+                params.push(NamedParam {
+                    name: "actor.log_std".into(),
+                    shape,
+                    data: f32s(&data),
+                });
+            }
+        }
+        // The structure must agree with the metadata, or the inference copy would read garbage.
+        let net = policy_net_from_params(&params, policy.activation)
+            .map_err(|e| bad(format!("parameters: {e}")))?;
+        if net.obs_dim() != od || net.act_dim() != ad {
+            return Err(bad(format!(
+                "networks are {}→{} but the metadata spaces are {od}→{ad}",
+                net.obs_dim(),
+                net.act_dim()
+            )));
+        }
+        let (_, mean) = tensor("obs_norm.mean", Dtype::F64)?;
+        let (_, var) = tensor("obs_norm.var", Dtype::F64)?;
+        let (mean, var) = (f64s(&mean), f64s(&var));
+        if mean.len() != od || var.len() != od {
+            return Err(bad(
+                "obs_norm tensors do not match the observation width".into()
+            ));
+        }
+        let obs_norm = ObsNormalizer {
+            stats: RunningMeanStd {
+                mean,
+                var,
+                count: norm_meta.count,
+            },
+            clip: norm_meta.clip,
+            epsilon: norm_meta.epsilon,
+            enabled: norm_meta.enabled,
+        };
+        let ret_norm = match meta.get("ret_norm_count") {
+            None => None,
+            Some(c) => {
+                let count: f64 = parse(c, "ret_norm_count", &bad)?;
+                let (_, m) = tensor("ret_norm.mean", Dtype::F64)?;
+                let (_, v) = tensor("ret_norm.var", Dtype::F64)?;
+                Some(RunningMeanStd {
+                    mean: f64s(&m),
+                    var: f64s(&v),
+                    count,
+                })
+            }
+        };
+        let adam = match meta.get("adam_step") {
+            None => None,
+            Some(s) => {
+                let t: u64 = parse(s, "adam_step", &bad)?;
+                let h: [f64; 3] = parse(get("adam_hyper")?, "adam_hyper", &bad)?;
+                let (_, m) = tensor("adam.m", Dtype::F32)?;
+                let (_, v) = tensor("adam.v", Dtype::F32)?;
+                let n: usize = params.iter().map(|p| p.data.len()).sum();
+                let (m, v) = (f32s(&m), f32s(&v));
+                if m.len() != n || v.len() != n {
+                    return Err(bad("adam moments do not match the parameter count".into()));
+                }
+                Some(Adam {
+                    m,
+                    v,
+                    t,
+                    beta1: h[0],
+                    beta2: h[1],
+                    eps: h[2],
+                })
+            }
+        };
+        Ok(Self {
+            env: get("env")?.clone(),
+            observation,
+            action,
+            policy,
+            steps_trained,
+            config_hash,
+            seed,
+            params,
+            obs_norm,
+            ret_norm,
+            adam,
+        })
+    }
+
+    /// Refuses a checkpoint whose observation or action layout differs from the environment's
+    /// (`path` labels the error).
+    pub fn check_layout(
+        &self,
+        path: &Path,
+        observation: &Space,
+        action: &Space,
+    ) -> Result<(), CheckpointError> {
+        let mismatch = |what: &str, c: String, e: String| CheckpointError::LayoutMismatch {
+            file: path.to_path_buf(),
+            what: what.to_string(),
+            checkpoint: c,
+            expected: e,
+        };
+        for (what, c, e) in [
+            ("observation", &self.observation, observation),
+            ("action", &self.action, action),
+        ] {
+            if c.names != e.names {
+                return Err(mismatch(
+                    &format!("{what} layout"),
+                    format!("{} {:?}", c.names.len(), c.names),
+                    format!("{} {:?}", e.names.len(), e.names),
+                ));
+            }
+            if c.low != e.low || c.high != e.high {
+                return Err(mismatch(
+                    &format!("{what} bounds"),
+                    format!("low {:?} high {:?}", c.low, c.high),
+                    format!("low {:?} high {:?}", e.low, e.high),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The deployable, allocation-free policy of this checkpoint.
+    pub fn policy(&self) -> super::Result<Policy> {
+        let net = policy_net_from_params(&self.params, self.policy.activation)?;
+        Policy::new(net, self.obs_norm.clone(), self.action.clone())
+    }
+}
