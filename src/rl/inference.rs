@@ -128,7 +128,7 @@ impl Mlp {
                 layer.forward(src, dst);
                 let d = &mut dst[..layer.n_out];
                 match activation {
-                    Activation::Tanh => d.iter_mut().for_each(|v| *v = v.tanh()),
+                    Activation::Tanh => d.iter_mut().for_each(|v| *v = super::ops::tanh_f32(*v)),
                     Activation::Relu => d.iter_mut().for_each(|v| *v = v.max(0.0)),
                 }
             }

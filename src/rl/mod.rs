@@ -11,6 +11,7 @@
 //! - [`vec_env`]: several env instances stepped in one process with auto-reset.
 //! - [`pendulum`]: gymnasium's Pendulum-v1, the validation benchmark.
 //! - [`normalizer`]: running mean/variance observation and return normalisation.
+//! - [`ops`]: custom candle ops (fast tanh, bias add) and the tanh both paths use.
 //! - [`policy`]: the candle actor (diagonal Gaussian, state-independent log-std) and critic.
 //! - [`inference`]: the allocation-free forward pass.
 //! - [`rollout`]: the rollout buffer and GAE.
@@ -24,6 +25,7 @@ pub mod config;
 pub mod env;
 pub mod inference;
 pub mod normalizer;
+pub mod ops;
 pub mod pendulum;
 pub mod policy;
 pub mod ppo;

@@ -11,7 +11,7 @@
 //! or uniform ±1/√fan_in, drawn from the caller's seeded `ChaCha8Rng`; biases are zero.
 
 use candle_core::{Device, Tensor, Var};
-use candle_nn::{Linear, Module, VarMap};
+use candle_nn::VarMap;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -59,7 +59,8 @@ pub fn orthogonal(out: usize, inp: usize, gain: f32, rng: &mut ChaCha8Rng) -> Ve
 }
 
 struct Layer {
-    linear: Linear,
+    weight: Tensor,
+    bias: Tensor,
 }
 
 /// The trainable actor-critic.
@@ -129,9 +130,10 @@ impl ActorCritic {
                 };
                 let weight = make(format!("{prefix}.{k}.weight"), vec![out, inp], w)?;
                 let bias = make(format!("{prefix}.{k}.bias"), vec![out], vec![0.0; out])?;
-                let linear =
-                    Linear::new(weight.as_tensor().clone(), Some(bias.as_tensor().clone()));
-                layers.push(Layer { linear });
+                layers.push(Layer {
+                    weight: weight.as_tensor().clone(),
+                    bias: bias.as_tensor().clone(),
+                });
             }
             Ok(layers)
         };
@@ -197,10 +199,10 @@ impl ActorCritic {
         let mut h = x.clone();
         let last = layers.len() - 1;
         for (k, l) in layers.iter().enumerate() {
-            h = l.linear.forward(&h)?;
+            h = super::ops::linear(&h, &l.weight, &l.bias)?;
             if k != last {
                 h = match self.activation {
-                    Activation::Tanh => h.tanh()?,
+                    Activation::Tanh => super::ops::fast_tanh(&h)?,
                     Activation::Relu => h.relu()?,
                 };
             }
