@@ -58,6 +58,17 @@ pub struct Args {
     pub resume: Option<PathBuf>,
 }
 
+/// Small networks train about 3× faster on one thread than with candle's rayon-parallel matmul
+/// (measured: 7,700 vs 20,000+ steps/s on Pendulum), and candle reads its thread count from
+/// `RAYON_NUM_THREADS` at every matmul. Unless the user chose a value, use 1.
+fn single_threaded_candle() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called from the CLI's main thread before any other thread exists (argument
+        // parsing and config loading spawn none), so no concurrent environment access.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
+}
+
 /// Runs `ac3 train`.
 pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     if let Some(c) = args.controller {
@@ -79,6 +90,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     if args.steps == 0 {
         return Err(CliError::Usage("--steps must be > 0".into()));
     }
+    single_threaded_candle();
     let cfg_path = ctx.config_file("ppo.toml");
     let file = PpoFile::load(&cfg_path)?;
     let cfg = file.section(&cfg_path, env_name)?.clone();

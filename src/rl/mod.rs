@@ -16,7 +16,7 @@
 //! - [`inference`]: the allocation-free forward pass.
 //! - [`rollout`]: the rollout buffer and GAE.
 //! - [`ppo`]: the PPO update (clipped surrogate, Adam, gradient-norm clipping).
-//! - [`config`]: `configs/ppo.toml`.
+//! - [`config`]: the schema of `configs/ppo.toml`.
 //! - [`checkpoint`]: safetensors checkpoints with layout metadata.
 //! - [`trainer`]: the training loop, evaluation, progress output and episode log.
 

@@ -113,12 +113,12 @@ impl RolloutBuffer {
     /// after the last step (ignored for instances whose last step ended the episode).
     pub fn compute_gae(&mut self, last_values: &[f32], gamma: f32, lambda: f32) {
         let n = self.n_envs;
-        for e in 0..n {
+        for (e, &last_value) in last_values.iter().enumerate().take(n) {
             let mut gae = 0.0f32;
             for t in (0..self.pos).rev() {
                 let i = t * n + e;
                 let next_value = if t + 1 == self.pos {
-                    last_values[e]
+                    last_value
                 } else {
                     self.values[i + n]
                 };

@@ -190,7 +190,7 @@ mod tests {
         let mut v = VecEnv::new(vec![Pendulum::new(), Pendulum::new()], 7).unwrap();
         let start: Vec<f32> = v.obs().to_vec();
         assert_ne!(start[..3], start[3..], "instances get different seeds");
-        let mut last = vec![0.0; 6];
+        let mut last = [0.0; 6];
         for step in 1..=200 {
             last.copy_from_slice(v.obs());
             v.step(&[5.0, -5.0]);
