@@ -574,3 +574,93 @@ fn orthogonal_init_is_orthogonal() {
         }
     }
 }
+
+// ---------------------------------------------------------------- allocation-free paths
+
+mod counting_alloc {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    thread_local! {
+        static ALLOCS: Cell<u64> = const { Cell::new(0) };
+    }
+
+    /// Counts allocations per thread, so that tests running in parallel do not interfere.
+    pub struct Counting;
+
+    fn bump() {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+    }
+
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+            bump();
+            unsafe { System.alloc(l) }
+        }
+        unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
+            bump();
+            unsafe { System.alloc_zeroed(l) }
+        }
+        unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+            bump();
+            unsafe { System.realloc(p, l, n) }
+        }
+        unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+            unsafe { System.dealloc(p, l) }
+        }
+    }
+
+    /// Allocations made by `f` on this thread.
+    pub fn allocations_in(f: impl FnOnce()) -> u64 {
+        let before = ALLOCS.with(|c| c.get());
+        f();
+        ALLOCS.with(|c| c.get()) - before
+    }
+}
+
+#[global_allocator]
+static GLOBAL: counting_alloc::Counting = counting_alloc::Counting;
+
+#[test]
+fn real_time_and_rollout_paths_do_not_allocate() {
+    use ac3mpc::rl::vec_env::VecEnv;
+    use counting_alloc::allocations_in;
+    let cfg = shipped_config();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let model = ActorCritic::new(3, 1, &cfg.policy, &mut rng).unwrap();
+    let mut norm = ObsNormalizer::new(3, true, 10.0, 1e-8);
+    norm.update(&[0.1, 0.2, 0.3, -0.1, 0.5, 2.0]);
+    let mut policy = ac3mpc::rl::inference::Policy::new(
+        model.to_policy_net().unwrap(),
+        norm.clone(),
+        Pendulum::new().action_space().clone(),
+    )
+    .unwrap();
+    let mut net = model.to_policy_net().unwrap();
+    let mut venv = VecEnv::new(vec![Pendulum::new(); 4], 1).unwrap();
+    let mut actions = [0.0f32; 4];
+    let mut a = [0.0f32];
+    let mut normed = [0.0f32; 12];
+    let n = allocations_in(|| {
+        for k in 0..1000 {
+            let obs = [(k as f32).cos(), (k as f32).sin(), 0.01 * k as f32];
+            policy.act(&obs, &mut a);
+            policy.act_sampled(&obs, &mut rng, &mut a);
+            std::hint::black_box(policy.value(&obs));
+            norm.update(venv.obs());
+            norm.normalize(venv.obs(), &mut normed);
+            for i in 0..4 {
+                net.sample(
+                    &normed[i * 3..(i + 1) * 3],
+                    &mut rng,
+                    &mut actions[i..i + 1],
+                );
+                std::hint::black_box(net.value(&normed[i * 3..(i + 1) * 3]));
+            }
+            venv.step(&actions); // crosses episode ends (auto-reset) five times
+        }
+    });
+    assert_eq!(n, 0, "allocations on the per-step paths");
+    // The counter does count.
+    assert!(allocations_in(|| drop(std::hint::black_box(vec![1u8; 16]))) >= 1);
+}
