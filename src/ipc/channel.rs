@@ -1,0 +1,470 @@
+//! Typed publishers and subscribers of one topic, with their wake-up events.
+//!
+//! A topic is an iceoryx2 publish-subscribe service (the data) plus an event service (the
+//! wake-ups). A [`Publisher`] writes the payload into a loaned shared-memory sample, stamps
+//! `hop.publish_ns`, sends, then notifies. A [`Subscriber`] copies each sample out (payloads are
+//! `Copy`), stamps `hop.receive_ns` in its copy, validates it, checks its sequence and hands
+//! out only valid, fresh messages; the rest are counted in [`ReceiveStats`]. Its [`Waiter`]
+//! implements the three [`WaitMode`]s.
+//!
+//! After setup no operation allocates: sending is loan + write + send + notify, receiving is a
+//! copy, waiting is a poll loop or a timed wait on the listener (checked by a counting allocator
+//! in `tests/ipc.rs`).
+//!
+//! The data services keep one slot per subscriber with safe overflow ("latest value"): a slow
+//! reader finds the newest sample, never a queue of stale ones. In lockstep at most one message
+//! per topic is in flight, so nothing is lost; in realtime a reader that falls behind sees a
+//! sequence gap, which the tracker counts. Episode control and summaries keep a small queue
+//! instead, because every command counts.
+
+use std::hint;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as RawPublisher;
+use iceoryx2::port::subscriber::Subscriber as RawSubscriber;
+use iceoryx2::prelude::{AttributeVerifier, Node};
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+use super::IpcService;
+use super::clock::monotonic_ns;
+use super::error::{IpcError, TransferFailure};
+use super::messages::{Message, MessageError};
+use super::names::{InstanceName, Topic, TopicNames};
+use super::sequence::{SeqEvent, SeqTracker};
+use super::wait::{WaitMode, WaitSettings};
+
+/// Attribute of a topic's event service saying whether its publishers notify.
+pub const NOTIFY_ATTRIBUTE: &str = "ac3.notify";
+
+/// Sizing of a topic's services. Every endpoint of a topic uses the same values (iceoryx2
+/// refuses to open a service with smaller limits than requested).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChannelSettings {
+    /// Samples buffered per subscriber; 1 = latest value.
+    pub buffer_size: usize,
+    /// Samples a late subscriber receives on connection.
+    pub history_size: usize,
+    /// Publishers per topic: the owner, plus one for a restarted or replacement process
+    /// (a HIL bridge) while the old one is being cleaned up.
+    pub max_publishers: usize,
+    /// Subscribers per topic: the consumers, a recorder (bench harness) and a spare.
+    pub max_subscribers: usize,
+    /// Nodes that may open the topic.
+    pub max_nodes: usize,
+}
+
+impl ChannelSettings {
+    /// The sizing of `topic`.
+    pub const fn for_topic(topic: Topic) -> Self {
+        match topic {
+            Topic::PlantState | Topic::AgentAction | Topic::MpcPlan | Topic::Command => Self {
+                buffer_size: 1,
+                history_size: 0,
+                max_publishers: 2,
+                max_subscribers: 4,
+                max_nodes: 8,
+            },
+            Topic::Episode => Self {
+                buffer_size: 8,
+                history_size: 0,
+                max_publishers: 2,
+                max_subscribers: 8,
+                max_nodes: 8,
+            },
+            // One retained summary lets a launcher that connects late still read the result.
+            Topic::Summary => Self {
+                buffer_size: 4,
+                history_size: 1,
+                max_publishers: 2,
+                max_subscribers: 4,
+                max_nodes: 8,
+            },
+        }
+    }
+}
+
+type DataFactory<M> = publish_subscribe::PortFactory<IpcService, M, ()>;
+type EventFactory = event::PortFactory<IpcService>;
+
+fn open_topic<M: Message>(
+    node: &Node<IpcService>,
+    instance: &InstanceName,
+    mode: WaitMode,
+) -> Result<(TopicNames, DataFactory<M>, EventFactory), IpcError> {
+    let names = TopicNames::new(instance, M::TOPIC)?;
+    let settings = ChannelSettings::for_topic(M::TOPIC);
+    let data = node
+        .service_builder(&names.data)
+        .publish_subscribe::<M>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(settings.buffer_size)
+        .history_size(settings.history_size)
+        .subscriber_max_borrowed_samples(1)
+        .max_publishers(settings.max_publishers)
+        .max_subscribers(settings.max_subscribers)
+        .max_nodes(settings.max_nodes)
+        .open_or_create()
+        .map_err(|e| IpcError::Service {
+            service: names.data.to_string(),
+            reason: format!("{e:?}"),
+        })?;
+    let service_error = |reason: String| IpcError::Service {
+        service: names.event.to_string(),
+        reason,
+    };
+    let key = AttributeKey::try_from(NOTIFY_ATTRIBUTE)
+        .map_err(|e| service_error(format!("attribute key: {e:?}")))?;
+    let value = AttributeValue::try_from(if mode.notifies() { "true" } else { "false" })
+        .map_err(|e| service_error(format!("attribute value: {e:?}")))?;
+    let verifier = AttributeVerifier::new()
+        .require(&key, &value)
+        .map_err(|e| service_error(format!("{e:?}")))?;
+    let event = node
+        .service_builder(&names.event)
+        .event()
+        .max_notifiers(settings.max_publishers)
+        .max_listeners(settings.max_subscribers)
+        .max_nodes(settings.max_nodes)
+        .open_or_create_with_attributes(&verifier)
+        .map_err(|e| {
+            if matches!(
+                e,
+                EventOpenOrCreateError::EventOpenError(EventOpenError::IncompatibleAttributes)
+            ) {
+                service_error(format!(
+                    "wait mode {mode} is incompatible with the other endpoints of the topic \
+                     (spin cannot be mixed with events or hybrid)"
+                ))
+            } else {
+                service_error(format!("{e:?}"))
+            }
+        })?;
+    Ok((names, data, event))
+}
+
+/// Publishes `M` on its topic and wakes the subscribers.
+#[derive(Debug)]
+pub struct Publisher<M: Message> {
+    port: RawPublisher<IpcService, M, ()>,
+    notifier: Option<Notifier<IpcService>>,
+    names: TopicNames,
+    _data: DataFactory<M>,
+    _event: EventFactory,
+}
+
+impl<M: Message> Publisher<M> {
+    pub(super) fn create(
+        node: &Node<IpcService>,
+        instance: &InstanceName,
+        mode: WaitMode,
+    ) -> Result<Self, IpcError> {
+        let (names, data, event) = open_topic::<M>(node, instance, mode)?;
+        let port = data
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: names.data.to_string(),
+                port: "publisher",
+                reason: format!("{e:?}"),
+            })?;
+        let notifier = if mode.notifies() {
+            Some(
+                event
+                    .notifier_builder()
+                    .create()
+                    .map_err(|e| IpcError::Port {
+                        service: names.event.to_string(),
+                        port: "notifier",
+                        reason: format!("{e:?}"),
+                    })?,
+            )
+        } else {
+            None
+        };
+        Ok(Self {
+            port,
+            notifier,
+            names,
+            _data: data,
+            _event: event,
+        })
+    }
+
+    /// Stamps `msg.hop` (publish = now, receive = 0), writes it into shared memory, delivers
+    /// it and notifies. Returns the number of subscribers that received it.
+    pub fn send(&self, msg: &mut M) -> Result<usize, IpcError> {
+        let topic = M::TOPIC;
+        let sample = self.port.loan_uninit().map_err(|e| IpcError::Transfer {
+            topic,
+            failure: TransferFailure::Loan(e),
+        })?;
+        let hop = msg.hop_mut();
+        hop.receive_ns = 0;
+        hop.publish_ns = monotonic_ns();
+        let delivered = sample
+            .write_payload(*msg)
+            .send()
+            .map_err(|e| IpcError::Transfer {
+                topic,
+                failure: TransferFailure::Send(e),
+            })?;
+        if let Some(notifier) = &self.notifier {
+            notifier.notify().map_err(|e| IpcError::Transfer {
+                topic,
+                failure: TransferFailure::Notify(e),
+            })?;
+        }
+        Ok(delivered)
+    }
+
+    /// Validates `msg` first and refuses to send an invalid one.
+    pub fn send_validated(&self, msg: &mut M) -> Result<usize, IpcError> {
+        msg.validate().map_err(IpcError::Invalid)?;
+        self.send(msg)
+    }
+
+    /// The topic's service names.
+    pub fn names(&self) -> &TopicNames {
+        &self.names
+    }
+}
+
+/// What a subscriber has received and refused so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ReceiveStats {
+    /// Valid, fresh messages handed out.
+    pub accepted: u64,
+    /// Messages refused by `validate()`.
+    pub rejected: u64,
+    /// The last validation failure.
+    pub last_rejection: Option<MessageError>,
+    /// Sequence state: gaps, duplicates, reorderings (duplicates and reordered messages are
+    /// dropped).
+    pub sequence: SeqTracker,
+}
+
+/// Blocks, spins or both until a poll succeeds or a deadline passes.
+#[derive(Debug)]
+pub struct Waiter {
+    settings: WaitSettings,
+    listener: Option<Listener<IpcService>>,
+    topic: Topic,
+}
+
+impl Waiter {
+    /// The wait settings.
+    pub fn settings(&self) -> WaitSettings {
+        self.settings
+    }
+
+    /// Calls `poll` until it yields a value or `deadline` passes, waiting between polls as the
+    /// mode says. `poll` is called at least once, even with a past deadline.
+    pub fn wait_until<T, F>(&self, deadline: Instant, mut poll: F) -> Result<Option<T>, IpcError>
+    where
+        F: FnMut() -> Result<Option<T>, IpcError>,
+    {
+        if let Some(v) = poll()? {
+            return Ok(Some(v));
+        }
+        let spin_end = match self.settings.mode {
+            WaitMode::Events => None,
+            WaitMode::Spin => Some(deadline),
+            WaitMode::Hybrid => Some(
+                Instant::now()
+                    .checked_add(self.settings.spin_budget())
+                    .map_or(deadline, |end| end.min(deadline)),
+            ),
+        };
+        if let Some(spin_end) = spin_end {
+            loop {
+                hint::spin_loop();
+                if let Some(v) = poll()? {
+                    return Ok(Some(v));
+                }
+                if Instant::now() >= spin_end {
+                    break;
+                }
+            }
+        }
+        let Some(listener) = &self.listener else {
+            return Ok(None);
+        };
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            // Samples are sent before the notification, so a sample that arrived after the last
+            // poll has a pending notification and this wait returns at once.
+            listener
+                .timed_wait(|_| {}, deadline - now)
+                .map_err(|e| IpcError::Transfer {
+                    topic: self.topic,
+                    failure: TransferFailure::Wait(e),
+                })?;
+            if let Some(v) = poll()? {
+                return Ok(Some(v));
+            }
+        }
+    }
+}
+
+/// Receives `M` from its topic: validated, sequence-checked, stamped copies.
+#[derive(Debug)]
+pub struct Subscriber<M: Message> {
+    port: RawSubscriber<IpcService, M, ()>,
+    waiter: Waiter,
+    stats: std::cell::Cell<ReceiveStats>,
+    names: TopicNames,
+    _data: DataFactory<M>,
+    _event: EventFactory,
+}
+
+impl<M: Message> Subscriber<M> {
+    pub(super) fn create(
+        node: &Node<IpcService>,
+        instance: &InstanceName,
+        wait: WaitSettings,
+    ) -> Result<Self, IpcError> {
+        let (names, data, event) = open_topic::<M>(node, instance, wait.mode)?;
+        let settings = ChannelSettings::for_topic(M::TOPIC);
+        let port = data
+            .subscriber_builder()
+            .buffer_size(settings.buffer_size)
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: names.data.to_string(),
+                port: "subscriber",
+                reason: format!("{e:?}"),
+            })?;
+        let listener = if wait.mode.notifies() {
+            Some(
+                event
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| IpcError::Port {
+                        service: names.event.to_string(),
+                        port: "listener",
+                        reason: format!("{e:?}"),
+                    })?,
+            )
+        } else {
+            None
+        };
+        Ok(Self {
+            port,
+            waiter: Waiter {
+                settings: wait,
+                listener,
+                topic: M::TOPIC,
+            },
+            stats: std::cell::Cell::new(ReceiveStats::default()),
+            names,
+            _data: data,
+            _event: event,
+        })
+    }
+
+    /// The next valid, fresh message, if one is buffered. Invalid, duplicate and reordered
+    /// samples are counted and skipped.
+    pub fn try_receive(&self) -> Result<Option<M>, IpcError> {
+        loop {
+            let sample = self.port.receive().map_err(|e| IpcError::Transfer {
+                topic: M::TOPIC,
+                failure: TransferFailure::Receive(e),
+            })?;
+            let Some(sample) = sample else {
+                return Ok(None);
+            };
+            let mut msg: M = *sample;
+            drop(sample);
+            msg.hop_mut().receive_ns = monotonic_ns();
+            if let Some(msg) = self.accept(msg) {
+                return Ok(Some(msg));
+            }
+        }
+    }
+
+    /// Drains the buffer and returns the newest valid, fresh message.
+    pub fn try_receive_latest(&self) -> Result<Option<M>, IpcError> {
+        let mut latest = None;
+        while let Some(msg) = self.try_receive()? {
+            latest = Some(msg);
+        }
+        Ok(latest)
+    }
+
+    /// Waits for the next valid, fresh message until `deadline`; `None` when it passed.
+    pub fn wait_until(&self, deadline: Instant) -> Result<Option<M>, IpcError> {
+        self.waiter.wait_until(deadline, || self.try_receive())
+    }
+
+    /// Waits for the next valid, fresh message for at most `timeout`.
+    pub fn wait_for(&self, timeout: Duration) -> Result<Option<M>, IpcError> {
+        let deadline = Instant::now()
+            .checked_add(timeout)
+            .unwrap_or_else(far_future);
+        self.wait_until(deadline)
+    }
+
+    /// Whether a sample is buffered (valid or not).
+    pub fn has_samples(&self) -> Result<bool, IpcError> {
+        self.port.has_samples().map_err(|_| IpcError::Transfer {
+            topic: M::TOPIC,
+            failure: TransferFailure::Connection,
+        })
+    }
+
+    /// Counters of accepted and refused messages.
+    pub fn stats(&self) -> ReceiveStats {
+        self.stats.get()
+    }
+
+    /// Forgets the last sequence number (e.g. after a publisher restart or an episode reset),
+    /// keeps the counters.
+    pub fn reset_sequence(&self) {
+        let mut stats = self.stats.get();
+        stats.sequence.reset();
+        self.stats.set(stats);
+    }
+
+    /// The waiter (mode and listener) of this subscriber.
+    pub fn waiter(&self) -> &Waiter {
+        &self.waiter
+    }
+
+    /// The topic's service names.
+    pub fn names(&self) -> &TopicNames {
+        &self.names
+    }
+
+    fn accept(&self, msg: M) -> Option<M> {
+        let mut stats = self.stats.get();
+        let accepted = match msg.validate() {
+            Err(e) => {
+                stats.rejected += 1;
+                stats.last_rejection = Some(e);
+                false
+            }
+            Ok(()) => {
+                let event = stats.sequence.observe(msg.episode_id(), msg.seq());
+                if event.is_fresh() {
+                    stats.accepted += 1;
+                }
+                !matches!(event, SeqEvent::Duplicate | SeqEvent::Reordered { .. })
+            }
+        };
+        self.stats.set(stats);
+        accepted.then_some(msg)
+    }
+}
+
+fn far_future() -> Instant {
+    // About 30 years: "no deadline" without overflowing Instant arithmetic.
+    Instant::now() + Duration::from_secs(1 << 30)
+}
