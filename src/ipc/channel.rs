@@ -7,9 +7,11 @@
 //! out only valid, fresh messages; the rest are counted in [`ReceiveStats`]. Its [`Waiter`]
 //! implements the three [`WaitMode`]s.
 //!
-//! After setup no operation allocates: sending is loan + write + send + notify, receiving is a
-//! copy, waiting is a poll loop or a timed wait on the listener (checked by a counting allocator
-//! in `tests/ipc.rs`).
+//! After setup this layer allocates nothing per message: sending is loan + write + send +
+//! notify, receiving is a copy, waiting is a poll loop or a timed wait on the listener. One
+//! caveat lies below this layer: iceoryx2 0.10's `Publisher::loan_uninit` heap-allocates one
+//! small shared-state block per loaned sample (freed on send). `tests/ipc.rs` checks with a
+//! counting allocator that receive and wait allocate nothing and send at most that one block.
 //!
 //! The data services keep one slot per subscriber with safe overflow ("latest value"): a slow
 //! reader finds the newest sample, never a queue of stale ones. In lockstep at most one message

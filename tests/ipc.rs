@@ -1,0 +1,1091 @@
+//! Integration tests of the IPC layer: wire layout against docs/messages.md, validation,
+//! sequence tracking, round trips across threads and processes, instance isolation, cleanup
+//! after `kill -9`, no allocation per message, and no shared memory left behind.
+//!
+//! Cross-process tests re-execute this test binary with `AC3_IPC_TEST_CHILD` set; the
+//! `child_process_entry` test then plays the child's role and exits.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::io::{BufRead, BufReader};
+use std::mem::{offset_of, size_of, size_of_val};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use ac3mpc::ipc::messages::{STATE_SPEED, limits, scenario_name_bytes};
+use ac3mpc::ipc::*;
+
+// ---------------------------------------------------------------------------------------------
+// Allocation counting (per thread, so parallel tests do not disturb each other).
+
+struct CountingAllocator;
+
+thread_local! {
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn count_allocation() {
+    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
+
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count_allocation();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        count_allocation();
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count_allocation();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+fn allocations() -> u64 {
+    ALLOCATIONS.with(|c| c.get())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Test fixtures: unique instance names and iceoryx2 resource prefixes.
+
+const CHILD_ROLE: &str = "AC3_IPC_TEST_CHILD";
+const CHILD_INSTANCE: &str = "AC3_IPC_TEST_INSTANCE";
+const CHILD_PREFIX: &str = "AC3_IPC_TEST_PREFIX";
+const CHILD_MODE: &str = "AC3_IPC_TEST_MODE";
+const TIMEOUT: Duration = Duration::from_secs(10);
+
+struct Fixture {
+    instance: InstanceName,
+    prefix: String,
+}
+
+impl Fixture {
+    fn new(tag: &str) -> Self {
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let pid = std::process::id();
+        Self {
+            instance: InstanceName::new(&format!("{tag}-{pid}-{n}")).unwrap(),
+            prefix: format!("ac3t{pid}x{n}_"),
+        }
+    }
+
+    fn settings(&self, node_name: &str) -> IpcSettings {
+        IpcSettings::new(self.instance.clone(), node_name)
+            .with_resource_prefix(&self.prefix)
+            .unwrap()
+    }
+
+    fn node(&self, node_name: &str) -> IpcNode {
+        IpcNode::open(&self.settings(node_name)).unwrap()
+    }
+
+    /// Removes iceoryx2's persistent per-domain node counter of this test's private domain,
+    /// then checks that nothing else of the domain is left.
+    fn finish(self) {
+        let config = self.settings("ac3-test").config.unwrap();
+        // SAFETY: the domain (resource prefix) is unique to this test and its children, which
+        // have all exited or been dropped.
+        let removed =
+            unsafe { iceoryx2::testing::remove_global_mgmt_segment::<IpcService>(&config) };
+        assert!(removed.is_ok(), "{removed:?}");
+        assert_no_leftovers(&self.prefix);
+    }
+
+    fn spawn_child(&self, role: &str, mode: WaitMode) -> Child {
+        std::process::Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--exact",
+                "child_process_entry",
+                "--nocapture",
+                "--test-threads=1",
+            ])
+            .env(CHILD_ROLE, role)
+            .env(CHILD_INSTANCE, self.instance.as_str())
+            .env(CHILD_PREFIX, &self.prefix)
+            .env(CHILD_MODE, mode.as_str())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap()
+    }
+}
+
+/// Files with `prefix` that iceoryx2 created (shared memory, sockets, node and service files).
+fn leftovers(prefix: &str) -> Vec<PathBuf> {
+    fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if entry.file_name().to_string_lossy().starts_with(prefix) {
+                out.push(path.clone());
+            }
+            if entry.file_type().is_ok_and(|t| t.is_dir()) {
+                walk(&path, prefix, out);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(Path::new("/dev/shm"), prefix, &mut out);
+    walk(Path::new("/tmp/iceoryx2"), prefix, &mut out);
+    out
+}
+
+fn assert_no_leftovers(prefix: &str) {
+    let files = leftovers(prefix);
+    assert!(
+        files.is_empty(),
+        "iceoryx2 resources left behind: {files:?}"
+    );
+}
+
+fn wait_for_line(child: &mut Child, expected: &str) -> BufReader<std::process::ChildStdout> {
+    let mut reader = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    loop {
+        line.clear();
+        let n = reader.read_line(&mut line).unwrap();
+        assert!(n > 0, "child exited before printing {expected:?}");
+        if line.trim_end().ends_with(expected) {
+            return reader;
+        }
+    }
+}
+
+fn valid_state(seq: u64) -> PlantState {
+    PlantState {
+        seq,
+        episode_id: 1,
+        sim_time_s: seq as f64 * 0.05,
+        state: [1.0, 2.0, 0.1, 0.05, 3.0],
+        measured_speed_mps: 3.0,
+        accel_mps2: 0.2,
+        distance_m: 10.0,
+        ref_speed_mps: 3.5,
+        ref_speed_horizon_mps: [3.5; HORIZON_POINTS],
+        ..Default::default()
+    }
+}
+
+/// The MPC's answer to `state`: echoes seq and episode, forwards the state hop.
+fn answer(state: &PlantState) -> Command {
+    Command {
+        seq: state.seq,
+        episode_id: state.episode_id,
+        sim_time_s: state.sim_time_s,
+        throttle_brake: 0.25,
+        mpc_state_hop: state.hop,
+        ..Default::default()
+    }
+}
+
+/// The echo role: answers `count` PlantStates with Commands, then returns.
+fn echo(node: &IpcNode, mode: WaitMode, count: u64, ready: impl FnOnce()) {
+    let states = node
+        .subscriber::<PlantState>(WaitSettings::new(mode))
+        .unwrap();
+    let commands = node.publisher::<Command>(mode).unwrap();
+    ready();
+    for _ in 0..count {
+        let state = states
+            .wait_for(TIMEOUT)
+            .unwrap()
+            .expect("no PlantState within the timeout");
+        commands.send(&mut answer(&state)).unwrap();
+    }
+}
+
+/// The plant side of a round trip: publishes `count` states and checks each answer.
+fn drive(node: &IpcNode, mode: WaitMode, count: u64) {
+    let states = node.publisher::<PlantState>(mode).unwrap();
+    let commands = node.subscriber::<Command>(WaitSettings::new(mode)).unwrap();
+    for seq in 0..count {
+        let mut state = valid_state(seq);
+        states.send(&mut state).unwrap();
+        let command = commands
+            .wait_for(TIMEOUT)
+            .unwrap()
+            .expect("no Command within the timeout");
+        assert_eq!(command.seq, seq);
+        assert_eq!(command.mpc_state_hop.publish_ns, state.hop.publish_ns);
+        assert!(command.mpc_state_hop.receive_ns >= state.hop.publish_ns);
+        assert!(command.hop.receive_ns >= command.hop.publish_ns);
+        assert!(command.stage_latency_ns(Stage::EndToEnd) > 0);
+    }
+    let stats = commands.stats();
+    assert_eq!(stats.accepted, count);
+    assert_eq!(stats.rejected, 0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Child roles.
+
+#[test]
+fn child_process_entry() {
+    let Ok(role) = std::env::var(CHILD_ROLE) else {
+        return; // A normal test run: nothing to do.
+    };
+    let fixture = Fixture {
+        instance: InstanceName::new(&std::env::var(CHILD_INSTANCE).unwrap()).unwrap(),
+        prefix: std::env::var(CHILD_PREFIX).unwrap(),
+    };
+    let mode: WaitMode = std::env::var(CHILD_MODE).unwrap().parse().unwrap();
+    let node = fixture.node("ac3-test-child");
+    match role.as_str() {
+        "echo" => {
+            let count: u64 = 50;
+            echo(&node, mode, count, || println!("READY"));
+        }
+        "hold" => {
+            // Create every topic's endpoints, publish once, then wait to be killed.
+            let states = node.publisher::<PlantState>(mode).unwrap();
+            let _commands = node.subscriber::<Command>(WaitSettings::new(mode)).unwrap();
+            let _episode = node.publisher::<EpisodeControl>(mode).unwrap();
+            states.send(&mut valid_state(0)).unwrap();
+            println!("READY");
+            std::thread::sleep(Duration::from_secs(60));
+            panic!("hold child was not killed");
+        }
+        other => panic!("unknown child role {other}"),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Layout: docs/messages.md against the Rust definitions.
+
+#[derive(Debug, PartialEq, Eq, Clone)]
+struct Row {
+    field: String,
+    offset: usize,
+    size: usize,
+}
+
+macro_rules! rows {
+    ($t:ty, $value:expr, [$($($field:ident).+),+ $(,)?]) => {{
+        let v: $t = $value;
+        vec![$(Row {
+            field: stringify!($($field).+).replace(' ', ""),
+            offset: offset_of!($t, $($field).+),
+            size: size_of_val(&v.$($field).+),
+        }),+]
+    }};
+}
+
+fn code_layouts() -> Vec<(&'static str, usize, usize, Vec<Row>)> {
+    vec![
+        (
+            "PlantState",
+            size_of::<PlantState>(),
+            align_of::<PlantState>(),
+            rows!(
+                PlantState,
+                PlantState::default(),
+                [
+                    seq,
+                    episode_id,
+                    sim_time_s,
+                    state,
+                    measured_speed_mps,
+                    accel_mps2,
+                    distance_m,
+                    ref_speed_mps,
+                    ref_speed_horizon_mps,
+                    flags,
+                    reserved,
+                    hop.publish_ns,
+                    hop.receive_ns,
+                ]
+            ),
+        ),
+        (
+            "AgentAction",
+            size_of::<AgentAction>(),
+            align_of::<AgentAction>(),
+            rows!(
+                AgentAction,
+                AgentAction::default(),
+                [
+                    seq,
+                    episode_id,
+                    sim_time_s,
+                    a_rl_mps2,
+                    lambda_mps3,
+                    compute_time_ns,
+                    flags,
+                    reserved,
+                    state_hop.publish_ns,
+                    state_hop.receive_ns,
+                    hop.publish_ns,
+                    hop.receive_ns,
+                ]
+            ),
+        ),
+        (
+            "MpcPlan",
+            size_of::<MpcPlan>(),
+            align_of::<MpcPlan>(),
+            rows!(
+                MpcPlan,
+                MpcPlan::default(),
+                [
+                    seq,
+                    episode_id,
+                    sim_time_s,
+                    u_mpc,
+                    u_horizon,
+                    speed_horizon_mps,
+                    solve_time_ns,
+                    iterations,
+                    status,
+                    state_hop.publish_ns,
+                    state_hop.receive_ns,
+                    action_hop.publish_ns,
+                    action_hop.receive_ns,
+                    hop.publish_ns,
+                    hop.receive_ns,
+                ]
+            ),
+        ),
+        (
+            "Command",
+            size_of::<Command>(),
+            align_of::<Command>(),
+            rows!(
+                Command,
+                Command::default(),
+                [
+                    seq,
+                    episode_id,
+                    sim_time_s,
+                    throttle_brake,
+                    steer_rate_radps,
+                    a_mpc_mps2,
+                    a_rl_mps2,
+                    flags,
+                    reserved,
+                    agent_state_hop.publish_ns,
+                    agent_state_hop.receive_ns,
+                    mpc_state_hop.publish_ns,
+                    mpc_state_hop.receive_ns,
+                    action_hop.publish_ns,
+                    action_hop.receive_ns,
+                    hop.publish_ns,
+                    hop.receive_ns,
+                ]
+            ),
+        ),
+        (
+            "EpisodeControl",
+            size_of::<EpisodeControl>(),
+            align_of::<EpisodeControl>(),
+            rows!(
+                EpisodeControl,
+                EpisodeControl::default(),
+                [
+                    seq,
+                    episode_id,
+                    command,
+                    controller,
+                    seed,
+                    scenario,
+                    hop.publish_ns,
+                    hop.receive_ns,
+                ]
+            ),
+        ),
+        (
+            "RunSummary",
+            size_of::<RunSummary>(),
+            align_of::<RunSummary>(),
+            rows!(
+                RunSummary,
+                RunSummary::default(),
+                [
+                    seq,
+                    episode_id,
+                    sim_time_s,
+                    steps,
+                    rms_speed_error_mps,
+                    mean_abs_jerk_mps3,
+                    agent_fallbacks,
+                    mpc_fallbacks,
+                    safe_stops,
+                    deadline_misses,
+                    rejected_messages,
+                    sequence_errors,
+                    trajectory_hash,
+                    controller,
+                    status,
+                    scenario,
+                    latency_ns,
+                    latency_count,
+                    hop.publish_ns,
+                    hop.receive_ns,
+                ]
+            ),
+        ),
+    ]
+}
+
+/// Parses the `### <Message>` sections of docs/messages.md: size, alignment and field rows.
+fn doc_layouts() -> Vec<(String, usize, usize, Vec<Row>)> {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/messages.md"))
+        .expect("docs/messages.md");
+    let mut out: Vec<(String, usize, usize, Vec<Row>)> = Vec::new();
+    let mut in_layouts = false;
+    for line in text.lines() {
+        if line.starts_with("## ") {
+            in_layouts = line.trim() == "## Layouts";
+            continue;
+        }
+        if !in_layouts {
+            continue;
+        }
+        if let Some(name) = line.strip_prefix("### ") {
+            out.push((name.trim().to_string(), 0, 0, Vec::new()));
+        } else if let Some(rest) = line.split("Size: ").nth(1) {
+            let last = out.last_mut().expect("Size line before a section");
+            let number = |s: &str| -> usize {
+                s.chars()
+                    .take_while(|c| c.is_ascii_digit())
+                    .collect::<String>()
+                    .parse()
+                    .unwrap()
+            };
+            last.1 = number(rest);
+            last.2 = number(rest.split("alignment: ").nth(1).expect("alignment"));
+        } else if line.starts_with('|') {
+            let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+            if let (Ok(offset), Ok(size)) = (cells[1].parse(), cells[2].parse()) {
+                out.last_mut().expect("row before a section").3.push(Row {
+                    field: cells[3].trim_matches('`').to_string(),
+                    offset,
+                    size,
+                });
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn documented_layout_matches_the_code() {
+    let code = code_layouts();
+    let docs = doc_layouts();
+    assert_eq!(
+        docs.iter().map(|d| d.0.as_str()).collect::<Vec<_>>(),
+        code.iter().map(|c| c.0).collect::<Vec<_>>(),
+        "message sections of docs/messages.md"
+    );
+    for ((name, size, align, rows), (_, doc_size, doc_align, doc_rows)) in code.iter().zip(&docs) {
+        assert_eq!(doc_size, size, "{name}: documented size");
+        assert_eq!(doc_align, align, "{name}: documented alignment");
+        assert_eq!(doc_rows, rows, "{name}: documented fields");
+        // No implicit padding: the fields tile the struct exactly.
+        let mut end = 0;
+        for row in rows {
+            assert_eq!(
+                row.offset, end,
+                "{name}.{}: gap before the field",
+                row.field
+            );
+            end = row.offset + row.size;
+        }
+        assert_eq!(end, *size, "{name}: trailing padding");
+    }
+}
+
+#[test]
+fn layout_offsets_are_fixed() {
+    // Spot checks independent of the docs, so that an accidental reordering that is also
+    // copied into the docs still fails here.
+    assert_eq!(size_of::<PlantState>(), 288);
+    assert_eq!(offset_of!(PlantState, ref_speed_horizon_mps), 96);
+    assert_eq!(offset_of!(PlantState, hop.publish_ns), 272);
+    assert_eq!(size_of::<AgentAction>(), 88);
+    assert_eq!(offset_of!(AgentAction, a_rl_mps2), 24);
+    assert_eq!(size_of::<MpcPlan>(), 592);
+    assert_eq!(offset_of!(MpcPlan, u_horizon), 40);
+    assert_eq!(offset_of!(MpcPlan, speed_horizon_mps), 360);
+    assert_eq!(size_of::<Command>(), 128);
+    assert_eq!(offset_of!(Command, throttle_brake), 24);
+    assert_eq!(offset_of!(Command, hop.receive_ns), 120);
+    assert_eq!(size_of::<EpisodeControl>(), 80);
+    assert_eq!(offset_of!(EpisodeControl, scenario), 32);
+    assert_eq!(size_of::<RunSummary>(), 496);
+    assert_eq!(offset_of!(RunSummary, latency_ns), 144);
+    for align in [
+        align_of::<PlantState>(),
+        align_of::<AgentAction>(),
+        align_of::<MpcPlan>(),
+        align_of::<Command>(),
+        align_of::<EpisodeControl>(),
+        align_of::<RunSummary>(),
+    ] {
+        assert_eq!(align, 8);
+    }
+    assert_eq!(MPC_HORIZON, 20);
+    assert_eq!(HORIZON_POINTS, 21);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Validation.
+
+fn valid_action() -> AgentAction {
+    AgentAction {
+        seq: 3,
+        episode_id: 1,
+        sim_time_s: 0.15,
+        a_rl_mps2: -0.4,
+        lambda_mps3: 1.0,
+        compute_time_ns: 30_000,
+        flags: AgentAction::FLAG_VALID,
+        ..Default::default()
+    }
+}
+
+fn valid_plan() -> MpcPlan {
+    MpcPlan {
+        seq: 3,
+        episode_id: 1,
+        sim_time_s: 0.15,
+        u_mpc: [0.5, -0.1],
+        u_horizon: [[0.5, -0.1]; MPC_HORIZON],
+        speed_horizon_mps: [3.0; HORIZON_POINTS],
+        solve_time_ns: 200_000,
+        iterations: 8,
+        status: SolveStatus::Solved.to_wire(),
+        ..Default::default()
+    }
+}
+
+fn valid_command() -> Command {
+    Command {
+        seq: 3,
+        episode_id: 1,
+        sim_time_s: 0.15,
+        throttle_brake: -0.3,
+        steer_rate_radps: 0.2,
+        a_mpc_mps2: 0.5,
+        a_rl_mps2: -0.4,
+        flags: Command::FLAG_SATURATED,
+        ..Default::default()
+    }
+}
+
+fn valid_episode() -> EpisodeControl {
+    EpisodeControl::new(
+        1,
+        1,
+        EpisodeCommand::Reset,
+        ControllerKind::Ac3Mpc,
+        42,
+        "T3_V",
+    )
+    .unwrap()
+}
+
+fn valid_summary() -> RunSummary {
+    RunSummary {
+        seq: 1,
+        episode_id: 1,
+        sim_time_s: 60.0,
+        steps: 1200,
+        rms_speed_error_mps: 0.3,
+        mean_abs_jerk_mps3: 1.2,
+        agent_fallbacks: 2,
+        controller: ControllerKind::Ac3Mpc.to_wire(),
+        status: RunStatus::Completed.to_wire(),
+        scenario: scenario_name_bytes("T3_V").unwrap(),
+        latency_ns: [[10, 20, 30, 40, 50, 60]; STAGE_COUNT],
+        latency_count: [1200; STAGE_COUNT],
+        ..Default::default()
+    }
+}
+
+/// Asserts that `mutate(valid)` is rejected with an error naming `field` (and `index`).
+fn assert_rejects<M: Message>(valid: M, field: &str, index: Option<u16>, mutate: impl Fn(&mut M)) {
+    valid.validate().expect("the baseline message is valid");
+    let mut bad = valid;
+    mutate(&mut bad);
+    let err = bad
+        .validate()
+        .expect_err(&format!("a bad {field} must be rejected"));
+    assert_eq!(err.field().name, field, "{err}");
+    assert_eq!(err.field().index, index, "{err}");
+    assert!(err.to_string().contains(field), "{err}");
+}
+
+macro_rules! rejects_non_finite_and_out_of_range {
+    ($valid:expr, $($field:ident $([$i:expr])? => $too_big:expr),+ $(,)?) => {$(
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, $too_big] {
+            let index: Option<u16> = None $(.or(Some($i as u16)))?;
+            assert_rejects($valid, stringify!($field), index, |m| m.$field $([$i])? = bad);
+        }
+    )+};
+}
+
+#[test]
+fn plant_state_validation() {
+    let v = valid_state(3);
+    rejects_non_finite_and_out_of_range!(v,
+        sim_time_s => -1.0,
+        measured_speed_mps => 2.0 * limits::SPEED_MAX_MPS,
+        accel_mps2 => -2.0 * limits::ACCEL_MAX_MPS2,
+        distance_m => -1.0,
+        ref_speed_mps => -0.5,
+    );
+    rejects_non_finite_and_out_of_range!(v,
+        state[0] => 2.0 * limits::POSITION_MAX_M,
+        state[3] => 2.0,
+        state[4] => 101.0,
+        ref_speed_horizon_mps[20] => 1.0e3,
+    );
+    assert_rejects(v, "flags", None, |m| m.flags = 1 << 31);
+    assert_rejects(v, "reserved", None, |m| m.reserved = 7);
+    assert_rejects(v, "hop", None, |m| {
+        m.hop = Hop {
+            publish_ns: 10,
+            receive_ns: 5,
+        }
+    });
+    let mut ok = v;
+    ok.flags = PlantState::FLAG_TERMINAL | PlantState::FLAG_RESET;
+    ok.validate().unwrap();
+}
+
+#[test]
+fn agent_action_validation() {
+    let v = valid_action();
+    rejects_non_finite_and_out_of_range!(v,
+        sim_time_s => -0.1,
+        a_rl_mps2 => 1.0e3,
+        lambda_mps3 => -1.0e5,
+    );
+    assert_rejects(v, "compute_time_ns", None, |m| m.compute_time_ns = u64::MAX);
+    assert_rejects(v, "flags", None, |m| m.flags = 0x100);
+    assert_rejects(v, "flags", None, |m| {
+        m.flags = AgentAction::FLAG_VALID | AgentAction::FLAG_FALLBACK
+    });
+    assert_rejects(v, "state_hop", None, |m| {
+        m.state_hop = Hop {
+            publish_ns: 9,
+            receive_ns: 1,
+        }
+    });
+}
+
+#[test]
+fn mpc_plan_validation() {
+    let v = valid_plan();
+    rejects_non_finite_and_out_of_range!(v,
+        sim_time_s => -5.0,
+        u_mpc[0] => 500.0,
+        u_mpc[1] => -50.0,
+        speed_horizon_mps[7] => 1.0e3,
+    );
+    for bad in [f64::NAN, f64::INFINITY, 1.0e3] {
+        assert_rejects(v, "u_horizon", Some(2 * 19), |m| m.u_horizon[19][0] = bad);
+        assert_rejects(v, "u_horizon", Some(2 * 4 + 1), |m| m.u_horizon[4][1] = bad);
+    }
+    assert_rejects(v, "status", None, |m| m.status = 99);
+    assert_rejects(v, "iterations", None, |m| m.iterations = u32::MAX);
+    assert_rejects(v, "solve_time_ns", None, |m| m.solve_time_ns = u64::MAX);
+}
+
+#[test]
+fn command_validation() {
+    let v = valid_command();
+    rejects_non_finite_and_out_of_range!(v,
+        sim_time_s => -1.0,
+        throttle_brake => 1.5,
+        steer_rate_radps => 11.0,
+        a_mpc_mps2 => 101.0,
+        a_rl_mps2 => -101.0,
+    );
+    assert_rejects(v, "flags", None, |m| m.flags = 0x10);
+    assert_rejects(v, "reserved", None, |m| m.reserved = 1);
+    let mut edge = v;
+    edge.throttle_brake = -1.0;
+    edge.validate().unwrap();
+}
+
+#[test]
+fn episode_control_validation() {
+    let v = valid_episode();
+    assert_eq!(v.scenario_name(), Ok("T3_V"));
+    assert_rejects(v, "command", None, |m| m.command = 0);
+    assert_rejects(v, "command", None, |m| m.command = 9);
+    assert_rejects(v, "controller", None, |m| m.controller = 4);
+    assert_rejects(v, "scenario", None, |m| m.scenario = [0; SCENARIO_NAME_LEN]);
+    assert_rejects(v, "scenario", None, |m| m.scenario[2] = b' ');
+    assert_rejects(v, "scenario", None, |m| {
+        m.scenario = [b'a'; SCENARIO_NAME_LEN]
+    });
+    // Start and Stop do not need a scenario.
+    let mut stop = v;
+    stop.command = EpisodeCommand::Stop.to_wire();
+    stop.scenario = [0; SCENARIO_NAME_LEN];
+    stop.validate().unwrap();
+    assert!(
+        EpisodeControl::new(1, 1, EpisodeCommand::Reset, ControllerKind::Mpc, 0, "a b").is_err()
+    );
+}
+
+#[test]
+fn run_summary_validation() {
+    let v = valid_summary();
+    rejects_non_finite_and_out_of_range!(v,
+        sim_time_s => -1.0,
+        rms_speed_error_mps => -0.1,
+        mean_abs_jerk_mps3 => -1.0,
+    );
+    assert_rejects(v, "agent_fallbacks", None, |m| {
+        m.agent_fallbacks = m.steps + 1
+    });
+    assert_rejects(v, "deadline_misses", None, |m| {
+        m.deadline_misses = m.steps + 1
+    });
+    assert_rejects(v, "status", None, |m| m.status = 17);
+    assert_rejects(v, "latency_ns", Some(3), |m| {
+        m.latency_ns[3] = [5, 4, 6, 7, 8, 9]
+    });
+    assert_rejects(v, "scenario", None, |m| m.scenario = [0; SCENARIO_NAME_LEN]);
+}
+
+#[test]
+fn zeroed_messages_are_rejected_where_zero_is_meaningless() {
+    // A zeroed EpisodeControl (command 0) must never start anything.
+    assert!(EpisodeControl::default().validate().is_err());
+    // Zeroed data messages are physically valid (vehicle at rest at the origin).
+    PlantState::default().validate().unwrap();
+    Command::default().validate().unwrap();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Channels.
+
+#[test]
+fn subscriber_detects_gaps_drops_stale_and_rejects_invalid() {
+    let fixture = Fixture::new("seq");
+    {
+        let node = fixture.node("ac3-test");
+        let publisher = node.publisher::<PlantState>(WaitMode::Events).unwrap();
+        let subscriber = node
+            .subscriber::<PlantState>(WaitSettings::default())
+            .unwrap();
+        let expect = |seq: u64, accepted: bool| {
+            publisher.send(&mut valid_state(seq)).unwrap();
+            let got = subscriber.try_receive().unwrap();
+            assert_eq!(got.map(|s| s.seq), accepted.then_some(seq), "seq {seq}");
+        };
+        expect(0, true);
+        expect(1, true);
+        expect(4, true); // gap of 2, still used
+        expect(4, false); // duplicate
+        expect(2, false); // reordered
+        expect(5, true);
+        let mut bad = valid_state(6);
+        bad.state[STATE_SPEED] = f64::NAN;
+        publisher.send(&mut bad).unwrap();
+        assert_eq!(subscriber.try_receive().unwrap(), None);
+        // A validated send refuses to publish the same message at all.
+        assert!(matches!(
+            publisher.send_validated(&mut bad),
+            Err(IpcError::Invalid(_))
+        ));
+        let stats = subscriber.stats();
+        assert_eq!(stats.accepted, 4);
+        assert_eq!(stats.rejected, 1);
+        assert_eq!(stats.last_rejection.unwrap().field().name, "state");
+        assert_eq!(stats.sequence.gaps, 1);
+        assert_eq!(stats.sequence.missing, 2);
+        assert_eq!(stats.sequence.duplicates, 1);
+        assert_eq!(stats.sequence.reordered, 1);
+        // After a reset (publisher restart), counting starts over.
+        subscriber.reset_sequence();
+        expect(0, true);
+    }
+    fixture.finish();
+}
+
+#[test]
+fn latest_value_channel_keeps_only_the_newest_sample() {
+    let fixture = Fixture::new("latest");
+    {
+        let node = fixture.node("ac3-test");
+        let publisher = node.publisher::<Command>(WaitMode::Events).unwrap();
+        let subscriber = node.subscriber::<Command>(WaitSettings::default()).unwrap();
+        for seq in 0..5 {
+            publisher
+                .send(&mut Command {
+                    seq,
+                    ..valid_command()
+                })
+                .unwrap();
+        }
+        let latest = subscriber.try_receive_latest().unwrap().unwrap();
+        assert_eq!(latest.seq, 4);
+        assert_eq!(subscriber.try_receive().unwrap(), None);
+    }
+    fixture.finish();
+}
+
+#[test]
+fn round_trip_across_two_threads_in_every_wait_mode() {
+    for mode in WaitMode::ALL {
+        let fixture = Fixture::new("threads");
+        std::thread::scope(|s| {
+            let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+            let echo_fixture = &fixture;
+            s.spawn(move || {
+                let node = echo_fixture.node("ac3-test-echo");
+                echo(&node, mode, 100, || ready_tx.send(()).unwrap());
+            });
+            ready_rx.recv_timeout(TIMEOUT).unwrap();
+            let node = fixture.node("ac3-test-drive");
+            drive(&node, mode, 100);
+        });
+        fixture.finish();
+    }
+}
+
+#[test]
+fn wait_returns_none_at_the_deadline() {
+    let fixture = Fixture::new("deadline");
+    {
+        let node = fixture.node("ac3-test");
+        for mode in WaitMode::ALL {
+            let subscriber = node
+                .subscriber::<AgentAction>(WaitSettings::new(mode))
+                .unwrap();
+            let started = Instant::now();
+            assert_eq!(
+                subscriber.wait_for(Duration::from_millis(20)).unwrap(),
+                None
+            );
+            assert!(started.elapsed() >= Duration::from_millis(20), "{mode}");
+            drop(subscriber);
+        }
+    }
+    fixture.finish();
+}
+
+#[test]
+fn spin_endpoints_cannot_be_mixed_with_notifying_ones() {
+    let fixture = Fixture::new("mixed");
+    {
+        let node = fixture.node("ac3-test");
+        let _subscriber = node
+            .subscriber::<PlantState>(WaitSettings::new(WaitMode::Events))
+            .unwrap();
+        let err = node
+            .publisher::<PlantState>(WaitMode::Spin)
+            .expect_err("spin publisher next to an events subscriber");
+        let text = err.to_string();
+        assert!(text.contains("incompatible"), "{text}");
+        assert!(text.contains("plant_state/event"), "{text}");
+        // events and hybrid mix.
+        node.publisher::<PlantState>(WaitMode::Hybrid).unwrap();
+    }
+    fixture.finish();
+}
+
+#[test]
+fn two_instances_do_not_interfere() {
+    let a = Fixture::new("a");
+    let b = Fixture {
+        instance: InstanceName::new(&format!("b{}", &a.instance.as_str()[1..])).unwrap(),
+        prefix: a.prefix.clone(), // the same iceoryx2 resources root: only the names differ
+    };
+    {
+        let node_a = a.node("ac3-test-a");
+        let node_b = b.node("ac3-test-b");
+        let pub_a = node_a.publisher::<PlantState>(WaitMode::Events).unwrap();
+        let pub_b = node_b.publisher::<PlantState>(WaitMode::Events).unwrap();
+        let sub_a = node_a
+            .subscriber::<PlantState>(WaitSettings::default())
+            .unwrap();
+        let sub_b = node_b
+            .subscriber::<PlantState>(WaitSettings::default())
+            .unwrap();
+        assert_ne!(pub_a.names().data.as_str(), pub_b.names().data.as_str());
+        let mut sa = valid_state(1);
+        sa.distance_m = 111.0;
+        let mut sb = valid_state(2);
+        sb.distance_m = 222.0;
+        pub_a.send(&mut sa).unwrap();
+        pub_b.send(&mut sb).unwrap();
+        let got_a = sub_a.wait_for(TIMEOUT).unwrap().unwrap();
+        let got_b = sub_b.wait_for(TIMEOUT).unwrap().unwrap();
+        assert_eq!((got_a.seq, got_a.distance_m), (1, 111.0));
+        assert_eq!((got_b.seq, got_b.distance_m), (2, 222.0));
+        assert_eq!(sub_a.try_receive().unwrap(), None);
+        assert_eq!(sub_b.try_receive().unwrap(), None);
+        // a's event does not wake b.
+        pub_a.send(&mut valid_state(3)).unwrap();
+        assert_eq!(sub_b.wait_for(Duration::from_millis(20)).unwrap(), None);
+        assert_eq!(sub_a.wait_for(TIMEOUT).unwrap().unwrap().seq, 3);
+    }
+    a.finish();
+}
+
+#[test]
+fn round_trip_across_two_processes() {
+    for mode in [WaitMode::Events, WaitMode::Hybrid] {
+        let fixture = Fixture::new("procs");
+        {
+            let mut child = fixture.spawn_child("echo", mode);
+            let _stdout = wait_for_line(&mut child, "READY");
+            let node = fixture.node("ac3-test-drive");
+            drive(&node, mode, 50);
+            let status = child.wait().unwrap();
+            assert!(status.success(), "echo child failed: {status}");
+        }
+        fixture.finish();
+    }
+}
+
+#[test]
+fn stale_resources_of_a_killed_process_are_cleaned_and_a_restart_succeeds() {
+    let fixture = Fixture::new("kill");
+    {
+        let mut child = fixture.spawn_child("hold", WaitMode::Events);
+        let _stdout = wait_for_line(&mut child, "READY");
+        assert!(
+            !leftovers(&fixture.prefix).is_empty(),
+            "the child should have created iceoryx2 resources"
+        );
+        child.kill().unwrap(); // SIGKILL: no destructor runs in the child
+        child.wait().unwrap();
+
+        // A restarted process cleans up the dead node at start ...
+        let node = fixture.node("ac3-test-restart");
+        assert!(
+            node.startup_cleanup().cleaned >= 1,
+            "{:?}",
+            node.startup_cleanup()
+        );
+        assert_eq!(node.startup_cleanup().failed, 0);
+        // ... after which the dead process's services are gone: creating them anew (not
+        // opening) succeeds ...
+        let raw = node.iceoryx2_node();
+        let names = TopicNames::new(&fixture.instance, Topic::PlantState).unwrap();
+        raw.service_builder(&names.data)
+            .publish_subscribe::<PlantState>()
+            .create()
+            .unwrap_or_else(|e| panic!("plant_state service still exists: {e:?}"));
+        for topic in [Topic::PlantState, Topic::Command, Topic::Episode] {
+            let names = TopicNames::new(&fixture.instance, topic).unwrap();
+            raw.service_builder(&names.event)
+                .event()
+                .create()
+                .unwrap_or_else(|e| panic!("{topic} event service still exists: {e:?}"));
+        }
+        // ... and the full set of endpoints works again.
+        let states = node.publisher::<PlantState>(WaitMode::Events).unwrap();
+        let commands = node
+            .subscriber::<PlantState>(WaitSettings::default())
+            .unwrap();
+        states.send(&mut valid_state(0)).unwrap();
+        assert_eq!(commands.wait_for(TIMEOUT).unwrap().unwrap().seq, 0);
+    }
+    fixture.finish();
+}
+
+// ---------------------------------------------------------------------------------------------
+// No allocation per message.
+
+/// Receiving and waiting allocate nothing. Sending allocates nothing in this crate; iceoryx2
+/// 0.10 itself allocates one small block per loaned sample (the `Arc` of its
+/// `ChunkMutSharedState`, created in `Publisher::loan_uninit` and freed on send), so the
+/// test allows at most one allocation per send and fails on any other.
+#[test]
+fn per_message_operations_do_not_allocate_beyond_iceoryx2s_loan() {
+    const HOPS: u64 = 1000;
+    let fixture = Fixture::new("alloc");
+    {
+        let node = fixture.node("ac3-test");
+        for mode in WaitMode::ALL {
+            let publisher = node.publisher::<MpcPlan>(mode).unwrap();
+            let subscriber = node.subscriber::<MpcPlan>(WaitSettings::new(mode)).unwrap();
+            let mut plan = valid_plan();
+            // Warm-up: the first send connects the subscriber.
+            for seq in 0..10 {
+                plan.seq = seq;
+                publisher.send(&mut plan).unwrap();
+                subscriber.wait_for(TIMEOUT).unwrap().unwrap();
+            }
+            let (mut in_send, mut in_receive) = (0, 0);
+            for seq in 10..10 + HOPS {
+                plan.seq = seq;
+                let before = allocations();
+                publisher.send(&mut plan).unwrap();
+                let sent = allocations();
+                let got = subscriber.wait_for(TIMEOUT).unwrap().unwrap();
+                assert_eq!(got.seq, seq);
+                assert_eq!(subscriber.try_receive().unwrap(), None);
+                in_send += sent - before;
+                in_receive += allocations() - sent;
+            }
+            // A timed-out wait must not allocate either.
+            let before = allocations();
+            assert_eq!(subscriber.wait_for(Duration::from_millis(1)).unwrap(), None);
+            in_receive += allocations() - before;
+            assert_eq!(
+                in_receive, 0,
+                "{mode}: {in_receive} allocations receiving {HOPS} hops"
+            );
+            assert!(
+                in_send <= HOPS,
+                "{mode}: {in_send} allocations sending {HOPS} hops (iceoryx2 accounts for {HOPS})"
+            );
+        }
+    }
+    fixture.finish();
+}
+
+#[test]
+fn periodic_ticks_do_not_allocate() {
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let mut first = 0;
+    let stats = run_periodic(Duration::from_micros(500), &stop, |tick| {
+        if tick == 3 {
+            first = allocations();
+        }
+        if tick == 50 {
+            std::ops::ControlFlow::Break(())
+        } else {
+            std::ops::ControlFlow::Continue(())
+        }
+    })
+    .unwrap();
+    assert_eq!(stats.ticks, 50);
+    let allocated = allocations() - first;
+    assert_eq!(allocated, 0, "{allocated} allocations in 47 ticks");
+}
+
+#[test]
+fn validation_is_allocation_free() {
+    let plan = valid_plan();
+    let mut bad = valid_plan();
+    bad.speed_horizon_mps[3] = f64::NAN;
+    let before = allocations();
+    for _ in 0..100 {
+        assert!(plan.validate().is_ok());
+        assert!(bad.validate().is_err());
+    }
+    assert_eq!(allocations() - before, 0);
+}
