@@ -12,7 +12,7 @@
 //! - [`rl`]: environments, PPO actor-critic on candle, checkpoints, real-time inference.
 //! - [`ipc`]: message layouts and iceoryx2 services shared by the three processes.
 //! - [`reference`]: reference speed profiles over distance (constant, tables, seeded random).
-//! - [`control`]: the paper's controllers; today their rewards r1, r2, r3.
+//! - [`control`]: the pieces of the control step of the four controllers (Algorithm 1).
 //! - [`eval`]: the paper's metrics (δV_rms, average jerk) and the trajectory hash.
 //! - [`cli`]: the `ac3` command line.
 

@@ -1,0 +1,167 @@
+//! How the MPC's and the agent's outputs become one actuator command (Algorithm 1,
+//! "Compensate"), the λ the agent hands the cooperative MPC, and the per-step reward.
+
+use crate::control::kind::ControllerKind;
+use crate::control::observation::{Measurement, Observer};
+use crate::control::reward::{self, CommandBounds, StepSignals};
+use crate::control::settings::{ControllerSettings, MAX_HISTORY};
+
+/// One step's command and where it came from.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CommandParts {
+    /// u ∈ [−1, 1] sent to the plant (u ≥ 0 throttle, u < 0 brake).
+    pub throttle_brake: f64,
+    /// Steering rate sent to the plant [rad/s] (the MPC's ω; 0 for AC).
+    pub steering_rate_radps: f64,
+    /// The MPC's command a_mpc (0 for AC).
+    pub a_mpc: f64,
+    /// The agent's action: a_rl, or for AC the whole command (0 for MPC).
+    pub a_rl: f64,
+    /// Whether a_mpc + a_rl was clipped to the actuation bounds.
+    pub saturated: bool,
+}
+
+/// The agent's raw policy output clipped to its action bounds (the env-side clipping of the
+/// SB3 convention), as f64. NaN becomes 0: a broken policy output never reaches the actuator.
+pub fn agent_action(kind: ControllerKind, settings: &ControllerSettings, raw: f32) -> f64 {
+    let bound = match kind {
+        ControllerKind::Mpc => 0.0,
+        ControllerKind::Ac => settings.ac.action_bound,
+        ControllerKind::Ac2Mpc => settings.ac2mpc.action_bound,
+        ControllerKind::Ac3Mpc => settings.ac3mpc.action_bound,
+    };
+    let a = f64::from(raw);
+    if a.is_nan() {
+        0.0
+    } else {
+        a.clamp(-bound, bound)
+    }
+}
+
+/// λ for the cooperative MPC: the agent's latest rate of change of a_rl, bounded by
+/// `lambda_max_per_s` so the MPC's extrapolation of the compensation over its horizon stays
+/// modest (paper § II-B). 0 for every other controller.
+pub fn lambda(
+    kind: ControllerKind,
+    settings: &ControllerSettings,
+    previous_a_rl: f64,
+    a_rl: f64,
+) -> f64 {
+    if !kind.cooperative() {
+        return 0.0;
+    }
+    let max = settings.ac3mpc.lambda_max_per_s;
+    ((a_rl - previous_a_rl) / settings.control_period_s).clamp(-max, max)
+}
+
+/// u = u_mpc + u_rl, saturated to the actuation bounds [−1, 1] (AC: u = the action; MPC:
+/// u = a_mpc).
+pub fn compose(kind: ControllerKind, a_mpc: f64, omega_radps: f64, action: f64) -> CommandParts {
+    let bounds = CommandBounds::default();
+    let (a_mpc, a_rl, omega) = match kind {
+        ControllerKind::Mpc => (a_mpc, 0.0, omega_radps),
+        ControllerKind::Ac => (0.0, action, 0.0),
+        ControllerKind::Ac2Mpc | ControllerKind::Ac3Mpc => (a_mpc, action, omega_radps),
+    };
+    let sum = a_mpc + a_rl;
+    let u = sum.clamp(bounds.min, bounds.max);
+    CommandParts {
+        throttle_brake: u,
+        steering_rate_radps: omega,
+        a_mpc,
+        a_rl,
+        saturated: u != sum,
+    }
+}
+
+/// The reward of the step that applied `parts` and led to measurement `m` (r1, r2 or r3 by
+/// controller; 0 for the MPC). `observer` must already hold this step's action
+/// ([`Observer::record`]), since σ(a) covers the history including it.
+pub fn reward(
+    kind: ControllerKind,
+    settings: &ControllerSettings,
+    m: &Measurement,
+    parts: &CommandParts,
+    observer: &Observer,
+) -> f64 {
+    let hist = observer.actions().to_array();
+    let n = observer.actions().len().min(MAX_HISTORY);
+    let signals = StepSignals {
+        speed_error_mps: m.speed_error_mps(),
+        speed_mps: m.speed_mps,
+        a_mpc: parts.a_mpc,
+        a_rl: parts.a_rl,
+        action_history: &hist[..n],
+    };
+    match kind {
+        ControllerKind::Mpc => 0.0,
+        ControllerKind::Ac => reward::r1(&settings.ac.reward, &signals),
+        ControllerKind::Ac2Mpc => reward::r2(&settings.ac2mpc.reward, &signals),
+        ControllerKind::Ac3Mpc => {
+            reward::r3(&settings.ac3mpc.reward, CommandBounds::default(), &signals)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn settings() -> ControllerSettings {
+        crate::config::parse_str(
+            include_str!("../../configs/controllers.toml"),
+            Path::new("controllers.toml"),
+            crate::config::Format::Toml,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn compensation_is_added_and_saturated() {
+        let c = compose(ControllerKind::Ac3Mpc, 0.9, 0.1, 0.3);
+        assert_eq!(
+            (c.throttle_brake, c.a_mpc, c.a_rl, c.saturated),
+            (1.0, 0.9, 0.3, true)
+        );
+        let c = compose(ControllerKind::Ac2Mpc, 0.2, 0.1, -0.1);
+        assert!((c.throttle_brake - 0.1).abs() < 1e-15 && !c.saturated);
+        let c = compose(ControllerKind::Ac, 0.9, 0.1, -0.4);
+        assert_eq!(
+            (c.throttle_brake, c.a_mpc, c.steering_rate_radps),
+            (-0.4, 0.0, 0.0)
+        );
+        let c = compose(ControllerKind::Mpc, 0.5, 0.2, 0.3);
+        assert_eq!((c.throttle_brake, c.a_rl), (0.5, 0.0));
+    }
+
+    #[test]
+    fn actions_and_lambda_are_bounded() {
+        let s = settings();
+        assert_eq!(agent_action(ControllerKind::Ac3Mpc, &s, 2.0), 0.33);
+        assert_eq!(agent_action(ControllerKind::Ac, &s, -2.0), -1.0);
+        assert_eq!(agent_action(ControllerKind::Ac2Mpc, &s, f32::NAN), 0.0);
+        let max = s.ac3mpc.lambda_max_per_s;
+        assert_eq!(lambda(ControllerKind::Ac3Mpc, &s, 0.0, 0.33), max);
+        assert_eq!(lambda(ControllerKind::Ac2Mpc, &s, 0.0, 0.33), 0.0);
+        let small = 0.01 * max * s.control_period_s;
+        assert!((lambda(ControllerKind::Ac3Mpc, &s, 0.0, small) - 0.01 * max).abs() < 1e-12);
+    }
+
+    #[test]
+    fn reward_dispatches_by_controller() {
+        let s = settings();
+        let m = Measurement {
+            speed_mps: 4.0,
+            ref_speed_mps: 6.0,
+            accel_mps2: 0.0,
+        };
+        let parts = compose(ControllerKind::Ac3Mpc, 0.5, 0.0, 0.1);
+        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s);
+        o.record(&m, parts.a_mpc, parts.a_rl);
+        let r = reward(ControllerKind::Ac3Mpc, &s, &m, &parts, &o);
+        let expected = -s.ac3mpc.reward.w31 * 2.0 / s.ac3mpc.reward.n_e;
+        assert!((r - expected).abs() < 1e-12, "{r} vs {expected}");
+        assert_eq!(reward(ControllerKind::Mpc, &s, &m, &parts, &o), 0.0);
+    }
+}

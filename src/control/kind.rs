@@ -1,0 +1,107 @@
+//! Which of the paper's four controllers runs.
+
+use std::fmt;
+use std::str::FromStr;
+
+/// The paper's controllers. All four are the same loop with parts switched on or off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum ControllerKind {
+    /// Vanilla MPC on the kinematic bicycle (a_rl = 0, λ = 0).
+    Mpc,
+    /// PPO alone: the agent's action is the whole throttle/brake command (reward r1, eq. 1).
+    Ac,
+    /// Vanilla MPC + PPO compensation the MPC does not know about (reward r2, eq. 2).
+    Ac2Mpc,
+    /// Augmented MPC that models a_rl and λ + cooperative PPO (reward r3, eq. 5).
+    Ac3Mpc,
+}
+
+impl ControllerKind {
+    /// All four, in the paper's table order.
+    pub const ALL: [ControllerKind; 4] = [Self::Mpc, Self::Ac, Self::Ac2Mpc, Self::Ac3Mpc];
+    /// The three that learn.
+    pub const LEARNT: [ControllerKind; 3] = [Self::Ac, Self::Ac2Mpc, Self::Ac3Mpc];
+
+    /// Lowercase name used on the command line, in files and in JSON.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Mpc => "mpc",
+            Self::Ac => "ac",
+            Self::Ac2Mpc => "ac2mpc",
+            Self::Ac3Mpc => "ac3mpc",
+        }
+    }
+
+    /// The paper's label (`AC³MPC`, ...), for tables and figures.
+    pub const fn label(self) -> &'static str {
+        match self {
+            Self::Mpc => "MPC",
+            Self::Ac => "AC",
+            Self::Ac2Mpc => "AC²MPC",
+            Self::Ac3Mpc => "AC³MPC",
+        }
+    }
+
+    /// Whether an MPC computes (part of) the command.
+    pub const fn uses_mpc(self) -> bool {
+        !matches!(self, Self::Ac)
+    }
+
+    /// Whether a PPO agent computes (part of) the command.
+    pub const fn uses_agent(self) -> bool {
+        !matches!(self, Self::Mpc)
+    }
+
+    /// Whether the MPC models the agent's compensation (the augmented OCP).
+    pub const fn cooperative(self) -> bool {
+        matches!(self, Self::Ac3Mpc)
+    }
+}
+
+impl fmt::Display for ControllerKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// An unknown controller name; lists the known ones.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown controller `{0}`; known: mpc, ac, ac2mpc, ac3mpc")]
+pub struct UnknownController(pub String);
+
+impl FromStr for ControllerKind {
+    type Err = UnknownController;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| UnknownController(s.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_unknown_is_listed() {
+        for k in ControllerKind::ALL {
+            assert_eq!(k.name().parse::<ControllerKind>().unwrap(), k);
+        }
+        let e = "ac4".parse::<ControllerKind>().unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "unknown controller `ac4`; known: mpc, ac, ac2mpc, ac3mpc"
+        );
+    }
+
+    #[test]
+    fn parts_switch_as_in_the_paper() {
+        use ControllerKind::*;
+        assert!(Mpc.uses_mpc() && !Mpc.uses_agent());
+        assert!(!Ac.uses_mpc() && Ac.uses_agent());
+        assert!(Ac2Mpc.uses_mpc() && Ac2Mpc.uses_agent() && !Ac2Mpc.cooperative());
+        assert!(Ac3Mpc.cooperative());
+    }
+}

@@ -1,0 +1,262 @@
+//! What each learnt controller observes (the agent's side of Algorithm 1).
+//!
+//! The layouts, oldest history value first:
+//! - AC: `[v, v_ref, e, a, e history (h_e), action history (h_a)]`
+//! - AC²MPC: `[v, v_ref, e history (h_e), MPC command history (h_m), action history (h_a)]`
+//! - AC³MPC: `[v, v_ref, e, a_rl, MPC command history (k), predicted MPC commands û_mpc,i+1..i+k,
+//!   action history (h_a)]` — the augmented state plus the cooperative information.
+//!
+//! with v the measured speed, e = v − v_ref, a the measured acceleration; speeds are divided by
+//! `speed_scale_mps`, accelerations by `accel_scale_mps2`, commands are unscaled.
+//! The names of the entries are the checkpoint's observation layout: a policy trained on one
+//! layout is refused by a build with another.
+
+use crate::control::history::History;
+use crate::control::kind::ControllerKind;
+use crate::control::settings::ControllerSettings;
+
+/// What the agent measures of the plant at step i.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Measurement {
+    /// Measured speed v [m/s].
+    pub speed_mps: f64,
+    /// Reference speed v_ref at the vehicle's position [m/s].
+    pub ref_speed_mps: f64,
+    /// Mean longitudinal acceleration over the last control step [m/s²].
+    pub accel_mps2: f64,
+}
+
+impl Measurement {
+    /// e = v − v_ref [m/s].
+    pub fn speed_error_mps(&self) -> f64 {
+        self.speed_mps - self.ref_speed_mps
+    }
+}
+
+/// Builds observations and keeps the histories they need. `Copy`-sized, no heap.
+#[derive(Debug, Clone)]
+pub struct Observer {
+    kind: ControllerKind,
+    speed_scale: f64,
+    accel_scale: f64,
+    errors: Option<History>,
+    mpc_commands: Option<History>,
+    actions: History,
+    predicted_inputs: usize,
+    /// The agent's last action a_rl (the augmented state of AC³MPC).
+    last_action: f64,
+}
+
+impl Observer {
+    /// The observer of a learnt controller. Panics for [`ControllerKind::Mpc`], which has no
+    /// agent (callers branch on [`ControllerKind::uses_agent`]).
+    pub fn new(kind: ControllerKind, s: &ControllerSettings) -> Self {
+        let (errors, mpc_commands, actions, predicted) = match kind {
+            ControllerKind::Mpc => panic!("the MPC controller has no agent to observe for"),
+            ControllerKind::Ac => (Some(s.ac.error_history), None, s.ac.action_history, 0),
+            ControllerKind::Ac2Mpc => (
+                Some(s.ac2mpc.error_history),
+                Some(s.ac2mpc.mpc_history),
+                s.ac2mpc.action_history,
+                0,
+            ),
+            ControllerKind::Ac3Mpc => (
+                None,
+                Some(s.ac3mpc.mpc_history),
+                s.ac3mpc.action_history,
+                s.ac3mpc.predicted_inputs,
+            ),
+        };
+        Self {
+            kind,
+            speed_scale: s.speed_scale_mps,
+            accel_scale: s.accel_scale_mps2,
+            errors: errors.map(History::new),
+            mpc_commands: mpc_commands.map(History::new),
+            actions: History::new(actions),
+            predicted_inputs: predicted,
+            last_action: 0.0,
+        }
+    }
+
+    /// The controller this observer is for.
+    pub fn kind(&self) -> ControllerKind {
+        self.kind
+    }
+
+    /// Length of the observation vector.
+    pub fn dim(&self) -> usize {
+        self.names().len()
+    }
+
+    /// Names of the observation entries, in order (the checkpoint's layout).
+    pub fn names(&self) -> Vec<String> {
+        let mut names = vec!["speed".to_string(), "ref_speed".to_string()];
+        let hist = |names: &mut Vec<String>, base: &str, h: &Option<History>| {
+            if let Some(h) = h {
+                names.extend((0..h.len()).map(|i| format!("{base}[-{}]", h.len() - i)));
+            }
+        };
+        match self.kind {
+            ControllerKind::Mpc => unreachable!("no observer for the MPC"),
+            ControllerKind::Ac => {
+                names.extend(["speed_error".into(), "accel".into()]);
+                hist(&mut names, "speed_error", &self.errors);
+            }
+            ControllerKind::Ac2Mpc => {
+                hist(&mut names, "speed_error", &self.errors);
+                hist(&mut names, "a_mpc", &self.mpc_commands);
+            }
+            ControllerKind::Ac3Mpc => {
+                names.extend(["speed_error".into(), "a_rl".into()]);
+                hist(&mut names, "a_mpc", &self.mpc_commands);
+                names.extend((1..=self.predicted_inputs).map(|k| format!("a_mpc_pred[+{k}]")));
+            }
+        }
+        hist(&mut names, "action", &Some(self.actions));
+        names
+    }
+
+    /// Back to the start of an episode: histories zero.
+    pub fn reset(&mut self) {
+        for h in [&mut self.errors, &mut self.mpc_commands]
+            .into_iter()
+            .flatten()
+        {
+            h.clear();
+        }
+        self.actions.clear();
+        self.last_action = 0.0;
+    }
+
+    /// Writes the observation of step i into `obs` (length [`Observer::dim`]).
+    /// `predicted_a_mpc` is the last plan's predicted command sequence û_mpc (its element 0 was
+    /// applied at step i − 1, so elements 1..=k are the predictions for steps i..i+k−1); only
+    /// AC³MPC reads it, and a shorter slice is padded with its last value (zeros if empty).
+    pub fn observe(&self, m: &Measurement, predicted_a_mpc: &[f64], obs: &mut [f32]) {
+        let vs = self.speed_scale;
+        let mut n = 0;
+        let mut put = |obs: &mut [f32], v: f64| {
+            obs[n] = v as f32;
+            n += 1;
+        };
+        put(obs, m.speed_mps / vs);
+        put(obs, m.ref_speed_mps / vs);
+        match self.kind {
+            ControllerKind::Mpc => unreachable!("no observer for the MPC"),
+            ControllerKind::Ac => {
+                put(obs, m.speed_error_mps() / vs);
+                put(obs, m.accel_mps2 / self.accel_scale);
+            }
+            ControllerKind::Ac2Mpc => {}
+            ControllerKind::Ac3Mpc => {
+                put(obs, m.speed_error_mps() / vs);
+                put(obs, self.last_action);
+            }
+        }
+        drop(put);
+        if let Some(h) = &self.errors {
+            h.write_scaled(&mut obs[n..], vs);
+            n += h.len();
+        }
+        if let Some(h) = &self.mpc_commands {
+            h.write_scaled(&mut obs[n..], 1.0);
+            n += h.len();
+        }
+        for k in 1..=self.predicted_inputs {
+            let v = predicted_a_mpc
+                .get(k)
+                .or(predicted_a_mpc.last())
+                .copied()
+                .unwrap_or(0.0);
+            obs[n] = v as f32;
+            n += 1;
+        }
+        self.actions.write_scaled(&mut obs[n..], 1.0);
+    }
+
+    /// Records step i once its command is known: the speed error, the MPC's command a_mpc and
+    /// the agent's action (a_rl, or the whole command for AC).
+    pub fn record(&mut self, m: &Measurement, a_mpc: f64, action: f64) {
+        if let Some(h) = &mut self.errors {
+            h.push(m.speed_error_mps());
+        }
+        if let Some(h) = &mut self.mpc_commands {
+            h.push(a_mpc);
+        }
+        self.actions.push(action);
+        self.last_action = action;
+    }
+
+    /// The agent's recent actions (for the σ terms of r1 and r2).
+    pub fn actions(&self) -> &History {
+        &self.actions
+    }
+
+    /// The agent's last action (0 after a reset).
+    pub fn last_action(&self) -> f64 {
+        self.last_action
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn settings() -> ControllerSettings {
+        crate::config::parse_str(
+            include_str!("../../configs/controllers.toml"),
+            Path::new("controllers.toml"),
+            crate::config::Format::Toml,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn layouts_have_the_documented_entries() {
+        let s = settings();
+        let ac3 = Observer::new(ControllerKind::Ac3Mpc, &s);
+        let names = ac3.names();
+        assert_eq!(names[..4], ["speed", "ref_speed", "speed_error", "a_rl"]);
+        assert_eq!(
+            names.len(),
+            4 + s.ac3mpc.mpc_history + s.ac3mpc.predicted_inputs + s.ac3mpc.action_history
+        );
+        assert!(names.contains(&"a_mpc_pred[+1]".to_string()));
+        let ac2 = Observer::new(ControllerKind::Ac2Mpc, &s);
+        assert_eq!(
+            ac2.dim(),
+            2 + s.ac2mpc.error_history + s.ac2mpc.mpc_history + s.ac2mpc.action_history
+        );
+        let ac = Observer::new(ControllerKind::Ac, &s);
+        assert_eq!(ac.dim(), 4 + s.ac.error_history + s.ac.action_history);
+    }
+
+    #[test]
+    fn ac3mpc_observation_carries_the_cooperative_information() {
+        let s = settings();
+        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s);
+        let m = Measurement {
+            speed_mps: 5.0,
+            ref_speed_mps: 8.0,
+            accel_mps2: 1.0,
+        };
+        o.record(&m, 0.7, 0.2);
+        let mut obs = vec![0.0f32; o.dim()];
+        let plan = [0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1];
+        o.observe(&m, &plan, &mut obs);
+        assert_eq!(obs[..4], [0.5, 0.8, -0.3, 0.2]);
+        let k = s.ac3mpc.mpc_history;
+        assert_eq!(obs[4 + k - 1], 0.7); // newest MPC command
+        assert_eq!(obs[4 + k..4 + k + 5], [0.6, 0.5, 0.4, 0.3, 0.2]); // û_mpc,i..
+        assert_eq!(*obs.last().unwrap(), 0.2); // newest action
+        // A short plan is padded with its last value.
+        o.observe(&m, &[0.7, 0.6], &mut obs);
+        assert_eq!(obs[4 + k..4 + k + 5], [0.6; 5]);
+        o.reset();
+        o.observe(&m, &[], &mut obs);
+        assert_eq!(obs[3], 0.0);
+        assert!(obs[4..].iter().all(|&v| v == 0.0));
+    }
+}

@@ -1,0 +1,147 @@
+//! `configs/controllers.toml`: observation layouts, action bounds, history lengths and reward
+//! weights of the learnt controllers, each tied to the paper's equation.
+
+use std::path::Path;
+
+use serde::Deserialize;
+
+use crate::config::{self, Check, ConfigError, Validate};
+use crate::control::reward::{R1Weights, R2Weights, R3Weights};
+
+/// Longest history any observation may carry (bounds the fixed-size ring buffers).
+pub const MAX_HISTORY: usize = 16;
+
+/// Settings shared by all controllers.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerSettings {
+    /// Control period Ts [s]; must equal the MPC's `ts_s`.
+    pub control_period_s: f64,
+    /// Speeds enter observations divided by this [m/s].
+    pub speed_scale_mps: f64,
+    /// Accelerations enter observations divided by this [m/s²].
+    pub accel_scale_mps2: f64,
+    pub ac: AcSettings,
+    pub ac2mpc: Ac2MpcSettings,
+    pub ac3mpc: Ac3MpcSettings,
+}
+
+/// AC: PPO alone (paper § II-A, reward eq. 1).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AcSettings {
+    /// The action is the whole command u ∈ [−bound, bound].
+    pub action_bound: f64,
+    /// h_a: past actions observed (and whose σ is penalised in r1).
+    pub action_history: usize,
+    /// Past speed errors observed.
+    pub error_history: usize,
+    pub reward: R1Weights,
+}
+
+/// AC²MPC: unaware compensation (paper § II-A, reward eq. 2).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ac2MpcSettings {
+    /// a_rl ∈ [−bound, bound] (the paper: 0.33).
+    pub action_bound: f64,
+    /// Past MPC commands observed.
+    pub mpc_history: usize,
+    /// h_a: past agent actions observed.
+    pub action_history: usize,
+    /// Past speed errors observed.
+    pub error_history: usize,
+    pub reward: R2Weights,
+}
+
+/// AC³MPC: cooperative compensation (paper § II-B, eqs. 3–5, Algorithm 1).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ac3MpcSettings {
+    /// a_rl ∈ [−bound, bound] (the paper: 0.33).
+    pub action_bound: f64,
+    /// |λ| ≤ this [1/s]: the bounded rate of change of a_rl the MPC extrapolates over its
+    /// horizon (eq. 3, ȧ_rl = λ).
+    pub lambda_max_per_s: f64,
+    /// k past MPC commands observed (u_mpc,i−k … u_mpc,i−1).
+    pub mpc_history: usize,
+    /// k predicted MPC commands observed (û_mpc,i+1 … û_mpc,i+k of the last plan).
+    pub predicted_inputs: usize,
+    /// h_a: past agent actions observed (shorter than AC²MPC's, as in the paper).
+    pub action_history: usize,
+    pub reward: R3Weights,
+}
+
+impl ControllerSettings {
+    /// Loads and checks `controllers.toml`.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        config::load_file(path)
+    }
+}
+
+fn history(check: &Check<'_>, field: &str, n: usize, min: i64) -> Result<(), ConfigError> {
+    check.int_range(field, n as i64, min, MAX_HISTORY as i64)
+}
+
+impl Validate for ControllerSettings {
+    fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
+        check.range("control_period_s", self.control_period_s, 1e-3, 1.0)?;
+        check.positive("speed_scale_mps", self.speed_scale_mps)?;
+        check.positive("accel_scale_mps2", self.accel_scale_mps2)?;
+
+        let c = check.nested("ac");
+        c.range("action_bound", self.ac.action_bound, 0.01, 1.0)?;
+        history(&c, "action_history", self.ac.action_history, 1)?;
+        history(&c, "error_history", self.ac.error_history, 1)?;
+        self.ac.reward.validate(&c.nested("reward"))?;
+
+        let c = check.nested("ac2mpc");
+        c.range("action_bound", self.ac2mpc.action_bound, 0.01, 1.0)?;
+        history(&c, "mpc_history", self.ac2mpc.mpc_history, 1)?;
+        history(&c, "action_history", self.ac2mpc.action_history, 1)?;
+        history(&c, "error_history", self.ac2mpc.error_history, 1)?;
+        self.ac2mpc.reward.validate(&c.nested("reward"))?;
+
+        let c = check.nested("ac3mpc");
+        c.range("action_bound", self.ac3mpc.action_bound, 0.01, 1.0)?;
+        c.range("lambda_max_per_s", self.ac3mpc.lambda_max_per_s, 0.0, 100.0)?;
+        history(&c, "mpc_history", self.ac3mpc.mpc_history, 1)?;
+        history(&c, "predicted_inputs", self.ac3mpc.predicted_inputs, 1)?;
+        history(&c, "action_history", self.ac3mpc.action_history, 1)?;
+        self.ac3mpc.reward.validate(&c.nested("reward"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SHIPPED: &str = include_str!("../../configs/controllers.toml");
+
+    fn parse(text: &str) -> Result<ControllerSettings, ConfigError> {
+        config::parse_str(text, Path::new("controllers.toml"), config::Format::Toml)
+    }
+
+    #[test]
+    fn shipped_file_is_valid() {
+        let s = parse(SHIPPED).unwrap();
+        assert_eq!(s.ac3mpc.action_bound, 0.33);
+        assert!(s.ac3mpc.action_history < s.ac2mpc.action_history);
+    }
+
+    #[test]
+    fn bad_history_names_the_field_and_bound() {
+        let text = SHIPPED.replacen("predicted_inputs = 5", "predicted_inputs = 40", 1);
+        let e = parse(&text).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "controllers.toml: ac3mpc.predicted_inputs = 40 is out of range: must be in [1, 16]"
+        );
+        let text = SHIPPED.replacen("w31 =", "w3l =", 1);
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(
+            e.starts_with("controllers.toml: ac3mpc.reward") && e.contains("w3l"),
+            "{e}"
+        );
+    }
+}
