@@ -129,13 +129,7 @@ impl GroundContact {
             TractionShape::Rigid {
                 limit_n,
                 slip_scale,
-            } => {
-                let e = (-slip.abs() / slip_scale).exp();
-                (
-                    limit_n * (1.0 - e) * bekker::SignumOrZero::signum_or_zero(slip),
-                    limit_n * e / slip_scale,
-                )
-            }
+            } => rigid::traction_curve(limit_n, slip_scale, slip),
             TractionShape::Janosi { limit_n, l_over_k } => bekker::janosi(limit_n, l_over_k, slip),
         }
     }

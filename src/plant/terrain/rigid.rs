@@ -51,12 +51,7 @@ impl RigidGround {
     /// `(F, dF/ds)` [N] for a wheel with normal load `load_n` at slip `slip`.
     #[inline]
     pub fn traction(&self, load_n: f64, slip: f64) -> (f64, f64) {
-        let limit = self.friction * load_n.max(0.0);
-        let e = (-slip.abs() / self.slip_scale).exp();
-        (
-            limit * (1.0 - e) * slip.signum_or_zero(),
-            limit * e / self.slip_scale,
-        )
+        traction_curve(self.friction * load_n.max(0.0), self.slip_scale, slip)
     }
 
     /// Rolling resistance magnitude [N] at `load_n`.
@@ -64,6 +59,16 @@ impl RigidGround {
     pub fn rolling_resistance(&self, load_n: f64) -> f64 {
         self.rolling_resistance_coefficient * load_n.max(0.0)
     }
+}
+
+/// `(F, dF/ds)` of the saturating curve with friction limit `limit_n` and scale `slip_scale`.
+#[inline]
+pub(crate) fn traction_curve(limit_n: f64, slip_scale: f64, slip: f64) -> (f64, f64) {
+    let e = (-slip.abs() / slip_scale).exp();
+    (
+        limit_n * (1.0 - e) * slip.signum_or_zero(),
+        limit_n * e / slip_scale,
+    )
 }
 
 #[cfg(test)]
