@@ -85,7 +85,12 @@ pub fn axle_loads_n(
 /// derivative in `v`. Zero at rest, so a stopped vehicle feels no force it could creep on.
 #[inline]
 pub fn faded_resistance(resistance_n: f64, speed_mps: f64, fade_mps: f64) -> (f64, f64) {
-    let t = (speed_mps / fade_mps).tanh();
+    let x = speed_mps / fade_mps;
+    // tanh(x) rounds to ±1 in f64 for |x| > 19.1: skip the call in the common moving case.
+    if x.abs() > 20.0 {
+        return (resistance_n.copysign(x), 0.0);
+    }
+    let t = x.tanh();
     (resistance_n * t, resistance_n * (1.0 - t * t) / fade_mps)
 }
 
@@ -200,6 +205,14 @@ mod tests {
         assert_eq!(faded_resistance(800.0, 0.0, 0.1).0, 0.0);
         assert!((faded_resistance(800.0, 2.0, 0.1).0 - 800.0).abs() < 1e-9);
         assert!((faded_resistance(800.0, -2.0, 0.1).0 + 800.0).abs() < 1e-9);
+        // the shortcut above |v/v_fade| = 20 is exactly what tanh gives
+        for v in [2.0000001, 2.5, 30.0, -2.1] {
+            assert_eq!(
+                faded_resistance(800.0, v, 0.1).0,
+                800.0 * (v / 0.1f64).tanh()
+            );
+        }
+        assert_eq!((19.2f64).tanh(), 1.0);
     }
 
     /// An axle with a drive torque on stiff ground and the vehicle held at standstill:

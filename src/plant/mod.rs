@@ -166,7 +166,35 @@ pub struct Plant {
     transfer_force_n: f64,
     /// Physics steps since the last reset (time = steps·dt, without summation drift).
     steps: u64,
+    /// Sine of the chassis pitch in the last physics step.
+    sin_pitch: f64,
+    kin: KinematicsCache,
     state: PlantState,
+}
+
+/// Trigonometry of the last steering angle and heading, recomputed only when they change.
+#[derive(Debug, Clone, Copy)]
+struct KinematicsCache {
+    steer_rad: f64,
+    tan_steer: f64,
+    beta: f64,
+    sin_beta: f64,
+    heading_rad: f64,
+    sin_heading: f64,
+    cos_heading: f64,
+}
+
+impl KinematicsCache {
+    /// A cache that matches no angle, so the first step computes everything.
+    const EMPTY: Self = Self {
+        steer_rad: f64::NAN,
+        tan_steer: 0.0,
+        beta: 0.0,
+        sin_beta: 0.0,
+        heading_rad: f64::NAN,
+        sin_heading: 0.0,
+        cos_heading: 1.0,
+    };
 }
 
 impl Plant {
@@ -229,6 +257,8 @@ impl Plant {
             omega: 0.0,
             transfer_force_n: 0.0,
             steps: 0,
+            sin_pitch: 0.0,
+            kin: KinematicsCache::EMPTY,
             state: PlantState::default(),
         };
         plant.reset(settings.seed);
@@ -251,6 +281,8 @@ impl Plant {
         self.omega = v / self.geo.radius_m;
         self.transfer_force_n = 0.0;
         self.steps = 0;
+        self.sin_pitch = 0.0;
+        self.kin = KinematicsCache::EMPTY;
         self.gearbox.select_for(self.omega);
         self.actuator.reset(0.0);
         self.sensor.reseed(seed);
@@ -324,6 +356,8 @@ impl Plant {
         s.applied_u = self.actuator.value();
         s.gear = (self.gearbox.gear() + 1) as f64;
         s.wheel_radps = self.omega;
+        s.pitch_rad = self.sin_pitch.asin();
+        s.engine_rpm = self.gearbox.engine_rpm(self.omega);
         &self.state
     }
 
@@ -397,24 +431,34 @@ impl Plant {
         let accel = (v_new - v) / dt;
         self.transfer_force_n += (g.mass_kg * accel - self.transfer_force_n) * g.pitch_alpha;
 
-        // Steering and the kinematic bicycle geometry.
+        // Steering and the kinematic bicycle geometry. The trigonometry is redone only when the
+        // steering angle or the heading changed (straight driving needs none of it).
         let s = &mut self.state;
         s.steer_rad = (s.steer_rad + steer_rate * dt).clamp(-g.max_steer_rad, g.max_steer_rad);
-        let beta = (g.cog_to_rear_m / g.wheelbase_m * s.steer_rad.tan()).atan();
-        let heading = s.yaw_rad + beta;
-        s.x_m += v_new * heading.cos() * dt;
-        s.y_m += v_new * heading.sin() * dt;
-        if g.cog_to_rear_m > 0.0 {
-            s.yaw_rad += v_new * beta.sin() / g.cog_to_rear_m * dt;
-        } else {
-            s.yaw_rad += v_new * s.steer_rad.tan() / g.wheelbase_m * dt;
+        let k = &mut self.kin;
+        if s.steer_rad.to_bits() != k.steer_rad.to_bits() {
+            k.steer_rad = s.steer_rad;
+            k.tan_steer = s.steer_rad.tan();
+            k.beta = (g.cog_to_rear_m / g.wheelbase_m * k.tan_steer).atan();
+            k.sin_beta = k.beta.sin();
         }
-        s.slip_angle_rad = beta;
+        let heading = s.yaw_rad + k.beta;
+        if heading.to_bits() != k.heading_rad.to_bits() {
+            k.heading_rad = heading;
+            (k.sin_heading, k.cos_heading) = heading.sin_cos();
+        }
+        s.x_m += v_new * k.cos_heading * dt;
+        s.y_m += v_new * k.sin_heading * dt;
+        if g.cog_to_rear_m > 0.0 {
+            s.yaw_rad += v_new * k.sin_beta / g.cog_to_rear_m * dt;
+        } else {
+            s.yaw_rad += v_new * k.tan_steer / g.wheelbase_m * dt;
+        }
+        s.slip_angle_rad = k.beta;
         s.distance_m += v_new * dt;
         self.steps += 1;
         s.time_s = self.steps as f64 * dt;
-        s.pitch_rad = sin_p.asin();
-        s.engine_rpm = self.gearbox.engine_rpm(self.omega);
+        self.sin_pitch = sin_p;
         (w.slip, 0.5 * (contact_f.sinkage_m + contact_r.sinkage_m))
     }
 }
