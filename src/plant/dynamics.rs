@@ -269,3 +269,36 @@ mod tests {
         assert_eq!(w, 0.0);
     }
 }
+
+#[cfg(test)]
+mod properties {
+    use super::super::terrain::{Terrain, WheelGround, soils};
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Slip stays in [−1, 1] and has the sign of ωr − v; the traction it produces is odd
+        /// in the slip and bounded by the soil's limit.
+        #[test]
+        fn slip_and_traction_are_bounded_and_odd(
+            omega in -100.0f64..100.0,
+            v in -30.0f64..30.0,
+            soil_index in 0usize..18,
+            load in 0.0f64..8000.0,
+        ) {
+            let s = regularised_slip(omega, 0.33, v, 0.1);
+            prop_assert!((-1.0..=1.0).contains(&s.slip));
+            let rel = omega * 0.33 - v;
+            prop_assert!(s.slip * rel >= 0.0);
+            let soil = soils::catalog()[soil_index].soil;
+            let contact = WheelGround::new(&Terrain::Deformable(soil), 0.33, 0.212).contact(load);
+            let (h, dh) = contact.traction(s.slip);
+            let (hm, dhm) = contact.traction(-s.slip);
+            prop_assert_eq!(h, -hm);
+            prop_assert_eq!(dh, dhm);
+            prop_assert!(dh >= 0.0);
+            let limit = contact.traction(1.0e9).0;
+            prop_assert!(h.abs() <= limit + 1e-9);
+        }
+    }
+}
