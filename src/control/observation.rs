@@ -135,26 +135,20 @@ impl Observer {
     /// AC³MPC reads it, and a shorter slice is padded with its last value (zeros if empty).
     pub fn observe(&self, m: &Measurement, predicted_a_mpc: &[f64], obs: &mut [f32]) {
         let vs = self.speed_scale;
-        let mut n = 0;
-        let mut put = |obs: &mut [f32], v: f64| {
-            obs[n] = v as f32;
-            n += 1;
-        };
-        put(obs, m.speed_mps / vs);
-        put(obs, m.ref_speed_mps / vs);
-        match self.kind {
+        obs[0] = (m.speed_mps / vs) as f32;
+        obs[1] = (m.ref_speed_mps / vs) as f32;
+        let mut n = 2;
+        let extra = match self.kind {
             ControllerKind::Mpc => unreachable!("no observer for the MPC"),
-            ControllerKind::Ac => {
-                put(obs, m.speed_error_mps() / vs);
-                put(obs, m.accel_mps2 / self.accel_scale);
-            }
-            ControllerKind::Ac2Mpc => {}
-            ControllerKind::Ac3Mpc => {
-                put(obs, m.speed_error_mps() / vs);
-                put(obs, self.last_action);
-            }
+            ControllerKind::Ac => Some(m.accel_mps2 / self.accel_scale),
+            ControllerKind::Ac2Mpc => None,
+            ControllerKind::Ac3Mpc => Some(self.last_action),
+        };
+        if let Some(extra) = extra {
+            obs[n] = (m.speed_error_mps() / vs) as f32;
+            obs[n + 1] = extra as f32;
+            n += 2;
         }
-        drop(put);
         if let Some(h) = &self.errors {
             h.write_scaled(&mut obs[n..], vs);
             n += h.len();
