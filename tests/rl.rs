@@ -409,7 +409,10 @@ fn checkpoint_round_trip_resume_and_layout_refusal() {
 
 #[test]
 fn short_training_improves_the_evaluation_return() {
-    let cfg = shipped_config();
+    // The shipped settings, with a constant learning rate: the shipped linear schedule would
+    // anneal to zero within this short run.
+    let mut cfg = shipped_config();
+    cfg.lr_schedule = ac3mpc::rl::config::LrSchedule::Constant;
     let mut trainer = Trainer::new("pendulum", &cfg, 7, vec![Pendulum::new(); cfg.n_envs]).unwrap();
     let mut env = Pendulum::new();
     let before = evaluate(&mut trainer.policy().unwrap(), &mut env, 10, 7);
