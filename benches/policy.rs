@@ -73,7 +73,8 @@ fn main() {
     .expect("policy");
     let inputs: Vec<[f32; 3]> = (0..1024)
         .map(|_| {
-            let th: f32 = rng.random_range(-3.14..3.14);
+            let pi = std::f32::consts::PI;
+            let th: f32 = rng.random_range(-pi..pi);
             [th.cos(), th.sin(), rng.random_range(-8.0..8.0)]
         })
         .collect();

@@ -114,6 +114,15 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
                     ckpt.env
                 )));
             }
+            if ckpt.config_hash != cfg.hash() {
+                eprintln!(
+                    "note: {} was trained with other settings (config hash {:016x}, now {:016x}); continuing with {}",
+                    path.display(),
+                    ckpt.config_hash,
+                    cfg.hash(),
+                    cfg_path.display()
+                );
+            }
             Trainer::resume(env_name, &cfg, args.seed, envs, &ckpt, path).map_err(|e| match e {
                 crate::rl::RlError::Checkpoint(c) => CliError::Usage(c.to_string()),
                 other => CliError::Failed(other.to_string()),

@@ -222,12 +222,14 @@ impl<E: Env> Trainer<E> {
         let (od, ad) = (venv.observation_space().dim(), venv.action_space().dim());
         if let Some((c, path)) = ckpt {
             c.check_layout(path, venv.observation_space(), venv.action_space())?;
-            if c.policy != cfg.policy {
+            // Only the architecture must agree; initialisation settings do not matter any more.
+            let arch = |p: &super::config::PolicyConfig| (p.hidden_sizes.clone(), p.activation);
+            if arch(&c.policy) != arch(&cfg.policy) {
                 return Err(super::checkpoint::CheckpointError::LayoutMismatch {
                     file: path.to_path_buf(),
                     what: "network architecture".into(),
-                    checkpoint: format!("{:?}", c.policy),
-                    expected: format!("{:?}", cfg.policy),
+                    checkpoint: format!("{:?}", arch(&c.policy)),
+                    expected: format!("{:?}", arch(&cfg.policy)),
                 }
                 .into());
             }
