@@ -440,6 +440,13 @@ fn training_is_bit_identical_for_the_same_seed() {
     let b = trained(&cfg, 11, 3000);
     assert_eq!(bits(&a), bits(&b));
     assert_eq!(a.episodes_csv(), b.episodes_csv());
+    // A run split into two calls (as with intermediate checkpoints) is the same run.
+    let mut split = Trainer::new("pendulum", &cfg, 11, vec![Pendulum::new(); cfg.n_envs]).unwrap();
+    split.set_lr_horizon(0, 3072);
+    split.train(1000, &mut NoProgress).unwrap();
+    split.train(2000, &mut NoProgress).unwrap();
+    assert_eq!(split.steps_trained(), 3072);
+    assert_eq!(bits(&a), bits(&split));
     let c = trained(&cfg, 12, 3000);
     assert_ne!(bits(&a), bits(&c), "another seed gives other weights");
 }
@@ -487,8 +494,9 @@ fn cli_train_prints_the_json_line_and_refuses_unbuilt_controllers() {
     let dir = tempfile::tempdir().unwrap();
     let out = std::process::Command::new(exe)
         .args([
-            "train", "--env", "pendulum", "--steps", "4096", "--seed", "2", "--json", "--out",
+            "train", "--env", "pendulum", "--steps", "8192", "--seed", "2", "--json",
         ])
+        .args(["--save-at", "1000,20000", "--out"])
         .arg(dir.path())
         .env("RAYON_NUM_THREADS", "1")
         .output()
@@ -502,7 +510,7 @@ fn cli_train_prints_the_json_line_and_refuses_unbuilt_controllers() {
     let last = stdout.lines().last().unwrap();
     assert!(
         last.starts_with(
-            r#"{"env": "pendulum", "steps": 4096, "seed": 2, "final_eval_mean_return": "#
+            r#"{"env": "pendulum", "steps": 8192, "seed": 2, "final_eval_mean_return": "#
         ),
         "{last}"
     );
@@ -512,6 +520,19 @@ fn cli_train_prints_the_json_line_and_refuses_unbuilt_controllers() {
     assert!(dir.path().join("final.safetensors").exists());
     let csv = std::fs::read_to_string(dir.path().join("episodes.csv")).unwrap();
     assert!(csv.starts_with("steps,instance,episode_return,length\n") && csv.lines().count() > 10);
+    // --save-at 1000 → after the first rollout (4096 steps); 20000 is beyond this run.
+    assert!(dir.path().join("steps-4096.safetensors").exists());
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        4,
+        "final, steps-4096, 2 CSV"
+    );
+    let curve = std::fs::read_to_string(dir.path().join("curve.csv")).unwrap();
+    assert!(
+        curve.starts_with("steps,mean_episode_return\n4096,"),
+        "{curve}"
+    );
+    assert_eq!(curve.lines().count(), 3, "{curve}");
 
     // Resume from the written checkpoint.
     let ck = dir.path().join("final.safetensors");
@@ -533,7 +554,7 @@ fn cli_train_prints_the_json_line_and_refuses_unbuilt_controllers() {
     assert!(
         String::from_utf8(out.stdout)
             .unwrap()
-            .contains(r#""steps": 8192"#)
+            .contains(r#""steps": 12288"#)
     );
 
     let out = std::process::Command::new(exe)

@@ -1,8 +1,9 @@
 //! `ac3 train`: PPO training of an agent, with checkpoints, an episode log and a final
 //! deterministic evaluation.
 //!
-//! Outputs in `--out DIR` (default `runs/<env>-seed<S>`): `final.safetensors` (the checkpoint)
-//! and `episodes.csv` (one row per finished training episode). Progress goes to stderr; with
+//! Outputs in `--out DIR` (default `runs/<env>-seed<S>`): `final.safetensors` (the checkpoint),
+//! `steps-<N>.safetensors` for each `--save-at`, `episodes.csv` (one row per finished training
+//! episode) and `curve.csv` (steps, mean return of the last 100 episodes, per rollout). Progress goes to stderr; with
 //! `--json` the last stdout line is one JSON object with the run's result.
 
 use std::path::PathBuf;
@@ -10,7 +11,7 @@ use std::path::PathBuf;
 use crate::rl::checkpoint::Checkpoint;
 use crate::rl::config::PpoFile;
 use crate::rl::pendulum::Pendulum;
-use crate::rl::trainer::{ConsoleProgress, Trainer, evaluate};
+use crate::rl::trainer::{ConsoleProgress, Progress, TrainSummary, Trainer, evaluate};
 
 use super::{CliError, Context, write_atomic};
 
@@ -56,6 +57,10 @@ pub struct Args {
     /// Continue training from this checkpoint.
     #[arg(long, value_name = "CKPT")]
     pub resume: Option<PathBuf>,
+    /// Also save a checkpoint `steps-<N>.safetensors` as soon as N total steps are reached
+    /// (comma-separated, e.g. `--save-at 5000`; N is rounded up to whole rollouts).
+    #[arg(long, value_name = "N,...", value_delimiter = ',')]
+    pub save_at: Vec<u64>,
 }
 
 /// Small networks train about 3× faster on one thread than with candle's rayon-parallel matmul
@@ -132,8 +137,45 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let start = trainer.steps_trained();
     let rollout = cfg.rollout_steps() as u64;
     let target = start + args.steps.div_ceil(rollout) * rollout;
+    trainer.set_lr_horizon(start, target);
     let mut progress = ConsoleProgress::new(start, target);
-    let summary = trainer.train(args.steps, &mut progress).map_err(failed)?;
+    let mut milestones: Vec<u64> = args
+        .save_at
+        .iter()
+        .copied()
+        .filter(|&m| m > start && m <= target)
+        .collect();
+    milestones.sort_unstable();
+    milestones.dedup();
+    let t0 = std::time::Instant::now();
+    for m in milestones {
+        if trainer.steps_trained() >= m {
+            continue;
+        }
+        trainer
+            .train(m - trainer.steps_trained(), &mut progress)
+            .map_err(failed)?;
+        let path = out.join(format!("steps-{}.safetensors", trainer.steps_trained()));
+        trainer
+            .checkpoint()
+            .map_err(failed)?
+            .save(&path)
+            .map_err(|e| CliError::Failed(e.to_string()))?;
+    }
+    if trainer.steps_trained() < target {
+        trainer
+            .train(target - trainer.steps_trained(), &mut progress)
+            .map_err(failed)?;
+    }
+    progress.finish();
+    let seconds = t0.elapsed().as_secs_f64();
+    let done = trainer.steps_trained() - start;
+    let summary = TrainSummary {
+        steps_this_run: done,
+        steps_trained: trainer.steps_trained(),
+        seconds,
+        steps_per_s: done as f64 / seconds.max(1e-9),
+    };
 
     let ckpt_path = out.join("final.safetensors");
     trainer
@@ -142,6 +184,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         .save(&ckpt_path)
         .map_err(|e| CliError::Failed(e.to_string()))?;
     write_atomic(&out.join("episodes.csv"), trainer.episodes_csv().as_bytes())?;
+    write_atomic(&out.join("curve.csv"), trainer.curve_csv().as_bytes())?;
 
     let mut policy = trainer.policy().map_err(failed)?;
     let mut eval_env = Pendulum::new();

@@ -172,6 +172,8 @@ pub struct Trainer<E: Env> {
     steps_trained: u64,
     episodes: Vec<EpisodeRecord>,
     recent: VecDeque<f64>,
+    curve: Vec<(u64, Option<f64>)>,
+    lr_horizon: Option<(u64, u64)>,
     norm_obs: Vec<f32>,
     term_obs: Vec<f32>,
     raw_rewards: Vec<f32>,
@@ -281,6 +283,8 @@ impl<E: Env> Trainer<E> {
             steps_trained: steps0,
             episodes: Vec::new(),
             recent: VecDeque::with_capacity(RECENT_EPISODES),
+            curve: Vec::new(),
+            lr_horizon: None,
             norm_obs: vec![0.0; n * od],
             term_obs: vec![0.0; od],
             raw_rewards: vec![0.0; n],
@@ -316,13 +320,34 @@ impl<E: Env> Trainer<E> {
         s
     }
 
+    /// The training curve as CSV (`steps,mean_episode_return`): after every rollout, the mean
+    /// raw return of the last [`RECENT_EPISODES`] episodes (empty before the first one ends).
+    pub fn curve_csv(&self) -> String {
+        let mut s = String::from("steps,mean_episode_return\n");
+        for (steps, m) in &self.curve {
+            match m {
+                Some(m) => s.push_str(&format!("{steps},{m}\n")),
+                None => s.push_str(&format!("{steps},\n")),
+            }
+        }
+        s
+    }
+
     /// Mean return of the last [`RECENT_EPISODES`] training episodes.
     pub fn mean_recent_return(&self) -> Option<f64> {
         (!self.recent.is_empty())
             .then(|| self.recent.iter().sum::<f64>() / self.recent.len() as f64)
     }
 
+    /// Spreads the learning-rate schedule over total steps `begin..end` instead of over each
+    /// [`Trainer::train`] call, for a run split into several calls (intermediate checkpoints):
+    /// the split run is then bit-identical to one call.
+    pub fn set_lr_horizon(&mut self, begin: u64, end: u64) {
+        self.lr_horizon = Some((begin, end.max(begin + 1)));
+    }
+
     /// Trains for at least `steps` more env steps (whole rollouts of `n_envs × n_steps`).
+    /// Does not call [`Progress::finish`], so one reporter can follow several calls.
     pub fn train(&mut self, steps: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let start = Instant::now();
         let begin = self.steps_trained;
@@ -331,13 +356,16 @@ impl<E: Env> Trainer<E> {
         let target = begin + n_rollouts * rollout;
         for _ in 0..n_rollouts {
             self.collect_rollout();
-            let remaining = 1.0 - (self.steps_trained - begin) as f64 / (target - begin) as f64;
+            let (h0, h1) = self.lr_horizon.unwrap_or((begin, target));
+            let remaining = 1.0 - self.steps_trained.saturating_sub(h0) as f64 / (h1 - h0) as f64;
             let lr = match self.cfg.lr_schedule {
                 LrSchedule::Constant => self.cfg.learning_rate,
                 LrSchedule::Linear => self.cfg.learning_rate * remaining.max(0.0),
             };
             let update = self.ppo.update(&self.model, &self.buf, lr, &mut self.rng)?;
             self.net = self.model.to_policy_net()?;
+            self.curve
+                .push((self.steps_trained, self.mean_recent_return()));
             let secs = start.elapsed().as_secs_f64();
             progress.report(&ProgressReport {
                 steps: self.steps_trained,
@@ -347,7 +375,6 @@ impl<E: Env> Trainer<E> {
                 update,
             });
         }
-        progress.finish();
         let seconds = start.elapsed().as_secs_f64();
         let done = self.steps_trained - begin;
         Ok(TrainSummary {
