@@ -138,7 +138,11 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let rollout = cfg.rollout_steps() as u64;
     let target = start + args.steps.div_ceil(rollout) * rollout;
     trainer.set_lr_horizon(start, target);
-    let mut progress = ConsoleProgress::new(start, target);
+    // Ctrl-C / SIGTERM stop after the current rollout; what was trained is still saved.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::Relaxed));
+    let mut progress = ConsoleProgress::new(start, target).with_stop_flag(stop.clone());
     let mut milestones: Vec<u64> = args
         .save_at
         .iter()
@@ -149,7 +153,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     milestones.dedup();
     let t0 = std::time::Instant::now();
     for m in milestones {
-        if trainer.steps_trained() >= m {
+        if trainer.steps_trained() >= m || progress.should_stop() {
             continue;
         }
         trainer
@@ -162,7 +166,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             .save(&path)
             .map_err(|e| CliError::Failed(e.to_string()))?;
     }
-    if trainer.steps_trained() < target {
+    if trainer.steps_trained() < target && !progress.should_stop() {
         trainer
             .train(target - trainer.steps_trained(), &mut progress)
             .map_err(failed)?;
@@ -185,6 +189,13 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         .map_err(|e| CliError::Failed(e.to_string()))?;
     write_atomic(&out.join("episodes.csv"), trainer.episodes_csv().as_bytes())?;
     write_atomic(&out.join("curve.csv"), trainer.curve_csv().as_bytes())?;
+    if progress.should_stop() {
+        return Err(CliError::Failed(format!(
+            "interrupted after {} steps; checkpoint saved to {} (continue with --resume)",
+            trainer.steps_trained(),
+            ckpt_path.display()
+        )));
+    }
 
     let mut policy = trainer.policy().map_err(failed)?;
     let mut eval_env = Pendulum::new();

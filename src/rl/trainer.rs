@@ -67,6 +67,11 @@ pub trait Progress {
     fn report(&mut self, report: &ProgressReport);
     /// Called once at the end.
     fn finish(&mut self) {}
+    /// Polled after every rollout: `true` stops [`Trainer::train`] early (e.g. on Ctrl-C), so
+    /// the caller can still save what was trained.
+    fn should_stop(&self) -> bool {
+        false
+    }
 }
 
 /// Discards progress.
@@ -83,6 +88,7 @@ pub struct ConsoleProgress {
     bar: Option<indicatif::ProgressBar>,
     line_every: u64,
     next_line: u64,
+    stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 impl ConsoleProgress {
@@ -104,7 +110,14 @@ impl ConsoleProgress {
             bar,
             line_every,
             next_line: start_steps + line_every,
+            stop: None,
         }
+    }
+
+    /// Stops training when `flag` becomes true (set by a signal handler).
+    pub fn with_stop_flag(mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Self {
+        self.stop = Some(flag);
+        self
     }
 }
 
@@ -140,6 +153,12 @@ impl Progress for ConsoleProgress {
         if let Some(bar) = self.bar.take() {
             bar.finish();
         }
+    }
+
+    fn should_stop(&self) -> bool {
+        self.stop
+            .as_ref()
+            .is_some_and(|f| f.load(std::sync::atomic::Ordering::Relaxed))
     }
 }
 
@@ -346,7 +365,8 @@ impl<E: Env> Trainer<E> {
         self.lr_horizon = Some((begin, end.max(begin + 1)));
     }
 
-    /// Trains for at least `steps` more env steps (whole rollouts of `n_envs × n_steps`).
+    /// Trains for at least `steps` more env steps (whole rollouts of `n_envs × n_steps`), or
+    /// fewer if [`Progress::should_stop`] says so.
     /// Does not call [`Progress::finish`], so one reporter can follow several calls.
     pub fn train(&mut self, steps: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let start = Instant::now();
@@ -355,6 +375,9 @@ impl<E: Env> Trainer<E> {
         let n_rollouts = steps.div_ceil(rollout);
         let target = begin + n_rollouts * rollout;
         for _ in 0..n_rollouts {
+            if progress.should_stop() {
+                break;
+            }
             self.collect_rollout();
             let (h0, h1) = self.lr_horizon.unwrap_or((begin, target));
             let remaining = 1.0 - self.steps_trained.saturating_sub(h0) as f64 / (h1 - h0) as f64;
