@@ -67,6 +67,11 @@ pub trait Progress {
     fn report(&mut self, report: &ProgressReport);
     /// Called once at the end.
     fn finish(&mut self) {}
+    /// Polled after every rollout: `true` stops [`Trainer::train`] early (e.g. on Ctrl-C), so
+    /// the caller can still save what was trained.
+    fn should_stop(&self) -> bool {
+        false
+    }
 }
 
 /// Discards progress.
@@ -83,6 +88,7 @@ pub struct ConsoleProgress {
     bar: Option<indicatif::ProgressBar>,
     line_every: u64,
     next_line: u64,
+    stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 impl ConsoleProgress {
@@ -104,7 +110,14 @@ impl ConsoleProgress {
             bar,
             line_every,
             next_line: start_steps + line_every,
+            stop: None,
         }
+    }
+
+    /// Stops training when `flag` becomes true (set by a signal handler).
+    pub fn with_stop_flag(mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Self {
+        self.stop = Some(flag);
+        self
     }
 }
 
@@ -141,6 +154,12 @@ impl Progress for ConsoleProgress {
             bar.finish();
         }
     }
+
+    fn should_stop(&self) -> bool {
+        self.stop
+            .as_ref()
+            .is_some_and(|f| f.load(std::sync::atomic::Ordering::Relaxed))
+    }
 }
 
 /// Summary of one [`Trainer::train`] call.
@@ -172,6 +191,8 @@ pub struct Trainer<E: Env> {
     steps_trained: u64,
     episodes: Vec<EpisodeRecord>,
     recent: VecDeque<f64>,
+    curve: Vec<(u64, Option<f64>)>,
+    lr_horizon: Option<(u64, u64)>,
     norm_obs: Vec<f32>,
     term_obs: Vec<f32>,
     raw_rewards: Vec<f32>,
@@ -222,12 +243,14 @@ impl<E: Env> Trainer<E> {
         let (od, ad) = (venv.observation_space().dim(), venv.action_space().dim());
         if let Some((c, path)) = ckpt {
             c.check_layout(path, venv.observation_space(), venv.action_space())?;
-            if c.policy != cfg.policy {
+            // Only the architecture must agree; initialisation settings do not matter any more.
+            let arch = |p: &super::config::PolicyConfig| (p.hidden_sizes.clone(), p.activation);
+            if arch(&c.policy) != arch(&cfg.policy) {
                 return Err(super::checkpoint::CheckpointError::LayoutMismatch {
                     file: path.to_path_buf(),
                     what: "network architecture".into(),
-                    checkpoint: format!("{:?}", c.policy),
-                    expected: format!("{:?}", cfg.policy),
+                    checkpoint: format!("{:?}", arch(&c.policy)),
+                    expected: format!("{:?}", arch(&cfg.policy)),
                 }
                 .into());
             }
@@ -279,6 +302,8 @@ impl<E: Env> Trainer<E> {
             steps_trained: steps0,
             episodes: Vec::new(),
             recent: VecDeque::with_capacity(RECENT_EPISODES),
+            curve: Vec::new(),
+            lr_horizon: None,
             norm_obs: vec![0.0; n * od],
             term_obs: vec![0.0; od],
             raw_rewards: vec![0.0; n],
@@ -314,13 +339,35 @@ impl<E: Env> Trainer<E> {
         s
     }
 
+    /// The training curve as CSV (`steps,mean_episode_return`): after every rollout, the mean
+    /// raw return of the last [`RECENT_EPISODES`] episodes (empty before the first one ends).
+    pub fn curve_csv(&self) -> String {
+        let mut s = String::from("steps,mean_episode_return\n");
+        for (steps, m) in &self.curve {
+            match m {
+                Some(m) => s.push_str(&format!("{steps},{m}\n")),
+                None => s.push_str(&format!("{steps},\n")),
+            }
+        }
+        s
+    }
+
     /// Mean return of the last [`RECENT_EPISODES`] training episodes.
     pub fn mean_recent_return(&self) -> Option<f64> {
         (!self.recent.is_empty())
             .then(|| self.recent.iter().sum::<f64>() / self.recent.len() as f64)
     }
 
-    /// Trains for at least `steps` more env steps (whole rollouts of `n_envs × n_steps`).
+    /// Spreads the learning-rate schedule over total steps `begin..end` instead of over each
+    /// [`Trainer::train`] call, for a run split into several calls (intermediate checkpoints):
+    /// the split run is then bit-identical to one call.
+    pub fn set_lr_horizon(&mut self, begin: u64, end: u64) {
+        self.lr_horizon = Some((begin, end.max(begin + 1)));
+    }
+
+    /// Trains for at least `steps` more env steps (whole rollouts of `n_envs × n_steps`), or
+    /// fewer if [`Progress::should_stop`] says so.
+    /// Does not call [`Progress::finish`], so one reporter can follow several calls.
     pub fn train(&mut self, steps: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let start = Instant::now();
         let begin = self.steps_trained;
@@ -328,14 +375,20 @@ impl<E: Env> Trainer<E> {
         let n_rollouts = steps.div_ceil(rollout);
         let target = begin + n_rollouts * rollout;
         for _ in 0..n_rollouts {
+            if progress.should_stop() {
+                break;
+            }
             self.collect_rollout();
-            let remaining = 1.0 - (self.steps_trained - begin) as f64 / (target - begin) as f64;
+            let (h0, h1) = self.lr_horizon.unwrap_or((begin, target));
+            let remaining = 1.0 - self.steps_trained.saturating_sub(h0) as f64 / (h1 - h0) as f64;
             let lr = match self.cfg.lr_schedule {
                 LrSchedule::Constant => self.cfg.learning_rate,
                 LrSchedule::Linear => self.cfg.learning_rate * remaining.max(0.0),
             };
             let update = self.ppo.update(&self.model, &self.buf, lr, &mut self.rng)?;
             self.net = self.model.to_policy_net()?;
+            self.curve
+                .push((self.steps_trained, self.mean_recent_return()));
             let secs = start.elapsed().as_secs_f64();
             progress.report(&ProgressReport {
                 steps: self.steps_trained,
@@ -345,7 +398,6 @@ impl<E: Env> Trainer<E> {
                 update,
             });
         }
-        progress.finish();
         let seconds = start.elapsed().as_secs_f64();
         let done = self.steps_trained - begin;
         Ok(TrainSummary {
