@@ -11,6 +11,7 @@
 //! The in-process loop and the three services call these same functions, so both produce the
 //! same trajectory bit for bit.
 
+pub mod agent_stage;
 pub mod command;
 pub mod history;
 pub mod kind;
@@ -19,6 +20,7 @@ pub mod observation;
 pub mod reward;
 pub mod settings;
 
+pub use agent_stage::{AgentOutput, AgentStage};
 pub use command::CommandParts;
 pub use kind::ControllerKind;
 pub use mpc_stage::MpcStage;

@@ -31,6 +31,31 @@ impl TrajectoryHash {
         values.iter().for_each(|&v| self.push(v));
     }
 
+    /// Mixes in one control step: the plant's state after the step and the command that led to
+    /// it. The in-process loop and the plant service both call this, in this order of fields,
+    /// so equal hashes mean equal trajectories.
+    pub fn push_step(
+        &mut self,
+        state: &crate::plant::PlantState,
+        command: &crate::control::CommandParts,
+    ) {
+        self.push_all(&[
+            state.time_s,
+            state.x_m,
+            state.y_m,
+            state.yaw_rad,
+            state.steer_rad,
+            state.speed_mps,
+            state.measured_speed_mps,
+            state.accel_mps2,
+            state.distance_m,
+            command.throttle_brake,
+            command.steering_rate_radps,
+            command.a_mpc,
+            command.a_rl,
+        ]);
+    }
+
     /// The hash so far.
     pub fn value(&self) -> u64 {
         self.0
