@@ -19,6 +19,7 @@ pub mod mpc_stage;
 pub mod observation;
 pub mod reward;
 pub mod settings;
+pub mod setup;
 
 pub use agent_stage::{AgentOutput, AgentStage};
 pub use command::CommandParts;
@@ -26,3 +27,4 @@ pub use kind::ControllerKind;
 pub use mpc_stage::MpcStage;
 pub use observation::{Measurement, Observer};
 pub use settings::ControllerSettings;
+pub use setup::{Episode, EpisodeEnd, Setup};
