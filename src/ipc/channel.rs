@@ -283,8 +283,15 @@ impl Waiter {
             ),
         };
         if let Some(spin_end) = spin_end {
+            // Hybrid yields between polls so that a peer sharing this core can run (see the
+            // `wait` module); spin is for isolated cores and only hints the CPU.
+            let yield_while_spinning = self.settings.mode == WaitMode::Hybrid;
             loop {
-                hint::spin_loop();
+                if yield_while_spinning {
+                    std::thread::yield_now();
+                } else {
+                    hint::spin_loop();
+                }
                 if let Some(v) = poll()? {
                     return Ok(Some(v));
                 }

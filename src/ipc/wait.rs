@@ -5,8 +5,12 @@
 //! * `spin`: busy-poll the subscriber until a sample or the deadline. Lowest latency, but one
 //!   core per waiting process is at 100 %: only for isolated cores (the latency harness).
 //!   Publishers of a spin topic do not notify, which saves a system call per hop.
-//! * `hybrid`: spin for a budget (µs), then block like `events`. Catches fast answers at spin
-//!   latency and bounds the CPU burnt on slow ones.
+//! * `hybrid`: poll for a budget (µs), yielding the CPU between polls, then block like
+//!   `events`. Catches fast answers at near-spin latency and bounds the CPU burnt on slow ones.
+//!   The yield matters when there are fewer free cores than busy threads (this 2-core machine
+//!   runs three services): a woken peer often lands on the waker's core, and a pure busy-poll
+//!   there would starve it for the whole budget (measured: ~55 µs per hop with a 50 µs budget,
+//!   ~1 µs with yielding; see `benches/ipc.rs`).
 //!
 //! `events` and `hybrid` endpoints can be mixed on one topic; `spin` cannot be mixed with the
 //! others (its publishers do not notify). The channel layer enforces this with an attribute on
