@@ -258,6 +258,18 @@ fn child_process_entry() {
             std::thread::sleep(Duration::from_secs(60));
             panic!("hold child was not killed");
         }
+        "publish" => {
+            // Publish a state every millisecond until killed.
+            let states = node.publisher::<PlantState>(mode).unwrap();
+            for seq in 0..30_000 {
+                states.send(&mut valid_state(seq)).unwrap();
+                if seq == 0 {
+                    println!("READY");
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            panic!("publish child was not killed");
+        }
         other => panic!("unknown child role {other}"),
     }
 }
@@ -1088,4 +1100,48 @@ fn validation_is_allocation_free() {
         assert!(bad.validate().is_err());
     }
     assert_eq!(allocations() - before, 0);
+}
+
+#[test]
+fn a_subscriber_survives_the_kill_of_its_publisher_and_receives_from_the_replacement() {
+    let fixture = Fixture::new("restart");
+    {
+        let node = fixture.node("ac3-test-mpc");
+        let states = node
+            .subscriber::<PlantState>(WaitSettings::default())
+            .unwrap();
+        let mut last_seq = 0;
+        for round in 0..2 {
+            let mut child = fixture.spawn_child("publish", WaitMode::Events);
+            let _stdout = wait_for_line(&mut child, "READY");
+            // The replacement starts counting at 0 again: forget the old sequence.
+            states.reset_sequence();
+            let mut received = 0;
+            while received < 5 {
+                let state = states
+                    .wait_for(TIMEOUT)
+                    .unwrap()
+                    .unwrap_or_else(|| panic!("round {round}: no state from the publisher"));
+                if received > 0 {
+                    assert!(
+                        state.seq > last_seq,
+                        "round {round}: {} after {last_seq}",
+                        state.seq
+                    );
+                }
+                last_seq = state.seq;
+                received += 1;
+            }
+            child.kill().unwrap();
+            child.wait().unwrap();
+            // The dead publisher's resources are removed (by the next process at its start,
+            // or here explicitly); the subscriber stays usable.
+            node.cleanup_dead_nodes();
+            // A sample the dead publisher delivered before the kill may still be buffered;
+            // a service drops it on reset, as here.
+            let _ = states.try_receive_latest().unwrap();
+        }
+        assert_eq!(states.stats().rejected, 0);
+    }
+    fixture.finish();
 }

@@ -46,7 +46,7 @@ pub use messages::{
     Stage,
 };
 pub use names::{InstanceName, NameError, Topic, TopicNames};
-pub use node::{CleanupReport, IpcNode, IpcSettings};
+pub use node::{CleanupReport, IpcNode, IpcSettings, init_iceoryx2_logging};
 pub use sequence::{SeqEvent, SeqTracker};
 pub use ticker::{TickStats, run_periodic};
 pub use wait::{UnknownWaitMode, WaitMode, WaitSettings};

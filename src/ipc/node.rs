@@ -17,6 +17,13 @@ use super::messages::Message;
 use super::names::InstanceName;
 use super::wait::{WaitMode, WaitSettings};
 
+/// Sets iceoryx2's log level from `IOX2_LOG_LEVEL` or, when unset, to `Error`, so that the
+/// services' stderr carries only ac3mpc's one-line errors (iceoryx2 warns, for example, when it
+/// falls back to its built-in config). Process-wide; call once at start.
+pub fn init_iceoryx2_logging() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}
+
 /// How long the start-up cleanup waits for a dead node that another process is cleaning.
 pub const DEFAULT_CLEANUP_TIMEOUT: Duration = Duration::from_millis(500);
 
