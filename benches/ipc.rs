@@ -213,8 +213,10 @@ fn raw_end<Tx: Message, Rx: Message>(
 
 impl<Tx: Message, Rx: Message> RawEnd<Tx, Rx> {
     fn send(&self, msg: &mut Tx) {
+        // Stamped after the loan, as the channel layer does, so that hops compare like for like.
+        let sample = self.publisher.loan_uninit().unwrap();
         msg.hop_mut().publish_ns = monotonic_ns();
-        self.publisher.send_copy(*msg).unwrap();
+        sample.write_payload(*msg).send().unwrap();
         if let Some(n) = &self.notifier {
             n.notify().unwrap();
         }

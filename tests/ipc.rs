@@ -1145,3 +1145,68 @@ fn a_subscriber_survives_the_kill_of_its_publisher_and_receives_from_the_replace
     }
     fixture.finish();
 }
+
+// ---------------------------------------------------------------------------------------------
+// Fuzzing: validation of arbitrary bytes never panics.
+
+/// Reads a payload from raw bytes, as a receiver would see a corrupted or hostile sample.
+/// Sound for these payloads: they consist of integers and floats only, for which every bit
+/// pattern is a valid value.
+fn from_bytes<M: Message>(bytes: &[u8]) -> M {
+    assert!(bytes.len() >= size_of::<M>());
+    // SAFETY: length checked; `read_unaligned` has no alignment requirement; every bit pattern
+    // is a valid `M` (see above).
+    unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<M>()) }
+}
+
+fn validate_bytes<M: Message>(bytes: &[u8]) -> bool {
+    let msg: M = from_bytes(bytes);
+    let result = msg.validate();
+    if let Err(e) = result {
+        // The error always renders and names a field of this message.
+        assert!(!e.to_string().is_empty());
+        assert!(!e.field().name.is_empty());
+    }
+    result.is_ok()
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(2000))]
+
+    #[test]
+    fn validation_of_arbitrary_bytes_never_panics(
+        bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), size_of::<MpcPlan>())
+    ) {
+        validate_bytes::<PlantState>(&bytes);
+        validate_bytes::<AgentAction>(&bytes);
+        validate_bytes::<MpcPlan>(&bytes);
+        validate_bytes::<Command>(&bytes);
+        validate_bytes::<EpisodeControl>(&bytes);
+        validate_bytes::<RunSummary>(&bytes);
+        let mut name = [0u8; SCENARIO_NAME_LEN];
+        name.copy_from_slice(&bytes[..SCENARIO_NAME_LEN]);
+        let _ = ac3mpc::ipc::messages::scenario_name_str(&name);
+    }
+
+    #[test]
+    fn a_non_finite_value_anywhere_in_a_plant_state_is_rejected(
+        slot in 0usize..(STATE_DIM + 4 + HORIZON_POINTS),
+        bad in proptest::prop_oneof![
+            proptest::strategy::Just(f64::NAN),
+            proptest::strategy::Just(f64::INFINITY),
+            proptest::strategy::Just(f64::NEG_INFINITY),
+        ],
+    ) {
+        let mut state = valid_state(1);
+        match slot {
+            s if s < STATE_DIM => state.state[s] = bad,
+            s if s == STATE_DIM => state.measured_speed_mps = bad,
+            s if s == STATE_DIM + 1 => state.accel_mps2 = bad,
+            s if s == STATE_DIM + 2 => state.distance_m = bad,
+            s if s == STATE_DIM + 3 => state.ref_speed_mps = bad,
+            s => state.ref_speed_horizon_mps[s - STATE_DIM - 4] = bad,
+        }
+        let rejected = matches!(state.validate(), Err(MessageError::NotFinite { .. }));
+        proptest::prop_assert!(rejected);
+    }
+}
