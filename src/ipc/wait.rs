@@ -155,6 +155,29 @@ mod tests {
     }
 
     #[test]
+    fn parses_mode_and_instance_from_the_command_line() {
+        use clap::Parser;
+        #[derive(Debug, Parser)]
+        struct Args {
+            #[arg(long, default_value = "events")]
+            wait: WaitMode,
+            #[arg(long)]
+            instance: crate::ipc::InstanceName,
+        }
+        let args = Args::try_parse_from(["ac3", "--wait", "hybrid", "--instance", "a-1"]).unwrap();
+        assert_eq!(args.wait, WaitMode::Hybrid);
+        assert_eq!(args.instance.as_str(), "a-1");
+        let e = Args::try_parse_from(["ac3", "--wait", "busy", "--instance", "a"]).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("expected one of events, spin, hybrid"),
+            "{e}"
+        );
+        let e = Args::try_parse_from(["ac3", "--instance", "A/B"]).unwrap_err();
+        assert!(e.to_string().contains("[a-z0-9_-]"), "{e}");
+    }
+
+    #[test]
     fn parses_and_validates_settings_from_toml() {
         let s: WaitSettings = crate::config::parse_str(
             "mode = \"hybrid\"\nhybrid_spin_us = 20\n",
