@@ -11,6 +11,7 @@
 //! ```text
 //! cargo bench --bench ipc                       # everything
 //! cargo bench --bench ipc -- --samples 50000 --mode spin --topology processes --layer raw
+//! cargo bench --bench ipc -- --json             # one JSON object per row
 //! ```
 //!
 //! The partner process is this bench binary re-executed with `AC3_IPC_BENCH_CHILD` set.
@@ -347,6 +348,16 @@ fn row(h: &Histogram<u64>) -> String {
     )
 }
 
+fn percentiles_json(h: &Histogram<u64>) -> serde_json::Value {
+    serde_json::json!({
+        "count": h.len(),
+        "p50_us": us(h.value_at_quantile(0.50)),
+        "p99_us": us(h.value_at_quantile(0.99)),
+        "p999_us": us(h.value_at_quantile(0.999)),
+        "max_us": us(h.max()),
+    })
+}
+
 fn main() {
     if let Ok(job) = std::env::var(CHILD_ENV) {
         echo(&Job::decode(&job), || {
@@ -378,7 +389,54 @@ fn main() {
         Some("ac3") => vec![Layer::Ac3],
         Some(other) => panic!("--layer raw|ac3, not {other}"),
     };
+    let json = args.iter().any(|a| a == "--json");
     let prefix = format!("ac3b{}_", std::process::id());
+    if !json {
+        print_header(samples);
+    }
+    let mut n = 0;
+    for &topology in &topologies {
+        for &mode in &modes {
+            for &layer in &layers {
+                n += 1;
+                let job = Job {
+                    instance: format!("bench-{}-{n}", std::process::id()),
+                    prefix: prefix.clone(),
+                    mode,
+                    layer,
+                    count: samples + WARMUP,
+                };
+                let (hops, trips) = run(&job, topology);
+                let topology = match topology {
+                    Topology::Threads => "threads",
+                    Topology::Processes => "processes",
+                };
+                if json {
+                    let record = serde_json::json!({
+                        "layer": layer.name(),
+                        "mode": mode.as_str(),
+                        "topology": topology,
+                        "hop": percentiles_json(&hops),
+                        "round_trip": percentiles_json(&trips),
+                    });
+                    println!("{record}");
+                } else {
+                    println!(
+                        "{:<6} {:<7} {:<9} | {} | {}   (µs)",
+                        layer.name(),
+                        mode.as_str(),
+                        topology,
+                        row(&hops),
+                        row(&trips)
+                    );
+                }
+            }
+        }
+    }
+    remove_domain_counter(&prefix);
+}
+
+fn print_header(samples: u64) {
     println!(
         "ipc latency, {samples} round trips per row after {WARMUP} warm-up, {} cores online",
         std::thread::available_parallelism().map_or(0, |n| n.get())
@@ -397,36 +455,12 @@ fn main() {
         "p99.9",
         "max"
     );
-    let mut n = 0;
-    for &topology in &topologies {
-        for &mode in &modes {
-            for &layer in &layers {
-                n += 1;
-                let job = Job {
-                    instance: format!("bench-{}-{n}", std::process::id()),
-                    prefix: prefix.clone(),
-                    mode,
-                    layer,
-                    count: samples + WARMUP,
-                };
-                let (hops, trips) = run(&job, topology);
-                println!(
-                    "{:<6} {:<7} {:<9} | {} | {}   (µs)",
-                    layer.name(),
-                    mode.as_str(),
-                    match topology {
-                        Topology::Threads => "threads",
-                        Topology::Processes => "processes",
-                    },
-                    row(&hops),
-                    row(&trips)
-                );
-            }
-        }
-    }
+}
+
+fn remove_domain_counter(prefix: &str) {
     // The bench's private iceoryx2 domain keeps one persistent node-counter segment; remove it.
     let settings = IpcSettings::new(InstanceName::new("bench").unwrap(), "ac3-bench")
-        .with_resource_prefix(&prefix)
+        .with_resource_prefix(prefix)
         .unwrap();
     // SAFETY: every process of this private domain (prefix) has exited.
     let _ = unsafe {
