@@ -970,6 +970,27 @@ pub struct RunSummary {
     pub hop: Hop,
 }
 
+impl RunSummary {
+    /// Fills the [`Stage`] row of `latency_ns` at [`PERCENTILES`] (100 = maximum) and its count
+    /// from a histogram of nanosecond latencies.
+    pub fn record_latency(&mut self, stage: Stage, histogram: &hdrhistogram::Histogram<u64>) {
+        let row = stage.to_wire() as usize;
+        for (slot, &p) in self.latency_ns[row].iter_mut().zip(PERCENTILES.iter()) {
+            *slot = if p >= 100.0 {
+                histogram.max()
+            } else {
+                histogram.value_at_percentile(p)
+            };
+        }
+        self.latency_count[row] = histogram.len();
+    }
+
+    /// The scenario name.
+    pub fn scenario_name(&self) -> Result<&str, &'static str> {
+        scenario_name_str(&self.scenario)
+    }
+}
+
 impl Message for RunSummary {
     const TOPIC: Topic = Topic::Summary;
     fn seq(&self) -> u64 {
@@ -1049,6 +1070,28 @@ mod tests {
         }
         assert_eq!(EpisodeCommand::try_from(0), Err(0));
         assert_eq!(Stage::ALL.len(), STAGE_COUNT);
+    }
+
+    #[test]
+    fn summary_takes_percentiles_from_a_histogram() {
+        let mut h = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
+        for v in 1..=10_000u64 {
+            h.record(v * 1000).unwrap();
+        }
+        let mut summary = RunSummary {
+            steps: 10_000,
+            controller: ControllerKind::Ac3Mpc.to_wire(),
+            scenario: scenario_name_bytes("T3_V").unwrap(),
+            ..Default::default()
+        };
+        summary.record_latency(Stage::EndToEnd, &h);
+        let row = summary.latency_ns[Stage::EndToEnd as usize];
+        // hdrhistogram keeps 3 significant digits: p50 of 1..10000 µs is 5000 µs within 0.1 %.
+        assert!(row[0].abs_diff(5_000_000) <= 5_000, "{row:?}");
+        assert_eq!(row[5], h.max());
+        assert!(row.windows(2).all(|w| w[0] <= w[1]));
+        assert_eq!(summary.latency_count[Stage::EndToEnd as usize], 10_000);
+        summary.validate().unwrap();
     }
 
     #[test]

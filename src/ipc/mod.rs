@@ -6,6 +6,11 @@
 //! creates a [`Publisher`] or [`Subscriber`] per topic, and waits for messages in one of three
 //! [`WaitMode`]s. `docs/messages.md` documents the wire layout for clients in other languages.
 //!
+//! Ports use iceoryx2's single-threaded flavour ([`IpcService`]): they are neither `Send` nor
+//! `Sync`, so each thread that talks to other processes opens its own node and ports (the
+//! real-time loop owns its ports; a background training thread exchanges data with it in
+//! memory, not through these ports).
+//!
 //! ```no_run
 //! use std::time::Duration;
 //! use ac3mpc::ipc::{InstanceName, IpcNode, IpcSettings, PlantState, WaitMode, WaitSettings};
