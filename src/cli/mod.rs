@@ -10,6 +10,8 @@ use clap::{Parser, Subcommand};
 use crate::config::{self, ConfigError};
 
 pub mod calibrate;
+pub mod eval;
+pub mod run;
 pub mod sim;
 pub mod solve;
 pub mod terrain;
@@ -39,6 +41,10 @@ pub enum Command {
     Solve(solve::Args),
     /// Train a PPO agent.
     Train(train::Args),
+    /// Evaluate every controller on the scenarios: the paper's Table I and figures.
+    Eval(eval::Args),
+    /// Run one episode on the three services (plant, MPC, agent) over shared memory.
+    Run(run::Args),
 }
 
 /// What every subcommand gets besides its own arguments.
@@ -93,6 +99,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Calibrate(args) => calibrate::run(args, &ctx),
         Command::Solve(args) => solve::run(args, &ctx),
         Command::Train(args) => train::run(args, &ctx),
+        Command::Eval(args) => eval::run(args, &ctx),
+        Command::Run(args) => run::run(args, &ctx),
     }
 }
 
