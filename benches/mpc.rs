@@ -7,7 +7,8 @@
 //! solve of the QP the feedback just solved (timed). Allocations inside `feedback` are counted
 //! with a counting global allocator.
 //!
-//! `cargo bench --bench mpc [-- STEPS]`
+//! `cargo bench --bench mpc [-- STEPS]` (default 2000 steps); `AC3_MPC_TOML=FILE` selects
+//! another settings file.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -68,8 +69,10 @@ fn main() {
         .skip(1)
         .find_map(|a| a.parse().ok())
         .unwrap_or(2000);
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/mpc.toml");
-    let settings = MpcSettings::load(path.as_ref()).expect("configs/mpc.toml");
+    // `AC3_MPC_TOML=FILE` benchmarks another settings file (used to compare solver settings).
+    let path = std::env::var("AC3_MPC_TOML")
+        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/configs/mpc.toml").to_string());
+    let settings = MpcSettings::load(path.as_ref()).expect("MPC settings");
     let n = settings.horizon;
     let ts = settings.ts_s;
     let mut mpc = Mpc::new(&settings, OcpKind::Cooperative).expect("mpc");

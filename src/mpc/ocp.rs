@@ -46,27 +46,25 @@ impl References {
 
 /// Variable and row indices of the QP (and of the NLP it linearises).
 ///
-/// Variables: `[x_0, u_0, x_1, u_1, …, x_{N−1}, u_{N−1}, x_N, σ_1 … σ_N]`, with three slacks
-/// per stage `σ_k = [speed, steering, lateral accel]` (k = 1..=N; stage 0 is fixed by x0).
-/// x0 and λ are parameters: x0 enters `b` through the rows `x_0 = x0`, λ through the
-/// dynamics rows' right-hand side (`∂F/∂λ · Δλ`), so neither changes A.
+/// Variables: `[x_0, u_0, x_1, u_1, …, x_{N−1}, u_{N−1}, x_N, σ_1 … σ_N]`, with one slack σ_k
+/// per stage k = 1..=N (stage 0 is fixed by x0) shared by that stage's soft constraints: the
+/// penalty ρ·Σ_k σ_k is an exact ℓ1-over-stages / ℓ∞-within-a-stage penalty, and sharing keeps
+/// the KKT system small. x0 and λ are parameters: x0 enters `b` through the rows `x_0 = x0`,
+/// λ through the dynamics rows' right-hand side (`∂F/∂λ · Δλ`), so neither changes A.
 ///
 /// Rows (clarabel `A w + s = b`): first the equalities (zero cone): `x_0 = x0` (6), the
-/// dynamics `x_{i+1} = F(x_i, u_i, λ)` (6 per stage); then the inequalities
-/// (nonnegative cone, `A w ≤ b`): 4 input bounds per stage, then 8 rows per stage k = 1..=N:
-/// `v ≥ v_min`, `δ ≤ hi`, `δ ≥ lo`, `a_l ≤ hi`, `a_l ≥ lo` (each relaxed by its slack) and
-/// `σ ≥ 0` (3).
+/// dynamics `x_{i+1} = F(x_i, u_i, λ)` (6 per stage); then the inequalities (nonnegative cone,
+/// `A w ≤ b`): 4 input bounds per stage, then 6 rows per stage k = 1..=N: `v ≥ v_min`,
+/// `δ ≤ hi`, `δ ≥ lo`, `a_l ≤ hi`, `a_l ≥ lo` (each relaxed by σ_k) and `σ_k ≥ 0`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Layout {
     horizon: usize,
 }
 
 /// Rows per stage of the soft state constraints.
-pub const STATE_ROWS: usize = 8;
+pub const STATE_ROWS: usize = 6;
 /// Rows per stage of the input bounds.
 pub const INPUT_ROWS: usize = 4;
-/// Slacks per stage.
-pub const SLACKS: usize = 3;
 
 impl Layout {
     /// The layout for horizon N.
@@ -79,7 +77,7 @@ impl Layout {
     }
     /// Number of QP variables.
     pub fn n_var(&self) -> usize {
-        (NX + NU) * self.horizon + NX + SLACKS * self.horizon
+        (NX + NU) * self.horizon + NX + self.horizon
     }
     /// First index of `x_i`, i in 0..=N.
     pub fn x(&self, i: usize) -> usize {
@@ -89,9 +87,9 @@ impl Layout {
     pub fn u(&self, i: usize) -> usize {
         (NX + NU) * i + NX
     }
-    /// Index of slack j of stage k, k in 1..=N.
-    pub fn slack(&self, k: usize, j: usize) -> usize {
-        (NX + NU) * self.horizon + NX + SLACKS * (k - 1) + j
+    /// Index of the slack of stage k, k in 1..=N.
+    pub fn slack(&self, k: usize) -> usize {
+        (NX + NU) * self.horizon + NX + (k - 1)
     }
     /// Number of equality rows.
     pub fn n_eq(&self) -> usize {
@@ -117,7 +115,7 @@ impl Layout {
     pub fn row_input(&self, i: usize, j: usize) -> usize {
         self.n_eq() + INPUT_ROWS * i + j
     }
-    /// Row j (0..8) of the soft state constraints of stage k (1..=N).
+    /// Row j (0..6) of the soft state constraints of stage k (1..=N).
     pub fn row_state(&self, k: usize, j: usize) -> usize {
         self.n_eq() + INPUT_ROWS * self.horizon + STATE_ROWS * (k - 1) + j
     }
@@ -248,22 +246,22 @@ impl Ocp {
         let l = &self.layout;
         let mut slack = 0.0;
         for k in 1..=l.horizon {
-            for j in 0..SLACKS {
-                slack += w[l.slack(k, j)];
-            }
+            slack += w[l.slack(k)];
         }
         self.tracking_cost(w, x_ref, u_ref) + self.slack_penalty * slack
     }
 
-    /// The smallest slacks that make stage k's soft constraints hold at state x.
-    pub fn minimal_slacks(&self, x: &State) -> [f64; SLACKS] {
+    /// The smallest slack that makes a stage's soft constraints hold at state x: its largest
+    /// violation, 0 when every soft constraint holds.
+    pub fn minimal_slack(&self, x: &State) -> f64 {
         let b = &self.bounds;
         let al = self.rk4.model().lateral_accel(x);
-        [
-            (b.v_min - x[V]).max(0.0),
-            (x[DELTA] - b.delta[1]).max(b.delta[0] - x[DELTA]).max(0.0),
-            (al - b.lat_accel[1]).max(b.lat_accel[0] - al).max(0.0),
-        ]
+        (b.v_min - x[V])
+            .max(x[DELTA] - b.delta[1])
+            .max(b.delta[0] - x[DELTA])
+            .max(al - b.lat_accel[1])
+            .max(b.lat_accel[0] - al)
+            .max(0.0)
     }
 
     /// The NLP constraints `c(w)` in QP row order: rows `0..n_eq` must be 0, the rest ≤ 0.
@@ -290,16 +288,14 @@ impl Ocp {
         }
         for k in 1..=n {
             let x = l.state(w, k);
-            let s = [w[l.slack(k, 0)], w[l.slack(k, 1)], w[l.slack(k, 2)]];
+            let s = w[l.slack(k)];
             let al = self.rk4.model().lateral_accel(&x);
-            out[l.row_state(k, 0)] = b.v_min - x[V] - s[0];
-            out[l.row_state(k, 1)] = x[DELTA] - b.delta[1] - s[1];
-            out[l.row_state(k, 2)] = b.delta[0] - x[DELTA] - s[1];
-            out[l.row_state(k, 3)] = al - b.lat_accel[1] - s[2];
-            out[l.row_state(k, 4)] = b.lat_accel[0] - al - s[2];
-            for j in 0..SLACKS {
-                out[l.row_state(k, 5 + j)] = -s[j];
-            }
+            out[l.row_state(k, 0)] = b.v_min - x[V] - s;
+            out[l.row_state(k, 1)] = x[DELTA] - b.delta[1] - s;
+            out[l.row_state(k, 2)] = b.delta[0] - x[DELTA] - s;
+            out[l.row_state(k, 3)] = al - b.lat_accel[1] - s;
+            out[l.row_state(k, 4)] = b.lat_accel[0] - al - s;
+            out[l.row_state(k, 5)] = -s;
         }
     }
 }

@@ -14,7 +14,7 @@
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::SupportedConeT;
 
-use crate::mpc::ocp::{INPUT_ROWS, Layout, Ocp, SLACKS, STATE_ROWS};
+use crate::mpc::ocp::{INPUT_ROWS, Layout, Ocp, STATE_ROWS};
 use crate::vehicle::{A_MPC, DELTA, Input, NU, NX, OMEGA, Rk4, State, StepSensitivity, V};
 
 /// Collects `(row, col)` entries and compresses them to CSC, remembering where each went.
@@ -145,25 +145,23 @@ impl QpData {
         let mut lat_ids = Vec::with_capacity(n);
         for k in 1..=n {
             let (xv, xd) = (l.x(k) + V, l.x(k) + DELTA);
-            let s = |j| l.slack(k, j);
+            let s = l.slack(k);
             pb.push(l.row_state(k, 0), xv, -1.0);
-            pb.push(l.row_state(k, 0), s(0), -1.0);
+            pb.push(l.row_state(k, 0), s, -1.0);
             pb.push(l.row_state(k, 1), xd, 1.0);
-            pb.push(l.row_state(k, 1), s(1), -1.0);
+            pb.push(l.row_state(k, 1), s, -1.0);
             pb.push(l.row_state(k, 2), xd, -1.0);
-            pb.push(l.row_state(k, 2), s(1), -1.0);
+            pb.push(l.row_state(k, 2), s, -1.0);
             let upper_v = pb.push(l.row_state(k, 3), xv, 0.0);
             let upper_delta = pb.push(l.row_state(k, 3), xd, 0.0);
-            pb.push(l.row_state(k, 3), s(2), -1.0);
+            pb.push(l.row_state(k, 3), s, -1.0);
             let lower_v = pb.push(l.row_state(k, 4), xv, 0.0);
             let lower_delta = pb.push(l.row_state(k, 4), xd, 0.0);
-            pb.push(l.row_state(k, 4), s(2), -1.0);
-            for j in 0..SLACKS {
-                pb.push(l.row_state(k, 5 + j), s(j), -1.0);
-            }
+            pb.push(l.row_state(k, 4), s, -1.0);
+            pb.push(l.row_state(k, 5), l.slack(k), -1.0);
             lat_ids.push((upper_v, upper_delta, lower_v, lower_delta));
         }
-        debug_assert_eq!(STATE_ROWS, 5 + SLACKS);
+        debug_assert_eq!(STATE_ROWS, 6);
         debug_assert_eq!(INPUT_ROWS, 4);
         let (a, position) = pb.compress(l.n_rows(), l.n_var());
         let dynamics = dyn_ids
@@ -332,9 +330,7 @@ impl QpData {
             }
         }
         for k in 1..=n {
-            for j in 0..SLACKS {
-                self.q[l.slack(k, j)] = ocp.slack_penalty;
-            }
+            self.q[l.slack(k)] = ocp.slack_penalty;
         }
     }
 }

@@ -12,7 +12,7 @@ use clarabel::solver::{
 };
 
 use crate::config::ConfigError;
-use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, SLACKS};
+use crate::mpc::ocp::{Layout, Ocp, OcpKind, References};
 use crate::mpc::qp::QpData;
 use crate::mpc::settings::{MpcSettings, SolveMode};
 use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, State, V};
@@ -321,10 +321,7 @@ impl Mpc {
                 let u = [hold, 0.0];
                 self.guess[l.u(i)..l.u(i) + NU].copy_from_slice(&u);
                 x = self.ocp.rk4.step(&x, &u, lambda);
-                let s = self.ocp.minimal_slacks(&x);
-                for (j, sj) in s.iter().enumerate() {
-                    self.guess[l.slack(i + 1, j)] = *sj;
-                }
+                self.guess[l.slack(i + 1)] = self.ocp.minimal_slack(&x);
             }
         }
         self.guess_lambda = lambda;
@@ -558,10 +555,9 @@ impl Mpc {
                 self.solution.a_mpc[i] = u[A_MPC];
             }
             if i > 0 {
-                for s in self.ocp.minimal_slacks(&x) {
-                    penalty += s;
-                    max_slack = max_slack.max(s);
-                }
+                let s = self.ocp.minimal_slack(&x);
+                penalty += s;
+                max_slack = max_slack.max(s);
             }
         }
         self.solution.u0 = self.solution.u[0];
@@ -611,12 +607,7 @@ fn shift(ocp: &Ocp, last: &[f64], lambda: f64, guess: &mut [f64]) {
     guess[l.x(n)..l.x(n) + NX].copy_from_slice(&x_end);
     for k in 1..=n {
         let src = (k + 1).min(n);
-        for j in 0..SLACKS {
-            guess[l.slack(k, j)] = last[l.slack(src, j)];
-        }
+        guess[l.slack(k)] = last[l.slack(src)];
     }
-    let s = ocp.minimal_slacks(&x_end);
-    for (j, sj) in s.iter().enumerate() {
-        guess[l.slack(n, j)] = *sj;
-    }
+    guess[l.slack(n)] = ocp.minimal_slack(&x_end);
 }
