@@ -45,6 +45,34 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// CPU time of the calling thread (ns), which excludes time the thread spent preempted: on a
+/// shared machine it shows the work per step separately from the scheduler's noise.
+#[cfg(target_os = "linux")]
+fn thread_cpu_ns() -> u64 {
+    #[repr(C)]
+    struct Timespec {
+        tv_sec: i64,
+        tv_nsec: i64,
+    }
+    unsafe extern "C" {
+        fn clock_gettime(clock: i32, ts: *mut Timespec) -> i32;
+    }
+    const CLOCK_THREAD_CPUTIME_ID: i32 = 3;
+    let mut ts = Timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; the clock id is a Linux constant.
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID)");
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+#[cfg(not(target_os = "linux"))]
+fn thread_cpu_ns() -> u64 {
+    0
+}
+
 fn v_ref(t_s: f64) -> f64 {
     6.0 + 3.0 * (0.4 * t_s).sin()
 }
@@ -72,7 +100,11 @@ fn main() {
     // `AC3_MPC_TOML=FILE` benchmarks another settings file (used to compare solver settings).
     let path = std::env::var("AC3_MPC_TOML")
         .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/configs/mpc.toml").to_string());
-    let settings = MpcSettings::load(path.as_ref()).expect("MPC settings");
+    let mut settings = MpcSettings::load(path.as_ref()).expect("MPC settings");
+    // On a shared machine a preempted solve can exceed the real-time budget; here that must
+    // be measured, not turned into a fallback, so the budget is lifted and overruns counted.
+    let budget_s = settings.solver.time_budget_s;
+    settings.solver.time_budget_s = 1.0;
     let n = settings.horizon;
     let ts = settings.ts_s;
     let mut mpc = Mpc::new(&settings, OcpKind::Cooperative).expect("mpc");
@@ -90,11 +122,14 @@ fn main() {
     let mut feedback = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
     let mut one_shot = feedback.clone();
     let mut one_shot_default = feedback.clone();
+    let mut feedback_cpu = feedback.clone();
+    let mut one_shot_cpu = feedback.clone();
     let mut prepare = feedback.clone();
     let mut sqp = feedback.clone();
     let mut fb_iters = Vec::with_capacity(steps);
     let mut os_iters = Vec::with_capacity(steps);
     let mut allocs_feedback = 0u64;
+    let mut overruns = 0u64;
     let mut max_u_diff: f64 = 0.0;
     let mut max_u_diff_default: f64 = 0.0;
 
@@ -116,15 +151,18 @@ fn main() {
 
         ALLOCS.store(0, Ordering::Relaxed);
         COUNTING.store(true, Ordering::Relaxed);
+        let c0 = thread_cpu_ns();
         let t0 = Instant::now();
         let sol = mpc.feedback(&x, lambda);
         let t_fb = t0.elapsed();
+        let c_fb = thread_cpu_ns() - c0;
         COUNTING.store(false, Ordering::Relaxed);
         let u0 = sol.u0;
         let fb_it = sol.qp_iterations;
         assert!(!sol.status.is_fallback(), "step {k}: {:?}", sol.status);
 
         let qp = mpc.qp();
+        let c0 = thread_cpu_ns();
         let t0 = Instant::now();
         let mut fresh = DefaultSolver::new(
             qp.p(),
@@ -137,6 +175,7 @@ fn main() {
         .unwrap();
         fresh.solve();
         let t_os = t0.elapsed();
+        let c_os = thread_cpu_ns() - c0;
         assert_eq!(fresh.solution.status, SolverStatus::Solved);
         let l = mpc.layout();
         max_u_diff = max_u_diff.max((fresh.solution.x[l.u(0)] - u0[0]).abs());
@@ -157,8 +196,13 @@ fn main() {
             max_u_diff_default.max((fresh_default.solution.x[l.u(0)] - u0[0]).abs());
 
         if k >= warmup {
+            if t_fb.as_secs_f64() > budget_s {
+                overruns += 1;
+            }
             allocs_feedback += ALLOCS.load(Ordering::Relaxed);
             feedback.record(t_fb.as_nanos() as u64).unwrap();
+            feedback_cpu.saturating_record(c_fb.max(1));
+            one_shot_cpu.saturating_record(c_os.max(1));
             one_shot.record(t_os.as_nanos() as u64).unwrap();
             one_shot_default
                 .record(t_os_default.as_nanos() as u64)
@@ -168,6 +212,50 @@ fn main() {
             os_iters.push(fresh.solution.iterations);
         }
         x = mpc.ocp().rk4.step(&x, &u0, lambda);
+    }
+
+    // The identical problem solved repeatedly from the same initial guess (what `ac3 solve
+    // --repeat` measures): the example problem of configs/problems/example.json.
+    let mut same_fb = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
+    let mut same_fb_cpu = same_fb.clone();
+    let mut same_os = same_fb.clone();
+    let mut same_iters = 0;
+    {
+        let mut example = settings.clone();
+        example.bounds.lat_accel = [-3.0, 3.0];
+        let mut mpc = Mpc::new(&example, OcpKind::Cooperative).unwrap();
+        let x0 = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
+        let lambda = 0.02;
+        let refs = References::constant(n, 5.0);
+        for k in 0..steps + warmup {
+            mpc.reset_guess(&x0, lambda);
+            mpc.prepare(&refs).unwrap();
+            let c0 = thread_cpu_ns();
+            let t0 = Instant::now();
+            let sol = mpc.feedback(&x0, lambda);
+            let t_fb = t0.elapsed();
+            let c_fb = thread_cpu_ns() - c0;
+            assert!(!sol.status.is_fallback());
+            same_iters = sol.qp_iterations;
+            let qp = mpc.qp();
+            let t0 = Instant::now();
+            let mut fresh = DefaultSolver::new(
+                qp.p(),
+                qp.q(),
+                qp.a(),
+                qp.b(),
+                &qp.cones(),
+                clarabel_settings(&example),
+            )
+            .unwrap();
+            fresh.solve();
+            let t_os = t0.elapsed();
+            if k >= warmup {
+                same_fb.record(t_fb.as_nanos() as u64).unwrap();
+                same_fb_cpu.saturating_record(c_fb.max(1));
+                same_os.record(t_os.as_nanos() as u64).unwrap();
+            }
+        }
     }
 
     // Full SQP on the same scenario, separately (offline mode).
@@ -193,6 +281,20 @@ fn main() {
         x = mpc_sqp.ocp().rk4.step(&x, &u0, lambda);
     }
 
+    println!(
+        "identical example problem, {steps} repetitions ({same_iters} interior-point iterations each):"
+    );
+    report("  RTI feedback", &same_fb);
+    report("  RTI feedback, thread CPU time", &same_fb_cpu);
+    report("  one-shot setup+solve, same settings", &same_os);
+    println!(
+        "  ratios: one-shot / feedback p50 = {:.2}; feedback p99 / p50 = {:.2} (wall), {:.2} (CPU); 20 ms / feedback p50 = {:.0}",
+        us(&same_os, 0.5) / us(&same_fb, 0.5),
+        us(&same_fb, 0.99) / us(&same_fb, 0.5),
+        us(&same_fb_cpu, 0.99) / us(&same_fb_cpu, 0.5),
+        20_000.0 / us(&same_fb, 0.5)
+    );
+    println!("closed loop:");
     let mean = |v: &[u32]| v.iter().map(|&i| i as f64).sum::<f64>() / v.len() as f64;
     let layout = mpc.layout();
     println!(
@@ -210,6 +312,8 @@ fn main() {
     report("one-shot setup+solve, same settings", &one_shot);
     report("one-shot setup+solve, clarabel defaults", &one_shot_default);
     report("SQP to convergence", &sqp);
+    report("RTI feedback, thread CPU time", &feedback_cpu);
+    report("one-shot same settings, CPU time", &one_shot_cpu);
     println!(
         "interior-point iterations: feedback mean {:.2} (max {}), one-shot mean {:.2}; SQP mean {:.2} QPs per solve",
         mean(&fb_iters),
@@ -220,9 +324,18 @@ fn main() {
     println!(
         "max |a_mpc0 feedback - one-shot| = {max_u_diff:.2e} (same settings), {max_u_diff_default:.2e} (clarabel defaults, tolerance 1e-8)"
     );
+    println!("feedback phases over the {budget_s} s budget of the shipped settings: {overruns}");
     println!(
         "allocations in the feedback phase: {allocs_feedback} over {steps} steps ({:.2} per step)",
         allocs_feedback as f64 / steps as f64
+    );
+    let mut sorted = fb_iters.clone();
+    sorted.sort_unstable();
+    println!(
+        "feedback interior-point iterations: p50 {}, p99 {}, max {}",
+        sorted[sorted.len() / 2],
+        sorted[(sorted.len() * 99) / 100],
+        sorted[sorted.len() - 1]
     );
     let p50 = us(&feedback, 0.5);
     println!(
@@ -231,5 +344,12 @@ fn main() {
         us(&one_shot_default, 0.5) / p50,
         us(&feedback, 0.99) / p50,
         20_000.0 / p50
+    );
+    let cpu50 = us(&feedback_cpu, 0.5);
+    println!(
+        "CPU-time ratios: one-shot / feedback p50 = {:.2}, feedback p99 / p50 = {:.2}, 20 ms / feedback p50 = {:.0}",
+        us(&one_shot_cpu, 0.5) / cpu50,
+        us(&feedback_cpu, 0.99) / cpu50,
+        20_000.0 / cpu50
     );
 }
