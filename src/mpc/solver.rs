@@ -334,6 +334,10 @@ impl Mpc {
     /// state arrives. Bounded work, no allocation.
     pub fn prepare(&mut self, refs: &References) -> Result<(), MpcError> {
         self.set_references(refs)?;
+        self.shift_and_linearise()
+    }
+
+    fn shift_and_linearise(&mut self) -> Result<(), MpcError> {
         if self.fresh {
             shift(&self.ocp, &self.last, self.last_lambda, &mut self.guess);
             self.guess_lambda = self.last_lambda;
@@ -375,11 +379,12 @@ impl Mpc {
     }
 
     /// RTI feedback phase: insert the measured state `x0` (with `x0[5] = a_rl[0]` from the
-    /// agent) and the agent's rate λ, solve the prepared QP and return the plan. If the
-    /// preparation was skipped it is done here (same work, just later).
+    /// agent) and the agent's rate λ, solve the prepared QP and return the plan. If
+    /// [`Mpc::prepare`] was not called since the last feedback, it is done here with the last
+    /// references (same work, inside the feedback phase).
     pub fn feedback(&mut self, x0: &State, lambda: f64) -> &Solution {
         let start = Instant::now();
-        if !self.prepared && self.linearise_guess().is_err() {
+        if !self.prepared && self.shift_and_linearise().is_err() {
             self.fallback(SolveStatus::QpFailed(QpFailure::DataUpdate), start);
             return &self.solution;
         }
