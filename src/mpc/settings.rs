@@ -78,6 +78,9 @@ pub struct SolverSettings {
     /// Ruiz equilibration of the QP data (computed once at construction, reused by every data
     /// update). Default true: measured fewer interior-point iterations (see docs/mpc.md).
     pub equilibrate: bool,
+    /// Speed (m/s) of the straight-driving operating point the QP is built on at construction,
+    /// which fixes the equilibration scaling for the controller's life. Default 5.
+    pub scaling_speed_mps: f64,
 }
 
 impl Default for SolverSettings {
@@ -91,6 +94,7 @@ impl Default for SolverSettings {
             time_budget_s: 0.02,
             qp_refinement_steps: 0,
             equilibrate: true,
+            scaling_speed_mps: 5.0,
         }
     }
 }

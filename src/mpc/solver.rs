@@ -226,9 +226,17 @@ impl Mpc {
         let mut u_ref = vec![[0.0; NU]; n];
         ocp.references(&refs, &[0.0; NX], 0.0, &mut x_ref, &mut u_ref);
         mpc_qp.set_linear_cost(&ocp, &x_ref, &u_ref);
-        let guess = vec![0.0; layout.n_var()];
+        // clarabel equilibrates once, on the data it is built with, and reuses that scaling for
+        // every update: build it on a representative operating point (straight driving at
+        // `scaling_speed_mps`) rather than on the all-zero guess, where many Jacobian entries
+        // vanish. Measured: fewer and less variable interior-point iterations (docs/mpc.md).
+        let mut guess = vec![0.0; layout.n_var()];
+        for i in 0..=n {
+            guess[layout.x(i) + V] = settings.solver.scaling_speed_mps;
+        }
         let mut constraint = vec![0.0; layout.n_rows()];
         linearise(&ocp, &mut mpc_qp, &guess, 0.0, &mut constraint);
+        guess.fill(0.0);
         let solver = DefaultSolver::new(
             mpc_qp.p(),
             mpc_qp.q(),
@@ -258,7 +266,7 @@ impl Mpc {
             u_ref,
             solution: Solution::new(n),
             fresh: false,
-            prepared: true,
+            prepared: false,
         })
     }
 
