@@ -469,6 +469,36 @@ fn rti_closed_loop_cost_is_within_one_percent_of_sqp() {
     );
 }
 
+#[test]
+fn closed_loop_steers_back_onto_the_path_within_the_bounds() {
+    let s = settings();
+    let mut mpc = Mpc::new(&s, OcpKind::Vanilla).unwrap();
+    let rk4 = mpc.ocp().rk4;
+    let refs = References::constant(s.horizon, 5.0);
+    let mut x: State = [0.0, 1.5, 0.0, 0.0, 5.0, 0.0];
+    mpc.reset_guess(&x, 0.0);
+    for k in 0..150 {
+        let sol = mpc.step(&refs, &x, 0.0);
+        assert!(!sol.status.is_fallback(), "step {k}: {:?}", sol.status);
+        let u = sol.u0;
+        assert!(u[OMEGA].abs() <= s.bounds.omega[1] + 1e-6);
+        x = rk4.step(&x, &u, 0.0);
+        assert!(
+            x[DELTA].abs() <= s.bounds.delta[1] + 1e-3,
+            "step {k}: δ = {}",
+            x[DELTA]
+        );
+        let al = rk4.model().lateral_accel(&x);
+        assert!(
+            al.abs() <= s.bounds.lat_accel[1] + 1e-2,
+            "step {k}: a_l = {al}"
+        );
+    }
+    assert!(x[1].abs() < 0.02, "lateral offset {} m after 15 s", x[1]);
+    assert!(x[2].abs() < 0.01, "heading {} rad after 15 s", x[2]);
+    assert!((x[V] - 5.0).abs() < 1e-3);
+}
+
 // ---------------------------------------------------------------------------------------------
 // Cooperative compensation.
 
