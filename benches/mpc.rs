@@ -296,16 +296,6 @@ fn main() {
     );
     println!("closed loop:");
     let mean = |v: &[u32]| v.iter().map(|&i| i as f64).sum::<f64>() / v.len() as f64;
-    let layout = mpc.layout();
-    println!(
-        "ac3mpc MPC benchmark: N = {n}, {} variables, {} rows ({} eq), nnz(A) = {}, qp_tolerance = {:e}, equilibrate = {}",
-        layout.n_var(),
-        layout.n_rows(),
-        layout.n_eq(),
-        mpc.qp().a().nzval.len(),
-        settings.solver.qp_tolerance,
-        settings.solver.equilibrate
-    );
     println!("closed loop, {steps} control steps after {warmup} warm-up steps");
     report("RTI prepare (untimed in loop)", &prepare);
     report("RTI feedback (update + solve)", &feedback);
