@@ -281,6 +281,16 @@ fn main() {
         x = mpc_sqp.ocp().rk4.step(&x, &u0, lambda);
     }
 
+    let layout = mpc.layout();
+    println!(
+        "ac3mpc MPC benchmark: N = {n}, {} variables, {} rows ({} eq), nnz(A) = {}, qp_tolerance = {:e}, equilibrate = {}",
+        layout.n_var(),
+        layout.n_rows(),
+        layout.n_eq(),
+        mpc.qp().a().nzval.len(),
+        settings.solver.qp_tolerance,
+        settings.solver.equilibrate
+    );
     println!(
         "identical example problem, {steps} repetitions ({same_iters} interior-point iterations each):"
     );
