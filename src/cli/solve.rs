@@ -259,13 +259,14 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             "max": histogram.max() as f64 / 1000.0,
         });
     }
+    let mut text = String::new();
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&out).expect("JSON output serialises")
-        );
+        text.push_str(&serde_json::to_string_pretty(&out).expect("JSON output serialises"));
+        text.push('\n');
     } else {
-        println!(
+        use std::fmt::Write as _;
+        let _ = writeln!(
+            text,
             "status {}  cost {:.6}  u0 = [a_mpc {:.6}, omega {:.6} rad/s]  iterations {} (QP iterations {})  solve {:.1} us",
             solution.status.as_str(),
             solution.cost,
@@ -280,9 +281,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             .iter()
             .map(|v| format!("{v:.3}"))
             .collect();
-        println!("predicted speed (m/s): {}", speeds.join(" "));
+        let _ = writeln!(text, "predicted speed (m/s): {}", speeds.join(" "));
         if args.repeat.is_some() {
-            println!(
+            let _ = writeln!(
+                text,
                 "solve_us over {repeat} solves: p50 {:.1}  p99 {:.1}  p999 {:.1}  max {:.1}",
                 percentile(0.5),
                 percentile(0.99),
@@ -291,6 +293,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             );
         }
     }
+    write_stdout(&text)?;
     if solution.status.is_fallback() {
         return Err(CliError::Failed(format!(
             "solve failed: {} (the plan printed is the initial guess)",
@@ -298,6 +301,17 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         )));
     }
     Ok(())
+}
+
+/// Writes the output; a closed pipe (`ac3 solve … | head`) ends the command quietly.
+fn write_stdout(text: &str) -> Result<(), CliError> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        Err(e) => Err(CliError::Failed(format!("cannot write the output: {e}"))),
+    }
 }
 
 #[cfg(test)]
