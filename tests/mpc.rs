@@ -160,9 +160,11 @@ fn sqp_converges_to_a_kkt_point_of_the_nlp() {
     assert_eq!(status, SolveStatus::Solved);
     assert!(mpc.solution().iterations >= 2);
 
+    // The NLP as the solver sees it: positions relative to the solver frame.
+    let x0 = mpc.to_solver_frame(&x0);
     let w = mpc.last_variables().to_vec();
     let z = mpc.qp_duals().to_vec();
-    let (x_ref, u_ref) = (mpc.x_ref().to_vec(), mpc.u_ref().to_vec());
+    let (x_ref, u_ref) = (mpc.x_ref_solver_frame().to_vec(), mpc.u_ref().to_vec());
     let l = *mpc.layout();
     let rows = l.n_rows();
 
@@ -216,6 +218,8 @@ fn qp_data_equals_the_linearisation_of_the_nlp() {
     mpc.reset_guess(&x0, lambda);
     mpc.prepare(&refs).unwrap();
     mpc.feedback(&x0, lambda);
+    let x0_world = x0;
+    let x0 = mpc.to_solver_frame(&x0_world);
     let w_bar = mpc.linearisation_point().to_vec();
     let qp = mpc.qp();
     let l = *mpc.layout();
@@ -246,7 +250,7 @@ fn qp_data_equals_the_linearisation_of_the_nlp() {
         );
     }
     // P w̄ + q = ∇(J + ρΣσ) at w̄ (the cost is exactly quadratic, so also its Hessian is P).
-    let (x_ref, u_ref) = (mpc.x_ref().to_vec(), mpc.u_ref().to_vec());
+    let (x_ref, u_ref) = (mpc.x_ref_solver_frame().to_vec(), mpc.u_ref().to_vec());
     let grad = gradient(|w| mpc.ocp().objective(w, &x_ref, &u_ref), &w_bar);
     let p = dense(qp.p());
     for j in 0..l.n_var() {
@@ -261,10 +265,11 @@ fn qp_data_equals_the_linearisation_of_the_nlp() {
 
     // λ enters b to first order: with λ ≠ λ̄ the dynamics rows differ from the exact
     // expansion only at second order in λ − λ̄.
-    mpc.reset_guess(&x0, lambda);
+    mpc.reset_guess(&x0_world, lambda);
     mpc.prepare(&refs).unwrap();
     let lambda2 = lambda + 1e-3;
-    mpc.feedback(&x0, lambda2);
+    mpc.feedback(&x0_world, lambda2);
+    assert_eq!(mpc.to_solver_frame(&x0_world), x0);
     mpc.ocp().constraints(&w_bar, &x0, lambda2, &mut c);
     let b = mpc.qp().b();
     for i in 0..l.n_eq() {
@@ -326,12 +331,51 @@ fn sqp_solution_matches_its_own_rk4_rollout_and_respects_the_bounds() {
     // With every slack zero the reported cost is J.
     let j = mpc
         .ocp()
-        .tracking_cost(mpc.last_variables(), mpc.x_ref(), mpc.u_ref());
+        .tracking_cost(mpc.last_variables(), mpc.x_ref_solver_frame(), mpc.u_ref());
     assert!(
         (sol.cost - j).abs() <= 1e-9 * j,
         "cost {} vs J {j}",
         sol.cost
     );
+}
+
+#[test]
+fn the_solution_does_not_depend_on_where_the_vehicle_is() {
+    // The OCP is translation invariant; the solver frame keeps the numbers small, so a vehicle
+    // 10 km from the world origin gets the same plan (to round-off) as one at the origin.
+    let s = settings();
+    let refs_at = |origin: [f64; 2]| {
+        let mut r = References::constant(s.horizon, 6.0);
+        r.path.origin_m = origin;
+        r
+    };
+    let near: State = [0.0, 0.4, 0.05, 0.0, 4.0, 0.1];
+    let mut far = near;
+    far[0] += 10_000.0;
+    far[1] -= 7_000.0;
+    let mut plans = Vec::new();
+    for (x0, origin) in [(near, [0.0, 0.0]), (far, [10_000.0, -7_000.0])] {
+        let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+        mpc.reset_guess(&x0, 0.02);
+        let mut x = x0;
+        for _ in 0..5 {
+            let u = mpc.step(&refs_at(origin), &x, 0.02).u0;
+            x = mpc.ocp().rk4.step(&x, &u, 0.02);
+        }
+        let sol = mpc.solution().clone();
+        assert_eq!(sol.status, SolveStatus::Solved);
+        plans.push((sol, origin));
+    }
+    let ((a, _), (b, ob)) = (&plans[0], &plans[1]);
+    for i in 0..s.horizon {
+        for j in 0..2 {
+            assert!((a.u()[i][j] - b.u()[i][j]).abs() < 1e-6, "u[{i}][{j}]");
+        }
+    }
+    for i in 0..=s.horizon {
+        assert!((a.x()[i][0] + ob[0] - b.x()[i][0]).abs() < 1e-6);
+        assert!((a.x()[i][1] + ob[1] - b.x()[i][1]).abs() < 1e-6);
+    }
 }
 
 #[test]
@@ -354,7 +398,7 @@ fn soft_constraints_keep_an_infeasible_start_solvable() {
     );
     let j = mpc
         .ocp()
-        .tracking_cost(mpc.last_variables(), mpc.x_ref(), mpc.u_ref());
+        .tracking_cost(mpc.last_variables(), mpc.x_ref_solver_frame(), mpc.u_ref());
     assert!(sol.cost > j);
     assert!(sol.x().iter().flatten().all(|v| v.is_finite()));
 }
@@ -573,8 +617,14 @@ fn failures_return_a_status_and_the_shifted_previous_plan() {
         .feedback(&[f64::NAN, 0.0, 0.0, 0.0, 2.0, 0.0], 0.0)
         .clone();
     assert_eq!(bad.status, SolveStatus::InvalidInput);
+    // Equal up to the round-off of moving the solver frame (positions are re-centred).
     for i in 0..s.horizon {
-        assert_eq!(bad.x()[i], prev.x()[i + 1]);
+        for j in 0..NX {
+            assert!(
+                (bad.x()[i][j] - prev.x()[i + 1][j]).abs() <= 1e-12,
+                "x[{i}][{j}]"
+            );
+        }
         assert_eq!(bad.u()[i], prev.u()[(i + 1).min(s.horizon - 1)]);
     }
     assert_eq!(bad.u0, prev.u()[1]);

@@ -189,7 +189,8 @@ impl Ocp {
     /// nominal model (v̇ = 0), so tracking a constant reference costs nothing at steady state.
     pub fn references(
         &self,
-        refs: &References,
+        v_ref_mps: &[f64],
+        path: &StraightPath,
         x0: &State,
         lambda: f64,
         x_ref: &mut [State],
@@ -197,20 +198,20 @@ impl Ocp {
     ) {
         let n = self.layout.horizon;
         let ts = self.rk4.ts_s();
-        let (c, s) = (refs.path.heading_rad.cos(), refs.path.heading_rad.sin());
-        let [ox, oy] = refs.path.origin_m;
+        let (c, s) = (path.heading_rad.cos(), path.heading_rad.sin());
+        let [ox, oy] = path.origin_m;
         let mut along = (x0[SX] - ox) * c + (x0[SY] - oy) * s;
         for i in 0..=n {
             let a_rl = x0[A_RL] + lambda * ts * i as f64;
             x_ref[i] = [
                 ox + along * c,
                 oy + along * s,
-                refs.path.heading_rad,
+                path.heading_rad,
                 0.0,
-                refs.v_ref_mps[i],
+                v_ref_mps[i],
                 a_rl,
             ];
-            along += refs.v_ref_mps[i] * ts;
+            along += v_ref_mps[i] * ts;
             if i < n {
                 let hold = x0[A_RL] + lambda * ts * (i as f64 + 0.5);
                 u_ref[i] = [hold, 0.0];

@@ -12,10 +12,10 @@ use clarabel::solver::{
 };
 
 use crate::config::ConfigError;
-use crate::mpc::ocp::{Layout, Ocp, OcpKind, References};
+use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, StraightPath};
 use crate::mpc::qp::QpData;
 use crate::mpc::settings::{MpcSettings, SolveMode};
-use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, State, V};
+use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, SX, SY, State, V};
 
 /// A controller that could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -164,16 +164,23 @@ pub struct Mpc {
     qp: QpData,
     solver: DefaultSolver<f64>,
     refs: References,
-    /// The linearisation point w̄ (the shifted previous solution in RTI).
+    /// World position (m) of the solver frame's origin. The OCP is translation invariant;
+    /// solving it in a frame centred on the vehicle keeps the QP data small and clarabel's
+    /// relative tolerances meaningful wherever the vehicle is in the world.
+    origin: [f64; 2],
+    /// The linearisation point w̄ (the shifted previous solution in RTI), solver frame.
     guess: Vec<f64>,
     /// The λ̄ of the linearisation point (the previous step's λ in RTI).
     guess_lambda: f64,
     /// The λ of the last solution.
     last_lambda: f64,
-    /// The last solution's variable vector.
+    /// The last solution's variable vector, solver frame.
     last: Vec<f64>,
     /// Scratch for the NLP constraint values.
     constraint: Vec<f64>,
+    /// χ in the solver frame.
+    x_ref_local: Vec<State>,
+    /// χ in the world frame.
     x_ref: Vec<State>,
     u_ref: Vec<Input>,
     solution: Solution,
@@ -224,7 +231,14 @@ impl Mpc {
         let refs = References::constant(n, 0.0);
         let mut x_ref = vec![[0.0; NX]; n + 1];
         let mut u_ref = vec![[0.0; NU]; n];
-        ocp.references(&refs, &[0.0; NX], 0.0, &mut x_ref, &mut u_ref);
+        ocp.references(
+            &refs.v_ref_mps,
+            &refs.path,
+            &[0.0; NX],
+            0.0,
+            &mut x_ref,
+            &mut u_ref,
+        );
         mpc_qp.set_linear_cost(&ocp, &x_ref, &u_ref);
         // clarabel equilibrates once, on the data it is built with, and reuses that scaling for
         // every update: build it on a representative operating point (straight driving at
@@ -257,11 +271,13 @@ impl Mpc {
             qp: mpc_qp,
             solver,
             refs,
+            origin: [0.0; 2],
             last: guess.clone(),
             guess,
             guess_lambda: 0.0,
             last_lambda: 0.0,
             constraint,
+            x_ref_local: x_ref.clone(),
             x_ref,
             u_ref,
             solution: Solution::new(n),
@@ -282,20 +298,37 @@ impl Mpc {
     pub fn qp(&self) -> &QpData {
         &self.qp
     }
-    /// The variable vector of the last solution (layout: [`Layout`]).
+    /// The variable vector of the last solution (layout: [`Layout`]), in the solver frame
+    /// (positions relative to [`Mpc::frame_origin`]).
     pub fn last_variables(&self) -> &[f64] {
         &self.last
     }
-    /// The current linearisation point w̄.
+    /// The current linearisation point w̄, in the solver frame.
     pub fn linearisation_point(&self) -> &[f64] {
         &self.guess
+    }
+    /// World position (m) of the solver frame's origin: the QP, [`Mpc::last_variables`],
+    /// [`Mpc::linearisation_point`] and [`Mpc::x_ref_solver_frame`] are relative to it.
+    pub fn frame_origin(&self) -> [f64; 2] {
+        self.origin
+    }
+    /// `x` (world frame) expressed in the solver frame.
+    pub fn to_solver_frame(&self, x: &State) -> State {
+        let mut local = *x;
+        local[SX] -= self.origin[0];
+        local[SY] -= self.origin[1];
+        local
+    }
+    /// The state references χ_0..=χ_N of the last solve, in the solver frame.
+    pub fn x_ref_solver_frame(&self) -> &[State] {
+        &self.x_ref_local
     }
     /// The dual variables `z` of the last QP, one per row of A (clarabel convention:
     /// `P w + q + Aᵀ z = 0`, `z ≥ 0` on the inequalities).
     pub fn qp_duals(&self) -> &[f64] {
         &self.solver.solution.z
     }
-    /// The state references χ_0..=χ_N of the last feedback.
+    /// The state references χ_0..=χ_N of the last solve (world frame).
     pub fn x_ref(&self) -> &[State] {
         &self.x_ref
     }
@@ -319,8 +352,11 @@ impl Mpc {
         let (a_rl0, lambda) = self.ocp.effective_compensation(x0[A_RL], lambda);
         let l = self.ocp.layout;
         let ts = self.ocp.rk4.ts_s();
+        self.origin = [x0[SX], x0[SY]];
         let b = &self.ocp.bounds;
         let mut x = *x0;
+        x[SX] = 0.0;
+        x[SY] = 0.0;
         x[A_RL] = a_rl0;
         for i in 0..=l.horizon() {
             self.guess[l.x(i)..l.x(i) + NX].copy_from_slice(&x);
@@ -346,12 +382,35 @@ impl Mpc {
     }
 
     fn shift_and_linearise(&mut self) -> Result<(), MpcError> {
+        self.shift_if_fresh();
+        // Centre the frame on the predicted current position.
+        let x = self.ocp.layout.x(0);
+        self.recenter([
+            self.origin[0] + self.guess[x + SX],
+            self.origin[1] + self.guess[x + SY],
+        ]);
+        self.linearise_guess()
+    }
+
+    fn shift_if_fresh(&mut self) {
         if self.fresh {
             shift(&self.ocp, &self.last, self.last_lambda, &mut self.guess);
             self.guess_lambda = self.last_lambda;
             self.fresh = false;
         }
-        self.linearise_guess()
+    }
+
+    /// Moves the solver frame's origin to `origin` (world, m).
+    fn recenter(&mut self, origin: [f64; 2]) {
+        let d = [origin[0] - self.origin[0], origin[1] - self.origin[1]];
+        let l = self.ocp.layout;
+        for w in [&mut self.guess, &mut self.last] {
+            for i in 0..=l.horizon() {
+                w[l.x(i) + SX] -= d[0];
+                w[l.x(i) + SY] -= d[1];
+            }
+        }
+        self.origin = origin;
     }
 
     fn set_references(&mut self, refs: &References) -> Result<(), MpcError> {
@@ -401,6 +460,7 @@ impl Mpc {
             self.fallback(SolveStatus::InvalidInput, start);
             return &self.solution;
         };
+        let x0 = self.to_solver_frame(&x0);
         match self.solve_qp(&x0, lambda) {
             Ok(status) => {
                 self.last.copy_from_slice(&self.solver.solution.x);
@@ -422,15 +482,13 @@ impl Mpc {
             self.fallback(SolveStatus::InvalidInput, start);
             return &self.solution;
         }
-        if self.fresh {
-            shift(&self.ocp, &self.last, self.last_lambda, &mut self.guess);
-            self.guess_lambda = self.last_lambda;
-            self.fresh = false;
-        }
+        self.shift_if_fresh();
         let Some((x0, lambda)) = self.effective_parameters(x0, lambda) else {
             self.fallback(SolveStatus::InvalidInput, start);
             return &self.solution;
         };
+        self.recenter([x0[SX], x0[SY]]);
+        let x0 = self.to_solver_frame(&x0);
         let l = self.ocp.layout;
         self.guess[l.x(0)..l.x(0) + NX].copy_from_slice(&x0);
         self.guess_lambda = lambda;
@@ -510,9 +568,23 @@ impl Mpc {
 
     /// Inserts the parameters and references into clarabel and solves the current QP.
     fn solve_qp(&mut self, x0: &State, lambda: f64) -> Result<SolveStatus, QpFailure> {
-        self.ocp
-            .references(&self.refs, x0, lambda, &mut self.x_ref, &mut self.u_ref);
-        self.qp.set_linear_cost(&self.ocp, &self.x_ref, &self.u_ref);
+        let path = StraightPath {
+            origin_m: [
+                self.refs.path.origin_m[0] - self.origin[0],
+                self.refs.path.origin_m[1] - self.origin[1],
+            ],
+            heading_rad: self.refs.path.heading_rad,
+        };
+        self.ocp.references(
+            &self.refs.v_ref_mps,
+            &path,
+            x0,
+            lambda,
+            &mut self.x_ref_local,
+            &mut self.u_ref,
+        );
+        self.qp
+            .set_linear_cost(&self.ocp, &self.x_ref_local, &self.u_ref);
         self.qp.set_parameters(x0, lambda);
         self.solver
             .update_q(self.qp.q_vec())
@@ -560,7 +632,14 @@ impl Mpc {
         let mut max_slack: f64 = 0.0;
         for i in 0..=n {
             let x = l.state(&self.last, i);
-            self.solution.x[i] = x;
+            let mut world = x;
+            world[SX] += self.origin[0];
+            world[SY] += self.origin[1];
+            self.solution.x[i] = world;
+            let mut chi = self.x_ref_local[i];
+            chi[SX] += self.origin[0];
+            chi[SY] += self.origin[1];
+            self.x_ref[i] = chi;
             self.solution.speed[i] = x[V];
             if i < n {
                 let u = l.input(&self.last, i);
@@ -574,7 +653,9 @@ impl Mpc {
             }
         }
         self.solution.u0 = self.solution.u[0];
-        self.solution.cost = self.ocp.tracking_cost(&self.last, &self.x_ref, &self.u_ref)
+        self.solution.cost = self
+            .ocp
+            .tracking_cost(&self.last, &self.x_ref_local, &self.u_ref)
             + self.ocp.slack_penalty * penalty;
         self.solution.max_slack = max_slack;
         self.solution.status = status;
