@@ -5,7 +5,9 @@
 //! the QP's data against finite differences of the NLP it is supposed to linearise.
 
 use crate::mpc::settings::{Bounds, MpcSettings};
-use crate::vehicle::{A_MPC, A_RL, Bicycle, DELTA, Input, NU, NX, OMEGA, Rk4, SX, SY, State, V};
+use crate::vehicle::{
+    A_MPC, A_RL, Bicycle, DELTA, Input, NU, NX, OMEGA, Rk4, SX, SY, State, V, YAW,
+};
 
 /// Which OCP the MPC solves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -184,7 +186,8 @@ impl Ocp {
     /// Fills the state references χ_0..=χ_N and input references μ_0..μ_{N−1}.
     ///
     /// χ: position advancing along the path from the projection of x0 at the reference speeds,
-    /// the path heading, zero steering, the speed reference, and the predicted `a_rl`.
+    /// the path heading (unwrapped to the turn nearest the current yaw), zero steering, the
+    /// speed reference, and the predicted `a_rl`.
     /// μ: `[a_rl at the middle of the interval, 0]`, the input that holds the speed of the
     /// nominal model (v̇ = 0), so tracking a constant reference costs nothing at steady state.
     pub fn references(
@@ -200,13 +203,17 @@ impl Ocp {
         let ts = self.rk4.ts_s();
         let (c, s) = (path.heading_rad.cos(), path.heading_rad.sin());
         let [ox, oy] = path.origin_m;
+        // Yaw is not wrapped in the model; the reference heading is the path heading plus the
+        // multiple of 2π nearest to the current yaw, so the MPC never turns a full circle.
+        let turns = ((x0[YAW] - path.heading_rad) / std::f64::consts::TAU).round();
+        let heading = path.heading_rad + turns * std::f64::consts::TAU;
         let mut along = (x0[SX] - ox) * c + (x0[SY] - oy) * s;
         for i in 0..=n {
             let a_rl = x0[A_RL] + lambda * ts * i as f64;
             x_ref[i] = [
                 ox + along * c,
                 oy + along * s,
-                path.heading_rad,
+                heading,
                 0.0,
                 v_ref_mps[i],
                 a_rl,
@@ -298,5 +305,31 @@ impl Ocp {
             out[l.row_state(k, 4)] = b.lat_accel[0] - al - s;
             out[l.row_state(k, 5)] = -s;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn references_follow_the_path_and_unwrap_the_heading() {
+        let s = MpcSettings::default();
+        let ocp = Ocp::new(&s, OcpKind::Cooperative);
+        let n = s.horizon;
+        let path = StraightPath {
+            origin_m: [1.0, 2.0],
+            heading_rad: std::f64::consts::FRAC_PI_2,
+        };
+        let (mut xr, mut ur) = (vec![[0.0; NX]; n + 1], vec![[0.0; NU]; n]);
+        let x0 = [3.0, 5.0, 2.0 * std::f64::consts::TAU + 1.5, 0.0, 4.0, 0.2];
+        ocp.references(&vec![4.0; n + 1], &path, &x0, 0.1, &mut xr, &mut ur);
+        // Projection of x0 onto the line x = 1 is (1, 5); then 0.4 m per stage along +y.
+        assert!((xr[0][SX] - 1.0).abs() < 1e-12 && (xr[0][SY] - 5.0).abs() < 1e-12);
+        assert!((xr[3][SY] - 6.2).abs() < 1e-12);
+        let expected = std::f64::consts::FRAC_PI_2 + 2.0 * std::f64::consts::TAU;
+        assert!((xr[0][YAW] - expected).abs() < 1e-12);
+        assert!((xr[2][A_RL] - 0.22).abs() < 1e-12);
+        assert!((ur[0][A_MPC] - 0.205).abs() < 1e-12);
     }
 }
