@@ -1,7 +1,7 @@
 //! The Gauss–Newton QP of one SQP iteration, with a fixed sparsity pattern.
 //!
 //! The pattern (every entry that can ever be nonzero, including entries that are zero at the
-//! current linearisation point, e.g. `∂ẏaw/∂δ` at v = 0) is built once; each linearisation
+//! current linearisation point, e.g. `∂yaw⁺/∂δ` at v = 0) is built once; each linearisation
 //! rewrites values in place through precomputed positions, so clarabel's data-update API can
 //! be used and its symbolic factorisation is reused for the life of the controller.
 //!
@@ -158,7 +158,7 @@ impl QpData {
             let lower_v = pb.push(l.row_state(k, 4), xv, 0.0);
             let lower_delta = pb.push(l.row_state(k, 4), xd, 0.0);
             pb.push(l.row_state(k, 4), s, -1.0);
-            pb.push(l.row_state(k, 5), l.slack(k), -1.0);
+            pb.push(l.row_state(k, 5), s, -1.0);
             lat_ids.push((upper_v, upper_delta, lower_v, lower_delta));
         }
         debug_assert_eq!(STATE_ROWS, 6);
