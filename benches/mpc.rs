@@ -138,7 +138,7 @@ fn main() {
     let lambda = 0.02;
     x[5] = 0.05;
     let mut refs = References::constant(n, 0.0);
-    mpc.reset_guess(&x, lambda).unwrap();
+    mpc.reset_guess(&x, lambda);
     let warmup = 50;
     for k in 0..steps + warmup {
         let t = k as f64 * ts;
@@ -228,7 +228,7 @@ fn main() {
         let lambda = 0.02;
         let refs = References::constant(n, 5.0);
         for k in 0..steps + warmup {
-            mpc.reset_guess(&x0, lambda).unwrap();
+            mpc.reset_guess(&x0, lambda);
             mpc.prepare(&refs).unwrap();
             let c0 = thread_cpu_ns();
             let t0 = Instant::now();
@@ -265,7 +265,7 @@ fn main() {
     let mut x: State = [0.0; NX];
     x[V] = 2.0;
     x[5] = 0.05;
-    mpc_sqp.reset_guess(&x, lambda).unwrap();
+    mpc_sqp.reset_guess(&x, lambda);
     let mut sqp_iters = 0u64;
     let sqp_steps = (steps / 4).max(50);
     for k in 0..sqp_steps {

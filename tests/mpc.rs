@@ -155,7 +155,7 @@ fn active_scenario() -> (MpcSettings, State, f64, References) {
 fn sqp_converges_to_a_kkt_point_of_the_nlp() {
     let (s, x0, lambda, refs) = active_scenario();
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
-    mpc.reset_guess(&x0, lambda).unwrap();
+    mpc.reset_guess(&x0, lambda);
     let status = mpc.solve_sqp(&refs, &x0, lambda).status;
     assert_eq!(status, SolveStatus::Solved);
     assert!(mpc.solution().iterations >= 2);
@@ -215,7 +215,7 @@ fn qp_data_equals_the_linearisation_of_the_nlp() {
     for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
         *v += 0.1 * i as f64;
     }
-    mpc.reset_guess(&x0, lambda).unwrap();
+    mpc.reset_guess(&x0, lambda);
     mpc.prepare(&refs).unwrap();
     mpc.feedback(&x0, lambda);
     let x0_world = x0;
@@ -265,7 +265,7 @@ fn qp_data_equals_the_linearisation_of_the_nlp() {
 
     // λ enters b to first order: with λ ≠ λ̄ the dynamics rows differ from the exact
     // expansion only at second order in λ − λ̄.
-    mpc.reset_guess(&x0_world, lambda).unwrap();
+    mpc.reset_guess(&x0_world, lambda);
     mpc.prepare(&refs).unwrap();
     let lambda2 = lambda + 1e-3;
     mpc.feedback(&x0_world, lambda2);
@@ -285,7 +285,7 @@ fn qp_data_equals_the_linearisation_of_the_nlp() {
 fn sqp_solution_matches_its_own_rk4_rollout_and_respects_the_bounds() {
     let (s, x0, lambda, refs) = active_scenario();
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
-    mpc.reset_guess(&x0, lambda).unwrap();
+    mpc.reset_guess(&x0, lambda);
     let sol = mpc.solve_sqp(&refs, &x0, lambda).clone();
     assert_eq!(sol.status, SolveStatus::Solved);
     let rk4 = mpc.ocp().rk4;
@@ -356,7 +356,7 @@ fn the_solution_does_not_depend_on_where_the_vehicle_is() {
     let mut plans = Vec::new();
     for (x0, origin) in [(near, [0.0, 0.0]), (far, [10_000.0, -7_000.0])] {
         let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
-        mpc.reset_guess(&x0, 0.02).unwrap();
+        mpc.reset_guess(&x0, 0.02);
         let mut x = x0;
         for _ in 0..5 {
             let u = mpc.step(&refs_at(origin), &x, 0.02).u0;
@@ -386,7 +386,7 @@ fn soft_constraints_keep_an_infeasible_start_solvable() {
     s.bounds.lat_accel = [-1.0, 1.0];
     let x0 = [0.0, 0.0, 0.0, 0.59, 8.0, 0.0];
     let mut mpc = Mpc::new(&s, OcpKind::Vanilla).unwrap();
-    mpc.reset_guess(&x0, 0.0).unwrap();
+    mpc.reset_guess(&x0, 0.0);
     let sol = mpc
         .solve_sqp(&References::constant(s.horizon, 8.0), &x0, 0.0)
         .clone();
@@ -434,7 +434,7 @@ fn closed_loop(
         cost: 0.0,
         a_mpc: Vec::new(),
     };
-    mpc.reset_guess(&x, lambda).unwrap();
+    mpc.reset_guess(&x, lambda);
     for k in 0..steps {
         let t = k as f64 * s.ts_s;
         for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
@@ -520,7 +520,7 @@ fn closed_loop_steers_back_onto_the_path_within_the_bounds() {
     let rk4 = mpc.ocp().rk4;
     let refs = References::constant(s.horizon, 5.0);
     let mut x: State = [0.0, 1.5, 0.0, 0.0, 5.0, 0.0];
-    mpc.reset_guess(&x, 0.0).unwrap();
+    mpc.reset_guess(&x, 0.0);
     for k in 0..150 {
         let sol = mpc.step(&refs, &x, 0.0);
         assert!(!sol.status.is_fallback(), "step {k}: {:?}", sol.status);
@@ -552,10 +552,10 @@ fn cooperative_mpc_raises_a_mpc_to_cancel_a_known_a_rl() {
     let refs = References::constant(s.horizon, 5.0);
     let x0 = [0.0, 0.0, 0.0, 0.0, 5.0, 0.2];
     let mut coop = Mpc::new(&s, OcpKind::Cooperative).unwrap();
-    coop.reset_guess(&x0, 0.0).unwrap();
+    coop.reset_guess(&x0, 0.0);
     let c = coop.solve_sqp(&refs, &x0, 0.0).clone();
     let mut vanilla = Mpc::new(&s, OcpKind::Vanilla).unwrap();
-    vanilla.reset_guess(&x0, 0.0).unwrap();
+    vanilla.reset_guess(&x0, 0.0);
     let v = vanilla.solve_sqp(&refs, &x0, 0.0).clone();
     assert_eq!(c.status, SolveStatus::Solved);
     assert!(
@@ -569,7 +569,7 @@ fn cooperative_mpc_raises_a_mpc_to_cancel_a_known_a_rl() {
     // With λ > 0 the compensation grows over the horizon: the planned a_mpc grows with it
     // and the predicted speed still tracks.
     let lambda = 0.1;
-    coop.reset_guess(&x0, lambda).unwrap();
+    coop.reset_guess(&x0, lambda);
     let c = coop.solve_sqp(&refs, &x0, lambda).clone();
     let plan = c.predicted_a_mpc();
     assert!(plan.windows(2).all(|w| w[1] >= w[0] - 1e-9), "{plan:?}");
@@ -608,7 +608,7 @@ fn failures_return_a_status_and_the_shifted_previous_plan() {
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
     let refs = References::constant(s.horizon, 5.0);
     let x0 = [0.0, 0.0, 0.0, 0.0, 2.0, 0.0];
-    mpc.reset_guess(&x0, 0.0).unwrap();
+    mpc.reset_guess(&x0, 0.0);
     mpc.prepare(&refs).unwrap();
     let prev = mpc.feedback(&x0, 0.0).clone();
     assert_eq!(prev.status, SolveStatus::Solved);
@@ -629,11 +629,18 @@ fn failures_return_a_status_and_the_shifted_previous_plan() {
     }
     assert_eq!(bad.u0, prev.u()[1]);
 
+    // A non-finite state cannot poison the linearisation point through reset_guess either.
+    let before = mpc.linearisation_point().to_vec();
+    mpc.reset_guess(&[0.0, f64::INFINITY, 0.0, 0.0, 2.0, 0.0], 0.0);
+    assert_eq!(mpc.linearisation_point(), &before[..]);
+    mpc.reset_guess(&x0, f64::NAN);
+    assert_eq!(mpc.linearisation_point(), &before[..]);
+
     // A QP that cannot finish within its iteration cap falls back to the initial guess.
     let mut capped = s.clone();
     capped.solver.max_qp_iterations = 1;
     let mut mpc = Mpc::new(&capped, OcpKind::Cooperative).unwrap();
-    mpc.reset_guess(&x0, 0.0).unwrap();
+    mpc.reset_guess(&x0, 0.0);
     let guess = mpc.linearisation_point().to_vec();
     mpc.prepare(&refs).unwrap();
     let sol = mpc.feedback(&x0, 0.0).clone();
@@ -657,7 +664,7 @@ fn preparation_does_not_allocate_and_feedback_allocates_only_inside_clarabel() {
     let rk4 = mpc.ocp().rk4;
     let mut x: State = [0.0, 0.0, 0.0, 0.0, 1.0, 0.1];
     let mut refs = References::constant(s.horizon, 5.0);
-    mpc.reset_guess(&x, 0.02).unwrap();
+    mpc.reset_guess(&x, 0.02);
     let (mut prep_allocs, mut fb_allocs, mut fb_bytes) = (0, 0, 0);
     let steps = 40;
     for k in 0..steps + 5 {
@@ -780,7 +787,7 @@ fn ac3_solve_json_round_trips_through_its_problem_echo() {
         };
         let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
         let x0 = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
-        mpc.reset_guess(&x0, 0.02).unwrap();
+        mpc.reset_guess(&x0, 0.02);
         let sol = mpc.step(&References::constant(s.horizon, 5.0), &x0, 0.02);
         assert_eq!(first["solution"]["u"][0][0].as_f64().unwrap(), sol.u0[0]);
         assert_eq!(first["solution"]["cost"].as_f64().unwrap(), sol.cost);

@@ -195,8 +195,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         .map_err(|e| CliError::Failed(format!("histogram: {e}")))?;
     let mut first: Option<Solution> = None;
     for _ in 0..repeat {
-        mpc.reset_guess(&x0, lambda)
-            .map_err(|e| CliError::Failed(e.to_string()))?;
+        mpc.reset_guess(&x0, lambda);
         let solution = match settings.solver.mode {
             SolveMode::Rti => {
                 mpc.prepare(&refs)

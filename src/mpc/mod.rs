@@ -7,7 +7,7 @@
 //! let mut mpc = Mpc::new(&settings, OcpKind::Cooperative)?;
 //! let refs = References::constant(settings.horizon, 5.0);
 //! let x0 = [0.0, 0.0, 0.0, 0.0, 3.0, 0.1]; // [s_x, s_y, yaw, delta, v, a_rl]
-//! mpc.reset_guess(&x0, 0.0)?;
+//! mpc.reset_guess(&x0, 0.0);
 //! mpc.prepare(&refs)?;                  // before the state arrives
 //! let plan = mpc.feedback(&x0, 0.0);    // x0 and the agent's λ
 //! println!("{:?} {:?}", plan.status, plan.u0);

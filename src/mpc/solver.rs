@@ -29,9 +29,6 @@ pub enum MpcError {
     /// The references do not fit the horizon.
     #[error("references: {0}")]
     References(String),
-    /// An input that must be finite is not.
-    #[error("{0}")]
-    NonFinite(&'static str),
 }
 
 /// Why clarabel did not deliver a usable QP solution.
@@ -351,12 +348,11 @@ impl Mpc {
     /// Replaces the linearisation point by the nominal rollout from `x0` holding the
     /// equilibrium input `[a_rl, 0]` (clamped to the bounds), and forgets the previous plan.
     /// Used for the first step and for repeatable benchmarks. A non-finite `x0` or `lambda`
-    /// is rejected and leaves the guess unchanged.
-    pub fn reset_guess(&mut self, x0: &State, lambda: f64) -> Result<(), MpcError> {
+    /// leaves the guess unchanged (the following feedback reports `InvalidInput` for it), so a
+    /// bad measurement can never poison the linearisation point.
+    pub fn reset_guess(&mut self, x0: &State, lambda: f64) {
         if !x0.iter().all(|v| v.is_finite()) || !lambda.is_finite() {
-            return Err(MpcError::NonFinite(
-                "reset_guess: x0 and lambda must be finite",
-            ));
+            return;
         }
         let (a_rl0, lambda) = self.ocp.effective_compensation(x0[A_RL], lambda);
         let l = self.ocp.layout;
@@ -380,7 +376,6 @@ impl Mpc {
         self.guess_lambda = lambda;
         self.fresh = false;
         self.prepared = false;
-        Ok(())
     }
 
     /// RTI preparation phase: shift the previous solution (if there is a newer one than the
