@@ -5,7 +5,9 @@
 //! the QP's data against finite differences of the NLP it is supposed to linearise.
 
 use crate::mpc::settings::{Bounds, MpcSettings};
-use crate::vehicle::{A_MPC, A_RL, Bicycle, DELTA, Input, NU, NX, OMEGA, Rk4, SX, SY, State, V};
+use crate::vehicle::{
+    A_MPC, A_RL, Bicycle, DELTA, Input, NU, NX, OMEGA, Rk4, SX, SY, State, V, YAW,
+};
 
 /// Which OCP the MPC solves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -46,27 +48,25 @@ impl References {
 
 /// Variable and row indices of the QP (and of the NLP it linearises).
 ///
-/// Variables: `[x_0, u_0, x_1, u_1, …, x_{N−1}, u_{N−1}, x_N, σ_1 … σ_N]`, with three slacks
-/// per stage `σ_k = [speed, steering, lateral accel]` (k = 1..=N; stage 0 is fixed by x0).
-/// x0 and λ are parameters: x0 enters `b` through the rows `x_0 = x0`, λ through the
-/// dynamics rows' right-hand side (`∂F/∂λ · Δλ`), so neither changes A.
+/// Variables: `[x_0, u_0, x_1, u_1, …, x_{N−1}, u_{N−1}, x_N, σ_1 … σ_N]`, with one slack σ_k
+/// per stage k = 1..=N (stage 0 is fixed by x0) shared by that stage's soft constraints: the
+/// penalty ρ·Σ_k σ_k is an exact ℓ1-over-stages / ℓ∞-within-a-stage penalty, and sharing keeps
+/// the KKT system small. x0 and λ are parameters: x0 enters `b` through the rows `x_0 = x0`,
+/// λ through the dynamics rows' right-hand side (`∂F/∂λ · Δλ`), so neither changes A.
 ///
 /// Rows (clarabel `A w + s = b`): first the equalities (zero cone): `x_0 = x0` (6), the
-/// dynamics `x_{i+1} = F(x_i, u_i, λ)` (6 per stage); then the inequalities
-/// (nonnegative cone, `A w ≤ b`): 4 input bounds per stage, then 8 rows per stage k = 1..=N:
-/// `v ≥ v_min`, `δ ≤ hi`, `δ ≥ lo`, `a_l ≤ hi`, `a_l ≥ lo` (each relaxed by its slack) and
-/// `σ ≥ 0` (3).
+/// dynamics `x_{i+1} = F(x_i, u_i, λ)` (6 per stage); then the inequalities (nonnegative cone,
+/// `A w ≤ b`): 4 input bounds per stage, then 6 rows per stage k = 1..=N: `v ≥ v_min`,
+/// `δ ≤ hi`, `δ ≥ lo`, `a_l ≤ hi`, `a_l ≥ lo` (each relaxed by σ_k) and `σ_k ≥ 0`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Layout {
     horizon: usize,
 }
 
 /// Rows per stage of the soft state constraints.
-pub const STATE_ROWS: usize = 8;
+pub const STATE_ROWS: usize = 6;
 /// Rows per stage of the input bounds.
 pub const INPUT_ROWS: usize = 4;
-/// Slacks per stage.
-pub const SLACKS: usize = 3;
 
 impl Layout {
     /// The layout for horizon N.
@@ -79,7 +79,7 @@ impl Layout {
     }
     /// Number of QP variables.
     pub fn n_var(&self) -> usize {
-        (NX + NU) * self.horizon + NX + SLACKS * self.horizon
+        (NX + NU) * self.horizon + NX + self.horizon
     }
     /// First index of `x_i`, i in 0..=N.
     pub fn x(&self, i: usize) -> usize {
@@ -89,9 +89,9 @@ impl Layout {
     pub fn u(&self, i: usize) -> usize {
         (NX + NU) * i + NX
     }
-    /// Index of slack j of stage k, k in 1..=N.
-    pub fn slack(&self, k: usize, j: usize) -> usize {
-        (NX + NU) * self.horizon + NX + SLACKS * (k - 1) + j
+    /// Index of the slack of stage k, k in 1..=N.
+    pub fn slack(&self, k: usize) -> usize {
+        (NX + NU) * self.horizon + NX + (k - 1)
     }
     /// Number of equality rows.
     pub fn n_eq(&self) -> usize {
@@ -117,7 +117,7 @@ impl Layout {
     pub fn row_input(&self, i: usize, j: usize) -> usize {
         self.n_eq() + INPUT_ROWS * i + j
     }
-    /// Row j (0..8) of the soft state constraints of stage k (1..=N).
+    /// Row j (0..6) of the soft state constraints of stage k (1..=N).
     pub fn row_state(&self, k: usize, j: usize) -> usize {
         self.n_eq() + INPUT_ROWS * self.horizon + STATE_ROWS * (k - 1) + j
     }
@@ -186,12 +186,14 @@ impl Ocp {
     /// Fills the state references χ_0..=χ_N and input references μ_0..μ_{N−1}.
     ///
     /// χ: position advancing along the path from the projection of x0 at the reference speeds,
-    /// the path heading, zero steering, the speed reference, and the predicted `a_rl`.
+    /// the path heading (unwrapped to the turn nearest the current yaw), zero steering, the
+    /// speed reference, and the predicted `a_rl`.
     /// μ: `[a_rl at the middle of the interval, 0]`, the input that holds the speed of the
     /// nominal model (v̇ = 0), so tracking a constant reference costs nothing at steady state.
     pub fn references(
         &self,
-        refs: &References,
+        v_ref_mps: &[f64],
+        path: &StraightPath,
         x0: &State,
         lambda: f64,
         x_ref: &mut [State],
@@ -199,20 +201,24 @@ impl Ocp {
     ) {
         let n = self.layout.horizon;
         let ts = self.rk4.ts_s();
-        let (c, s) = (refs.path.heading_rad.cos(), refs.path.heading_rad.sin());
-        let [ox, oy] = refs.path.origin_m;
+        let (c, s) = (path.heading_rad.cos(), path.heading_rad.sin());
+        let [ox, oy] = path.origin_m;
+        // Yaw is not wrapped in the model; the reference heading is the path heading plus the
+        // multiple of 2π nearest to the current yaw, so the MPC never turns a full circle.
+        let turns = ((x0[YAW] - path.heading_rad) / std::f64::consts::TAU).round();
+        let heading = path.heading_rad + turns * std::f64::consts::TAU;
         let mut along = (x0[SX] - ox) * c + (x0[SY] - oy) * s;
         for i in 0..=n {
             let a_rl = x0[A_RL] + lambda * ts * i as f64;
             x_ref[i] = [
                 ox + along * c,
                 oy + along * s,
-                refs.path.heading_rad,
+                heading,
                 0.0,
-                refs.v_ref_mps[i],
+                v_ref_mps[i],
                 a_rl,
             ];
-            along += refs.v_ref_mps[i] * ts;
+            along += v_ref_mps[i] * ts;
             if i < n {
                 let hold = x0[A_RL] + lambda * ts * (i as f64 + 0.5);
                 u_ref[i] = [hold, 0.0];
@@ -248,22 +254,22 @@ impl Ocp {
         let l = &self.layout;
         let mut slack = 0.0;
         for k in 1..=l.horizon {
-            for j in 0..SLACKS {
-                slack += w[l.slack(k, j)];
-            }
+            slack += w[l.slack(k)];
         }
         self.tracking_cost(w, x_ref, u_ref) + self.slack_penalty * slack
     }
 
-    /// The smallest slacks that make stage k's soft constraints hold at state x.
-    pub fn minimal_slacks(&self, x: &State) -> [f64; SLACKS] {
+    /// The smallest slack that makes a stage's soft constraints hold at state x: its largest
+    /// violation, 0 when every soft constraint holds.
+    pub fn minimal_slack(&self, x: &State) -> f64 {
         let b = &self.bounds;
         let al = self.rk4.model().lateral_accel(x);
-        [
-            (b.v_min - x[V]).max(0.0),
-            (x[DELTA] - b.delta[1]).max(b.delta[0] - x[DELTA]).max(0.0),
-            (al - b.lat_accel[1]).max(b.lat_accel[0] - al).max(0.0),
-        ]
+        (b.v_min - x[V])
+            .max(x[DELTA] - b.delta[1])
+            .max(b.delta[0] - x[DELTA])
+            .max(al - b.lat_accel[1])
+            .max(b.lat_accel[0] - al)
+            .max(0.0)
     }
 
     /// The NLP constraints `c(w)` in QP row order: rows `0..n_eq` must be 0, the rest ≤ 0.
@@ -290,16 +296,40 @@ impl Ocp {
         }
         for k in 1..=n {
             let x = l.state(w, k);
-            let s = [w[l.slack(k, 0)], w[l.slack(k, 1)], w[l.slack(k, 2)]];
+            let s = w[l.slack(k)];
             let al = self.rk4.model().lateral_accel(&x);
-            out[l.row_state(k, 0)] = b.v_min - x[V] - s[0];
-            out[l.row_state(k, 1)] = x[DELTA] - b.delta[1] - s[1];
-            out[l.row_state(k, 2)] = b.delta[0] - x[DELTA] - s[1];
-            out[l.row_state(k, 3)] = al - b.lat_accel[1] - s[2];
-            out[l.row_state(k, 4)] = b.lat_accel[0] - al - s[2];
-            for j in 0..SLACKS {
-                out[l.row_state(k, 5 + j)] = -s[j];
-            }
+            out[l.row_state(k, 0)] = b.v_min - x[V] - s;
+            out[l.row_state(k, 1)] = x[DELTA] - b.delta[1] - s;
+            out[l.row_state(k, 2)] = b.delta[0] - x[DELTA] - s;
+            out[l.row_state(k, 3)] = al - b.lat_accel[1] - s;
+            out[l.row_state(k, 4)] = b.lat_accel[0] - al - s;
+            out[l.row_state(k, 5)] = -s;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn references_follow_the_path_and_unwrap_the_heading() {
+        let s = MpcSettings::default();
+        let ocp = Ocp::new(&s, OcpKind::Cooperative);
+        let n = s.horizon;
+        let path = StraightPath {
+            origin_m: [1.0, 2.0],
+            heading_rad: std::f64::consts::FRAC_PI_2,
+        };
+        let (mut xr, mut ur) = (vec![[0.0; NX]; n + 1], vec![[0.0; NU]; n]);
+        let x0 = [3.0, 5.0, 2.0 * std::f64::consts::TAU + 1.5, 0.0, 4.0, 0.2];
+        ocp.references(&vec![4.0; n + 1], &path, &x0, 0.1, &mut xr, &mut ur);
+        // Projection of x0 onto the line x = 1 is (1, 5); then 0.4 m per stage along +y.
+        assert!((xr[0][SX] - 1.0).abs() < 1e-12 && (xr[0][SY] - 5.0).abs() < 1e-12);
+        assert!((xr[3][SY] - 6.2).abs() < 1e-12);
+        let expected = std::f64::consts::FRAC_PI_2 + 2.0 * std::f64::consts::TAU;
+        assert!((xr[0][YAW] - expected).abs() < 1e-12);
+        assert!((xr[2][A_RL] - 0.22).abs() < 1e-12);
+        assert!((ur[0][A_MPC] - 0.205).abs() < 1e-12);
     }
 }
