@@ -113,8 +113,8 @@ pub struct MpcSettings {
     pub wheelbase_m: f64,
     /// Rear axle to centre of gravity L_r (m). Default 1.075.
     pub rear_axle_to_cg_m: f64,
-    /// a_gain (m/s² per unit command) in `v̇ = a_gain·(a_mpc − a_rl)`. Default 3.0; `ac3
-    /// calibrate` fits it from plant runs on rigid ground (T0).
+    /// a_gain (m/s² per unit command) in `v̇ = a_gain·(a_mpc − a_rl)`. Default 4.0325, the value `ac3
+    /// calibrate` fits for the shipped vehicle; it fits it from plant runs on rigid ground (T0).
     pub accel_gain: f64,
     /// Diagonal of Q, stage state weight, order `[s_x, s_y, yaw, delta, v, a_rl]`.
     pub q: [f64; NX],
@@ -138,7 +138,7 @@ impl Default for MpcSettings {
             substeps: 2,
             wheelbase_m: 2.715,
             rear_axle_to_cg_m: 1.075,
-            accel_gain: 3.0,
+            accel_gain: 4.0325,
             q: [0.0, 1.0, 1.0, 0.0, 10.0, 0.0],
             r: [1.0, 1.0],
             p: [0.0, 1.0, 1.0, 0.0, 10.0, 0.0],
