@@ -8,8 +8,11 @@
 
 use std::path::PathBuf;
 
+use crate::control::env::ControllerEnv;
+use crate::control::{ControllerKind, Setup};
 use crate::rl::checkpoint::Checkpoint;
-use crate::rl::config::PpoFile;
+use crate::rl::config::{PpoFile, TrainConfig};
+use crate::rl::env::Env;
 use crate::rl::pendulum::Pendulum;
 use crate::rl::trainer::{ConsoleProgress, Progress, TrainSummary, Trainer, evaluate};
 
@@ -39,7 +42,8 @@ pub struct Args {
     /// Environment to train on.
     #[arg(long, value_enum, conflicts_with = "controller")]
     pub env: Option<EnvName>,
-    /// Controller of the paper to train (not available yet: needs the controller envs).
+    /// Controller of the paper to train on the `[training]` terrain of controllers.toml (also
+    /// saves `steps-5000.safetensors`, the under-trained checkpoint).
     #[arg(long, value_enum)]
     pub controller: Option<ControllerName>,
     /// Env steps to train (rounded up to whole rollouts of n_envs × n_steps).
@@ -76,29 +80,63 @@ fn single_threaded_candle() {
 
 /// Runs `ac3 train`.
 pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
-    if let Some(c) = args.controller {
-        return Err(CliError::Failed(format!(
-            "--controller {}: not available yet (the controller environments are not built); use --env pendulum",
-            match c {
-                ControllerName::Ac => "ac",
-                ControllerName::Ac2mpc => "ac2mpc",
-                ControllerName::Ac3mpc => "ac3mpc",
-            }
-        )));
-    }
-    let env = args
-        .env
-        .ok_or_else(|| CliError::Usage("give --env pendulum (or --controller)".into()))?;
-    let env_name = match env {
-        EnvName::Pendulum => "pendulum",
-    };
     if args.steps == 0 {
         return Err(CliError::Usage("--steps must be > 0".into()));
     }
-    single_threaded_candle();
+    match (args.env, args.controller) {
+        (Some(EnvName::Pendulum), _) => {
+            let envs = vec![Pendulum::new(); ppo_section(ctx, "pendulum")?.n_envs];
+            train(args, ctx, "pendulum", envs, &[], Pendulum::new)
+        }
+        (None, Some(c)) => {
+            let kind = match c {
+                ControllerName::Ac => ControllerKind::Ac,
+                ControllerName::Ac2mpc => ControllerKind::Ac2Mpc,
+                ControllerName::Ac3mpc => ControllerKind::Ac3Mpc,
+            };
+            let setup = Setup::load(&ctx.config_dir)?;
+            let make =
+                || ControllerEnv::new(&setup, kind).map_err(|e| CliError::Failed(e.to_string()));
+            let n = ppo_section(ctx, kind.name())?.n_envs;
+            let envs = (0..n).map(|_| make()).collect::<Result<Vec<_>, _>>()?;
+            let eval_env = make()?;
+            let mut eval_env = Some(eval_env);
+            train(
+                args,
+                ctx,
+                kind.name(),
+                envs,
+                &[UNDER_TRAINED_STEPS],
+                move || eval_env.take().expect("one evaluation env"),
+            )
+        }
+        (None, None) => Err(CliError::Usage(
+            "give --env pendulum or --controller ac|ac2mpc|ac3mpc".into(),
+        )),
+    }
+}
+
+/// The checkpoint the paper's under-trained scenarios use (`steps-5000.safetensors`), always
+/// saved when training a controller.
+pub const UNDER_TRAINED_STEPS: u64 = 5_000;
+
+fn ppo_section(ctx: &Context, name: &str) -> Result<TrainConfig, CliError> {
     let cfg_path = ctx.config_file("ppo.toml");
     let file = PpoFile::load(&cfg_path)?;
-    let cfg = file.section(&cfg_path, env_name)?.clone();
+    Ok(file.section(&cfg_path, name)?.clone())
+}
+
+fn train<E: Env>(
+    args: &Args,
+    ctx: &Context,
+    env_name: &str,
+    envs: Vec<E>,
+    always_save_at: &[u64],
+    eval_env: impl FnOnce() -> E,
+) -> Result<(), CliError> {
+    single_threaded_candle();
+    let cfg_path = ctx.config_file("ppo.toml");
+    let cfg = ppo_section(ctx, env_name)?;
     let out = args
         .out
         .clone()
@@ -106,7 +144,6 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     std::fs::create_dir_all(&out)
         .map_err(|e| CliError::Failed(format!("{}: cannot create: {e}", out.display())))?;
 
-    let envs = vec![Pendulum::new(); cfg.n_envs];
     let failed = |e: crate::rl::RlError| CliError::Failed(e.to_string());
     let mut trainer = match &args.resume {
         None => Trainer::new(env_name, &cfg, args.seed, envs).map_err(failed)?,
@@ -146,6 +183,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let mut milestones: Vec<u64> = args
         .save_at
         .iter()
+        .chain(always_save_at)
         .copied()
         .filter(|&m| m > start && m <= target)
         .collect();
@@ -198,7 +236,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     }
 
     let mut policy = trainer.policy().map_err(failed)?;
-    let mut eval_env = Pendulum::new();
+    let mut eval_env = eval_env();
     let eval = evaluate(&mut policy, &mut eval_env, cfg.eval_episodes, args.seed);
     eprintln!(
         "trained {} steps ({} total) in {:.1} s ({:.0} steps/s); eval mean return over {} episodes: {:.1}; checkpoint {}",

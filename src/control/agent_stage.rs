@@ -19,6 +19,24 @@ pub struct AgentOutput {
     pub lambda_per_s: f64,
 }
 
+impl AgentOutput {
+    /// The policy's raw output turned into the action the MPC and the plant see: clipped to the
+    /// controller's bounds ([`agent_action`]) and λ from the previous action ([`lambda`]).
+    /// Shared by the frozen-policy stage and the training env, so both act alike.
+    pub fn from_raw(
+        kind: ControllerKind,
+        settings: &ControllerSettings,
+        previous_action: f64,
+        raw: f32,
+    ) -> Self {
+        let action = agent_action(kind, settings, raw);
+        Self {
+            action,
+            lambda_per_s: lambda(kind, settings, previous_action, action),
+        }
+    }
+}
+
 /// Observer + policy + the buffers they need, sized once.
 #[derive(Debug, Clone)]
 pub struct AgentStage {
@@ -80,16 +98,12 @@ impl AgentStage {
     pub fn act(&mut self, m: &Measurement, predicted_a_mpc: &[f64]) -> AgentOutput {
         self.observer.observe(m, predicted_a_mpc, &mut self.obs);
         self.policy.act(&self.obs, &mut self.raw_action);
-        let action = agent_action(self.kind, &self.settings, self.raw_action[0]);
-        AgentOutput {
-            action,
-            lambda_per_s: lambda(
-                self.kind,
-                &self.settings,
-                self.observer.last_action(),
-                action,
-            ),
-        }
+        AgentOutput::from_raw(
+            self.kind,
+            &self.settings,
+            self.observer.last_action(),
+            self.raw_action[0],
+        )
     }
 
     /// Records step i once the MPC's command a_mpc of that step is known (0 for AC).
@@ -100,6 +114,12 @@ impl AgentStage {
     /// The observer (layout names, histories).
     pub fn observer(&self) -> &Observer {
         &self.observer
+    }
+
+    /// The observer, for the shared step to record into
+    /// ([`crate::control::closed_loop::ControlStep::step`]).
+    pub fn observer_mut(&mut self) -> &mut Observer {
+        &mut self.observer
     }
 
     /// The last observation built by [`AgentStage::act`].

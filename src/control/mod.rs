@@ -12,7 +12,9 @@
 //! same trajectory bit for bit.
 
 pub mod agent_stage;
+pub mod closed_loop;
 pub mod command;
+pub mod env;
 pub mod history;
 pub mod kind;
 pub mod mpc_stage;

@@ -7,6 +7,7 @@ use serde::Deserialize;
 
 use crate::config::{self, Check, ConfigError, Validate};
 use crate::control::reward::{R1Weights, R2Weights, R3Weights};
+use crate::reference::RandomProfileSettings;
 
 /// Longest history any observation may carry (bounds the fixed-size ring buffers).
 pub const MAX_HISTORY: usize = 16;
@@ -24,6 +25,22 @@ pub struct ControllerSettings {
     pub ac: AcSettings,
     pub ac2mpc: Ac2MpcSettings,
     pub ac3mpc: Ac3MpcSettings,
+    pub training: TrainingSettings,
+}
+
+/// The training episodes of the learnt controllers (paper § III: trained on T1 only, over
+/// random speed profiles).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingSettings {
+    /// Terrain preset (or ground name) of `terrains.toml` the agents train on.
+    pub terrain: String,
+    /// Course length of a training episode [m]: reaching it ends (truncates) the episode.
+    pub course_length_m: f64,
+    /// Time limit of a training episode [s] (truncation).
+    pub max_duration_s: f64,
+    /// The seeded random smooth reference profiles, one per episode.
+    pub profile: RandomProfileSettings,
 }
 
 /// AC: PPO alone (paper § II-A, reward eq. 1).
@@ -108,7 +125,37 @@ impl Validate for ControllerSettings {
         history(&c, "mpc_history", self.ac3mpc.mpc_history, 1)?;
         history(&c, "predicted_inputs", self.ac3mpc.predicted_inputs, 1)?;
         history(&c, "action_history", self.ac3mpc.action_history, 1)?;
-        self.ac3mpc.reward.validate(&c.nested("reward"))
+        self.ac3mpc.reward.validate(&c.nested("reward"))?;
+
+        let c = check.nested("training");
+        if self.training.terrain.is_empty() {
+            return Err(c.invalid("terrain", "must name a terrain preset"));
+        }
+        c.range(
+            "course_length_m",
+            self.training.course_length_m,
+            1.0,
+            100_000.0,
+        )?;
+        c.range(
+            "max_duration_s",
+            self.training.max_duration_s,
+            1.0,
+            86_400.0,
+        )?;
+        let p = c.nested("profile");
+        self.training.profile.validate(&p)?;
+        if self.training.profile.length_m < self.training.course_length_m {
+            return Err(p.out_of_range(
+                "length_m",
+                self.training.profile.length_m,
+                format!(
+                    ">= training.course_length_m = {}",
+                    self.training.course_length_m
+                ),
+            ));
+        }
+        Ok(())
     }
 }
 

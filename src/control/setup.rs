@@ -59,6 +59,16 @@ impl Setup {
                 format!("{ts} s must equal mpc.toml ts_s = {} s", setup.mpc.ts_s),
             ));
         }
+        let training = &setup.controllers.training.terrain;
+        if setup.terrains.profile(training).is_none() {
+            return Err(check.nested("training").invalid(
+                "terrain",
+                format!(
+                    "unknown terrain `{training}`; known: {}",
+                    setup.terrains.names().join(", ")
+                ),
+            ));
+        }
         let scenarios_file = dir.join("scenarios.toml");
         let check = Check::new(&scenarios_file);
         for (i, s) in setup.scenarios.all().iter().enumerate() {
