@@ -1,0 +1,282 @@
+//! Integration tests of the four controllers: the closed loop, the training env, the shipped
+//! checkpoints and `ac3 eval`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use ac3mpc::cli::eval::{checkpoint_path, load_policy};
+use ac3mpc::control::closed_loop::run_episode;
+use ac3mpc::control::env::{ControllerEnv, spaces};
+use ac3mpc::control::{ControllerKind, Observer, Setup};
+use ac3mpc::eval::scenario::{CheckpointStage, Scenario};
+use ac3mpc::rl::env::Env;
+use ac3mpc::rl::inference::Policy;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn setup() -> Setup {
+    Setup::load(&root().join("configs")).expect("shipped configs load")
+}
+
+fn shipped_policy(setup: &Setup, kind: ControllerKind, stage: CheckpointStage) -> Policy {
+    let path = checkpoint_path(&root().join("checkpoints"), kind, stage);
+    load_policy(setup, kind, &path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn shortened(setup: &Setup, name: &str, course_length_m: f64) -> Scenario {
+    let mut s = setup.scenarios.get(name).unwrap().clone();
+    s.spec.course_length_m = course_length_m;
+    s
+}
+
+#[test]
+fn shipped_checkpoints_load_and_match_the_observation_layout() {
+    let setup = setup();
+    for kind in ControllerKind::LEARNT {
+        for stage in [CheckpointStage::Final, CheckpointStage::UnderTrained] {
+            let policy = shipped_policy(&setup, kind, stage);
+            let names = Observer::new(kind, &setup.controllers).names();
+            assert_eq!(policy.net.obs_dim(), names.len(), "{kind} {stage:?}");
+            let ckpt = ac3mpc::rl::checkpoint::Checkpoint::load(&checkpoint_path(
+                &root().join("checkpoints"),
+                kind,
+                stage,
+            ))
+            .unwrap();
+            assert_eq!(ckpt.observation.names, names, "{kind} {stage:?}");
+            assert_eq!(ckpt.env, kind.name());
+            if stage == CheckpointStage::UnderTrained {
+                assert_eq!(ckpt.steps_trained, 5_000);
+            }
+        }
+    }
+}
+
+#[test]
+fn closed_loop_is_bit_identical_for_the_same_inputs() {
+    let setup = setup();
+    let scenario = shortened(&setup, "T2_V", 40.0);
+    for kind in ControllerKind::ALL {
+        let policy = || {
+            kind.uses_agent()
+                .then(|| shipped_policy(&setup, kind, CheckpointStage::Final))
+        };
+        let a = run_episode(&setup, kind, &scenario, policy()).unwrap();
+        let b = run_episode(&setup, kind, &scenario, policy()).unwrap();
+        assert_eq!(a.hash, b.hash, "{kind}");
+        assert_eq!(a.trace, b.trace, "{kind}");
+        assert_eq!(a.steps as usize, a.trace.len());
+        assert!(a.steps > 10, "{kind}: {} steps", a.steps);
+    }
+    // Another policy changes the trajectory, and so the hash.
+    let kind = ControllerKind::Ac3Mpc;
+    let final_policy = shipped_policy(&setup, kind, CheckpointStage::Final);
+    let under = shipped_policy(&setup, kind, CheckpointStage::UnderTrained);
+    let a = run_episode(&setup, kind, &scenario, Some(final_policy)).unwrap();
+    let b = run_episode(&setup, kind, &scenario, Some(under)).unwrap();
+    assert_ne!(a.hash, b.hash);
+}
+
+#[test]
+fn learnt_controllers_need_a_policy() {
+    let setup = setup();
+    let scenario = shortened(&setup, "T1_C", 10.0);
+    let e = run_episode(&setup, ControllerKind::Ac, &scenario, None).unwrap_err();
+    assert_eq!(e.to_string(), "controller ac needs a policy");
+}
+
+#[test]
+fn mpc_tracks_a_constant_reference_on_rigid_ground() {
+    let setup = setup();
+    let scenario = setup.scenarios.get("T0_C").unwrap();
+    let r = run_episode(&setup, ControllerKind::Mpc, scenario, None).unwrap();
+    assert_eq!(r.end, ac3mpc::control::EpisodeEnd::Finished);
+    assert_eq!(r.mpc_fallbacks, 0);
+    // Most of δV_rms is the start from rest at full throttle; after it the error is small.
+    assert!(r.metrics.rms_mps() < 1.2, "rms {}", r.metrics.rms_mps());
+    let steady = r
+        .trace
+        .iter()
+        .filter(|t| t.distance_m > 60.0)
+        .map(|t| (t.speed_mps - t.ref_speed_mps).abs())
+        .fold(0.0, f64::max);
+    assert!(steady < 0.1, "steady-state error {steady} m/s");
+}
+
+#[test]
+fn env_spaces_match_the_observation_layout() {
+    let setup = setup();
+    for kind in ControllerKind::LEARNT {
+        let env = ControllerEnv::new(&setup, kind).unwrap();
+        let names = Observer::new(kind, &setup.controllers).names();
+        assert_eq!(env.observation_space().names, names);
+        let (obs, act) = spaces(kind, &setup.controllers);
+        assert_eq!(env.observation_space(), &obs);
+        assert_eq!(env.action_space(), &act);
+        let bound = match kind {
+            ControllerKind::Ac => setup.controllers.ac.action_bound,
+            ControllerKind::Ac2Mpc => setup.controllers.ac2mpc.action_bound,
+            _ => setup.controllers.ac3mpc.action_bound,
+        } as f32;
+        assert_eq!((act.low[0], act.high[0]), (-bound, bound));
+    }
+    assert!(ControllerEnv::new(&setup, ControllerKind::Mpc).is_err());
+}
+
+fn rollout(env: &mut ControllerEnv, seed: u64, steps: usize) -> (Vec<f32>, Vec<f32>) {
+    let dim = env.observation_space().dim();
+    let mut obs = vec![0.0; dim];
+    env.reset(seed, &mut obs);
+    let (mut all_obs, mut rewards) = (obs.clone(), Vec::new());
+    for i in 0..steps {
+        let action = [((i as f32) * 0.37).sin() * 0.3];
+        let t = env.step(&action, &mut obs);
+        all_obs.extend_from_slice(&obs);
+        rewards.push(t.reward);
+        assert!(!t.done());
+    }
+    (all_obs, rewards)
+}
+
+#[test]
+fn env_reset_and_step_are_deterministic() {
+    let setup = setup();
+    for kind in ControllerKind::LEARNT {
+        let mut a = ControllerEnv::new(&setup, kind).unwrap();
+        let mut b = ControllerEnv::new(&setup, kind).unwrap();
+        let ra = rollout(&mut a, 7, 50);
+        let rb = rollout(&mut b, 7, 50);
+        assert_eq!(ra, rb, "{kind}");
+        // Resetting the same env again replays the episode.
+        assert_eq!(rollout(&mut a, 7, 50), ra, "{kind}");
+        // Another seed draws another reference profile.
+        assert_ne!(rollout(&mut a, 8, 50).0, ra.0, "{kind}");
+        assert!(ra.1.iter().all(|r| r.is_finite()));
+    }
+}
+
+#[test]
+fn env_truncates_at_the_time_limit() {
+    let mut setup = setup();
+    setup.controllers.training.max_duration_s = 2.0;
+    let mut env = ControllerEnv::new(&setup, ControllerKind::Ac3Mpc).unwrap();
+    let mut obs = vec![0.0; env.observation_space().dim()];
+    env.reset(3, &mut obs);
+    let mut steps = 0;
+    loop {
+        let t = env.step(&[0.0], &mut obs);
+        steps += 1;
+        assert!(!t.terminated);
+        if t.truncated {
+            break;
+        }
+        assert!(steps < 100, "no truncation");
+    }
+    assert_eq!(steps, 20);
+    assert!(env.episode().state().distance_m < setup.controllers.training.course_length_m);
+}
+
+fn ac3(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_ac3"))
+        .args(args)
+        .current_dir(root())
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("ac3 runs")
+}
+
+#[test]
+fn eval_json_on_a_scenario_subset() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    let run = || {
+        let o = ac3(&["eval", "--scenarios", "T0_C,T1_C", "--out", out, "--json"]);
+        assert!(
+            o.status.success(),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let text = String::from_utf8(o.stdout).unwrap();
+        serde_json::from_str::<serde_json::Value>(text.trim()).unwrap()
+    };
+    let v = run();
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 8);
+    for (row, (scenario, controller)) in rows.iter().zip(
+        ["T0_C", "T1_C"]
+            .iter()
+            .flat_map(|s| ["mpc", "ac", "ac2mpc", "ac3mpc"].map(|c| (*s, c))),
+    ) {
+        assert_eq!(row["scenario"], scenario);
+        assert_eq!(row["controller"], controller);
+        assert!(row["rms_mps"].as_f64().unwrap() > 0.0);
+        assert!(row["jerk_mps3"].as_f64().unwrap() >= 0.0);
+        assert_eq!(row["trajectory_hash"].as_str().unwrap().len(), 16);
+    }
+    // Averages are over the deformable scenarios only: T1_C.
+    let t1_ac3 = rows[7]["rms_mps"].as_f64().unwrap();
+    assert_eq!(v["averages"]["ac3mpc"]["rms_mps"].as_f64().unwrap(), t1_ac3);
+    assert_eq!(v["averaged_over"], serde_json::json!(["T1_C"]));
+    for f in ["table.csv", "table.json", "table.md", "traces/T1_C_ac3mpc.csv"] {
+        assert!(Path::new(out).join(f).is_file(), "{f}");
+    }
+    // Bit-identical across processes.
+    assert_eq!(run()["rows"], v["rows"]);
+}
+
+#[test]
+fn eval_rejects_unknown_names_with_exit_2() {
+    let o = ac3(&["eval", "--scenarios", "T1_C,T9_X", "--out", "/nonexistent"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("unknown scenario `T9_X`"), "{err}");
+    assert!(err.contains("known: T0_C, T1_C, T1_V"), "{err}");
+    let o = ac3(&["eval", "--scenarios", "T1_C", "--terrain", "moon_dust"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("unknown terrain `moon_dust`") && err.contains("lete_sand"), "{err}");
+}
+
+#[test]
+fn eval_on_a_custom_soil_and_profile() {
+    let dir = tempfile::tempdir().unwrap();
+    let soil = dir.path().join("my_soil.toml");
+    std::fs::write(
+        &soil,
+        "n = 1.1\nk_c = 2.0e3\nk_phi = 1.0e6\nc = 1.5e3\nphi_deg = 30.0\nK = 0.025\n",
+    )
+    .unwrap();
+    let profile = dir.path().join("profile.csv");
+    std::fs::write(&profile, "distance_m,speed_mps\n0,3\n20,6\n40,4\n").unwrap();
+    let out = dir.path().join("out");
+    let o = ac3(&[
+        "eval",
+        "--scenarios",
+        "T1_V",
+        "--terrain",
+        soil.to_str().unwrap(),
+        "--profile",
+        profile.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["rows"].as_array().unwrap().len(), 4);
+    let md = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(md.contains("Terrain replaced by `my_soil`"), "{md}");
+    // The course ends at the profile's last distance.
+    let trace = std::fs::read_to_string(out.join("traces/T1_V_mpc.csv")).unwrap();
+    let last: f64 = trace.lines().last().unwrap().split(',').nth(1).unwrap().parse().unwrap();
+    assert!((40.0..41.5).contains(&last), "{last}");
+    // A bad soil file names the field.
+    std::fs::write(&soil, "n = 9.0\nk_c = 2.0e3\nk_phi = 1.0e6\nc = 1.5e3\nphi_deg = 30.0\nK = 0.025\n")
+        .unwrap();
+    let o = ac3(&["eval", "--scenarios", "T1_V", "--terrain", soil.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("my_soil.toml") && err.contains("n = 9"), "{err}");
+}
