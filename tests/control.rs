@@ -193,11 +193,7 @@ fn eval_json_on_a_scenario_subset() {
     let out = dir.path().to_str().unwrap();
     let run = || {
         let o = ac3(&["eval", "--scenarios", "T0_C,T1_C", "--out", out, "--json"]);
-        assert!(
-            o.status.success(),
-            "{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let text = String::from_utf8(o.stdout).unwrap();
         serde_json::from_str::<serde_json::Value>(text.trim()).unwrap()
     };
@@ -219,7 +215,12 @@ fn eval_json_on_a_scenario_subset() {
     let t1_ac3 = rows[7]["rms_mps"].as_f64().unwrap();
     assert_eq!(v["averages"]["ac3mpc"]["rms_mps"].as_f64().unwrap(), t1_ac3);
     assert_eq!(v["averaged_over"], serde_json::json!(["T1_C"]));
-    for f in ["table.csv", "table.json", "table.md", "traces/T1_C_ac3mpc.csv"] {
+    for f in [
+        "table.csv",
+        "table.json",
+        "table.md",
+        "traces/T1_C_ac3mpc.csv",
+    ] {
         assert!(Path::new(out).join(f).is_file(), "{f}");
     }
     // Bit-identical across processes.
@@ -236,7 +237,10 @@ fn eval_rejects_unknown_names_with_exit_2() {
     let o = ac3(&["eval", "--scenarios", "T1_C", "--terrain", "moon_dust"]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("unknown terrain `moon_dust`") && err.contains("lete_sand"), "{err}");
+    assert!(
+        err.contains("unknown terrain `moon_dust`") && err.contains("lete_sand"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -270,13 +274,33 @@ fn eval_on_a_custom_soil_and_profile() {
     assert!(md.contains("Terrain replaced by `my_soil`"), "{md}");
     // The course ends at the profile's last distance.
     let trace = std::fs::read_to_string(out.join("traces/T1_V_mpc.csv")).unwrap();
-    let last: f64 = trace.lines().last().unwrap().split(',').nth(1).unwrap().parse().unwrap();
+    let last: f64 = trace
+        .lines()
+        .last()
+        .unwrap()
+        .split(',')
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!((40.0..41.5).contains(&last), "{last}");
     // A bad soil file names the field.
-    std::fs::write(&soil, "n = 9.0\nk_c = 2.0e3\nk_phi = 1.0e6\nc = 1.5e3\nphi_deg = 30.0\nK = 0.025\n")
-        .unwrap();
-    let o = ac3(&["eval", "--scenarios", "T1_V", "--terrain", soil.to_str().unwrap()]);
+    std::fs::write(
+        &soil,
+        "n = 9.0\nk_c = 2.0e3\nk_phi = 1.0e6\nc = 1.5e3\nphi_deg = 30.0\nK = 0.025\n",
+    )
+    .unwrap();
+    let o = ac3(&[
+        "eval",
+        "--scenarios",
+        "T1_V",
+        "--terrain",
+        soil.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("my_soil.toml") && err.contains("n = 9"), "{err}");
+    assert!(
+        err.contains("my_soil.toml") && err.contains("n = 9"),
+        "{err}"
+    );
 }

@@ -520,7 +520,7 @@ fn trace_csv(trace: &[TraceRow]) -> String {
 
 /// Reads a `curve.csv` of `ac3 train` (steps, mean episode reward; rows without a mean are
 /// skipped).
-fn read_curve(path: &Path) -> Result<Vec<(f64, f64)>, String> {
+fn read_curve(path: &Path) -> Result<Points, String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
     let mut points = Vec::new();
@@ -535,20 +535,27 @@ fn read_curve(path: &Path) -> Result<Vec<(f64, f64)>, String> {
     Ok(points)
 }
 
+/// (x, y) points of one line.
+type Points = Vec<(f64, f64)>;
+/// A labelled line.
+type Line = (String, Points);
+/// Fig. 2 values of one scenario: per controller (label, δV_rms, jerk).
+type BarRow = (String, Vec<(&'static str, f64, f64)>);
+
 /// The data of Figs. 2–5, handed to the figure writer.
 struct FigureData {
     /// Fig. 3: per scenario (T3_C, T3_V), speed vs distance per controller + the reference.
-    speed: Vec<(String, Vec<(String, Vec<(f64, f64)>)>)>,
+    speed: Vec<(String, Vec<Line>)>,
     /// Fig. 4: a_mpc, a_rl, u vs distance of AC³MPC on T3_C.
-    split: Option<Vec<(String, Vec<(f64, f64)>)>>,
+    split: Option<Vec<Line>>,
     /// Fig. 5a: training curves per learnt controller.
-    curves: Vec<(String, Vec<(f64, f64)>)>,
+    curves: Vec<Line>,
     /// Fig. 2: per scenario, per controller (δV_rms, jerk).
-    bars: Vec<(String, Vec<(&'static str, f64, f64)>)>,
+    bars: Vec<BarRow>,
 }
 
 fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
-    let series = |r: &Row, f: fn(&TraceRow) -> f64| -> Vec<(f64, f64)> {
+    let series = |r: &Row, f: fn(&TraceRow) -> f64| -> Points {
         r.result
             .trace
             .iter()
@@ -586,7 +593,7 @@ fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
                 .map(|c| (k.label().to_string(), c))
         })
         .collect();
-    let mut bars: Vec<(String, Vec<(&'static str, f64, f64)>)> = Vec::new();
+    let mut bars: Vec<BarRow> = Vec::new();
     for r in rows {
         let v = (
             r.kind.label(),

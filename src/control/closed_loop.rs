@@ -20,6 +20,10 @@ use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::mpc::{MpcError, MpcSettings};
 use crate::rl::inference::Policy;
 
+/// The MPC's wall-clock budget per solve in lockstep runs [s]: the largest `mpc.toml` accepts,
+/// three orders of magnitude above a solve (~1 ms), so only the iteration caps end a solve.
+pub const LOCKSTEP_TIME_BUDGET_S: f64 = 10.0;
+
 /// What one control step produced.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepOutcome {
@@ -43,16 +47,24 @@ pub struct ControlStep {
 }
 
 impl ControlStep {
-    /// The non-agent part of controller `kind`.
+    /// The non-agent part of controller `kind`, for lockstep runs (evaluation, training).
+    ///
+    /// Lockstep runs must be bit-identical whatever the machine's load, so the MPC's wall-clock
+    /// budget (`solver.time_budget_s`, clarabel's `time_limit`) is lifted here: a solve that
+    /// would have run out of time on a busy machine then falls back to the shifted plan in one
+    /// run and not in another. The iteration caps (`max_qp_iterations`, `max_sqp_iterations`)
+    /// still bound every solve. Real-time loops keep the budget (the `runtime` services).
     pub fn new(
         kind: ControllerKind,
         controllers: &ControllerSettings,
         mpc: &MpcSettings,
     ) -> Result<Self, MpcError> {
+        let mut lockstep = mpc.clone();
+        lockstep.solver.time_budget_s = LOCKSTEP_TIME_BUDGET_S;
         Ok(Self {
             kind,
             settings: controllers.clone(),
-            mpc: MpcStage::new(kind, mpc)?,
+            mpc: MpcStage::new(kind, &lockstep)?,
             predicted: vec![0.0; mpc.horizon],
         })
     }
@@ -186,7 +198,7 @@ pub enum ClosedLoopError {
 /// What to drive: a scenario of the setup, or a prepared episode (custom terrain or profile).
 pub enum EpisodeSource<'a> {
     Scenario(&'a Scenario),
-    Episode(Episode),
+    Episode(Box<Episode>),
 }
 
 impl<'a> From<&'a Scenario> for EpisodeSource<'a> {
@@ -197,7 +209,7 @@ impl<'a> From<&'a Scenario> for EpisodeSource<'a> {
 
 impl From<Episode> for EpisodeSource<'_> {
     fn from(e: Episode) -> Self {
-        Self::Episode(e)
+        Self::Episode(Box::new(e))
     }
 }
 
@@ -212,7 +224,7 @@ pub fn run_episode<'a>(
 ) -> Result<EpisodeResult, ClosedLoopError> {
     let mut episode = match source.into() {
         EpisodeSource::Scenario(s) => setup.episode(s)?,
-        EpisodeSource::Episode(e) => e,
+        EpisodeSource::Episode(e) => *e,
     };
     let mut agent = if kind.uses_agent() {
         let policy = policy.ok_or(ClosedLoopError::MissingPolicy(kind))?;
