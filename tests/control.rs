@@ -9,6 +9,7 @@ use ac3mpc::control::closed_loop::run_episode;
 use ac3mpc::control::env::{ControllerEnv, spaces};
 use ac3mpc::control::{ControllerKind, Observer, Setup};
 use ac3mpc::eval::scenario::{CheckpointStage, Scenario};
+use ac3mpc::rl::checkpoint::Checkpoint;
 use ac3mpc::rl::env::Env;
 use ac3mpc::rl::inference::Policy;
 
@@ -39,12 +40,8 @@ fn shipped_checkpoints_load_and_match_the_observation_layout() {
             let policy = shipped_policy(&setup, kind, stage);
             let names = Observer::new(kind, &setup.controllers).names();
             assert_eq!(policy.net.obs_dim(), names.len(), "{kind} {stage:?}");
-            let ckpt = ac3mpc::rl::checkpoint::Checkpoint::load(&checkpoint_path(
-                &root().join("checkpoints"),
-                kind,
-                stage,
-            ))
-            .unwrap();
+            let ckpt = Checkpoint::load(&checkpoint_path(&root().join("checkpoints"), kind, stage))
+                .unwrap();
             assert_eq!(ckpt.observation.names, names, "{kind} {stage:?}");
             assert_eq!(ckpt.env, kind.name());
             if stage == CheckpointStage::UnderTrained {
@@ -302,5 +299,40 @@ fn eval_on_a_custom_soil_and_profile() {
     assert!(
         err.contains("my_soil.toml") && err.contains("n = 9"),
         "{err}"
+    );
+}
+
+#[test]
+fn train_writes_both_checkpoints_and_the_curve_deterministically() {
+    let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
+    for d in &dirs {
+        let o = ac3(&[
+            "train",
+            "--controller",
+            "ac",
+            "--steps",
+            "6000",
+            "--seed",
+            "3",
+            "--out",
+            d.path().to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let read = |d: &tempfile::TempDir, f: &str| std::fs::read(d.path().join(f)).unwrap();
+    let under = Checkpoint::load(&dirs[0].path().join("steps-5000.safetensors")).unwrap();
+    assert_eq!(under.steps_trained, 5_000);
+    let fin = Checkpoint::load(&dirs[0].path().join("final.safetensors")).unwrap();
+    assert_eq!(fin.steps_trained, 6_000);
+    assert_eq!(fin.env, "ac");
+    let curve = String::from_utf8(read(&dirs[0], "curve.csv")).unwrap();
+    assert!(curve.starts_with("steps,mean_episode_return\n"), "{curve}");
+    assert_eq!(curve.lines().count(), 7, "{curve}");
+    assert_eq!(read(&dirs[0], "curve.csv"), read(&dirs[1], "curve.csv"));
+    let fin2 = Checkpoint::load(&dirs[1].path().join("final.safetensors")).unwrap();
+    assert_eq!(
+        format!("{:?}", fin.params),
+        format!("{:?}", fin2.params),
+        "same seed, same weights"
     );
 }

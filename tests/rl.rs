@@ -473,7 +473,7 @@ fn config_errors_name_file_and_field() {
         err.starts_with("ppo.toml: pendulum.batch_size = 99999 is out of range"),
         "{err}"
     );
-    let bad = text.replace("activation = \"tanh\"", "activation = \"gelu\"");
+    let bad = text.replacen("activation = \"tanh\"", "activation = \"gelu\"", 1);
     let err = parse_str::<PpoFile>(&bad, Path::new("ppo.toml"), Format::Toml)
         .unwrap_err()
         .to_string();
@@ -489,7 +489,7 @@ fn config_errors_name_file_and_field() {
 }
 
 #[test]
-fn cli_train_prints_the_json_line_and_refuses_unbuilt_controllers() {
+fn cli_train_prints_the_json_line_and_checks_arguments() {
     let exe = env!("CARGO_BIN_EXE_ac3");
     let dir = tempfile::tempdir().unwrap();
     let out = std::process::Command::new(exe)
@@ -558,12 +558,12 @@ fn cli_train_prints_the_json_line_and_refuses_unbuilt_controllers() {
     );
 
     let out = std::process::Command::new(exe)
-        .args(["train", "--controller", "ac3mpc", "--steps", "100"])
+        .args(["train", "--controller", "ac3mpc", "--steps", "0"])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8(out.stderr).unwrap();
-    assert!(err.contains("not available yet"), "{err}");
+    assert!(err.contains("--steps must be > 0"), "{err}");
 
     let out = std::process::Command::new(exe)
         .args(["train", "--env", "pendulum", "--steps", "100", "--resume"])
