@@ -78,12 +78,13 @@ impl SeqTracker {
             },
         };
         match event {
+            // Saturating: a hostile or corrupted stream can claim gaps of up to 2^64 − 2 each.
             SeqEvent::Gap { missing } => {
-                self.gaps += 1;
-                self.missing += missing;
+                self.gaps = self.gaps.saturating_add(1);
+                self.missing = self.missing.saturating_add(missing);
             }
-            SeqEvent::Duplicate => self.duplicates += 1,
-            SeqEvent::Reordered { .. } => self.reordered += 1,
+            SeqEvent::Duplicate => self.duplicates = self.duplicates.saturating_add(1),
+            SeqEvent::Reordered { .. } => self.reordered = self.reordered.saturating_add(1),
             _ => {}
         }
         if event.is_fresh() {
@@ -99,7 +100,9 @@ impl SeqTracker {
 
     /// Gaps, duplicates and reorderings seen so far.
     pub fn errors(&self) -> u64 {
-        self.gaps + self.duplicates + self.reordered
+        self.gaps
+            .saturating_add(self.duplicates)
+            .saturating_add(self.reordered)
     }
 
     /// Forgets the reference (e.g. when a restarted publisher is expected), keeps the counters.
@@ -128,5 +131,23 @@ mod tests {
         assert_eq!(t.errors(), 4);
         t.reset();
         assert_eq!(t.observe(1, 0), SeqEvent::First);
+    }
+
+    #[test]
+    fn huge_gaps_saturate_the_counters() {
+        // Regression: two gaps of 2^64 − 2 overflowed `missing` (a panic with overflow checks).
+        let mut t = SeqTracker::new();
+        t.observe(1, 0);
+        assert_eq!(
+            t.observe(1, u64::MAX),
+            SeqEvent::Gap {
+                missing: u64::MAX - 1
+            }
+        );
+        t.observe(2, 0);
+        t.observe(2, u64::MAX);
+        assert_eq!((t.gaps, t.missing), (2, u64::MAX));
+        t.gaps = u64::MAX;
+        assert_eq!(t.errors(), u64::MAX);
     }
 }

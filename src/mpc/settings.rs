@@ -244,7 +244,9 @@ impl Validate for SolverSettings {
             self.qp_refinement_steps as i64,
             0,
             50,
-        )
+        )?;
+        // Same speed range as `bounds.v_min`; NaN here would poison the QP scaling.
+        check.range("scaling_speed_mps", self.scaling_speed_mps, 0.0, 50.0)
     }
 }
 
@@ -315,6 +317,24 @@ mod tests {
     fn shipped_file_equals_documented_defaults() {
         let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/mpc.toml"));
         assert_eq!(MpcSettings::load(path).unwrap(), MpcSettings::default());
+    }
+
+    #[test]
+    fn non_finite_scaling_speed_is_refused() {
+        // Regression: `solver.scaling_speed_mps` was not validated, so `nan` was accepted.
+        for v in ["nan", "inf", "-1.0"] {
+            let e = parse_str::<MpcSettings>(
+                &format!("[solver]\nscaling_speed_mps = {v}\n"),
+                Path::new("mpc.toml"),
+                Format::Toml,
+            )
+            .unwrap_err()
+            .to_string();
+            assert!(
+                e.starts_with("mpc.toml: solver.scaling_speed_mps = "),
+                "{e}"
+            );
+        }
     }
 
     #[test]

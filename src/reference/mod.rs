@@ -89,7 +89,9 @@ impl SpeedProfile {
                 interpolation,
             } => {
                 let last = d.len() - 1;
-                if distance_m <= d[0] {
+                // NaN holds the first knot too: it would otherwise fall through to the knot
+                // search with no knot at or below it (an index underflow).
+                if distance_m.is_nan() || distance_m <= d[0] {
                     return v[0];
                 }
                 if distance_m >= d[last] {
@@ -350,5 +352,19 @@ mod tests {
             assert!((w[1] * w[1] - w[0] * w[0]).abs() <= 2.0 * 1.5 * 25.0 + 1e-9);
         }
         assert!(speed_mps.iter().all(|v| (2.0..=12.0).contains(v)));
+    }
+
+    #[test]
+    fn nan_distance_holds_the_first_knot() {
+        // Regression: NaN compared false everywhere and underflowed the knot index (a panic).
+        for n in [1usize, 2, 5] {
+            let d: Vec<f64> = (0..n).map(|i| i as f64 * 10.0).collect();
+            let v: Vec<f64> = (0..n).map(|i| 1.0 + i as f64).collect();
+            let p = SpeedProfile::table(d, v, Interpolation::Smooth, &Check::new(Path::new("t")))
+                .unwrap();
+            assert_eq!(p.speed_at(f64::NAN), 1.0);
+            assert_eq!(p.speed_at(f64::INFINITY), n as f64);
+            assert_eq!(p.speed_at(f64::NEG_INFINITY), 1.0);
+        }
     }
 }

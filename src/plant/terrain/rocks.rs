@@ -98,7 +98,8 @@ impl Rocks {
     pub fn height_m(&self, distance_m: f64) -> f64 {
         let s = &self.settings;
         let rel = distance_m - s.start_m;
-        if rel.is_nan() || rel < 0.0 {
+        // Non-finite distances (NaN, or infinity, whose offset inside a cell is NaN) are flat.
+        if !rel.is_finite() || rel < 0.0 {
             return 0.0;
         }
         let cell_f = (rel / s.spacing_m).floor();
@@ -129,6 +130,15 @@ mod tests {
             amplitude_m: 0.1,
             min_height_fraction: 0.5,
             course_length_m: 400.0,
+        }
+    }
+
+    #[test]
+    fn non_finite_distances_are_flat() {
+        // Regression: +inf gave a NaN offset inside the cell and a NaN height.
+        let r = Rocks::generate(settings());
+        for d in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            assert_eq!(r.height_m(d), 0.0, "{d}");
         }
     }
 
