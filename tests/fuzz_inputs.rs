@@ -13,6 +13,7 @@ use std::sync::OnceLock;
 
 use ac3mpc::config::{ConfigError, Format, Validate, parse_str};
 use ac3mpc::control::ControllerSettings;
+use ac3mpc::control::Setup;
 use ac3mpc::eval::scenario::ScenarioFile;
 use ac3mpc::ipc::messages::{
     AgentAction, Command as CommandMsg, ControllerKind, EpisodeCommand, EpisodeControl, Message,
@@ -22,7 +23,7 @@ use ac3mpc::ipc::{InstanceName, NameError, SeqEvent, SeqTracker};
 use ac3mpc::mpc::{Mpc, MpcSettings, OcpKind};
 use ac3mpc::plant::VehicleParams;
 use ac3mpc::plant::config::PlantConfig;
-use ac3mpc::plant::terrain::TerrainCatalog;
+use ac3mpc::plant::terrain::{TerrainCatalog, soils};
 use ac3mpc::reference::SpeedProfile;
 use ac3mpc::rl::checkpoint::Checkpoint;
 use ac3mpc::rl::config::PpoFile;
@@ -360,6 +361,73 @@ proptest! {
             .collect();
         if let Err(e) = parse(&text, &label) {
             check_config_error(&e, &label)?;
+        }
+    }
+}
+
+// ------------------------------------------------------------------- whole config directory
+
+/// The files `Setup::load` reads, in its order.
+const SETUP_FILES: [&str; 6] = [
+    "vehicle.toml",
+    "plant.toml",
+    "terrains.toml",
+    "mpc.toml",
+    "controllers.toml",
+    "scenarios.toml",
+];
+
+proptest! {
+    #![proptest_config(config(CASES))]
+
+    /// One mutated file in a config directory: `Setup::load` (which also checks agreement
+    /// between files) fails with an error naming a file of that directory, or succeeds.
+    #[test]
+    fn setup_with_one_mutated_file(which in 0..SETUP_FILES.len(), m in mutation()) {
+        let dir = tempfile::tempdir().unwrap();
+        let mut certainly_bad = false;
+        for (i, name) in SETUP_FILES.iter().enumerate() {
+            let text = shipped(name);
+            let text = if i == which {
+                let (t, bad) = apply(&text, &m);
+                certainly_bad = bad;
+                t
+            } else {
+                text
+            };
+            std::fs::write(dir.path().join(name), text).unwrap();
+        }
+        match Setup::load(dir.path()) {
+            Ok(_) => prop_assert!(!certainly_bad, "{} accepted {m:?}", SETUP_FILES[which]),
+            Err(e) => {
+                prop_assert!(e.file().parent() == Some(dir.path()), "{e}");
+                check_config_error(&e, e.file())?;
+            }
+        }
+    }
+
+    /// The embedded soil table's parser on mutated and arbitrary text.
+    #[test]
+    fn soil_table_parser(m in mutation(), junk in "\\PC{0,200}") {
+        let shipped_csv = shipped("soils.csv");
+        soils::parse_csv(&shipped_csv).unwrap();
+        for text in [apply(&shipped_csv, &m).0, junk] {
+            if let Err(e) = soils::parse_csv(&text) {
+                prop_assert!(!e.is_empty() && !e.contains('\n'), "{e:?}");
+            }
+        }
+    }
+
+    /// Names given on the command line.
+    #[test]
+    fn name_parsers(name in "\\PC{0,24}") {
+        match name.parse::<ac3mpc::control::ControllerKind>() {
+            Ok(k) => prop_assert_eq!(k.to_string(), name.clone()),
+            Err(e) => prop_assert!(!e.to_string().contains('\n')),
+        }
+        match name.parse::<ac3mpc::ipc::WaitMode>() {
+            Ok(w) => prop_assert_eq!(w.to_string(), name.clone()),
+            Err(e) => prop_assert!(!e.to_string().contains('\n')),
         }
     }
 }
