@@ -13,6 +13,7 @@
 //! - [`ipc`]: message layouts and iceoryx2 services shared by the three processes.
 //! - [`reference`]: reference speed profiles over distance (constant, tables, seeded random).
 //! - [`control`]: the pieces of the control step of the four controllers (Algorithm 1).
+//! - [`runtime`]: the plant, MPC and agent services, their budgets, fallbacks and launcher.
 //! - [`eval`]: the paper's metrics (δV_rms, average jerk) and the trajectory hash.
 //! - [`cli`]: the `ac3` command line.
 
@@ -25,4 +26,5 @@ pub mod mpc;
 pub mod plant;
 pub mod reference;
 pub mod rl;
+pub mod runtime;
 pub mod vehicle;

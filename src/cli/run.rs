@@ -1,12 +1,227 @@
-//! `ac3 run`.
+//! `ac3 run`: one episode on the three services (plant, MPC, agent) over shared memory.
+//!
+//! Starts `ac3-plant`, `ac3-mpc` and `ac3-agent` (found next to this executable), runs the
+//! episode through the episode-control service and prints the plant's run summary: δV_rms,
+//! jerk, steps, fallbacks, deadline misses and end-to-end latency percentiles. Exit 0 on a
+//! completed episode, 1 on a run that ended otherwise or failed, 2 on bad input.
+
+use std::path::PathBuf;
+
+use crate::control::{ControllerKind, Setup};
+use crate::ipc::{
+    InstanceName, PERCENTILES, RunStatus, RunSummary, STAGE_COUNT, Stage, WaitMode,
+};
+use crate::runtime::launcher::{self, LaunchSpec};
+use crate::runtime::{LoopMode, RuntimeError, ServiceArgs, ServiceOptions};
 
 use super::{CliError, Context};
 
 /// Arguments of `ac3 run`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Scenario of `scenarios.toml`.
+    #[arg(long, default_value = "T3_V")]
+    pub scenario: String,
+    /// Controller: mpc, ac, ac2mpc or ac3mpc.
+    #[arg(long, default_value = "ac3mpc")]
+    pub controller: String,
+    /// lockstep (simulated time, bit-identical) or realtime (wall clock).
+    #[arg(long, default_value = "lockstep", value_name = "lockstep|realtime")]
+    pub mode: LoopMode,
+    /// How the services wait for messages (default: services.toml `[wait] mode`).
+    #[arg(long, value_name = "events|spin|hybrid")]
+    pub wait: Option<WaitMode>,
+    /// Instance name (default: services.toml `instance`).
+    #[arg(long, value_name = "NAME")]
+    pub instance: Option<InstanceName>,
+    /// Seed of the episode (default: the scenario's).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Policy checkpoint (default: checkpoints/<controller>/final.safetensors).
+    #[arg(long, value_name = "FILE")]
+    pub checkpoint: Option<PathBuf>,
+    /// iceoryx2 resource prefix for this run's processes (default: iceoryx2's).
+    #[arg(long, value_name = "PREFIX")]
+    pub iox_prefix: Option<String>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
 
 /// Runs `ac3 run`.
-pub fn run(_args: &Args, _ctx: &Context) -> Result<(), CliError> {
-    Err(CliError::Unimplemented("run"))
+pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
+    let controller: ControllerKind = args
+        .controller
+        .parse()
+        .map_err(|e: crate::control::kind::UnknownController| CliError::Usage(e.to_string()))?;
+    let service_args = ServiceArgs {
+        config: Some(ctx.config_dir.clone()),
+        instance: args.instance.clone(),
+        mode: Some(args.mode),
+        wait: args.wait,
+        iox_prefix: args.iox_prefix.clone(),
+    };
+    let options = ServiceOptions::resolve(&service_args).map_err(cli_error)?;
+    let setup: Setup = options.load_setup().map_err(cli_error)?;
+    if setup.scenarios.get(&args.scenario).is_none() {
+        return Err(CliError::Usage(format!(
+            "unknown scenario `{}`; known: {}",
+            args.scenario,
+            setup.scenarios.names().join(", ")
+        )));
+    }
+    let checkpoint = if controller.uses_agent() {
+        let path = args.checkpoint.clone().unwrap_or_else(|| {
+            PathBuf::from(format!("checkpoints/{}/final.safetensors", controller.name()))
+        });
+        if !path.is_file() {
+            return Err(CliError::Usage(format!(
+                "{}: checkpoint not found; controller {controller} needs a trained policy \
+                 (give one with --checkpoint FILE, or run `--controller mpc`)",
+                path.display()
+            )));
+        }
+        Some(path)
+    } else {
+        None
+    };
+    let spec = LaunchSpec {
+        options,
+        scenario: args.scenario.clone(),
+        controller,
+        seed: args.seed,
+        checkpoint,
+        bin_dir: launcher::sibling_bin_dir().map_err(cli_error)?,
+    };
+    let summary = launcher::run_episode(&spec, &setup).map_err(cli_error)?;
+    let status = summary.status_kind();
+    if args.json {
+        println!("{}", json(&spec, &summary));
+    } else {
+        print!("{}", text(&spec, &summary));
+    }
+    match status {
+        Ok(RunStatus::Completed) => Ok(()),
+        Ok(other) => Err(CliError::Failed(format!(
+            "the episode did not complete: {}",
+            status_name(other)
+        ))),
+        Err(v) => Err(CliError::Failed(format!("run summary has unknown status {v}"))),
+    }
+}
+
+fn cli_error(e: RuntimeError) -> CliError {
+    match e {
+        RuntimeError::Config(c) => CliError::Config(c),
+        RuntimeError::Usage(m) => CliError::Usage(m),
+        other => CliError::Failed(other.to_string()),
+    }
+}
+
+fn status_name(status: RunStatus) -> &'static str {
+    match status {
+        RunStatus::Completed => "completed",
+        RunStatus::Stopped => "stopped",
+        RunStatus::SafeStop => "safe stop",
+        RunStatus::Failed => "failed",
+    }
+}
+
+/// Helpers on the summary for printing.
+trait SummaryExt {
+    fn status_kind(&self) -> Result<RunStatus, u32>;
+    fn latency_us(&self, stage: Stage, percentile: f64) -> f64;
+}
+
+impl SummaryExt for RunSummary {
+    fn status_kind(&self) -> Result<RunStatus, u32> {
+        RunStatus::try_from(self.status)
+    }
+
+    fn latency_us(&self, stage: Stage, percentile: f64) -> f64 {
+        let row = stage.to_wire() as usize;
+        debug_assert!(row < STAGE_COUNT);
+        let col = PERCENTILES
+            .iter()
+            .position(|&p| p == percentile)
+            .expect("a reported percentile");
+        self.latency_ns[row][col] as f64 / 1000.0
+    }
+}
+
+fn json(spec: &LaunchSpec, s: &RunSummary) -> String {
+    let e2e = |p| round3(s.latency_us(Stage::EndToEnd, p));
+    serde_json::json!({
+        "scenario": spec.scenario,
+        "controller": spec.controller.name(),
+        "mode": spec.options.mode.as_str(),
+        "status": s.status_kind().map(status_name).unwrap_or("unknown"),
+        "steps": s.steps,
+        "rms_mps": s.rms_speed_error_mps,
+        "jerk_mps3": s.mean_abs_jerk_mps3,
+        "trajectory_hash": format!("{:016x}", s.trajectory_hash),
+        "fallbacks": {
+            "agent": s.agent_fallbacks,
+            "mpc": s.mpc_fallbacks,
+            "safe_stop": s.safe_stops,
+        },
+        "deadline_misses": s.deadline_misses,
+        "latency_us": {
+            "e2e": {
+                "p50": e2e(50.0),
+                "p99": e2e(99.0),
+                "p999": e2e(99.9),
+                "max": e2e(100.0),
+            }
+        }
+    })
+    .to_string()
+}
+
+fn round3(x: f64) -> f64 {
+    (x * 1000.0).round() / 1000.0
+}
+
+fn text(spec: &LaunchSpec, s: &RunSummary) -> String {
+    let mut out = format!(
+        "ac3 run: {} with {} ({}, {}): {}\n",
+        spec.scenario,
+        spec.controller.label(),
+        spec.options.mode,
+        spec.options.wait.mode,
+        s.status_kind().map(status_name).unwrap_or("unknown")
+    );
+    out += &format!(
+        "  steps            {} ({:.1} s simulated)\n",
+        s.steps, s.sim_time_s
+    );
+    out += &format!("  dV_rms           {:.4} m/s\n", s.rms_speed_error_mps);
+    out += &format!("  jerk             {:.4} m/s^3\n", s.mean_abs_jerk_mps3);
+    out += &format!(
+        "  fallbacks        agent {}, mpc {}, safe stop {}\n",
+        s.agent_fallbacks, s.mpc_fallbacks, s.safe_stops
+    );
+    out += &format!("  deadline misses  {}\n", s.deadline_misses);
+    out += &format!(
+        "  rejected msgs    {}, sequence errors {}\n",
+        s.rejected_messages, s.sequence_errors
+    );
+    out += "  latency (us)         p50       p99     p99.9       max   samples\n";
+    for stage in Stage::ALL {
+        let row = stage.to_wire() as usize;
+        if s.latency_count[row] == 0 {
+            continue;
+        }
+        out += &format!(
+            "    {:<16}{:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9}\n",
+            stage.name(),
+            s.latency_us(*stage, 50.0),
+            s.latency_us(*stage, 99.0),
+            s.latency_us(*stage, 99.9),
+            s.latency_us(*stage, 100.0),
+            s.latency_count[row]
+        );
+    }
+    out += &format!("  trajectory hash  {:016x}\n", s.trajectory_hash);
+    out
 }

@@ -1,0 +1,28 @@
+//! `ac3-plant`: the plant service (vehicle simulation, clock, run summary). A thin main over [`ac3mpc::runtime::run_plant`].
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+use ac3mpc::runtime::{ServiceArgs, ServiceOptions};
+
+/// The plant service of ac3mpc (see docs/services.md).
+#[derive(Debug, Parser)]
+#[command(name = "ac3-plant", version, about)]
+struct Args {
+    #[command(flatten)]
+    service: ServiceArgs,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let result = ServiceOptions::resolve(&args.service)
+        .and_then(|opts| ac3mpc::runtime::run_plant(&opts));
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("ac3-plant: error: {e}");
+            ExitCode::from(e.exit_code())
+        }
+    }
+}

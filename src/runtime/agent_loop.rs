@@ -1,0 +1,229 @@
+//! `ac3-agent`: the PPO policy in the loop. For each `PlantState[i]` it first records step
+//! i − 1 with what was applied (`Command[i−1]`: a_mpc and a_rl), reads the predicted MPC
+//! commands of `MpcPlan[i−1]`, then acts and publishes `AgentAction[i]`, the same calls in the
+//! same order as the in-process loop.
+//!
+//! Inference only: training through the services (transitions from the live loop, PPO updates
+//! on a background thread, weight swaps at update boundaries) is not built; `--train` fails
+//! loudly.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::control::observation::Measurement;
+use crate::control::{AgentStage, Observer, Setup};
+use crate::ipc::{
+    AgentAction, Command, EpisodeControl, MPC_HORIZON, MpcPlan, PlantState,
+    Publisher, Subscriber,
+};
+use crate::ipc::messages::INPUT_ACCEL;
+use crate::rl::checkpoint::Checkpoint;
+
+use super::error::RuntimeError;
+use super::service::{
+    ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
+};
+use super::signal::{stop_flag, stop_requested};
+
+/// Options of the agent besides the common ones.
+#[derive(Debug, Clone, Default)]
+pub struct AgentOptions {
+    /// The policy checkpoint (required for the learnt controllers).
+    pub checkpoint: Option<PathBuf>,
+    /// Training mode (not built: refused).
+    pub train: bool,
+}
+
+/// Runs the agent service until SIGINT/SIGTERM.
+pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), RuntimeError> {
+    if agent.train {
+        return Err(RuntimeError::Unimplemented(
+            "ac3-agent --train (PPO training through the services)",
+        ));
+    }
+    let stop = stop_flag()?;
+    let setup = opts.load_setup()?;
+    let checkpoint = match &agent.checkpoint {
+        Some(path) => Some(load_checkpoint(path)?),
+        None => None,
+    };
+    let node = opts.open_node("ac3-agent")?;
+    let ports = AgentPorts {
+        states: node.subscriber(opts.wait)?,
+        plans: node.subscriber(opts.wait)?,
+        commands: node.subscriber(opts.wait)?,
+        control: node.subscriber(opts.wait)?,
+        actions: node.publisher(opts.wait.mode)?,
+    };
+    let mut agent_loop = AgentLoop {
+        active: None,
+        predicted: [0.0; MPC_HORIZON],
+    };
+    while !stop_requested(stop) {
+        let state = wait_or_stop(&ports.states, Instant::now() + STOP_POLL, stop)?;
+        agent_loop.handle_control(&ports, &setup, checkpoint.as_ref(), agent)?;
+        if let Some(state) = state {
+            agent_loop.step(&ports, &state)?;
+        }
+    }
+    Ok(())
+}
+
+/// Loads a checkpoint file (exit 2 on a bad one).
+fn load_checkpoint(path: &Path) -> Result<Checkpoint, RuntimeError> {
+    Checkpoint::load(path).map_err(|e| RuntimeError::Usage(format!("checkpoint: {e}")))
+}
+
+/// The agent stage of a controller from a checkpoint, after checking the checkpoint's
+/// observation layout against the controller's observer.
+pub fn agent_stage_from_checkpoint(
+    setup: &Setup,
+    spec_kind: crate::control::ControllerKind,
+    checkpoint: &Checkpoint,
+    path: &Path,
+) -> Result<AgentStage, RuntimeError> {
+    let observer = Observer::new(spec_kind, &setup.controllers);
+    let expected = observer.names();
+    if checkpoint.observation.names != expected {
+        return Err(RuntimeError::Usage(format!(
+            "{}: observation layout mismatch: checkpoint has {} {:?}, {spec_kind} expects {} {:?}",
+            path.display(),
+            checkpoint.observation.names.len(),
+            checkpoint.observation.names,
+            expected.len(),
+            expected
+        )));
+    }
+    let policy = checkpoint
+        .policy()
+        .map_err(|e| RuntimeError::Usage(format!("{}: {e}", path.display())))?;
+    AgentStage::new(spec_kind, &setup.controllers, policy)
+        .map_err(|e| RuntimeError::Usage(format!("{}: {e}", path.display())))
+}
+
+struct AgentPorts {
+    states: Subscriber<PlantState>,
+    plans: Subscriber<MpcPlan>,
+    commands: Subscriber<Command>,
+    control: Subscriber<EpisodeControl>,
+    actions: Publisher<AgentAction>,
+}
+
+struct Active {
+    spec: EpisodeSpec,
+    stage: AgentStage,
+    /// Step i − 1 awaiting its record: (seq, measurement).
+    pending: Option<(u64, Measurement)>,
+    /// Entries of `predicted` that hold the last plan (0 before the first plan).
+    predicted_len: usize,
+}
+
+struct AgentLoop {
+    active: Option<Active>,
+    predicted: [f64; MPC_HORIZON],
+}
+
+impl AgentLoop {
+    fn handle_control(
+        &mut self,
+        ports: &AgentPorts,
+        setup: &Setup,
+        checkpoint: Option<&Checkpoint>,
+        agent: &AgentOptions,
+    ) -> Result<(), RuntimeError> {
+        drain_control(&ports.control, |event| {
+            match event {
+                ControlEvent::Reset(spec) => {
+                    if !spec.controller.uses_agent() {
+                        self.active = None;
+                        return Ok(());
+                    }
+                    let (Some(checkpoint), Some(path)) = (checkpoint, agent.checkpoint.as_ref())
+                    else {
+                        return Err(RuntimeError::Usage(format!(
+                            "controller {} needs a policy: start ac3-agent with --checkpoint FILE",
+                            spec.controller
+                        )));
+                    };
+                    let mut stage =
+                        agent_stage_from_checkpoint(setup, spec.controller, checkpoint, path)?;
+                    stage.reset();
+                    self.active = Some(Active {
+                        spec,
+                        stage,
+                        pending: None,
+                        predicted_len: 0,
+                    });
+                }
+                ControlEvent::Stop { episode_id } => {
+                    if self
+                        .active
+                        .as_ref()
+                        .is_some_and(|a| a.spec.episode_id == episode_id)
+                    {
+                        self.active = None;
+                    }
+                }
+                ControlEvent::Start { .. } => {}
+            }
+            Ok(())
+        })
+    }
+
+    fn step(&mut self, ports: &AgentPorts, state: &PlantState) -> Result<(), RuntimeError> {
+        let received_ns = state.hop.receive_ns;
+        let Some(active) = self.active.as_mut() else {
+            return Ok(());
+        };
+        if state.episode_id != active.spec.episode_id
+            || state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0
+        {
+            return Ok(());
+        }
+        // Step i − 1: the plan and the command were published before the plant could step,
+        // so they are already here when state i is.
+        if let Some(plan) = ports.plans.try_receive_latest()?
+            && plan.episode_id == active.spec.episode_id
+            && plan.seq + 1 == state.seq
+        {
+            for (dst, u) in self.predicted.iter_mut().zip(plan.u_horizon.iter()) {
+                *dst = u[INPUT_ACCEL];
+            }
+            active.predicted_len = MPC_HORIZON;
+        }
+        let command = ports.commands.try_receive_latest()?;
+        if let Some((seq, m)) = active.pending.take() {
+            match command {
+                Some(c) if c.episode_id == active.spec.episode_id && c.seq == seq => {
+                    active.stage.record(&m, c.a_mpc_mps2, c.a_rl_mps2);
+                }
+                // Realtime: the command of the previous step was not seen; record it as an
+                // MPC-only step with no MPC command known.
+                _ => active.stage.record(&m, 0.0, 0.0),
+            }
+        }
+        let m = Measurement {
+            speed_mps: state.measured_speed_mps,
+            ref_speed_mps: state.ref_speed_mps,
+            accel_mps2: state.accel_mps2,
+        };
+        let out = active
+            .stage
+            .act(&m, &self.predicted[..active.predicted_len]);
+        let mut action = AgentAction {
+            seq: state.seq,
+            episode_id: state.episode_id,
+            sim_time_s: state.sim_time_s,
+            a_rl_mps2: out.action,
+            lambda_mps3: out.lambda_per_s,
+            compute_time_ns: crate::ipc::elapsed_ns(received_ns, crate::ipc::monotonic_ns()),
+            flags: AgentAction::FLAG_VALID,
+            state_hop: state.hop,
+            ..Default::default()
+        };
+        ports.actions.send(&mut action)?;
+        active.pending = Some((state.seq, m));
+        Ok(())
+    }
+}
+

@@ -1,0 +1,31 @@
+//! The three long-running services (plant, MPC loop, PPO agent) over the control-step pieces
+//! of [`crate::control`] and the messages of [`crate::ipc`].
+//!
+//! Each service is one function ([`run_plant`], [`run_mpc`], [`run_agent`]) so that the mains
+//! in `services/` only parse arguments. The services call the same pieces, in the same order,
+//! as the in-process loop, and carry every f64 unchanged through the messages, so a lockstep
+//! run reproduces the in-process trajectory hash bit for bit.
+//!
+//! - [`settings`]: typed `services.toml` (mode, rate, budgets, fallback policy, wait mode).
+//! - [`service`]: what every service shares: options, node, episode control, stop flag.
+//! - [`latency`]: pre-sized per-stage latency histograms from the hop stamps.
+//! - [`plant_loop`], [`mpc_loop`], [`agent_loop`]: the three loops.
+//! - [`launcher`]: starts the three as child processes and runs one episode (`ac3 run`).
+
+pub mod agent_loop;
+pub mod error;
+pub mod latency;
+pub mod launcher;
+pub mod mpc_loop;
+pub mod plant_loop;
+pub mod service;
+pub mod settings;
+pub mod signal;
+
+pub use agent_loop::run_agent;
+pub use error::RuntimeError;
+pub use latency::StageHistograms;
+pub use mpc_loop::run_mpc;
+pub use plant_loop::run_plant;
+pub use service::{ServiceArgs, ServiceOptions};
+pub use settings::{Budgets, FallbackPolicy, LoopMode, ServicesSettings};

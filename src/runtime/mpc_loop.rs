@@ -1,0 +1,327 @@
+//! `ac3-mpc`: the control loop's owner. For each `PlantState[i]` it waits for the agent's
+//! `AgentAction[i]` (budgeted), solves the OCP with a_rl and λ, composes u = u_mpc + u_rl and
+//! publishes `MpcPlan[i]` (first, so the agent has it before state i + 1 can exist) and
+//! `Command[i]`.
+//!
+//! Fallbacks (counted through the command's flags): the agent late or invalid → MPC-only step
+//! (a_rl = λ = 0); the solve failed (the solver returns its shifted previous plan) or, in
+//! realtime, over its budget → the shifted previous plan; N consecutive fallbacks → safe stop.
+//! For AC (no MPC) the command is the agent's action; for MPC the agent is not waited for.
+
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use crate::control::command::{CommandParts, compose};
+use crate::control::mpc_stage::MeasuredState;
+use crate::control::{ControllerKind, MpcStage, Setup};
+use crate::ipc::{
+    AgentAction, Command, EpisodeControl, HORIZON_POINTS, Hop, INPUT_DIM, MPC_HORIZON, MpcPlan,
+    PlantState, Publisher, Subscriber,
+};
+use crate::mpc::{QpFailure, SolveStatus};
+
+use super::error::RuntimeError;
+use super::plant_loop::SAFE_STOP_PARTS;
+use super::service::{
+    ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
+};
+use super::settings::LoopMode;
+use super::signal::{stop_flag, stop_requested};
+
+/// How long a stopping MPC waits for the next state to answer it with a safe stop.
+const SAFE_STOP_ANSWER_WAIT: Duration = Duration::from_millis(500);
+
+/// Runs the MPC service until SIGINT/SIGTERM.
+pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
+    let stop = stop_flag()?;
+    let setup = opts.load_setup()?;
+    let node = opts.open_node("ac3-mpc")?;
+    let ports = MpcPorts {
+        states: node.subscriber(opts.wait)?,
+        actions: node.subscriber(opts.wait)?,
+        control: node.subscriber(opts.wait)?,
+        plans: node.publisher(opts.wait.mode)?,
+        commands: node.publisher(opts.wait.mode)?,
+    };
+    let mut mpc_loop = MpcLoop::new(&setup, opts);
+    while !stop_requested(stop) {
+        let state = wait_or_stop(&ports.states, Instant::now() + STOP_POLL, stop)?;
+        mpc_loop.handle_control(&ports, &setup)?;
+        if let Some(state) = state {
+            mpc_loop.step(&ports, &state, stop)?;
+        }
+    }
+    // Finish: answer the next state of a running episode with a safe stop, so the plant
+    // brakes instead of waiting for a controller that is gone.
+    if mpc_loop.active.is_some() {
+        let never = AtomicBool::new(false);
+        if let Some(state) =
+            wait_or_stop(&ports.states, Instant::now() + SAFE_STOP_ANSWER_WAIT, &never)?
+            && state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) == 0
+        {
+            let mut command = command_message(&state, &SAFE_STOP_PARTS, Command::FLAG_SAFE_STOP);
+            ports.commands.send(&mut command)?;
+        }
+    }
+    Ok(())
+}
+
+struct MpcPorts {
+    states: Subscriber<PlantState>,
+    actions: Subscriber<AgentAction>,
+    control: Subscriber<EpisodeControl>,
+    plans: Publisher<MpcPlan>,
+    commands: Publisher<Command>,
+}
+
+/// The episode being controlled.
+struct Active {
+    spec: EpisodeSpec,
+    stage: Option<MpcStage>,
+    /// The last fresh plan's inputs and how many steps it has been shifted since.
+    plan_u: [[f64; INPUT_DIM]; MPC_HORIZON],
+    plan_shift: usize,
+    consecutive_misses: u32,
+    safe_stop: bool,
+}
+
+struct MpcLoop<'a> {
+    opts: &'a ServiceOptions,
+    active: Option<Active>,
+}
+
+impl<'a> MpcLoop<'a> {
+    fn new(_setup: &Setup, opts: &'a ServiceOptions) -> Self {
+        Self { opts, active: None }
+    }
+
+    fn handle_control(&mut self, ports: &MpcPorts, setup: &Setup) -> Result<(), RuntimeError> {
+        drain_control(&ports.control, |event| {
+            match event {
+                ControlEvent::Reset(spec) => {
+                    let stage = MpcStage::new(spec.controller, &setup.mpc)
+                        .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
+                    ports.actions.reset_sequence();
+                    self.active = Some(Active {
+                        spec,
+                        stage,
+                        plan_u: [[0.0; INPUT_DIM]; MPC_HORIZON],
+                        plan_shift: 0,
+                        consecutive_misses: 0,
+                        safe_stop: false,
+                    });
+                }
+                ControlEvent::Stop { episode_id } => {
+                    if self
+                        .active
+                        .as_ref()
+                        .is_some_and(|a| a.spec.episode_id == episode_id)
+                    {
+                        self.active = None;
+                    }
+                }
+                ControlEvent::Start { .. } => {}
+            }
+            Ok(())
+        })
+    }
+
+    fn step(
+        &mut self,
+        ports: &MpcPorts,
+        state: &PlantState,
+        stop: &AtomicBool,
+    ) -> Result<(), RuntimeError> {
+        let received = Instant::now();
+        let opts = self.opts;
+        let Some(active) = self.active.as_mut() else {
+            return Ok(());
+        };
+        if state.episode_id != active.spec.episode_id
+            || state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0
+        {
+            return Ok(());
+        }
+        let realtime = opts.mode == LoopMode::Realtime;
+        let kind = active.spec.controller;
+
+        // Agent: a_rl and λ of this step, or an MPC-only step.
+        let mut action_hop = Hop::default();
+        let mut agent_state_hop = Hop::default();
+        let mut agent_fallback = false;
+        let (action, lambda) = if kind.uses_agent() {
+            let deadline = received
+                + if realtime {
+                    opts.settings.budgets.agent()
+                } else {
+                    opts.settings.fallback.lockstep_timeout()
+                };
+            match wait_action(&ports.actions, state, deadline, stop)? {
+                Some(a) if a.flags & AgentAction::FLAG_VALID != 0 => {
+                    action_hop = a.hop;
+                    agent_state_hop = a.state_hop;
+                    (a.a_rl_mps2, a.lambda_mps3)
+                }
+                _ => {
+                    agent_fallback = true;
+                    (0.0, 0.0)
+                }
+            }
+        } else {
+            (0.0, 0.0)
+        };
+
+        // MPC: solve, or the shifted previous plan.
+        let mut plan = MpcPlan {
+            seq: state.seq,
+            episode_id: state.episode_id,
+            sim_time_s: state.sim_time_s,
+            state_hop: state.hop,
+            action_hop,
+            ..Default::default()
+        };
+        let mut mpc_fallback = false;
+        let (a_mpc, omega) = match active.stage.as_mut() {
+            Some(stage) => {
+                stage
+                    .reference_mut()
+                    .copy_from_slice(&state.ref_speed_horizon_mps[..HORIZON_POINTS]);
+                let measured = measured_state(state);
+                let solve_start = Instant::now();
+                let solution = stage.solve(&measured, action_rl(kind, action), lambda);
+                let solve_time = solve_start.elapsed();
+                plan.solve_time_ns = solve_time.as_nanos() as u64;
+                plan.iterations = solution.qp_iterations;
+                let late = realtime && solve_time > opts.settings.budgets.mpc();
+                if late {
+                    // Over budget: keep to the previous plan, shifted by one more step.
+                    active.plan_shift += 1;
+                    mpc_fallback = true;
+                    plan.status = crate::ipc::SolveStatus::ShiftedPrevious.to_wire();
+                    let k = active.plan_shift.min(MPC_HORIZON - 1);
+                    plan.u_horizon = active.plan_u;
+                    let u = active.plan_u[k];
+                    plan.u_mpc = u;
+                    (u[0], u[1])
+                } else {
+                    mpc_fallback = solution.status.is_fallback();
+                    plan.status = wire_status(solution.status).to_wire();
+                    for (dst, src) in plan.u_horizon.iter_mut().zip(solution.u()) {
+                        *dst = *src;
+                    }
+                    for (dst, src) in plan
+                        .speed_horizon_mps
+                        .iter_mut()
+                        .zip(solution.predicted_speed_mps())
+                    {
+                        *dst = *src;
+                    }
+                    active.plan_u = plan.u_horizon;
+                    active.plan_shift = 0;
+                    (solution.u0[0], solution.u0[1])
+                }
+            }
+            None => (0.0, 0.0),
+        };
+
+        let mut parts = compose(kind, a_mpc, omega, action);
+        let mut flags = if parts.saturated {
+            Command::FLAG_SATURATED
+        } else {
+            0
+        };
+        if agent_fallback {
+            flags |= Command::FLAG_AGENT_FALLBACK;
+        }
+        if mpc_fallback {
+            flags |= Command::FLAG_MPC_FALLBACK;
+        }
+        if agent_fallback || mpc_fallback {
+            active.consecutive_misses += 1;
+        } else {
+            active.consecutive_misses = 0;
+        }
+        if active.consecutive_misses >= opts.settings.fallback.consecutive_misses_to_safe_stop {
+            active.safe_stop = true;
+        }
+        if active.safe_stop {
+            parts = SAFE_STOP_PARTS;
+            flags = (flags & !Command::FLAG_SATURATED) | Command::FLAG_SAFE_STOP;
+        }
+        plan.u_mpc = [parts.a_mpc, parts.steering_rate_radps];
+        if active.stage.is_some() {
+            ports.plans.send(&mut plan)?;
+        }
+        let mut command = command_message(state, &parts, flags);
+        command.agent_state_hop = agent_state_hop;
+        command.action_hop = action_hop;
+        ports.commands.send(&mut command)?;
+        Ok(())
+    }
+}
+
+/// The a_rl entering the MPC: the agent's compensation for AC²MPC/AC³MPC (the vanilla OCP
+/// ignores it), 0 for MPC; AC has no MPC.
+fn action_rl(kind: ControllerKind, action: f64) -> f64 {
+    match kind {
+        ControllerKind::Mpc | ControllerKind::Ac => 0.0,
+        ControllerKind::Ac2Mpc | ControllerKind::Ac3Mpc => action,
+    }
+}
+
+/// Waits for the agent's action on this state; older actions are stale and skipped.
+fn wait_action(
+    actions: &Subscriber<AgentAction>,
+    state: &PlantState,
+    deadline: Instant,
+    stop: &AtomicBool,
+) -> Result<Option<AgentAction>, RuntimeError> {
+    loop {
+        match wait_or_stop(actions, deadline, stop)? {
+            None => return Ok(None),
+            Some(a) if a.episode_id == state.episode_id && a.seq == state.seq => {
+                return Ok(Some(a));
+            }
+            Some(_) => continue,
+        }
+    }
+}
+
+/// The command message of step `state.seq`.
+fn command_message(state: &PlantState, parts: &CommandParts, flags: u32) -> Command {
+    Command {
+        seq: state.seq,
+        episode_id: state.episode_id,
+        sim_time_s: state.sim_time_s,
+        throttle_brake: parts.throttle_brake,
+        steer_rate_radps: parts.steering_rate_radps,
+        a_mpc_mps2: parts.a_mpc,
+        a_rl_mps2: parts.a_rl,
+        flags,
+        mpc_state_hop: state.hop,
+        ..Default::default()
+    }
+}
+
+/// The wire status of a solve.
+fn wire_status(status: SolveStatus) -> crate::ipc::SolveStatus {
+    use crate::ipc::SolveStatus as W;
+    match status {
+        SolveStatus::Solved => W::Solved,
+        SolveStatus::SolvedInaccurate => W::SolvedInaccurate,
+        SolveStatus::MaxSqpIterations | SolveStatus::TimeBudgetExceeded => W::MaxIterations,
+        SolveStatus::QpFailed(QpFailure::PrimalInfeasible | QpFailure::DualInfeasible) => {
+            W::Infeasible
+        }
+        SolveStatus::Unsolved | SolveStatus::QpFailed(_) | SolveStatus::InvalidInput => {
+            W::NumericalError
+        }
+    }
+}
+
+/// The MPC's measured state of a state message: position, yaw and steering angle with the
+/// sensor's speed (as `control::setup::measured_state` does in-process).
+fn measured_state(state: &PlantState) -> MeasuredState {
+    let s = &state.state;
+    [s[0], s[1], s[2], s[3], state.measured_speed_mps]
+}

@@ -1,0 +1,394 @@
+//! `ac3-plant`: owns the simulated vehicle, the reference and the clock; publishes
+//! `PlantState[i]`, applies `Command[i]`, hashes the trajectory, measures every stage's latency
+//! from the command's stamps and publishes the `RunSummary` at the end of an episode.
+//!
+//! lockstep: the plant advances only on `Command[i]` (a liveness timeout → safe stop).
+//! realtime: the plant ticks on [`crate::ipc::run_periodic`]; a command that is not there by
+//! the end-to-end budget is replaced by the previous one (zero-order hold, a deadline miss);
+//! repeated misses → safe stop. A HIL bridge replaces this process with the same messages.
+
+use std::ops::ControlFlow;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use crate::control::command::CommandParts;
+use crate::control::setup::{self, Episode, EpisodeEnd};
+use crate::control::Setup;
+use crate::eval::metrics::TrackingMetrics;
+use crate::eval::trajectory_hash::TrajectoryHash;
+use crate::ipc::messages::scenario_name_bytes;
+use crate::ipc::{
+    self, Command, EpisodeControl, IpcNode, PlantState, Publisher, RunStatus, RunSummary,
+    Subscriber,
+};
+
+use super::error::RuntimeError;
+use super::latency::StageHistograms;
+use super::service::{
+    ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, controller_to_wire, drain_control,
+    interruptible, scenario_for,
+};
+use super::settings::LoopMode;
+use super::signal::{stop_flag, stop_requested};
+
+/// The command that brakes to standstill.
+pub const SAFE_STOP_PARTS: CommandParts = CommandParts {
+    throttle_brake: -1.0,
+    steering_rate_radps: 0.0,
+    a_mpc: 0.0,
+    a_rl: 0.0,
+    saturated: false,
+};
+
+/// Runs the plant service until SIGINT/SIGTERM.
+pub fn run_plant(opts: &ServiceOptions) -> Result<(), RuntimeError> {
+    let stop = stop_flag()?;
+    let setup = opts.load_setup()?;
+    let node = opts.open_node("ac3-plant")?;
+    let ports = PlantPorts::open(&node, opts)?;
+    let mut prepared: Option<(EpisodeSpec, Episode)> = None;
+    let mut summary_seq = 0u64;
+    while !stop_requested(stop) {
+        let Some(msg) = interruptible(ports.control.wait_for(STOP_POLL))? else {
+            continue;
+        };
+        let mut events = Vec::new();
+        if let Some(e) = super::service::decode_control(&msg) {
+            events.push(e);
+        }
+        drain_control(&ports.control, |e| {
+            events.push(e);
+            Ok(())
+        })?;
+        for event in events {
+            match event {
+                ControlEvent::Reset(spec) => {
+                    let scenario = scenario_for(&setup, &spec)?;
+                    let episode = setup
+                        .episode(&scenario)
+                        .map_err(|e| RuntimeError::Failed(e.to_string()))?;
+                    prepared = Some((spec, episode));
+                }
+                ControlEvent::Start { episode_id } => {
+                    let Some((spec, episode)) = prepared.take() else {
+                        continue;
+                    };
+                    if spec.episode_id != episode_id {
+                        continue;
+                    }
+                    let mut run = PlantRun::new(&setup, opts, spec, episode);
+                    let status = run.run(&ports, stop)?;
+                    summary_seq += 1;
+                    let mut summary = run.summary(&ports, summary_seq, status);
+                    ports.summaries.send(&mut summary)?;
+                }
+                ControlEvent::Stop { .. } => prepared = None,
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The plant's ports.
+struct PlantPorts {
+    states: Publisher<PlantState>,
+    commands: Subscriber<Command>,
+    control: Subscriber<EpisodeControl>,
+    summaries: Publisher<RunSummary>,
+}
+
+impl PlantPorts {
+    fn open(node: &IpcNode, opts: &ServiceOptions) -> Result<Self, RuntimeError> {
+        Ok(Self {
+            states: node.publisher(opts.wait.mode)?,
+            commands: node.subscriber(opts.wait)?,
+            control: node.subscriber(opts.wait)?,
+            summaries: node.publisher(opts.wait.mode)?,
+        })
+    }
+}
+
+/// Why a step loop ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StepOutcome {
+    Continue,
+    Done(RunStatus),
+}
+
+/// One episode in progress.
+struct PlantRun<'a> {
+    opts: &'a ServiceOptions,
+    spec: EpisodeSpec,
+    episode: Episode,
+    seq: u64,
+    hash: TrajectoryHash,
+    metrics: TrackingMetrics,
+    latency: StageHistograms,
+    last_parts: CommandParts,
+    held_last_step: bool,
+    consecutive_misses: u32,
+    deadline_misses: u64,
+    agent_fallbacks: u64,
+    mpc_fallbacks: u64,
+    safe_stops: u64,
+    safe_stop: bool,
+}
+
+impl<'a> PlantRun<'a> {
+    fn new(setup: &Setup, opts: &'a ServiceOptions, spec: EpisodeSpec, episode: Episode) -> Self {
+        Self {
+            opts,
+            spec,
+            episode,
+            seq: 0,
+            hash: TrajectoryHash::default(),
+            metrics: TrackingMetrics::new(setup.control_period_s()),
+            latency: StageHistograms::new(),
+            last_parts: CommandParts::default(),
+            held_last_step: false,
+            consecutive_misses: 0,
+            deadline_misses: 0,
+            agent_fallbacks: 0,
+            mpc_fallbacks: 0,
+            safe_stops: 0,
+            safe_stop: false,
+        }
+    }
+
+    fn run(&mut self, ports: &PlantPorts, stop: &AtomicBool) -> Result<RunStatus, RuntimeError> {
+        ports.commands.reset_sequence();
+        match self.opts.mode {
+            LoopMode::Lockstep => loop {
+                if let StepOutcome::Done(status) = self.step(ports, stop, None)? {
+                    return Ok(status);
+                }
+            },
+            LoopMode::Realtime => {
+                let ts = self.episode.control_period_s;
+                let period = self.opts.settings.tick_period(ts);
+                let mut result = Ok(RunStatus::Stopped);
+                let no_stop = AtomicBool::new(false);
+                // The step itself looks at `stop` (it must finish the episode with a safe
+                // stop and a terminal state), so the ticker is given a flag that never stops.
+                ipc::run_periodic(period, &no_stop, |_| {
+                    let tick = Instant::now();
+                    match self.step(ports, stop, Some(tick)) {
+                        Ok(StepOutcome::Continue) => ControlFlow::Continue(()),
+                        Ok(StepOutcome::Done(status)) => {
+                            result = Ok(status);
+                            ControlFlow::Break(())
+                        }
+                        Err(e) => {
+                            result = Err(e);
+                            ControlFlow::Break(())
+                        }
+                    }
+                })?;
+                result
+            }
+        }
+    }
+
+    /// Publishes state i, obtains Command[i] (or decides without it), applies it.
+    fn step(
+        &mut self,
+        ports: &PlantPorts,
+        stop: &AtomicBool,
+        tick: Option<Instant>,
+    ) -> Result<StepOutcome, RuntimeError> {
+        let mut stopped = stop_requested(stop);
+        drain_control(&ports.control, |e| {
+            if matches!(e, ControlEvent::Stop { episode_id } if episode_id == self.spec.episode_id)
+            {
+                stopped = true;
+            }
+            Ok(())
+        })?;
+        if stopped {
+            self.brake_to_standstill();
+            self.publish_state(ports, PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP)?;
+            return Ok(StepOutcome::Done(RunStatus::Stopped));
+        }
+        if let Some(end) = self.episode.end() {
+            let flags = match end {
+                EpisodeEnd::Finished => PlantState::FLAG_TERMINAL,
+                EpisodeEnd::TimedOut => PlantState::FLAG_TERMINAL | PlantState::FLAG_TRUNCATED,
+            };
+            self.publish_state(ports, flags)?;
+            return Ok(StepOutcome::Done(RunStatus::Completed));
+        }
+        let mut flags = 0;
+        if self.seq == 0 {
+            flags |= PlantState::FLAG_RESET;
+        }
+        if self.held_last_step {
+            flags |= PlantState::FLAG_COMMAND_HELD;
+        }
+        self.publish_state(ports, flags)?;
+        let deadline = match tick {
+            Some(t) => t + self.opts.settings.budgets.e2e(),
+            None => Instant::now() + self.opts.settings.fallback.lockstep_timeout(),
+        };
+        let command = self.wait_command(ports, deadline, stop)?;
+        let parts = match command {
+            Some(c) => {
+                self.latency.record_command(&c);
+                self.held_last_step = false;
+                let late = tick.is_some()
+                    && c.stage_latency_ns(ipc::Stage::EndToEnd)
+                        > self.opts.settings.budgets.e2e_us * 1000;
+                let fallback = c.flags & (Command::FLAG_AGENT_FALLBACK | Command::FLAG_MPC_FALLBACK);
+                if c.flags & Command::FLAG_AGENT_FALLBACK != 0 {
+                    self.agent_fallbacks += 1;
+                }
+                if c.flags & Command::FLAG_MPC_FALLBACK != 0 {
+                    self.mpc_fallbacks += 1;
+                }
+                if late {
+                    self.deadline_misses += 1;
+                }
+                if late || fallback != 0 {
+                    self.consecutive_misses += 1;
+                } else {
+                    self.consecutive_misses = 0;
+                }
+                if c.flags & Command::FLAG_SAFE_STOP != 0 {
+                    self.safe_stop = true;
+                }
+                CommandParts {
+                    throttle_brake: c.throttle_brake,
+                    steering_rate_radps: c.steer_rate_radps,
+                    a_mpc: c.a_mpc_mps2,
+                    a_rl: c.a_rl_mps2,
+                    saturated: c.flags & Command::FLAG_SATURATED != 0,
+                }
+            }
+            None if stop_requested(stop) => {
+                self.brake_to_standstill();
+                self.publish_state(ports, PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP)?;
+                return Ok(StepOutcome::Done(RunStatus::Stopped));
+            }
+            None => {
+                // Zero-order hold: the previous command stays on the actuators.
+                self.deadline_misses += 1;
+                self.consecutive_misses += 1;
+                self.held_last_step = true;
+                if tick.is_none() {
+                    // lockstep: the MPC is silent past the liveness timeout.
+                    self.safe_stop = true;
+                }
+                self.last_parts
+            }
+        };
+        if self.consecutive_misses >= self.opts.settings.fallback.consecutive_misses_to_safe_stop
+        {
+            self.safe_stop = true;
+        }
+        if self.safe_stop {
+            self.safe_stops += 1;
+            self.brake_to_standstill();
+            self.publish_state(ports, PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP)?;
+            return Ok(StepOutcome::Done(RunStatus::SafeStop));
+        }
+        self.apply(&parts);
+        Ok(StepOutcome::Continue)
+    }
+
+    /// One control period with `parts`, hashed and measured like the in-process loop.
+    fn apply(&mut self, parts: &CommandParts) {
+        let state = *self.episode.step(parts);
+        self.hash.push_step(&state, parts);
+        self.metrics.push(
+            state.speed_mps,
+            self.episode.profile.speed_at(state.distance_m),
+            state.accel_mps2,
+        );
+        self.last_parts = *parts;
+        self.seq += 1;
+    }
+
+    /// Full brake, steering held, until standstill or the step bound (simulated: the plant
+    /// does not wait for commands while braking).
+    fn brake_to_standstill(&mut self) {
+        let f = self.opts.settings.fallback;
+        for _ in 0..f.max_safe_stop_steps {
+            if self.episode.state().speed_mps.abs() <= f.standstill_speed_mps {
+                break;
+            }
+            self.apply(&SAFE_STOP_PARTS);
+        }
+    }
+
+    fn wait_command(
+        &mut self,
+        ports: &PlantPorts,
+        deadline: Instant,
+        stop: &AtomicBool,
+    ) -> Result<Option<Command>, RuntimeError> {
+        loop {
+            if stop_requested(stop) {
+                return Ok(None);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            let slice = (now + STOP_POLL).min(deadline);
+            match interruptible(ports.commands.wait_until(slice))? {
+                Some(c) if c.episode_id == self.spec.episode_id && c.seq == self.seq => {
+                    return Ok(Some(c));
+                }
+                // A late answer to an earlier state (realtime) or another episode: stale.
+                _ => continue,
+            }
+        }
+    }
+
+    fn publish_state(&mut self, ports: &PlantPorts, flags: u32) -> Result<(), RuntimeError> {
+        let s = *self.episode.state();
+        let m = setup::measurement(&s, &self.episode.profile);
+        let mut msg = PlantState {
+            seq: self.seq,
+            episode_id: self.spec.episode_id,
+            sim_time_s: s.time_s,
+            state: [s.x_m, s.y_m, s.yaw_rad, s.steer_rad, s.speed_mps],
+            measured_speed_mps: s.measured_speed_mps,
+            accel_mps2: s.accel_mps2,
+            distance_m: s.distance_m,
+            ref_speed_mps: m.ref_speed_mps,
+            flags,
+            ..Default::default()
+        };
+        self.episode
+            .reference_horizon(&mut msg.ref_speed_horizon_mps);
+        ports.states.send(&mut msg)?;
+        Ok(())
+    }
+
+    fn summary(&self, ports: &PlantPorts, seq: u64, status: RunStatus) -> RunSummary {
+        let stats = ports.commands.stats();
+        let sequence = stats.sequence;
+        let mut summary = RunSummary {
+            seq,
+            episode_id: self.spec.episode_id,
+            sim_time_s: self.episode.state().time_s,
+            steps: self.metrics.steps(),
+            rms_speed_error_mps: self.metrics.rms_mps(),
+            mean_abs_jerk_mps3: self.metrics.jerk_mps3(),
+            agent_fallbacks: self.agent_fallbacks,
+            mpc_fallbacks: self.mpc_fallbacks,
+            safe_stops: self.safe_stops,
+            deadline_misses: self.deadline_misses,
+            rejected_messages: stats.rejected,
+            sequence_errors: sequence.gaps + sequence.duplicates + sequence.reordered,
+            trajectory_hash: self.hash.value(),
+            controller: controller_to_wire(self.spec.controller).to_wire(),
+            status: status.to_wire(),
+            scenario: scenario_name_bytes(&self.spec.scenario).unwrap_or_default(),
+            ..Default::default()
+        };
+        self.latency.fill_summary(&mut summary);
+        summary
+    }
+}
+

@@ -1,0 +1,237 @@
+//! What the three services share: command-line options, the loaded configs, the iceoryx2
+//! node, the episode-control protocol and waiting that stays responsive to the stop flag.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::ListenerWaitError;
+
+use crate::config;
+use crate::control::{self, Setup};
+use crate::eval::scenario::Scenario;
+use crate::ipc::{
+    self, EpisodeCommand, EpisodeControl, InstanceName, IpcError, IpcNode, IpcSettings, Message,
+    Subscriber, TransferFailure, WaitMode, WaitSettings,
+};
+
+use super::error::RuntimeError;
+use super::settings::{LoopMode, ServicesSettings};
+use super::signal::stop_requested;
+
+/// Longest a service blocks before it looks at its stop flag again.
+pub const STOP_POLL: Duration = Duration::from_millis(50);
+
+/// The command line every service binary takes.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServiceArgs {
+    /// Directory of config files (default: $AC3_CONFIG_DIR, else ./configs, else the shipped ones).
+    #[arg(long, value_name = "DIR")]
+    pub config: Option<PathBuf>,
+    /// Instance name: services are named ac3/<instance>/... (default: services.toml `instance`).
+    #[arg(long, value_name = "NAME")]
+    pub instance: Option<InstanceName>,
+    /// lockstep (simulated time) or realtime (wall clock) (default: services.toml `mode`).
+    #[arg(long, value_name = "lockstep|realtime")]
+    pub mode: Option<LoopMode>,
+    /// How to wait for messages (default: services.toml `[wait] mode`).
+    #[arg(long, value_name = "events|spin|hybrid")]
+    pub wait: Option<WaitMode>,
+    /// iceoryx2 resource prefix (default: iceoryx2's `iox2_`); every process of an instance
+    /// must use the same one. Gives a run its own iceoryx2 domain (tests, isolation).
+    #[arg(long, value_name = "PREFIX")]
+    pub iox_prefix: Option<String>,
+}
+
+/// Resolved options of one service process.
+#[derive(Debug, Clone)]
+pub struct ServiceOptions {
+    pub config_dir: PathBuf,
+    pub instance: InstanceName,
+    pub mode: LoopMode,
+    pub wait: WaitSettings,
+    pub iox_prefix: Option<String>,
+    pub settings: ServicesSettings,
+}
+
+impl ServiceOptions {
+    /// Loads `services.toml` from the config directory and applies the command-line overrides.
+    pub fn resolve(args: &ServiceArgs) -> Result<Self, RuntimeError> {
+        let config_dir = config::config_dir(args.config.as_deref());
+        let settings = ServicesSettings::load(&config_dir.join("services.toml"))?;
+        let instance = match &args.instance {
+            Some(i) => i.clone(),
+            None => InstanceName::new(&settings.instance)
+                .map_err(|e| RuntimeError::Usage(e.to_string()))?,
+        };
+        let mut wait = settings.wait;
+        if let Some(mode) = args.wait {
+            wait.mode = mode;
+        }
+        Ok(Self {
+            config_dir,
+            instance,
+            mode: args.mode.unwrap_or(settings.mode),
+            wait,
+            iox_prefix: args.iox_prefix.clone(),
+            settings,
+        })
+    }
+
+    /// Loads the control configs and checks `services.toml` against the control period.
+    pub fn load_setup(&self) -> Result<Setup, RuntimeError> {
+        let setup = Setup::load(&self.config_dir)?;
+        self.settings.check_against_period(
+            &self.config_dir.join("services.toml"),
+            setup.control_period_s(),
+        )?;
+        if setup.mpc.horizon != ipc::MPC_HORIZON {
+            return Err(RuntimeError::Config(
+                config::Check::new(&self.config_dir.join("mpc.toml")).invalid(
+                    "horizon",
+                    format!(
+                        "{} must equal the messages' horizon {} (MpcPlan is fixed-size)",
+                        setup.mpc.horizon,
+                        ipc::MPC_HORIZON
+                    ),
+                ),
+            ));
+        }
+        Ok(setup)
+    }
+
+    /// The iceoryx2 settings of a node named `node_name`.
+    pub fn ipc_settings(&self, node_name: &str) -> Result<IpcSettings, RuntimeError> {
+        let settings = IpcSettings::new(self.instance.clone(), node_name);
+        Ok(match &self.iox_prefix {
+            Some(prefix) => settings.with_resource_prefix(prefix)?,
+            None => settings,
+        })
+    }
+
+    /// Opens this process's node (signal handling disabled, dead nodes cleaned).
+    pub fn open_node(&self, node_name: &str) -> Result<IpcNode, RuntimeError> {
+        ipc::init_iceoryx2_logging();
+        Ok(IpcNode::open(&self.ipc_settings(node_name)?)?)
+    }
+}
+
+/// The control-step controller of a wire controller value.
+pub fn controller_from_wire(kind: ipc::ControllerKind) -> control::ControllerKind {
+    match kind {
+        ipc::ControllerKind::Mpc => control::ControllerKind::Mpc,
+        ipc::ControllerKind::Ac => control::ControllerKind::Ac,
+        ipc::ControllerKind::Ac2Mpc => control::ControllerKind::Ac2Mpc,
+        ipc::ControllerKind::Ac3Mpc => control::ControllerKind::Ac3Mpc,
+    }
+}
+
+/// The wire value of a controller.
+pub fn controller_to_wire(kind: control::ControllerKind) -> ipc::ControllerKind {
+    match kind {
+        control::ControllerKind::Mpc => ipc::ControllerKind::Mpc,
+        control::ControllerKind::Ac => ipc::ControllerKind::Ac,
+        control::ControllerKind::Ac2Mpc => ipc::ControllerKind::Ac2Mpc,
+        control::ControllerKind::Ac3Mpc => ipc::ControllerKind::Ac3Mpc,
+    }
+}
+
+/// One episode as configured by a Reset.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeSpec {
+    pub episode_id: u64,
+    pub controller: control::ControllerKind,
+    pub seed: u64,
+    pub scenario: String,
+}
+
+/// A decoded episode-control message.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ControlEvent {
+    Reset(EpisodeSpec),
+    Start { episode_id: u64 },
+    Stop { episode_id: u64 },
+}
+
+/// Decodes a validated control message.
+pub fn decode_control(msg: &EpisodeControl) -> Option<ControlEvent> {
+    let command = msg.episode_command().ok()?;
+    Some(match command {
+        EpisodeCommand::Reset => ControlEvent::Reset(EpisodeSpec {
+            episode_id: msg.episode_id,
+            controller: controller_from_wire(msg.controller_kind().ok()?),
+            seed: msg.seed,
+            scenario: msg.scenario_name().ok()?.to_string(),
+        }),
+        EpisodeCommand::Start => ControlEvent::Start {
+            episode_id: msg.episode_id,
+        },
+        EpisodeCommand::Stop => ControlEvent::Stop {
+            episode_id: msg.episode_id,
+        },
+    })
+}
+
+/// The scenario of a Reset with its seed applied, or a usage error naming the known ones.
+pub fn scenario_for(setup: &Setup, spec: &EpisodeSpec) -> Result<Scenario, RuntimeError> {
+    let mut scenario = setup
+        .scenarios
+        .get(&spec.scenario)
+        .ok_or_else(|| {
+            RuntimeError::Usage(format!(
+                "unknown scenario `{}`; known: {}",
+                spec.scenario,
+                setup.scenarios.names().join(", ")
+            ))
+        })?
+        .clone();
+    scenario.spec.seed = spec.seed;
+    Ok(scenario)
+}
+
+/// Waits for a message until `deadline`, in slices of [`STOP_POLL`] so that a stop request is
+/// seen promptly. `Ok(None)` on timeout or stop.
+pub fn wait_or_stop<M: Message>(
+    sub: &Subscriber<M>,
+    deadline: Instant,
+    stop: &AtomicBool,
+) -> Result<Option<M>, RuntimeError> {
+    loop {
+        if stop_requested(stop) {
+            return Ok(None);
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            return Ok(None);
+        }
+        let slice = (now + STOP_POLL).min(deadline);
+        if let Some(msg) = interruptible(sub.wait_until(slice))? {
+            return Ok(Some(msg));
+        }
+    }
+}
+
+/// A wait interrupted by a signal (EINTR) is a wake-up, not an error: the caller looks at its
+/// stop flag and waits again.
+pub fn interruptible<T>(result: Result<Option<T>, IpcError>) -> Result<Option<T>, IpcError> {
+    match result {
+        Err(IpcError::Transfer {
+            failure: TransferFailure::Wait(ListenerWaitError::InterruptSignal),
+            ..
+        }) => Ok(None),
+        other => other,
+    }
+}
+
+/// Receives every pending control message.
+pub fn drain_control(
+    sub: &Subscriber<EpisodeControl>,
+    mut on_event: impl FnMut(ControlEvent) -> Result<(), RuntimeError>,
+) -> Result<(), RuntimeError> {
+    while let Some(msg) = sub.try_receive()? {
+        if let Some(event) = decode_control(&msg) {
+            on_event(event)?;
+        }
+    }
+    Ok(())
+}
