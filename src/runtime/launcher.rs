@@ -106,7 +106,11 @@ fn drive(
     };
     let startup_deadline =
         Instant::now() + Duration::from_secs_f64(opts.settings.startup_timeout_s);
+    let stop = super::signal::stop_flag()?;
     loop {
+        if super::signal::stop_requested(stop) {
+            return Err(RuntimeError::Failed("interrupted during start-up".into()));
+        }
         children.check_alive()?;
         let delivered = control.send(&mut message(EpisodeCommand::Reset)?)?;
         if delivered >= SERVICE_BINARIES.len() {
@@ -139,7 +143,20 @@ fn drive(
         + Duration::from_secs_f64(max_steps * per_step)
         + opts.settings.fallback.lockstep_timeout()
         + Duration::from_secs(60);
+    let stop = super::signal::stop_flag()?;
+    let mut stop_sent: Option<Instant> = None;
     loop {
+        if stop_sent.is_none() && super::signal::stop_requested(stop) {
+            // SIGINT/SIGTERM: ask the plant to end the episode (it brakes to standstill and
+            // publishes a summary with status Stopped), then shut the services down.
+            control.send(&mut message(EpisodeCommand::Stop)?)?;
+            stop_sent = Some(Instant::now());
+        }
+        if stop_sent.is_some_and(|t| t.elapsed() > Duration::from_secs(5)) {
+            return Err(RuntimeError::Failed(
+                "interrupted, and the plant sent no summary".into(),
+            ));
+        }
         children.check_alive()?;
         if let Some(summary) =
             super::service::interruptible(summaries.wait_for(Duration::from_millis(100)))?

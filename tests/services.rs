@@ -1,0 +1,414 @@
+//! The three services as real processes: determinism of lockstep runs, equality with the
+//! in-process step, realtime runs, side-by-side instances and orderly shutdown.
+//!
+//! Every test uses its own instance name and its own iceoryx2 resource prefix (a private
+//! domain), and a copy of the shipped configs with 20 m courses so that runs stay short.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use ac3mpc::control::command::compose;
+use ac3mpc::control::{AgentOutput, AgentStage, ControllerKind, MpcStage, Observer, Setup};
+use ac3mpc::eval::trajectory_hash::TrajectoryHash;
+use ac3mpc::ipc::{InstanceName, IpcService, IpcSettings};
+use ac3mpc::rl::checkpoint::Checkpoint;
+use ac3mpc::rl::config::{Activation, PolicyConfig};
+use ac3mpc::rl::env::Space;
+use ac3mpc::rl::normalizer::ObsNormalizer;
+use ac3mpc::rl::policy::ActorCritic;
+
+const AC3: &str = env!("CARGO_BIN_EXE_ac3");
+const PLANT: &str = env!("CARGO_BIN_EXE_ac3-plant");
+const MPC: &str = env!("CARGO_BIN_EXE_ac3-mpc");
+const AGENT: &str = env!("CARGO_BIN_EXE_ac3-agent");
+const SCENARIO: &str = "T3_V";
+
+/// A private config directory, instance name and iceoryx2 domain.
+struct Fixture {
+    dir: tempfile::TempDir,
+    instance: String,
+    prefix: String,
+}
+
+impl Fixture {
+    fn new(tag: &str) -> Self {
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let pid = std::process::id();
+        let dir = tempfile::tempdir().unwrap();
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        for entry in std::fs::read_dir(&shipped).unwrap() {
+            let entry = entry.unwrap();
+            if entry.path().is_file() {
+                std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
+            }
+        }
+        let scenarios = dir.path().join("scenarios.toml");
+        let text = std::fs::read_to_string(&scenarios).unwrap();
+        std::fs::write(
+            &scenarios,
+            text.replace("course_length_m = 200.0", "course_length_m = 20.0"),
+        )
+        .unwrap();
+        // Realtime at 20 Hz (twice real time for Ts = 0.1 s); the e2e budget fits the tick.
+        let services = dir.path().join("services.toml");
+        let text = std::fs::read_to_string(&services).unwrap();
+        let text = text
+            .replace("rate_hz = 0.0 ", "rate_hz = 20.0 ")
+            .replace("e2e_us = 80000 ", "e2e_us = 40000 ");
+        assert!(text.contains("rate_hz = 20.0") && text.contains("e2e_us = 40000"));
+        std::fs::write(&services, text).unwrap();
+        Self {
+            dir,
+            instance: format!("{tag}-{pid}-{n}"),
+            prefix: format!("ac3s{pid}x{n}_"),
+        }
+    }
+
+    fn config(&self) -> &Path {
+        self.dir.path()
+    }
+
+    fn setup(&self) -> Setup {
+        Setup::load(self.config()).unwrap()
+    }
+
+    /// `ac3 run` with this fixture's config, instance and domain, plus `extra`.
+    fn run(&self, instance: &str, extra: &[&str]) -> Output {
+        Command::new(AC3)
+            .arg("--config")
+            .arg(self.config())
+            .args(["run", "--scenario", SCENARIO, "--json"])
+            .args(["--instance", instance, "--iox-prefix", &self.prefix])
+            .args(extra)
+            .env("RAYON_NUM_THREADS", "1")
+            .output()
+            .unwrap()
+    }
+
+    fn run_json(&self, extra: &[&str]) -> serde_json::Value {
+        let out = self.run(&self.instance, extra);
+        parse_run(&out)
+    }
+
+    /// Removes iceoryx2's persistent node counter of this private domain, then checks that
+    /// nothing else of the domain is left.
+    fn assert_clean(&self) {
+        let settings = IpcSettings::new(InstanceName::new("x").unwrap(), "ac3-test")
+            .with_resource_prefix(&self.prefix)
+            .unwrap();
+        let config = settings.config.unwrap();
+        // SAFETY: the domain is private to this test, whose processes have all exited.
+        let removed =
+            unsafe { iceoryx2::testing::remove_global_mgmt_segment::<IpcService>(&config) };
+        assert!(removed.is_ok(), "{removed:?}");
+        let left = leftovers(&self.prefix);
+        assert!(left.is_empty(), "iceoryx2 resources left behind: {left:?}");
+    }
+
+    /// Writes a checkpoint of a freshly initialised (seeded) policy for `kind`.
+    fn checkpoint(&self, kind: ControllerKind) -> PathBuf {
+        let setup = self.setup();
+        let names = Observer::new(kind, &setup.controllers).names();
+        let dim = names.len();
+        let cfg = PolicyConfig {
+            hidden_sizes: vec![16, 16],
+            activation: Activation::Tanh,
+            log_std_init: -0.5,
+            ortho_init: true,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let model = ActorCritic::new(dim, 1, &cfg, &mut rng).unwrap();
+        let bound = setup.controllers.ac3mpc.action_bound as f32;
+        let checkpoint = Checkpoint {
+            env: kind.name().into(),
+            observation: Space::new(names, vec![-10.0; dim], vec![10.0; dim]).unwrap(),
+            action: Space::new(vec!["a_rl".into()], vec![-bound], vec![bound]).unwrap(),
+            policy: cfg,
+            steps_trained: 0,
+            config_hash: 0,
+            seed: 7,
+            params: model.named_params().unwrap(),
+            obs_norm: ObsNormalizer::new(dim, false, 10.0, 1e-8),
+            ret_norm: None,
+            adam: None,
+        };
+        let path = self.dir.path().join(format!("{}.safetensors", kind.name()));
+        checkpoint.save(&path).unwrap();
+        path
+    }
+}
+
+fn parse_run(out: &Output) -> serde_json::Value {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "ac3 run failed ({:?}): stdout {stdout} stderr {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(stdout.trim()).unwrap()
+}
+
+/// Files with `prefix` that iceoryx2 created (shared memory, sockets, node and service files).
+fn leftovers(prefix: &str) -> Vec<PathBuf> {
+    fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if entry.file_name().to_string_lossy().starts_with(prefix) {
+                out.push(path.clone());
+            }
+            if entry.file_type().is_ok_and(|t| t.is_dir()) {
+                walk(&path, prefix, out);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(Path::new("/dev/shm"), prefix, &mut out);
+    walk(Path::new("/tmp/iceoryx2"), prefix, &mut out);
+    out
+}
+
+/// The in-process control step of Algorithm 1 over the same pieces: measurement of state i →
+/// agent acts (the last plan's predicted a_mpc) → MPC solves with a_rl and λ → compose →
+/// record → plant step → hash.
+fn in_process_hash(setup: &Setup, kind: ControllerKind, checkpoint: Option<&Path>) -> (u64, u64) {
+    let scenario = setup.scenarios.get(SCENARIO).unwrap();
+    let mut episode = setup.episode(scenario).unwrap();
+    let mut agent = checkpoint.map(|path| {
+        let c = Checkpoint::load(path).unwrap();
+        let mut stage = AgentStage::new(kind, &setup.controllers, c.policy().unwrap()).unwrap();
+        stage.reset();
+        stage
+    });
+    let mut mpc = MpcStage::new(kind, &setup.mpc).unwrap();
+    let mut predicted: Vec<f64> = Vec::new();
+    let mut hash = TrajectoryHash::default();
+    let mut steps = 0;
+    while episode.end().is_none() {
+        let m = episode.measurement();
+        let out = match agent.as_mut() {
+            Some(a) => a.act(&m, &predicted),
+            None => AgentOutput::default(),
+        };
+        let (a_mpc, omega) = match mpc.as_mut() {
+            Some(stage) => {
+                episode.reference_horizon(stage.reference_mut());
+                let a_rl = if kind.uses_agent() { out.action } else { 0.0 };
+                let solution = stage.solve(&episode.measured_state(), a_rl, out.lambda_per_s);
+                predicted.clear();
+                predicted.extend_from_slice(solution.predicted_a_mpc());
+                (solution.u0[0], solution.u0[1])
+            }
+            None => (0.0, 0.0),
+        };
+        let parts = compose(kind, a_mpc, omega, out.action);
+        if let Some(a) = agent.as_mut() {
+            a.record(&m, parts.a_mpc, parts.a_rl);
+        }
+        let state = *episode.step(&parts);
+        hash.push_step(&state, &parts);
+        steps += 1;
+    }
+    (hash.value(), steps)
+}
+
+fn hash_of(v: &serde_json::Value) -> u64 {
+    u64::from_str_radix(v["trajectory_hash"].as_str().unwrap(), 16).unwrap()
+}
+
+fn assert_clean_run(v: &serde_json::Value) {
+    assert_eq!(v["fallbacks"]["agent"], 0, "{v}");
+    assert_eq!(v["fallbacks"]["mpc"], 0, "{v}");
+    assert_eq!(v["fallbacks"]["safe_stop"], 0, "{v}");
+    assert_eq!(v["deadline_misses"], 0, "{v}");
+    assert!(v["steps"].as_u64().unwrap() > 10, "{v}");
+}
+
+#[test]
+fn mpc_lockstep_runs_are_identical_and_equal_the_in_process_step() {
+    let f = Fixture::new("mpc-ls");
+    let a = f.run_json(&["--controller", "mpc"]);
+    let b = f.run_json(&["--controller", "mpc"]);
+    assert_clean_run(&a);
+    assert_eq!(a["mode"], "lockstep");
+    assert_eq!(a["controller"], "mpc");
+    assert_eq!(a["trajectory_hash"], b["trajectory_hash"]);
+    assert_eq!(a["rms_mps"], b["rms_mps"]);
+    let (hash, steps) = in_process_hash(&f.setup(), ControllerKind::Mpc, None);
+    assert_eq!(hash_of(&a), hash, "services {a} vs in-process {hash:016x}");
+    assert_eq!(a["steps"].as_u64().unwrap(), steps);
+    assert!(a["latency_us"]["e2e"]["p50"].as_f64().unwrap() > 0.0);
+    f.assert_clean();
+}
+
+#[test]
+fn ac3mpc_lockstep_through_the_agent_equals_the_in_process_step() {
+    let f = Fixture::new("ac3-ls");
+    let ckpt = f.checkpoint(ControllerKind::Ac3Mpc);
+    let ckpt_arg = ckpt.to_str().unwrap();
+    let a = f.run_json(&["--controller", "ac3mpc", "--checkpoint", ckpt_arg]);
+    let b = f.run_json(&["--controller", "ac3mpc", "--checkpoint", ckpt_arg]);
+    assert_clean_run(&a);
+    assert_eq!(a["trajectory_hash"], b["trajectory_hash"]);
+    let (hash, steps) = in_process_hash(&f.setup(), ControllerKind::Ac3Mpc, Some(&ckpt));
+    assert_eq!(hash_of(&a), hash, "services {a} vs in-process {hash:016x}");
+    assert_eq!(a["steps"].as_u64().unwrap(), steps);
+    // A different controller on the same scenario is a different trajectory.
+    let mpc = f.run_json(&["--controller", "mpc"]);
+    assert_ne!(a["trajectory_hash"], mpc["trajectory_hash"]);
+    f.assert_clean();
+}
+
+#[test]
+fn realtime_run_at_20_hz_completes_without_deadline_misses() {
+    let f = Fixture::new("rt");
+    let v = f.run_json(&["--controller", "mpc", "--mode", "realtime"]);
+    assert_eq!(v["mode"], "realtime");
+    assert_clean_run(&v);
+    f.assert_clean();
+}
+
+#[test]
+fn two_instances_side_by_side_do_not_interfere() {
+    let f = Fixture::new("pair");
+    let ckpt = f.checkpoint(ControllerKind::Ac3Mpc);
+    let ckpt_arg = ckpt.to_str().unwrap().to_string();
+    let (first, second) = (format!("{}-a", f.instance), format!("{}-b", f.instance));
+    let (a, b) = std::thread::scope(|s| {
+        let a = s.spawn(|| f.run(&first, &["--controller", "mpc"]));
+        let b = s.spawn(|| {
+            f.run(
+                &second,
+                &["--controller", "ac3mpc", "--checkpoint", &ckpt_arg],
+            )
+        });
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    let (a, b) = (parse_run(&a), parse_run(&b));
+    assert_clean_run(&a);
+    assert_clean_run(&b);
+    let (mpc_hash, _) = in_process_hash(&f.setup(), ControllerKind::Mpc, None);
+    let (ac3_hash, _) = in_process_hash(&f.setup(), ControllerKind::Ac3Mpc, Some(&ckpt));
+    assert_eq!(hash_of(&a), mpc_hash);
+    assert_eq!(hash_of(&b), ac3_hash);
+    f.assert_clean();
+}
+
+fn spawn_service(f: &Fixture, bin: &str, mode: &str) -> Child {
+    Command::new(bin)
+        .arg("--config")
+        .arg(f.config())
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+        .args(["--mode", mode])
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap()
+}
+
+fn sigterm(child: &Child) {
+    // SAFETY: kill(2) on a child this test spawned and has not waited for.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+fn wait_exit(child: &mut Child, within: Duration) -> std::process::ExitStatus {
+    let deadline = Instant::now() + within;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("process did not exit within {within:?} of SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn sigterm_stops_each_service_with_exit_0_and_no_shared_memory_left() {
+    let f = Fixture::new("term");
+    let mut children: Vec<Child> = [PLANT, MPC, AGENT]
+        .iter()
+        .map(|bin| spawn_service(&f, bin, "lockstep"))
+        .collect();
+    // Let them open their nodes and ports (and, for a slow start, block in a wait).
+    std::thread::sleep(Duration::from_millis(800));
+    for child in &children {
+        assert!(child.id() > 0);
+        sigterm(child);
+    }
+    for child in &mut children {
+        let status = wait_exit(child, Duration::from_secs(5));
+        assert!(status.success(), "{status:?}");
+    }
+    f.assert_clean();
+}
+
+#[test]
+fn sigterm_to_ac3_run_mid_episode_stops_the_services_cleanly() {
+    let f = Fixture::new("runterm");
+    let mut run = Command::new(AC3)
+        .arg("--config")
+        .arg(f.config())
+        .args(["run", "--scenario", SCENARIO, "--controller", "mpc"])
+        .args(["--mode", "realtime", "--json"])
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The 20 m course takes about 2.5 s at 20 Hz: stop it in the middle.
+    std::thread::sleep(Duration::from_millis(1500));
+    sigterm(&run);
+    let status = wait_exit(&mut run, Duration::from_secs(15));
+    let out = run.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // An interrupted episode is not a completed one: exit 1 with the reason.
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("did not complete: stopped"), "{stderr}");
+    let v: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert_eq!(v["status"], "stopped");
+    f.assert_clean();
+}
+
+#[test]
+fn missing_checkpoint_and_bad_names_exit_2() {
+    let f = Fixture::new("bad");
+    let out = f.run(
+        &f.instance,
+        &["--controller", "ac3mpc", "--checkpoint", "/nonexistent.safetensors"],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("checkpoint not found"), "{stderr}");
+    let out = Command::new(AC3)
+        .arg("--config")
+        .arg(f.config())
+        .args(["run", "--scenario", "nope", "--controller", "mpc"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown scenario `nope`"));
+    let out = Command::new(AGENT)
+        .args(["--config"])
+        .arg(f.config())
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix, "--train"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented"));
+    f.assert_clean();
+}
