@@ -16,8 +16,8 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let result = ServiceOptions::resolve(&args.service)
-        .and_then(|opts| ac3mpc::runtime::run_plant(&opts));
+    let result =
+        ServiceOptions::resolve(&args.service).and_then(|opts| ac3mpc::runtime::run_plant(&opts));
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -389,7 +389,12 @@ fn missing_checkpoint_and_bad_names_exit_2() {
     let f = Fixture::new("bad");
     let out = f.run(
         &f.instance,
-        &["--controller", "ac3mpc", "--checkpoint", "/nonexistent.safetensors"],
+        &[
+            "--controller",
+            "ac3mpc",
+            "--checkpoint",
+            "/nonexistent.safetensors",
+        ],
     );
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -405,7 +410,13 @@ fn missing_checkpoint_and_bad_names_exit_2() {
     let out = Command::new(AGENT)
         .args(["--config"])
         .arg(f.config())
-        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix, "--train"])
+        .args([
+            "--instance",
+            &f.instance,
+            "--iox-prefix",
+            &f.prefix,
+            "--train",
+        ])
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(1));

@@ -8,9 +8,7 @@
 use std::path::PathBuf;
 
 use crate::control::{ControllerKind, Setup};
-use crate::ipc::{
-    InstanceName, PERCENTILES, RunStatus, RunSummary, STAGE_COUNT, Stage, WaitMode,
-};
+use crate::ipc::{InstanceName, PERCENTILES, RunStatus, RunSummary, STAGE_COUNT, Stage, WaitMode};
 use crate::runtime::launcher::{self, LaunchSpec};
 use crate::runtime::{LoopMode, RuntimeError, ServiceArgs, ServiceOptions};
 
@@ -72,7 +70,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     }
     let checkpoint = if controller.uses_agent() {
         let path = args.checkpoint.clone().unwrap_or_else(|| {
-            PathBuf::from(format!("checkpoints/{}/final.safetensors", controller.name()))
+            PathBuf::from(format!(
+                "checkpoints/{}/final.safetensors",
+                controller.name()
+            ))
         });
         if !path.is_file() {
             return Err(CliError::Usage(format!(
@@ -106,7 +107,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             "the episode did not complete: {}",
             status_name(other)
         ))),
-        Err(v) => Err(CliError::Failed(format!("run summary has unknown status {v}"))),
+        Err(v) => Err(CliError::Failed(format!(
+            "run summary has unknown status {v}"
+        ))),
     }
 }
 

@@ -12,11 +12,10 @@ use std::time::Instant;
 
 use crate::control::observation::Measurement;
 use crate::control::{AgentStage, Observer, Setup};
-use crate::ipc::{
-    AgentAction, Command, EpisodeControl, MPC_HORIZON, MpcPlan, PlantState,
-    Publisher, Subscriber,
-};
 use crate::ipc::messages::INPUT_ACCEL;
+use crate::ipc::{
+    AgentAction, Command, EpisodeControl, MPC_HORIZON, MpcPlan, PlantState, Publisher, Subscriber,
+};
 use crate::rl::checkpoint::Checkpoint;
 
 use super::error::RuntimeError;
@@ -226,4 +225,3 @@ impl AgentLoop {
         Ok(())
     }
 }
-

@@ -10,9 +10,7 @@ use std::process::{Child, Command as Process, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::control::{self, Setup};
-use crate::ipc::{
-    EpisodeCommand, EpisodeControl, Publisher, RunSummary, WaitSettings,
-};
+use crate::ipc::{EpisodeCommand, EpisodeControl, Publisher, RunSummary, WaitSettings};
 
 use super::error::RuntimeError;
 use super::service::{ServiceOptions, controller_to_wire};

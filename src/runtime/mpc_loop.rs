@@ -55,9 +55,11 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     // brakes instead of waiting for a controller that is gone.
     if mpc_loop.active.is_some() {
         let never = AtomicBool::new(false);
-        if let Some(state) =
-            wait_or_stop(&ports.states, Instant::now() + SAFE_STOP_ANSWER_WAIT, &never)?
-            && state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) == 0
+        if let Some(state) = wait_or_stop(
+            &ports.states,
+            Instant::now() + SAFE_STOP_ANSWER_WAIT,
+            &never,
+        )? && state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) == 0
         {
             let mut command = command_message(&state, &SAFE_STOP_PARTS, Command::FLAG_SAFE_STOP);
             ports.commands.send(&mut command)?;

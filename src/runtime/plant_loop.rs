@@ -11,9 +11,9 @@ use std::ops::ControlFlow;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
+use crate::control::Setup;
 use crate::control::command::CommandParts;
 use crate::control::setup::{self, Episode, EpisodeEnd};
-use crate::control::Setup;
 use crate::eval::metrics::TrackingMetrics;
 use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::messages::scenario_name_bytes;
@@ -206,7 +206,10 @@ impl<'a> PlantRun<'a> {
         })?;
         if stopped {
             self.brake_to_standstill();
-            self.publish_state(ports, PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP)?;
+            self.publish_state(
+                ports,
+                PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP,
+            )?;
             return Ok(StepOutcome::Done(RunStatus::Stopped));
         }
         if let Some(end) = self.episode.end() {
@@ -237,7 +240,8 @@ impl<'a> PlantRun<'a> {
                 let late = tick.is_some()
                     && c.stage_latency_ns(ipc::Stage::EndToEnd)
                         > self.opts.settings.budgets.e2e_us * 1000;
-                let fallback = c.flags & (Command::FLAG_AGENT_FALLBACK | Command::FLAG_MPC_FALLBACK);
+                let fallback =
+                    c.flags & (Command::FLAG_AGENT_FALLBACK | Command::FLAG_MPC_FALLBACK);
                 if c.flags & Command::FLAG_AGENT_FALLBACK != 0 {
                     self.agent_fallbacks += 1;
                 }
@@ -265,7 +269,10 @@ impl<'a> PlantRun<'a> {
             }
             None if stop_requested(stop) => {
                 self.brake_to_standstill();
-                self.publish_state(ports, PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP)?;
+                self.publish_state(
+                    ports,
+                    PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP,
+                )?;
                 return Ok(StepOutcome::Done(RunStatus::Stopped));
             }
             None => {
@@ -280,14 +287,16 @@ impl<'a> PlantRun<'a> {
                 self.last_parts
             }
         };
-        if self.consecutive_misses >= self.opts.settings.fallback.consecutive_misses_to_safe_stop
-        {
+        if self.consecutive_misses >= self.opts.settings.fallback.consecutive_misses_to_safe_stop {
             self.safe_stop = true;
         }
         if self.safe_stop {
             self.safe_stops += 1;
             self.brake_to_standstill();
-            self.publish_state(ports, PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP)?;
+            self.publish_state(
+                ports,
+                PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP,
+            )?;
             return Ok(StepOutcome::Done(RunStatus::SafeStop));
         }
         self.apply(&parts);
@@ -391,4 +400,3 @@ impl<'a> PlantRun<'a> {
         summary
     }
 }
-
