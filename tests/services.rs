@@ -303,6 +303,39 @@ fn two_instances_side_by_side_do_not_interfere() {
     f.assert_clean();
 }
 
+#[test]
+fn a_late_agent_gives_counted_mpc_only_steps_then_a_safe_stop() {
+    let f = Fixture::new("late");
+    let services = f.config().join("services.toml");
+    let text = std::fs::read_to_string(&services).unwrap();
+    // A 1 µs agent budget is met only when the action happens to be there before the MPC looks:
+    // most steps fall back to MPC-only, and 5 in a row end in a safe stop.
+    std::fs::write(&services, text.replace("agent_us = 20000 ", "agent_us = 1 ")).unwrap();
+    let ckpt = f.checkpoint(ControllerKind::Ac3Mpc);
+    let out = f.run(
+        &f.instance,
+        &[
+            "--controller",
+            "ac3mpc",
+            "--mode",
+            "realtime",
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(out.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("did not complete: safe stop"), "{stderr}");
+    let v: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert_eq!(v["status"], "safe stop", "{v}");
+    // services.toml: consecutive_misses_to_safe_stop = 5.
+    assert!(v["fallbacks"]["agent"].as_u64().unwrap() >= 5, "{v}");
+    assert_eq!(v["fallbacks"]["mpc"], 0, "{v}");
+    assert_eq!(v["fallbacks"]["safe_stop"], 1, "{v}");
+    f.assert_clean();
+}
+
 fn spawn_service(f: &Fixture, bin: &str, mode: &str) -> Child {
     Command::new(bin)
         .arg("--config")
