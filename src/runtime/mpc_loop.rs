@@ -327,3 +327,54 @@ fn measured_state(state: &PlantState) -> MeasuredState {
     let s = &state.state;
     [s[0], s[1], s[2], s[3], state.measured_speed_mps]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn measured_state_uses_the_sensor_speed() {
+        let state = PlantState {
+            state: [1.0, 2.0, 0.3, 0.04, 5.0],
+            measured_speed_mps: 5.25,
+            ..Default::default()
+        };
+        assert_eq!(measured_state(&state), [1.0, 2.0, 0.3, 0.04, 5.25]);
+    }
+
+    #[test]
+    fn solver_statuses_map_to_the_wire() {
+        use crate::ipc::SolveStatus as W;
+        assert_eq!(wire_status(SolveStatus::Solved), W::Solved);
+        assert_eq!(
+            wire_status(SolveStatus::QpFailed(QpFailure::PrimalInfeasible)),
+            W::Infeasible
+        );
+        assert_eq!(
+            wire_status(SolveStatus::QpFailed(QpFailure::Numerical)),
+            W::NumericalError
+        );
+        assert_eq!(
+            wire_status(SolveStatus::TimeBudgetExceeded),
+            W::MaxIterations
+        );
+    }
+
+    #[test]
+    fn commands_carry_the_parts_unchanged() {
+        let state = PlantState {
+            seq: 4,
+            episode_id: 2,
+            sim_time_s: 0.4,
+            ..Default::default()
+        };
+        let parts = compose(ControllerKind::Ac3Mpc, 0.7, 0.01, 0.5);
+        let c = command_message(&state, &parts, Command::FLAG_SATURATED);
+        assert_eq!((c.seq, c.episode_id), (4, 2));
+        assert_eq!(c.throttle_brake, 1.0);
+        assert_eq!(c.a_mpc_mps2.to_bits(), parts.a_mpc.to_bits());
+        assert_eq!(c.a_rl_mps2.to_bits(), parts.a_rl.to_bits());
+        assert_eq!(action_rl(ControllerKind::Mpc, 0.5), 0.0);
+        assert_eq!(action_rl(ControllerKind::Ac3Mpc, 0.5), 0.5);
+    }
+}

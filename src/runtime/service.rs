@@ -235,3 +235,68 @@ pub fn drain_control(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn control_messages_decode_to_events() {
+        let msg = EpisodeControl::new(
+            1,
+            7,
+            EpisodeCommand::Reset,
+            ipc::ControllerKind::Ac3Mpc,
+            42,
+            "T3_V",
+        )
+        .unwrap();
+        assert_eq!(
+            decode_control(&msg),
+            Some(ControlEvent::Reset(EpisodeSpec {
+                episode_id: 7,
+                controller: control::ControllerKind::Ac3Mpc,
+                seed: 42,
+                scenario: "T3_V".into(),
+            }))
+        );
+        let mut bad = msg;
+        bad.command = 0;
+        assert_eq!(decode_control(&bad), None);
+        for kind in control::ControllerKind::ALL {
+            assert_eq!(controller_from_wire(controller_to_wire(kind)), kind);
+        }
+    }
+
+    #[test]
+    fn mode_names_parse() {
+        assert_eq!("lockstep".parse::<LoopMode>(), Ok(LoopMode::Lockstep));
+        assert_eq!("realtime".parse::<LoopMode>(), Ok(LoopMode::Realtime));
+        let e = "fast".parse::<LoopMode>().unwrap_err().to_string();
+        assert_eq!(e, "unknown mode \"fast\": expected lockstep or realtime");
+    }
+
+    #[test]
+    fn a_seed_override_changes_only_the_seed() {
+        let setup = Setup::load(&PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/configs"
+        )))
+        .unwrap();
+        let spec = EpisodeSpec {
+            episode_id: 1,
+            controller: control::ControllerKind::Mpc,
+            seed: 99,
+            scenario: "T3_V".into(),
+        };
+        let s = scenario_for(&setup, &spec).unwrap();
+        assert_eq!(s.spec.seed, 99);
+        assert_eq!(s.spec.name, "T3_V");
+        let unknown = EpisodeSpec {
+            scenario: "nope".into(),
+            ..spec
+        };
+        let e = scenario_for(&setup, &unknown).unwrap_err().to_string();
+        assert!(e.starts_with("unknown scenario `nope`; known: T0_C"), "{e}");
+    }
+}
