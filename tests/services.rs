@@ -310,7 +310,11 @@ fn a_late_agent_gives_counted_mpc_only_steps_then_a_safe_stop() {
     let text = std::fs::read_to_string(&services).unwrap();
     // A 1 µs agent budget is met only when the action happens to be there before the MPC looks:
     // most steps fall back to MPC-only, and 5 in a row end in a safe stop.
-    std::fs::write(&services, text.replace("agent_us = 20000 ", "agent_us = 1 ")).unwrap();
+    std::fs::write(
+        &services,
+        text.replace("agent_us = 20000 ", "agent_us = 1 "),
+    )
+    .unwrap();
     let ckpt = f.checkpoint(ControllerKind::Ac3Mpc);
     let out = f.run(
         &f.instance,
@@ -414,6 +418,34 @@ fn sigterm_to_ac3_run_mid_episode_stops_the_services_cleanly() {
     let v: serde_json::Value =
         serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
     assert_eq!(v["status"], "stopped");
+    f.assert_clean();
+}
+
+#[test]
+fn bad_services_config_exits_2_naming_the_field() {
+    let f = Fixture::new("badcfg");
+    let services = f.config().join("services.toml");
+    let text = std::fs::read_to_string(&services).unwrap();
+    std::fs::write(&services, text.replace("mpc_us = 40000 ", "mpc_us = 0 ")).unwrap();
+    let out = f.run(&f.instance, &["--controller", "mpc"]);
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("services.toml") && stderr.contains("budgets.mpc_us"),
+        "{stderr}"
+    );
+    let out = Command::new(PLANT)
+        .arg("--config")
+        .arg(f.config())
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.starts_with("ac3-plant: error: ") && stderr.contains("budgets.mpc_us"),
+        "{stderr}"
+    );
     f.assert_clean();
 }
 

@@ -29,7 +29,8 @@ pub struct Args {
     /// How the services wait for messages (default: services.toml `[wait] mode`).
     #[arg(long, value_name = "events|spin|hybrid")]
     pub wait: Option<WaitMode>,
-    /// Instance name (default: services.toml `instance`).
+    /// Instance name (default: `run-<pid>`, unique per run, so that concurrent runs and
+    /// services started by hand under the configured instance never collide).
     #[arg(long, value_name = "NAME")]
     pub instance: Option<InstanceName>,
     /// Seed of the episode (default: the scenario's).
@@ -52,9 +53,14 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         .controller
         .parse()
         .map_err(|e: crate::control::kind::UnknownController| CliError::Usage(e.to_string()))?;
+    let instance = match &args.instance {
+        Some(i) => i.clone(),
+        None => InstanceName::new(&format!("run-{}", std::process::id()))
+            .map_err(|e| CliError::Failed(e.to_string()))?,
+    };
     let service_args = ServiceArgs {
         config: Some(ctx.config_dir.clone()),
-        instance: args.instance.clone(),
+        instance: Some(instance),
         mode: Some(args.mode),
         wait: args.wait,
         iox_prefix: args.iox_prefix.clone(),
