@@ -204,8 +204,8 @@ fn text(spec: &LaunchSpec, s: &RunSummary) -> String {
         "  steps            {} ({:.1} s simulated)\n",
         s.steps, s.sim_time_s
     );
-    out += &format!("  dV_rms           {:.4} m/s\n", s.rms_speed_error_mps);
-    out += &format!("  jerk             {:.4} m/s^3\n", s.mean_abs_jerk_mps3);
+    out += &format!("  δV_rms           {:.4} m/s\n", s.rms_speed_error_mps);
+    out += &format!("  jerk             {:.4} m/s³\n", s.mean_abs_jerk_mps3);
     out += &format!(
         "  fallbacks        agent {}, mpc {}, safe stop {}\n",
         s.agent_fallbacks, s.mpc_fallbacks, s.safe_stops
@@ -215,7 +215,7 @@ fn text(spec: &LaunchSpec, s: &RunSummary) -> String {
         "  rejected msgs    {}, sequence errors {}\n",
         s.rejected_messages, s.sequence_errors
     );
-    out += "  latency (us)         p50       p99     p99.9       max   samples\n";
+    out += "  latency (µs)         p50       p99     p99.9       max   samples\n";
     for stage in Stage::ALL {
         let row = stage.to_wire() as usize;
         if s.latency_count[row] == 0 {

@@ -102,6 +102,7 @@ impl ServiceOptions {
 
     /// The iceoryx2 settings of a node named `node_name`.
     pub fn ipc_settings(&self, node_name: &str) -> Result<IpcSettings, RuntimeError> {
+        ipc::init_iceoryx2_logging();
         let settings = IpcSettings::new(self.instance.clone(), node_name);
         Ok(match &self.iox_prefix {
             Some(prefix) => settings.with_resource_prefix(prefix)?,
@@ -111,7 +112,6 @@ impl ServiceOptions {
 
     /// Opens this process's node (signal handling disabled, dead nodes cleaned).
     pub fn open_node(&self, node_name: &str) -> Result<IpcNode, RuntimeError> {
-        ipc::init_iceoryx2_logging();
         Ok(IpcNode::open(&self.ipc_settings(node_name)?)?)
     }
 }
