@@ -464,6 +464,20 @@ fn missing_checkpoint_and_bad_names_exit_2() {
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("checkpoint not found"), "{stderr}");
+    // A policy trained for another controller's observation layout is refused up front.
+    let ac3 = f.checkpoint(ControllerKind::Ac3Mpc);
+    let out = f.run(
+        &f.instance,
+        &[
+            "--controller",
+            "ac2mpc",
+            "--checkpoint",
+            ac3.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("observation layout mismatch"), "{stderr}");
     let out = Command::new(AC3)
         .arg("--config")
         .arg(f.config())

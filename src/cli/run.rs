@@ -88,6 +88,8 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
                 path.display()
             )));
         }
+        crate::runtime::agent_loop::check_checkpoint(&setup, controller, &path)
+            .map_err(cli_error)?;
         Some(path)
     } else {
         None

@@ -68,6 +68,17 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
     Ok(())
 }
 
+/// Checks that `path` is a checkpoint whose policy fits controller `kind` (what the agent
+/// checks at Reset), so a launcher can refuse a wrong file before starting anything.
+pub fn check_checkpoint(
+    setup: &Setup,
+    kind: crate::control::ControllerKind,
+    path: &Path,
+) -> Result<(), RuntimeError> {
+    let checkpoint = load_checkpoint(path)?;
+    agent_stage_from_checkpoint(setup, kind, &checkpoint, path).map(|_| ())
+}
+
 /// Loads a checkpoint file (exit 2 on a bad one).
 fn load_checkpoint(path: &Path) -> Result<Checkpoint, RuntimeError> {
     Checkpoint::load(path).map_err(|e| RuntimeError::Usage(format!("checkpoint: {e}")))

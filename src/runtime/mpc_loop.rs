@@ -43,7 +43,7 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
         plans: node.publisher(opts.wait.mode)?,
         commands: node.publisher(opts.wait.mode)?,
     };
-    let mut mpc_loop = MpcLoop::new(&setup, opts);
+    let mut mpc_loop = MpcLoop::new(opts);
     while !stop_requested(stop) {
         let state = wait_or_stop(&ports.states, Instant::now() + STOP_POLL, stop)?;
         mpc_loop.handle_control(&ports, &setup)?;
@@ -93,7 +93,7 @@ struct MpcLoop<'a> {
 }
 
 impl<'a> MpcLoop<'a> {
-    fn new(_setup: &Setup, opts: &'a ServiceOptions) -> Self {
+    fn new(opts: &'a ServiceOptions) -> Self {
         Self { opts, active: None }
     }
 
