@@ -394,6 +394,28 @@ fn sigterm_stops_each_service_with_exit_0_and_no_shared_memory_left() {
 }
 
 #[test]
+fn a_run_after_a_killed_service_cleans_its_leftovers() {
+    let f = Fixture::new("kill9");
+    let mut children: Vec<Child> = [PLANT, MPC]
+        .iter()
+        .map(|bin| spawn_service(&f, bin, "lockstep"))
+        .collect();
+    std::thread::sleep(Duration::from_millis(800));
+    for child in &mut children {
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+    assert!(
+        !leftovers(&f.prefix).is_empty(),
+        "kill -9 should leave resources"
+    );
+    // Same instance and domain: the new services remove the dead nodes' resources at start.
+    let v = f.run_json(&["--controller", "mpc"]);
+    assert_clean_run(&v);
+    f.assert_clean();
+}
+
+#[test]
 fn sigterm_to_ac3_run_mid_episode_stops_the_services_cleanly() {
     let f = Fixture::new("runterm");
     let mut run = Command::new(AC3)
