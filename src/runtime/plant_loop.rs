@@ -63,11 +63,19 @@ pub fn run_plant(opts: &ServiceOptions) -> Result<(), RuntimeError> {
         for event in events {
             match event {
                 ControlEvent::Reset(spec) => {
-                    let scenario = scenario_for(&setup, &spec)?;
-                    let episode = setup
-                        .episode(&scenario)
-                        .map_err(|e| RuntimeError::Failed(e.to_string()))?;
-                    prepared = Some((spec, episode));
+                    // A bad Reset (unknown scenario) is refused, and the service stays up for
+                    // the next one.
+                    prepared = match scenario_for(&setup, &spec).and_then(|scenario| {
+                        setup
+                            .episode(&scenario)
+                            .map_err(|e| RuntimeError::Failed(e.to_string()))
+                    }) {
+                        Ok(episode) => Some((spec, episode)),
+                        Err(e) => {
+                            eprintln!("ac3-plant: episode {} refused: {e}", spec.episode_id);
+                            None
+                        }
+                    };
                 }
                 ControlEvent::Start { episode_id } => {
                     let Some((spec, episode)) = prepared.take() else {
