@@ -12,9 +12,7 @@ use std::time::{Duration, Instant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use ac3mpc::control::command::compose;
-use ac3mpc::control::{AgentOutput, AgentStage, ControllerKind, MpcStage, Observer, Setup};
-use ac3mpc::eval::trajectory_hash::TrajectoryHash;
+use ac3mpc::control::{ControllerKind, Observer, Setup, closed_loop};
 use ac3mpc::ipc::{InstanceName, IpcService, IpcSettings};
 use ac3mpc::rl::checkpoint::Checkpoint;
 use ac3mpc::rl::config::{Activation, PolicyConfig};
@@ -177,48 +175,21 @@ fn leftovers(prefix: &str) -> Vec<PathBuf> {
     out
 }
 
-/// The in-process control step of Algorithm 1 over the same pieces: measurement of state i →
-/// agent acts (the last plan's predicted a_mpc) → MPC solves with a_rl and λ → compose →
-/// record → plant step → hash.
+/// The in-process lockstep loop (`ac3 eval`'s) on the same config and scenario:
+/// (trajectory hash, steps).
 fn in_process_hash(setup: &Setup, kind: ControllerKind, checkpoint: Option<&Path>) -> (u64, u64) {
     let scenario = setup.scenarios.get(SCENARIO).unwrap();
-    let mut episode = setup.episode(scenario).unwrap();
-    let mut agent = checkpoint.map(|path| {
-        let c = Checkpoint::load(path).unwrap();
-        let mut stage = AgentStage::new(kind, &setup.controllers, c.policy().unwrap()).unwrap();
-        stage.reset();
-        stage
-    });
-    let mut mpc = MpcStage::new(kind, &setup.mpc).unwrap();
-    let mut predicted: Vec<f64> = Vec::new();
-    let mut hash = TrajectoryHash::default();
-    let mut steps = 0;
-    while episode.end().is_none() {
-        let m = episode.measurement();
-        let out = match agent.as_mut() {
-            Some(a) => a.act(&m, &predicted),
-            None => AgentOutput::default(),
-        };
-        let (a_mpc, omega) = match mpc.as_mut() {
-            Some(stage) => {
-                episode.reference_horizon(stage.reference_mut());
-                let a_rl = if kind.uses_agent() { out.action } else { 0.0 };
-                let solution = stage.solve(&episode.measured_state(), a_rl, out.lambda_per_s);
-                predicted.clear();
-                predicted.extend_from_slice(solution.predicted_a_mpc());
-                (solution.u0[0], solution.u0[1])
-            }
-            None => (0.0, 0.0),
-        };
-        let parts = compose(kind, a_mpc, omega, out.action);
-        if let Some(a) = agent.as_mut() {
-            a.record(&m, parts.a_mpc, parts.a_rl);
-        }
-        let state = *episode.step(&parts);
-        hash.push_step(&state, &parts);
-        steps += 1;
-    }
-    (hash.value(), steps)
+    let policy = checkpoint.map(|path| Checkpoint::load(path).unwrap().policy().unwrap());
+    let result = closed_loop::run_episode(setup, kind, scenario, policy).unwrap();
+    (result.hash.value(), result.steps)
+}
+
+/// The shipped checkpoint of a controller.
+fn shipped_checkpoint(kind: ControllerKind) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("checkpoints")
+        .join(kind.name())
+        .join("final.safetensors")
 }
 
 fn hash_of(v: &serde_json::Value) -> u64 {
@@ -265,6 +236,51 @@ fn ac3mpc_lockstep_through_the_agent_equals_the_in_process_step() {
     // A different controller on the same scenario is a different trajectory.
     let mpc = f.run_json(&["--controller", "mpc"]);
     assert_ne!(a["trajectory_hash"], mpc["trajectory_hash"]);
+    f.assert_clean();
+}
+
+#[test]
+fn shipped_checkpoints_through_the_services_equal_the_in_process_loop() {
+    let f = Fixture::new("shipped");
+    for kind in [
+        ControllerKind::Ac3Mpc,
+        ControllerKind::Ac2Mpc,
+        ControllerKind::Ac,
+    ] {
+        let ckpt = shipped_checkpoint(kind);
+        let v = f.run_json(&[
+            "--controller",
+            kind.name(),
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+        ]);
+        assert_clean_run(&v);
+        let (hash, steps) = in_process_hash(&f.setup(), kind, Some(&ckpt));
+        assert_eq!(
+            hash_of(&v),
+            hash,
+            "{kind}: services {v} vs in-process {hash:016x}"
+        );
+        assert_eq!(v["steps"].as_u64().unwrap(), steps, "{kind}");
+    }
+    // The default controller and checkpoint of `ac3 run` (relative to the working directory).
+    let out = Command::new(AC3)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("--config")
+        .arg(f.config())
+        .args(["run", "--json", "--iox-prefix", &f.prefix])
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let v = parse_run(&out);
+    assert_eq!(v["controller"], "ac3mpc");
+    assert_eq!(v["scenario"], "T3_V");
+    let (hash, _) = in_process_hash(
+        &f.setup(),
+        ControllerKind::Ac3Mpc,
+        Some(&shipped_checkpoint(ControllerKind::Ac3Mpc)),
+    );
+    assert_eq!(hash_of(&v), hash);
     f.assert_clean();
 }
 

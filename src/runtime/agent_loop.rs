@@ -124,8 +124,6 @@ struct Active {
     stage: AgentStage,
     /// Step i − 1 awaiting its record: (seq, measurement).
     pending: Option<(u64, Measurement)>,
-    /// Entries of `predicted` that hold the last plan (0 before the first plan).
-    predicted_len: usize,
 }
 
 struct AgentLoop {
@@ -158,11 +156,12 @@ impl AgentLoop {
                     let mut stage =
                         agent_stage_from_checkpoint(setup, spec.controller, checkpoint, path)?;
                     stage.reset();
+                    // û_mpc is zero before the first plan, as in the in-process loop.
+                    self.predicted = [0.0; MPC_HORIZON];
                     self.active = Some(Active {
                         spec,
                         stage,
                         pending: None,
-                        predicted_len: 0,
                     });
                 }
                 ControlEvent::Stop { episode_id } => {
@@ -199,7 +198,6 @@ impl AgentLoop {
             for (dst, u) in self.predicted.iter_mut().zip(plan.u_horizon.iter()) {
                 *dst = u[INPUT_ACCEL];
             }
-            active.predicted_len = MPC_HORIZON;
         }
         let command = ports.commands.try_receive_latest()?;
         if let Some((seq, m)) = active.pending.take() {
@@ -217,9 +215,7 @@ impl AgentLoop {
             ref_speed_mps: state.ref_speed_mps,
             accel_mps2: state.accel_mps2,
         };
-        let out = active
-            .stage
-            .act(&m, &self.predicted[..active.predicted_len]);
+        let out = active.stage.act(&m, &self.predicted);
         let mut action = AgentAction {
             seq: state.seq,
             episode_id: state.episode_id,

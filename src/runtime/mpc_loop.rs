@@ -11,6 +11,7 @@
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
+use crate::control::closed_loop::LOCKSTEP_TIME_BUDGET_S;
 use crate::control::command::{CommandParts, compose};
 use crate::control::mpc_stage::MeasuredState;
 use crate::control::{ControllerKind, MpcStage, Setup};
@@ -101,7 +102,14 @@ impl<'a> MpcLoop<'a> {
         drain_control(&ports.control, |event| {
             match event {
                 ControlEvent::Reset(spec) => {
-                    let stage = MpcStage::new(spec.controller, &setup.mpc)
+                    // Lockstep runs lift the solver's wall-clock budget exactly as the
+                    // in-process loop does, so that the machine's load cannot change a
+                    // trajectory; realtime keeps it.
+                    let mut settings = setup.mpc.clone();
+                    if self.opts.mode == LoopMode::Lockstep {
+                        settings.solver.time_budget_s = LOCKSTEP_TIME_BUDGET_S;
+                    }
+                    let stage = MpcStage::new(spec.controller, &settings)
                         .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
                     ports.actions.reset_sequence();
                     self.active = Some(Active {
@@ -262,13 +270,10 @@ impl<'a> MpcLoop<'a> {
     }
 }
 
-/// The a_rl entering the MPC: the agent's compensation for AC²MPC/AC³MPC (the vanilla OCP
-/// ignores it), 0 for MPC; AC has no MPC.
+/// The a_rl entering the MPC's augmented state: the agent's compensation for the cooperative
+/// OCP (AC³MPC), 0 otherwise, as in `control::closed_loop::ControlStep::step`.
 fn action_rl(kind: ControllerKind, action: f64) -> f64 {
-    match kind {
-        ControllerKind::Mpc | ControllerKind::Ac => 0.0,
-        ControllerKind::Ac2Mpc | ControllerKind::Ac3Mpc => action,
-    }
+    if kind.cooperative() { action } else { 0.0 }
 }
 
 /// Waits for the agent's action on this state; older actions are stale and skipped.
@@ -375,6 +380,7 @@ mod tests {
         assert_eq!(c.a_mpc_mps2.to_bits(), parts.a_mpc.to_bits());
         assert_eq!(c.a_rl_mps2.to_bits(), parts.a_rl.to_bits());
         assert_eq!(action_rl(ControllerKind::Mpc, 0.5), 0.0);
+        assert_eq!(action_rl(ControllerKind::Ac2Mpc, 0.5), 0.0);
         assert_eq!(action_rl(ControllerKind::Ac3Mpc, 0.5), 0.5);
     }
 }
