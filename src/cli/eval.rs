@@ -132,7 +132,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     );
     match figures {
         Ok(n) => eprintln!("wrote {n} figures to {}", args.out.display()),
-        Err(e) => eprintln!("ac3: warning: figures not written: {e}"),
+        Err(e) => return Err(CliError::Failed(format!("figures not written: {e}"))),
     }
     Ok(())
 }
@@ -619,9 +619,90 @@ fn write_figures(out: &Path, rows: &[Row], checkpoints: &Path) -> Result<usize, 
     render_figures(out, &data)
 }
 
-/// The figure backend (`src/eval/figures.rs`) is not on this branch yet: fail loudly rather
-/// than pretend the figures exist.
-fn render_figures(_out: &Path, data: &FigureData) -> Result<usize, String> {
-    let _ = (&data.speed, &data.split, &data.curves, &data.bars);
-    Err("the PNG backend (eval::figures) is not built into this binary yet".into())
+/// Draws the figures with [`crate::eval::figures`]; returns how many were written.
+fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
+    use crate::eval::figures::{BarGroup, LinePlot, Series, grouped_bars_png, line_plot_png};
+
+    fn series(lines: &[Line]) -> Vec<Series<'_>> {
+        lines
+            .iter()
+            .map(|(label, points)| Series { label, points })
+            .collect()
+    }
+    let mut written = 0;
+    for (scenario, lines) in &data.speed {
+        let title = format!("Fig. 3: speed tracking on {scenario}");
+        let series = series(lines);
+        let plot = LinePlot {
+            title: &title,
+            x_label: "distance [m]",
+            y_label: "speed [m/s]",
+            series: &series,
+        };
+        line_plot_png(&out.join(format!("fig3_{scenario}.png")), &plot)
+            .map_err(|e| e.to_string())?;
+        written += 1;
+    }
+    if let Some(lines) = &data.split {
+        let series = series(lines);
+        let plot = LinePlot {
+            title: "Fig. 4: AC³MPC control split on T3_C",
+            x_label: "distance [m]",
+            y_label: "command [-]",
+            series: &series,
+        };
+        line_plot_png(&out.join("fig4_split.png"), &plot).map_err(|e| e.to_string())?;
+        written += 1;
+    }
+    if !data.curves.is_empty() {
+        let series = series(&data.curves);
+        let plot = LinePlot {
+            title: "Fig. 5a: training reward",
+            x_label: "training steps",
+            y_label: "mean episode reward",
+            series: &series,
+        };
+        line_plot_png(&out.join("fig5a_rewards.png"), &plot).map_err(|e| e.to_string())?;
+        written += 1;
+    }
+    if !data.bars.is_empty() {
+        let rms: Vec<Vec<(&str, f64)>> = data
+            .bars
+            .iter()
+            .map(|(_, v)| v.iter().map(|(c, r, _)| (*c, *r)).collect())
+            .collect();
+        let jerk: Vec<Vec<(&str, f64)>> = data
+            .bars
+            .iter()
+            .map(|(_, v)| v.iter().map(|(c, _, j)| (*c, *j)).collect())
+            .collect();
+        for (file, title, y_label, values) in [
+            (
+                "fig2_rms.png",
+                "Fig. 2: RMS speed error per scenario",
+                "δV_rms [m/s]",
+                &rms,
+            ),
+            (
+                "fig2_jerk.png",
+                "Fig. 2: average jerk per scenario",
+                "average jerk [m/s³]",
+                &jerk,
+            ),
+        ] {
+            let groups: Vec<BarGroup<'_>> = data
+                .bars
+                .iter()
+                .zip(values.iter())
+                .map(|((scenario, _), values)| BarGroup {
+                    group: scenario,
+                    values,
+                })
+                .collect();
+            grouped_bars_png(&out.join(file), title, y_label, &groups)
+                .map_err(|e| e.to_string())?;
+            written += 1;
+        }
+    }
+    Ok(written)
 }
