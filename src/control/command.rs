@@ -106,15 +106,9 @@ pub fn reward(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::path::Path;
 
     fn settings() -> ControllerSettings {
-        crate::config::parse_str(
-            include_str!("../../configs/controllers.toml"),
-            Path::new("controllers.toml"),
-            crate::config::Format::Toml,
-        )
-        .unwrap()
+        crate::control::settings::shipped()
     }
 
     #[test]

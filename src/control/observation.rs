@@ -196,15 +196,9 @@ impl Observer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::path::Path;
 
     fn settings() -> ControllerSettings {
-        crate::config::parse_str(
-            include_str!("../../configs/controllers.toml"),
-            Path::new("controllers.toml"),
-            crate::config::Format::Toml,
-        )
-        .unwrap()
+        crate::control::settings::shipped()
     }
 
     #[test]

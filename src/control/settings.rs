@@ -159,6 +159,17 @@ impl Validate for ControllerSettings {
     }
 }
 
+/// The shipped `controllers.toml`, parsed (for unit tests of the modules that use it).
+#[cfg(test)]
+pub(crate) fn shipped() -> ControllerSettings {
+    config::parse_str(
+        include_str!("../../configs/controllers.toml"),
+        Path::new("controllers.toml"),
+        config::Format::Toml,
+    )
+    .expect("the shipped controllers.toml is valid")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

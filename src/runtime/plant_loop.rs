@@ -26,7 +26,7 @@ use super::error::RuntimeError;
 use super::latency::StageHistograms;
 use super::service::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, controller_to_wire, drain_control,
-    interruptible, scenario_for,
+    interruptible, scenario_for, wait_matching,
 };
 use super::settings::LoopMode;
 use super::signal::{stop_flag, stop_requested};
@@ -342,23 +342,11 @@ impl<'a> PlantRun<'a> {
         deadline: Instant,
         stop: &AtomicBool,
     ) -> Result<Option<Command>, RuntimeError> {
-        loop {
-            if stop_requested(stop) {
-                return Ok(None);
-            }
-            let now = Instant::now();
-            if now >= deadline {
-                return Ok(None);
-            }
-            let slice = (now + STOP_POLL).min(deadline);
-            match interruptible(ports.commands.wait_until(slice))? {
-                Some(c) if c.episode_id == self.spec.episode_id && c.seq == self.seq => {
-                    return Ok(Some(c));
-                }
-                // A late answer to an earlier state (realtime) or another episode: stale.
-                _ => continue,
-            }
-        }
+        let (episode_id, seq) = (self.spec.episode_id, self.seq);
+        // A late answer to an earlier state (realtime) or another episode is stale: dropped.
+        wait_matching(&ports.commands, deadline, stop, |c| {
+            c.episode_id == episode_id && c.seq == seq
+        })
     }
 
     fn publish_state(&mut self, ports: &PlantPorts, flags: u32) -> Result<(), RuntimeError> {

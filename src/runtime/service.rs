@@ -196,6 +196,17 @@ pub fn wait_or_stop<M: Message>(
     deadline: Instant,
     stop: &AtomicBool,
 ) -> Result<Option<M>, RuntimeError> {
+    wait_matching(sub, deadline, stop, |_| true)
+}
+
+/// [`wait_or_stop`] for the first message `accept` takes; the others (stale answers, other
+/// episodes) are dropped.
+pub fn wait_matching<M: Message>(
+    sub: &Subscriber<M>,
+    deadline: Instant,
+    stop: &AtomicBool,
+    mut accept: impl FnMut(&M) -> bool,
+) -> Result<Option<M>, RuntimeError> {
     loop {
         if stop_requested(stop) {
             return Ok(None);
@@ -206,7 +217,9 @@ pub fn wait_or_stop<M: Message>(
         }
         let slice = (now + STOP_POLL).min(deadline);
         if let Some(msg) = interruptible(sub.wait_until(slice))? {
-            return Ok(Some(msg));
+            if accept(&msg) {
+                return Ok(Some(msg));
+            }
         }
     }
 }
