@@ -96,15 +96,16 @@ impl<'a> Check<'a> {
         self.file
     }
 
-    /// The dotted path of `field` inside the file.
+    /// The dotted path of `field` inside the file (control characters of keys escaped).
     pub fn path(&self, field: &str) -> String {
-        if self.prefix.is_empty() {
+        let path = if self.prefix.is_empty() {
             field.to_string()
         } else if field.is_empty() {
             self.prefix.clone()
         } else {
             format!("{}.{}", self.prefix, field)
-        }
+        };
+        escape_controls(path)
     }
 
     /// `lo <= value <= hi`, and finite.
@@ -169,7 +170,7 @@ impl<'a> Check<'a> {
         ConfigError::OutOfRange {
             file: self.file.to_path_buf(),
             field: self.path(field),
-            value: value.to_string(),
+            value: escape_controls(value.to_string()),
             rule,
         }
     }
@@ -179,7 +180,7 @@ impl<'a> Check<'a> {
         ConfigError::Invalid {
             file: self.file.to_path_buf(),
             field: self.path(field),
-            message: message.into(),
+            message: escape_controls(message.into()),
         }
     }
 }
@@ -251,8 +252,25 @@ fn field_path(path: &serde_path_to_error::Path) -> String {
     if s.is_empty() || s == "." {
         "(top level)".into()
     } else {
-        s
+        escape_controls(s)
     }
+}
+
+/// Escapes control characters (`\n` → `\\n`), so that names and values quoted from a file keep
+/// every error on one line. Idempotent, and a no-op (no allocation) for ordinary text.
+pub(crate) fn escape_controls(s: String) -> String {
+    if !s.chars().any(char::is_control) {
+        return s;
+    }
+    s.chars()
+        .map(|c| {
+            if c.is_control() {
+                c.escape_default().to_string()
+            } else {
+                c.to_string()
+            }
+        })
+        .collect()
 }
 
 fn one_line(message: &str) -> String {
@@ -340,6 +358,20 @@ mod tests {
             s,
             "x.toml: inner.mass_kg = -1 is out of range: must be a finite number > 0"
         );
+    }
+
+    #[test]
+    fn quoted_control_characters_stay_on_one_line() {
+        // Regression (found by fuzzing): a key or value with an escaped newline put a raw
+        // newline into the error message.
+        let e = parse("name = \"a\"\n[inner]\nmass_kg = -1.0\n\"x\\ny\" = 1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(!e.contains('\n'), "{e}");
+        let c = Check::new(Path::new("f.toml")).nested("a\nb");
+        let e = c.invalid("k", "unknown `x\ny`").to_string();
+        assert_eq!(e, "f.toml: a\\nb.k: unknown `x\\ny`");
+        assert_eq!(escape_controls("plain".into()), "plain");
     }
 
     #[test]

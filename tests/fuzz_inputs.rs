@@ -117,6 +117,66 @@ fn number_spans(text: &str) -> Vec<(usize, usize)> {
     spans
 }
 
+/// Content ranges of the basic (`"..."`) strings of a TOML text, outside comments.
+fn string_spans(text: &str) -> Vec<(usize, usize)> {
+    let b = text.as_bytes();
+    let mut spans = Vec::new();
+    let mut i = 0;
+    while i < b.len() {
+        match b[i] {
+            b'#' => {
+                while i < b.len() && b[i] != b'\n' {
+                    i += 1;
+                }
+            }
+            b'"' => {
+                let start = i + 1;
+                i += 1;
+                while i < b.len() && b[i] != b'"' && b[i] != b'\n' {
+                    i += if b[i] == b'\\' { 2 } else { 1 };
+                }
+                if i < b.len() && b[i] == b'"' {
+                    spans.push((start, i));
+                }
+                i += 1;
+            }
+            _ => i += 1,
+        }
+    }
+    spans
+}
+
+/// String contents a fuzzed string is replaced with: TOML escapes of control characters, quotes,
+/// names of the files' own vocabulary.
+fn string_content() -> impl Strategy<Value = String> {
+    prop::collection::vec(
+        prop::sample::select(
+            &[
+                "\\n",
+                "\\t",
+                "\\r\\n",
+                "\\u001b[31m",
+                "\\u0000",
+                "\\\"",
+                "\\\\",
+                " ",
+                "x",
+                "rigid",
+                "T3",
+                "lete_sand",
+                "table",
+                "constant",
+                "linear",
+                "rti",
+                "é",
+                "🚜",
+            ][..],
+        ),
+        0..6,
+    )
+    .prop_map(|parts| parts.concat())
+}
+
 /// Values a fuzzed number is replaced with: non-finite, huge, negative, tiny, wrong type.
 const BAD_VALUES: &[&str] = &[
     "nan",
@@ -156,6 +216,8 @@ enum Mutation {
     DuplicateLine(usize),
     Truncate(usize),
     InsertText(usize, String),
+    /// Replace the contents of the (n mod count)-th string.
+    ReplaceString(usize, String),
 }
 
 fn replacement() -> impl Strategy<Value = String> {
@@ -175,6 +237,7 @@ fn mutation() -> impl Strategy<Value = Mutation> {
         1 => any::<usize>().prop_map(Mutation::DuplicateLine),
         1 => any::<usize>().prop_map(Mutation::Truncate),
         1 => (any::<usize>(), "\\PC{0,24}").prop_map(|(i, s)| Mutation::InsertText(i, s)),
+        2 => (any::<usize>(), string_content()).prop_map(|(i, s)| Mutation::ReplaceString(i, s)),
     ]
 }
 
@@ -211,6 +274,14 @@ fn apply(text: &str, m: &Mutation) -> (String, bool) {
                 cut -= 1;
             }
             (text[..cut].to_string(), false)
+        }
+        Mutation::ReplaceString(i, with) => {
+            let spans = string_spans(text);
+            if spans.is_empty() {
+                return (text.to_string(), false);
+            }
+            let (a, b) = spans[i % spans.len()];
+            (format!("{}{}{}", &text[..a], with, &text[b..]), false)
         }
         Mutation::InsertText(i, s) => {
             let mut at = i % (text.len() + 1);
@@ -611,6 +682,9 @@ fn malformed_problems_exit_2_with_one_line() {
         ok(r#", "config": {"solver": {"max_qp_iterations": -5}}"#),
         ok(r#", "config": {"unknown_key": 1}"#),
         ok(r#", "config": {"bounds": {"unknown_key": 1}}"#),
+        ok(r#", "config": {"x\ny": 1}"#),
+        ok(r#", "config": {"bounds": {"a\u001b[2J\r\n": 1}}"#),
+        ok(r#", "ocp": "coop\nerative""#),
     ]
     .into_iter()
     .map(String::into_bytes)
@@ -711,6 +785,18 @@ fn real_checkpoint_round_trips() {
             "prefix of {n} bytes accepted"
         );
     }
+}
+
+#[test]
+fn checkpoint_metadata_with_control_characters_stays_on_one_line() {
+    // Regression: a metadata value with an escaped newline put a raw newline into the error.
+    let (header, data) = split_header(checkpoint_bytes());
+    let edited = header.replacen("\"ac3mpc-ppo\"", "\"ac3mpc\\nppo\"", 1);
+    assert_ne!(edited, header);
+    let e = Checkpoint::from_bytes(&join_header(&edited, data), Path::new(CK_LABEL))
+        .unwrap_err()
+        .to_string();
+    assert!(e.starts_with(CK_LABEL) && !e.contains('\n'), "{e:?}");
 }
 
 /// Splits safetensors bytes into the JSON header and the data, and joins them back.

@@ -137,9 +137,10 @@ fn merged_settings(
             field: if path.is_empty() || path == "." {
                 "config".into()
             } else {
-                format!("config.{path}")
+                config::escape_controls(format!("config.{path}"))
             },
-            message: e.inner().to_string(),
+            // Keys quoted from the problem may hold control characters: keep one line.
+            message: config::escape_controls(e.inner().to_string()),
         }
     })?;
     settings.validate(&Check::new(file).nested("config"))?;

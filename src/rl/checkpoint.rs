@@ -248,9 +248,10 @@ impl Checkpoint {
 
     /// Parses safetensors bytes (`path` labels errors).
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, CheckpointError> {
+        // Metadata values are quoted in messages: escape control characters to keep one line.
         let bad = |message: String| CheckpointError::Format {
             file: path.to_path_buf(),
-            message,
+            message: crate::config::escape_controls(message),
         };
         let (_, header) =
             safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
