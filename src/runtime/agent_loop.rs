@@ -23,6 +23,7 @@ use super::service::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
 use super::signal::{stop_flag, stop_requested};
+use super::systemd;
 
 /// Options of the agent besides the common ones.
 #[derive(Debug, Clone, Default)]
@@ -58,6 +59,11 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         active: None,
         predicted: [0.0; MPC_HORIZON],
     };
+    systemd::watchdog();
+    systemd::service_ready(
+        "ac3-agent",
+        &format!("waiting for plant states on ac3/{}", opts.instance),
+    )?;
     while !stop_requested(stop) {
         let state = wait_or_stop(&ports.states, Instant::now() + STOP_POLL, stop)?;
         agent_loop.handle_control(&ports, &setup, checkpoint.as_ref(), agent)?;
@@ -65,6 +71,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
             agent_loop.step(&ports, &state)?;
         }
     }
+    systemd::notify_or_warn("ac3-agent", "STOPPING", systemd::notify_stopping());
     Ok(())
 }
 

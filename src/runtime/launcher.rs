@@ -190,7 +190,12 @@ impl Children {
                 .args(["--wait", opts.wait.mode.as_str()])
                 .stdin(Stdio::null())
                 .stdout(Stdio::null())
-                .stderr(Stdio::inherit());
+                .stderr(Stdio::inherit())
+                // The children of `ac3 run` are not the unit's main process: if `ac3 run`
+                // itself runs under systemd, they must not report to its notify socket.
+                .env_remove("NOTIFY_SOCKET")
+                .env_remove("WATCHDOG_USEC")
+                .env_remove("WATCHDOG_PID");
             if let Some(prefix) = &opts.iox_prefix {
                 cmd.args(["--iox-prefix", prefix]);
             }

@@ -10,6 +10,7 @@
 //! - [`service`]: what every service shares: options, node, episode control, stop flag.
 //! - [`latency`]: pre-sized per-stage latency histograms from the hop stamps.
 //! - [`plant_loop`], [`mpc_loop`], [`agent_loop`]: the three loops.
+//! - [`systemd`]: READY / STOPPING / STATUS and the watchdog keep-alive (`sd_notify`).
 //! - [`launcher`]: starts the three as child processes and runs one episode (`ac3 run`).
 
 pub mod agent_loop;
@@ -21,6 +22,7 @@ pub mod plant_loop;
 pub mod service;
 pub mod settings;
 pub mod signal;
+pub mod systemd;
 
 pub use agent_loop::run_agent;
 pub use error::RuntimeError;

@@ -28,6 +28,7 @@ use super::service::{
 };
 use super::settings::LoopMode;
 use super::signal::{stop_flag, stop_requested};
+use super::systemd;
 
 /// How long a stopping MPC waits for the next state to answer it with a safe stop.
 const SAFE_STOP_ANSWER_WAIT: Duration = Duration::from_millis(500);
@@ -45,6 +46,11 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
         commands: node.publisher(opts.wait.mode)?,
     };
     let mut mpc_loop = MpcLoop::new(opts);
+    systemd::watchdog();
+    systemd::service_ready(
+        "ac3-mpc",
+        &format!("waiting for plant states on ac3/{}", opts.instance),
+    )?;
     while !stop_requested(stop) {
         let state = wait_or_stop(&ports.states, Instant::now() + STOP_POLL, stop)?;
         mpc_loop.handle_control(&ports, &setup)?;
@@ -52,6 +58,7 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
             mpc_loop.step(&ports, &state, stop)?;
         }
     }
+    systemd::notify_or_warn("ac3-mpc", "STOPPING", systemd::notify_stopping());
     // Finish: answer the next state of a running episode with a safe stop, so the plant
     // brakes instead of waiting for a controller that is gone.
     if mpc_loop.active.is_some() {

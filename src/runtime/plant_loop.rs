@@ -30,6 +30,7 @@ use super::service::{
 };
 use super::settings::LoopMode;
 use super::signal::{stop_flag, stop_requested};
+use super::systemd;
 
 /// The command that brakes to standstill.
 pub const SAFE_STOP_PARTS: CommandParts = CommandParts {
@@ -46,9 +47,13 @@ pub fn run_plant(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     let setup = opts.load_setup()?;
     let node = opts.open_node("ac3-plant")?;
     let ports = PlantPorts::open(&node, opts)?;
+    let watchdog = systemd::watchdog();
+    let waiting = format!("waiting for episodes on ac3/{}", opts.instance);
+    systemd::service_ready("ac3-plant", &waiting)?;
     let mut prepared: Option<(EpisodeSpec, Episode)> = None;
     let mut summary_seq = 0u64;
     while !stop_requested(stop) {
+        watchdog.keep_alive();
         let Some(msg) = interruptible(ports.control.wait_for(STOP_POLL))? else {
             continue;
         };
@@ -84,16 +89,30 @@ pub fn run_plant(opts: &ServiceOptions) -> Result<(), RuntimeError> {
                     if spec.episode_id != episode_id {
                         continue;
                     }
+                    systemd::notify_or_warn(
+                        "ac3-plant",
+                        "STATUS",
+                        systemd::notify_status(&format!(
+                            "episode {} running: {} {}",
+                            spec.episode_id, spec.scenario, spec.controller
+                        )),
+                    );
                     let mut run = PlantRun::new(&setup, opts, spec, episode);
                     let status = run.run(&ports, stop)?;
                     summary_seq += 1;
                     let mut summary = run.summary(&ports, summary_seq, status);
                     ports.summaries.send(&mut summary)?;
+                    systemd::notify_or_warn(
+                        "ac3-plant",
+                        "STATUS",
+                        systemd::notify_status(&waiting),
+                    );
                 }
                 ControlEvent::Stop { .. } => prepared = None,
             }
         }
     }
+    systemd::notify_or_warn("ac3-plant", "STOPPING", systemd::notify_stopping());
     Ok(())
 }
 
@@ -204,6 +223,7 @@ impl<'a> PlantRun<'a> {
         stop: &AtomicBool,
         tick: Option<Instant>,
     ) -> Result<StepOutcome, RuntimeError> {
+        systemd::watchdog().keep_alive();
         let mut stopped = stop_requested(stop);
         drain_control(&ports.control, |e| {
             if matches!(e, ControlEvent::Stop { episode_id } if episode_id == self.spec.episode_id)
@@ -350,6 +370,7 @@ impl<'a> PlantRun<'a> {
             if now >= deadline {
                 return Ok(None);
             }
+            systemd::watchdog().keep_alive();
             let slice = (now + STOP_POLL).min(deadline);
             match interruptible(ports.commands.wait_until(slice))? {
                 Some(c) if c.episode_id == self.spec.episode_id && c.seq == self.seq => {

@@ -204,6 +204,9 @@ pub fn wait_or_stop<M: Message>(
         if now >= deadline {
             return Ok(None);
         }
+        // Every wait slice of the MPC and agent loops feeds the systemd watchdog (a time
+        // compare unless a ping is due).
+        super::systemd::watchdog().keep_alive();
         let slice = (now + STOP_POLL).min(deadline);
         if let Some(msg) = interruptible(sub.wait_until(slice))? {
             return Ok(Some(msg));
