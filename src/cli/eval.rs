@@ -565,13 +565,15 @@ fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
     let mut speed = Vec::new();
     for name in ["T3_C", "T3_V"] {
         let mut lines = Vec::new();
+        let mut reference = None;
         for r in rows.iter().filter(|r| r.scenario == name) {
-            if lines.is_empty() {
-                lines.push(("reference".to_string(), series(r, |t| t.ref_speed_mps)));
-            }
+            reference
+                .get_or_insert_with(|| ("reference".to_string(), series(r, |t| t.ref_speed_mps)));
             lines.push((r.kind.label().to_string(), series(r, |t| t.speed_mps)));
         }
-        if !lines.is_empty() {
+        // The reference goes last so each controller keeps the colour it has in Fig. 2.
+        if let Some(reference) = reference {
+            lines.push(reference);
             speed.push((name.to_string(), lines));
         }
     }
