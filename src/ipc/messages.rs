@@ -518,20 +518,28 @@ impl PlantState {
     pub const FLAGS_KNOWN: u32 = 0x1f;
 }
 
+/// The header accessors every message shares (`seq`, `episode_id`, `hop`): the same fields
+/// under the same names, so one definition serves all six impls.
+macro_rules! message_header {
+    ($topic:expr) => {
+        const TOPIC: Topic = $topic;
+        fn seq(&self) -> u64 {
+            self.seq
+        }
+        fn episode_id(&self) -> u64 {
+            self.episode_id
+        }
+        fn hop(&self) -> &Hop {
+            &self.hop
+        }
+        fn hop_mut(&mut self) -> &mut Hop {
+            &mut self.hop
+        }
+    };
+}
+
 impl Message for PlantState {
-    const TOPIC: Topic = Topic::PlantState;
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn episode_id(&self) -> u64 {
-        self.episode_id
-    }
-    fn hop(&self) -> &Hop {
-        &self.hop
-    }
-    fn hop_mut(&mut self) -> &mut Hop {
-        &mut self.hop
-    }
+    message_header!(Topic::PlantState);
     fn validate(&self) -> Result<(), MessageError> {
         use limits::*;
         let c = Checker {
@@ -600,19 +608,7 @@ impl AgentAction {
 }
 
 impl Message for AgentAction {
-    const TOPIC: Topic = Topic::AgentAction;
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn episode_id(&self) -> u64 {
-        self.episode_id
-    }
-    fn hop(&self) -> &Hop {
-        &self.hop
-    }
-    fn hop_mut(&mut self) -> &mut Hop {
-        &mut self.hop
-    }
+    message_header!(Topic::AgentAction);
     fn validate(&self) -> Result<(), MessageError> {
         use limits::*;
         let c = Checker {
@@ -677,19 +673,7 @@ impl MpcPlan {
 }
 
 impl Message for MpcPlan {
-    const TOPIC: Topic = Topic::MpcPlan;
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn episode_id(&self) -> u64 {
-        self.episode_id
-    }
-    fn hop(&self) -> &Hop {
-        &self.hop
-    }
-    fn hop_mut(&mut self) -> &mut Hop {
-        &mut self.hop
-    }
+    message_header!(Topic::MpcPlan);
     fn validate(&self) -> Result<(), MessageError> {
         use limits::*;
         let c = Checker { message: "MpcPlan" };
@@ -812,19 +796,7 @@ impl Command {
 }
 
 impl Message for Command {
-    const TOPIC: Topic = Topic::Command;
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn episode_id(&self) -> u64 {
-        self.episode_id
-    }
-    fn hop(&self) -> &Hop {
-        &self.hop
-    }
-    fn hop_mut(&mut self) -> &mut Hop {
-        &mut self.hop
-    }
+    message_header!(Topic::Command);
     fn validate(&self) -> Result<(), MessageError> {
         use limits::*;
         let c = Checker { message: "Command" };
@@ -904,19 +876,7 @@ impl EpisodeControl {
 }
 
 impl Message for EpisodeControl {
-    const TOPIC: Topic = Topic::Episode;
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn episode_id(&self) -> u64 {
-        self.episode_id
-    }
-    fn hop(&self) -> &Hop {
-        &self.hop
-    }
-    fn hop_mut(&mut self) -> &mut Hop {
-        &mut self.hop
-    }
+    message_header!(Topic::Episode);
     fn validate(&self) -> Result<(), MessageError> {
         let c = Checker {
             message: "EpisodeControl",
@@ -992,19 +952,7 @@ impl RunSummary {
 }
 
 impl Message for RunSummary {
-    const TOPIC: Topic = Topic::Summary;
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn episode_id(&self) -> u64 {
-        self.episode_id
-    }
-    fn hop(&self) -> &Hop {
-        &self.hop
-    }
-    fn hop_mut(&mut self) -> &mut Hop {
-        &mut self.hop
-    }
+    message_header!(Topic::Summary);
     fn validate(&self) -> Result<(), MessageError> {
         let c = Checker {
             message: "RunSummary",
