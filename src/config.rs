@@ -295,6 +295,22 @@ pub fn config_dir(explicit: Option<&Path>) -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs"))
 }
 
+/// The directory of trained policies (`<controller>/final.safetensors`, ...).
+///
+/// Resolution order: the explicit directory, then `./checkpoints` if it exists, then the
+/// policies shipped next to this crate's sources, so the shipped policies are found from any
+/// working directory, as the configs are.
+pub fn checkpoints_dir(explicit: Option<&Path>) -> PathBuf {
+    if let Some(dir) = explicit {
+        return dir.to_path_buf();
+    }
+    let local = PathBuf::from("checkpoints");
+    if local.is_dir() {
+        return local;
+    }
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -25,9 +25,10 @@ use super::{CliError, Context, write_atomic};
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Directory with `<controller>/final.safetensors` and `<controller>/steps-5000.safetensors`
-    /// (and `<controller>/curve.csv` for Fig. 5a), as written by `ac3 train`.
-    #[arg(long, value_name = "DIR", default_value = "checkpoints")]
-    pub checkpoints: PathBuf,
+    /// (and `<controller>/curve.csv` for Fig. 5a), as written by `ac3 train` (default:
+    /// ./checkpoints, else the shipped policies).
+    #[arg(long, value_name = "DIR")]
+    pub checkpoints: Option<PathBuf>,
     /// Comma-separated scenario names of scenarios.toml (default: all).
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub scenarios: Vec<String>,
@@ -74,7 +75,8 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         .as_deref()
         .map(SpeedProfile::load_csv)
         .transpose()?;
-    let policies = Policies::load(&setup, &args.checkpoints, &scenarios)?;
+    let checkpoints = crate::config::checkpoints_dir(args.checkpoints.as_deref());
+    let policies = Policies::load(&setup, &checkpoints, &scenarios)?;
 
     let t0 = std::time::Instant::now();
     let mut rows = Vec::new();
@@ -116,7 +118,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             .join(format!("{}_{}.csv", r.scenario, r.kind.name()));
         write_atomic(&path, trace_csv(&r.result.trace).as_bytes())?;
     }
-    let figures = write_figures(&args.out, &rows, &args.checkpoints);
+    let figures = write_figures(&args.out, &rows, &checkpoints);
 
     if args.json {
         println!("{json}");

@@ -76,10 +76,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     }
     let checkpoint = if controller.uses_agent() {
         let path = args.checkpoint.clone().unwrap_or_else(|| {
-            PathBuf::from(format!(
-                "checkpoints/{}/final.safetensors",
-                controller.name()
-            ))
+            crate::config::checkpoints_dir(None)
+                .join(controller.name())
+                .join("final.safetensors")
         });
         if !path.is_file() {
             return Err(CliError::Usage(format!(
