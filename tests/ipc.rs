@@ -5,11 +5,12 @@
 //! Cross-process tests re-execute this test binary with `AC3_IPC_TEST_CHILD` set; the
 //! `child_process_entry` test then plays the child's role and exits.
 
+mod common;
+use common::leftovers;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::io::{BufRead, BufReader};
 use std::mem::{offset_of, size_of, size_of_val};
-use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -119,28 +120,6 @@ impl Fixture {
             .spawn()
             .unwrap()
     }
-}
-
-/// Files with `prefix` that iceoryx2 created (shared memory, sockets, node and service files).
-fn leftovers(prefix: &str) -> Vec<PathBuf> {
-    fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
-        let Ok(entries) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for entry in entries.flatten() {
-            let path = entry.path();
-            if entry.file_name().to_string_lossy().starts_with(prefix) {
-                out.push(path.clone());
-            }
-            if entry.file_type().is_ok_and(|t| t.is_dir()) {
-                walk(&path, prefix, out);
-            }
-        }
-    }
-    let mut out = Vec::new();
-    walk(Path::new("/dev/shm"), prefix, &mut out);
-    walk(Path::new("/tmp/iceoryx2"), prefix, &mut out);
-    out
 }
 
 fn assert_no_leftovers(prefix: &str) {

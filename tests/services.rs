@@ -4,6 +4,8 @@
 //! Every test uses its own instance name and its own iceoryx2 resource prefix (a private
 //! domain), and a copy of the shipped configs with 20 m courses so that runs stay short.
 
+mod common;
+use common::leftovers;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -151,28 +153,6 @@ fn parse_run(out: &Output) -> serde_json::Value {
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_str(stdout.trim()).unwrap()
-}
-
-/// Files with `prefix` that iceoryx2 created (shared memory, sockets, node and service files).
-fn leftovers(prefix: &str) -> Vec<PathBuf> {
-    fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
-        let Ok(entries) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for entry in entries.flatten() {
-            let path = entry.path();
-            if entry.file_name().to_string_lossy().starts_with(prefix) {
-                out.push(path.clone());
-            }
-            if entry.file_type().is_ok_and(|t| t.is_dir()) {
-                walk(&path, prefix, out);
-            }
-        }
-    }
-    let mut out = Vec::new();
-    walk(Path::new("/dev/shm"), prefix, &mut out);
-    walk(Path::new("/tmp/iceoryx2"), prefix, &mut out);
-    out
 }
 
 /// The in-process lockstep loop (`ac3 eval`'s) on the same config and scenario:
