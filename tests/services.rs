@@ -202,6 +202,36 @@ fn mpc_lockstep_runs_are_identical_and_equal_the_in_process_step() {
 }
 
 #[test]
+fn episodes_back_to_back_on_the_same_services_are_identical() {
+    let f = Fixture::new("episodes");
+    let ckpt = f.checkpoint(ControllerKind::Ac3Mpc);
+    let out = f.run(
+        &f.instance,
+        &[
+            "--controller",
+            "ac3mpc",
+            "--episodes",
+            "3",
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+        ],
+    );
+    assert!(out.status.success(), "{out:?}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let runs: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(runs.len(), 3, "{stdout}");
+    let (hash, _) = in_process_hash(&f.setup(), ControllerKind::Ac3Mpc, Some(&ckpt));
+    for run in &runs {
+        assert_clean_run(run);
+        assert_eq!(hash_of(run), hash, "{run}");
+    }
+    f.assert_clean();
+}
+
+#[test]
 fn ac3mpc_lockstep_through_the_agent_equals_the_in_process_step() {
     let f = Fixture::new("ac3-ls");
     let ckpt = f.checkpoint(ControllerKind::Ac3Mpc);

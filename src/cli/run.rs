@@ -42,7 +42,12 @@ pub struct Args {
     /// iceoryx2 resource prefix for this run's processes (default: iceoryx2's).
     #[arg(long, value_name = "PREFIX")]
     pub iox_prefix: Option<String>,
-    /// Print one JSON object instead of text.
+    /// Episodes to run back to back on the same three services (each with the same seed,
+    /// so every episode must reproduce the first one's trajectory hash).
+    #[arg(long, default_value_t = 1, value_name = "N",
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub episodes: u64,
+    /// Print one JSON object per episode (one per line) instead of text.
     #[arg(long)]
     pub json: bool,
 }
@@ -100,23 +105,45 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         seed: args.seed,
         checkpoint,
         bin_dir: launcher::sibling_bin_dir().map_err(cli_error)?,
+        extra_args: Default::default(),
     };
-    let summary = launcher::run_episode(&spec, &setup).map_err(cli_error)?;
-    let status = summary.status_kind();
-    if args.json {
-        println!("{}", json(&spec, &summary));
-    } else {
-        print!("{}", text(&spec, &summary));
+    let mut session = launcher::Session::start(&spec, &setup).map_err(cli_error)?;
+    let mut incomplete = None;
+    for episode in 1..=args.episodes {
+        let summary = match session.run_episode(&spec.scenario, spec.seed) {
+            Ok(summary) => summary,
+            Err(e) => {
+                session.abort();
+                return Err(cli_error(e));
+            }
+        };
+        if args.json {
+            println!("{}", json(&spec, &summary));
+        } else {
+            if args.episodes > 1 {
+                println!("episode {episode} of {}", args.episodes);
+            }
+            print!("{}", text(&spec, &summary));
+        }
+        match summary.status_kind() {
+            Ok(RunStatus::Completed) => {}
+            Ok(other) => {
+                incomplete.get_or_insert(format!(
+                    "episode {episode} did not complete: {}",
+                    status_name(other)
+                ));
+            }
+            Err(v) => {
+                incomplete.get_or_insert(format!(
+                    "episode {episode}: run summary has unknown status {v}"
+                ));
+            }
+        }
     }
-    match status {
-        Ok(RunStatus::Completed) => Ok(()),
-        Ok(other) => Err(CliError::Failed(format!(
-            "the episode did not complete: {}",
-            status_name(other)
-        ))),
-        Err(v) => Err(CliError::Failed(format!(
-            "run summary has unknown status {v}"
-        ))),
+    session.shutdown().map_err(cli_error)?;
+    match incomplete {
+        None => Ok(()),
+        Some(message) => Err(CliError::Failed(message)),
     }
 }
 

@@ -5,6 +5,7 @@
 //! (SIGTERM, then SIGKILL after a grace period) and waited for on every path, and on an error
 //! path the resources of killed children are cleaned before returning.
 
+use std::ffi::OsString;
 use std::path::PathBuf;
 use std::process::{Child, Command as Process, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -35,6 +36,9 @@ pub struct LaunchSpec {
     pub checkpoint: Option<PathBuf>,
     /// Where the service binaries are.
     pub bin_dir: PathBuf,
+    /// Further arguments of each service, in [`SERVICE_BINARIES`] order (e.g. the agent's
+    /// training options, the plant's latency-log directory).
+    pub extra_args: [Vec<OsString>; 3],
 }
 
 /// The directory of the running executable, where the service binaries are installed.
@@ -46,129 +50,223 @@ pub fn sibling_bin_dir() -> Result<PathBuf, RuntimeError> {
         .ok_or_else(|| RuntimeError::Failed(format!("{}: no parent directory", exe.display())))
 }
 
-/// Runs one episode and returns its summary. `setup` is the loaded config directory (already
-/// validated by the caller, who also resolved the scenario and checked the checkpoint).
+/// Runs one episode on freshly started services and returns its summary. `setup` is the
+/// loaded config directory (already validated by the caller, who also resolved the scenario and
+/// checked the checkpoint).
 pub fn run_episode(spec: &LaunchSpec, setup: &Setup) -> Result<RunSummary, RuntimeError> {
-    let opts = &spec.options;
-    let scenario = setup.scenarios.get(&spec.scenario).ok_or_else(|| {
-        RuntimeError::Usage(format!(
-            "unknown scenario `{}`; known: {}",
-            spec.scenario,
-            setup.scenarios.names().join(", ")
-        ))
-    })?;
-    let seed = spec.seed.unwrap_or(scenario.spec.seed);
-    for bin in SERVICE_BINARIES {
-        let path = spec.bin_dir.join(bin);
-        if !path.is_file() {
-            return Err(RuntimeError::Failed(format!(
-                "{}: service binary not found (build with `cargo build --release --bins`)",
-                path.display()
-            )));
-        }
-    }
-    let node = opts.open_node(&format!("ac3-run-{}", std::process::id()))?;
-    let wait = opts.wait;
-    let control = node.publisher::<EpisodeControl>(wait.mode)?;
-    let summaries = node.subscriber::<RunSummary>(WaitSettings::new(wait.mode))?;
-    let mut children = Children::spawn(spec)?;
-    let result = drive(spec, setup, seed, &control, &summaries, &mut children);
-    let result = match result {
-        Ok(summary) => children.terminate().map(|()| summary),
+    let mut session = Session::start(spec, setup)?;
+    let result = session.run_episode(&spec.scenario, spec.seed);
+    match result {
+        Ok(summary) => session.shutdown().map(|()| summary),
         Err(e) => {
-            children.kill_all();
+            session.abort();
             Err(e)
         }
-    };
-    node.cleanup_dead_nodes();
-    result
+    }
 }
 
-/// Reset (until all three services have subscribed), Start, then wait for the summary.
-fn drive(
-    spec: &LaunchSpec,
-    setup: &Setup,
-    seed: u64,
-    control: &Publisher<EpisodeControl>,
-    summaries: &crate::ipc::Subscriber<RunSummary>,
-    children: &mut Children,
-) -> Result<RunSummary, RuntimeError> {
-    let opts = &spec.options;
-    let episode_id = 1;
-    let controller = controller_to_wire(spec.controller);
-    let mut seq = 0u64;
-    let mut message = |command: EpisodeCommand| {
-        seq += 1;
-        EpisodeControl::new(seq, episode_id, command, controller, seed, &spec.scenario)
-            .map_err(|e| RuntimeError::Usage(format!("scenario `{}`: {e}", spec.scenario)))
-    };
-    let startup_deadline =
-        Instant::now() + Duration::from_secs_f64(opts.settings.startup_timeout_s);
-    let stop = super::signal::stop_flag()?;
-    loop {
-        if super::signal::stop_requested(stop) {
-            return Err(RuntimeError::Failed("interrupted during start-up".into()));
-        }
-        children.check_alive()?;
-        let delivered = control.send(&mut message(EpisodeCommand::Reset)?)?;
-        if delivered >= SERVICE_BINARIES.len() {
-            break;
-        }
-        if Instant::now() >= startup_deadline {
-            return Err(RuntimeError::Failed(format!(
-                "only {delivered} of {} services subscribed to ac3/{}/episode within {} s",
-                SERVICE_BINARIES.len(),
-                opts.instance,
-                opts.settings.startup_timeout_s
-            )));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    control.send(&mut message(EpisodeCommand::Start)?)?;
+/// The three services running as children of this process, driven episode after episode
+/// through the episode-control service (`ac3 run` runs one; soak runs, the latency harness
+/// and training through the services run many on the same processes).
+///
+/// Dropping a session kills its children; [`Session::shutdown`] stops them in order.
+pub struct Session<'a> {
+    spec: &'a LaunchSpec,
+    setup: &'a Setup,
+    node: crate::ipc::IpcNode,
+    control: Publisher<EpisodeControl>,
+    summaries: crate::ipc::Subscriber<RunSummary>,
+    children: Children,
+    /// Control-message sequence number (the last one sent).
+    seq: u64,
+    /// The last episode id used.
+    episode_id: u64,
+}
 
-    let ts = setup.control_period_s();
-    let scenario = setup
-        .scenarios
-        .get(&spec.scenario)
-        .expect("checked by run_episode");
-    let max_steps = (scenario.spec.max_duration_s / ts).ceil()
-        + f64::from(opts.settings.fallback.max_safe_stop_steps);
-    let per_step = match opts.mode {
-        LoopMode::Realtime => opts.settings.tick_period(ts).as_secs_f64(),
-        LoopMode::Lockstep => 0.5,
-    };
-    let run_deadline = Instant::now()
-        + Duration::from_secs_f64(max_steps * per_step)
-        + opts.settings.fallback.lockstep_timeout()
-        + Duration::from_secs(60);
-    let stop = super::signal::stop_flag()?;
-    let mut stop_sent: Option<Instant> = None;
-    loop {
-        if stop_sent.is_none() && super::signal::stop_requested(stop) {
-            // SIGINT/SIGTERM: ask the plant to end the episode (it brakes to standstill and
-            // publishes a summary with status Stopped), then shut the services down.
-            control.send(&mut message(EpisodeCommand::Stop)?)?;
-            stop_sent = Some(Instant::now());
+impl<'a> Session<'a> {
+    /// Starts the three service binaries and waits (up to `startup_timeout_s`) until all of
+    /// them have subscribed to the episode-control service.
+    pub fn start(spec: &'a LaunchSpec, setup: &'a Setup) -> Result<Self, RuntimeError> {
+        let opts = &spec.options;
+        for bin in SERVICE_BINARIES {
+            let path = spec.bin_dir.join(bin);
+            if !path.is_file() {
+                return Err(RuntimeError::Failed(format!(
+                    "{}: service binary not found (build with `cargo build --release --bins`)",
+                    path.display()
+                )));
+            }
         }
-        if stop_sent.is_some_and(|t| t.elapsed() > Duration::from_secs(5)) {
-            return Err(RuntimeError::Failed(
-                "interrupted, and the plant sent no summary".into(),
-            ));
+        let node = opts.open_node(&format!("ac3-run-{}", std::process::id()))?;
+        let wait = opts.wait;
+        let control = node.publisher::<EpisodeControl>(wait.mode)?;
+        let summaries = node.subscriber::<RunSummary>(WaitSettings::new(wait.mode))?;
+        let children = Children::spawn(spec)?;
+        let mut session = Self {
+            spec,
+            setup,
+            node,
+            control,
+            summaries,
+            children,
+            seq: 0,
+            episode_id: 0,
+        };
+        if let Err(e) = session.wait_for_services() {
+            session.abort();
+            return Err(e);
         }
-        children.check_alive()?;
-        if let Some(summary) =
-            super::service::interruptible(summaries.wait_for(Duration::from_millis(100)))?
-            && summary.episode_id == episode_id
-        {
-            let _ = control.send(&mut message(EpisodeCommand::Stop)?);
-            return Ok(summary);
+        Ok(session)
+    }
+
+    /// The episode-control message `command` for the current episode.
+    fn message(
+        &mut self,
+        command: EpisodeCommand,
+        scenario: &str,
+        seed: u64,
+    ) -> Result<EpisodeControl, RuntimeError> {
+        self.seq += 1;
+        let controller = controller_to_wire(self.spec.controller);
+        EpisodeControl::new(
+            self.seq,
+            self.episode_id,
+            command,
+            controller,
+            seed,
+            scenario,
+        )
+        .map_err(|e| RuntimeError::Usage(format!("scenario `{scenario}`: {e}")))
+    }
+
+    /// Start-up handshake: a subscriber count is only known to the publisher on delivery, so
+    /// a harmless Stop of episode 0 (no episode has that id) is sent until all three services
+    /// receive it.
+    fn wait_for_services(&mut self) -> Result<(), RuntimeError> {
+        let opts = &self.spec.options;
+        let startup_deadline =
+            Instant::now() + Duration::from_secs_f64(opts.settings.startup_timeout_s);
+        let stop = super::signal::stop_flag()?;
+        loop {
+            if super::signal::stop_requested(stop) {
+                return Err(RuntimeError::Failed("interrupted during start-up".into()));
+            }
+            self.children.check_alive()?;
+            let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
+            let delivered = self.control.send(&mut probe)?;
+            if delivered >= SERVICE_BINARIES.len() {
+                return Ok(());
+            }
+            if Instant::now() >= startup_deadline {
+                return Err(RuntimeError::Failed(format!(
+                    "only {delivered} of {} services subscribed to ac3/{}/episode within {} s",
+                    SERVICE_BINARIES.len(),
+                    opts.instance,
+                    opts.settings.startup_timeout_s
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(20));
         }
-        if Instant::now() >= run_deadline {
+    }
+
+    /// Runs one episode of `scenario` (seed: the scenario's unless given) and returns the
+    /// plant's summary. Each call uses the next episode id.
+    pub fn run_episode(
+        &mut self,
+        scenario_name: &str,
+        seed: Option<u64>,
+    ) -> Result<RunSummary, RuntimeError> {
+        let setup = self.setup;
+        let opts = &self.spec.options;
+        let scenario = setup.scenarios.get(scenario_name).ok_or_else(|| {
+            RuntimeError::Usage(format!(
+                "unknown scenario `{scenario_name}`; known: {}",
+                setup.scenarios.names().join(", ")
+            ))
+        })?;
+        let seed = seed.unwrap_or(scenario.spec.seed);
+        self.episode_id += 1;
+        let episode_id = self.episode_id;
+        let delivered = {
+            let mut reset = self.message(EpisodeCommand::Reset, scenario_name, seed)?;
+            self.control.send(&mut reset)?
+        };
+        if delivered < SERVICE_BINARIES.len() {
+            self.children.check_alive()?;
             return Err(RuntimeError::Failed(format!(
-                "no run summary on ac3/{}/summary before the run's time limit",
-                opts.instance
+                "episode {episode_id}: only {delivered} of {} services received the reset",
+                SERVICE_BINARIES.len()
             )));
         }
+        let mut start = self.message(EpisodeCommand::Start, scenario_name, seed)?;
+        self.control.send(&mut start)?;
+
+        let ts = setup.control_period_s();
+        let max_steps = (scenario.spec.max_duration_s / ts).ceil()
+            + f64::from(opts.settings.fallback.max_safe_stop_steps);
+        let per_step = match opts.mode {
+            LoopMode::Realtime => opts.settings.tick_period(ts).as_secs_f64(),
+            LoopMode::Lockstep => 0.5,
+        };
+        let run_deadline = Instant::now()
+            + Duration::from_secs_f64(max_steps * per_step)
+            + opts.settings.fallback.lockstep_timeout()
+            + Duration::from_secs(60);
+        let stop = super::signal::stop_flag()?;
+        let mut stop_sent: Option<Instant> = None;
+        loop {
+            if stop_sent.is_none() && super::signal::stop_requested(stop) {
+                // SIGINT/SIGTERM: ask the plant to end the episode (it brakes to standstill
+                // and publishes a summary with status Stopped), then shut the services down.
+                let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
+                self.control.send(&mut m)?;
+                stop_sent = Some(Instant::now());
+            }
+            if stop_sent.is_some_and(|t| t.elapsed() > Duration::from_secs(5)) {
+                return Err(RuntimeError::Failed(
+                    "interrupted, and the plant sent no summary".into(),
+                ));
+            }
+            self.children.check_alive()?;
+            if let Some(summary) =
+                super::service::interruptible(self.summaries.wait_for(Duration::from_millis(100)))?
+                && summary.episode_id == episode_id
+            {
+                let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
+                let _ = self.control.send(&mut m);
+                return Ok(summary);
+            }
+            if Instant::now() >= run_deadline {
+                return Err(RuntimeError::Failed(format!(
+                    "no run summary on ac3/{}/summary before the run's time limit",
+                    opts.instance
+                )));
+            }
+        }
+    }
+
+    /// Process ids of the running services, in [`SERVICE_BINARIES`] order (for RSS sampling
+    /// and fault injection).
+    pub fn pids(&self) -> Vec<(&'static str, u32)> {
+        self.children
+            .procs
+            .iter()
+            .map(|(name, child)| (*name, child.id()))
+            .collect()
+    }
+
+    /// SIGTERM to every service, waits for each (killing one that overstays its grace
+    /// period) and cleans the resources of any that died. An error if one exited unsuccessfully.
+    pub fn shutdown(mut self) -> Result<(), RuntimeError> {
+        let result = self.children.terminate();
+        self.node.cleanup_dead_nodes();
+        result
+    }
+
+    /// Kills every service and cleans their resources (error paths).
+    pub fn abort(mut self) {
+        self.children.kill_all();
+        self.node.cleanup_dead_nodes();
     }
 }
 
@@ -181,7 +279,7 @@ impl Children {
     fn spawn(spec: &LaunchSpec) -> Result<Self, RuntimeError> {
         let opts = &spec.options;
         let mut children = Self { procs: Vec::new() };
-        for bin in SERVICE_BINARIES {
+        for (bin, extra) in SERVICE_BINARIES.into_iter().zip(&spec.extra_args) {
             let mut cmd = Process::new(spec.bin_dir.join(bin));
             cmd.arg("--config")
                 .arg(&opts.config_dir)
@@ -204,6 +302,7 @@ impl Children {
             {
                 cmd.arg("--checkpoint").arg(path);
             }
+            cmd.args(extra);
             match cmd.spawn() {
                 Ok(child) => children.procs.push((bin, child)),
                 Err(e) => {
