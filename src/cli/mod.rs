@@ -9,10 +9,12 @@ use clap::{Parser, Subcommand};
 
 use crate::config::{self, ConfigError};
 
+pub mod bench;
 pub mod calibrate;
 pub mod eval;
 pub mod run;
 pub mod sim;
+pub mod soak;
 pub mod solve;
 pub mod terrain;
 pub mod train;
@@ -45,6 +47,10 @@ pub enum Command {
     Eval(eval::Args),
     /// Run one episode on the three services (plant, MPC, agent) over shared memory.
     Run(run::Args),
+    /// Latency harness: per-stage and end-to-end latency of the control step.
+    Bench(bench::Args),
+    /// Long realtime run on the services, sampling memory and deadline misses.
+    Soak(soak::Args),
 }
 
 /// What every subcommand gets besides its own arguments.
@@ -101,6 +107,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Train(args) => train::run(args, &ctx),
         Command::Eval(args) => eval::run(args, &ctx),
         Command::Run(args) => run::run(args, &ctx),
+        Command::Bench(args) => bench::run(args, &ctx),
+        Command::Soak(args) => soak::run(args, &ctx),
     }
 }
 
