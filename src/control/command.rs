@@ -40,7 +40,14 @@ pub fn agent_action(kind: ControllerKind, settings: &ControllerSettings, raw: f3
 
 /// λ for the cooperative MPC: the agent's latest rate of change of a_rl, bounded by
 /// `lambda_max_per_s` so the MPC's extrapolation of the compensation over its horizon stays
-/// modest (paper § II-B). 0 for every other controller.
+/// modest (paper § II-B: "chosen to be a small value"). 0 for every other controller.
+///
+/// Why the shipped bound is 0: this λ is a one-step finite difference, so it passes the
+/// agent's step-to-step changes at full gain (2/Ts at the Nyquist frequency). The MPC turns
+/// λ into a_mpc (its input reference and its predicted a_rl both ramp with λ), the agent
+/// observes that a_mpc, and the loop agent → λ → MPC → agent then has enough gain to lock into
+/// a period-2 cycle: measured on T3_C with `lambda_max_per_s` = 0.5 and 0.05, a_rl and a_mpc
+/// alternate every step with λ pinned at ±bound (docs/controllers.md).
 pub fn lambda(
     kind: ControllerKind,
     settings: &ControllerSettings,
@@ -135,8 +142,14 @@ mod tests {
         assert_eq!(agent_action(ControllerKind::Ac3Mpc, &s, 2.0), 0.33);
         assert_eq!(agent_action(ControllerKind::Ac, &s, -2.0), -1.0);
         assert_eq!(agent_action(ControllerKind::Ac2Mpc, &s, f32::NAN), 0.0);
+        // The shipped bound holds a_rl over the MPC's horizon.
+        assert_eq!(s.ac3mpc.lambda_max_per_s, 0.0);
+        assert_eq!(lambda(ControllerKind::Ac3Mpc, &s, 0.0, 0.33), 0.0);
+        let mut s = s;
+        s.ac3mpc.lambda_max_per_s = 0.5;
         let max = s.ac3mpc.lambda_max_per_s;
         assert_eq!(lambda(ControllerKind::Ac3Mpc, &s, 0.0, 0.33), max);
+        assert_eq!(lambda(ControllerKind::Ac3Mpc, &s, 0.33, 0.0), -max);
         assert_eq!(lambda(ControllerKind::Ac2Mpc, &s, 0.0, 0.33), 0.0);
         let small = 0.01 * max * s.control_period_s;
         assert!((lambda(ControllerKind::Ac3Mpc, &s, 0.0, small) - 0.01 * max).abs() < 1e-12);

@@ -78,7 +78,9 @@ pub struct Ac3MpcSettings {
     /// a_rl ∈ [−bound, bound] (the paper: 0.33).
     pub action_bound: f64,
     /// |λ| ≤ this [1/s]: the bounded rate of change of a_rl the MPC extrapolates over its
-    /// horizon (eq. 3, ȧ_rl = λ).
+    /// horizon (eq. 3, ȧ_rl = λ). 0 makes the MPC hold a_rl constant over the horizon (the
+    /// shipped value: a finite-difference λ of any useful size closes a period-2 limit cycle
+    /// through the MPC, docs/controllers.md).
     pub lambda_max_per_s: f64,
     /// k past MPC commands observed (u_mpc,i−k … u_mpc,i−1).
     pub mpc_history: usize,
