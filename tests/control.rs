@@ -84,6 +84,35 @@ fn learnt_controllers_need_a_policy() {
     assert_eq!(e.to_string(), "controller ac needs a policy");
 }
 
+/// Regression for the period-2 limit cycle the finite-difference λ closed through the MPC
+/// (before: on T3_C after 60 m, |Δa_rl| up to 0.056 and |Δu| up to 0.158 every step), and for the
+/// negative a_rl the shipped policy used to apply while the MPC was at full throttle (−0.094).
+#[test]
+fn shipped_ac3mpc_is_smooth_on_t3_c_and_does_not_brake_the_start() {
+    let setup = setup();
+    let scenario = setup.scenarios.get("T3_C").unwrap();
+    let policy = shipped_policy(&setup, ControllerKind::Ac3Mpc, CheckpointStage::Final);
+    let r = run_episode(&setup, ControllerKind::Ac3Mpc, scenario, Some(policy)).unwrap();
+    assert_eq!(r.end, ac3mpc::control::EpisodeEnd::Finished);
+    let steady: Vec<_> = r.trace.iter().filter(|t| t.distance_m > 60.0).collect();
+    assert!(steady.len() > 100, "{} steady steps", steady.len());
+    let max_step = |f: fn(&&ac3mpc::control::closed_loop::TraceRow) -> f64| {
+        steady
+            .windows(2)
+            .map(|w| (f(&w[1]) - f(&w[0])).abs())
+            .fold(0.0, f64::max)
+    };
+    let (d_rl, d_u) = (max_step(|t| t.a_rl), max_step(|t| t.u));
+    assert!(d_rl < 0.01 && d_u < 0.02, "|Δa_rl| {d_rl}, |Δu| {d_u}");
+    let start_min = r
+        .trace
+        .iter()
+        .filter(|t| t.a_mpc > 0.99 && t.distance_m < 40.0)
+        .map(|t| t.a_rl)
+        .fold(0.0, f64::min);
+    assert!(start_min > -0.05, "a_rl during the full-throttle start: {start_min}");
+}
+
 #[test]
 fn mpc_tracks_a_constant_reference_on_rigid_ground() {
     let setup = setup();
