@@ -110,7 +110,10 @@ fn shipped_ac3mpc_is_smooth_on_t3_c_and_does_not_brake_the_start() {
         .filter(|t| t.a_mpc > 0.99 && t.distance_m < 40.0)
         .map(|t| t.a_rl)
         .fold(0.0, f64::min);
-    assert!(start_min > -0.05, "a_rl during the full-throttle start: {start_min}");
+    assert!(
+        start_min > -0.05,
+        "a_rl during the full-throttle start: {start_min}"
+    );
 }
 
 #[test]
