@@ -50,7 +50,11 @@ pub struct R2Weights {
 }
 
 /// Weights of r3 (eq. 5):
-/// r3 = −p_c·W31·|v_err|/N_e − (1−p_c)·W32·a_rl² − W33·p33/N_violate.
+/// r3 = −p_c·W31·|v_err|/N_e − (1−p_c)·W32·a_rl² − W33·p33/N_violate − W34·σ(a_rl)/N_σ.
+///
+/// The last term is not in eq. 5 (W34 = 0 by default gives the paper's r3): it is r1's and
+/// r2's action-smoothness term, available because the agent and the cooperative MPC form a
+/// one-step feedback loop that can lock into a period-2 cycle (docs/controllers.md).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct R3Weights {
@@ -61,6 +65,16 @@ pub struct R3Weights {
     pub n_violate: f64,
     /// ε of p_c: the MPC counts as unsaturated strictly inside [a_min + ε, a_max − ε].
     pub epsilon: f64,
+    /// Weight of σ over the action history h_a (not in eq. 5; default 0).
+    #[serde(default)]
+    pub w34: f64,
+    /// Normaliser N_σ of that spread [command units] (default 0.33, a_rl's bound).
+    #[serde(default = "default_r3_n_sigma")]
+    pub n_sigma: f64,
+}
+
+fn default_r3_n_sigma() -> f64 {
+    0.33
 }
 
 /// One step's quantities the rewards are computed from.
@@ -132,7 +146,7 @@ pub fn r3(w: &R3Weights, bounds: CommandBounds, s: &StepSignals<'_>) -> f64 {
     } else {
         -w.w32 * s.a_rl * s.a_rl
     };
-    tracking - w.w33 * p33 / w.n_violate
+    tracking - w.w33 * p33 / w.n_violate - w.w34 * std_dev(s.action_history) / w.n_sigma
 }
 
 impl Validate for R1Weights {
@@ -157,11 +171,17 @@ impl Validate for R2Weights {
 
 impl Validate for R3Weights {
     fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
-        for (name, v) in [("w31", self.w31), ("w32", self.w32), ("w33", self.w33)] {
+        for (name, v) in [
+            ("w31", self.w31),
+            ("w32", self.w32),
+            ("w33", self.w33),
+            ("w34", self.w34),
+        ] {
             check.non_negative(name, v)?;
         }
         check.positive("n_e", self.n_e)?;
         check.positive("n_violate", self.n_violate)?;
+        check.positive("n_sigma", self.n_sigma)?;
         check.range("epsilon", self.epsilon, 0.0, 0.5)
     }
 }
@@ -225,6 +245,8 @@ mod tests {
             n_e: 2.0,
             n_violate: 0.5,
             epsilon: 0.05,
+            w34: 0.0,
+            n_sigma: 0.33,
         };
         let b = CommandBounds::default();
         // Unsaturated MPC: tracking term only.
@@ -236,5 +258,18 @@ mod tests {
         // Below the lower bound.
         let r = r3(&w, b, &signals(0.0, 5.0, -0.98, -0.1, &[]));
         assert!((r - (-2.0 * 0.01 - 1.0 * 0.08 / 0.5)).abs() < 1e-12, "{r}");
+        // The optional smoothness term: σ([0.1, 0.3]) = 0.1, W34·σ/N_σ = 0.5·0.1/0.25.
+        let smooth = R3Weights {
+            w34: 0.5,
+            n_sigma: 0.25,
+            ..w
+        };
+        let r = r3(&smooth, b, &signals(1.0, 5.0, 0.5, 0.3, &[0.1, 0.3]));
+        assert!((r - (-0.5 - 0.2)).abs() < 1e-12, "{r}");
+        assert_eq!(
+            r3(&w, b, &signals(1.0, 5.0, 0.5, 0.3, &[0.1, 0.3])),
+            -0.5,
+            "W34 = 0 is eq. 5"
+        );
     }
 }
