@@ -167,7 +167,9 @@ mod tests {
         let mut o = Observer::new(ControllerKind::Ac3Mpc, &s);
         o.record(&m, parts.a_mpc, parts.a_rl);
         let r = reward(ControllerKind::Ac3Mpc, &s, &m, &parts, &o);
-        let expected = -s.ac3mpc.reward.w31 * 2.0 / s.ac3mpc.reward.n_e;
+        // The action history h_a = 2 holds [0, 0.1] (zeros before the first pushes): σ = 0.05.
+        let w = &s.ac3mpc.reward;
+        let expected = -w.w31 * 2.0 / w.n_e - w.w34 * 0.05 / w.n_sigma;
         assert!((r - expected).abs() < 1e-12, "{r} vs {expected}");
         assert_eq!(reward(ControllerKind::Mpc, &s, &m, &parts, &o), 0.0);
     }
