@@ -14,12 +14,14 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod condensed;
 pub mod ocp;
 pub mod qp;
 pub mod settings;
 pub mod solver;
 
+pub use condensed::{CondensedLayout, CondensedQp};
 pub use ocp::{Layout, Ocp, OcpKind, References, StraightPath};
 pub use qp::QpData;
-pub use settings::{Bounds, MpcSettings, MpcSettingsBuilder, SolveMode, SolverSettings};
-pub use solver::{Mpc, MpcError, QpFailure, Solution, SolveStatus};
+pub use settings::{Bounds, Formulation, MpcSettings, MpcSettingsBuilder, SolveMode, SolverSettings};
+pub use solver::{Mpc, MpcError, MpcQp, QpFailure, Solution, SolveStatus};

@@ -18,14 +18,16 @@ use crate::mpc::ocp::{INPUT_ROWS, Layout, Ocp, STATE_ROWS};
 use crate::vehicle::{A_MPC, DELTA, Input, NU, NX, OMEGA, Rk4, State, StepSensitivity, V};
 
 /// Collects `(row, col)` entries and compresses them to CSC, remembering where each went.
-struct PatternBuilder {
+#[derive(Default)]
+pub(crate) struct PatternBuilder {
     rows: Vec<usize>,
     cols: Vec<usize>,
     values: Vec<f64>,
 }
 
 impl PatternBuilder {
-    fn push(&mut self, row: usize, col: usize, value: f64) -> usize {
+    /// Adds an entry; returns its id (its position in `nzval` comes from `compress`).
+    pub(crate) fn push(&mut self, row: usize, col: usize, value: f64) -> usize {
         self.rows.push(row);
         self.cols.push(col);
         self.values.push(value);
@@ -33,7 +35,7 @@ impl PatternBuilder {
     }
 
     /// The CSC matrix and, for every pushed entry id, its position in `nzval`.
-    fn compress(self, m: usize, n: usize) -> (CscMatrix<f64>, Vec<usize>) {
+    pub(crate) fn compress(self, m: usize, n: usize) -> (CscMatrix<f64>, Vec<usize>) {
         let mut order: Vec<usize> = (0..self.rows.len()).collect();
         order.sort_by_key(|&e| (self.cols[e], self.rows[e]));
         let mut colptr = vec![0usize; n + 1];
@@ -63,7 +65,7 @@ impl PatternBuilder {
 }
 
 /// Marks an entry that is structurally zero (not in the pattern).
-const ABSENT: usize = usize::MAX;
+pub(crate) const ABSENT: usize = usize::MAX;
 
 /// Positions in `A.nzval` of the entries of one stage's dynamics Jacobian (`ABSENT` for the
 /// structural zeros of [`Rk4::sensitivity_pattern`]).

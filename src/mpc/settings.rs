@@ -23,6 +23,22 @@ pub enum SolveMode {
     Sqp,
 }
 
+/// Which QP the Gauss–Newton step is formulated as. Both have the same solution (tested); they
+/// differ in size and therefore in solve time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Formulation {
+    /// Every state, input and slack of every stage is a variable; the dynamics are equality
+    /// rows (N = 20: 186 variables, 326 rows). The reference formulation, whose data the
+    /// tests compare entry by entry with finite differences of the NLP.
+    Sparse,
+    /// The inputs, x_0, a_rl and (when unweighted) s_x are eliminated exactly: speeds and
+    /// steering angles replace the inputs, s_y and yaw keep sparse dynamics rows (N = 20: 100
+    /// variables, 240 rows). The default: measured about 1.7× faster feedback (docs/mpc.md).
+    #[default]
+    Condensed,
+}
+
 /// Box constraints of the OCP (paper eq. 4b–4f).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -58,6 +74,8 @@ impl Default for Bounds {
 pub struct SolverSettings {
     /// `rti` (default) or `sqp`.
     pub mode: SolveMode,
+    /// `condensed` (default) or `sparse`: the QP the step is solved as.
+    pub formulation: Formulation,
     /// SQP iteration cap (`sqp` mode). Default 20.
     pub max_sqp_iterations: u32,
     /// SQP stops when the ∞-norm of the step in (x, u) is below this. Default 1e-8.
@@ -87,6 +105,7 @@ impl Default for SolverSettings {
     fn default() -> Self {
         Self {
             mode: SolveMode::Rti,
+            formulation: Formulation::Condensed,
             max_sqp_iterations: 20,
             sqp_step_tolerance: 1e-8,
             max_qp_iterations: 50,
@@ -293,6 +312,12 @@ impl MpcSettingsBuilder {
     /// Sets the solve mode.
     pub fn mode(mut self, mode: SolveMode) -> Self {
         self.settings.solver.mode = mode;
+        self
+    }
+
+    /// Sets the QP formulation.
+    pub fn formulation(mut self, formulation: Formulation) -> Self {
+        self.settings.solver.formulation = formulation;
         self
     }
 

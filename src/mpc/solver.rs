@@ -5,16 +5,21 @@
 //! `solve`, so the symbolic factorisation, the workspace and every buffer here are allocated
 //! once. See docs/mpc.md for what clarabel itself allocates during `solve` (measured).
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
+use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
+    SupportedConeT,
 };
 
 use crate::config::ConfigError;
+use crate::mpc::condensed::CondensedQp;
 use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, StraightPath};
 use crate::mpc::qp::QpData;
-use crate::mpc::settings::{MpcSettings, SolveMode};
+use crate::mpc::settings::{Formulation, MpcSettings, SolveMode};
 use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, SX, SY, State, V};
 
 /// A controller that could not be built.
@@ -157,12 +162,153 @@ impl Solution {
     }
 }
 
+/// The QP of one Gauss–Newton step in the configured [`Formulation`].
+#[derive(Debug, Clone)]
+pub enum MpcQp {
+    /// Every state and input a variable ([`QpData`]).
+    Sparse(QpData),
+    /// Inputs, x_0, a_rl and unweighted s_x eliminated ([`CondensedQp`]).
+    Condensed(CondensedQp),
+}
+
+impl MpcQp {
+    fn new(ocp: &Ocp, formulation: Formulation) -> Result<Self, MpcError> {
+        Ok(match formulation {
+            Formulation::Sparse => MpcQp::Sparse(QpData::new(ocp)),
+            Formulation::Condensed => MpcQp::Condensed(
+                CondensedQp::new(ocp)
+                    .map_err(|e| MpcError::Solver(format!("condensed formulation: {e}")))?,
+            ),
+        })
+    }
+    /// P (upper triangle, CSC).
+    pub fn p(&self) -> &CscMatrix<f64> {
+        match self {
+            MpcQp::Sparse(qp) => qp.p(),
+            MpcQp::Condensed(qp) => qp.p(),
+        }
+    }
+    /// q.
+    pub fn q(&self) -> &[f64] {
+        match self {
+            MpcQp::Sparse(qp) => qp.q(),
+            MpcQp::Condensed(qp) => qp.q(),
+        }
+    }
+    /// A (CSC).
+    pub fn a(&self) -> &CscMatrix<f64> {
+        match self {
+            MpcQp::Sparse(qp) => qp.a(),
+            MpcQp::Condensed(qp) => qp.a(),
+        }
+    }
+    /// b.
+    pub fn b(&self) -> &[f64] {
+        match self {
+            MpcQp::Sparse(qp) => qp.b(),
+            MpcQp::Condensed(qp) => qp.b(),
+        }
+    }
+    /// clarabel's cone description of the rows.
+    pub fn cones(&self) -> [SupportedConeT<f64>; 2] {
+        match self {
+            MpcQp::Sparse(qp) => qp.cones(),
+            MpcQp::Condensed(qp) => qp.cones(),
+        }
+    }
+    /// The sparse QP, if that is the formulation.
+    pub fn sparse(&self) -> Option<&QpData> {
+        match self {
+            MpcQp::Sparse(qp) => Some(qp),
+            MpcQp::Condensed(_) => None,
+        }
+    }
+    /// The condensed QP, if that is the formulation.
+    pub fn condensed(&self) -> Option<&CondensedQp> {
+        match self {
+            MpcQp::Sparse(_) => None,
+            MpcQp::Condensed(qp) => Some(qp),
+        }
+    }
+    fn q_vec(&self) -> &Vec<f64> {
+        match self {
+            MpcQp::Sparse(qp) => qp.q_vec(),
+            MpcQp::Condensed(qp) => qp.q_vec(),
+        }
+    }
+    fn b_vec(&self) -> &Vec<f64> {
+        match self {
+            MpcQp::Sparse(qp) => qp.b_vec(),
+            MpcQp::Condensed(qp) => qp.b_vec(),
+        }
+    }
+
+    /// Writes A and b of the QP linearised at `(w_bar, lambda)` (x0 and λ inserted at feedback).
+    fn linearise(&mut self, ocp: &Ocp, w_bar: &[f64], lambda: f64, constraint: &mut [f64]) {
+        match self {
+            MpcQp::Sparse(qp) => linearise(ocp, qp, w_bar, lambda, constraint),
+            MpcQp::Condensed(qp) => qp.linearise(ocp, &ocp.layout, w_bar, lambda),
+        }
+    }
+
+    /// Inserts the parameters x0, λ and the references χ, μ (q and b).
+    fn set_feedback(&mut self, ocp: &Ocp, x0: &State, lambda: f64, x_ref: &[State], u_ref: &[Input]) {
+        match self {
+            MpcQp::Sparse(qp) => {
+                qp.set_linear_cost(ocp, x_ref, u_ref);
+                qp.set_parameters(x0, lambda);
+            }
+            MpcQp::Condensed(qp) => qp.set_feedback(ocp, x0, lambda, x_ref, u_ref),
+        }
+    }
+
+    /// The full variable vector ([`Layout`]) of the QP solution `z`.
+    fn expand(&self, ocp: &Ocp, z: &[f64], x0: &State, lambda: f64, w_bar: &[f64], w: &mut [f64]) {
+        match self {
+            MpcQp::Sparse(_) => w.copy_from_slice(z),
+            MpcQp::Condensed(qp) => qp.expand(&ocp.layout, z, x0, lambda, w_bar, w),
+        }
+    }
+}
+
+/// Wall-clock deadline of the running QP, read by clarabel's termination callback.
+///
+/// clarabel's own `time_limit` is not usable for a solver that is kept and re-solved: it
+/// compares against the solver's accumulated timer total, which includes the one-time setup
+/// and every previous solve's post-processing, so after some thousands of solves every QP
+/// "times out" at its first iteration (measured: with a 5 ms limit, every QP after about 4000
+/// failed). The budget is therefore enforced here, per QP, from a fresh start time.
+#[derive(Debug, Clone)]
+struct Deadline {
+    epoch: Instant,
+    /// Nanoseconds after `epoch` at which the running QP is stopped.
+    at_ns: Arc<AtomicU64>,
+}
+
+impl Deadline {
+    fn new() -> Self {
+        Self {
+            epoch: Instant::now(),
+            at_ns: Arc::new(AtomicU64::new(u64::MAX)),
+        }
+    }
+    fn arm(&self, budget_s: f64) {
+        let now = self.epoch.elapsed().as_nanos() as u64;
+        let budget = (budget_s * 1e9) as u64;
+        self.at_ns.store(now.saturating_add(budget), Ordering::Relaxed);
+    }
+    fn passed(&self) -> bool {
+        self.epoch.elapsed().as_nanos() as u64 > self.at_ns.load(Ordering::Relaxed)
+    }
+}
+
 /// Nonlinear MPC of paper eq. 4 on clarabel.
 pub struct Mpc {
     settings: MpcSettings,
     ocp: Ocp,
-    qp: QpData,
+    qp: MpcQp,
     solver: DefaultSolver<f64>,
+    deadline: Deadline,
     refs: References,
     /// World position (m) of the solver frame's origin. The OCP is translation invariant;
     /// solving it in a frame centred on the vehicle keeps the QP data small and clarabel's
@@ -209,7 +355,9 @@ pub fn clarabel_settings(s: &MpcSettings) -> DefaultSettings<f64> {
         .equilibrate_enable(s.solver.equilibrate)
         .direct_solve_method("qdldl".to_string())
         .max_iter(s.solver.max_qp_iterations)
-        .time_limit(s.solver.time_budget_s)
+        // The budget is enforced by `Mpc` per QP (see `Deadline`); clarabel's own limit would
+        // count its accumulated timers of earlier solves.
+        .time_limit(f64::INFINITY)
         .tol_gap_abs(tol)
         .tol_gap_rel(tol)
         .tol_feas(tol)
@@ -227,7 +375,7 @@ impl Mpc {
         let ocp = Ocp::new(settings, kind);
         let layout = ocp.layout;
         let n = layout.horizon();
-        let mut mpc_qp = QpData::new(&ocp);
+        let mut mpc_qp = MpcQp::new(&ocp, settings.solver.formulation)?;
         let refs = References::constant(n, 0.0);
         let mut x_ref = vec![[0.0; NX]; n + 1];
         let mut u_ref = vec![[0.0; NU]; n];
@@ -239,7 +387,6 @@ impl Mpc {
             &mut x_ref,
             &mut u_ref,
         );
-        mpc_qp.set_linear_cost(&ocp, &x_ref, &u_ref);
         // clarabel equilibrates once, on the data it is built with, and reuses that scaling for
         // every update: build it on a representative operating point (straight driving at
         // `scaling_speed_mps`) rather than on the all-zero guess, where many Jacobian entries
@@ -249,9 +396,11 @@ impl Mpc {
             guess[layout.x(i) + V] = settings.solver.scaling_speed_mps;
         }
         let mut constraint = vec![0.0; layout.n_rows()];
-        linearise(&ocp, &mut mpc_qp, &guess, 0.0, &mut constraint);
+        mpc_qp.linearise(&ocp, &guess, 0.0, &mut constraint);
+        let x0 = layout.state(&guess, 0);
+        mpc_qp.set_feedback(&ocp, &x0, 0.0, &x_ref, &u_ref);
         guess.fill(0.0);
-        let solver = DefaultSolver::new(
+        let mut solver = DefaultSolver::new(
             mpc_qp.p(),
             mpc_qp.q(),
             mpc_qp.a(),
@@ -265,11 +414,23 @@ impl Mpc {
                 "clarabel does not allow data updates for this problem".into(),
             ));
         }
+        let deadline = Deadline::new();
+        let watch = deadline.clone();
+        solver.set_termination_callback(move |_| watch.passed());
+        // clarabel resets its root-level "solve" timer at every solve, which drops the nested
+        // timer maps and allocates them again (one allocation per solve). Running every solve
+        // under an outer timer that is never reset nests "solve" one level down, where it is not
+        // reset: its maps are built in the first solves and reused. The timer totals are then
+        // meaningless, and nothing reads them (the budget is the callback above).
+        if let Some(timers) = solver.timers.as_mut() {
+            timers.start_as_current("ac3mpc feedback");
+        }
         Ok(Self {
             settings: settings.clone(),
             ocp,
             qp: mpc_qp,
             solver,
+            deadline,
             refs,
             origin: [0.0; 2],
             last: guess.clone(),
@@ -294,12 +455,13 @@ impl Mpc {
     pub fn ocp(&self) -> &Ocp {
         &self.ocp
     }
-    /// The current QP data (unscaled), as last prepared and fed back.
-    pub fn qp(&self) -> &QpData {
+    /// The current QP data (unscaled), as last prepared and fed back, in the configured
+    /// formulation.
+    pub fn qp(&self) -> &MpcQp {
         &self.qp
     }
-    /// The variable vector of the last solution (layout: [`Layout`]), in the solver frame
-    /// (positions relative to [`Mpc::frame_origin`]).
+    /// The variable vector of the last solution (layout: [`Layout`], whatever the
+    /// formulation), in the solver frame (positions relative to [`Mpc::frame_origin`]).
     pub fn last_variables(&self) -> &[f64] {
         &self.last
     }
@@ -323,8 +485,9 @@ impl Mpc {
     pub fn x_ref_solver_frame(&self) -> &[State] {
         &self.x_ref_local
     }
-    /// The dual variables `z` of the last QP, one per row of A (clarabel convention:
-    /// `P w + q + Aᵀ z = 0`, `z ≥ 0` on the inequalities).
+    /// The dual variables `z` of the last QP, one per row of [`Mpc::qp`]'s A (clarabel
+    /// convention: `P w + q + Aᵀ z = 0`, `z ≥ 0` on the inequalities). The inequality rows are
+    /// the same in both formulations; the equality rows are the formulation's own.
     pub fn qp_duals(&self) -> &[f64] {
         &self.solver.solution.z
     }
@@ -436,9 +599,8 @@ impl Mpc {
     }
 
     fn linearise_guess(&mut self) -> Result<(), MpcError> {
-        linearise(
+        self.qp.linearise(
             &self.ocp,
-            &mut self.qp,
             &self.guess,
             self.guess_lambda,
             &mut self.constraint,
@@ -468,7 +630,14 @@ impl Mpc {
         let x0 = self.to_solver_frame(&x0);
         match self.solve_qp(&x0, lambda) {
             Ok(status) => {
-                self.last.copy_from_slice(&self.solver.solution.x);
+                self.qp.expand(
+                    &self.ocp,
+                    &self.solver.solution.x,
+                    &x0,
+                    lambda,
+                    &self.guess,
+                    &mut self.last,
+                );
                 self.last_lambda = lambda;
                 self.solution.iterations = 1;
                 self.solution.qp_iterations = self.solver.solution.iterations;
@@ -510,12 +679,19 @@ impl Mpc {
                 Ok(qp_status) => {
                     solved += 1;
                     qp_iterations += self.solver.solution.iterations;
-                    let w = &self.solver.solution.x;
+                    self.qp.expand(
+                        &self.ocp,
+                        &self.solver.solution.x,
+                        &x0,
+                        lambda,
+                        &self.guess,
+                        &mut self.last,
+                    );
+                    let w = &self.last;
                     let step = (0..l.x(l.horizon()) + NX)
                         .map(|k| (w[k] - self.guess[k]).abs())
                         .fold(0.0, f64::max);
                     self.guess.copy_from_slice(w);
-                    self.last.copy_from_slice(w);
                     self.last_lambda = lambda;
                     if step <= self.settings.solver.sqp_step_tolerance {
                         status = qp_status;
@@ -589,12 +765,12 @@ impl Mpc {
             &mut self.u_ref,
         );
         self.qp
-            .set_linear_cost(&self.ocp, &self.x_ref_local, &self.u_ref);
-        self.qp.set_parameters(x0, lambda);
+            .set_feedback(&self.ocp, x0, lambda, &self.x_ref_local, &self.u_ref);
         self.solver
             .update_q(self.qp.q_vec())
             .and_then(|_| self.solver.update_b(self.qp.b_vec()))
             .map_err(|_| QpFailure::DataUpdate)?;
+        self.deadline.arm(self.settings.solver.time_budget_s);
         self.solver.solve();
         let status = match self.solver.solution.status {
             SolverStatus::Solved => SolveStatus::Solved,
@@ -606,7 +782,9 @@ impl Mpc {
                 return Err(QpFailure::DualInfeasible);
             }
             SolverStatus::MaxIterations => return Err(QpFailure::MaxIterations),
-            SolverStatus::MaxTime => return Err(QpFailure::MaxTime),
+            SolverStatus::MaxTime | SolverStatus::CallbackTerminated => {
+                return Err(QpFailure::MaxTime);
+            }
             _ => return Err(QpFailure::Numerical),
         };
         if !self.solver.solution.x.iter().all(|v| v.is_finite()) {
