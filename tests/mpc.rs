@@ -11,7 +11,9 @@ use std::cell::Cell;
 use std::path::Path;
 use std::process::Command;
 
-use ac3mpc::mpc::{Mpc, MpcSettings, OcpKind, QpFailure, References, SolveMode, SolveStatus};
+use ac3mpc::mpc::{
+    Formulation, Mpc, MpcSettings, OcpKind, QpFailure, References, SolveMode, SolveStatus,
+};
 use ac3mpc::vehicle::{A_MPC, DELTA, NX, OMEGA, State, V};
 
 // ---------------------------------------------------------------------------------------------
@@ -138,6 +140,12 @@ fn max_abs(v: impl IntoIterator<Item = f64>) -> f64 {
     v.into_iter().fold(0.0, |m, x| m.max(x.abs()))
 }
 
+/// `s` with the sparse formulation, whose QP rows the KKT and finite-difference tests read.
+fn sparse(mut s: MpcSettings) -> MpcSettings {
+    s.solver.formulation = Formulation::Sparse;
+    s
+}
+
 /// A scenario with active constraints: lateral offset under a tight lateral-acceleration
 /// bound, a speed reference far above the current speed (a_mpc saturates), a_rl and λ > 0.
 fn active_scenario() -> (MpcSettings, State, f64, References) {
@@ -154,6 +162,7 @@ fn active_scenario() -> (MpcSettings, State, f64, References) {
 #[test]
 fn sqp_converges_to_a_kkt_point_of_the_nlp() {
     let (s, x0, lambda, refs) = active_scenario();
+    let s = sparse(s);
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
     mpc.reset_guess(&x0, lambda);
     let status = mpc.solve_sqp(&refs, &x0, lambda).status;
@@ -206,7 +215,7 @@ fn sqp_converges_to_a_kkt_point_of_the_nlp() {
 
 #[test]
 fn qp_data_equals_the_linearisation_of_the_nlp() {
-    let s = settings();
+    let s = sparse(settings());
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
     // A generic point: turning, off the path, a_rl ramping.
     let x0 = [1.0, 0.5, 0.2, 0.1, 4.0, 0.1];
@@ -283,7 +292,15 @@ fn qp_data_equals_the_linearisation_of_the_nlp() {
 
 #[test]
 fn sqp_solution_matches_its_own_rk4_rollout_and_respects_the_bounds() {
-    let (s, x0, lambda, refs) = active_scenario();
+    for formulation in [Formulation::Sparse, Formulation::Condensed] {
+        let (mut s, x0, lambda, refs) = active_scenario();
+        s.solver.formulation = formulation;
+        sqp_rollout_and_bounds(&s, &x0, lambda, &refs);
+    }
+}
+
+fn sqp_rollout_and_bounds(s: &MpcSettings, x0: &State, lambda: f64, refs: &References) {
+    let (s, x0, refs) = (s.clone(), *x0, refs.clone());
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
     mpc.reset_guess(&x0, lambda);
     let sol = mpc.solve_sqp(&refs, &x0, lambda).clone();
@@ -401,6 +418,100 @@ fn soft_constraints_keep_an_infeasible_start_solvable() {
         .tracking_cost(mpc.last_variables(), mpc.x_ref_solver_frame(), mpc.u_ref());
     assert!(sol.cost > j);
     assert!(sol.x().iter().flatten().all(|v| v.is_finite()));
+}
+
+#[test]
+fn condensed_and_sparse_formulations_give_the_same_solution() {
+    // The condensed QP eliminates variables exactly, so both formulations solve the same QP:
+    // one RTI step from the same linearisation point, and SQP to convergence, agree to the
+    // solver's accuracy, in the active scenario and in a turning one on a slanted path.
+    let (s, x0, lambda, refs) = active_scenario();
+    let turning: State = [0.5, -0.8, 0.3, 0.15, 4.0, -0.1];
+    let mut curve = References::constant(s.horizon, 5.0);
+    curve.path.heading_rad = 0.2;
+    for (x0, lambda, refs) in [(x0, lambda, refs), (turning, -0.05, curve)] {
+        for mode in [SolveMode::Rti, SolveMode::Sqp] {
+            let mut plans = Vec::new();
+            for formulation in [Formulation::Sparse, Formulation::Condensed] {
+                let mut s = s.clone();
+                s.solver.mode = mode;
+                s.solver.formulation = formulation;
+                // The interior point's primal accuracy follows its tolerance (one QP: at
+                // 1e-8 the two formulations' a_mpc differ by 6e-4, at 1e-12 by 1e-8), and SQP
+                // cannot resolve steps below that noise.
+                s.solver.qp_tolerance = 1e-12;
+                s.solver.sqp_step_tolerance = 1e-8;
+                let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+                mpc.reset_guess(&x0, lambda);
+                let sol = mpc.step(&refs, &x0, lambda).clone();
+                assert!(
+                    !sol.status.is_fallback(),
+                    "{formulation:?} {mode:?}: {:?}",
+                    sol.status
+                );
+                plans.push(sol);
+            }
+            let (a, b) = (&plans[0], &plans[1]);
+            let du = max_abs(
+                a.u()
+                    .iter()
+                    .flatten()
+                    .zip(b.u().iter().flatten())
+                    .map(|(p, q)| p - q),
+            );
+            let dx = max_abs(
+                a.x()
+                    .iter()
+                    .flatten()
+                    .zip(b.x().iter().flatten())
+                    .map(|(p, q)| p - q),
+            );
+            assert!(du <= 2e-6, "{mode:?}: inputs differ by {du}");
+            assert!(dx <= 2e-6, "{mode:?}: states differ by {dx}");
+            assert!(
+                (a.cost - b.cost).abs() <= 1e-6 * a.cost.abs().max(1.0),
+                "{mode:?}: cost {} vs {}",
+                a.cost,
+                b.cost
+            );
+            if mode == SolveMode::Sqp {
+                assert!(a.iterations >= 2 && b.iterations >= 2);
+            }
+        }
+    }
+}
+
+#[test]
+fn a_weighted_s_x_is_kept_and_still_gives_the_sparse_solution() {
+    // With q[s_x] > 0 the condensed QP keeps s_x as a variable (it is eliminated only when
+    // unweighted); the solution still equals the sparse one.
+    let mut s = tight(SolveMode::Sqp);
+    s.q[0] = 0.5;
+    s.p[0] = 0.5;
+    let x0: State = [0.3, 0.5, 0.1, 0.05, 4.0, 0.1];
+    let refs = References::constant(s.horizon, 6.0);
+    let mut plans = Vec::new();
+    for formulation in [Formulation::Sparse, Formulation::Condensed] {
+        s.solver.formulation = formulation;
+        let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+        if formulation == Formulation::Condensed {
+            let l = mpc.qp().condensed().unwrap().layout();
+            assert!(l.keeps(0), "weighted s_x must stay a variable");
+        }
+        mpc.reset_guess(&x0, 0.02);
+        let sol = mpc.solve_sqp(&refs, &x0, 0.02).clone();
+        assert_eq!(sol.status, SolveStatus::Solved);
+        plans.push(sol);
+    }
+    let du = max_abs(
+        plans[0]
+            .u()
+            .iter()
+            .flatten()
+            .zip(plans[1].u().iter().flatten())
+            .map(|(p, q)| p - q),
+    );
+    assert!(du <= 1e-6, "inputs differ by {du}");
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -658,41 +769,70 @@ fn failures_return_a_status_and_the_shifted_previous_plan() {
 }
 
 #[test]
-fn preparation_does_not_allocate_and_feedback_allocates_only_inside_clarabel() {
-    let s = settings();
-    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
-    let rk4 = mpc.ocp().rk4;
-    let mut x: State = [0.0, 0.0, 0.0, 0.0, 1.0, 0.1];
-    let mut refs = References::constant(s.horizon, 5.0);
-    mpc.reset_guess(&x, 0.02);
-    let (mut prep_allocs, mut fb_allocs, mut fb_bytes) = (0, 0, 0);
-    let steps = 40;
-    for k in 0..steps + 5 {
-        for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
-            *v = 5.0 + 0.05 * (k + i) as f64;
+fn neither_preparation_nor_feedback_allocates() {
+    for formulation in [Formulation::Sparse, Formulation::Condensed] {
+        let mut s = settings();
+        s.solver.formulation = formulation;
+        let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+        let rk4 = mpc.ocp().rk4;
+        let mut x: State = [0.0, 0.0, 0.0, 0.0, 1.0, 0.1];
+        let mut refs = References::constant(s.horizon, 5.0);
+        mpc.reset_guess(&x, 0.02);
+        let (mut prep_allocs, mut fb_allocs) = (0, 0);
+        let steps = 40;
+        for k in 0..steps + 5 {
+            for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
+                *v = 5.0 + 0.05 * (k + i) as f64;
+            }
+            let (r, a, _) = allocations(|| mpc.prepare(&refs));
+            r.unwrap();
+            let (u, fa, _) = allocations(|| mpc.feedback(&x, 0.02).u0);
+            // clarabel builds its nested timer maps during the first solves (see
+            // `Mpc::new`); from then on nothing in either phase allocates.
+            if k >= 5 {
+                prep_allocs += a;
+                fb_allocs += fa;
+            }
+            x = rk4.step(&x, &u, 0.02);
         }
-        let (r, a, _) = allocations(|| mpc.prepare(&refs));
-        r.unwrap();
-        let (u, fa, fbytes) = allocations(|| mpc.feedback(&x, 0.02).u0);
-        if k >= 5 {
-            prep_allocs += a;
-            fb_allocs += fa;
-            fb_bytes += fbytes;
-        }
-        x = rk4.step(&x, &u, 0.02);
+        assert_eq!(prep_allocs, 0, "{formulation:?}: prepare allocated");
+        assert_eq!(fb_allocs, 0, "{formulation:?}: feedback allocated");
     }
-    assert_eq!(prep_allocs, 0, "prepare allocated");
-    // clarabel 0.11's solve() rebuilds one hash table of its internal timers per call (seen
-    // in a backtrace: Timers::start_as_current). Everything else in the feedback phase,
-    // ours and clarabel's data updates, is allocation-free.
+}
+
+#[test]
+fn the_time_budget_holds_per_qp_however_many_qps_were_solved() {
+    // Regression: clarabel's own time limit counts its accumulated timers, so a kept solver
+    // with a 2 ms limit failed every QP after roughly two thousand solves. The budget is now
+    // per QP: after 3000 solves the QPs still solve (a few may be preempted past 2 ms on a
+    // loaded machine; before the fix, all of the last 1000 failed).
+    let mut s = settings();
+    s.solver.time_budget_s = 2e-3;
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    let x0: State = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
+    let refs = References::constant(s.horizon, 5.0);
+    let mut late_failures = 0;
+    for k in 0..3000 {
+        mpc.reset_guess(&x0, 0.02);
+        mpc.prepare(&refs).unwrap();
+        let status = mpc.feedback(&x0, 0.02).status;
+        if k >= 2000 && status != SolveStatus::Solved {
+            assert_eq!(status, SolveStatus::QpFailed(QpFailure::MaxTime));
+            late_failures += 1;
+        }
+    }
     assert!(
-        fb_allocs <= steps as u64,
-        "{fb_allocs} allocations in {steps} feedbacks"
+        late_failures < 200,
+        "{late_failures} of the last 1000 QPs failed"
     );
-    assert!(
-        fb_bytes <= 512 * steps as u64,
-        "{fb_bytes} bytes in {steps} feedbacks"
-    );
+    // And the budget is enforced: a budget far below one interior-point iteration stops the QP.
+    s.solver.time_budget_s = 1e-5;
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    mpc.reset_guess(&x0, 0.02);
+    mpc.prepare(&refs).unwrap();
+    let sol = mpc.feedback(&x0, 0.02);
+    assert_eq!(sol.status, SolveStatus::QpFailed(QpFailure::MaxTime));
+    assert!(sol.u0.iter().all(|v| v.is_finite()));
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -233,7 +233,8 @@ impl CondensedQp {
                 };
                 if i >= 1 {
                     for c in 0..NX {
-                        let via_input = (c == V && pat_b[j][A_MPC]) || (c == DELTA && pat_b[j][OMEGA]);
+                        let via_input =
+                            (c == V && pat_b[j][A_MPC]) || (c == DELTA && pat_b[j][OMEGA]);
                         if l.keeps(c) && (pat_a[j][c] || via_input) {
                             ids.current[c] = pb.push(row, l.state(i, c), 0.0);
                         }
@@ -511,10 +512,8 @@ impl CondensedQp {
             let hold = self.hold(x0[A_RL], lambda, i);
             for (jr, &j) in cl.kinematic().iter().enumerate() {
                 let row = cl.row_dyn(i, jr);
-                let mut rhs = self.b_dyn_base[row]
-                    + s.a[j][A_RL] * a_rl
-                    + s.b[j][A_MPC] * hold
-                    + s.g[j] * dl;
+                let mut rhs =
+                    self.b_dyn_base[row] + s.a[j][A_RL] * a_rl + s.b[j][A_MPC] * hold + s.g[j] * dl;
                 if i == 0 {
                     for c in 0..NX {
                         if cl.keeps(c) {
@@ -600,8 +599,8 @@ impl CondensedQp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::settings::MpcSettings;
     use crate::mpc::ocp::OcpKind;
+    use crate::mpc::settings::MpcSettings;
 
     #[test]
     fn speed_and_steering_follow_the_exact_linear_maps() {

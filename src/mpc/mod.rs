@@ -23,5 +23,7 @@ pub mod solver;
 pub use condensed::{CondensedLayout, CondensedQp};
 pub use ocp::{Layout, Ocp, OcpKind, References, StraightPath};
 pub use qp::QpData;
-pub use settings::{Bounds, Formulation, MpcSettings, MpcSettingsBuilder, SolveMode, SolverSettings};
+pub use settings::{
+    Bounds, Formulation, MpcSettings, MpcSettingsBuilder, SolveMode, SolverSettings,
+};
 pub use solver::{Mpc, MpcError, MpcQp, QpFailure, Solution, SolveStatus};

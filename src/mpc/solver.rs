@@ -11,8 +11,7 @@ use std::time::Instant;
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
-    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
-    SupportedConeT,
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 
 use crate::config::ConfigError;
@@ -252,7 +251,14 @@ impl MpcQp {
     }
 
     /// Inserts the parameters x0, λ and the references χ, μ (q and b).
-    fn set_feedback(&mut self, ocp: &Ocp, x0: &State, lambda: f64, x_ref: &[State], u_ref: &[Input]) {
+    fn set_feedback(
+        &mut self,
+        ocp: &Ocp,
+        x0: &State,
+        lambda: f64,
+        x_ref: &[State],
+        u_ref: &[Input],
+    ) {
         match self {
             MpcQp::Sparse(qp) => {
                 qp.set_linear_cost(ocp, x_ref, u_ref);
@@ -295,7 +301,8 @@ impl Deadline {
     fn arm(&self, budget_s: f64) {
         let now = self.epoch.elapsed().as_nanos() as u64;
         let budget = (budget_s * 1e9) as u64;
-        self.at_ns.store(now.saturating_add(budget), Ordering::Relaxed);
+        self.at_ns
+            .store(now.saturating_add(budget), Ordering::Relaxed);
     }
     fn passed(&self) -> bool {
         self.epoch.elapsed().as_nanos() as u64 > self.at_ns.load(Ordering::Relaxed)
