@@ -1,21 +1,22 @@
 //! Feedback-phase latency of the default N = 20 MPC problem, side by side with clarabel's
-//! one-shot setup + solve of the very same QP (a fresh `DefaultSolver` each time), in one run.
+//! one-shot setup + solve of the very same QP (a fresh `DefaultSolver` each time), in one run,
+//! for both QP formulations (condensed, the default, and sparse).
 //!
 //! The scenario is the closed loop on the exact nominal model tracking a varying speed
 //! reference with a cooperative a_rl, so every QP has fresh data. Per control step:
-//! `prepare` (untimed, it runs before the state arrives), `feedback` (timed), then a one-shot
-//! solve of the QP the feedback just solved (timed). Allocations inside `feedback` are counted
+//! `prepare` (untimed, it runs before the state arrives), `feedback` (timed), then one-shot
+//! solves of the QP the feedback just solved (timed). Allocations inside `feedback` are counted
 //! with a counting global allocator.
 //!
 //! `cargo bench --bench mpc [-- STEPS]` (default 2000 steps); `AC3_MPC_TOML=FILE` selects
-//! another settings file.
+//! another settings file (the formulation in it is overridden: both are run).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
 use ac3mpc::mpc::solver::clarabel_settings;
-use ac3mpc::mpc::{Mpc, MpcSettings, OcpKind, References, SolveMode};
+use ac3mpc::mpc::{Formulation, Mpc, MpcSettings, OcpKind, References, SolveMode};
 use ac3mpc::vehicle::{NX, State, V};
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus};
 use hdrhistogram::Histogram;
@@ -73,6 +74,9 @@ fn thread_cpu_ns() -> u64 {
     0
 }
 
+/// The agent's rate λ in every scenario of this benchmark.
+const LAMBDA: f64 = 0.02;
+
 fn v_ref(t_s: f64) -> f64 {
     6.0 + 3.0 * (0.4 * t_s).sin()
 }
@@ -81,15 +85,203 @@ fn us(h: &Histogram<u64>, q: f64) -> f64 {
     h.value_at_quantile(q) as f64 / 1000.0
 }
 
+fn histogram() -> Histogram<u64> {
+    Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap()
+}
+
 fn report(name: &str, h: &Histogram<u64>) {
     println!(
-        "{name:<34} n={:<6} p50={:>8.1} us  p99={:>8.1} us  p999={:>8.1} us  max={:>8.1} us",
+        "  {name:<42} n={:<5} p50={:>7.1} us  p99={:>7.1} us  p999={:>7.1} us  max={:>7.1} us",
         h.len(),
         us(h, 0.5),
         us(h, 0.99),
         us(h, 0.999),
         h.max() as f64 / 1000.0
     );
+}
+
+/// clarabel's defaults (quiet), the figure a straightforward integration would see.
+fn default_settings() -> clarabel::solver::DefaultSettings<f64> {
+    DefaultSettingsBuilder::default()
+        .verbose(false)
+        .build()
+        .unwrap()
+}
+
+/// A fresh clarabel solver for the QP the controller just solved: setup + solve, timed.
+fn one_shot(mpc: &Mpc, settings: clarabel::solver::DefaultSettings<f64>) -> (u64, u64, f64, u32) {
+    let qp = mpc.qp();
+    let c0 = thread_cpu_ns();
+    let t0 = Instant::now();
+    let mut fresh =
+        DefaultSolver::new(qp.p(), qp.q(), qp.a(), qp.b(), &qp.cones(), settings).unwrap();
+    fresh.solve();
+    let wall = t0.elapsed().as_nanos() as u64;
+    let cpu = thread_cpu_ns() - c0;
+    assert_eq!(fresh.solution.status, SolverStatus::Solved);
+    // a_mpc[0] of the fresh solution, in either formulation.
+    let a0 = match qp.condensed() {
+        None => fresh.solution.x[mpc.layout().u(0)],
+        Some(c) => {
+            let l = c.layout();
+            let s = mpc.settings();
+            let x0 = mpc.solution().x()[0];
+            let v1 = fresh.solution.x[l.state(1, V)];
+            (v1 - x0[V]) / (s.accel_gain * s.ts_s) + x0[5] + LAMBDA * s.ts_s / 2.0
+        }
+    };
+    (wall, cpu, a0, fresh.solution.iterations)
+}
+
+struct LoopStats {
+    feedback: Histogram<u64>,
+    feedback_cpu: Histogram<u64>,
+    prepare: Histogram<u64>,
+    one_shot: Histogram<u64>,
+    one_shot_cpu: Histogram<u64>,
+    one_shot_default: Histogram<u64>,
+    fb_iters: Vec<u32>,
+    os_iters: Vec<u32>,
+    allocs: u64,
+    overruns: u64,
+    max_u_diff: f64,
+    max_u_diff_default: f64,
+    size: (usize, usize, usize, usize),
+}
+
+impl LoopStats {
+    fn new(mpc: &Mpc, steps: usize) -> Self {
+        let qp = mpc.qp();
+        let eq = match qp.cones()[0] {
+            clarabel::solver::SupportedConeT::ZeroConeT(m) => m,
+            _ => 0,
+        };
+        Self {
+            feedback: histogram(),
+            feedback_cpu: histogram(),
+            prepare: histogram(),
+            one_shot: histogram(),
+            one_shot_cpu: histogram(),
+            one_shot_default: histogram(),
+            fb_iters: Vec::with_capacity(steps),
+            os_iters: Vec::with_capacity(steps),
+            allocs: 0,
+            overruns: 0,
+            max_u_diff: 0.0,
+            max_u_diff_default: 0.0,
+            size: (qp.a().n, qp.a().m, eq, qp.a().nzval.len()),
+        }
+    }
+}
+
+/// The closed loop, one controller per settings, stepped in turn (so every formulation sees
+/// the same machine load): prepare (untimed), feedback (timed), one-shot solves of the same QP.
+fn closed_loops(settings: &[MpcSettings], steps: usize, budget_s: f64) -> Vec<LoopStats> {
+    let mut runs: Vec<(Mpc, State, LoopStats, References)> = settings
+        .iter()
+        .map(|s| {
+            let mut mpc = Mpc::new(s, OcpKind::Cooperative).expect("mpc");
+            let mut x: State = [0.0; NX];
+            x[V] = 2.0;
+            x[5] = 0.05;
+            mpc.reset_guess(&x, LAMBDA);
+            let st = LoopStats::new(&mpc, steps);
+            (mpc, x, st, References::constant(s.horizon, 0.0))
+        })
+        .collect();
+    let warmup = 50;
+    for k in 0..steps + warmup {
+        for (mpc, x, st, refs) in runs.iter_mut() {
+            let ts = mpc.settings().ts_s;
+            let t = k as f64 * ts;
+            for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
+                *v = v_ref(t + i as f64 * ts);
+            }
+            let t0 = Instant::now();
+            mpc.prepare(refs).unwrap();
+            let t_prep = t0.elapsed();
+
+            ALLOCS.store(0, Ordering::Relaxed);
+            COUNTING.store(true, Ordering::Relaxed);
+            let c0 = thread_cpu_ns();
+            let t0 = Instant::now();
+            let sol = mpc.feedback(x, LAMBDA);
+            let t_fb = t0.elapsed();
+            let c_fb = thread_cpu_ns() - c0;
+            COUNTING.store(false, Ordering::Relaxed);
+            let u0 = sol.u0;
+            let fb_it = sol.qp_iterations;
+            assert!(!sol.status.is_fallback(), "step {k}: {:?}", sol.status);
+
+            let (w_os, c_os, a_os, it_os) = one_shot(mpc, clarabel_settings(mpc.settings()));
+            let (w_def, _, a_def, _) = one_shot(mpc, default_settings());
+            st.max_u_diff = st.max_u_diff.max((a_os - u0[0]).abs());
+            st.max_u_diff_default = st.max_u_diff_default.max((a_def - u0[0]).abs());
+            if k >= warmup {
+                if t_fb.as_secs_f64() > budget_s {
+                    st.overruns += 1;
+                }
+                st.allocs += ALLOCS.load(Ordering::Relaxed);
+                st.feedback.record(t_fb.as_nanos() as u64).unwrap();
+                st.feedback_cpu.saturating_record(c_fb.max(1));
+                st.one_shot_cpu.saturating_record(c_os.max(1));
+                st.one_shot.record(w_os).unwrap();
+                st.one_shot_default.record(w_def).unwrap();
+                st.prepare.record(t_prep.as_nanos() as u64).unwrap();
+                st.fb_iters.push(fb_it);
+                st.os_iters.push(it_os);
+            }
+            *x = mpc.ocp().rk4.step(x, &u0, LAMBDA);
+        }
+    }
+    runs.into_iter().map(|(_, _, st, _)| st).collect()
+}
+
+/// Feedback (wall, CPU) and one-shot histograms of the identical example problem, and its
+/// interior-point iterations.
+type Identical = (Histogram<u64>, Histogram<u64>, Histogram<u64>, u32);
+
+/// The identical example problem solved repeatedly from the same initial guess (what `ac3
+/// solve --repeat` measures, configs/problems/example.json), one controller per settings,
+/// in turn.
+fn identical(settings: &[MpcSettings], steps: usize) -> Vec<Identical> {
+    let mut runs: Vec<(Mpc, Identical)> = settings
+        .iter()
+        .map(|s| {
+            let mut example = s.clone();
+            example.bounds.lat_accel = [-3.0, 3.0];
+            let mpc = Mpc::new(&example, OcpKind::Cooperative).unwrap();
+            (mpc, (histogram(), histogram(), histogram(), 0))
+        })
+        .collect();
+    let x0 = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
+    for k in 0..steps + 50 {
+        for (mpc, (fb, fb_cpu, os, iters)) in runs.iter_mut() {
+            let refs = References::constant(mpc.settings().horizon, 5.0);
+            mpc.reset_guess(&x0, LAMBDA);
+            mpc.prepare(&refs).unwrap();
+            let c0 = thread_cpu_ns();
+            let t0 = Instant::now();
+            let sol = mpc.feedback(&x0, LAMBDA);
+            let t_fb = t0.elapsed();
+            let c_fb = thread_cpu_ns() - c0;
+            assert!(!sol.status.is_fallback());
+            *iters = sol.qp_iterations;
+            let (w_os, _, _, _) = one_shot(mpc, clarabel_settings(mpc.settings()));
+            if k >= 50 {
+                fb.record(t_fb.as_nanos() as u64).unwrap();
+                fb_cpu.saturating_record(c_fb.max(1));
+                os.record(w_os).unwrap();
+            }
+        }
+    }
+    runs.into_iter().map(|(_, h)| h).collect()
+}
+
+fn percentile(v: &[u32], q: f64) -> u32 {
+    let mut sorted = v.to_vec();
+    sorted.sort_unstable();
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 fn main() {
@@ -105,173 +297,82 @@ fn main() {
     // be measured, not turned into a fallback, so the budget is lifted and overruns counted.
     let budget_s = settings.solver.time_budget_s;
     settings.solver.time_budget_s = 1.0;
-    let n = settings.horizon;
-    let ts = settings.ts_s;
-    let mut mpc = Mpc::new(&settings, OcpKind::Cooperative).expect("mpc");
-    // The same clarabel settings as the controller's, so the ratio is the gain of keeping the
-    // solver (no setup, no symbolic factorisation) and nothing else.
-    let one_shot_settings = || clarabel_settings(&settings);
-    // clarabel's defaults (quiet), the figure a straightforward integration would see.
-    let default_settings = || {
-        DefaultSettingsBuilder::default()
-            .verbose(false)
-            .build()
-            .unwrap()
-    };
-
-    let mut feedback = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
-    let mut one_shot = feedback.clone();
-    let mut one_shot_default = feedback.clone();
-    let mut feedback_cpu = feedback.clone();
-    let mut one_shot_cpu = feedback.clone();
-    let mut prepare = feedback.clone();
-    let mut sqp = feedback.clone();
-    let mut fb_iters = Vec::with_capacity(steps);
-    let mut os_iters = Vec::with_capacity(steps);
-    let mut allocs_feedback = 0u64;
-    let mut overruns = 0u64;
-    let mut max_u_diff: f64 = 0.0;
-    let mut max_u_diff_default: f64 = 0.0;
-
-    let mut x: State = [0.0; NX];
-    x[V] = 2.0;
-    let lambda = 0.02;
-    x[5] = 0.05;
-    let mut refs = References::constant(n, 0.0);
-    mpc.reset_guess(&x, lambda);
-    let warmup = 50;
-    for k in 0..steps + warmup {
-        let t = k as f64 * ts;
-        for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
-            *v = v_ref(t + i as f64 * ts);
-        }
-        let t0 = Instant::now();
-        mpc.prepare(&refs).unwrap();
-        let t_prep = t0.elapsed();
-
-        ALLOCS.store(0, Ordering::Relaxed);
-        COUNTING.store(true, Ordering::Relaxed);
-        let c0 = thread_cpu_ns();
-        let t0 = Instant::now();
-        let sol = mpc.feedback(&x, lambda);
-        let t_fb = t0.elapsed();
-        let c_fb = thread_cpu_ns() - c0;
-        COUNTING.store(false, Ordering::Relaxed);
-        let u0 = sol.u0;
-        let fb_it = sol.qp_iterations;
-        assert!(!sol.status.is_fallback(), "step {k}: {:?}", sol.status);
-
-        let qp = mpc.qp();
-        let c0 = thread_cpu_ns();
-        let t0 = Instant::now();
-        let mut fresh = DefaultSolver::new(
-            qp.p(),
-            qp.q(),
-            qp.a(),
-            qp.b(),
-            &qp.cones(),
-            one_shot_settings(),
-        )
-        .unwrap();
-        fresh.solve();
-        let t_os = t0.elapsed();
-        let c_os = thread_cpu_ns() - c0;
-        assert_eq!(fresh.solution.status, SolverStatus::Solved);
-        let l = mpc.layout();
-        max_u_diff = max_u_diff.max((fresh.solution.x[l.u(0)] - u0[0]).abs());
-        let t0 = Instant::now();
-        let mut fresh_default = DefaultSolver::new(
-            qp.p(),
-            qp.q(),
-            qp.a(),
-            qp.b(),
-            &qp.cones(),
-            default_settings(),
-        )
-        .unwrap();
-        fresh_default.solve();
-        let t_os_default = t0.elapsed();
-        assert_eq!(fresh_default.solution.status, SolverStatus::Solved);
-        max_u_diff_default =
-            max_u_diff_default.max((fresh_default.solution.x[l.u(0)] - u0[0]).abs());
-
-        if k >= warmup {
-            if t_fb.as_secs_f64() > budget_s {
-                overruns += 1;
-            }
-            allocs_feedback += ALLOCS.load(Ordering::Relaxed);
-            feedback.record(t_fb.as_nanos() as u64).unwrap();
-            feedback_cpu.saturating_record(c_fb.max(1));
-            one_shot_cpu.saturating_record(c_os.max(1));
-            one_shot.record(t_os.as_nanos() as u64).unwrap();
-            one_shot_default
-                .record(t_os_default.as_nanos() as u64)
-                .unwrap();
-            prepare.record(t_prep.as_nanos() as u64).unwrap();
-            fb_iters.push(fb_it);
-            os_iters.push(fresh.solution.iterations);
-        }
-        x = mpc.ocp().rk4.step(&x, &u0, lambda);
+    let mean = |v: &[u32]| v.iter().map(|&i| i as f64).sum::<f64>() / v.len() as f64;
+    println!(
+        "ac3mpc MPC benchmark: N = {}, qp_tolerance = {:e}, equilibrate = {}, {steps} closed-loop steps after 50 warm-up steps",
+        settings.horizon, settings.solver.qp_tolerance, settings.solver.equilibrate
+    );
+    let formulations = [Formulation::Condensed, Formulation::Sparse];
+    let per: Vec<MpcSettings> = formulations
+        .iter()
+        .map(|&f| {
+            let mut s = settings.clone();
+            s.solver.formulation = f;
+            s
+        })
+        .collect();
+    let same = identical(&per, steps);
+    let loops = closed_loops(&per, steps, budget_s);
+    for ((formulation, (fb, fb_cpu, os, iters)), st) in formulations.iter().zip(&same).zip(&loops) {
+        let (nv, nr, ne, nnz) = st.size;
+        println!(
+            "\n{formulation:?} QP: {nv} variables, {nr} rows ({ne} equalities), nnz(A) = {nnz}"
+        );
+        println!("identical example problem ({iters} interior-point iterations each):");
+        report("RTI feedback", fb);
+        report("RTI feedback, thread CPU time", fb_cpu);
+        report("one-shot setup+solve, same settings", os);
+        println!(
+            "  ratios: one-shot / feedback p50 = {:.2}; feedback p99 / p50 = {:.2} (wall), {:.2} (CPU)",
+            us(os, 0.5) / us(fb, 0.5),
+            us(fb, 0.99) / us(fb, 0.5),
+            us(fb_cpu, 0.99) / us(fb_cpu, 0.5),
+        );
+        println!("closed loop:");
+        report("RTI prepare (before the state arrives)", &st.prepare);
+        report("RTI feedback (update + solve)", &st.feedback);
+        report("RTI feedback, thread CPU time", &st.feedback_cpu);
+        report("one-shot setup+solve, same settings", &st.one_shot);
+        report("one-shot same settings, CPU time", &st.one_shot_cpu);
+        report(
+            "one-shot setup+solve, clarabel defaults",
+            &st.one_shot_default,
+        );
+        println!(
+            "  interior-point iterations per feedback: mean {:.2}, p50 {}, p99 {}, max {} (one-shot mean {:.2})",
+            mean(&st.fb_iters),
+            percentile(&st.fb_iters, 0.5),
+            percentile(&st.fb_iters, 0.99),
+            st.fb_iters.iter().max().unwrap(),
+            mean(&st.os_iters)
+        );
+        println!(
+            "  max |a_mpc0 feedback - one-shot| = {:.2e} (same settings), {:.2e} (clarabel defaults, tolerance 1e-8)",
+            st.max_u_diff, st.max_u_diff_default
+        );
+        println!(
+            "  allocations in the feedback phase: {} over {steps} steps; feedbacks over the {budget_s} s budget: {}",
+            st.allocs, st.overruns
+        );
     }
 
-    // The identical problem solved repeatedly from the same initial guess (what `ac3 solve
-    // --repeat` measures): the example problem of configs/problems/example.json.
-    let mut same_fb = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
-    let mut same_fb_cpu = same_fb.clone();
-    let mut same_os = same_fb.clone();
-    let mut same_iters = 0;
-    {
-        let mut example = settings.clone();
-        example.bounds.lat_accel = [-3.0, 3.0];
-        let mut mpc = Mpc::new(&example, OcpKind::Cooperative).unwrap();
-        let x0 = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
-        let lambda = 0.02;
-        let refs = References::constant(n, 5.0);
-        for k in 0..steps + warmup {
-            mpc.reset_guess(&x0, lambda);
-            mpc.prepare(&refs).unwrap();
-            let c0 = thread_cpu_ns();
-            let t0 = Instant::now();
-            let sol = mpc.feedback(&x0, lambda);
-            let t_fb = t0.elapsed();
-            let c_fb = thread_cpu_ns() - c0;
-            assert!(!sol.status.is_fallback());
-            same_iters = sol.qp_iterations;
-            let qp = mpc.qp();
-            let t0 = Instant::now();
-            let mut fresh = DefaultSolver::new(
-                qp.p(),
-                qp.q(),
-                qp.a(),
-                qp.b(),
-                &qp.cones(),
-                clarabel_settings(&example),
-            )
-            .unwrap();
-            fresh.solve();
-            let t_os = t0.elapsed();
-            if k >= warmup {
-                same_fb.record(t_fb.as_nanos() as u64).unwrap();
-                same_fb_cpu.saturating_record(c_fb.max(1));
-                same_os.record(t_os.as_nanos() as u64).unwrap();
-            }
-        }
-    }
-
-    // Full SQP on the same scenario, separately (offline mode).
+    // Full SQP on the same scenario, separately (offline mode), default formulation.
     let mut sqp_settings = settings.clone();
     sqp_settings.solver.mode = SolveMode::Sqp;
     let mut mpc_sqp = Mpc::new(&sqp_settings, OcpKind::Cooperative).unwrap();
     let mut x: State = [0.0; NX];
     x[V] = 2.0;
     x[5] = 0.05;
+    let lambda = LAMBDA;
     mpc_sqp.reset_guess(&x, lambda);
+    let mut refs = References::constant(settings.horizon, 0.0);
+    let mut sqp = histogram();
     let mut sqp_iters = 0u64;
     let sqp_steps = (steps / 4).max(50);
     for k in 0..sqp_steps {
-        let t = k as f64 * ts;
+        let t = k as f64 * settings.ts_s;
         for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
-            *v = v_ref(t + i as f64 * ts);
+            *v = v_ref(t + i as f64 * settings.ts_s);
         }
         let t0 = Instant::now();
         let sol = mpc_sqp.solve_sqp(&refs, &x, lambda);
@@ -280,76 +381,37 @@ fn main() {
         let u0 = sol.u0;
         x = mpc_sqp.ocp().rk4.step(&x, &u0, lambda);
     }
-
-    let layout = mpc.layout();
     println!(
-        "ac3mpc MPC benchmark: N = {n}, {} variables, {} rows ({} eq), nnz(A) = {}, qp_tolerance = {:e}, equilibrate = {}",
-        layout.n_var(),
-        layout.n_rows(),
-        layout.n_eq(),
-        mpc.qp().a().nzval.len(),
-        settings.solver.qp_tolerance,
-        settings.solver.equilibrate
-    );
-    println!(
-        "identical example problem, {steps} repetitions ({same_iters} interior-point iterations each):"
-    );
-    report("  RTI feedback", &same_fb);
-    report("  RTI feedback, thread CPU time", &same_fb_cpu);
-    report("  one-shot setup+solve, same settings", &same_os);
-    println!(
-        "  ratios: one-shot / feedback p50 = {:.2}; feedback p99 / p50 = {:.2} (wall), {:.2} (CPU); 20 ms / feedback p50 = {:.0}",
-        us(&same_os, 0.5) / us(&same_fb, 0.5),
-        us(&same_fb, 0.99) / us(&same_fb, 0.5),
-        us(&same_fb_cpu, 0.99) / us(&same_fb_cpu, 0.5),
-        20_000.0 / us(&same_fb, 0.5)
-    );
-    println!("closed loop:");
-    let mean = |v: &[u32]| v.iter().map(|&i| i as f64).sum::<f64>() / v.len() as f64;
-    println!("closed loop, {steps} control steps after {warmup} warm-up steps");
-    report("RTI prepare (untimed in loop)", &prepare);
-    report("RTI feedback (update + solve)", &feedback);
-    report("one-shot setup+solve, same settings", &one_shot);
-    report("one-shot setup+solve, clarabel defaults", &one_shot_default);
-    report("SQP to convergence", &sqp);
-    report("RTI feedback, thread CPU time", &feedback_cpu);
-    report("one-shot same settings, CPU time", &one_shot_cpu);
-    println!(
-        "interior-point iterations: feedback mean {:.2} (max {}), one-shot mean {:.2}; SQP mean {:.2} QPs per solve",
-        mean(&fb_iters),
-        fb_iters.iter().max().unwrap(),
-        mean(&os_iters),
+        "\nSQP to convergence ({:?} QP, {:.2} QPs per solve):",
+        settings.solver.formulation,
         sqp_iters as f64 / sqp_steps as f64
     );
+    report("SQP solve", &sqp);
+
+    let (c, s) = (&loops[0], &loops[1]);
+    let p50 = us(&c.feedback, 0.5);
+    let cpu50 = us(&c.feedback_cpu, 0.5);
+    println!("\ntargets, condensed RTI feedback (closed loop), wall clock:");
     println!(
-        "max |a_mpc0 feedback - one-shot| = {max_u_diff:.2e} (same settings), {max_u_diff_default:.2e} (clarabel defaults, tolerance 1e-8)"
+        "  one-shot / feedback p50: {:.2} (condensed QP, same settings), {:.2} (condensed QP, clarabel defaults), {:.2} (sparse QP, same settings), {:.2} (sparse QP, clarabel defaults)  [target >= 2]",
+        us(&c.one_shot, 0.5) / p50,
+        us(&c.one_shot_default, 0.5) / p50,
+        us(&s.one_shot, 0.5) / p50,
+        us(&s.one_shot_default, 0.5) / p50
     );
-    println!("feedback phases over the {budget_s} s budget of the shipped settings: {overruns}");
     println!(
-        "allocations in the feedback phase: {allocs_feedback} over {steps} steps ({:.2} per step)",
-        allocs_feedback as f64 / steps as f64
+        "  feedback p99 / p50: {:.2} wall, {:.2} CPU  [target <= 1.5]",
+        us(&c.feedback, 0.99) / p50,
+        us(&c.feedback_cpu, 0.99) / cpu50
     );
-    let mut sorted = fb_iters.clone();
-    sorted.sort_unstable();
     println!(
-        "feedback interior-point iterations: p50 {}, p99 {}, max {}",
-        sorted[sorted.len() / 2],
-        sorted[(sorted.len() * 99) / 100],
-        sorted[sorted.len() - 1]
-    );
-    let p50 = us(&feedback, 0.5);
-    println!(
-        "ratios: one-shot p50 / feedback p50 = {:.2} (same settings), {:.2} (clarabel defaults) (target >= 2); feedback p99 / p50 = {:.2} (target <= 1.5); 20 ms (CasADi+IPOPT figure from the issue, not run here) / feedback p50 = {:.0} (target >= 100)",
-        us(&one_shot, 0.5) / p50,
-        us(&one_shot_default, 0.5) / p50,
-        us(&feedback, 0.99) / p50,
-        20_000.0 / p50
-    );
-    let cpu50 = us(&feedback_cpu, 0.5);
-    println!(
-        "CPU-time ratios: one-shot / feedback p50 = {:.2}, feedback p99 / p50 = {:.2}, 20 ms / feedback p50 = {:.0}",
-        us(&one_shot_cpu, 0.5) / cpu50,
-        us(&feedback_cpu, 0.99) / cpu50,
+        "  20 ms (CasADi+IPOPT figure from the issue, not run here) / feedback p50: {:.0} wall, {:.0} CPU  [target >= 100, i.e. p50 <= 200 us]",
+        20_000.0 / p50,
         20_000.0 / cpu50
+    );
+    println!(
+        "  condensed / sparse feedback p50: {:.2} wall, {:.2} CPU",
+        us(&s.feedback, 0.5) / p50,
+        us(&s.feedback_cpu, 0.5) / cpu50
     );
 }
