@@ -619,6 +619,192 @@ mod tests {
         }
     }
 
+    /// The condensed QP at a turning, off-path point of a cooperative OCP, with the NLP
+    /// constraints of an expanded z in condensed row order.
+    struct Fixture {
+        ocp: Ocp,
+        qp: CondensedQp,
+        w_bar: Vec<f64>,
+        z_bar: Vec<f64>,
+        x0: State,
+        lambda: f64,
+        x_ref: Vec<State>,
+        u_ref: Vec<Input>,
+    }
+
+    impl Fixture {
+        fn new() -> Self {
+            let s = MpcSettings::default();
+            let ocp = Ocp::new(&s, OcpKind::Cooperative);
+            let l = ocp.layout;
+            let n = l.horizon();
+            let (x0, lambda) = ([0.0, 0.4, 0.15, 0.1, 4.0, 0.1], 0.03);
+            let mut w_bar = vec![0.0; l.n_var()];
+            let mut x = x0;
+            for i in 0..=n {
+                w_bar[l.x(i)..l.x(i) + NX].copy_from_slice(&x);
+                if i < n {
+                    let u = [0.3 * (0.4 * i as f64).sin(), -0.2 + 0.03 * i as f64];
+                    w_bar[l.u(i)..l.u(i) + NU].copy_from_slice(&u);
+                    x = ocp.rk4.step(&x, &u, lambda);
+                    w_bar[l.slack(i + 1)] = 0.01 * i as f64;
+                }
+            }
+            let mut qp = CondensedQp::new(&ocp).unwrap();
+            qp.linearise(&ocp, &l, &w_bar, lambda);
+            let (mut x_ref, mut u_ref) = (vec![[0.0; NX]; n + 1], vec![[0.0; NU]; n]);
+            let refs: Vec<f64> = (0..=n).map(|i| 5.0 + 0.1 * i as f64).collect();
+            ocp.references(
+                &refs,
+                &Default::default(),
+                &x0,
+                lambda,
+                &mut x_ref,
+                &mut u_ref,
+            );
+            qp.set_feedback(&ocp, &x0, lambda, &x_ref, &u_ref);
+            let cl = *qp.layout();
+            let mut z_bar = vec![0.0; cl.n_var()];
+            for k in 1..=n {
+                for c in 0..NX {
+                    if cl.keeps(c) {
+                        z_bar[cl.state(k, c)] = w_bar[l.x(k) + c];
+                    }
+                }
+                z_bar[cl.slack(k)] = w_bar[l.slack(k)];
+            }
+            Self {
+                ocp,
+                qp,
+                w_bar,
+                z_bar,
+                x0,
+                lambda,
+                x_ref,
+                u_ref,
+            }
+        }
+
+        fn expand(&self, z: &[f64]) -> Vec<f64> {
+            let mut w = vec![0.0; self.ocp.layout.n_var()];
+            self.qp.expand(
+                &self.ocp.layout,
+                z,
+                &self.x0,
+                self.lambda,
+                &self.w_bar,
+                &mut w,
+            );
+            w
+        }
+
+        /// The NLP constraints at `expand(z)` in the condensed QP's row order.
+        fn constraints(&self, z: &[f64]) -> Vec<f64> {
+            let l = self.ocp.layout;
+            let cl = *self.qp.layout();
+            let mut c = vec![0.0; l.n_rows()];
+            self.ocp
+                .constraints(&self.expand(z), &self.x0, self.lambda, &mut c);
+            let mut out = vec![0.0; cl.n_rows()];
+            for i in 0..cl.horizon() {
+                for (jr, &j) in cl.kinematic().iter().enumerate() {
+                    out[cl.row_dyn(i, jr)] = c[l.row_dyn(i, j)];
+                }
+            }
+            let skip = l.n_eq() - cl.n_eq();
+            for r in cl.n_eq()..cl.n_rows() {
+                out[r] = c[r + skip];
+            }
+            out
+        }
+
+        fn qp_residual(&self, z: &[f64]) -> Vec<f64> {
+            let a = self.qp.a();
+            let mut r: Vec<f64> = self.qp.b().iter().map(|b| -b).collect();
+            for col in 0..a.n {
+                for nz in a.colptr[col]..a.colptr[col + 1] {
+                    r[a.rowval[nz]] += a.nzval[nz] * z[col];
+                }
+            }
+            r
+        }
+
+        fn qp_objective(&self, z: &[f64]) -> f64 {
+            let p = self.qp.p();
+            let mut f: f64 = self.qp.q().iter().zip(z).map(|(q, z)| q * z).sum();
+            for col in 0..p.n {
+                for nz in p.colptr[col]..p.colptr[col + 1] {
+                    let row = p.rowval[nz];
+                    let v = p.nzval[nz] * z[row] * z[col];
+                    f += if row == col { 0.5 * v } else { v };
+                }
+            }
+            f
+        }
+    }
+
+    #[test]
+    fn the_condensed_qp_is_the_linearisation_of_the_nlp_in_the_kept_variables() {
+        let fx = Fixture::new();
+        let z = &fx.z_bar;
+        // A z̄ − b equals the NLP constraints at the expanded linearisation point ...
+        let (lin, nlp) = (fx.qp_residual(z), fx.constraints(z));
+        for r in 0..lin.len() {
+            assert!(
+                (lin[r] - nlp[r]).abs() <= 1e-9,
+                "row {r}: {} vs {}",
+                lin[r],
+                nlp[r]
+            );
+        }
+        // ... and A is their Jacobian in z (central differences).
+        let a = fx.qp.a();
+        let mut dense = vec![vec![0.0; a.n]; a.m];
+        for col in 0..a.n {
+            for nz in a.colptr[col]..a.colptr[col + 1] {
+                dense[a.rowval[nz]][col] = a.nzval[nz];
+            }
+        }
+        let h = 1e-6;
+        for col in 0..a.n {
+            let (mut zp, mut zm) = (z.clone(), z.clone());
+            zp[col] += h;
+            zm[col] -= h;
+            let (cp, cm) = (fx.constraints(&zp), fx.constraints(&zm));
+            for r in 0..a.m {
+                let fd = (cp[r] - cm[r]) / (2.0 * h);
+                assert!(
+                    (dense[r][col] - fd).abs() <= 1e-6 * (1.0 + fd.abs()),
+                    "A[{r}][{col}] = {} vs {fd}",
+                    dense[r][col]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_condensed_objective_is_the_nlp_objective_up_to_a_constant() {
+        // The cost is exactly quadratic in (x, u) and the expansion is affine in z, so
+        // ½zᵀPz + qᵀz − (J + ρΣσ)(expand(z)) does not depend on z.
+        let fx = Fixture::new();
+        let offset =
+            |z: &[f64]| fx.qp_objective(z) - fx.ocp.objective(&fx.expand(z), &fx.x_ref, &fx.u_ref);
+        let base = offset(&fx.z_bar);
+        for k in 0..5 {
+            let z: Vec<f64> = fx
+                .z_bar
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v + 0.3 * ((i * 7 + k * 13) as f64).sin())
+                .collect();
+            let d = offset(&z);
+            assert!(
+                (d - base).abs() <= 1e-8 * (1.0 + base.abs()),
+                "{d} vs {base}"
+            );
+        }
+    }
+
     #[test]
     fn layout_sizes_for_the_default_horizon() {
         let l = CondensedLayout::new(20, false);
