@@ -712,9 +712,7 @@ mod tests {
                 }
             }
             let skip = l.n_eq() - cl.n_eq();
-            for r in cl.n_eq()..cl.n_rows() {
-                out[r] = c[r + skip];
-            }
+            out[cl.n_eq()..].copy_from_slice(&c[cl.n_eq() + skip..]);
             out
         }
 
