@@ -551,7 +551,6 @@ impl CondensedQp {
     /// Expands a condensed solution `z` to the full variable vector `w` (sparse [`Layout`] `l`):
     /// x_0 = x0, the kept states from z, a_rl from the parameters, the inputs from the speed and
     /// steering differences, s_x (if eliminated) through its linearised dynamics around `w_bar`.
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn expand(
         &self,
         l: &Layout,
