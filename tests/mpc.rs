@@ -861,9 +861,13 @@ fn ac3_solve(args: &[&str], stdin: Option<&str>) -> (i32, String, String) {
 fn ac3_solve_json_round_trips_through_its_problem_echo() {
     let example = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/problems/example.json");
     for mode in ["rti", "sqp"] {
-        let text = std::fs::read_to_string(example)
-            .unwrap()
-            .replace("\"rti\"", &format!("\"{mode}\""));
+        let mut problem: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(example).unwrap()).unwrap();
+        problem["mode"] = mode.into();
+        // The wall-clock budget is a real-time safeguard: on a loaded machine it could stop
+        // one of the two solves and not the other, which is not what this test is about.
+        problem["config"]["solver"] = serde_json::json!({ "time_budget_s": 5.0 });
+        let text = problem.to_string();
         let (code, out, err) = ac3_solve(&["--problem", "-", "--json"], Some(&text));
         assert_eq!(code, 0, "{err}");
         let first: serde_json::Value = serde_json::from_str(&out).unwrap();
