@@ -12,12 +12,19 @@ use ac3mpc::runtime::{ServiceArgs, ServiceOptions};
 struct Args {
     #[command(flatten)]
     service: ServiceArgs,
+    /// Write each episode's raw latency histograms into DIR (read by `ac3 bench`).
+    #[arg(long, value_name = "DIR")]
+    hdr_out: Option<std::path::PathBuf>,
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let result =
-        ServiceOptions::resolve(&args.service).and_then(|opts| ac3mpc::runtime::run_plant(&opts));
+    let result = ServiceOptions::resolve(&args.service).and_then(|opts| {
+        let plant = ac3mpc::runtime::plant_loop::PlantOptions {
+            hdr_out: args.hdr_out.clone(),
+        };
+        ac3mpc::runtime::plant_loop::run_plant_with(&opts, &plant)
+    });
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

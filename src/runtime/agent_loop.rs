@@ -47,6 +47,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         Some(path) => Some(load_checkpoint(path)?),
         None => None,
     };
+    super::realtime_os::apply_for_service("ac3-agent", &opts.settings.realtime_os.agent);
     let node = opts.open_node("ac3-agent")?;
     let ports = AgentPorts {
         states: node.subscriber(opts.wait)?,

@@ -10,15 +10,19 @@
 //! - [`service`]: what every service shares: options, node, episode control, stop flag.
 //! - [`latency`]: pre-sized per-stage latency histograms from the hop stamps.
 //! - [`plant_loop`], [`mpc_loop`], [`agent_loop`]: the three loops.
+//! - [`realtime_os`]: CPU affinity, SCHED_FIFO priority and mlockall at each service's start.
+//! - [`harness`]: the latency harness of `ac3 bench` (services or in-process).
 //! - [`systemd`]: READY / STOPPING / STATUS and the watchdog keep-alive (`sd_notify`).
 //! - [`launcher`]: starts the three as child processes and runs one episode (`ac3 run`).
 
 pub mod agent_loop;
 pub mod error;
+pub mod harness;
 pub mod latency;
 pub mod launcher;
 pub mod mpc_loop;
 pub mod plant_loop;
+pub mod realtime_os;
 pub mod service;
 pub mod settings;
 pub mod signal;

@@ -37,6 +37,7 @@ const SAFE_STOP_ANSWER_WAIT: Duration = Duration::from_millis(500);
 pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     let stop = stop_flag()?;
     let setup = opts.load_setup()?;
+    super::realtime_os::apply_for_service("ac3-mpc", &opts.settings.realtime_os.mpc);
     let node = opts.open_node("ac3-mpc")?;
     let ports = MpcPorts {
         states: node.subscriber(opts.wait)?,

@@ -23,7 +23,7 @@ use crate::ipc::{
 };
 
 use super::error::RuntimeError;
-use super::latency::StageHistograms;
+use super::latency::{StageHistograms, episode_file_name};
 use super::service::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, controller_to_wire, drain_control,
     interruptible, scenario_for, wait_matching,
@@ -41,10 +41,25 @@ pub const SAFE_STOP_PARTS: CommandParts = CommandParts {
     saturated: false,
 };
 
+/// Options of the plant besides the common ones.
+#[derive(Debug, Clone, Default)]
+pub struct PlantOptions {
+    /// Write each episode's raw per-stage latency histograms to
+    /// `DIR/`[`episode_file_name`]`(episode_id)` at the episode's end, before its summary is
+    /// published (the latency harness, `ac3 bench`, reads them).
+    pub hdr_out: Option<std::path::PathBuf>,
+}
+
 /// Runs the plant service until SIGINT/SIGTERM.
 pub fn run_plant(opts: &ServiceOptions) -> Result<(), RuntimeError> {
+    run_plant_with(opts, &PlantOptions::default())
+}
+
+/// [`run_plant`] with the plant's own options.
+pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(), RuntimeError> {
     let stop = stop_flag()?;
     let setup = opts.load_setup()?;
+    super::realtime_os::apply_for_service("ac3-plant", &opts.settings.realtime_os.plant);
     let node = opts.open_node("ac3-plant")?;
     let ports = PlantPorts::open(&node, opts)?;
     let watchdog = systemd::watchdog();
@@ -99,6 +114,13 @@ pub fn run_plant(opts: &ServiceOptions) -> Result<(), RuntimeError> {
                     );
                     let mut run = PlantRun::new(&setup, opts, spec, episode);
                     let status = run.run(&ports, stop)?;
+                    if let Some(dir) = &plant.hdr_out {
+                        // Off the step path: the episode is over, its summary not yet sent.
+                        let path = dir.join(episode_file_name(run.spec.episode_id));
+                        run.latency.write_episode_file(&path).map_err(|e| {
+                            RuntimeError::Failed(format!("{}: cannot write: {e}", path.display()))
+                        })?;
+                    }
                     summary_seq += 1;
                     let mut summary = run.summary(&ports, summary_seq, status);
                     ports.summaries.send(&mut summary)?;
@@ -199,6 +221,7 @@ impl<'a> PlantRun<'a> {
                 // stop and a terminal state), so the ticker is given a flag that never stops.
                 ipc::run_periodic(period, &no_stop, |_| {
                     let tick = Instant::now();
+                    self.latency.record_tick(tick);
                     match self.step(ports, stop, Some(tick)) {
                         Ok(StepOutcome::Continue) => ControlFlow::Continue(()),
                         Ok(StepOutcome::Done(status)) => {

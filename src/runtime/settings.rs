@@ -150,6 +150,59 @@ impl Default for RealtimeSettings {
     }
 }
 
+/// Real-time OS settings of one service (`[realtime_os.plant]`, `.mpc`, `.agent`), applied at
+/// its start by [`crate::runtime::realtime_os`]. Every default leaves the OS alone.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServiceOsSettings {
+    /// CPUs (indices as in `/proc/cpuinfo`) the service's threads may run on; empty (the
+    /// default) = wherever the OS schedules them.
+    pub cpu_affinity: Vec<usize>,
+    /// SCHED_FIFO priority 1..=99; 0 (the default) = the normal scheduler (SCHED_OTHER).
+    pub sched_fifo_priority: u32,
+    /// Lock all current and future pages in RAM (`mlockall(MCL_CURRENT | MCL_FUTURE)`), so the
+    /// step path never takes a page fault. Default false.
+    pub mlockall: bool,
+}
+
+impl Validate for ServiceOsSettings {
+    fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
+        let max = super::realtime_os::MAX_CPU_INDEX;
+        for (i, &cpu) in self.cpu_affinity.iter().enumerate() {
+            check.int_range(&format!("cpu_affinity[{i}]"), cpu as i64, 0, max as i64)?;
+            if self.cpu_affinity[..i].contains(&cpu) {
+                return Err(check.invalid(
+                    &format!("cpu_affinity[{i}]"),
+                    format!("CPU {cpu} is listed twice"),
+                ));
+            }
+        }
+        check.int_range(
+            "sched_fifo_priority",
+            i64::from(self.sched_fifo_priority),
+            0,
+            i64::from(super::realtime_os::MAX_FIFO_PRIORITY),
+        )
+    }
+}
+
+/// `[realtime_os]`: one [`ServiceOsSettings`] per service.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeOsSettings {
+    pub plant: ServiceOsSettings,
+    pub mpc: ServiceOsSettings,
+    pub agent: ServiceOsSettings,
+}
+
+impl Validate for RealtimeOsSettings {
+    fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
+        self.plant.validate(&check.nested("plant"))?;
+        self.mpc.validate(&check.nested("mpc"))?;
+        self.agent.validate(&check.nested("agent"))
+    }
+}
+
 /// The whole `services.toml`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -164,6 +217,8 @@ pub struct ServicesSettings {
     pub wait: WaitSettings,
     /// Seconds `ac3 run` waits for the services to subscribe before giving up. Default 20 s.
     pub startup_timeout_s: f64,
+    /// CPU affinity, SCHED_FIFO priority and mlockall per service (all off by default).
+    pub realtime_os: RealtimeOsSettings,
 }
 
 impl Default for ServicesSettings {
@@ -176,6 +231,7 @@ impl Default for ServicesSettings {
             fallback: FallbackPolicy::default(),
             wait: WaitSettings::default(),
             startup_timeout_s: 20.0,
+            realtime_os: RealtimeOsSettings::default(),
         }
     }
 }
@@ -219,6 +275,7 @@ impl Validate for ServicesSettings {
             1_000_000,
         )?;
         self.wait.validate(&check.nested("wait"))?;
+        self.realtime_os.validate(&check.nested("realtime_os"))?;
         check.range("startup_timeout_s", self.startup_timeout_s, 0.1, 3600.0)
     }
 }
@@ -287,5 +344,49 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("budgets.e2e_us"), "{e}");
+    }
+
+    #[test]
+    fn realtime_os_settings_parse_and_are_bounded() {
+        let shipped = parse(include_str!("../../configs/services.toml")).unwrap();
+        assert_eq!(shipped.realtime_os, RealtimeOsSettings::default());
+        let s = parse(
+            "[realtime_os.mpc]\ncpu_affinity = [1]\nsched_fifo_priority = 80\nmlockall = true\n",
+        )
+        .unwrap();
+        assert_eq!(s.realtime_os.mpc.cpu_affinity, vec![1]);
+        assert_eq!(s.realtime_os.mpc.sched_fifo_priority, 80);
+        assert!(s.realtime_os.mpc.mlockall);
+        assert_eq!(s.realtime_os.plant, ServiceOsSettings::default());
+        let e = parse("[realtime_os.plant]\nsched_fifo_priority = 100\n")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "services.toml: realtime_os.plant.sched_fifo_priority = 100 is out of range: \
+             must be in [0, 99]"
+        );
+        let e = parse("[realtime_os.agent]\ncpu_affinity = [0, 5000]\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("realtime_os.agent.cpu_affinity[1] = 5000"),
+            "{e}"
+        );
+        let e = parse("[realtime_os.agent]\ncpu_affinity = [1, 1]\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("realtime_os.agent.cpu_affinity[1]: CPU 1 is listed twice"),
+            "{e}"
+        );
+        let e = parse("[realtime_os.agent]\npriority = 1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("priority"), "{e}");
+        let e = parse("[realtime_os.bridge]\nmlockall = true\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bridge"), "{e}");
     }
 }

@@ -1,0 +1,216 @@
+//! Real-time OS settings of a service process: CPU affinity, SCHED_FIFO priority, mlockall.
+//!
+//! Each service applies its `[realtime_os.<service>]` table of `services.toml` once at start,
+//! before its loop runs, from the thread that then runs the loop (threads created afterwards,
+//! e.g. candle's, inherit affinity and scheduling policy). Every setting is off by default: on a
+//! shared development machine pinning and real-time priorities do more harm than good, and in
+//! containers they are usually not permitted.
+//!
+//! A setting that the OS refuses (no `CAP_SYS_NICE` for SCHED_FIFO, an `RLIMIT_MEMLOCK` too
+//! small for mlockall, a CPU that is not online) is not an error: the service prints one
+//! warning line naming the setting and the reason and runs on without it, so the same config
+//! works on the HIL bench (permitted) and in CI (not permitted).
+//!
+//! Caution: SCHED_FIFO combined with `wait.mode = "spin"` on cores shared with other work can
+//! starve everything else on those cores (the kernel's RT throttling, 95 % by default, is the
+//! only brake). Pin spinning real-time services to isolated cores.
+
+use std::fmt;
+
+use super::settings::ServiceOsSettings;
+
+/// Highest CPU index accepted (the size of the kernel's `cpu_set_t`, minus one).
+pub const MAX_CPU_INDEX: usize = libc::CPU_SETSIZE as usize - 1;
+
+/// Highest SCHED_FIFO priority on Linux.
+pub const MAX_FIFO_PRIORITY: u32 = 99;
+
+/// What happened to one setting.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Outcome {
+    /// Not requested (the default).
+    Off,
+    /// Applied.
+    Applied,
+    /// Requested, refused by the OS; the reason (errno text).
+    Refused(String),
+}
+
+impl Outcome {
+    fn from_rc(rc: libc::c_int) -> Self {
+        if rc == 0 {
+            Outcome::Applied
+        } else {
+            Outcome::Refused(std::io::Error::last_os_error().to_string())
+        }
+    }
+}
+
+/// The outcome of [`apply`] for each setting.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Applied {
+    pub cpu_affinity: Outcome,
+    pub sched_fifo: Outcome,
+    pub mlockall: Outcome,
+}
+
+impl Applied {
+    /// One warning line per refused setting, prefixed with the service name.
+    pub fn warnings(&self, service: &str, settings: &ServiceOsSettings) -> Vec<String> {
+        let mut out = Vec::new();
+        if let Outcome::Refused(why) = &self.cpu_affinity {
+            out.push(format!(
+                "{service}: warning: cpu_affinity {} not applied ({why}); running on any CPU",
+                CpuList(&settings.cpu_affinity)
+            ));
+        }
+        if let Outcome::Refused(why) = &self.sched_fifo {
+            out.push(format!(
+                "{service}: warning: SCHED_FIFO priority {} not permitted ({why}); running with \
+                 the normal scheduler",
+                settings.sched_fifo_priority
+            ));
+        }
+        if let Outcome::Refused(why) = &self.mlockall {
+            out.push(format!(
+                "{service}: warning: mlockall not permitted ({why}); memory may be paged"
+            ));
+        }
+        out
+    }
+}
+
+struct CpuList<'a>(&'a [usize]);
+
+impl fmt::Display for CpuList<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("[")?;
+        for (i, cpu) in self.0.iter().enumerate() {
+            if i > 0 {
+                f.write_str(", ")?;
+            }
+            write!(f, "{cpu}")?;
+        }
+        f.write_str("]")
+    }
+}
+
+/// Applies `settings` to the calling thread (affinity, scheduler) and the process (mlockall)
+/// and returns what happened, without printing.
+pub fn apply(settings: &ServiceOsSettings) -> Applied {
+    Applied {
+        cpu_affinity: set_affinity(&settings.cpu_affinity),
+        sched_fifo: set_fifo(settings.sched_fifo_priority),
+        mlockall: if settings.mlockall {
+            // SAFETY: mlockall has no memory-safety preconditions.
+            Outcome::from_rc(unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) })
+        } else {
+            Outcome::Off
+        },
+    }
+}
+
+/// [`apply`], then one warning line on stderr per refused setting. The services call this once
+/// at start.
+pub fn apply_for_service(service: &str, settings: &ServiceOsSettings) -> Applied {
+    let applied = apply(settings);
+    for line in applied.warnings(service, settings) {
+        eprintln!("{line}");
+    }
+    applied
+}
+
+fn set_affinity(cpus: &[usize]) -> Outcome {
+    if cpus.is_empty() {
+        return Outcome::Off;
+    }
+    // SAFETY: cpu_set_t is a plain bit set; all-zero is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    for &cpu in cpus {
+        if cpu > MAX_CPU_INDEX {
+            return Outcome::Refused(format!("CPU {cpu} exceeds {MAX_CPU_INDEX}"));
+        }
+        // SAFETY: cpu < CPU_SETSIZE, checked above.
+        unsafe { libc::CPU_SET(cpu, &mut set) };
+    }
+    // SAFETY: `set` is a valid cpu_set_t of the size passed; pid 0 is the calling thread.
+    Outcome::from_rc(unsafe {
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+    })
+}
+
+fn set_fifo(priority: u32) -> Outcome {
+    if priority == 0 {
+        return Outcome::Off;
+    }
+    let param = libc::sched_param {
+        sched_priority: priority.min(MAX_FIFO_PRIORITY) as libc::c_int,
+    };
+    // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread.
+    Outcome::from_rc(unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_change_nothing() {
+        let applied = apply(&ServiceOsSettings::default());
+        assert_eq!(applied.cpu_affinity, Outcome::Off);
+        assert_eq!(applied.sched_fifo, Outcome::Off);
+        assert_eq!(applied.mlockall, Outcome::Off);
+        assert!(
+            applied
+                .warnings("ac3-plant", &ServiceOsSettings::default())
+                .is_empty()
+        );
+    }
+
+    #[test]
+    fn pinning_to_the_cpus_already_allowed_succeeds() {
+        // Pin a scratch thread to every CPU it may already use: always permitted, and the
+        // test process's own threads are untouched.
+        std::thread::spawn(|| {
+            // SAFETY: zeroed cpu_set_t, then filled by the kernel.
+            let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+            let rc = unsafe {
+                libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set)
+            };
+            assert_eq!(rc, 0);
+            let cpus: Vec<usize> = (0..=MAX_CPU_INDEX)
+                .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+                .collect();
+            let settings = ServiceOsSettings {
+                cpu_affinity: cpus,
+                ..Default::default()
+            };
+            assert_eq!(apply(&settings).cpu_affinity, Outcome::Applied);
+        })
+        .join()
+        .unwrap();
+    }
+
+    #[test]
+    fn a_refusal_is_one_warning_line_naming_the_setting() {
+        let settings = ServiceOsSettings {
+            cpu_affinity: vec![0, 1],
+            sched_fifo_priority: 50,
+            mlockall: true,
+        };
+        let applied = Applied {
+            cpu_affinity: Outcome::Refused("Invalid argument (os error 22)".into()),
+            sched_fifo: Outcome::Refused("Operation not permitted (os error 1)".into()),
+            mlockall: Outcome::Applied,
+        };
+        let w = applied.warnings("ac3-mpc", &settings);
+        assert_eq!(w.len(), 2);
+        assert_eq!(
+            w[0],
+            "ac3-mpc: warning: cpu_affinity [0, 1] not applied (Invalid argument (os error 22)); \
+             running on any CPU"
+        );
+        assert!(w[1].starts_with("ac3-mpc: warning: SCHED_FIFO priority 50 not permitted"));
+        assert!(w.iter().all(|l| !l.contains('\n')));
+    }
+}
