@@ -192,6 +192,26 @@ mod tests {
     }
 
     #[test]
+    fn a_cpu_that_is_not_online_is_refused_not_fatal() {
+        std::thread::spawn(|| {
+            let settings = ServiceOsSettings {
+                cpu_affinity: vec![MAX_CPU_INDEX],
+                ..Default::default()
+            };
+            let applied = apply(&settings);
+            assert!(
+                matches!(applied.cpu_affinity, Outcome::Refused(_)),
+                "{applied:?}"
+            );
+            let w = applied.warnings("ac3-agent", &settings);
+            assert_eq!(w.len(), 1);
+            assert!(w[0].starts_with("ac3-agent: warning: cpu_affinity [1023] not applied"));
+        })
+        .join()
+        .unwrap();
+    }
+
+    #[test]
     fn a_refusal_is_one_warning_line_naming_the_setting() {
         let settings = ServiceOsSettings {
             cpu_affinity: vec![0, 1],

@@ -1,0 +1,275 @@
+//! `ac3 bench`, the latency harness, as a user runs it: on the services and in-process, in
+//! lockstep and realtime, with its JSON summary and HdrHistogram interval logs, and its refusal
+//! of bad input. Counts and behaviour only: no timing assertions (the machine is shared).
+//!
+//! Every test uses its own iceoryx2 resource prefix and a copy of the shipped configs with 20 m
+//! courses (as tests/services.rs does), so runs stay short.
+
+mod common;
+use common::leftovers;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use ac3mpc::ipc::{InstanceName, IpcService, IpcSettings};
+
+const AC3: &str = env!("CARGO_BIN_EXE_ac3");
+const ALL_STAGES: [&str; 6] = [
+    "plant_to_agent",
+    "agent_compute",
+    "agent_to_mpc",
+    "mpc_solve",
+    "mpc_to_plant",
+    "e2e",
+];
+const HOPS: [&str; 3] = ["plant_to_agent", "agent_to_mpc", "mpc_to_plant"];
+
+struct Fixture {
+    dir: tempfile::TempDir,
+    prefix: String,
+}
+
+impl Fixture {
+    fn new() -> Self {
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let dir = tempfile::tempdir().unwrap();
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        for entry in std::fs::read_dir(&shipped).unwrap() {
+            let entry = entry.unwrap();
+            if entry.path().is_file() {
+                std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
+            }
+        }
+        let scenarios = dir.path().join("scenarios.toml");
+        let text = std::fs::read_to_string(&scenarios).unwrap();
+        std::fs::write(
+            &scenarios,
+            text.replace("course_length_m = 200.0", "course_length_m = 20.0"),
+        )
+        .unwrap();
+        Self {
+            dir,
+            prefix: format!("ac3b{}x{n}_", std::process::id()),
+        }
+    }
+
+    fn bench(&self, args: &[&str]) -> Output {
+        Command::new(AC3)
+            .arg("--config")
+            .arg(self.dir.path())
+            .arg("bench")
+            .args(["--iox-prefix", &self.prefix])
+            .args(args)
+            .env("RAYON_NUM_THREADS", "1")
+            .output()
+            .unwrap()
+    }
+
+    fn bench_json(&self, args: &[&str]) -> serde_json::Value {
+        let out = self.bench(&[args, &["--json"]].concat());
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "ac3 bench {args:?} failed ({:?}): stdout {stdout} stderr {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_str(stdout.trim()).unwrap()
+    }
+
+    fn out_dir(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+
+    /// Nothing of this run's iceoryx2 domain is left (after removing iceoryx2's persistent
+    /// node counter of the domain).
+    fn assert_clean(&self) {
+        let settings = IpcSettings::new(InstanceName::new("x").unwrap(), "ac3-test")
+            .with_resource_prefix(&self.prefix)
+            .unwrap();
+        // SAFETY: the domain is private to this test, whose processes have all exited.
+        let removed = unsafe {
+            iceoryx2::testing::remove_global_mgmt_segment::<IpcService>(&settings.config.unwrap())
+        };
+        assert!(removed.is_ok(), "{removed:?}");
+        let left = leftovers(&self.prefix);
+        assert!(left.is_empty(), "iceoryx2 resources left behind: {left:?}");
+    }
+}
+
+fn count(report: &serde_json::Value, stage: &str) -> u64 {
+    report["stages"][stage]["count"].as_u64().unwrap_or(0)
+}
+
+/// Interval lines of an HdrHistogram interval log (the non-comment lines).
+fn intervals(path: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(path).unwrap();
+    text.lines()
+        .filter(|l| !l.starts_with('#') && !l.starts_with('"') && !l.is_empty())
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn compare_reports_every_stage_on_the_services_and_the_compute_stages_in_process() {
+    let f = Fixture::new();
+    let out = f.out_dir("hdr");
+    let v = f.bench_json(&[
+        "--compare",
+        "--steps",
+        "200",
+        "--hdr-out",
+        out.to_str().unwrap(),
+    ]);
+    let services = &v["services"];
+    let in_process = &v["in_process"];
+    let steps = services["steps"].as_u64().unwrap();
+    assert!(steps >= 200, "{services}");
+    assert_eq!(services["mode"], "lockstep");
+    assert_eq!(services["wait"], "events");
+    assert_eq!(services["controller"], "ac3mpc");
+    assert!(services["rate_hz"].is_null());
+    for stage in ALL_STAGES {
+        assert!(count(services, stage) > 0, "services {stage}: {services}");
+        for key in ["p50_us", "p90_us", "p99_us", "p999_us", "max_us"] {
+            assert!(
+                services["stages"][stage][key].as_f64().unwrap() > 0.0,
+                "{stage} {key}"
+            );
+        }
+    }
+    // Every lockstep step has every stage (ac3mpc: the agent answers every state).
+    assert_eq!(count(services, "e2e"), steps, "{services}");
+    assert_eq!(services["deadline_misses"], 0);
+    assert_eq!(services["fallbacks"]["safe_stop"], 0);
+
+    assert!(in_process["steps"].as_u64().unwrap() >= 200);
+    assert_eq!(in_process["wait"], "none");
+    for stage in ["agent_compute", "mpc_solve", "e2e"] {
+        assert_eq!(
+            count(in_process, stage),
+            in_process["steps"].as_u64().unwrap(),
+            "in-process {stage}: {in_process}"
+        );
+    }
+    for stage in HOPS {
+        assert!(in_process["stages"].get(stage).is_none(), "{stage}");
+    }
+    assert!(v["ratios"]["e2e_p50"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(v["ratios"]["e2e_p999"].as_f64().unwrap() > 0.0, "{v}");
+
+    // Outputs: the JSON summaries and one interval log per stage, one interval per episode.
+    let written: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(written, v);
+    let episodes = services["episodes"].as_u64().unwrap() as usize;
+    for stage in ALL_STAGES {
+        let log = out.join("services").join(format!("{stage}.hlog"));
+        let lines = intervals(&log);
+        assert_eq!(lines.len(), episodes, "{}", log.display());
+        assert!(
+            lines
+                .iter()
+                .all(|l| l.split(',').nth(3).unwrap().starts_with("HIST"))
+        );
+    }
+    assert!(out.join("in_process/e2e.hlog").is_file());
+    assert!(!out.join("in_process/plant_to_agent.hlog").exists());
+    f.assert_clean();
+}
+
+#[test]
+fn realtime_runs_tick_at_the_rate_and_correct_for_coordinated_omission() {
+    let f = Fixture::new();
+    let v = f.bench_json(&["--mode", "realtime", "--rate-hz", "50", "--steps", "100"]);
+    assert_eq!(v["mode"], "realtime");
+    assert_eq!(v["rate_hz"], 50.0);
+    assert!(v["steps"].as_u64().unwrap() >= 100, "{v}");
+    assert!(count(&v, "e2e") > 0, "{v}");
+    assert!(count(&v, "tick_interval") > 0, "{v}");
+    // The shipped budgets (e2e 80 ms) do not fit a 20 ms tick: scaled to 90 % of it.
+    assert_eq!(v["budgets_us"]["e2e"], 18_000, "{v}");
+    assert_eq!(v["coordinated_omission"]["method"], "record_correct");
+    assert_eq!(v["coordinated_omission"]["expected_interval_us"], 20_000.0);
+    f.assert_clean();
+
+    let v = f.bench_json(&[
+        "--in-process",
+        "--mode",
+        "realtime",
+        "--rate-hz",
+        "100",
+        "--steps",
+        "50",
+    ]);
+    assert_eq!(v["rate_hz"], 100.0);
+    assert!(count(&v, "e2e") >= 50, "{v}");
+    assert!(count(&v, "tick_interval") > 0, "{v}");
+}
+
+#[test]
+fn the_mpc_controller_has_no_agent_stages() {
+    let f = Fixture::new();
+    let v = f.bench_json(&["--controller", "mpc", "--steps", "50", "--wait", "hybrid"]);
+    assert_eq!(v["wait"], "hybrid");
+    for stage in ["mpc_solve", "mpc_to_plant", "e2e"] {
+        assert!(count(&v, stage) > 0, "{stage}: {v}");
+    }
+    for stage in ["plant_to_agent", "agent_compute", "agent_to_mpc"] {
+        assert!(v["stages"].get(stage).is_none(), "{stage}: {v}");
+    }
+    f.assert_clean();
+}
+
+#[test]
+fn bad_arguments_and_configs_exit_2_with_one_line() {
+    let f = Fixture::new();
+    let cases: &[&[&str]] = &[
+        &["--steps", "0"],
+        &["--rate-hz", "100"],
+        &["--mode", "realtime", "--rate-hz", "0"],
+        &["--mode", "realtime", "--rate-hz", "nan"],
+        &["--mode", "fast"],
+        &["--wait", "busy"],
+        &["--scenario", "T9_X"],
+        &["--controller", "pid"],
+        &["--in-process", "--compare"],
+        &["--in-process", "--wait", "spin"],
+        &[
+            "--controller",
+            "ac3mpc",
+            "--checkpoint",
+            "/nonexistent.safetensors",
+        ],
+    ];
+    for args in cases {
+        let out = f.bench(args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+        assert!(out.stdout.is_empty(), "{args:?}");
+    }
+    // Our own errors are one line naming the problem.
+    let out = f.bench(&["--steps", "10", "--scenario", "T9_X"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    assert!(
+        stderr.starts_with("ac3: error: unknown scenario `T9_X`"),
+        "{stderr}"
+    );
+
+    // A bad real-time OS setting names file, field and bound.
+    let services = f.dir.path().join("services.toml");
+    let text = std::fs::read_to_string(&services).unwrap();
+    let bad = text.replacen("sched_fifo_priority = 0", "sched_fifo_priority = 120", 1);
+    std::fs::write(&services, bad).unwrap();
+    let out = f.bench(&["--steps", "10"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    assert!(
+        stderr.contains("services.toml: realtime_os.plant.sched_fifo_priority = 120 is out of range: must be in [0, 99]"),
+        "{stderr}"
+    );
+}
