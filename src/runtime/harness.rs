@@ -318,9 +318,9 @@ pub fn reported_stages(h: &StageHistograms) -> Vec<(&'static str, &Histogram<u64
     let mut out: Vec<(&'static str, &Histogram<u64>)> = Stage::ALL
         .iter()
         .map(|s| (s.name(), h.stage(*s)))
-        .filter(|(_, h)| h.len() > 0)
+        .filter(|(_, h)| !h.is_empty())
         .collect();
-    if h.tick_interval().len() > 0 {
+    if !h.tick_interval().is_empty() {
         out.push((TICK_INTERVAL, h.tick_interval()));
     }
     out
@@ -342,7 +342,7 @@ impl BenchReport {
     /// `e2e` at percentile `p` (100 = max), µs; None without samples.
     pub fn e2e_us(&self, p: f64) -> Option<f64> {
         let h = self.histograms.stage(Stage::EndToEnd);
-        (h.len() > 0).then(|| us(percentile_ns(h, p)))
+        (!h.is_empty()).then(|| us(percentile_ns(h, p)))
     }
 
     /// The JSON summary (schema in `docs/latency.md`).
