@@ -11,7 +11,50 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use ac3mpc::ipc::{InstanceName, IpcService, IpcSettings};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use ac3mpc::control::{ControllerKind, Setup};
+use ac3mpc::ipc::{Command as IpcCommand, Hop, InstanceName, IpcService, IpcSettings, Stage};
+use ac3mpc::runtime::LoopMode;
+use ac3mpc::runtime::StageHistograms;
+use ac3mpc::runtime::harness::InProcessStep;
+
+// Allocation counting, per thread (parallel tests do not disturb each other).
+struct CountingAllocator;
+
+thread_local! {
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn count_allocation() {
+    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
+
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count_allocation();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        count_allocation();
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count_allocation();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+fn allocations() -> u64 {
+    ALLOCATIONS.with(|c| c.get())
+}
 
 const AC3: &str = env!("CARGO_BIN_EXE_ac3");
 const ALL_STAGES: [&str; 6] = [
@@ -272,4 +315,64 @@ fn bad_arguments_and_configs_exit_2_with_one_line() {
         stderr.contains("services.toml: realtime_os.plant.sched_fifo_priority = 120 is out of range: must be in [0, 99]"),
         "{stderr}"
     );
+}
+
+#[test]
+fn recording_and_the_in_process_step_do_not_allocate() {
+    let mut h = StageHistograms::new();
+    let command = IpcCommand {
+        agent_state_hop: Hop {
+            publish_ns: 1_000,
+            receive_ns: 2_000,
+        },
+        mpc_state_hop: Hop {
+            publish_ns: 1_000,
+            receive_ns: 2_500,
+        },
+        action_hop: Hop {
+            publish_ns: 3_000,
+            receive_ns: 4_000,
+        },
+        hop: Hop {
+            publish_ns: 9_000,
+            receive_ns: 10_000,
+        },
+        ..Default::default()
+    };
+    let before = allocations();
+    for i in 0..1000u64 {
+        h.record_command(&command);
+        h.record(Stage::EndToEnd, 1 + i * 997);
+        h.record_tick(std::time::Instant::now());
+    }
+    assert_eq!(allocations() - before, 0, "recording allocated");
+    assert_eq!(h.stage(Stage::AgentToMpc).len(), 1000);
+
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let setup = Setup::load(&dir).unwrap();
+    let scenario = setup.scenarios.get("T3_V").unwrap();
+    for kind in ControllerKind::ALL {
+        let checkpoint = kind.uses_agent().then(|| {
+            ac3mpc::config::checkpoints_dir(None)
+                .join(kind.name())
+                .join("final.safetensors")
+        });
+        let mut step =
+            InProcessStep::new(&setup, kind, checkpoint.as_deref(), LoopMode::Lockstep).unwrap();
+        let mut episode = setup.episode(scenario).unwrap();
+        step.reset();
+        for _ in 0..20 {
+            step.step(&mut episode);
+        }
+        let before = allocations();
+        for _ in 0..50 {
+            let t = step.step(&mut episode);
+            h.record(Stage::EndToEnd, t.e2e_ns);
+        }
+        // clarabel 0.11's solve() allocates one hash table per call (docs/mpc.md); the step
+        // itself adds nothing.
+        let allowed = if kind.uses_mpc() { 50 } else { 0 };
+        let n = allocations() - before;
+        assert!(n <= allowed, "{kind}: {n} allocations in 50 steps");
+    }
 }
