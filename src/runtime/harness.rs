@@ -396,7 +396,7 @@ impl BenchReport {
     /// The human-readable table.
     pub fn text(&self) -> String {
         let mut out = format!(
-            "ac3 bench: {} with {}, {} ({}{}{}): {} steps in {} episodes, {:.1} s\n",
+            "ac3 bench: {} with {}, {} ({}{}{}): {} steps in {} episode{}, {:.1} s\n",
             self.scenario,
             self.controller.label(),
             match self.target {
@@ -408,6 +408,7 @@ impl BenchReport {
             self.wait.map_or(String::new(), |w| format!(", wait {w}")),
             self.steps,
             self.episodes,
+            if self.episodes == 1 { "" } else { "s" },
             self.wall_s
         );
         for note in &self.notes {
