@@ -310,6 +310,9 @@ pub struct BenchReport {
     pub co_correction: Option<CoCorrection>,
     /// Wall time of the whole measurement, s.
     pub wall_s: f64,
+    /// The host's 1-minute load average at the start and the end of the measurement
+    /// (`/proc/loadavg`; None where unavailable): context for the tails on a shared machine.
+    pub load_average: Option<(f64, f64)>,
     pub notes: Vec<String>,
 }
 
@@ -390,6 +393,7 @@ impl BenchReport {
                 "synthetic_samples": c.synthetic_samples,
             })),
             "wall_s": (self.wall_s * 1000.0).round() / 1000.0,
+            "load_average": self.load_average.map(|(a, b)| [a, b]),
         })
     }
 
@@ -413,6 +417,10 @@ impl BenchReport {
         );
         for note in &self.notes {
             out += &format!("  note: {note}\n");
+        }
+        if let Some((a, b)) = self.load_average {
+            out +=
+                &format!("  host load        {a:.2} at start, {b:.2} at end (1-minute average)\n");
         }
         out += "  stage (µs)          count       p50       p90       p99     p99.9    p99.99       max\n";
         for (name, h) in reported_stages(&self.histograms) {
@@ -501,6 +509,16 @@ impl BenchReport {
         }
         Ok(written)
     }
+}
+
+/// The 1-minute load average of the host (Linux `/proc/loadavg`).
+fn load_average_1m() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename.
@@ -634,6 +652,7 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
     };
     let mut report = empty_report(spec, prepared, Target::Services, Some(wait));
     let progress = Progress::new(spec.progress, spec.steps, "services");
+    let load_start = load_average_1m();
     let started = Instant::now();
     let mut session = launcher::Session::start(&launch, &setup)?;
     let mut synthetic = 0;
@@ -700,6 +719,7 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
         }
     }
     report.wall_s = started.elapsed().as_secs_f64();
+    report.load_average = load_start.zip(load_average_1m());
     if let Some(period) = prepared.period {
         report.co_correction = Some(CoCorrection {
             expected_interval_ns: period.as_nanos() as u64,
@@ -732,6 +752,7 @@ fn empty_report(
         intervals: Vec::new(),
         co_correction: None,
         wall_s: 0.0,
+        load_average: None,
         notes: prepared.notes.clone(),
     }
 }
@@ -889,6 +910,7 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
     let mut report = empty_report(spec, prepared, Target::InProcess, None);
     let progress = Progress::new(spec.progress, spec.steps, "in-process");
     let e2e_budget_ns = prepared.settings.budgets.e2e_us * 1000;
+    let load_start = load_average_1m();
     let started = Instant::now();
     let mut synthetic = 0;
     while report.steps < spec.steps {
@@ -956,6 +978,7 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
     }
     progress.finish();
     report.wall_s = started.elapsed().as_secs_f64();
+    report.load_average = load_start.zip(load_average_1m());
     if let Some(period) = prepared.period {
         report.co_correction = Some(CoCorrection {
             expected_interval_ns: period.as_nanos() as u64,
