@@ -369,10 +369,9 @@ fn recording_and_the_in_process_step_do_not_allocate() {
             let t = step.step(&mut episode);
             h.record(Stage::EndToEnd, t.e2e_ns);
         }
-        // clarabel 0.11's solve() allocates one hash table per call (docs/mpc.md); the step
-        // itself adds nothing.
-        let allowed = if kind.uses_mpc() { 50 } else { 0 };
+        // The whole step, MPC feedback included (docs/mpc.md: no allocation in clarabel's
+        // solve either), allocates nothing.
         let n = allocations() - before;
-        assert!(n <= allowed, "{kind}: {n} allocations in 50 steps");
+        assert_eq!(n, 0, "{kind}: {n} allocations in 50 steps");
     }
 }
