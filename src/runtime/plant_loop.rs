@@ -320,6 +320,9 @@ impl<'a> PlantRun<'a> {
         }
         if self.safe_stop {
             self.safe_stops += 1;
+            // This step brakes even at standstill: every counted miss and safe stop then
+            // belongs to a step (a summary with more misses than steps fails validation).
+            self.apply(&SAFE_STOP_PARTS);
             self.brake_to_standstill();
             self.publish_state(
                 ports,
