@@ -8,8 +8,10 @@
 //! their step path is the one that runs in production.
 //!
 //! The verdict is the criterion: after the warm-up a service's RSS may grow by at most
-//! `--max-rss-growth-kib` (growth = the last sample − the first sample at or after the warm-up),
-//! and no step may miss its deadline. Exit 0 when both hold and every episode completed, 1
+//! `--max-rss-growth-kib`, and no step may miss its deadline. Growth is judged by the peak
+//! (the largest sample after the warm-up − the first sample at or after it), not only by the
+//! last sample: a service returns its episode's memory after the last episode, which would
+//! otherwise hide growth during the run. Exit 0 when both hold and every episode completed, 1
 //! otherwise (the report is printed either way), 2 on bad arguments or configs.
 
 use std::ffi::OsString;
@@ -37,13 +39,23 @@ const PROGRESS_PERIOD: Duration = Duration::from_millis(500);
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Wall-clock duration, s: no episode starts after it (the one running finishes).
-    #[arg(long, value_name = "D")]
+    #[arg(long, value_name = "D", allow_negative_numbers = true)]
     pub duration_s: f64,
     /// Warm-up, s: the RSS growth is measured from the first sample at or after it.
-    #[arg(long, default_value_t = 60.0, value_name = "W")]
+    #[arg(
+        long,
+        default_value_t = 60.0,
+        value_name = "W",
+        allow_negative_numbers = true
+    )]
     pub warmup_s: f64,
     /// RSS sampling period, s.
-    #[arg(long, default_value_t = 5.0, value_name = "S")]
+    #[arg(
+        long,
+        default_value_t = 5.0,
+        value_name = "S",
+        allow_negative_numbers = true
+    )]
     pub sample_every_s: f64,
     /// Scenario of `scenarios.toml` run in every episode.
     #[arg(long, default_value = "T3_V")]
@@ -53,7 +65,7 @@ pub struct Args {
     pub controller: String,
     /// Realtime tick rate, Hz (default: services.toml `[realtime] rate_hz`; 0 = the control
     /// rate). Must leave room for `budgets.e2e_us` in every tick.
-    #[arg(long, value_name = "R")]
+    #[arg(long, value_name = "R", allow_negative_numbers = true)]
     pub rate_hz: Option<f64>,
     /// Largest allowed RSS growth of any service after the warm-up, KiB.
     #[arg(long, default_value_t = DEFAULT_MAX_RSS_GROWTH_KIB, value_name = "K")]
@@ -100,6 +112,9 @@ pub struct RssFigures {
     pub growth_kib: i64,
     /// The largest sample at or after the warm-up, KiB.
     pub max_kib: u64,
+    /// `max_kib − after_warmup_kib` (≥ `growth_kib`), KiB: what the verdict limits, so that
+    /// memory a service returns after its last episode cannot hide growth during the run.
+    pub peak_growth_kib: i64,
     /// Samples of this service (all, warm-up included).
     pub samples: usize,
 }
@@ -115,11 +130,13 @@ pub fn rss_figures(samples: &[RssSample], service: &str, warmup_s: f64) -> Optio
         .collect();
     let first = after.first()?;
     let last = after.last()?;
+    let max_kib = after.iter().map(|s| s.rss_kib).max().unwrap_or(0);
     Some(RssFigures {
         after_warmup_kib: first.rss_kib,
         end_kib: last.rss_kib,
         growth_kib: last.rss_kib as i64 - first.rss_kib as i64,
-        max_kib: after.iter().map(|s| s.rss_kib).max().unwrap_or(0),
+        max_kib,
+        peak_growth_kib: max_kib as i64 - first.rss_kib as i64,
         samples: mine.len(),
     })
 }
@@ -580,10 +597,12 @@ impl Report<'_> {
         for (service, figures) in &self.rss {
             match figures {
                 None => failures.push(format!("{service}: no RSS sample after the warm-up")),
-                Some(f) if f.growth_kib > self.max_rss_growth_kib as i64 => failures.push(format!(
-                    "{service}: RSS grew by {} KiB after the warm-up (limit {} KiB)",
-                    f.growth_kib, self.max_rss_growth_kib
-                )),
+                Some(f) if f.peak_growth_kib > self.max_rss_growth_kib as i64 => {
+                    failures.push(format!(
+                        "{service}: RSS grew by up to {} KiB after the warm-up (limit {} KiB)",
+                        f.peak_growth_kib, self.max_rss_growth_kib
+                    ))
+                }
                 Some(_) => {}
             }
         }
@@ -616,6 +635,7 @@ impl Report<'_> {
                         "end_kib": f.end_kib,
                         "growth_kib": f.growth_kib,
                         "max_kib": f.max_kib,
+                        "peak_growth_kib": f.peak_growth_kib,
                         "samples": f.samples,
                     }),
                     None => serde_json::Value::Null,
@@ -698,15 +718,21 @@ impl Report<'_> {
         );
         let _ = writeln!(
             out,
-            "  RSS (KiB)        after warm-up        end     growth        max   samples"
+            "  RSS (KiB)        after warm-up        end     growth        max  peak growth   samples"
         );
         for (service, f) in &self.rss {
             match f {
                 Some(f) => {
                     let _ = writeln!(
                         out,
-                        "    {:<14}{:>13} {:>10} {:>+10} {:>10} {:>9}",
-                        service, f.after_warmup_kib, f.end_kib, f.growth_kib, f.max_kib, f.samples
+                        "    {:<14}{:>13} {:>10} {:>+10} {:>10} {:>+12} {:>9}",
+                        service,
+                        f.after_warmup_kib,
+                        f.end_kib,
+                        f.growth_kib,
+                        f.max_kib,
+                        f.peak_growth_kib,
+                        f.samples
                     );
                 }
                 None => {
@@ -716,7 +742,7 @@ impl Report<'_> {
         }
         let _ = writeln!(
             out,
-            "  limit            RSS growth ≤ {} KiB, no deadline miss",
+            "  limit            peak growth ≤ {} KiB, no deadline miss",
             self.max_rss_growth_kib
         );
         if let Some(path) = self.out {
@@ -777,6 +803,7 @@ mod tests {
                 end_kib: 3100,
                 growth_kib: 100,
                 max_kib: 3200,
+                peak_growth_kib: 200,
                 samples: 4,
             }
         );
@@ -785,7 +812,8 @@ mod tests {
         assert_eq!(rss_figures(&samples, "ac3-agent", 0.0), None);
         assert_eq!(rss_figures(&samples, "ac3-mpc", 20.0), None);
         let shrink = [sample(1.0, "a", 10), sample(2.0, "a", 4)];
-        assert_eq!(rss_figures(&shrink, "a", 0.0).unwrap().growth_kib, -6);
+        let f = rss_figures(&shrink, "a", 0.0).unwrap();
+        assert_eq!((f.growth_kib, f.peak_growth_kib), (-6, 0));
     }
 
     #[test]
