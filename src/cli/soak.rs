@@ -41,14 +41,10 @@ pub struct Args {
     /// Wall-clock duration, s: no episode starts after it (the one running finishes).
     #[arg(long, value_name = "D", allow_negative_numbers = true)]
     pub duration_s: f64,
-    /// Warm-up, s: the RSS growth is measured from the first sample at or after it.
-    #[arg(
-        long,
-        default_value_t = 60.0,
-        value_name = "W",
-        allow_negative_numbers = true
-    )]
-    pub warmup_s: f64,
+    /// Warm-up, s: the RSS growth is measured from the first sample at or after it
+    /// (default: 60 s, or half the duration when that is shorter).
+    #[arg(long, value_name = "W", allow_negative_numbers = true)]
+    pub warmup_s: Option<f64>,
     /// RSS sampling period, s.
     #[arg(
         long,
@@ -276,12 +272,11 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         bin_dir: launcher::sibling_bin_dir().map_err(cli_error)?,
         extra_args: [Vec::<OsString>::new(), Vec::new(), Vec::new()],
     };
-    let rate_hz = 1.0
-        / spec
-            .options
-            .settings
-            .tick_period(setup.control_period_s())
-            .as_secs_f64();
+    let rate_hz = match spec.options.settings.realtime.rate_hz {
+        r if r > 0.0 => r,
+        _ => 1.0 / setup.control_period_s(),
+    };
+    let warmup_s = warmup_s(args);
     let stop = crate::runtime::signal::stop_flag().map_err(cli_error)?;
 
     let mut session = launcher::Session::start(&spec, &setup).map_err(cli_error)?;
@@ -366,13 +361,13 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         rate_hz,
         requested_duration_s: args.duration_s,
         elapsed_s,
-        warmup_s: args.warmup_s,
+        warmup_s,
         sample_every_s: args.sample_every_s,
         max_rss_growth_kib: args.max_rss_growth_kib,
         totals: &totals,
         rss: SERVICE_BINARIES
             .iter()
-            .map(|&name| (name, rss_figures(&samples, name, args.warmup_s)))
+            .map(|&name| (name, rss_figures(&samples, name, warmup_s)))
             .collect(),
         samples: samples.len(),
         out: args.out.as_deref(),
@@ -398,6 +393,16 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     }
 }
 
+/// Default warm-up, s.
+pub const DEFAULT_WARMUP_S: f64 = 60.0;
+
+/// The warm-up of a run: `--warmup-s`, else [`DEFAULT_WARMUP_S`] or half the duration when
+/// that is shorter.
+fn warmup_s(args: &Args) -> f64 {
+    args.warmup_s
+        .unwrap_or_else(|| DEFAULT_WARMUP_S.min(args.duration_s / 2.0))
+}
+
 /// Argument checks the parser cannot do (exit 2).
 fn check_args(args: &Args) -> Result<(), CliError> {
     let positive = |name: &str, v: f64| {
@@ -411,10 +416,12 @@ fn check_args(args: &Args) -> Result<(), CliError> {
     };
     positive("duration-s", args.duration_s)?;
     positive("sample-every-s", args.sample_every_s)?;
-    if !(args.warmup_s.is_finite() && args.warmup_s >= 0.0 && args.warmup_s < args.duration_s) {
+    let warmup_s = warmup_s(args);
+    if !(warmup_s.is_finite() && warmup_s >= 0.0 && warmup_s < args.duration_s) {
         return Err(CliError::Usage(format!(
-            "--warmup-s {}: must be in [0, --duration-s {}) so that growth is measured after it",
-            args.warmup_s, args.duration_s
+            "--warmup-s {warmup_s}: must be in [0, --duration-s {}) so that growth is measured \
+             after it",
+            args.duration_s
         )));
     }
     if args.sample_every_s > args.duration_s {
