@@ -331,7 +331,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         seed = seed.wrapping_add(1);
         if let Some(path) = &args.out {
             let csv = samples_csv(&lock(&samples));
-            write_csv(path, csv.as_bytes())?;
+            if let Err(e) = write_csv(path, csv.as_bytes()) {
+                failure = Some(e.to_string());
+                break;
+            }
         }
     }
     // The last sample is taken now, with the services still up.
