@@ -1,6 +1,11 @@
 //! `ac3 train`: PPO training of an agent, with checkpoints, an episode log and a final
 //! deterministic evaluation.
 //!
+//! With `--services --episodes N` the agent is trained through the three services instead of
+//! in-process ([`train_through_services`]): `ac3-agent --train` learns from the live loop
+//! while the plant runs N training episodes (`[training]` of controllers.toml, reference
+//! drawn from each episode's seed).
+//!
 //! Outputs in `--out DIR` (default `runs/<env>-seed<S>`): `final.safetensors` (the checkpoint),
 //! `steps-<N>.safetensors` for each `--save-at`, `episodes.csv` (one row per finished training
 //! episode) and `curve.csv` (steps, mean return of the last 100 episodes, per rollout). Progress goes to stderr; with
@@ -15,6 +20,13 @@ use crate::rl::config::{PpoFile, TrainConfig};
 use crate::rl::env::Env;
 use crate::rl::pendulum::Pendulum;
 use crate::rl::trainer::{ConsoleProgress, Progress, TrainSummary, Trainer, evaluate};
+
+use crate::ipc::{InstanceName, RunStatus, RunSummary};
+use crate::rl::vec_env::episode_seed;
+use crate::runtime::agent_training::{EPISODES_FILE, EPISODES_HEADER, FINAL_CHECKPOINT};
+use crate::runtime::launcher::{self, LaunchSpec, Session};
+use crate::runtime::service::TRAINING_SCENARIO;
+use crate::runtime::{LoopMode, RuntimeError, ServiceArgs, ServiceOptions};
 
 use super::{CliError, Context, write_atomic};
 
@@ -36,6 +48,17 @@ pub enum ControllerName {
     Ac3mpc,
 }
 
+impl ControllerName {
+    /// The controller.
+    pub fn kind(self) -> ControllerKind {
+        match self {
+            ControllerName::Ac => ControllerKind::Ac,
+            ControllerName::Ac2mpc => ControllerKind::Ac2Mpc,
+            ControllerName::Ac3mpc => ControllerKind::Ac3Mpc,
+        }
+    }
+}
+
 /// Arguments of `ac3 train`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -47,8 +70,12 @@ pub struct Args {
     #[arg(long, value_enum)]
     pub controller: Option<ControllerName>,
     /// Env steps to train (rounded up to whole rollouts of n_envs × n_steps).
-    #[arg(long)]
-    pub steps: u64,
+    #[arg(
+        long,
+        required_unless_present = "services",
+        conflicts_with = "services"
+    )]
+    pub steps: Option<u64>,
     /// Seed of weights, sampling and episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -63,8 +90,39 @@ pub struct Args {
     pub resume: Option<PathBuf>,
     /// Also save a checkpoint `steps-<N>.safetensors` as soon as N total steps are reached
     /// (comma-separated, e.g. `--save-at 5000`; N is rounded up to whole rollouts).
-    #[arg(long, value_name = "N,...", value_delimiter = ',')]
+    #[arg(
+        long,
+        value_name = "N,...",
+        value_delimiter = ',',
+        conflicts_with = "services"
+    )]
     pub save_at: Vec<u64>,
+    /// Train through the services (ac3-plant, ac3-mpc, ac3-agent --train) instead of
+    /// in-process; needs --controller and --episodes.
+    #[arg(long, requires = "controller", requires = "episodes")]
+    pub services: bool,
+    /// Training episodes to run through the services (seeds derived from --seed).
+    #[arg(long, value_name = "N", requires = "services",
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub episodes: Option<u64>,
+    /// With --services: lockstep (simulated time, bit-identical) or realtime (wall clock).
+    #[arg(
+        long,
+        default_value = "lockstep",
+        value_name = "lockstep|realtime",
+        requires = "services"
+    )]
+    pub mode: LoopMode,
+    /// With --services: write steps-<N>.safetensors every K trained steps (0: only the final
+    /// checkpoint).
+    #[arg(long, value_name = "K", default_value_t = UNDER_TRAINED_STEPS, requires = "services")]
+    pub checkpoint_every_steps: u64,
+    /// With --services: instance name (default `train-<pid>`).
+    #[arg(long, value_name = "NAME", requires = "services")]
+    pub instance: Option<InstanceName>,
+    /// With --services: iceoryx2 resource prefix of the services (default: iceoryx2's).
+    #[arg(long, value_name = "PREFIX", requires = "services")]
+    pub iox_prefix: Option<String>,
 }
 
 /// Small networks train about 3× faster on one thread than with candle's rayon-parallel matmul
@@ -80,7 +138,10 @@ fn single_threaded_candle() {
 
 /// Runs `ac3 train`.
 pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
-    if args.steps == 0 {
+    if args.services {
+        return train_through_services(args, ctx);
+    }
+    if args.steps == Some(0) {
         return Err(CliError::Usage("--steps must be > 0".into()));
     }
     match (args.env, args.controller) {
@@ -89,11 +150,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             train(args, ctx, "pendulum", envs, &[], Pendulum::new)
         }
         (None, Some(c)) => {
-            let kind = match c {
-                ControllerName::Ac => ControllerKind::Ac,
-                ControllerName::Ac2mpc => ControllerKind::Ac2Mpc,
-                ControllerName::Ac3mpc => ControllerKind::Ac3Mpc,
-            };
+            let kind = c.kind();
             let setup = Setup::load(&ctx.config_dir)?;
             let make =
                 || ControllerEnv::new(&setup, kind).map_err(|e| CliError::Failed(e.to_string()));
@@ -135,6 +192,9 @@ fn train<E: Env>(
     eval_env: impl FnOnce() -> E,
 ) -> Result<(), CliError> {
     single_threaded_candle();
+    let steps = args
+        .steps
+        .expect("clap requires --steps without --services");
     let cfg_path = ctx.config_file("ppo.toml");
     let cfg = ppo_section(ctx, env_name)?;
     let out = args
@@ -173,7 +233,7 @@ fn train<E: Env>(
     };
     let start = trainer.steps_trained();
     let rollout = cfg.rollout_steps() as u64;
-    let target = start + args.steps.div_ceil(rollout) * rollout;
+    let target = start + steps.div_ceil(rollout) * rollout;
     trainer.set_lr_horizon(start, target);
     // Ctrl-C / SIGTERM stop after the current rollout; what was trained is still saved.
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -260,4 +320,235 @@ fn train<E: Env>(
         );
     }
     Ok(())
+}
+
+/// How long `ac3 train --services` waits for the agent to log an episode's return after the
+/// plant's summary (the agent's worker writes it, possibly after an update in realtime).
+const EPISODE_LOG_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// `ac3 train --controller C --services --episodes N`: starts the three services with the
+/// agent in training mode, runs N training episodes (seed of episode k:
+/// `episode_seed(seed, 0, k)`, offset by the steps of a resumed checkpoint), prints each
+/// episode's return as the agent logged it, then stops the services, which makes the agent
+/// write `final.safetensors`, `episodes.csv` and `curve.csv` into `--out`.
+pub fn train_through_services(args: &Args, ctx: &Context) -> Result<(), CliError> {
+    single_threaded_candle();
+    let kind = args
+        .controller
+        .expect("clap requires --controller with --services")
+        .kind();
+    let episodes = args
+        .episodes
+        .expect("clap requires --episodes with --services");
+    let instance = match &args.instance {
+        Some(i) => i.clone(),
+        None => InstanceName::new(&format!("train-{}", std::process::id()))
+            .map_err(|e| CliError::Failed(e.to_string()))?,
+    };
+    let options = ServiceOptions::resolve(&ServiceArgs {
+        config: Some(ctx.config_dir.clone()),
+        instance: Some(instance),
+        mode: Some(args.mode),
+        wait: None,
+        iox_prefix: args.iox_prefix.clone(),
+    })
+    .map_err(runtime_error)?;
+    let setup = options.load_setup().map_err(runtime_error)?;
+    ppo_section(ctx, kind.name())?;
+    let resumed_steps = match &args.resume {
+        Some(path) => {
+            let ckpt = Checkpoint::load(path).map_err(|e| CliError::Usage(e.to_string()))?;
+            if ckpt.env != kind.name() {
+                return Err(CliError::Usage(format!(
+                    "{}: checkpoint is for `{}`, not `{kind}`",
+                    path.display(),
+                    ckpt.env
+                )));
+            }
+            ckpt.steps_trained
+        }
+        None => 0,
+    };
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from(format!("runs/{}-services-seed{}", kind.name(), args.seed))
+    });
+    std::fs::create_dir_all(&out)
+        .map_err(|e| CliError::Failed(format!("{}: cannot create: {e}", out.display())))?;
+    // A previous run's log must not be mistaken for this one's.
+    let log_path = out.join(EPISODES_FILE);
+    let _ = std::fs::remove_file(&log_path);
+    // The linear schedule decays over the most steps N episodes can take (their time limit).
+    let max_steps = (setup.controllers.training.max_duration_s / setup.control_period_s()).ceil();
+    let lr_horizon = resumed_steps + episodes * max_steps as u64;
+    let agent_args: Vec<std::ffi::OsString> = vec![
+        "--train".into(),
+        "--train-out".into(),
+        out.clone().into_os_string(),
+        "--train-seed".into(),
+        args.seed.to_string().into(),
+        "--checkpoint-every-steps".into(),
+        args.checkpoint_every_steps.to_string().into(),
+        "--lr-horizon-steps".into(),
+        lr_horizon.to_string().into(),
+    ];
+    let spec = LaunchSpec {
+        options,
+        scenario: TRAINING_SCENARIO.to_string(),
+        controller: kind,
+        seed: None,
+        checkpoint: args.resume.clone(),
+        bin_dir: launcher::sibling_bin_dir().map_err(runtime_error)?,
+        extra_args: [Vec::new(), Vec::new(), agent_args],
+    };
+    let t0 = std::time::Instant::now();
+    let mut session = Session::start(&spec, &setup).map_err(runtime_error)?;
+    let mut returns = Vec::with_capacity(episodes as usize);
+    let mut interrupted = false;
+    for k in 0..episodes {
+        let seed = episode_seed(args.seed, 0, resumed_steps.wrapping_add(k));
+        let summary = match session.run_episode(TRAINING_SCENARIO, Some(seed)) {
+            Ok(summary) => summary,
+            Err(e) => {
+                session.abort();
+                return Err(runtime_error(e));
+            }
+        };
+        let logged = match wait_for_episode_log(&log_path, summary.episode_id) {
+            Ok(logged) => logged,
+            Err(e) => {
+                session.abort();
+                return Err(e);
+            }
+        };
+        returns.push(logged.episode_return);
+        println!(
+            "episode {}/{episodes}  seed {seed:#018x}  steps {}  return {:.4}  rms {:.4} m/s  {}",
+            k + 1,
+            logged.length,
+            logged.episode_return,
+            summary.rms_speed_error_mps,
+            status_name(&summary)
+        );
+        if matches!(RunStatus::try_from(summary.status), Ok(RunStatus::Stopped)) {
+            interrupted = true;
+            break;
+        }
+    }
+    session.shutdown().map_err(runtime_error)?;
+    let ckpt_path = out.join(FINAL_CHECKPOINT);
+    let ckpt = Checkpoint::load(&ckpt_path)
+        .map_err(|e| CliError::Failed(format!("the agent left no usable final checkpoint: {e}")))?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let trained = ckpt.steps_trained - resumed_steps;
+    let quarter = returns.len().div_ceil(4).max(1);
+    let mean = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
+    let first = mean(&returns[..quarter.min(returns.len())]);
+    let last = mean(&returns[returns.len().saturating_sub(quarter)..]);
+    eprintln!(
+        "trained {trained} steps ({} total) in {} episodes through the services in {seconds:.1} s ({:.0} steps/s); mean return of the first {quarter} episodes {first:.4}, of the last {quarter} {last:.4}; checkpoint {}",
+        ckpt.steps_trained,
+        returns.len(),
+        trained as f64 / seconds.max(1e-9),
+        ckpt_path.display()
+    );
+    if interrupted {
+        return Err(CliError::Failed(format!(
+            "interrupted after {} episodes; checkpoint saved to {} (continue with --resume)",
+            returns.len(),
+            ckpt_path.display()
+        )));
+    }
+    if args.json {
+        let num = |x: f64| serde_json::to_string(&x).unwrap_or_else(|_| "null".into());
+        println!(
+            "{{\"controller\": \"{kind}\", \"mode\": \"{}\", \"episodes\": {}, \"steps\": {}, \"seed\": {}, \"first_mean_return\": {}, \"last_mean_return\": {}, \"steps_per_s\": {}}}",
+            args.mode.as_str(),
+            returns.len(),
+            ckpt.steps_trained,
+            args.seed,
+            num(first),
+            num(last),
+            num(trained as f64 / seconds.max(1e-9))
+        );
+    }
+    Ok(())
+}
+
+/// One row of the agent's `episodes.csv`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoggedEpisode {
+    /// Steps trained when the episode ended.
+    pub steps: u64,
+    /// Undiscounted raw return.
+    pub episode_return: f64,
+    /// Steps of the episode.
+    pub length: u32,
+    /// Episode id of the Reset.
+    pub episode_id: u64,
+}
+
+/// Parses the agent's `episodes.csv` (`EPISODES_HEADER`).
+pub fn parse_episode_log(text: &str) -> Result<Vec<LoggedEpisode>, String> {
+    let mut lines = text.lines();
+    if lines.next() != Some(EPISODES_HEADER) {
+        return Err(format!("expected the header `{EPISODES_HEADER}`"));
+    }
+    lines
+        .enumerate()
+        .map(|(i, line)| {
+            let f: Vec<&str> = line.split(',').collect();
+            let bad = || format!("line {}: `{line}`", i + 2);
+            if f.len() != 5 {
+                return Err(bad());
+            }
+            Ok(LoggedEpisode {
+                steps: f[0].parse().map_err(|_| bad())?,
+                episode_return: f[2].parse().map_err(|_| bad())?,
+                length: f[3].parse().map_err(|_| bad())?,
+                episode_id: f[4].parse().map_err(|_| bad())?,
+            })
+        })
+        .collect()
+}
+
+/// Waits until the agent has logged episode `episode_id`.
+fn wait_for_episode_log(
+    path: &std::path::Path,
+    episode_id: u64,
+) -> Result<LoggedEpisode, CliError> {
+    let deadline = std::time::Instant::now() + EPISODE_LOG_TIMEOUT;
+    loop {
+        if let Ok(text) = std::fs::read_to_string(path) {
+            let rows = parse_episode_log(&text)
+                .map_err(|e| CliError::Failed(format!("{}: {e}", path.display())))?;
+            if let Some(row) = rows.iter().find(|r| r.episode_id == episode_id) {
+                return Ok(*row);
+            }
+        }
+        if std::time::Instant::now() >= deadline {
+            return Err(CliError::Failed(format!(
+                "{}: the agent logged no return for episode {episode_id} within {:?}",
+                path.display(),
+                EPISODE_LOG_TIMEOUT
+            )));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+fn status_name(summary: &RunSummary) -> &'static str {
+    match RunStatus::try_from(summary.status) {
+        Ok(RunStatus::Completed) => "completed",
+        Ok(RunStatus::Stopped) => "stopped",
+        Ok(RunStatus::SafeStop) => "safe stop",
+        _ => "unknown status",
+    }
+}
+
+fn runtime_error(e: RuntimeError) -> CliError {
+    match e {
+        RuntimeError::Config(c) => CliError::Config(c),
+        RuntimeError::Usage(m) => CliError::Usage(m),
+        other => CliError::Failed(other.to_string()),
+    }
 }

@@ -3,13 +3,14 @@
 //! commands of `MpcPlan[i−1]`, then acts and publishes `AgentAction[i]`, the same calls in the
 //! same order as the in-process loop.
 //!
-//! Inference only: training through the services (transitions from the live loop, PPO updates
-//! on a background thread, weight swaps at update boundaries) is not built; `--train` fails
-//! loudly.
+//! With `--train` the policy learns from the live loop instead ([`super::agent_training`]):
+//! PPO's sampler acts, every transition is recorded, updates run on a background thread and
+//! the new weights are swapped in at update boundaries.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::control::command::CommandParts;
 use crate::control::observation::Measurement;
 use crate::control::{AgentStage, Observer, Setup};
 use crate::ipc::messages::INPUT_ACCEL;
@@ -18,10 +19,12 @@ use crate::ipc::{
 };
 use crate::rl::checkpoint::Checkpoint;
 
+use super::agent_training::{Learner, TrainingOptions};
 use super::error::RuntimeError;
 use super::service::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
+use super::settings::LoopMode;
 use super::signal::{stop_flag, stop_requested};
 use super::systemd;
 
@@ -30,23 +33,30 @@ use super::systemd;
 pub struct AgentOptions {
     /// The policy checkpoint (required for the learnt controllers).
     pub checkpoint: Option<PathBuf>,
-    /// Training mode (not built: refused).
+    /// Training mode: learn from the live loop (`checkpoint`, if given, is continued).
     pub train: bool,
+    /// Options of training mode.
+    pub training: TrainingOptions,
 }
 
-/// Runs the agent service until SIGINT/SIGTERM.
+/// Runs the agent service until SIGINT/SIGTERM. In training mode the final checkpoint and
+/// the logs are written on the way out, also when the loop ends with an error.
 pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), RuntimeError> {
-    if agent.train {
-        return Err(RuntimeError::Unimplemented(
-            "ac3-agent --train (PPO training through the services)",
-        ));
-    }
     let stop = stop_flag()?;
     let setup = opts.load_setup()?;
     let checkpoint = match &agent.checkpoint {
         Some(path) => Some(load_checkpoint(path)?),
         None => None,
     };
+    let training = agent.train.then(|| TrainingSetup {
+        mode: opts.mode,
+        options: agent.training.clone(),
+        out_dir: agent
+            .training
+            .out_dir
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("runs").join(opts.instance.as_str())),
+    });
     let node = opts.open_node("ac3-agent")?;
     let ports = AgentPorts {
         states: node.subscriber(opts.wait)?,
@@ -58,20 +68,67 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
     let mut agent_loop = AgentLoop {
         active: None,
         predicted: [0.0; MPC_HORIZON],
+        training,
+        learner: None,
     };
     systemd::watchdog();
     systemd::service_ready(
         "ac3-agent",
         &format!("waiting for plant states on ac3/{}", opts.instance),
     )?;
+    let served = serve(
+        &mut agent_loop,
+        &ports,
+        &setup,
+        checkpoint.as_ref(),
+        agent,
+        stop,
+    );
+    systemd::notify_or_warn("ac3-agent", "STOPPING", systemd::notify_stopping());
+    let saved = match agent_loop.learner.take() {
+        Some(learner) => {
+            let out_dir = learner.out_dir().to_path_buf();
+            learner.shutdown().map(|s| {
+                eprintln!(
+                    "ac3-agent: trained {} steps ({} episodes, {} updates, {} rollouts dropped); checkpoint {}",
+                    s.steps_trained,
+                    s.episodes,
+                    s.updates,
+                    s.dropped_rollouts,
+                    out_dir.join(super::agent_training::FINAL_CHECKPOINT).display()
+                );
+            })
+        }
+        None => Ok(()),
+    };
+    served.and(saved)
+}
+
+/// The service loop: one plant state at a time, after the episode-control messages.
+fn serve(
+    agent_loop: &mut AgentLoop,
+    ports: &AgentPorts,
+    setup: &Setup,
+    checkpoint: Option<&Checkpoint>,
+    agent: &AgentOptions,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<(), RuntimeError> {
     while !stop_requested(stop) {
         let state = wait_or_stop(&ports.states, Instant::now() + STOP_POLL, stop)?;
-        agent_loop.handle_control(&ports, &setup, checkpoint.as_ref(), agent)?;
+        // An episode's last state is taken before the control messages that may follow it
+        // (the launcher's Stop, the next Reset), so training sees every episode end.
+        let state = match state {
+            Some(s) if s.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0 => {
+                agent_loop.step(ports, &s)?;
+                None
+            }
+            other => other,
+        };
+        agent_loop.handle_control(ports, setup, checkpoint, agent)?;
         if let Some(state) = state {
-            agent_loop.step(&ports, &state)?;
+            agent_loop.step(ports, &state)?;
         }
     }
-    systemd::notify_or_warn("ac3-agent", "STOPPING", systemd::notify_stopping());
     Ok(())
 }
 
@@ -128,7 +185,8 @@ struct AgentPorts {
 
 struct Active {
     spec: EpisodeSpec,
-    stage: AgentStage,
+    /// The frozen policy (inference), or `None` when the learner acts.
+    stage: Option<AgentStage>,
     /// Step i − 1 awaiting its record: (seq, measurement).
     pending: Option<(u64, Measurement)>,
 }
@@ -136,6 +194,17 @@ struct Active {
 struct AgentLoop {
     active: Option<Active>,
     predicted: [f64; MPC_HORIZON],
+    /// Training mode: how to build the learner (at the first Reset, which names the
+    /// controller).
+    training: Option<TrainingSetup>,
+    learner: Option<Learner>,
+}
+
+/// What training mode needs to build its learner.
+struct TrainingSetup {
+    mode: LoopMode,
+    options: TrainingOptions,
+    out_dir: PathBuf,
 }
 
 impl AgentLoop {
@@ -150,7 +219,20 @@ impl AgentLoop {
             match event {
                 ControlEvent::Reset(spec) => {
                     if !spec.controller.uses_agent() {
+                        if let Some(learner) = self.learner.as_mut() {
+                            learner.abandon_episode();
+                        }
                         self.active = None;
+                        return Ok(());
+                    }
+                    if self.training.is_some() {
+                        self.begin_training(setup, &spec, checkpoint, agent)?;
+                        self.predicted = [0.0; MPC_HORIZON];
+                        self.active = Some(Active {
+                            spec,
+                            stage: None,
+                            pending: None,
+                        });
                         return Ok(());
                     }
                     let (Some(checkpoint), Some(path)) = (checkpoint, agent.checkpoint.as_ref())
@@ -167,7 +249,7 @@ impl AgentLoop {
                     self.predicted = [0.0; MPC_HORIZON];
                     self.active = Some(Active {
                         spec,
-                        stage,
+                        stage: Some(stage),
                         pending: None,
                     });
                 }
@@ -177,6 +259,9 @@ impl AgentLoop {
                         .as_ref()
                         .is_some_and(|a| a.spec.episode_id == episode_id)
                     {
+                        if let Some(learner) = self.learner.as_mut() {
+                            learner.abandon_episode();
+                        }
                         self.active = None;
                     }
                 }
@@ -186,14 +271,51 @@ impl AgentLoop {
         })
     }
 
+    /// Training mode at a Reset: the learner of the episode's controller (built at the first
+    /// one, from `--checkpoint` when given), at an update boundary.
+    fn begin_training(
+        &mut self,
+        setup: &Setup,
+        spec: &EpisodeSpec,
+        checkpoint: Option<&Checkpoint>,
+        agent: &AgentOptions,
+    ) -> Result<(), RuntimeError> {
+        let training = self.training.as_ref().expect("training mode");
+        match &mut self.learner {
+            Some(learner) if learner.kind() != spec.controller => {
+                Err(RuntimeError::Usage(format!(
+                    "this agent trains {}; episode {} asks for {}",
+                    learner.kind(),
+                    spec.episode_id,
+                    spec.controller
+                )))
+            }
+            Some(learner) => learner.begin_episode(spec.episode_id),
+            None => {
+                let resume = checkpoint.zip(agent.checkpoint.as_deref());
+                let mut learner = Learner::new(
+                    setup,
+                    spec.controller,
+                    training.mode,
+                    &training.options,
+                    &training.out_dir,
+                    resume,
+                )?;
+                learner.begin_episode(spec.episode_id)?;
+                self.learner = Some(learner);
+                Ok(())
+            }
+        }
+    }
+
     fn step(&mut self, ports: &AgentPorts, state: &PlantState) -> Result<(), RuntimeError> {
         let received_ns = state.hop.receive_ns;
         let Some(active) = self.active.as_mut() else {
             return Ok(());
         };
-        if state.episode_id != active.spec.episode_id
-            || state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0
-        {
+        let ended = state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0;
+        // A frozen policy has nothing to do with the last state; the learner scores it.
+        if state.episode_id != active.spec.episode_id || (ended && active.stage.is_some()) {
             return Ok(());
         }
         // Step i − 1: the plan and the command were published before the plant could step,
@@ -207,22 +329,44 @@ impl AgentLoop {
             }
         }
         let command = ports.commands.try_receive_latest()?;
-        if let Some((seq, m)) = active.pending.take() {
-            match command {
-                Some(c) if c.episode_id == active.spec.episode_id && c.seq == seq => {
-                    active.stage.record(&m, c.a_mpc_mps2, c.a_rl_mps2);
-                }
-                // Realtime: the command of the previous step was not seen; record it as an
-                // MPC-only step with no MPC command known.
-                _ => active.stage.record(&m, 0.0, 0.0),
-            }
-        }
         let m = Measurement {
             speed_mps: state.measured_speed_mps,
             ref_speed_mps: state.ref_speed_mps,
             accel_mps2: state.accel_mps2,
         };
-        let out = active.stage.act(&m, &self.predicted);
+        let out = match active.stage.as_mut() {
+            Some(stage) => {
+                if let Some((seq, previous)) = active.pending.take() {
+                    match command {
+                        Some(c) if c.episode_id == active.spec.episode_id && c.seq == seq => {
+                            stage.record(&previous, c.a_mpc_mps2, c.a_rl_mps2);
+                        }
+                        // Realtime: the command of the previous step was not seen; record it
+                        // as an MPC-only step with no MPC command known.
+                        _ => stage.record(&previous, 0.0, 0.0),
+                    }
+                }
+                stage.act(&m, &self.predicted)
+            }
+            None => {
+                let learner = self
+                    .learner
+                    .as_mut()
+                    .expect("a training episode has a learner");
+                let applied = match (active.pending.take(), command) {
+                    (Some((seq, _)), Some(c))
+                        if c.episode_id == active.spec.episode_id && c.seq == seq =>
+                    {
+                        Some(applied_parts(&c))
+                    }
+                    _ => None,
+                };
+                match learner.on_state(&m, applied, &self.predicted, ended)? {
+                    Some(out) => out,
+                    None => return Ok(()),
+                }
+            }
+        };
         let mut action = AgentAction {
             seq: state.seq,
             episode_id: state.episode_id,
@@ -237,5 +381,16 @@ impl AgentLoop {
         ports.actions.send(&mut action)?;
         active.pending = Some((state.seq, m));
         Ok(())
+    }
+}
+
+/// The command the plant applied, as the control step composed it.
+fn applied_parts(c: &Command) -> CommandParts {
+    CommandParts {
+        throttle_brake: c.throttle_brake,
+        steering_rate_radps: c.steer_rate_radps,
+        a_mpc: c.a_mpc_mps2,
+        a_rl: c.a_rl_mps2,
+        saturated: c.flags & Command::FLAG_SATURATED != 0,
     }
 }

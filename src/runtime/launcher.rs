@@ -178,12 +178,7 @@ impl<'a> Session<'a> {
     ) -> Result<RunSummary, RuntimeError> {
         let setup = self.setup;
         let opts = &self.spec.options;
-        let scenario = setup.scenarios.get(scenario_name).ok_or_else(|| {
-            RuntimeError::Usage(format!(
-                "unknown scenario `{scenario_name}`; known: {}",
-                setup.scenarios.names().join(", ")
-            ))
-        })?;
+        let scenario = super::service::scenario_named(setup, scenario_name, seed.unwrap_or(0))?;
         let seed = seed.unwrap_or(scenario.spec.seed);
         self.episode_id += 1;
         let episode_id = self.episode_id;

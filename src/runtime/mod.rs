@@ -10,10 +10,13 @@
 //! - [`service`]: what every service shares: options, node, episode control, stop flag.
 //! - [`latency`]: pre-sized per-stage latency histograms from the hop stamps.
 //! - [`plant_loop`], [`mpc_loop`], [`agent_loop`]: the three loops.
+//! - [`agent_training`]: the agent's training mode (rollouts from the live loop, PPO updates
+//!   on a background thread).
 //! - [`systemd`]: READY / STOPPING / STATUS and the watchdog keep-alive (`sd_notify`).
 //! - [`launcher`]: starts the three as child processes and runs one episode (`ac3 run`).
 
 pub mod agent_loop;
+pub mod agent_training;
 pub mod error;
 pub mod latency;
 pub mod launcher;

@@ -174,19 +174,40 @@ pub fn decode_control(msg: &EpisodeControl) -> Option<ControlEvent> {
 
 /// The scenario of a Reset with its seed applied, or a usage error naming the known ones.
 pub fn scenario_for(setup: &Setup, spec: &EpisodeSpec) -> Result<Scenario, RuntimeError> {
-    let mut scenario = setup
-        .scenarios
-        .get(&spec.scenario)
-        .ok_or_else(|| {
-            RuntimeError::Usage(format!(
-                "unknown scenario `{}`; known: {}",
-                spec.scenario,
-                setup.scenarios.names().join(", ")
-            ))
-        })?
-        .clone();
+    let mut scenario = scenario_named(setup, &spec.scenario, spec.seed)?;
     scenario.spec.seed = spec.seed;
     Ok(scenario)
+}
+
+/// The reserved scenario name of training episodes: `controllers.toml` `[training]` (terrain,
+/// course, time limit) with a random smooth reference drawn from the episode's seed, the
+/// episodes the in-process trainer uses.
+pub const TRAINING_SCENARIO: &str = "training";
+
+/// A scenario of `scenarios.toml`, or the training episode of `seed` for
+/// [`TRAINING_SCENARIO`]; a usage error naming the known ones otherwise.
+pub fn scenario_named(setup: &Setup, name: &str, seed: u64) -> Result<Scenario, RuntimeError> {
+    if name == TRAINING_SCENARIO {
+        let t = &setup.controllers.training;
+        return Ok(Scenario {
+            spec: crate::eval::scenario::ScenarioSpec {
+                name: TRAINING_SCENARIO.to_string(),
+                terrain: t.terrain.clone(),
+                reference: "random_smooth".to_string(),
+                course_length_m: t.course_length_m,
+                max_duration_s: t.max_duration_s,
+                checkpoint: crate::eval::scenario::CheckpointStage::Final,
+                seed,
+            },
+            profile: crate::reference::SpeedProfile::random_smooth(seed, &t.profile),
+        });
+    }
+    setup.scenarios.get(name).cloned().ok_or_else(|| {
+        RuntimeError::Usage(format!(
+            "unknown scenario `{name}`; known: {}, {TRAINING_SCENARIO}",
+            setup.scenarios.names().join(", ")
+        ))
+    })
 }
 
 /// Waits for a message until `deadline`, in slices of [`STOP_POLL`] so that a stop request is

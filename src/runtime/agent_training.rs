@@ -1,0 +1,812 @@
+//! Training through the live loop (`ac3-agent --train`): the agent acts with PPO's sampler on
+//! the states the plant publishes, records every transition into a pre-sized rollout buffer,
+//! and a background thread runs the PPO update when the buffer is full.
+//!
+//! The step path ([`Learner::on_state`]) observes, normalises, samples and stores into buffers
+//! sized at construction; it never allocates, never writes a file and never runs candle. The
+//! reward is `control::command::reward`, the function the in-process training env scores with,
+//! applied to the command the plant actually received (`Command[i]`) and the state it led to.
+//! Rewards are scaled, truncated episodes bootstrapped and advantages computed exactly as in
+//! `rl::trainer` (same [`RolloutBuffer`], [`RewardNormalizer`], GAE, [`Ppo::update`], same
+//! `configs/ppo.toml` section as `ac3 train --controller`), with one instance
+//! (`n_envs × n_steps` transitions per rollout).
+//!
+//! Two buffers alternate: when one is full it goes to the worker thread with the job, the
+//! agent goes on filling the other. The worker updates the candle model, copies the weights
+//! into a fresh plain [`PolicyNet`] and sends it back; the agent swaps it in at the next update
+//! boundary (the start of an episode or the end of a rollout), so a rollout is collected by one
+//! policy at a time, as in-process. The worker also owns every file: periodic checkpoints,
+//! the final checkpoint, `episodes.csv` and `curve.csv`, all written atomically.
+//!
+//! **lockstep vs realtime.** In realtime the loop never waits for the worker: an update that
+//! is not done at a boundary is picked up at a later one, and a rollout that fills up while
+//! the previous update is still running is dropped (counted). In lockstep the agent waits at
+//! the buffer boundary for the update it just handed over and swaps the weights at once, so
+//! the swap point, and with it every later action, depends only on the seed: training runs are
+//! bit-identical, at the price of pausing the (simulated-time) loop for the update. The pause
+//! must stay below `fallback.lockstep_timeout_ms` (updates of the shipped networks take well
+//! under a second).
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError, sync_channel};
+use std::thread::JoinHandle;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::control::agent_stage::AgentOutput;
+use crate::control::command::{self, CommandParts};
+use crate::control::env::spaces;
+use crate::control::observation::{Measurement, Observer};
+use crate::control::settings::ControllerSettings;
+use crate::control::{ControllerKind, Setup};
+use crate::rl::checkpoint::{Checkpoint, write_atomic};
+use crate::rl::config::{LrSchedule, PpoFile, TrainConfig};
+use crate::rl::env::Space;
+use crate::rl::inference::PolicyNet;
+use crate::rl::normalizer::{ObsNormalizer, RewardNormalizer, RunningMeanStd};
+use crate::rl::policy::ActorCritic;
+use crate::rl::ppo::Ppo;
+use crate::rl::rollout::{RolloutBuffer, bootstrapped_reward};
+use crate::rl::trainer::{EpisodeRecord, RECENT_EPISODES};
+
+use super::error::RuntimeError;
+use super::settings::LoopMode;
+
+/// The checkpoint written on shutdown (the name `ac3 train` and `ac3 eval` use).
+pub const FINAL_CHECKPOINT: &str = "final.safetensors";
+/// One row per finished training episode.
+pub const EPISODES_FILE: &str = "episodes.csv";
+/// Mean return of the last [`RECENT_EPISODES`] episodes after every update.
+pub const CURVE_FILE: &str = "curve.csv";
+/// Header of [`EPISODES_FILE`]: `ac3 train`'s columns, then the episode id of the Reset.
+pub const EPISODES_HEADER: &str = "steps,instance,episode_return,length,episode_id";
+
+/// Jobs and reports in flight between the agent and its worker at most: one update, its
+/// retired policy, one checkpoint and the episode records of the episodes ended meanwhile.
+const QUEUE_CAPACITY: usize = 256;
+
+/// The training options of `ac3-agent`.
+#[derive(Debug, Clone, Default)]
+pub struct TrainingOptions {
+    /// Where checkpoints and logs go (default `runs/<instance>`).
+    pub out_dir: Option<PathBuf>,
+    /// Write `steps-<N>.safetensors` every this many trained steps (0: only on shutdown).
+    pub checkpoint_every_steps: u64,
+    /// Seed of the initial weights, the action noise and the minibatch shuffling.
+    pub seed: u64,
+    /// Total steps the linear learning-rate schedule decays over. `None`: the configured
+    /// `learning_rate` throughout (the agent does not know how long it will be trained).
+    pub lr_horizon_steps: Option<u64>,
+}
+
+/// The normalisers as of one step, for a checkpoint (copied into recycled storage, so taking
+/// one does not allocate).
+#[derive(Debug)]
+struct Snapshot {
+    obs_norm: ObsNormalizer,
+    ret_norm: Option<RunningMeanStd>,
+    steps_trained: u64,
+}
+
+/// Where a checkpoint goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum CheckpointKind {
+    Periodic,
+    Final,
+}
+
+/// Agent → worker.
+enum Job {
+    /// A full rollout (GAE done) collected up to `steps_trained`.
+    Update {
+        buffer: RolloutBuffer,
+        steps_trained: u64,
+    },
+    /// An episode ended.
+    Episode {
+        record: EpisodeRecord,
+        episode_id: u64,
+    },
+    /// Write a checkpoint with these normalisers and the model's current weights.
+    Checkpoint {
+        snapshot: Snapshot,
+        kind: CheckpointKind,
+    },
+    /// A policy swapped out: dropped here, off the step path.
+    Retire(PolicyNet),
+}
+
+/// Worker → agent.
+enum Report {
+    Updated {
+        net: PolicyNet,
+        buffer: RolloutBuffer,
+    },
+    Saved(Snapshot),
+    Failed(String),
+}
+
+/// What the learner reports at the end of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LearnerStats {
+    /// Transitions recorded (resumed ones included).
+    pub steps_trained: u64,
+    /// PPO updates whose weights were swapped in.
+    pub updates: u64,
+    /// Rollouts dropped because the previous update was still running (realtime only).
+    pub dropped_rollouts: u64,
+    /// Episodes ended.
+    pub episodes: u64,
+}
+
+/// The training agent: sampler, normalisers, rollout buffers, and the worker thread.
+pub struct Learner {
+    kind: ControllerKind,
+    settings: ControllerSettings,
+    mode: LoopMode,
+    gamma: f32,
+    gae_lambda: f32,
+    checkpoint_every: u64,
+    observer: Observer,
+    obs_norm: ObsNormalizer,
+    ret_norm: Option<RewardNormalizer>,
+    net: PolicyNet,
+    rng: ChaCha8Rng,
+    filling: RolloutBuffer,
+    /// Slots of `filling` in use.
+    filled: usize,
+    spare: Option<RolloutBuffer>,
+    ready: Option<PolicyNet>,
+    snapshot: Option<Snapshot>,
+    checkpoint_due: bool,
+    raw_obs: Vec<f32>,
+    norm_obs: Vec<f32>,
+    term_obs: Vec<f32>,
+    action: Vec<f32>,
+    /// Step i − 1 awaiting its reward: its measurement and buffer slot.
+    pending: Option<(Measurement, usize)>,
+    episode_id: u64,
+    episode_return: f64,
+    episode_length: u32,
+    stats: LearnerStats,
+    jobs: Option<SyncSender<Job>>,
+    reports: Receiver<Report>,
+    worker: Option<JoinHandle<()>>,
+    out_dir: PathBuf,
+}
+
+impl Learner {
+    /// A learner for controller `kind` with the `[<kind>]` section of `ppo.toml` in the setup's
+    /// config directory, fresh or continuing from `resume` (its layout and network are checked).
+    pub fn new(
+        setup: &Setup,
+        kind: ControllerKind,
+        mode: LoopMode,
+        opts: &TrainingOptions,
+        out_dir: &Path,
+        resume: Option<(&Checkpoint, &Path)>,
+    ) -> Result<Self, RuntimeError> {
+        if !kind.uses_agent() {
+            return Err(RuntimeError::Usage(format!("{kind} has no agent to train")));
+        }
+        let ppo_path = setup.dir.join("ppo.toml");
+        let cfg = PpoFile::load(&ppo_path)?
+            .section(&ppo_path, kind.name())?
+            .clone();
+        let (observation, action) = spaces(kind, &setup.controllers);
+        let (od, ad) = (observation.dim(), action.dim());
+        if let Some((c, path)) = resume {
+            check_resume(c, path, kind, &cfg, &observation, &action)?;
+        }
+        let failed = |e: crate::rl::RlError| RuntimeError::Failed(format!("training: {e}"));
+        let steps0 = resume.map_or(0, |(c, _)| c.steps_trained);
+        // Independent streams: weights init (as `rl::trainer`), action noise, shuffling. A
+        // resumed run draws from streams keyed by the steps already trained.
+        let mut init_rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        rng.set_stream(2 * steps0 + 1);
+        let mut shuffle_rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        shuffle_rng.set_stream(2 * steps0 + 2);
+        let model = ActorCritic::new(od, ad, &cfg.policy, &mut init_rng).map_err(failed)?;
+        let mut ppo = Ppo::new(&model, &cfg).map_err(failed)?;
+        let n = &cfg.normalize;
+        let mut obs_norm = ObsNormalizer::new(od, n.observations, n.clip_obs, n.epsilon);
+        let mut ret_norm = n
+            .rewards
+            .then(|| RewardNormalizer::new(1, cfg.gamma, n.clip_reward, n.epsilon));
+        if let Some((c, path)) = resume {
+            model.load_params(&c.params).map_err(|e| {
+                RuntimeError::Usage(format!("{}: cannot load parameters: {e}", path.display()))
+            })?;
+            ppo.sync_from(&model).map_err(failed)?;
+            if let Some(a) = &c.adam {
+                ppo.adam = a.clone();
+            }
+            obs_norm = c.obs_norm.clone();
+            if let (Some(r), Some(stats)) = (ret_norm.as_mut(), &c.ret_norm) {
+                r.stats = stats.clone();
+            }
+        }
+        let net = model.to_policy_net().map_err(failed)?;
+        std::fs::create_dir_all(out_dir).map_err(|e| {
+            RuntimeError::Failed(format!("{}: cannot create: {e}", out_dir.display()))
+        })?;
+        let buffer = RolloutBuffer::new(cfg.rollout_steps(), 1, od, ad);
+        let snapshot = Snapshot {
+            obs_norm: obs_norm.clone(),
+            ret_norm: ret_norm.as_ref().map(|r| r.stats.clone()),
+            steps_trained: steps0,
+        };
+        let (jobs, job_rx) = sync_channel(QUEUE_CAPACITY);
+        let (report_tx, reports) = sync_channel(QUEUE_CAPACITY);
+        let worker = Worker {
+            meta: CheckpointMeta {
+                env: kind.name().to_string(),
+                observation,
+                action,
+                config_hash: cfg.hash(),
+                seed: opts.seed,
+            },
+            lr_horizon: opts.lr_horizon_steps.map(|h| (steps0, h.max(steps0 + 1))),
+            cfg: cfg.clone(),
+            model,
+            ppo,
+            rng: shuffle_rng,
+            out_dir: out_dir.to_path_buf(),
+            episodes: Vec::new(),
+            recent: VecDeque::with_capacity(RECENT_EPISODES),
+            curve: Vec::new(),
+            reports: report_tx,
+        };
+        let worker = std::thread::Builder::new()
+            .name("ac3-agent-ppo".into())
+            .spawn(move || worker.run(job_rx))
+            .map_err(|e| RuntimeError::Failed(format!("cannot start the training thread: {e}")))?;
+        Ok(Self {
+            kind,
+            settings: setup.controllers.clone(),
+            mode,
+            gamma: cfg.gamma as f32,
+            gae_lambda: cfg.gae_lambda as f32,
+            checkpoint_every: opts.checkpoint_every_steps,
+            observer: Observer::new(kind, &setup.controllers),
+            obs_norm,
+            ret_norm,
+            net,
+            rng,
+            spare: Some(buffer.clone()),
+            filling: buffer,
+            filled: 0,
+            ready: None,
+            snapshot: Some(snapshot),
+            checkpoint_due: false,
+            raw_obs: vec![0.0; od],
+            norm_obs: vec![0.0; od],
+            term_obs: vec![0.0; od],
+            action: vec![0.0; ad],
+            pending: None,
+            episode_id: 0,
+            episode_return: 0.0,
+            episode_length: 0,
+            stats: LearnerStats {
+                steps_trained: steps0,
+                ..Default::default()
+            },
+            jobs: Some(jobs),
+            reports,
+            worker: Some(worker),
+            out_dir: out_dir.to_path_buf(),
+        })
+    }
+
+    /// The controller being trained.
+    pub fn kind(&self) -> ControllerKind {
+        self.kind
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> LearnerStats {
+        self.stats
+    }
+
+    /// Where the files go.
+    pub fn out_dir(&self) -> &Path {
+        &self.out_dir
+    }
+
+    /// A Reset of episode `episode_id`: an update boundary. An episode still open (its
+    /// terminal state never arrived) is closed first.
+    pub fn begin_episode(&mut self, episode_id: u64) -> Result<(), RuntimeError> {
+        self.abandon_episode();
+        self.observer.reset();
+        self.episode_id = episode_id;
+        self.episode_return = 0.0;
+        self.episode_length = 0;
+        self.poll_reports(false)?;
+        self.swap_if_ready();
+        Ok(())
+    }
+
+    /// The episode ended without a terminal state (a Stop, a Reset, a restart): the pending
+    /// transition is closed as a time-limit truncation of its own state, r = γ·V(s), so GAE
+    /// does not run into the next episode. The episode is not logged (it did not finish).
+    pub fn abandon_episode(&mut self) {
+        if let Some((_, slot)) = self.pending.take() {
+            let v = self.filling.values[slot];
+            self.filling.rewards[slot] = bootstrapped_reward(0.0, true, self.gamma, v);
+            self.filling.dones[slot] = true;
+            if let Some(rn) = self.ret_norm.as_mut() {
+                rn.returns[0] = 0.0;
+            }
+        }
+        self.episode_length = 0;
+        self.episode_return = 0.0;
+    }
+
+    /// State i of the current episode arrived: `m` its measurement, `applied` the command the
+    /// plant applied at step i − 1 (`None` when it was not seen: an MPC-only step with no
+    /// MPC command known, as the inference path records it), `predicted` û_mpc of
+    /// `MpcPlan[i−1]`, `terminal` whether the episode ended with this state.
+    ///
+    /// Completes transition i − 1 (reward, done), hands a full rollout to the worker, and
+    /// for a non-terminal state samples the action of step i. No allocation, no I/O.
+    pub fn on_state(
+        &mut self,
+        m: &Measurement,
+        applied: Option<CommandParts>,
+        predicted: &[f64],
+        terminal: bool,
+    ) -> Result<Option<AgentOutput>, RuntimeError> {
+        let mut completed = false;
+        if let Some((previous, slot)) = self.pending.take() {
+            let parts = applied.unwrap_or_default();
+            self.observer.record(&previous, parts.a_mpc, parts.a_rl);
+            let reward = command::reward(self.kind, &self.settings, m, &parts, &self.observer);
+            let raw = reward as f32;
+            self.episode_return += f64::from(raw);
+            self.episode_length += 1;
+            self.stats.steps_trained += 1;
+            if let Some(rn) = self.ret_norm.as_mut() {
+                rn.update(&[raw], &[terminal]);
+            }
+            let scaled = self.ret_norm.as_ref().map_or(raw, |rn| rn.scale(raw));
+            // Every episode end is a truncation (the task has no terminal state), as in the
+            // training env: bootstrap with the critic's value of the terminal observation.
+            let terminal_value = if terminal {
+                self.observer.observe(m, predicted, &mut self.raw_obs);
+                self.obs_norm.normalize(&self.raw_obs, &mut self.term_obs);
+                self.net.value(&self.term_obs)
+            } else {
+                0.0
+            };
+            self.filling.rewards[slot] =
+                bootstrapped_reward(scaled, terminal, self.gamma, terminal_value);
+            self.filling.dones[slot] = terminal;
+            completed = true;
+            if self.checkpoint_every > 0 && self.stats.steps_trained % self.checkpoint_every == 0 {
+                self.checkpoint_due = true;
+            }
+        }
+        if terminal {
+            if completed {
+                self.finish_episode()?;
+                if self.filling.is_full() {
+                    self.end_rollout(0.0)?;
+                }
+            }
+            self.request_due_checkpoint()?;
+            return Ok(None);
+        }
+        self.observer.observe(m, predicted, &mut self.raw_obs);
+        self.obs_norm.update(&self.raw_obs);
+        self.obs_norm.normalize(&self.raw_obs, &mut self.norm_obs);
+        if self.filling.is_full() {
+            let last_value = self.net.value(&self.norm_obs);
+            self.end_rollout(last_value)?;
+        }
+        self.request_due_checkpoint()?;
+        let slot = self.filled;
+        self.filled += 1;
+        let (obs, actions, logps, values, rewards, dones) = self.filling.next_slot();
+        obs.copy_from_slice(&self.norm_obs);
+        logps[0] = self.net.sample(&self.norm_obs, &mut self.rng, actions);
+        values[0] = self.net.value(&self.norm_obs);
+        rewards[0] = 0.0;
+        dones[0] = false;
+        self.action.copy_from_slice(actions);
+        self.pending = Some((*m, slot));
+        Ok(Some(AgentOutput::from_raw(
+            self.kind,
+            &self.settings,
+            self.observer.last_action(),
+            self.action[0],
+        )))
+    }
+
+    /// Writes the final checkpoint and the logs (after any update still running), stops the
+    /// worker and waits for it. The partly filled rollout is discarded.
+    pub fn shutdown(mut self) -> Result<LearnerStats, RuntimeError> {
+        self.abandon_episode();
+        let result = self.final_checkpoint();
+        // Closing the queue ends the worker after the jobs already queued.
+        self.jobs = None;
+        let joined = match self.worker.take() {
+            Some(handle) => handle
+                .join()
+                .map_err(|_| RuntimeError::Failed("the training thread panicked".into())),
+            None => Ok(()),
+        };
+        while let Ok(report) = self.reports.try_recv() {
+            if let Report::Failed(e) = report {
+                return Err(RuntimeError::Failed(e));
+            }
+        }
+        result.and(joined).map(|()| self.stats)
+    }
+
+    fn final_checkpoint(&mut self) -> Result<(), RuntimeError> {
+        while self.snapshot.is_none() {
+            self.poll_reports(true)?;
+        }
+        let snapshot = self.take_snapshot();
+        self.send(Job::Checkpoint {
+            snapshot,
+            kind: CheckpointKind::Final,
+        })
+    }
+
+    fn finish_episode(&mut self) -> Result<(), RuntimeError> {
+        self.stats.episodes += 1;
+        let record = EpisodeRecord {
+            steps: self.stats.steps_trained,
+            instance: 0,
+            episode_return: self.episode_return,
+            length: self.episode_length,
+        };
+        self.episode_return = 0.0;
+        self.episode_length = 0;
+        self.send(Job::Episode {
+            record,
+            episode_id: self.episode_id,
+        })
+    }
+
+    /// The buffer is full: GAE with the critic's value of the next observation, then the
+    /// buffer goes to the worker and the spare one is filled next.
+    fn end_rollout(&mut self, last_value: f32) -> Result<(), RuntimeError> {
+        self.filling
+            .compute_gae(&[last_value], self.gamma, self.gae_lambda);
+        self.poll_reports(false)?;
+        self.swap_if_ready();
+        let Some(spare) = self.spare.take() else {
+            // realtime: the previous update is still running; this rollout is lost.
+            self.stats.dropped_rollouts += 1;
+            self.filling.clear();
+            self.filled = 0;
+            return Ok(());
+        };
+        let full = std::mem::replace(&mut self.filling, spare);
+        self.filling.clear();
+        self.filled = 0;
+        self.send(Job::Update {
+            buffer: full,
+            steps_trained: self.stats.steps_trained,
+        })?;
+        if self.mode == LoopMode::Lockstep {
+            // Deterministic swap point: wait for this update and use it from the next action.
+            while self.ready.is_none() {
+                self.poll_reports(true)?;
+            }
+            self.swap_if_ready();
+        }
+        Ok(())
+    }
+
+    fn swap_if_ready(&mut self) {
+        if let Some(net) = self.ready.take() {
+            let old = std::mem::replace(&mut self.net, net);
+            self.stats.updates += 1;
+            // Dropping the old policy frees memory: leave that to the worker. A full queue
+            // (impossible with one update in flight) would only mean freeing it here.
+            let _ = self.send(Job::Retire(old));
+        }
+    }
+
+    fn request_due_checkpoint(&mut self) -> Result<(), RuntimeError> {
+        if !self.checkpoint_due {
+            return Ok(());
+        }
+        if self.snapshot.is_none() {
+            // The previous checkpoint is still being written.
+            if self.mode == LoopMode::Realtime {
+                self.poll_reports(false)?;
+            } else {
+                while self.snapshot.is_none() {
+                    self.poll_reports(true)?;
+                }
+            }
+        }
+        if self.snapshot.is_some() {
+            self.checkpoint_due = false;
+            let snapshot = self.take_snapshot();
+            self.send(Job::Checkpoint {
+                snapshot,
+                kind: CheckpointKind::Periodic,
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Copies the normalisers into the recycled snapshot (no allocation).
+    fn take_snapshot(&mut self) -> Snapshot {
+        let mut s = self.snapshot.take().expect("caller checked");
+        copy_stats(&mut s.obs_norm.stats, &self.obs_norm.stats);
+        if let (Some(dst), Some(src)) = (s.ret_norm.as_mut(), self.ret_norm.as_ref()) {
+            copy_stats(dst, &src.stats);
+        }
+        s.steps_trained = self.stats.steps_trained;
+        s
+    }
+
+    fn send(&mut self, job: Job) -> Result<(), RuntimeError> {
+        let Some(jobs) = &self.jobs else {
+            return Err(RuntimeError::Failed(
+                "the training thread is stopped".into(),
+            ));
+        };
+        match jobs.try_send(job) {
+            Ok(()) => Ok(()),
+            Err(TrySendError::Full(_)) => Err(RuntimeError::Failed(format!(
+                "the training thread is {QUEUE_CAPACITY} jobs behind"
+            ))),
+            Err(TrySendError::Disconnected(_)) => self.worker_gone(),
+        }
+    }
+
+    /// Takes the worker's reports; `block`: wait for at least one.
+    fn poll_reports(&mut self, block: bool) -> Result<(), RuntimeError> {
+        let mut first = block;
+        loop {
+            let report = if first {
+                first = false;
+                match self.reports.recv() {
+                    Ok(r) => r,
+                    Err(_) => return self.worker_gone(),
+                }
+            } else {
+                match self.reports.try_recv() {
+                    Ok(r) => r,
+                    Err(TryRecvError::Empty) => return Ok(()),
+                    Err(TryRecvError::Disconnected) => return self.worker_gone(),
+                }
+            };
+            match report {
+                Report::Updated { net, buffer } => {
+                    self.ready = Some(net);
+                    self.spare = Some(buffer);
+                }
+                Report::Saved(snapshot) => self.snapshot = Some(snapshot),
+                Report::Failed(e) => return Err(RuntimeError::Failed(e)),
+            }
+        }
+    }
+
+    fn worker_gone(&mut self) -> Result<(), RuntimeError> {
+        if let Some(handle) = self.worker.take() {
+            let _ = handle.join();
+        }
+        // A failure report may have been the last thing it sent.
+        while let Ok(report) = self.reports.try_recv() {
+            if let Report::Failed(e) = report {
+                return Err(RuntimeError::Failed(e));
+            }
+        }
+        Err(RuntimeError::Failed("the training thread stopped".into()))
+    }
+}
+
+impl Drop for Learner {
+    fn drop(&mut self) {
+        self.jobs = None;
+        if let Some(handle) = self.worker.take() {
+            let _ = handle.join();
+        }
+    }
+}
+
+fn copy_stats(dst: &mut RunningMeanStd, src: &RunningMeanStd) {
+    dst.mean.copy_from_slice(&src.mean);
+    dst.var.copy_from_slice(&src.var);
+    dst.count = src.count;
+}
+
+/// A checkpoint to continue from must be for this controller, layout and network.
+fn check_resume(
+    c: &Checkpoint,
+    path: &Path,
+    kind: ControllerKind,
+    cfg: &TrainConfig,
+    observation: &Space,
+    action: &Space,
+) -> Result<(), RuntimeError> {
+    if c.env != kind.name() {
+        return Err(RuntimeError::Usage(format!(
+            "{}: checkpoint is for `{}`, not `{kind}`",
+            path.display(),
+            c.env
+        )));
+    }
+    c.check_layout(path, observation, action)
+        .map_err(|e| RuntimeError::Usage(e.to_string()))?;
+    let arch = |p: &crate::rl::config::PolicyConfig| (p.hidden_sizes.clone(), p.activation);
+    if arch(&c.policy) != arch(&cfg.policy) {
+        return Err(RuntimeError::Usage(format!(
+            "{}: network architecture {:?} differs from ppo.toml's {:?}",
+            path.display(),
+            arch(&c.policy),
+            arch(&cfg.policy)
+        )));
+    }
+    Ok(())
+}
+
+/// What every checkpoint of a run shares.
+struct CheckpointMeta {
+    env: String,
+    observation: Space,
+    action: Space,
+    config_hash: u64,
+    seed: u64,
+}
+
+/// The background thread: candle model, optimiser, files.
+struct Worker {
+    meta: CheckpointMeta,
+    cfg: TrainConfig,
+    /// Steps `begin..end` of the linear learning-rate schedule.
+    lr_horizon: Option<(u64, u64)>,
+    model: ActorCritic,
+    ppo: Ppo,
+    rng: ChaCha8Rng,
+    out_dir: PathBuf,
+    episodes: Vec<(EpisodeRecord, u64)>,
+    recent: VecDeque<f64>,
+    curve: Vec<(u64, Option<f64>)>,
+    reports: SyncSender<Report>,
+}
+
+impl Worker {
+    fn run(mut self, jobs: Receiver<Job>) {
+        let mut failed = false;
+        while let Ok(job) = jobs.recv() {
+            if failed {
+                continue;
+            }
+            if let Err(e) = self.handle(job) {
+                failed = true;
+                let _ = self.reports.send(Report::Failed(format!("training: {e}")));
+            }
+        }
+        if !failed && let Err(e) = self.write_logs() {
+            let _ = self.reports.send(Report::Failed(format!("training: {e}")));
+        }
+    }
+
+    fn handle(&mut self, job: Job) -> Result<(), String> {
+        match job {
+            Job::Update {
+                buffer,
+                steps_trained,
+            } => {
+                let lr = self.learning_rate(steps_trained);
+                let stats = self
+                    .ppo
+                    .update(&self.model, &buffer, lr, &mut self.rng)
+                    .map_err(|e| e.to_string())?;
+                let net = self.model.to_policy_net().map_err(|e| e.to_string())?;
+                self.curve.push((steps_trained, self.mean_recent()));
+                eprintln!(
+                    "ac3-agent: update at {steps_trained} steps: mean return {}  value_loss {:.4}  entropy {:.3}",
+                    self.mean_recent()
+                        .map_or_else(|| "n/a".to_string(), |m| format!("{m:.3}")),
+                    stats.value_loss,
+                    stats.entropy
+                );
+                write_atomic(&self.out_dir.join(CURVE_FILE), self.curve_csv().as_bytes())
+                    .map_err(|e| e.to_string())?;
+                let _ = self.reports.send(Report::Updated { net, buffer });
+            }
+            Job::Episode { record, episode_id } => {
+                if self.recent.len() == RECENT_EPISODES {
+                    self.recent.pop_front();
+                }
+                self.recent.push_back(record.episode_return);
+                self.episodes.push((record, episode_id));
+                write_atomic(
+                    &self.out_dir.join(EPISODES_FILE),
+                    self.episodes_csv().as_bytes(),
+                )
+                .map_err(|e| e.to_string())?;
+            }
+            Job::Checkpoint { snapshot, kind } => {
+                let file = match kind {
+                    CheckpointKind::Final => FINAL_CHECKPOINT.to_string(),
+                    CheckpointKind::Periodic => {
+                        format!("steps-{}.safetensors", snapshot.steps_trained)
+                    }
+                };
+                self.checkpoint(&snapshot)
+                    .map_err(|e| e.to_string())?
+                    .save(&self.out_dir.join(file))
+                    .map_err(|e| e.to_string())?;
+                let _ = self.reports.send(Report::Saved(snapshot));
+            }
+            Job::Retire(net) => drop(net),
+        }
+        Ok(())
+    }
+
+    fn learning_rate(&self, steps: u64) -> f64 {
+        match (self.cfg.lr_schedule, self.lr_horizon) {
+            (LrSchedule::Linear, Some((h0, h1))) => {
+                let remaining = 1.0 - steps.saturating_sub(h0) as f64 / (h1 - h0) as f64;
+                self.cfg.learning_rate * remaining.max(0.0)
+            }
+            _ => self.cfg.learning_rate,
+        }
+    }
+
+    fn mean_recent(&self) -> Option<f64> {
+        (!self.recent.is_empty())
+            .then(|| self.recent.iter().sum::<f64>() / self.recent.len() as f64)
+    }
+
+    fn checkpoint(&self, s: &Snapshot) -> crate::rl::Result<Checkpoint> {
+        Ok(Checkpoint {
+            env: self.meta.env.clone(),
+            observation: self.meta.observation.clone(),
+            action: self.meta.action.clone(),
+            policy: self.cfg.policy.clone(),
+            steps_trained: s.steps_trained,
+            config_hash: self.meta.config_hash,
+            seed: self.meta.seed,
+            params: self.model.named_params()?,
+            obs_norm: s.obs_norm.clone(),
+            ret_norm: s.ret_norm.clone(),
+            adam: Some(self.ppo.adam.clone()),
+        })
+    }
+
+    fn episodes_csv(&self) -> String {
+        let mut s = format!("{EPISODES_HEADER}\n");
+        for (e, id) in &self.episodes {
+            s.push_str(&format!(
+                "{},{},{},{},{id}\n",
+                e.steps, e.instance, e.episode_return, e.length
+            ));
+        }
+        s
+    }
+
+    fn curve_csv(&self) -> String {
+        let mut s = String::from("steps,mean_episode_return\n");
+        for (steps, m) in &self.curve {
+            match m {
+                Some(m) => s.push_str(&format!("{steps},{m}\n")),
+                None => s.push_str(&format!("{steps},\n")),
+            }
+        }
+        s
+    }
+
+    fn write_logs(&self) -> Result<(), String> {
+        write_atomic(
+            &self.out_dir.join(EPISODES_FILE),
+            self.episodes_csv().as_bytes(),
+        )
+        .and_then(|()| write_atomic(&self.out_dir.join(CURVE_FILE), self.curve_csv().as_bytes()))
+        .map_err(|e| e.to_string())
+    }
+}
