@@ -542,11 +542,12 @@ fn missing_checkpoint_and_bad_names_exit_2() {
             &f.instance,
             "--iox-prefix",
             &f.prefix,
-            "--train",
+            "--train-out",
+            "/nonexistent",
         ])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented"));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--train"));
     f.assert_clean();
 }
