@@ -810,3 +810,153 @@ impl Worker {
         .map_err(|e| e.to_string())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::closed_loop::ControlStep;
+    use crate::control::setup::Episode;
+    use crate::reference::SpeedProfile;
+    use crate::rl::vec_env::episode_seed;
+
+    fn setup() -> Setup {
+        Setup::load(&PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/configs"
+        )))
+        .unwrap()
+    }
+
+    /// Drives a learner with the in-process control step, as the services do: state i →
+    /// action, MPC + plant step, the applied command goes with state i + 1. Returns the
+    /// in-process rewards' sum per episode.
+    fn drive(setup: &Setup, learner: &mut Learner, episodes: u64, course_m: f64) -> Vec<f64> {
+        let kind = learner.kind();
+        let t = &setup.controllers.training;
+        let terrain = setup.terrains.profile(&t.terrain).unwrap();
+        let mut control = ControlStep::new(kind, &setup.controllers, &setup.mpc).unwrap();
+        let mut totals = Vec::new();
+        for k in 0..episodes {
+            let seed = episode_seed(11, 0, k);
+            let mut episode = Episode::new(
+                setup.plant(terrain.clone(), seed).unwrap(),
+                SpeedProfile::random_smooth(seed, &t.profile),
+                course_m,
+                t.max_duration_s,
+                setup.control_period_s(),
+            );
+            control.reset();
+            learner.begin_episode(k + 1).unwrap();
+            // The reward as the in-process env scores it, with its own observer.
+            let mut shadow = Observer::new(kind, &setup.controllers);
+            let (mut applied, mut total) = (None, 0.0);
+            loop {
+                let m = episode.measurement();
+                let ended = episode.end().is_some();
+                let out = learner
+                    .on_state(&m, applied, control.predicted_a_mpc(), ended)
+                    .unwrap();
+                let Some(out) = out else {
+                    assert!(ended);
+                    break;
+                };
+                let outcome = control.step(&mut episode, &m, out, Some(&mut shadow));
+                total += outcome.reward;
+                applied = Some(outcome.parts);
+            }
+            totals.push(total);
+        }
+        totals
+    }
+
+    fn learner(setup: &Setup, out: &Path) -> Learner {
+        let opts = TrainingOptions {
+            seed: 4,
+            checkpoint_every_steps: 500,
+            ..Default::default()
+        };
+        Learner::new(
+            setup,
+            ControllerKind::Ac3Mpc,
+            LoopMode::Lockstep,
+            &opts,
+            out,
+            None,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn learner_scores_like_the_training_env_updates_and_saves_deterministically() {
+        let setup = setup();
+        let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
+        let mut logs = Vec::new();
+        for dir in &dirs {
+            let mut l = learner(&setup, dir.path());
+            let totals = drive(&setup, &mut l, 12, 60.0);
+            let stats = l.shutdown().unwrap();
+            // One rollout of the shipped [ac3mpc] section: 4 × 250 = 1,000 transitions.
+            assert!(stats.steps_trained > 1000, "{stats:?}");
+            assert_eq!(stats.updates, stats.steps_trained / 1000);
+            assert_eq!(stats.episodes, 12);
+            let text = std::fs::read_to_string(dir.path().join(EPISODES_FILE)).unwrap();
+            let rows: Vec<&str> = text.lines().skip(1).collect();
+            assert_eq!(rows.len(), 12);
+            for (row, total) in rows.iter().zip(&totals) {
+                let logged: f64 = row.split(',').nth(2).unwrap().parse().unwrap();
+                // The same reward function; the learner sums the f32 rewards PPO stores.
+                assert!(
+                    (logged - total).abs() < 1e-4 * total.abs().max(1.0),
+                    "{logged} {total}"
+                );
+            }
+            let last_steps: u64 = rows[11].split(',').next().unwrap().parse().unwrap();
+            assert_eq!(last_steps, stats.steps_trained);
+            let ckpt = Checkpoint::load(&dir.path().join(FINAL_CHECKPOINT)).unwrap();
+            assert_eq!(ckpt.steps_trained, stats.steps_trained);
+            let periodic = Checkpoint::load(&dir.path().join("steps-1000.safetensors")).unwrap();
+            assert_eq!(periodic.steps_trained, 1000);
+            let curve = std::fs::read_to_string(dir.path().join(CURVE_FILE)).unwrap();
+            assert_eq!(curve.lines().count() as u64, 1 + stats.updates);
+            logs.push((text, ckpt.params));
+        }
+        assert_eq!(
+            logs[0], logs[1],
+            "lockstep training is bit-identical for a seed"
+        );
+    }
+
+    #[test]
+    fn an_episode_cut_short_is_closed_and_not_logged() {
+        let setup = setup();
+        let dir = tempfile::tempdir().unwrap();
+        let mut l = learner(&setup, dir.path());
+        let m = Measurement {
+            speed_mps: 1.0,
+            ref_speed_mps: 2.0,
+            accel_mps2: 0.0,
+        };
+        l.begin_episode(1).unwrap();
+        let predicted = [0.0; 20];
+        assert!(l.on_state(&m, None, &predicted, false).unwrap().is_some());
+        assert!(l.on_state(&m, None, &predicted, false).unwrap().is_some());
+        // A Stop before the terminal state: the open transition is closed as a truncation.
+        l.abandon_episode();
+        assert_eq!(l.filled, 2);
+        assert_eq!(l.filling.dones[..2], [false, true]);
+        let v = l.filling.values[1];
+        assert_eq!(l.filling.rewards[1], l.gamma * v);
+        l.begin_episode(2).unwrap();
+        let stats = l.shutdown().unwrap();
+        assert_eq!(stats.episodes, 0);
+        assert_eq!(stats.steps_trained, 1);
+        let text = std::fs::read_to_string(dir.path().join(EPISODES_FILE)).unwrap();
+        assert_eq!(text.trim(), EPISODES_HEADER);
+        assert_eq!(
+            Checkpoint::load(&dir.path().join(FINAL_CHECKPOINT))
+                .unwrap()
+                .steps_trained,
+            1
+        );
+    }
+}

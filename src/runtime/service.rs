@@ -335,5 +335,27 @@ mod tests {
         };
         let e = scenario_for(&setup, &unknown).unwrap_err().to_string();
         assert!(e.starts_with("unknown scenario `nope`; known: T0_C"), "{e}");
+        assert!(e.ends_with(", training"), "{e}");
+    }
+
+    #[test]
+    fn the_training_scenario_is_the_training_envs_episode() {
+        let setup = Setup::load(&PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/configs"
+        )))
+        .unwrap();
+        let t = &setup.controllers.training;
+        let a = scenario_named(&setup, TRAINING_SCENARIO, 5).unwrap();
+        assert_eq!(a.spec.terrain, t.terrain);
+        assert_eq!(a.spec.course_length_m, t.course_length_m);
+        assert_eq!(a.spec.max_duration_s, t.max_duration_s);
+        assert_eq!(
+            a.profile,
+            crate::reference::SpeedProfile::random_smooth(5, &t.profile)
+        );
+        let b = scenario_named(&setup, TRAINING_SCENARIO, 6).unwrap();
+        assert_ne!(a.profile, b.profile, "the reference is drawn from the seed");
+        setup.episode(&a).unwrap();
     }
 }
