@@ -118,7 +118,9 @@ enum Job {
     Retire(PolicyNet),
 }
 
-/// Worker → agent.
+/// Worker → agent. Moved by value through the pre-allocated channel: boxing the large
+/// variant would make the agent free the box at the swap, on the step path.
+#[allow(clippy::large_enum_variant)]
 enum Report {
     Updated {
         net: PolicyNet,
