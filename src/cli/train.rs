@@ -422,11 +422,12 @@ pub fn train_through_services(args: &Args, ctx: &Context) -> Result<(), CliError
         };
         returns.push(logged.episode_return);
         println!(
-            "episode {}/{episodes}  seed {seed:#018x}  steps {}  return {:.4}  rms {:.4} m/s  {}",
+            "episode {}/{episodes}  seed {seed:#018x}  steps {}  return {:.4}  rms {:.4} m/s  deadline misses {}  {}",
             k + 1,
             logged.length,
             logged.episode_return,
             summary.rms_speed_error_mps,
+            summary.deadline_misses,
             status_name(&summary)
         );
         if matches!(RunStatus::try_from(summary.status), Ok(RunStatus::Stopped)) {
