@@ -325,6 +325,8 @@ fn train<E: Env>(
 /// How long `ac3 train --services` waits for the agent to log an episode's return after the
 /// plant's summary (the agent's worker writes it, possibly after an update in realtime).
 const EPISODE_LOG_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+/// The same for an episode stopped by a signal, which may not be logged at all.
+const STOPPED_EPISODE_LOG_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(1);
 
 /// `ac3 train --controller C --services --episodes N`: starts the three services with the
 /// agent in training mode, runs N training episodes (seed of episode k:
@@ -332,6 +334,7 @@ const EPISODE_LOG_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(
 /// episode's return as the agent logged it, then stops the services, which makes the agent
 /// write `final.safetensors`, `episodes.csv` and `curve.csv` into `--out`.
 pub fn train_through_services(args: &Args, ctx: &Context) -> Result<(), CliError> {
+    use std::sync::atomic::Ordering::Relaxed;
     single_threaded_candle();
     let kind = args
         .controller
@@ -408,29 +411,49 @@ pub fn train_through_services(args: &Args, ctx: &Context) -> Result<(), CliError
         let seed = episode_seed(args.seed, 0, resumed_steps.wrapping_add(k));
         let summary = match session.run_episode(TRAINING_SCENARIO, Some(seed)) {
             Ok(summary) => summary,
+            // Interrupted, and the episode did not end in time (a service had already taken
+            // the Stop and left a step unanswered): SIGTERM still stops every service in
+            // order, and the agent saves its checkpoint on the way out.
+            Err(_) if crate::runtime::signal::stop_flag().is_ok_and(|f| f.load(Relaxed)) => {
+                interrupted = true;
+                break;
+            }
             Err(e) => {
                 session.abort();
                 return Err(runtime_error(e));
             }
         };
-        let logged = match wait_for_episode_log(&log_path, summary.episode_id) {
+        let stopped = matches!(RunStatus::try_from(summary.status), Ok(RunStatus::Stopped));
+        // An episode stopped by a signal is logged only if the agent saw its last state
+        // before the Stop; it is not waited for long.
+        let timeout = if stopped {
+            STOPPED_EPISODE_LOG_TIMEOUT
+        } else {
+            EPISODE_LOG_TIMEOUT
+        };
+        let logged = match wait_for_episode_log(&log_path, summary.episode_id, timeout) {
             Ok(logged) => logged,
+            Err(_) if stopped => None,
             Err(e) => {
                 session.abort();
                 return Err(e);
             }
         };
-        returns.push(logged.episode_return);
+        let episode_return = match logged {
+            Some(row) => {
+                returns.push(row.episode_return);
+                format!("steps {}  return {:.4}", row.length, row.episode_return)
+            }
+            None => "return not logged (stopped before its last state)".to_string(),
+        };
         println!(
-            "episode {}/{episodes}  seed {seed:#018x}  steps {}  return {:.4}  rms {:.4} m/s  deadline misses {}  {}",
+            "episode {}/{episodes}  seed {seed:#018x}  {episode_return}  rms {:.4} m/s  deadline misses {}  {}",
             k + 1,
-            logged.length,
-            logged.episode_return,
             summary.rms_speed_error_mps,
             summary.deadline_misses,
             status_name(&summary)
         );
-        if matches!(RunStatus::try_from(summary.status), Ok(RunStatus::Stopped)) {
+        if stopped {
             interrupted = true;
             break;
         }
@@ -512,25 +535,25 @@ pub fn parse_episode_log(text: &str) -> Result<Vec<LoggedEpisode>, String> {
         .collect()
 }
 
-/// Waits until the agent has logged episode `episode_id`.
+/// Waits until the agent has logged episode `episode_id` (an error after `timeout`).
 fn wait_for_episode_log(
     path: &std::path::Path,
     episode_id: u64,
-) -> Result<LoggedEpisode, CliError> {
-    let deadline = std::time::Instant::now() + EPISODE_LOG_TIMEOUT;
+    timeout: std::time::Duration,
+) -> Result<Option<LoggedEpisode>, CliError> {
+    let deadline = std::time::Instant::now() + timeout;
     loop {
         if let Ok(text) = std::fs::read_to_string(path) {
             let rows = parse_episode_log(&text)
                 .map_err(|e| CliError::Failed(format!("{}: {e}", path.display())))?;
             if let Some(row) = rows.iter().find(|r| r.episode_id == episode_id) {
-                return Ok(*row);
+                return Ok(Some(*row));
             }
         }
         if std::time::Instant::now() >= deadline {
             return Err(CliError::Failed(format!(
-                "{}: the agent logged no return for episode {episode_id} within {:?}",
+                "{}: the agent logged no return for episode {episode_id} within {timeout:?}",
                 path.display(),
-                EPISODE_LOG_TIMEOUT
             )));
         }
         std::thread::sleep(std::time::Duration::from_millis(5));
