@@ -12,10 +12,13 @@
 //! - [`plant_loop`], [`mpc_loop`], [`agent_loop`]: the three loops.
 //! - [`realtime_os`]: CPU affinity, SCHED_FIFO priority and mlockall at each service's start.
 //! - [`harness`]: the latency harness of `ac3 bench` (services or in-process).
+//! - [`agent_training`]: the agent's training mode (rollouts from the live loop, PPO updates
+//!   on a background thread).
 //! - [`systemd`]: READY / STOPPING / STATUS and the watchdog keep-alive (`sd_notify`).
 //! - [`launcher`]: starts the three as child processes and runs one episode (`ac3 run`).
 
 pub mod agent_loop;
+pub mod agent_training;
 pub mod error;
 pub mod harness;
 pub mod latency;
