@@ -316,6 +316,8 @@ fn code_layouts() -> Vec<(&'static str, usize, usize, Vec<Row>)> {
                     compute_time_ns,
                     flags,
                     reserved,
+                    rejected_messages,
+                    sequence_errors,
                     state_hop.publish_ns,
                     state_hop.receive_ns,
                     hop.publish_ns,
@@ -366,6 +368,8 @@ fn code_layouts() -> Vec<(&'static str, usize, usize, Vec<Row>)> {
                     a_rl_mps2,
                     flags,
                     reserved,
+                    upstream_rejected,
+                    upstream_sequence_errors,
                     agent_state_hop.publish_ns,
                     agent_state_hop.receive_ns,
                     mpc_state_hop.publish_ns,
@@ -505,14 +509,15 @@ fn layout_offsets_are_fixed() {
     assert_eq!(size_of::<PlantState>(), 288);
     assert_eq!(offset_of!(PlantState, ref_speed_horizon_mps), 96);
     assert_eq!(offset_of!(PlantState, hop.publish_ns), 272);
-    assert_eq!(size_of::<AgentAction>(), 88);
+    assert_eq!(size_of::<AgentAction>(), 96);
     assert_eq!(offset_of!(AgentAction, a_rl_mps2), 24);
     assert_eq!(size_of::<MpcPlan>(), 592);
     assert_eq!(offset_of!(MpcPlan, u_horizon), 40);
     assert_eq!(offset_of!(MpcPlan, speed_horizon_mps), 360);
-    assert_eq!(size_of::<Command>(), 128);
+    assert_eq!(size_of::<Command>(), 136);
     assert_eq!(offset_of!(Command, throttle_brake), 24);
-    assert_eq!(offset_of!(Command, hop.receive_ns), 120);
+    assert_eq!(offset_of!(Command, upstream_rejected), 64);
+    assert_eq!(offset_of!(Command, hop.receive_ns), 128);
     assert_eq!(size_of::<EpisodeControl>(), 80);
     assert_eq!(offset_of!(EpisodeControl, scenario), 32);
     assert_eq!(size_of::<RunSummary>(), 496);
@@ -706,8 +711,12 @@ fn command_validation() {
         a_mpc_mps2 => 101.0,
         a_rl_mps2 => -101.0,
     );
-    assert_rejects(v, "flags", None, |m| m.flags = 0x10);
+    assert_rejects(v, "flags", None, |m| m.flags = 0x20);
+    assert_rejects(v, "flags", None, |m| m.flags = Command::FLAG_AGENT_ABSENT);
     assert_rejects(v, "reserved", None, |m| m.reserved = 1);
+    let mut absent = v;
+    absent.flags = Command::FLAG_AGENT_FALLBACK | Command::FLAG_AGENT_ABSENT;
+    absent.validate().unwrap();
     let mut edge = v;
     edge.throttle_brake = -1.0;
     edge.validate().unwrap();

@@ -4,12 +4,15 @@
 //! episode through the episode-control service and prints the plant's run summary: δV_rms,
 //! jerk, steps, fallbacks, deadline misses and end-to-end latency percentiles. Exit 0 on a
 //! completed episode, 1 on a run that ended otherwise or failed, 2 on bad input.
+//!
+//! `--supervise` restarts a service that dies (bounded, with backoff; see
+//! [`crate::runtime::launcher::SupervisePolicy`]) and reports the restarts.
 
 use std::path::PathBuf;
 
 use crate::control::{ControllerKind, Setup};
 use crate::ipc::{InstanceName, PERCENTILES, RunStatus, RunSummary, STAGE_COUNT, Stage, WaitMode};
-use crate::runtime::launcher::{self, LaunchSpec};
+use crate::runtime::launcher::{self, LaunchSpec, RestartCounts, SupervisePolicy};
 use crate::runtime::{LoopMode, RuntimeError, ServiceArgs, ServiceOptions};
 
 use super::{CliError, Context};
@@ -47,6 +50,17 @@ pub struct Args {
     #[arg(long, default_value_t = 1, value_name = "N",
           value_parser = clap::value_parser!(u64).range(1..))]
     pub episodes: u64,
+    /// Restart a service that dies (the faults of docs/services.md recover without systemd).
+    #[arg(long)]
+    pub supervise: bool,
+    /// With --supervise: restarts allowed per service; the next death fails the run.
+    #[arg(long, default_value_t = SupervisePolicy::default().max_restarts, value_name = "N")]
+    pub max_restarts: u32,
+    /// With --supervise: wait before the first restart of a service, ms (doubled for each
+    /// further restart of it, at most 5 s).
+    #[arg(long, default_value_t = 100, value_name = "MS",
+          value_parser = clap::value_parser!(u64).range(0..=60_000))]
+    pub restart_backoff_ms: u64,
     /// Print one JSON object per episode (one per line) instead of text.
     #[arg(long)]
     pub json: bool,
@@ -108,6 +122,14 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         extra_args: Default::default(),
     };
     let mut session = launcher::Session::start(&spec, &setup).map_err(cli_error)?;
+    if args.supervise {
+        let initial_backoff = std::time::Duration::from_millis(args.restart_backoff_ms);
+        session.supervise(SupervisePolicy {
+            max_restarts: args.max_restarts,
+            initial_backoff,
+            max_backoff: initial_backoff.max(SupervisePolicy::default().max_backoff),
+        });
+    }
     let mut incomplete = None;
     for episode in 1..=args.episodes {
         let summary = match session.run_episode(&spec.scenario, spec.seed) {
@@ -117,13 +139,23 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
                 return Err(cli_error(e));
             }
         };
+        let restarts = session.restarts();
         if args.json {
-            println!("{}", json(&spec, &summary));
+            println!("{}", json(&spec, &summary, &restarts));
         } else {
             if args.episodes > 1 {
                 println!("episode {episode} of {}", args.episodes);
             }
             print!("{}", text(&spec, &summary));
+            if args.supervise {
+                println!(
+                    "  restarts         plant {}, mpc {}, agent {}; episodes run again {}",
+                    restarts.plant(),
+                    restarts.mpc(),
+                    restarts.agent(),
+                    restarts.episodes
+                );
+            }
         }
         match summary.status_kind() {
             Ok(RunStatus::Completed) => {}
@@ -186,7 +218,7 @@ impl SummaryExt for RunSummary {
     }
 }
 
-fn json(spec: &LaunchSpec, s: &RunSummary) -> String {
+fn json(spec: &LaunchSpec, s: &RunSummary, restarts: &RestartCounts) -> String {
     let e2e = |p| round3(s.latency_us(Stage::EndToEnd, p));
     serde_json::json!({
         "scenario": spec.scenario,
@@ -203,6 +235,14 @@ fn json(spec: &LaunchSpec, s: &RunSummary) -> String {
             "safe_stop": s.safe_stops,
         },
         "deadline_misses": s.deadline_misses,
+        "rejected_messages": s.rejected_messages,
+        "sequence_errors": s.sequence_errors,
+        "restarts": {
+            "plant": restarts.plant(),
+            "mpc": restarts.mpc(),
+            "agent": restarts.agent(),
+            "episodes": restarts.episodes,
+        },
         "latency_us": {
             "e2e": {
                 "p50": e2e(50.0),

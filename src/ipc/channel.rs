@@ -17,7 +17,10 @@
 //! reader finds the newest sample, never a queue of stale ones. In lockstep at most one message
 //! per topic is in flight, so nothing is lost; in realtime a reader that falls behind sees a
 //! sequence gap, which the tracker counts. Episode control and summaries keep a small queue
-//! instead, because every command counts.
+//! instead, because every command counts, and a short history, so that a process that
+//! (re)starts in the middle of an episode learns it (the last Reset and Start) and a launcher
+//! that connects late still reads the result. iceoryx2 delivers history from the publisher's
+//! side, when it next sends or calls [`Publisher::update_connections`].
 
 use std::hint;
 use std::time::{Duration, Instant};
@@ -26,7 +29,8 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as RawPublisher;
 use iceoryx2::port::subscriber::Subscriber as RawSubscriber;
-use iceoryx2::prelude::{AttributeVerifier, Node};
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::{AttributeVerifier, Node, PortFactory};
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
@@ -41,6 +45,10 @@ use super::wait::{WaitMode, WaitSettings};
 
 /// Attribute of a topic's event service saying whether its publishers notify.
 pub const NOTIFY_ATTRIBUTE: &str = "ac3.notify";
+
+/// Episode-control messages a late subscriber receives on connection: enough for the last
+/// Reset and Start behind a few start-up probes (see `runtime::launcher`).
+pub const EPISODE_HISTORY: usize = 4;
 
 /// Sizing of a topic's services. Every endpoint of a topic uses the same values (iceoryx2
 /// refuses to open a service with smaller limits than requested).
@@ -70,9 +78,11 @@ impl ChannelSettings {
                 max_subscribers: 4,
                 max_nodes: 8,
             },
+            // The history holds at least the last Reset and Start, so that a service restarted
+            // mid-episode (after a crash) re-joins the running episode.
             Topic::Episode => Self {
                 buffer_size: 8,
-                history_size: 0,
+                history_size: EPISODE_HISTORY,
                 max_publishers: 2,
                 max_subscribers: 8,
                 max_nodes: 8,
@@ -233,6 +243,24 @@ impl<M: Message> Publisher<M> {
     /// The topic's service names.
     pub fn names(&self) -> &TopicNames {
         &self.names
+    }
+
+    /// Connects subscribers that joined since the last send and hands them the topic's history
+    /// (iceoryx2 delivers history from the publisher's side). A publisher that sends rarely
+    /// (episode control) calls this periodically so that a restarted service re-joins.
+    pub fn update_connections(&self) -> Result<(), IpcError> {
+        self.port
+            .update_connections()
+            .map_err(|_| IpcError::Transfer {
+                topic: M::TOPIC,
+                failure: TransferFailure::Connection,
+            })
+    }
+
+    /// Subscribers registered on the topic (of every process, including dead processes whose
+    /// resources have not been cleaned yet).
+    pub fn subscriber_count(&self) -> usize {
+        self._data.dynamic_config().number_of_subscribers()
     }
 }
 
@@ -434,6 +462,14 @@ impl<M: Message> Subscriber<M> {
         self.stats.get()
     }
 
+    /// Publishers registered on the topic, of every process. A publisher of a process that was
+    /// killed stays registered until someone removes the dead node's resources
+    /// ([`super::IpcNode::cleanup_dead_nodes`]); after that cleanup, 0 means nobody publishes.
+    /// Reads shared memory only: cheap enough for every step.
+    pub fn publisher_count(&self) -> usize {
+        self._data.dynamic_config().number_of_publishers()
+    }
+
     /// Forgets the last sequence number (e.g. after a publisher restart or an episode reset),
     /// keeps the counters.
     pub fn reset_sequence(&self) {
@@ -470,6 +506,60 @@ impl<M: Message> Subscriber<M> {
         };
         self.stats.set(stats);
         accepted.then_some(msg)
+    }
+}
+
+/// Per-episode tally of what a process's subscribers refused: validation rejections and
+/// sequence errors (gaps, duplicates, reorderings). Subscribers count over the process's
+/// lifetime; a tally takes a baseline at the start of an episode and reports the difference.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InputFaults {
+    /// Messages refused by `validate()`.
+    pub rejected: u64,
+    /// Gaps, duplicates and reorderings.
+    pub sequence_errors: u64,
+}
+
+impl InputFaults {
+    /// The lifetime counts of one subscriber.
+    pub fn of<M: Message>(sub: &Subscriber<M>) -> Self {
+        let stats = sub.stats();
+        Self {
+            rejected: stats.rejected,
+            sequence_errors: stats.sequence.errors(),
+        }
+    }
+
+    /// The sum of two tallies (saturating).
+    pub fn plus(self, other: Self) -> Self {
+        Self {
+            rejected: self.rejected.saturating_add(other.rejected),
+            sequence_errors: self.sequence_errors.saturating_add(other.sequence_errors),
+        }
+    }
+
+    /// What was added since `baseline` (saturating at 0).
+    pub fn since(self, baseline: Self) -> Self {
+        Self {
+            rejected: self.rejected.saturating_sub(baseline.rejected),
+            sequence_errors: self
+                .sequence_errors
+                .saturating_sub(baseline.sequence_errors),
+        }
+    }
+
+    /// The counts as the u32 message fields carry them (saturating).
+    pub fn to_wire(self) -> (u32, u32) {
+        let narrow = |v: u64| u32::try_from(v).unwrap_or(u32::MAX);
+        (narrow(self.rejected), narrow(self.sequence_errors))
+    }
+
+    /// The counts of the u32 message fields.
+    pub fn from_wire(rejected: u32, sequence_errors: u32) -> Self {
+        Self {
+            rejected: u64::from(rejected),
+            sequence_errors: u64::from(sequence_errors),
+        }
     }
 }
 

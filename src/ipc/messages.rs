@@ -514,8 +514,12 @@ impl PlantState {
     pub const FLAG_SAFE_STOP: u32 = 1 << 3;
     /// First state of an episode, right after reset.
     pub const FLAG_RESET: u32 = 1 << 4;
+    /// The controller went silent: the plant has braked to standstill and holds the brake,
+    /// stepping at the control rate, until a command answers one of these states (which
+    /// releases the hold) or the episode is stopped.
+    pub const FLAG_AWAITING_CONTROLLER: u32 = 1 << 5;
     /// Every defined flag.
-    pub const FLAGS_KNOWN: u32 = 0x1f;
+    pub const FLAGS_KNOWN: u32 = 0x3f;
 }
 
 /// The header accessors every message shares (`seq`, `episode_id`, `hop`): the same fields
@@ -575,7 +579,7 @@ impl Message for PlantState {
 /// Agent → MPC: the compensation for step `seq`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/AgentAction/v1")]
+#[type_name("ac3mpc/AgentAction/v2")]
 pub struct AgentAction {
     /// Equal to the `PlantState::seq` the action was computed from.
     pub seq: u64,
@@ -591,6 +595,11 @@ pub struct AgentAction {
     /// `AgentAction::FLAG_*` bits.
     pub flags: u32,
     pub reserved: u32,
+    /// Messages the agent refused (`validate()`) in this episode so far: plant states, plans
+    /// and commands. Forwarded by the MPC so that the run summary counts them.
+    pub rejected_messages: u32,
+    /// Sequence gaps, duplicates and reorderings the agent saw in this episode so far.
+    pub sequence_errors: u32,
     /// The PlantState hop as seen by the agent.
     pub state_hop: Hop,
     pub hop: Hop,
@@ -731,7 +740,7 @@ impl Message for MpcPlan {
 /// MPC → plant: the actuator command for step `seq`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/Command/v1")]
+#[type_name("ac3mpc/Command/v2")]
 pub struct Command {
     /// Equal to the `PlantState::seq` the command answers.
     pub seq: u64,
@@ -748,6 +757,11 @@ pub struct Command {
     /// `Command::FLAG_*` bits.
     pub flags: u32,
     pub reserved: u32,
+    /// Messages the MPC and the agent refused (`validate()`) in this episode so far, so that
+    /// the plant's run summary counts every process's rejections, not only its own.
+    pub upstream_rejected: u32,
+    /// Sequence gaps, duplicates and reorderings the MPC and the agent saw in this episode.
+    pub upstream_sequence_errors: u32,
     /// The PlantState hop as seen by the agent (copied from `AgentAction::state_hop`).
     pub agent_state_hop: Hop,
     /// The PlantState hop as seen by the MPC.
@@ -766,8 +780,11 @@ impl Command {
     pub const FLAG_AGENT_FALLBACK: u32 = 1 << 2;
     /// Brake to standstill: repeated misses or a fault.
     pub const FLAG_SAFE_STOP: u32 = 1 << 3;
+    /// With AGENT_FALLBACK: the agent is known to be gone (its process died or left), not
+    /// late. The step is a deliberate MPC-only step and does not count towards a safe stop.
+    pub const FLAG_AGENT_ABSENT: u32 = 1 << 4;
     /// Every defined flag.
-    pub const FLAGS_KNOWN: u32 = 0xf;
+    pub const FLAGS_KNOWN: u32 = 0x1f;
 
     /// The latency of `stage`, ns, from this command's stamps once it has been received
     /// (`hop.receive_ns` set). `plant_state_publish_ns` is the publish stamp of the PlantState
@@ -810,6 +827,13 @@ impl Message for Command {
         c.symmetric("a_mpc_mps2", self.a_mpc_mps2, ACCEL_MAX_MPS2)?;
         c.symmetric("a_rl_mps2", self.a_rl_mps2, ACCEL_MAX_MPS2)?;
         c.flags("flags", self.flags, Self::FLAGS_KNOWN)?;
+        if self.flags & Self::FLAG_AGENT_ABSENT != 0 && self.flags & Self::FLAG_AGENT_FALLBACK == 0
+        {
+            return Err(MessageError::Invalid {
+                field: c.field("flags", None),
+                reason: "AGENT_ABSENT requires AGENT_FALLBACK",
+            });
+        }
         c.reserved("reserved", self.reserved)?;
         c.hop("agent_state_hop", &self.agent_state_hop)?;
         c.hop("mpc_state_hop", &self.mpc_state_hop)?;
@@ -992,9 +1016,9 @@ mod tests {
     fn payloads_have_no_implicit_padding() {
         // Sum of field sizes equals the struct size: the layout is fully explicit.
         assert_eq!(std::mem::size_of::<PlantState>(), 288);
-        assert_eq!(std::mem::size_of::<AgentAction>(), 88);
+        assert_eq!(std::mem::size_of::<AgentAction>(), 96);
         assert_eq!(std::mem::size_of::<MpcPlan>(), 592);
-        assert_eq!(std::mem::size_of::<Command>(), 128);
+        assert_eq!(std::mem::size_of::<Command>(), 136);
         assert_eq!(std::mem::size_of::<EpisodeControl>(), 80);
         assert_eq!(std::mem::size_of::<RunSummary>(), 496);
     }

@@ -41,7 +41,9 @@ pub mod wait;
 /// ports (each port is used by one thread).
 pub type IpcService = iceoryx2::service::ipc::Service;
 
-pub use channel::{ChannelSettings, Publisher, ReceiveStats, Subscriber, Waiter};
+pub use channel::{
+    ChannelSettings, EPISODE_HISTORY, InputFaults, Publisher, ReceiveStats, Subscriber, Waiter,
+};
 pub use clock::{elapsed_ns, monotonic_ns};
 pub use error::{IpcError, TransferFailure};
 pub use messages::{

@@ -14,7 +14,8 @@ use crate::control::observation::Measurement;
 use crate::control::{AgentStage, Observer, Setup};
 use crate::ipc::messages::INPUT_ACCEL;
 use crate::ipc::{
-    AgentAction, Command, EpisodeControl, MPC_HORIZON, MpcPlan, PlantState, Publisher, Subscriber,
+    AgentAction, Command, EpisodeControl, InputFaults, MPC_HORIZON, MpcPlan, PlantState, Publisher,
+    Subscriber,
 };
 use crate::rl::checkpoint::Checkpoint;
 
@@ -131,6 +132,17 @@ struct Active {
     stage: AgentStage,
     /// Step i − 1 awaiting its record: (seq, measurement).
     pending: Option<(u64, Measurement)>,
+    /// The subscribers' counts at the Reset (the action reports this episode's faults).
+    faults_baseline: InputFaults,
+}
+
+impl AgentPorts {
+    /// Validation rejections and sequence errors of every input, over the process's lifetime.
+    fn input_faults(&self) -> InputFaults {
+        InputFaults::of(&self.states)
+            .plus(InputFaults::of(&self.plans))
+            .plus(InputFaults::of(&self.commands))
+    }
 }
 
 struct AgentLoop {
@@ -169,6 +181,7 @@ impl AgentLoop {
                         spec,
                         stage,
                         pending: None,
+                        faults_baseline: ports.input_faults(),
                     });
                 }
                 ControlEvent::Stop { episode_id } => {
@@ -234,6 +247,8 @@ impl AgentLoop {
             state_hop: state.hop,
             ..Default::default()
         };
+        (action.rejected_messages, action.sequence_errors) =
+            ports.input_faults().since(active.faults_baseline).to_wire();
         ports.actions.send(&mut action)?;
         active.pending = Some((state.seq, m));
         Ok(())

@@ -4,6 +4,14 @@
 //! The launcher never leaves children or shared memory behind: every child is terminated
 //! (SIGTERM, then SIGKILL after a grace period) and waited for on every path, and on an error
 //! path the resources of killed children are cleaned before returning.
+//!
+//! Supervision ([`Session::supervise`], `ac3 run --supervise`): a service that dies is
+//! restarted, at most [`SupervisePolicy::max_restarts`] times per service, after a backoff that
+//! doubles with each restart of that service. A restarted MPC or agent re-joins the running
+//! episode from the episode-control history (the launcher hands it over with
+//! `update_connections`); a restarted plant cannot resume the episode the dead one was running,
+//! so the launcher runs the episode again under a new id. Restarts are counted
+//! ([`Session::restarts`]) and reported on stderr as they happen.
 
 use std::ffi::OsString;
 use std::path::PathBuf;
@@ -22,6 +30,73 @@ pub const SERVICE_BINARIES: [&str; 3] = ["ac3-plant", "ac3-mpc", "ac3-agent"];
 
 /// How long a child may take to exit after SIGTERM before it is killed.
 pub const TERMINATE_GRACE: Duration = Duration::from_secs(5);
+
+/// How often the launcher looks at its children and hands the episode-control history to
+/// services that (re)joined.
+const POLL: Duration = Duration::from_millis(100);
+
+/// Restart policy of a supervised session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SupervisePolicy {
+    /// Restarts allowed per service over the session; the next death is an error. Default 3.
+    pub max_restarts: u32,
+    /// Wait before the first restart of a service, doubled for each further restart of the
+    /// same service (a crash loop does not spin). Default 100 ms.
+    pub initial_backoff: Duration,
+    /// Upper bound of the wait. Default 5 s.
+    pub max_backoff: Duration,
+}
+
+impl Default for SupervisePolicy {
+    fn default() -> Self {
+        Self {
+            max_restarts: 3,
+            initial_backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(5),
+        }
+    }
+}
+
+impl SupervisePolicy {
+    /// The wait before restart number `n` (0-based) of one service.
+    pub fn backoff(&self, n: u32) -> Duration {
+        let factor = 1u32.checked_shl(n.min(31)).unwrap_or(u32::MAX);
+        self.initial_backoff
+            .checked_mul(factor)
+            .map_or(self.max_backoff, |d| d.min(self.max_backoff))
+    }
+}
+
+/// Restarts of a supervised session.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RestartCounts {
+    /// Restarts per service, in [`SERVICE_BINARIES`] order (plant, mpc, agent).
+    pub services: [u32; 3],
+    /// Episodes run again because the plant died while running them.
+    pub episodes: u32,
+}
+
+impl RestartCounts {
+    /// Restarts of the plant.
+    pub fn plant(&self) -> u32 {
+        self.services[0]
+    }
+    /// Restarts of the MPC.
+    pub fn mpc(&self) -> u32 {
+        self.services[1]
+    }
+    /// Restarts of the agent.
+    pub fn agent(&self) -> u32 {
+        self.services[2]
+    }
+}
+
+/// What one attempt at an episode ended with.
+enum Attempt {
+    Finished(RunSummary),
+    /// The plant died and was restarted: the episode must run again.
+    PlantRestarted,
+}
 
 /// One episode to run on the services.
 #[derive(Debug, Clone)]
@@ -81,6 +156,9 @@ pub struct Session<'a> {
     seq: u64,
     /// The last episode id used.
     episode_id: u64,
+    /// Restart policy; `None`: a service that dies is an error.
+    supervise: Option<SupervisePolicy>,
+    restarts: RestartCounts,
 }
 
 impl<'a> Session<'a> {
@@ -111,12 +189,80 @@ impl<'a> Session<'a> {
             children,
             seq: 0,
             episode_id: 0,
+            supervise: None,
+            restarts: RestartCounts::default(),
         };
         if let Err(e) = session.wait_for_services() {
             session.abort();
             return Err(e);
         }
         Ok(session)
+    }
+
+    /// Restarts services that die from now on, as `policy` says (see the module docs).
+    pub fn supervise(&mut self, policy: SupervisePolicy) {
+        self.supervise = Some(policy);
+    }
+
+    /// Restarts so far.
+    pub fn restarts(&self) -> RestartCounts {
+        self.restarts
+    }
+
+    /// Looks at every child: without supervision a dead one is an error; with it, a dead one is
+    /// restarted (after its backoff) unless it has used up its restarts. Returns whether the
+    /// plant was restarted.
+    fn check_services(&mut self) -> Result<bool, RuntimeError> {
+        let Some(policy) = self.supervise else {
+            self.children.check_alive()?;
+            return Ok(false);
+        };
+        let mut plant_restarted = false;
+        for index in 0..SERVICE_BINARIES.len() {
+            let Some(status) = self.children.exited(index)? else {
+                continue;
+            };
+            let name = SERVICE_BINARIES[index];
+            let used = self.restarts.services[index];
+            if used >= policy.max_restarts {
+                return Err(RuntimeError::Failed(format!(
+                    "{name} exited ({}) after {used} restarts; the limit is {}",
+                    describe(status),
+                    policy.max_restarts
+                )));
+            }
+            let backoff = policy.backoff(used);
+            eprintln!(
+                "ac3 run: {name} exited ({}); restart {} of {} in {} ms",
+                describe(status),
+                used + 1,
+                policy.max_restarts,
+                backoff.as_millis()
+            );
+            self.sleep_unless_stopped(backoff)?;
+            // The dead process's shared memory goes first, so that the new one starts clean
+            // (it cleans too, at start) and the control publisher stops counting its ports.
+            self.node.cleanup_dead_nodes();
+            self.children.respawn(index, self.spec)?;
+            self.restarts.services[index] += 1;
+            plant_restarted |= index == 0;
+        }
+        Ok(plant_restarted)
+    }
+
+    fn sleep_unless_stopped(&self, total: Duration) -> Result<(), RuntimeError> {
+        let stop = super::signal::stop_flag()?;
+        let end = Instant::now() + total;
+        loop {
+            if super::signal::stop_requested(stop) {
+                return Err(RuntimeError::Failed("interrupted during a restart".into()));
+            }
+            let now = Instant::now();
+            if now >= end {
+                return Ok(());
+            }
+            std::thread::sleep((end - now).min(Duration::from_millis(20)));
+        }
     }
 
     /// The episode-control message `command` for the current episode.
@@ -151,7 +297,7 @@ impl<'a> Session<'a> {
             if super::signal::stop_requested(stop) {
                 return Err(RuntimeError::Failed("interrupted during start-up".into()));
             }
-            self.children.check_alive()?;
+            self.check_services()?;
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
             if delivered >= SERVICE_BINARIES.len() {
@@ -170,12 +316,30 @@ impl<'a> Session<'a> {
     }
 
     /// Runs one episode of `scenario` (seed: the scenario's unless given) and returns the
-    /// plant's summary. Each call uses the next episode id.
+    /// plant's summary. Each call uses the next episode id (and, supervised, each run again
+    /// after a plant restart).
     pub fn run_episode(
         &mut self,
         scenario_name: &str,
         seed: Option<u64>,
     ) -> Result<RunSummary, RuntimeError> {
+        loop {
+            match self.attempt_episode(scenario_name, seed)? {
+                Attempt::Finished(summary) => return Ok(summary),
+                Attempt::PlantRestarted => {
+                    // The new plant must have subscribed before the episode is reset again.
+                    self.wait_for_services()?;
+                    self.restarts.episodes += 1;
+                }
+            }
+        }
+    }
+
+    fn attempt_episode(
+        &mut self,
+        scenario_name: &str,
+        seed: Option<u64>,
+    ) -> Result<Attempt, RuntimeError> {
         let setup = self.setup;
         let opts = &self.spec.options;
         let scenario = setup.scenarios.get(scenario_name).ok_or_else(|| {
@@ -192,7 +356,9 @@ impl<'a> Session<'a> {
             self.control.send(&mut reset)?
         };
         if delivered < SERVICE_BINARIES.len() {
-            self.children.check_alive()?;
+            if self.check_services()? {
+                return Ok(Attempt::PlantRestarted);
+            }
             return Err(RuntimeError::Failed(format!(
                 "episode {episode_id}: only {delivered} of {} services received the reset",
                 SERVICE_BINARIES.len()
@@ -227,14 +393,17 @@ impl<'a> Session<'a> {
                     "interrupted, and the plant sent no summary".into(),
                 ));
             }
-            self.children.check_alive()?;
-            if let Some(summary) =
-                super::service::interruptible(self.summaries.wait_for(Duration::from_millis(100)))?
+            if self.check_services()? {
+                return Ok(Attempt::PlantRestarted);
+            }
+            // A restarted MPC or agent receives the last Reset and Start from the history.
+            self.control.update_connections()?;
+            if let Some(summary) = super::service::interruptible(self.summaries.wait_for(POLL))?
                 && summary.episode_id == episode_id
             {
                 let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
                 let _ = self.control.send(&mut m);
-                return Ok(summary);
+                return Ok(Attempt::Finished(summary));
             }
             if Instant::now() >= run_deadline {
                 return Err(RuntimeError::Failed(format!(
@@ -277,44 +446,32 @@ struct Children {
 
 impl Children {
     fn spawn(spec: &LaunchSpec) -> Result<Self, RuntimeError> {
-        let opts = &spec.options;
         let mut children = Self { procs: Vec::new() };
-        for (bin, extra) in SERVICE_BINARIES.into_iter().zip(&spec.extra_args) {
-            let mut cmd = Process::new(spec.bin_dir.join(bin));
-            cmd.arg("--config")
-                .arg(&opts.config_dir)
-                .args(["--instance", opts.instance.as_str()])
-                .args(["--mode", opts.mode.as_str()])
-                .args(["--wait", opts.wait.mode.as_str()])
-                .stdin(Stdio::null())
-                .stdout(Stdio::null())
-                .stderr(Stdio::inherit())
-                // The children of `ac3 run` are not the unit's main process: if `ac3 run`
-                // itself runs under systemd, they must not report to its notify socket.
-                .env_remove("NOTIFY_SOCKET")
-                .env_remove("WATCHDOG_USEC")
-                .env_remove("WATCHDOG_PID");
-            if let Some(prefix) = &opts.iox_prefix {
-                cmd.args(["--iox-prefix", prefix]);
-            }
-            if bin == "ac3-agent"
-                && let Some(path) = &spec.checkpoint
-            {
-                cmd.arg("--checkpoint").arg(path);
-            }
-            cmd.args(extra);
-            match cmd.spawn() {
-                Ok(child) => children.procs.push((bin, child)),
+        for index in 0..SERVICE_BINARIES.len() {
+            match spawn_service(spec, index) {
+                Ok(child) => children.procs.push((SERVICE_BINARIES[index], child)),
                 Err(e) => {
                     children.kill_all();
-                    return Err(RuntimeError::Failed(format!(
-                        "cannot start {}: {e}",
-                        spec.bin_dir.join(bin).display()
-                    )));
+                    return Err(e);
                 }
             }
         }
         Ok(children)
+    }
+
+    /// The exit status of service `index` if it has exited (and has been reaped).
+    fn exited(&mut self, index: usize) -> Result<Option<ExitStatus>, RuntimeError> {
+        let (name, child) = &mut self.procs[index];
+        child
+            .try_wait()
+            .map_err(|e| RuntimeError::Failed(format!("{name}: {e}")))
+    }
+
+    /// Starts service `index` again in place of its exited process.
+    fn respawn(&mut self, index: usize, spec: &LaunchSpec) -> Result<(), RuntimeError> {
+        let child = spawn_service(spec, index)?;
+        self.procs[index].1 = child;
+        Ok(())
     }
 
     /// An error if any service has exited.
@@ -402,4 +559,40 @@ fn describe(status: ExitStatus) -> String {
         (None, Some(sig)) => format!("signal {sig}"),
         _ => status.to_string(),
     }
+}
+
+/// Starts service `index` of [`SERVICE_BINARIES`] with the launch options.
+fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError> {
+    let opts = &spec.options;
+    let bin = SERVICE_BINARIES[index];
+    let extra = &spec.extra_args[index];
+    let mut cmd = Process::new(spec.bin_dir.join(bin));
+    cmd.arg("--config")
+        .arg(&opts.config_dir)
+        .args(["--instance", opts.instance.as_str()])
+        .args(["--mode", opts.mode.as_str()])
+        .args(["--wait", opts.wait.mode.as_str()])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        // The children of `ac3 run` are not the unit's main process: if `ac3 run`
+        // itself runs under systemd, they must not report to its notify socket.
+        .env_remove("NOTIFY_SOCKET")
+        .env_remove("WATCHDOG_USEC")
+        .env_remove("WATCHDOG_PID");
+    if let Some(prefix) = &opts.iox_prefix {
+        cmd.args(["--iox-prefix", prefix]);
+    }
+    if bin == "ac3-agent"
+        && let Some(path) = &spec.checkpoint
+    {
+        cmd.arg("--checkpoint").arg(path);
+    }
+    cmd.args(extra);
+    cmd.spawn().map_err(|e| {
+        RuntimeError::Failed(format!(
+            "cannot start {}: {e}",
+            spec.bin_dir.join(bin).display()
+        ))
+    })
 }

@@ -7,6 +7,13 @@
 //! (a_rl = λ = 0); the solve failed (the solver returns its shifted previous plan) or, in
 //! realtime, over its budget → the shifted previous plan; N consecutive fallbacks → safe stop.
 //! For AC (no MPC) the command is the agent's action; for MPC the agent is not waited for.
+//!
+//! A dead agent is not a late one. While the MPC waits for an action it looks, every
+//! [`LIVENESS_SLICE`] (and after every missed budget), whether the agent's process is still
+//! there: the publisher count of `ac3/<instance>/agent_action` after removing the resources of
+//! dead nodes. Once the agent is gone the MPC runs MPC-only steps without waiting (flags
+//! AGENT_FALLBACK | AGENT_ABSENT, counted as agent fallbacks, not as misses that lead to a safe
+//! stop), until an action of the running episode arrives again from a restarted agent.
 
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
@@ -16,8 +23,8 @@ use crate::control::command::{CommandParts, compose};
 use crate::control::mpc_stage::MeasuredState;
 use crate::control::{ControllerKind, MpcStage, Setup};
 use crate::ipc::{
-    AgentAction, Command, EpisodeControl, HORIZON_POINTS, Hop, INPUT_DIM, MPC_HORIZON, MpcPlan,
-    PlantState, Publisher, Subscriber,
+    AgentAction, Command, EpisodeControl, HORIZON_POINTS, Hop, INPUT_DIM, InputFaults, IpcNode,
+    MPC_HORIZON, MpcPlan, PlantState, Publisher, Subscriber,
 };
 use crate::mpc::{QpFailure, SolveStatus};
 
@@ -33,19 +40,29 @@ use super::systemd;
 /// How long a stopping MPC waits for the next state to answer it with a safe stop.
 const SAFE_STOP_ANSWER_WAIT: Duration = Duration::from_millis(500);
 
+/// While waiting for the agent's action, how often the MPC checks that the agent's process is
+/// still there. A dead agent is detected within this (plus a dead-node scan), not after the
+/// lockstep liveness timeout.
+pub const LIVENESS_SLICE: Duration = Duration::from_millis(50);
+
 /// Runs the MPC service until SIGINT/SIGTERM.
 pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     let stop = stop_flag()?;
     let setup = opts.load_setup()?;
     let node = opts.open_node("ac3-mpc")?;
+    // The state subscriber is created last: every state this MPC receives was published after
+    // its action and control subscribers existed, so a restarted MPC never misses the agent's
+    // answer to a state it is given, nor the episode-control history.
+    let actions = node.subscriber(opts.wait)?;
+    let control = node.subscriber(opts.wait)?;
     let ports = MpcPorts {
         states: node.subscriber(opts.wait)?,
-        actions: node.subscriber(opts.wait)?,
-        control: node.subscriber(opts.wait)?,
+        actions,
+        control,
         plans: node.publisher(opts.wait.mode)?,
         commands: node.publisher(opts.wait.mode)?,
     };
-    let mut mpc_loop = MpcLoop::new(opts);
+    let mut mpc_loop = MpcLoop::new(opts, &node);
     systemd::watchdog();
     systemd::service_ready(
         "ac3-mpc",
@@ -67,7 +84,7 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
             &ports.states,
             Instant::now() + SAFE_STOP_ANSWER_WAIT,
             &never,
-        )? && state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) == 0
+        )? && state.flags & PlantState::FLAG_TERMINAL == 0
         {
             let mut command = command_message(&state, &SAFE_STOP_PARTS, Command::FLAG_SAFE_STOP);
             ports.commands.send(&mut command)?;
@@ -93,16 +110,138 @@ struct Active {
     plan_shift: usize,
     consecutive_misses: u32,
     safe_stop: bool,
+    /// This process's subscriber counts at the Reset.
+    faults_baseline: InputFaults,
+}
+
+/// What the MPC knows about the agent's process.
+#[derive(Debug, Clone, Copy)]
+struct AgentLink {
+    /// False once the agent is known to be gone; true again when an action of the running
+    /// episode arrives.
+    present: bool,
+    /// Earliest time of the next dead-node scan (rate limit on the fault path).
+    next_scan: Instant,
+    /// The agent's input faults of this episode as reported in its last action.
+    reported: InputFaults,
+    /// Faults reported by agent processes of this episode that have since died.
+    carried: InputFaults,
+}
+
+impl AgentLink {
+    fn new() -> Self {
+        Self {
+            present: true,
+            next_scan: Instant::now(),
+            reported: InputFaults::default(),
+            carried: InputFaults::default(),
+        }
+    }
+}
+
+/// How the agent's part of a step was settled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum AgentInput {
+    /// The action of this state.
+    Action(AgentAction),
+    /// No usable action in time (late, invalid, or a stop request): a counted miss.
+    Missed,
+    /// The agent's process is gone: a deliberate MPC-only step.
+    Absent,
 }
 
 struct MpcLoop<'a> {
     opts: &'a ServiceOptions,
+    node: &'a IpcNode,
     active: Option<Active>,
+    agent: AgentLink,
 }
 
 impl<'a> MpcLoop<'a> {
-    fn new(opts: &'a ServiceOptions) -> Self {
-        Self { opts, active: None }
+    fn new(opts: &'a ServiceOptions, node: &'a IpcNode) -> Self {
+        Self {
+            opts,
+            node,
+            active: None,
+            agent: AgentLink::new(),
+        }
+    }
+
+    /// Whether the agent's process still publishes actions. A killed agent's publisher stays
+    /// registered until its dead node is cleaned, so a non-zero count is confirmed by a
+    /// dead-node scan (at most once per [`LIVENESS_SLICE`]: directory reads, fault path only).
+    fn agent_alive(&mut self, actions: &Subscriber<AgentAction>) -> bool {
+        if actions.publisher_count() == 0 {
+            return false;
+        }
+        let now = Instant::now();
+        if now < self.agent.next_scan {
+            return true;
+        }
+        self.agent.next_scan = now + LIVENESS_SLICE;
+        if self.node.cleanup_dead_nodes().cleaned == 0 {
+            return true;
+        }
+        actions.publisher_count() > 0
+    }
+
+    /// Marks the agent as gone: its counts so far are kept, the sequence restarts with the
+    /// next agent process.
+    fn agent_lost(&mut self, actions: &Subscriber<AgentAction>) {
+        self.agent.present = false;
+        self.agent.carried = self.agent.carried.plus(self.agent.reported);
+        self.agent.reported = InputFaults::default();
+        actions.reset_sequence();
+    }
+
+    /// The agent's action for `state`, a miss, or absence (see the module docs).
+    fn agent_input(
+        &mut self,
+        ports: &MpcPorts,
+        state: &PlantState,
+        deadline: Instant,
+        stop: &AtomicBool,
+    ) -> Result<AgentInput, RuntimeError> {
+        let episode_id = state.episode_id;
+        if !self.agent.present {
+            // A restarted agent answers states from the moment it has re-joined the episode:
+            // any action of this episode marks it present, and this state's action is used.
+            let mut this_step = None;
+            while let Some(a) = ports.actions.try_receive()? {
+                if a.episode_id == episode_id {
+                    self.agent.present = true;
+                    self.agent.reported =
+                        InputFaults::from_wire(a.rejected_messages, a.sequence_errors);
+                    if a.seq == state.seq {
+                        this_step = Some(a);
+                    }
+                }
+            }
+            if !self.agent.present {
+                return Ok(AgentInput::Absent);
+            }
+            if let Some(a) = this_step {
+                return Ok(usable(a));
+            }
+        }
+        loop {
+            let slice = (Instant::now() + LIVENESS_SLICE).min(deadline);
+            if let Some(a) = wait_action(&ports.actions, state, slice, stop)? {
+                self.agent.reported =
+                    InputFaults::from_wire(a.rejected_messages, a.sequence_errors);
+                return Ok(usable(a));
+            }
+            if stop_requested(stop) {
+                return Ok(AgentInput::Missed);
+            }
+            if !self.agent_alive(&ports.actions) {
+                self.agent_lost(&ports.actions);
+                return Ok(AgentInput::Absent);
+            }
+            if Instant::now() >= deadline {
+                return Ok(AgentInput::Missed);
+            }
+        }
     }
 
     fn handle_control(&mut self, ports: &MpcPorts, setup: &Setup) -> Result<(), RuntimeError> {
@@ -119,6 +258,7 @@ impl<'a> MpcLoop<'a> {
                     let stage = MpcStage::new(spec.controller, &settings)
                         .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
                     ports.actions.reset_sequence();
+                    self.agent = AgentLink::new();
                     self.active = Some(Active {
                         spec,
                         stage,
@@ -126,6 +266,7 @@ impl<'a> MpcLoop<'a> {
                         plan_shift: 0,
                         consecutive_misses: 0,
                         safe_stop: false,
+                        faults_baseline: own_faults(ports),
                     });
                 }
                 ControlEvent::Stop { episode_id } => {
@@ -151,11 +292,13 @@ impl<'a> MpcLoop<'a> {
     ) -> Result<(), RuntimeError> {
         let received = Instant::now();
         let opts = self.opts;
-        let Some(active) = self.active.as_mut() else {
+        let Some(active) = self.active.as_ref() else {
             return Ok(());
         };
+        // States of another episode and terminal states are not answered. A state flagged
+        // AWAITING_CONTROLLER (the plant holds the brake until a controller answers) is.
         if state.episode_id != active.spec.episode_id
-            || state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0
+            || state.flags & PlantState::FLAG_TERMINAL != 0
         {
             return Ok(());
         }
@@ -166,6 +309,7 @@ impl<'a> MpcLoop<'a> {
         let mut action_hop = Hop::default();
         let mut agent_state_hop = Hop::default();
         let mut agent_fallback = false;
+        let mut agent_absent = false;
         let (action, lambda) = if kind.uses_agent() {
             let deadline = received
                 + if realtime {
@@ -173,19 +317,28 @@ impl<'a> MpcLoop<'a> {
                 } else {
                     opts.settings.fallback.lockstep_timeout()
                 };
-            match wait_action(&ports.actions, state, deadline, stop)? {
-                Some(a) if a.flags & AgentAction::FLAG_VALID != 0 => {
+            match self.agent_input(ports, state, deadline, stop)? {
+                AgentInput::Action(a) => {
                     action_hop = a.hop;
                     agent_state_hop = a.state_hop;
                     (a.a_rl_mps2, a.lambda_mps3)
                 }
-                _ => {
+                AgentInput::Missed => {
                     agent_fallback = true;
+                    (0.0, 0.0)
+                }
+                AgentInput::Absent => {
+                    agent_fallback = true;
+                    agent_absent = true;
                     (0.0, 0.0)
                 }
             }
         } else {
             (0.0, 0.0)
+        };
+        let agent_faults = self.agent.carried.plus(self.agent.reported);
+        let Some(active) = self.active.as_mut() else {
+            return Ok(());
         };
 
         // MPC: solve, or the shifted previous plan.
@@ -250,10 +403,16 @@ impl<'a> MpcLoop<'a> {
         if agent_fallback {
             flags |= Command::FLAG_AGENT_FALLBACK;
         }
+        if agent_absent {
+            flags |= Command::FLAG_AGENT_ABSENT;
+        }
         if mpc_fallback {
             flags |= Command::FLAG_MPC_FALLBACK;
         }
-        if agent_fallback || mpc_fallback {
+        // An absent agent is a known state, not a miss: the MPC alone controls the vehicle
+        // (for AC, which has no MPC, nobody does: a miss).
+        let agent_miss = agent_fallback && (!agent_absent || active.stage.is_none());
+        if agent_miss || mpc_fallback {
             active.consecutive_misses += 1;
         } else {
             active.consecutive_misses = 0;
@@ -272,8 +431,26 @@ impl<'a> MpcLoop<'a> {
         let mut command = command_message(state, &parts, flags);
         command.agent_state_hop = agent_state_hop;
         command.action_hop = action_hop;
+        let upstream = own_faults(ports)
+            .since(active.faults_baseline)
+            .plus(agent_faults);
+        (command.upstream_rejected, command.upstream_sequence_errors) = upstream.to_wire();
         ports.commands.send(&mut command)?;
         Ok(())
+    }
+}
+
+/// The MPC's own input faults (states and actions), over the process's lifetime.
+fn own_faults(ports: &MpcPorts) -> InputFaults {
+    InputFaults::of(&ports.states).plus(InputFaults::of(&ports.actions))
+}
+
+/// An action of this state: used if the agent marked it valid, a miss otherwise.
+fn usable(a: AgentAction) -> AgentInput {
+    if a.flags & AgentAction::FLAG_VALID != 0 {
+        AgentInput::Action(a)
+    } else {
+        AgentInput::Missed
     }
 }
 

@@ -6,6 +6,18 @@
 //! realtime: the plant ticks on [`crate::ipc::run_periodic`]; a command that is not there by
 //! the end-to-end budget is replaced by the previous one (zero-order hold, a deadline miss);
 //! repeated misses → safe stop. A HIL bridge replaces this process with the same messages.
+//!
+//! Two kinds of safe stop. A *latched* one (a SAFE_STOP command, or repeated fallbacks and late
+//! commands) brakes to standstill and ends the episode. A *controller loss* (no command at all:
+//! the lockstep liveness timeout, or N consecutive held commands in realtime) brakes to
+//! standstill and then holds the brake, stepping at the control rate with states flagged
+//! AWAITING_CONTROLLER, until a controller answers one of them: a restarted MPC resumes control
+//! and the episode goes on. The simulated episode time keeps running while the brake is held,
+//! so the episode's time limit bounds the wait (status "safe stop" if no controller returned).
+//!
+//! A restarted plant does not resume an episode it did not run: episode-control messages
+//! published before the plant started (the topic's history) are ignored, and the client
+//! starts a new episode (`ac3 run --supervise` does).
 
 use std::ops::ControlFlow;
 use std::sync::atomic::AtomicBool;
@@ -18,8 +30,8 @@ use crate::eval::metrics::TrackingMetrics;
 use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::messages::scenario_name_bytes;
 use crate::ipc::{
-    self, Command, EpisodeControl, IpcNode, PlantState, Publisher, RunStatus, RunSummary,
-    Subscriber,
+    self, Command, EpisodeControl, InputFaults, IpcNode, PlantState, Publisher, RunStatus,
+    RunSummary, Subscriber,
 };
 
 use super::error::RuntimeError;
@@ -44,6 +56,8 @@ pub const SAFE_STOP_PARTS: CommandParts = CommandParts {
 /// Runs the plant service until SIGINT/SIGTERM.
 pub fn run_plant(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     let stop = stop_flag()?;
+    // Control messages older than this process are history of episodes it did not run.
+    let started_ns = ipc::monotonic_ns();
     let setup = opts.load_setup()?;
     let node = opts.open_node("ac3-plant")?;
     let ports = PlantPorts::open(&node, opts)?;
@@ -58,10 +72,12 @@ pub fn run_plant(opts: &ServiceOptions) -> Result<(), RuntimeError> {
             continue;
         };
         let mut events = Vec::new();
-        if let Some(e) = super::service::decode_control(&msg) {
+        if msg.hop.publish_ns >= started_ns
+            && let Some(e) = super::service::decode_control(&msg)
+        {
             events.push(e);
         }
-        drain_control(&ports.control, |e| {
+        super::service::drain_control_published_after(&ports.control, started_ns, |e| {
             events.push(e);
             Ok(())
         })?;
@@ -154,11 +170,21 @@ struct PlantRun<'a> {
     last_parts: CommandParts,
     held_last_step: bool,
     consecutive_misses: u32,
+    /// Consecutive steps without any command (realtime; lockstep: the liveness timeout).
+    consecutive_held: u32,
     deadline_misses: u64,
     agent_fallbacks: u64,
     mpc_fallbacks: u64,
     safe_stops: u64,
     safe_stop: bool,
+    /// The controller is lost: the brake is held until a command answers (see module docs).
+    awaiting_controller: bool,
+    /// The command subscriber's counts at the start of the episode.
+    faults_baseline: InputFaults,
+    /// The MPC's and the agent's counts of this episode, from the last command.
+    upstream: InputFaults,
+    /// Counts reported by MPC processes of this episode that have since gone silent.
+    upstream_carried: InputFaults,
 }
 
 impl<'a> PlantRun<'a> {
@@ -174,16 +200,22 @@ impl<'a> PlantRun<'a> {
             last_parts: CommandParts::default(),
             held_last_step: false,
             consecutive_misses: 0,
+            consecutive_held: 0,
             deadline_misses: 0,
             agent_fallbacks: 0,
             mpc_fallbacks: 0,
             safe_stops: 0,
             safe_stop: false,
+            awaiting_controller: false,
+            faults_baseline: InputFaults::default(),
+            upstream: InputFaults::default(),
+            upstream_carried: InputFaults::default(),
         }
     }
 
     fn run(&mut self, ports: &PlantPorts, stop: &AtomicBool) -> Result<RunStatus, RuntimeError> {
         ports.commands.reset_sequence();
+        self.faults_baseline = InputFaults::of(&ports.commands);
         match self.opts.mode {
             LoopMode::Lockstep => loop {
                 if let StepOutcome::Done(status) = self.step(ports, stop, None)? {
@@ -241,6 +273,16 @@ impl<'a> PlantRun<'a> {
             return Ok(StepOutcome::Done(RunStatus::Stopped));
         }
         if let Some(end) = self.episode.end() {
+            if self.awaiting_controller {
+                // The time limit came while the brake was held: no controller returned.
+                self.publish_state(
+                    ports,
+                    PlantState::FLAG_TERMINAL
+                        | PlantState::FLAG_SAFE_STOP
+                        | PlantState::FLAG_AWAITING_CONTROLLER,
+                )?;
+                return Ok(StepOutcome::Done(RunStatus::SafeStop));
+            }
             let flags = match end {
                 EpisodeEnd::Finished => PlantState::FLAG_TERMINAL,
                 EpisodeEnd::TimedOut => PlantState::FLAG_TERMINAL | PlantState::FLAG_TRUNCATED,
@@ -255,31 +297,55 @@ impl<'a> PlantRun<'a> {
         if self.held_last_step {
             flags |= PlantState::FLAG_COMMAND_HELD;
         }
+        if self.awaiting_controller {
+            flags |= PlantState::FLAG_AWAITING_CONTROLLER;
+        }
         self.publish_state(ports, flags)?;
+        let fallback_policy = self.opts.settings.fallback;
         let deadline = match tick {
             Some(t) => t + self.opts.settings.budgets.e2e(),
-            None => Instant::now() + self.opts.settings.fallback.lockstep_timeout(),
+            // Holding the brake for a lost controller: one control period per state.
+            None if self.awaiting_controller => {
+                Instant::now()
+                    + self
+                        .opts
+                        .settings
+                        .tick_period(self.episode.control_period_s)
+            }
+            None => Instant::now() + fallback_policy.lockstep_timeout(),
         };
         let command = self.wait_command(ports, deadline, stop)?;
         let parts = match command {
             Some(c) => {
                 self.latency.record_command(&c);
                 self.held_last_step = false;
+                self.consecutive_held = 0;
+                if self.awaiting_controller {
+                    // A controller answered: the hold is released and it has control again.
+                    self.awaiting_controller = false;
+                    self.consecutive_misses = 0;
+                }
+                self.upstream =
+                    InputFaults::from_wire(c.upstream_rejected, c.upstream_sequence_errors);
                 let late = tick.is_some()
                     && c.stage_latency_ns(ipc::Stage::EndToEnd)
                         > self.opts.settings.budgets.e2e_us * 1000;
-                let fallback =
-                    c.flags & (Command::FLAG_AGENT_FALLBACK | Command::FLAG_MPC_FALLBACK);
-                if c.flags & Command::FLAG_AGENT_FALLBACK != 0 {
+                let agent_fallback = c.flags & Command::FLAG_AGENT_FALLBACK != 0;
+                let agent_absent = c.flags & Command::FLAG_AGENT_ABSENT != 0;
+                let mpc_fallback = c.flags & Command::FLAG_MPC_FALLBACK != 0;
+                if agent_fallback {
                     self.agent_fallbacks += 1;
                 }
-                if c.flags & Command::FLAG_MPC_FALLBACK != 0 {
+                if mpc_fallback {
                     self.mpc_fallbacks += 1;
                 }
                 if late {
                     self.deadline_misses += 1;
                 }
-                if late || fallback != 0 {
+                // MPC-only steps for an absent agent are the MPC's decision, not misses (the
+                // MPC itself counts them as misses for AC, which has no MPC, and then sends
+                // SAFE_STOP).
+                if late || mpc_fallback || (agent_fallback && !agent_absent) {
                     self.consecutive_misses += 1;
                 } else {
                     self.consecutive_misses = 0;
@@ -303,14 +369,25 @@ impl<'a> PlantRun<'a> {
                 )?;
                 return Ok(StepOutcome::Done(RunStatus::Stopped));
             }
+            None if self.awaiting_controller => {
+                // Still no controller: the brake stays on.
+                self.deadline_misses += 1;
+                self.held_last_step = true;
+                SAFE_STOP_PARTS
+            }
             None => {
                 // Zero-order hold: the previous command stays on the actuators.
                 self.deadline_misses += 1;
                 self.consecutive_misses += 1;
+                self.consecutive_held += 1;
                 self.held_last_step = true;
-                if tick.is_none() {
-                    // lockstep: the MPC is silent past the liveness timeout.
-                    self.safe_stop = true;
+                // lockstep: the MPC is silent past the liveness timeout; realtime: N ticks
+                // in a row without any command. Either way the controller is lost.
+                if tick.is_none()
+                    || self.consecutive_held >= fallback_policy.consecutive_misses_to_safe_stop
+                {
+                    self.controller_lost();
+                    return Ok(StepOutcome::Continue);
                 }
                 self.last_parts
             }
@@ -329,6 +406,17 @@ impl<'a> PlantRun<'a> {
         }
         self.apply(&parts);
         Ok(StepOutcome::Continue)
+    }
+
+    /// The controller went silent: brake to standstill, then hold the brake until a command
+    /// answers (released in `step`). Counted as a safe stop.
+    fn controller_lost(&mut self) {
+        self.safe_stops += 1;
+        self.awaiting_controller = true;
+        // A returning MPC is a new process whose counts start from zero.
+        self.upstream_carried = self.upstream_carried.plus(self.upstream);
+        self.upstream = InputFaults::default();
+        self.brake_to_standstill();
     }
 
     /// One control period with `parts`, hashed and measured like the in-process loop.
@@ -391,8 +479,10 @@ impl<'a> PlantRun<'a> {
     }
 
     fn summary(&self, ports: &PlantPorts, seq: u64, status: RunStatus) -> RunSummary {
-        let stats = ports.commands.stats();
-        let sequence = stats.sequence;
+        let faults = InputFaults::of(&ports.commands)
+            .since(self.faults_baseline)
+            .plus(self.upstream)
+            .plus(self.upstream_carried);
         let mut summary = RunSummary {
             seq,
             episode_id: self.spec.episode_id,
@@ -404,8 +494,8 @@ impl<'a> PlantRun<'a> {
             mpc_fallbacks: self.mpc_fallbacks,
             safe_stops: self.safe_stops,
             deadline_misses: self.deadline_misses,
-            rejected_messages: stats.rejected,
-            sequence_errors: sequence.gaps + sequence.duplicates + sequence.reordered,
+            rejected_messages: faults.rejected,
+            sequence_errors: faults.sequence_errors,
             trajectory_hash: self.hash.value(),
             controller: controller_to_wire(self.spec.controller).to_wire(),
             status: status.to_wire(),

@@ -239,6 +239,24 @@ pub fn interruptible<T>(result: Result<Option<T>, IpcError>) -> Result<Option<T>
     }
 }
 
+/// Receives every pending control message published at or after `after_ns`
+/// (CLOCK_MONOTONIC); older ones (the topic's history, replayed to a new subscriber) are
+/// dropped.
+pub fn drain_control_published_after(
+    sub: &Subscriber<EpisodeControl>,
+    after_ns: u64,
+    mut on_event: impl FnMut(ControlEvent) -> Result<(), RuntimeError>,
+) -> Result<(), RuntimeError> {
+    while let Some(msg) = sub.try_receive()? {
+        if msg.hop.publish_ns >= after_ns
+            && let Some(event) = decode_control(&msg)
+        {
+            on_event(event)?;
+        }
+    }
+    Ok(())
+}
+
 /// Receives every pending control message.
 pub fn drain_control(
     sub: &Subscriber<EpisodeControl>,
