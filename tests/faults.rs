@@ -1,0 +1,666 @@
+//! Faults of a running episode, on the real binaries: `kill -9` of each service in the middle of
+//! an episode under `ac3 run --supervise`, bad messages injected next to the real publishers,
+//! and restarts over the leftovers of killed processes.
+//!
+//! Each test has its own config directory (long courses, so that an episode is still running
+//! when a restarted service comes back), instance name and iceoryx2 domain. The test watches
+//! the loop through its own subscribers on the instance's services and checks behaviour
+//! (flags, counts, statuses), not speed.
+
+mod common;
+use common::leftovers;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use ac3mpc::ipc::{
+    AgentAction, Command as CommandMsg, Hop, InstanceName, IpcNode, IpcService, IpcSettings,
+    MpcPlan, PlantState, Publisher, Subscriber, WaitMode, WaitSettings,
+};
+
+const AC3: &str = env!("CARGO_BIN_EXE_ac3");
+const PLANT: &str = env!("CARGO_BIN_EXE_ac3-plant");
+const MPC: &str = env!("CARGO_BIN_EXE_ac3-mpc");
+const AGENT: &str = env!("CARGO_BIN_EXE_ac3-agent");
+const SCENARIO: &str = "T3_V";
+/// Any test taking longer than this has hung.
+const TEST_LIMIT: Duration = Duration::from_secs(60);
+
+/// A private config directory, instance name and iceoryx2 domain.
+struct Fixture {
+    dir: tempfile::TempDir,
+    instance: String,
+    prefix: String,
+}
+
+impl Fixture {
+    /// Shipped configs with T3_V's course set to `course_m` (time limit 10 s per 10 m) and the
+    /// lockstep liveness timeout set to `lockstep_timeout_ms`.
+    fn new(tag: &str, course_m: f64, lockstep_timeout_ms: u64) -> Self {
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let pid = std::process::id();
+        let dir = tempfile::tempdir().unwrap();
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        for entry in std::fs::read_dir(&shipped).unwrap() {
+            let entry = entry.unwrap();
+            if entry.path().is_file() {
+                std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
+            }
+        }
+        let scenarios = dir.path().join("scenarios.toml");
+        let text = std::fs::read_to_string(&scenarios).unwrap();
+        let t3v = "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
+                   course_length_m = 200.0\nmax_duration_s = 120.0\n";
+        assert!(text.contains(t3v), "scenarios.toml changed shape");
+        let text = text.replace(
+            t3v,
+            &format!(
+                "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
+                 course_length_m = {course_m:.1}\nmax_duration_s = {:.1}\n",
+                course_m
+            ),
+        );
+        std::fs::write(&scenarios, text).unwrap();
+        let services = dir.path().join("services.toml");
+        let text = std::fs::read_to_string(&services).unwrap();
+        let text = text.replace(
+            "lockstep_timeout_ms = 10000 ",
+            &format!("lockstep_timeout_ms = {lockstep_timeout_ms} "),
+        );
+        assert!(text.contains(&format!("lockstep_timeout_ms = {lockstep_timeout_ms} ")));
+        std::fs::write(&services, text).unwrap();
+        Self {
+            dir,
+            instance: format!("{tag}-{pid}-{n}"),
+            prefix: format!("ac3f{pid}x{n}_"),
+        }
+    }
+
+    fn config(&self) -> &Path {
+        self.dir.path()
+    }
+
+    /// `ac3 run` of T3_V with the shipped AC³MPC policy, this fixture's config, instance and
+    /// domain, plus `extra`; stdout and stderr captured.
+    fn spawn_run(&self, extra: &[&str]) -> Child {
+        Command::new(AC3)
+            .arg("--config")
+            .arg(self.config())
+            .args(["run", "--scenario", SCENARIO, "--json"])
+            .args(["--controller", "ac3mpc", "--checkpoint"])
+            .arg(shipped_checkpoint())
+            .args(["--instance", &self.instance, "--iox-prefix", &self.prefix])
+            .args(extra)
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    }
+
+    fn ipc_settings(&self, node: &str) -> IpcSettings {
+        IpcSettings::new(InstanceName::new(&self.instance).unwrap(), node)
+            .with_resource_prefix(&self.prefix)
+            .unwrap()
+    }
+
+    /// This test's own node on the instance (to watch the loop and to inject messages).
+    fn node(&self) -> IpcNode {
+        ac3mpc::ipc::init_iceoryx2_logging();
+        IpcNode::open(&self.ipc_settings("ac3-fault-test")).unwrap()
+    }
+
+    /// Removes iceoryx2's persistent node counter of this private domain, then checks that
+    /// nothing else of the domain is left.
+    fn assert_clean(&self) {
+        let config = self.ipc_settings("ac3-fault-test").config.unwrap();
+        // SAFETY: the domain is private to this test, whose processes have all exited.
+        let removed =
+            unsafe { iceoryx2::testing::remove_global_mgmt_segment::<IpcService>(&config) };
+        assert!(removed.is_ok(), "{removed:?}");
+        let left = leftovers(&self.prefix);
+        assert!(left.is_empty(), "iceoryx2 resources left behind: {left:?}");
+    }
+}
+
+fn shipped_checkpoint() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/ac3mpc/final.safetensors")
+}
+
+/// What the test saw of the loop.
+#[derive(Debug, Default)]
+struct Seen {
+    /// (episode, seq, flags) of every plant state received.
+    states: Vec<(u64, u64, u32)>,
+    /// (episode, seq, flags) of every command received.
+    commands: Vec<(u64, u64, u32)>,
+}
+
+/// The loop as the test sees it: plant states and commands (latest-value subscribers, so a
+/// busy test may miss some; assertions only use what was seen).
+struct Watcher {
+    states: Subscriber<PlantState>,
+    commands: Subscriber<CommandMsg>,
+    seen: Seen,
+}
+
+impl Watcher {
+    fn new(node: &IpcNode) -> Self {
+        Self {
+            states: node
+                .subscriber(WaitSettings::new(WaitMode::Events))
+                .unwrap(),
+            commands: node
+                .subscriber(WaitSettings::new(WaitMode::Events))
+                .unwrap(),
+            seen: Seen::default(),
+        }
+    }
+
+    /// Waits up to 50 ms for a state; records everything that arrived. The newest state seen.
+    fn poll(&mut self) -> Option<PlantState> {
+        let state = self.states.wait_for(Duration::from_millis(50)).unwrap();
+        let mut latest = None;
+        for s in state
+            .into_iter()
+            .chain(std::iter::from_fn(|| self.states.try_receive().unwrap()))
+        {
+            self.seen.states.push((s.episode_id, s.seq, s.flags));
+            latest = Some(s);
+        }
+        while let Some(c) = self.commands.try_receive().unwrap() {
+            self.seen.commands.push((c.episode_id, c.seq, c.flags));
+        }
+        latest
+    }
+
+    /// Polls until a state with `seq >= at_least` of the first episode (or any later one).
+    fn until_seq(&mut self, run: &mut Child, at_least: u64) -> PlantState {
+        let deadline = Instant::now() + TEST_LIMIT;
+        loop {
+            if let Some(s) = self.poll()
+                && s.seq >= at_least
+            {
+                return s;
+            }
+            assert!(
+                run.try_wait().unwrap().is_none(),
+                "ac3 run ended before step {at_least}: {}",
+                finish(run).1
+            );
+            assert!(Instant::now() < deadline, "no step {at_least} in time");
+        }
+    }
+
+    /// Polls until `run` exits.
+    fn until_exit(&mut self, run: &mut Child) {
+        let deadline = Instant::now() + TEST_LIMIT;
+        while run.try_wait().unwrap().is_none() {
+            self.poll();
+            assert!(Instant::now() < deadline, "ac3 run did not finish in time");
+        }
+        self.poll();
+    }
+}
+
+/// Waits for `run` and returns (exit status, stdout + stderr).
+fn finish(run: &mut Child) -> (ExitStatus, String) {
+    let deadline = Instant::now() + TEST_LIMIT;
+    let status = loop {
+        if let Some(s) = run.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = run.kill();
+            break run.wait().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut out = String::new();
+    run.stdout.take().unwrap().read_to_string(&mut out).unwrap();
+    out.push_str("\n--- stderr ---\n");
+    run.stderr.take().unwrap().read_to_string(&mut out).unwrap();
+    (status, out)
+}
+
+/// The JSON line of a successful run.
+fn summary_json(run: &mut Child) -> (serde_json::Value, String) {
+    let (status, out) = finish(run);
+    assert!(status.success(), "ac3 run failed ({status:?}): {out}");
+    let line = out.lines().next().unwrap_or_default();
+    (serde_json::from_str(line).unwrap(), out)
+}
+
+/// The pid of `parent`'s child process named `comm`.
+fn child_pid(parent: u32, comm: &str) -> Option<i32> {
+    let mut found = None;
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            continue;
+        };
+        // pid (comm) state ppid ...: comm may contain spaces, so split at the last ')'.
+        let Some((head, tail)) = stat.rsplit_once(')') else {
+            continue;
+        };
+        let name = head.split_once('(').map(|(_, n)| n).unwrap_or_default();
+        let ppid = tail
+            .split_whitespace()
+            .nth(1)
+            .and_then(|p| p.parse::<u32>().ok());
+        if name == comm && ppid == Some(parent) {
+            found = Some(pid);
+        }
+    }
+    found
+}
+
+/// CPU time (user + system) of a process so far.
+fn cpu_time(pid: i32) -> Duration {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    let tail = stat.rsplit_once(')').unwrap().1;
+    let fields: Vec<&str> = tail.split_whitespace().collect();
+    // After the comm: state(0) ppid(1) ... utime(11) stime(12), in clock ticks.
+    let ticks: u64 = fields[11].parse::<u64>().unwrap() + fields[12].parse::<u64>().unwrap();
+    // SAFETY: sysconf has no preconditions.
+    let per_s = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as u64;
+    Duration::from_secs_f64(ticks as f64 / per_s as f64)
+}
+
+fn kill9(pid: i32) {
+    // SAFETY: kill(2) on a service process of a run this test started.
+    let r = unsafe { libc::kill(pid, libc::SIGKILL) };
+    assert_eq!(r, 0, "kill -9 {pid}");
+}
+
+/// Kills service `comm` (a child of `run`) with SIGKILL.
+fn kill_service(run: &Child, comm: &str) -> i32 {
+    let pid = child_pid(run.id(), comm).unwrap_or_else(|| panic!("no {comm} under ac3 run"));
+    kill9(pid);
+    pid
+}
+
+fn has(flags: u32, flag: u32) -> bool {
+    flags & flag != 0
+}
+
+#[test]
+fn killed_agent_gives_mpc_only_steps_at_once_and_the_restarted_agent_rejoins() {
+    // A 60 s lockstep liveness timeout: a dead agent detected only by the timeout would show as
+    // an AGENT_FALLBACK without AGENT_ABSENT after a minute, and fail the test's time limit.
+    let f = Fixture::new("agent", 1500.0, 60_000);
+    let node = f.node();
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&["--supervise"]);
+    let at_kill = watcher.until_seq(&mut run, 30);
+    kill_service(&run, "ac3-agent");
+    watcher.until_exit(&mut run);
+    let (v, out) = summary_json(&mut run);
+    let seen = &watcher.seen;
+
+    assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["restarts"]["agent"], 1, "{out}");
+    assert_eq!(v["restarts"]["plant"], 0, "{out}");
+    assert_eq!(v["fallbacks"]["safe_stop"], 0, "{out}");
+    assert_eq!(v["fallbacks"]["mpc"], 0, "{out}");
+    let agent_fallbacks = v["fallbacks"]["agent"].as_u64().unwrap();
+    assert!(agent_fallbacks >= 1, "{out}");
+    assert!(
+        out.contains("ac3-agent exited (signal 9); restart 1 of 3"),
+        "{out}"
+    );
+    // Every fallback the test saw was a deliberate MPC-only step for an absent agent, never a
+    // timed-out wait; after them the agent is back in the loop.
+    let fallback = CommandMsg::FLAG_AGENT_FALLBACK;
+    let absent = CommandMsg::FLAG_AGENT_ABSENT;
+    let commands: Vec<_> = seen
+        .commands
+        .iter()
+        .filter(|c| c.0 == at_kill.episode_id)
+        .collect();
+    assert!(
+        commands
+            .iter()
+            .all(|c| !has(c.2, fallback) || has(c.2, absent)),
+        "{commands:?}"
+    );
+    let first_absent = commands
+        .iter()
+        .position(|c| has(c.2, absent))
+        .unwrap_or_else(|| panic!("no AGENT_ABSENT command seen: {commands:?}"));
+    // The agent died while state `at_kill` (or a later one) was in flight.
+    assert!(commands[first_absent].1 >= at_kill.seq);
+    assert!(
+        commands[first_absent..].iter().any(|c| !has(c.2, fallback)),
+        "the restarted agent never re-joined: {commands:?}"
+    );
+    drop(watcher);
+    drop(node);
+    f.assert_clean();
+}
+
+#[test]
+fn killed_mpc_brakes_the_plant_and_the_restarted_mpc_resumes_control() {
+    // The plant declares the controller lost after 1 s of silence; the MPC is restarted 1.5 s
+    // after its death, so the plant is holding the brake when it returns.
+    let f = Fixture::new("mpc", 800.0, 1000);
+    let node = f.node();
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&["--supervise", "--restart-backoff-ms", "1500"]);
+    let at_kill = watcher.until_seq(&mut run, 30);
+    kill_service(&run, "ac3-mpc");
+    watcher.until_exit(&mut run);
+    let (v, out) = summary_json(&mut run);
+    let seen = &watcher.seen;
+
+    assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["restarts"]["mpc"], 1, "{out}");
+    assert_eq!(v["restarts"]["episodes"], 0, "{out}");
+    assert_eq!(v["fallbacks"]["safe_stop"], 1, "{out}");
+    let states: Vec<_> = seen
+        .states
+        .iter()
+        .filter(|s| s.0 == at_kill.episode_id)
+        .collect();
+    let awaiting = PlantState::FLAG_AWAITING_CONTROLLER;
+    let first_hold = states
+        .iter()
+        .position(|s| has(s.2, awaiting))
+        .unwrap_or_else(|| panic!("the plant never held the brake: {states:?}"));
+    assert!(states[first_hold].1 > at_kill.seq);
+    // Released: later states without the hold, and the episode ends normally.
+    let after = &states[first_hold..];
+    assert!(after.iter().any(|s| !has(s.2, awaiting)), "{states:?}");
+    let last = states.last().unwrap();
+    assert!(has(last.2, PlantState::FLAG_TERMINAL), "{last:?}");
+    assert!(!has(last.2, PlantState::FLAG_SAFE_STOP), "{last:?}");
+    // Commands answered held states: the first command after the hold released it.
+    assert!(
+        seen.commands
+            .iter()
+            .any(|c| c.0 == at_kill.episode_id && c.1 > states[first_hold].1),
+        "{:?}",
+        seen.commands
+    );
+    drop(watcher);
+    drop(node);
+    f.assert_clean();
+}
+
+#[test]
+fn killed_plant_leaves_mpc_and_agent_idle_and_a_new_episode_runs_when_it_returns() {
+    // The plant is restarted 3 s after its death: time to measure the others while it is gone.
+    let f = Fixture::new("plant", 400.0, 10_000);
+    let node = f.node();
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&["--supervise", "--restart-backoff-ms", "3000"]);
+    let at_kill = watcher.until_seq(&mut run, 30);
+    let mpc = child_pid(run.id(), "ac3-mpc").unwrap();
+    let agent = child_pid(run.id(), "ac3-agent").unwrap();
+    kill_service(&run, "ac3-plant");
+    // Let them finish the step in progress, then measure ~2 s of waiting.
+    std::thread::sleep(Duration::from_millis(200));
+    let (mpc0, agent0, t0) = (cpu_time(mpc), cpu_time(agent), Instant::now());
+    std::thread::sleep(Duration::from_secs(2));
+    let (mpc_cpu, agent_cpu) = (cpu_time(mpc) - mpc0, cpu_time(agent) - agent0);
+    let wall = t0.elapsed();
+    assert!(
+        run.try_wait().unwrap().is_none(),
+        "ac3 run ended while the plant was down"
+    );
+    // A spinning wait would use the whole interval; blocking waits with 50 ms wake-ups use
+    // a few ms. A tenth of the interval leaves room for a loaded machine.
+    assert!(
+        mpc_cpu < wall / 10,
+        "MPC used {mpc_cpu:?} of CPU in {wall:?}"
+    );
+    assert!(
+        agent_cpu < wall / 10,
+        "agent used {agent_cpu:?} of CPU in {wall:?}"
+    );
+    watcher.until_exit(&mut run);
+    let (v, out) = summary_json(&mut run);
+    assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["restarts"]["plant"], 1, "{out}");
+    assert_eq!(v["restarts"]["episodes"], 1, "{out}");
+    assert_eq!(v["restarts"]["mpc"], 0, "{out}");
+    assert_eq!(v["restarts"]["agent"], 0, "{out}");
+    assert_eq!(v["fallbacks"]["agent"], 0, "{out}");
+    assert_eq!(v["fallbacks"]["safe_stop"], 0, "{out}");
+    let new_episode = watcher
+        .seen
+        .states
+        .iter()
+        .filter(|s| s.0 > at_kill.episode_id)
+        .count();
+    assert!(new_episode > 30, "{:?}", watcher.seen.states.len());
+    drop(watcher);
+    drop(node);
+    f.assert_clean();
+}
+
+/// Bogus samples injected on the instance's topics next to the real publishers.
+struct Injector {
+    states: Publisher<PlantState>,
+    actions: Publisher<AgentAction>,
+    plans: Publisher<MpcPlan>,
+    commands: Publisher<CommandMsg>,
+}
+
+impl Injector {
+    fn new(node: &IpcNode) -> Self {
+        Self {
+            states: node.publisher(WaitMode::Events).unwrap(),
+            actions: node.publisher(WaitMode::Events).unwrap(),
+            plans: node.publisher(WaitMode::Events).unwrap(),
+            commands: node.publisher(WaitMode::Events).unwrap(),
+        }
+    }
+
+    /// One invalid sample on each topic, at the live state `at`. Each is refused by every
+    /// subscriber it reaches: plant states by the MPC and the agent, actions by the MPC, plans
+    /// by the agent, commands by the plant and the agent. Returns the number of refusals.
+    fn invalid(&self, at: &PlantState, variant: usize) -> u64 {
+        let mut state = *at;
+        state.hop = Hop::default();
+        match variant % 3 {
+            0 => state.measured_speed_mps = f64::NAN,
+            1 => state.ref_speed_horizon_mps[7] = f64::INFINITY,
+            _ => state.state[3] = 3.0, // steering angle beyond π/2
+        }
+        self.states.send(&mut state).unwrap();
+        let mut action = AgentAction {
+            seq: at.seq,
+            episode_id: at.episode_id,
+            sim_time_s: at.sim_time_s,
+            a_rl_mps2: if variant % 2 == 0 {
+                f64::INFINITY
+            } else {
+                1.0e6
+            },
+            flags: AgentAction::FLAG_VALID,
+            ..Default::default()
+        };
+        self.actions.send(&mut action).unwrap();
+        let mut plan = MpcPlan {
+            seq: at.seq,
+            episode_id: at.episode_id,
+            sim_time_s: at.sim_time_s,
+            ..Default::default()
+        };
+        plan.u_horizon[3][0] = f64::NAN;
+        self.plans.send(&mut plan).unwrap();
+        let mut command = CommandMsg {
+            seq: at.seq,
+            episode_id: at.episode_id,
+            sim_time_s: at.sim_time_s,
+            throttle_brake: if variant % 2 == 0 { f64::NAN } else { 5.0 },
+            ..Default::default()
+        };
+        self.commands.send(&mut command).unwrap();
+        6
+    }
+
+    /// One valid but stale sample (5 steps old) on each topic: dropped and counted as a
+    /// sequence error by the same subscribers. Returns the number of sequence errors.
+    fn stale(&self, at: &PlantState) -> u64 {
+        let (episode_id, seq, sim_time_s) = (at.episode_id, at.seq - 5, at.sim_time_s);
+        let mut state = *at;
+        state.seq = seq;
+        state.hop = Hop::default();
+        self.states.send_validated(&mut state).unwrap();
+        let mut action = AgentAction {
+            seq,
+            episode_id,
+            sim_time_s,
+            flags: AgentAction::FLAG_VALID,
+            ..Default::default()
+        };
+        self.actions.send_validated(&mut action).unwrap();
+        let mut plan = MpcPlan {
+            seq,
+            episode_id,
+            sim_time_s,
+            ..Default::default()
+        };
+        self.plans.send_validated(&mut plan).unwrap();
+        let mut command = CommandMsg {
+            seq,
+            episode_id,
+            sim_time_s,
+            throttle_brake: 1.0,
+            ..Default::default()
+        };
+        self.commands.send_validated(&mut command).unwrap();
+        6
+    }
+}
+
+#[test]
+fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
+    let f = Fixture::new("badin", 300.0, 10_000);
+    // The clean run's trajectory is the reference.
+    let mut clean = f.spawn_run(&[]);
+    let (reference, out) = summary_json(&mut clean);
+    assert_eq!(reference["status"], "completed", "{out}");
+    assert_eq!(reference["rejected_messages"], 0, "{out}");
+    assert_eq!(reference["sequence_errors"], 0, "{out}");
+
+    let node = f.node();
+    let injector = Injector::new(&node);
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&[]);
+    let (mut invalid, mut stale) = (0, 0);
+    for round in 0..6 {
+        // Spaced by 15 steps, so that every subscriber has taken a round's samples before the
+        // next overwrites them (latest-value buffers, one per publisher).
+        let at = watcher.until_seq(&mut run, 20 + 15 * round as u64);
+        if round % 2 == 0 {
+            invalid += injector.invalid(&at, round / 2);
+        } else {
+            stale += injector.stale(&at);
+        }
+    }
+    watcher.until_exit(&mut run);
+    let (v, out) = summary_json(&mut run);
+    assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["rejected_messages"], invalid, "{out}");
+    assert_eq!(v["sequence_errors"], stale, "{out}");
+    // Nothing reached the solver or the actuator: the trajectory is the clean run's.
+    assert_eq!(v["trajectory_hash"], reference["trajectory_hash"], "{out}");
+    assert_eq!(v["steps"], reference["steps"], "{out}");
+    assert_eq!(v["fallbacks"]["agent"], 0, "{out}");
+    assert_eq!(v["fallbacks"]["mpc"], 0, "{out}");
+    drop(watcher);
+    drop(injector);
+    drop(node);
+    f.assert_clean();
+}
+
+fn spawn_service(f: &Fixture, bin: &str) -> Child {
+    let mut cmd = Command::new(bin);
+    cmd.arg("--config")
+        .arg(f.config())
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit());
+    if bin == AGENT {
+        cmd.arg("--checkpoint").arg(shipped_checkpoint());
+    }
+    cmd.spawn().unwrap()
+}
+
+#[test]
+fn restarts_after_repeated_kill_9_never_fail_on_leftovers() {
+    let f = Fixture::new("stale", 20.0, 10_000);
+    for round in 0..3 {
+        let mut children: Vec<Child> = [PLANT, MPC, AGENT]
+            .iter()
+            .map(|bin| spawn_service(&f, bin))
+            .collect();
+        // Up: the services' nodes are in the domain; then give them time to open their ports.
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while leftovers(&f.prefix).is_empty() {
+            assert!(Instant::now() < deadline, "services did not start");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_millis(600));
+        for child in &mut children {
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "round {round}: a restart failed"
+            );
+            child.kill().unwrap();
+            child.wait().unwrap();
+        }
+        assert!(
+            !leftovers(&f.prefix).is_empty(),
+            "kill -9 should leave resources"
+        );
+    }
+    // A run on the same instance and domain starts over the leftovers of three rounds and
+    // leaves nothing behind.
+    let mut run = Command::new(AC3)
+        .arg("--config")
+        .arg(f.config())
+        .args([
+            "run",
+            "--scenario",
+            SCENARIO,
+            "--json",
+            "--controller",
+            "mpc",
+        ])
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (v, out) = summary_json(&mut run);
+    assert_eq!(v["status"], "completed", "{out}");
+    f.assert_clean();
+}
+
+#[test]
+fn supervision_gives_up_after_its_restart_limit() {
+    let f = Fixture::new("limit", 1500.0, 10_000);
+    let node = f.node();
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&["--supervise", "--max-restarts", "0"]);
+    watcher.until_seq(&mut run, 10);
+    kill_service(&run, "ac3-agent");
+    let (status, out) = finish(&mut run);
+    assert_eq!(status.code(), Some(1), "{out}");
+    assert!(
+        out.contains("ac3-agent exited (signal 9) after 0 restarts; the limit is 0"),
+        "{out}"
+    );
+    drop(watcher);
+    drop(node);
+    f.assert_clean();
+}
