@@ -71,6 +71,11 @@ impl Fixture {
             &format!("lockstep_timeout_ms = {lockstep_timeout_ms} "),
         );
         assert!(text.contains(&format!("lockstep_timeout_ms = {lockstep_timeout_ms} ")));
+        // Realtime runs tick at 20 Hz (twice real time for Ts = 0.1 s); e2e fits the tick.
+        let text = text
+            .replace("rate_hz = 0.0 ", "rate_hz = 20.0 ")
+            .replace("e2e_us = 80000 ", "e2e_us = 40000 ");
+        assert!(text.contains("rate_hz = 20.0") && text.contains("e2e_us = 40000"));
         std::fs::write(&services, text).unwrap();
         Self {
             dir,
@@ -294,16 +299,29 @@ fn killed_agent_gives_mpc_only_steps_at_once_and_the_restarted_agent_rejoins() {
     // A 60 s lockstep liveness timeout: a dead agent detected only by the timeout would show as
     // an AGENT_FALLBACK without AGENT_ABSENT after a minute, and fail the test's time limit.
     let f = Fixture::new("agent", 1500.0, 60_000);
+    killed_agent(&f, "lockstep", 30);
+}
+
+#[test]
+fn realtime_killed_agent_gives_mpc_only_steps_and_the_restarted_agent_rejoins() {
+    // 20 Hz: the agent is waited for 20 ms per step; a dead one must not lead to 5 missed
+    // steps in a row (a safe stop).
+    let f = Fixture::new("agent-rt", 40.0, 10_000);
+    killed_agent(&f, "realtime", 15);
+}
+
+fn killed_agent(f: &Fixture, mode: &str, kill_at: u64) {
     let node = f.node();
     let mut watcher = Watcher::new(&node);
-    let mut run = f.spawn_run(&["--supervise"]);
-    let at_kill = watcher.until_seq(&mut run, 30);
+    let mut run = f.spawn_run(&["--supervise", "--mode", mode]);
+    let at_kill = watcher.until_seq(&mut run, kill_at);
     kill_service(&run, "ac3-agent");
     watcher.until_exit(&mut run);
     let (v, out) = summary_json(&mut run);
     let seen = &watcher.seen;
 
     assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["mode"], mode, "{out}");
     assert_eq!(v["restarts"]["agent"], 1, "{out}");
     assert_eq!(v["restarts"]["plant"], 0, "{out}");
     assert_eq!(v["fallbacks"]["safe_stop"], 0, "{out}");
@@ -349,16 +367,35 @@ fn killed_mpc_brakes_the_plant_and_the_restarted_mpc_resumes_control() {
     // The plant declares the controller lost after 1 s of silence; the MPC is restarted 1.5 s
     // after its death, so the plant is holding the brake when it returns.
     let f = Fixture::new("mpc", 800.0, 1000);
+    killed_mpc(&f, "lockstep", 30);
+}
+
+#[test]
+fn realtime_killed_mpc_brakes_the_plant_and_the_restarted_mpc_resumes_control() {
+    // Realtime: 5 ticks (250 ms at 20 Hz) without a command and the controller is lost; the
+    // MPC returns 1.5 s after its death.
+    let f = Fixture::new("mpc-rt", 40.0, 10_000);
+    killed_mpc(&f, "realtime", 15);
+}
+
+fn killed_mpc(f: &Fixture, mode: &str, kill_at: u64) {
     let node = f.node();
     let mut watcher = Watcher::new(&node);
-    let mut run = f.spawn_run(&["--supervise", "--restart-backoff-ms", "1500"]);
-    let at_kill = watcher.until_seq(&mut run, 30);
+    let mut run = f.spawn_run(&[
+        "--supervise",
+        "--restart-backoff-ms",
+        "1500",
+        "--mode",
+        mode,
+    ]);
+    let at_kill = watcher.until_seq(&mut run, kill_at);
     kill_service(&run, "ac3-mpc");
     watcher.until_exit(&mut run);
     let (v, out) = summary_json(&mut run);
     let seen = &watcher.seen;
 
     assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["mode"], mode, "{out}");
     assert_eq!(v["restarts"]["mpc"], 1, "{out}");
     assert_eq!(v["restarts"]["episodes"], 0, "{out}");
     assert_eq!(v["fallbacks"]["safe_stop"], 1, "{out}");

@@ -413,6 +413,10 @@ impl<'a> PlantRun<'a> {
     fn controller_lost(&mut self) {
         self.safe_stops += 1;
         self.awaiting_controller = true;
+        // The misses that led here are accounted for by this safe stop; while the brake is
+        // held they do not count (it is released only by a command).
+        self.consecutive_misses = 0;
+        self.consecutive_held = 0;
         // A returning MPC is a new process whose counts start from zero.
         self.upstream_carried = self.upstream_carried.plus(self.upstream);
         self.upstream = InputFaults::default();
