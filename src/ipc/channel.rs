@@ -567,3 +567,57 @@ fn far_future() -> Instant {
     // About 30 years: "no deadline" without overflowing Instant arithmetic.
     Instant::now() + Duration::from_secs(1 << 30)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn input_faults_add_subtract_and_narrow_saturating() {
+        let a = InputFaults {
+            rejected: 5,
+            sequence_errors: 2,
+        };
+        let b = InputFaults {
+            rejected: 3,
+            sequence_errors: 7,
+        };
+        assert_eq!(
+            a.plus(b),
+            InputFaults {
+                rejected: 8,
+                sequence_errors: 9
+            }
+        );
+        assert_eq!(
+            a.since(b),
+            InputFaults {
+                rejected: 2,
+                sequence_errors: 0
+            }
+        );
+        let huge = InputFaults {
+            rejected: u64::MAX,
+            sequence_errors: u64::from(u32::MAX) + 1,
+        };
+        assert_eq!(huge.plus(a).rejected, u64::MAX);
+        assert_eq!(huge.to_wire(), (u32::MAX, u32::MAX));
+        assert_eq!(
+            InputFaults::from_wire(4, 1),
+            InputFaults {
+                rejected: 4,
+                sequence_errors: 1
+            }
+        );
+    }
+
+    #[test]
+    fn the_episode_topic_keeps_a_reset_and_a_start_for_late_subscribers() {
+        let s = ChannelSettings::for_topic(Topic::Episode);
+        assert!(s.history_size >= 2 && s.history_size <= s.buffer_size);
+        assert_eq!(
+            ChannelSettings::for_topic(Topic::PlantState).history_size,
+            0
+        );
+    }
+}

@@ -596,3 +596,32 @@ fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError>
         ))
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_per_restart_up_to_the_bound() {
+        let p = SupervisePolicy::default();
+        let ms = |n| p.backoff(n).as_millis();
+        assert_eq!((ms(0), ms(1), ms(2), ms(5)), (100, 200, 400, 3200));
+        assert_eq!(p.backoff(6), p.max_backoff);
+        assert_eq!(p.backoff(u32::MAX), p.max_backoff);
+        let zero = SupervisePolicy {
+            initial_backoff: Duration::ZERO,
+            ..p
+        };
+        assert_eq!(zero.backoff(3), Duration::ZERO);
+    }
+
+    #[test]
+    fn restart_counts_name_the_services_in_start_order() {
+        let c = RestartCounts {
+            services: [1, 2, 3],
+            episodes: 1,
+        };
+        assert_eq!((c.plant(), c.mpc(), c.agent()), (1, 2, 3));
+        assert_eq!(SERVICE_BINARIES, ["ac3-plant", "ac3-mpc", "ac3-agent"]);
+    }
+}
