@@ -93,7 +93,7 @@ impl RestartCounts {
 
 /// What one attempt at an episode ended with.
 enum Attempt {
-    Finished(RunSummary),
+    Finished(Box<RunSummary>),
     /// The plant died and was restarted: the episode must run again.
     PlantRestarted,
 }
@@ -218,11 +218,10 @@ impl<'a> Session<'a> {
             return Ok(false);
         };
         let mut plant_restarted = false;
-        for index in 0..SERVICE_BINARIES.len() {
+        for (index, name) in SERVICE_BINARIES.into_iter().enumerate() {
             let Some(status) = self.children.exited(index)? else {
                 continue;
             };
-            let name = SERVICE_BINARIES[index];
             let used = self.restarts.services[index];
             if used >= policy.max_restarts {
                 return Err(RuntimeError::Failed(format!(
@@ -325,7 +324,7 @@ impl<'a> Session<'a> {
     ) -> Result<RunSummary, RuntimeError> {
         loop {
             match self.attempt_episode(scenario_name, seed)? {
-                Attempt::Finished(summary) => return Ok(summary),
+                Attempt::Finished(summary) => return Ok(*summary),
                 Attempt::PlantRestarted => {
                     // The new plant must have subscribed before the episode is reset again.
                     self.wait_for_services()?;
@@ -403,7 +402,7 @@ impl<'a> Session<'a> {
             {
                 let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
                 let _ = self.control.send(&mut m);
-                return Ok(Attempt::Finished(summary));
+                return Ok(Attempt::Finished(Box::new(summary)));
             }
             if Instant::now() >= run_deadline {
                 return Err(RuntimeError::Failed(format!(
@@ -447,9 +446,9 @@ struct Children {
 impl Children {
     fn spawn(spec: &LaunchSpec) -> Result<Self, RuntimeError> {
         let mut children = Self { procs: Vec::new() };
-        for index in 0..SERVICE_BINARIES.len() {
+        for (index, name) in SERVICE_BINARIES.into_iter().enumerate() {
             match spawn_service(spec, index) {
-                Ok(child) => children.procs.push((SERVICE_BINARIES[index], child)),
+                Ok(child) => children.procs.push((name, child)),
                 Err(e) => {
                     children.kill_all();
                     return Err(e);
