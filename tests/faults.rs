@@ -433,6 +433,8 @@ fn killed_mpc(f: &Fixture, mode: &str, kill_at: u64) {
 fn killed_plant_leaves_mpc_and_agent_idle_and_a_new_episode_runs_when_it_returns() {
     // The plant is restarted 3 s after its death: time to measure the others while it is gone.
     let f = Fixture::new("plant", 400.0, 10_000);
+    let mut clean = f.spawn_run(&[]);
+    let (reference, _) = summary_json(&mut clean);
     let node = f.node();
     let mut watcher = Watcher::new(&node);
     let mut run = f.spawn_run(&["--supervise", "--restart-backoff-ms", "3000"]);
@@ -469,6 +471,8 @@ fn killed_plant_leaves_mpc_and_agent_idle_and_a_new_episode_runs_when_it_returns
     assert_eq!(v["restarts"]["agent"], 0, "{out}");
     assert_eq!(v["fallbacks"]["agent"], 0, "{out}");
     assert_eq!(v["fallbacks"]["safe_stop"], 0, "{out}");
+    // The episode run again on the surviving MPC and agent is bit for bit a clean run.
+    assert_eq!(v["trajectory_hash"], reference["trajectory_hash"], "{out}");
     let new_episode = watcher
         .seen
         .states
