@@ -991,7 +991,13 @@ impl Message for RunSummary {
         c.range("mean_abs_jerk_mps3", self.mean_abs_jerk_mps3, 0.0, f64::MAX)?;
         c.int("agent_fallbacks", self.agent_fallbacks, 0, self.steps)?;
         c.int("mpc_fallbacks", self.mpc_fallbacks, 0, self.steps)?;
-        c.int("safe_stops", self.safe_stops, 0, self.steps)?;
+        // A safe stop can be declared before the first step is applied.
+        c.int(
+            "safe_stops",
+            self.safe_stops,
+            0,
+            self.steps.saturating_add(1),
+        )?;
         c.int("deadline_misses", self.deadline_misses, 0, self.steps)?;
         c.enumeration::<ControllerKind>("controller", self.controller)?;
         c.enumeration::<RunStatus>("status", self.status)?;

@@ -376,19 +376,20 @@ impl<'a> PlantRun<'a> {
                 SAFE_STOP_PARTS
             }
             None => {
-                // Zero-order hold: the previous command stays on the actuators.
-                self.deadline_misses += 1;
-                self.consecutive_misses += 1;
                 self.consecutive_held += 1;
                 self.held_last_step = true;
                 // lockstep: the MPC is silent past the liveness timeout; realtime: N ticks
-                // in a row without any command. Either way the controller is lost.
+                // in a row without any command. Either way the controller is lost (counted
+                // as a safe stop, not as a deadline miss: this state is not stepped).
                 if tick.is_none()
                     || self.consecutive_held >= fallback_policy.consecutive_misses_to_safe_stop
                 {
                     self.controller_lost();
                     return Ok(StepOutcome::Continue);
                 }
+                // Zero-order hold: the previous command stays on the actuators.
+                self.deadline_misses += 1;
+                self.consecutive_misses += 1;
                 self.last_parts
             }
         };
