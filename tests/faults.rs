@@ -36,7 +36,7 @@ struct Fixture {
 }
 
 impl Fixture {
-    /// Shipped configs with T3_V's course set to `course_m` (time limit 10 s per 10 m) and the
+    /// Shipped configs with T3_V's course set to `course_m` (time limit 1 s per m) and the
     /// lockstep liveness timeout set to `lockstep_timeout_ms`.
     fn new(tag: &str, course_m: f64, lockstep_timeout_ms: u64) -> Self {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
