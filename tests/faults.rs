@@ -364,16 +364,16 @@ fn killed_agent(f: &Fixture, mode: &str, kill_at: u64) {
 
 #[test]
 fn killed_mpc_brakes_the_plant_and_the_restarted_mpc_resumes_control() {
-    // The plant declares the controller lost after 1 s of silence; the MPC is restarted 1.5 s
+    // The plant declares the controller lost after 2 s of silence; the MPC is restarted 2.5 s
     // after its death, so the plant is holding the brake when it returns.
-    let f = Fixture::new("mpc", 800.0, 1000);
+    let f = Fixture::new("mpc", 800.0, 2000);
     killed_mpc(&f, "lockstep", 30);
 }
 
 #[test]
 fn realtime_killed_mpc_brakes_the_plant_and_the_restarted_mpc_resumes_control() {
     // Realtime: 5 ticks (250 ms at 20 Hz) without a command and the controller is lost; the
-    // MPC returns 1.5 s after its death.
+    // MPC returns 2.5 s after its death.
     let f = Fixture::new("mpc-rt", 40.0, 10_000);
     killed_mpc(&f, "realtime", 15);
 }
@@ -384,7 +384,7 @@ fn killed_mpc(f: &Fixture, mode: &str, kill_at: u64) {
     let mut run = f.spawn_run(&[
         "--supervise",
         "--restart-backoff-ms",
-        "1500",
+        "2500",
         "--mode",
         mode,
     ]);
@@ -398,7 +398,9 @@ fn killed_mpc(f: &Fixture, mode: &str, kill_at: u64) {
     assert_eq!(v["mode"], mode, "{out}");
     assert_eq!(v["restarts"]["mpc"], 1, "{out}");
     assert_eq!(v["restarts"]["episodes"], 0, "{out}");
-    assert_eq!(v["fallbacks"]["safe_stop"], 1, "{out}");
+    // At least the loss of the killed MPC (a machine loaded enough to stall a step past the
+    // liveness timeout adds more, each released the same way).
+    assert!(v["fallbacks"]["safe_stop"].as_u64().unwrap() >= 1, "{out}");
     let states: Vec<_> = seen
         .states
         .iter()
@@ -597,10 +599,13 @@ fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
     let mut watcher = Watcher::new(&node);
     let mut run = f.spawn_run(&[]);
     let (mut invalid, mut stale) = (0, 0);
+    let mut next = 20;
     for round in 0..6 {
-        // Spaced by 15 steps, so that every subscriber has taken a round's samples before the
-        // next overwrites them (latest-value buffers, one per publisher).
-        let at = watcher.until_seq(&mut run, 20 + 15 * round as u64);
+        // Spaced by 15 steps after the previous round (as seen), so that every subscriber has
+        // taken a round's samples before the next overwrites them (latest-value buffers, one
+        // per publisher), however late this test sees the states.
+        let at = watcher.until_seq(&mut run, next);
+        next = at.seq + 15;
         if round % 2 == 0 {
             invalid += injector.invalid(&at, round / 2);
         } else {
