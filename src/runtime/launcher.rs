@@ -427,13 +427,23 @@ impl<'a> Session<'a> {
     /// period) and cleans the resources of any that died. An error if one exited unsuccessfully.
     pub fn shutdown(mut self) -> Result<(), RuntimeError> {
         let result = self.children.terminate();
-        self.node.cleanup_dead_nodes();
+        self.cleanup_after_children();
         result
     }
 
     /// Kills every service and cleans their resources (error paths).
     pub fn abort(mut self) {
         self.children.kill_all();
+        self.cleanup_after_children();
+    }
+
+    /// Removes the resources of every dead node, waiting for a node another process had
+    /// started to clean (a child killed in the middle of its own dead-node cleanup leaves
+    /// that cleanup to be finished here).
+    fn cleanup_after_children(&self) {
+        self.node
+            .iceoryx2_node()
+            .blocking_cleanup_dead_nodes(crate::ipc::node::DEFAULT_CLEANUP_TIMEOUT);
         self.node.cleanup_dead_nodes();
     }
 }
