@@ -31,6 +31,9 @@ pub const SERVICE_BINARIES: [&str; 3] = ["ac3-plant", "ac3-mpc", "ac3-agent"];
 /// How long a child may take to exit after SIGTERM before it is killed.
 pub const TERMINATE_GRACE: Duration = Duration::from_secs(5);
 
+/// The same on error paths ([`Session::abort`]).
+pub const ABORT_GRACE: Duration = Duration::from_secs(1);
+
 /// How often the launcher looks at its children and hands the episode-control history to
 /// services that (re)joined.
 const POLL: Duration = Duration::from_millis(100);
@@ -431,9 +434,12 @@ impl<'a> Session<'a> {
         result
     }
 
-    /// Kills every service and cleans their resources (error paths).
+    /// Stops every service and cleans their resources (error paths): SIGTERM first, SIGKILL
+    /// after [`ABORT_GRACE`]. A service killed outright in the middle of its own dead-node
+    /// cleanup (the MPC checks for a dead agent that way) would leave that node's monitor
+    /// files behind for good.
     pub fn abort(mut self) {
-        self.children.kill_all();
+        let _ = self.children.terminate_within(ABORT_GRACE);
         self.cleanup_after_children();
     }
 
@@ -502,10 +508,19 @@ impl Children {
     /// SIGTERM to every child, then waits; a child that does not exit within the grace
     /// period is killed. An error if any exited unsuccessfully.
     fn terminate(&mut self) -> Result<(), RuntimeError> {
-        for (_, child) in &self.procs {
-            send_sigterm(child);
+        self.terminate_within(TERMINATE_GRACE)
+    }
+
+    /// [`Children::terminate`] with a grace period of `grace`.
+    fn terminate_within(&mut self, grace: Duration) -> Result<(), RuntimeError> {
+        for (_, child) in &mut self.procs {
+            // A child already reaped (it died, supervision noticed) must not be signalled:
+            // its pid may belong to another process by now.
+            if matches!(child.try_wait(), Ok(None)) {
+                send_sigterm(child);
+            }
         }
-        let deadline = Instant::now() + TERMINATE_GRACE;
+        let deadline = Instant::now() + grace;
         let mut failures = Vec::new();
         for (name, mut child) in self.procs.drain(..) {
             let status = loop {
@@ -525,7 +540,7 @@ impl Children {
                 Some(s) if s.success() => {}
                 Some(s) => failures.push(format!("{name} exited with {}", describe(s))),
                 None => failures.push(format!(
-                    "{name} did not exit within {TERMINATE_GRACE:?} of SIGTERM and was killed"
+                    "{name} did not exit within {grace:?} of SIGTERM and was killed"
                 )),
             }
         }
