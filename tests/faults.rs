@@ -710,3 +710,39 @@ fn supervision_gives_up_after_its_restart_limit() {
     drop(node);
     f.assert_clean();
 }
+
+/// A Stop reaches the plant while it waits for a command that will never come (the MPC is
+/// frozen with SIGSTOP, then dropped the episode on the same Stop): the plant ends the episode
+/// on the Stop itself, not after its liveness timeout (60 s here), and `ac3 run` reports it.
+#[test]
+fn stop_while_the_plant_waits_for_a_command_ends_the_episode_at_once() {
+    let f = Fixture::new("stopwait", 1500.0, 60_000);
+    let node = f.node();
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&[]);
+    watcher.until_seq(&mut run, 20);
+    let mpc = child_pid(run.id(), "ac3-mpc").expect("ac3-mpc under ac3 run");
+    // SAFETY: signals to processes this test started.
+    unsafe {
+        assert_eq!(libc::kill(mpc, libc::SIGSTOP), 0);
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    unsafe {
+        assert_eq!(libc::kill(run.id() as i32, libc::SIGINT), 0);
+    }
+    // Let the Stop be published and seen before the MPC runs again: woken, it handles the Stop
+    // (drops the episode) before the state it was sent, so it never answers that state.
+    std::thread::sleep(Duration::from_millis(1000));
+    unsafe {
+        assert_eq!(libc::kill(mpc, libc::SIGCONT), 0);
+    }
+    let (status, out) = finish(&mut run);
+    assert_eq!(status.code(), Some(1), "{out}");
+    assert!(out.contains("did not complete: stopped"), "{out}");
+    assert!(!out.contains("sent no summary"), "{out}");
+    let v: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
+    assert_eq!(v["status"], "stopped", "{out}");
+    drop(watcher);
+    drop(node);
+    f.assert_clean();
+}

@@ -205,6 +205,8 @@ struct PlantRun<'a> {
     faults_baseline: InputFaults,
     /// The MPC's and the agent's counts of this episode, from the last command.
     upstream: InputFaults,
+    /// A Stop of this episode arrived while the plant waited for a command.
+    stop_received: bool,
     /// Counts reported by MPC processes of this episode that have since gone silent.
     upstream_carried: InputFaults,
 }
@@ -231,6 +233,7 @@ impl<'a> PlantRun<'a> {
             awaiting_controller: false,
             faults_baseline: InputFaults::default(),
             upstream: InputFaults::default(),
+            stop_received: false,
             upstream_carried: InputFaults::default(),
         }
     }
@@ -384,7 +387,7 @@ impl<'a> PlantRun<'a> {
                     saturated: c.flags & Command::FLAG_SATURATED != 0,
                 }
             }
-            None if stop_requested(stop) => {
+            None if stop_requested(stop) || self.stop_received => {
                 self.brake_to_standstill();
                 self.publish_state(
                     ports,
@@ -482,10 +485,31 @@ impl<'a> PlantRun<'a> {
         stop: &AtomicBool,
     ) -> Result<Option<Command>, RuntimeError> {
         let (episode_id, seq) = (self.spec.episode_id, self.seq);
-        // A late answer to an earlier state (realtime) or another episode is stale: dropped.
-        wait_matching(&ports.commands, deadline, stop, |c| {
-            c.episode_id == episode_id && c.seq == seq
-        })
+        loop {
+            // A Stop of this episode ends the wait at once: the MPC and the agent may have
+            // dropped the episode before answering this state, and would never answer it.
+            let mut stop_seen = false;
+            drain_control(&ports.control, |e| {
+                if matches!(e, ControlEvent::Stop { episode_id: id } if id == episode_id) {
+                    stop_seen = true;
+                }
+                Ok(())
+            })?;
+            if stop_seen {
+                self.stop_received = true;
+                return Ok(None);
+            }
+            let slice = (Instant::now() + STOP_POLL).min(deadline);
+            // A late answer to an earlier state (realtime) or another episode is stale: dropped.
+            if let Some(c) = wait_matching(&ports.commands, slice, stop, |c| {
+                c.episode_id == episode_id && c.seq == seq
+            })? {
+                return Ok(Some(c));
+            }
+            if Instant::now() >= deadline || stop_requested(stop) {
+                return Ok(None);
+            }
+        }
     }
 
     fn publish_state(&mut self, ports: &PlantPorts, flags: u32) -> Result<(), RuntimeError> {
