@@ -207,6 +207,9 @@ struct PlantRun<'a> {
     upstream: InputFaults,
     /// A Stop of this episode arrived while the plant waited for a command.
     stop_received: bool,
+    /// A late command of this episode (an answer to an earlier state) arrived since the last
+    /// matching one.
+    late_heard: bool,
     /// Counts reported by MPC processes of this episode that have since gone silent.
     upstream_carried: InputFaults,
 }
@@ -234,6 +237,7 @@ impl<'a> PlantRun<'a> {
             faults_baseline: InputFaults::default(),
             upstream: InputFaults::default(),
             stop_received: false,
+            late_heard: false,
             upstream_carried: InputFaults::default(),
         }
     }
@@ -346,6 +350,7 @@ impl<'a> PlantRun<'a> {
                 self.latency.record_command(&c);
                 self.held_last_step = false;
                 self.consecutive_held = 0;
+                self.late_heard = false;
                 if self.awaiting_controller {
                     // A controller answered: the hold is released and it has control again.
                     self.awaiting_controller = false;
@@ -402,6 +407,11 @@ impl<'a> PlantRun<'a> {
                 SAFE_STOP_PARTS
             }
             None => {
+                // A controller that answers late is there: its misses lead to a safe stop
+                // (below), not to the brake hold of a lost controller.
+                if std::mem::take(&mut self.late_heard) {
+                    self.consecutive_held = 0;
+                }
                 self.consecutive_held += 1;
                 self.held_last_step = true;
                 // lockstep: the MPC is silent past the liveness timeout; realtime: N ticks
@@ -499,11 +509,27 @@ impl<'a> PlantRun<'a> {
                 self.stop_received = true;
                 return Ok(None);
             }
-            let slice = (Instant::now() + STOP_POLL).min(deadline);
-            // A late answer to an earlier state (realtime) or another episode is stale: dropped.
-            if let Some(c) = wait_matching(&ports.commands, slice, stop, |c| {
+            // A late answer to an earlier state (realtime) or another episode is stale: dropped,
+            // but a late answer shows the controller is alive (misses, not a lost controller).
+            // What has already arrived is looked at even when the deadline has passed.
+            let mut late = false;
+            let mut accept = |c: &Command| {
+                late |= c.episode_id == episode_id && c.seq < seq;
                 c.episode_id == episode_id && c.seq == seq
-            })? {
+            };
+            let mut received = None;
+            while let Some(c) = ports.commands.try_receive()? {
+                if accept(&c) {
+                    received = Some(c);
+                    break;
+                }
+            }
+            if received.is_none() && Instant::now() < deadline {
+                let slice = (Instant::now() + STOP_POLL).min(deadline);
+                received = wait_matching(&ports.commands, slice, stop, &mut accept)?;
+            }
+            self.late_heard |= late;
+            if let Some(c) = received {
                 return Ok(Some(c));
             }
             if Instant::now() >= deadline || stop_requested(stop) {
