@@ -16,8 +16,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use ac3mpc::ipc::{
-    AgentAction, Command as CommandMsg, Hop, InstanceName, IpcNode, IpcService, IpcSettings,
-    MpcPlan, PlantState, Publisher, Subscriber, WaitMode, WaitSettings,
+    AgentAction, Command as CommandMsg, Hop, InstanceName, IpcNode, IpcSettings, MpcPlan,
+    PlantState, Publisher, Subscriber, WaitMode, WaitSettings,
 };
 
 const AC3: &str = env!("CARGO_BIN_EXE_ac3");
@@ -42,14 +42,7 @@ impl Fixture {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let pid = std::process::id();
-        let dir = tempfile::tempdir().unwrap();
-        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
-        for entry in std::fs::read_dir(&shipped).unwrap() {
-            let entry = entry.unwrap();
-            if entry.path().is_file() {
-                std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
-            }
-        }
+        let dir = common::shipped_config_copy();
         let scenarios = dir.path().join("scenarios.toml");
         let text = std::fs::read_to_string(&scenarios).unwrap();
         let t3v = "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
@@ -121,13 +114,7 @@ impl Fixture {
     /// Removes iceoryx2's persistent node counter of this private domain, then checks that
     /// nothing else of the domain is left.
     fn assert_clean(&self) {
-        let config = self.ipc_settings("ac3-fault-test").config.unwrap();
-        // SAFETY: the domain is private to this test, whose processes have all exited.
-        let removed =
-            unsafe { iceoryx2::testing::remove_global_mgmt_segment::<IpcService>(&config) };
-        assert!(removed.is_ok(), "{removed:?}");
-        let left = leftovers(&self.prefix);
-        assert!(left.is_empty(), "iceoryx2 resources left behind: {left:?}");
+        common::assert_domain_clean(&self.prefix);
     }
 }
 

@@ -15,7 +15,6 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use ac3mpc::control::{ControllerKind, Observer, Setup, closed_loop};
-use ac3mpc::ipc::{InstanceName, IpcService, IpcSettings};
 use ac3mpc::rl::checkpoint::Checkpoint;
 use ac3mpc::rl::config::{Activation, PolicyConfig};
 use ac3mpc::rl::env::Space;
@@ -40,14 +39,7 @@ impl Fixture {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let pid = std::process::id();
-        let dir = tempfile::tempdir().unwrap();
-        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
-        for entry in std::fs::read_dir(&shipped).unwrap() {
-            let entry = entry.unwrap();
-            if entry.path().is_file() {
-                std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
-            }
-        }
+        let dir = common::shipped_config_copy();
         let scenarios = dir.path().join("scenarios.toml");
         let text = std::fs::read_to_string(&scenarios).unwrap();
         std::fs::write(
@@ -99,16 +91,7 @@ impl Fixture {
     /// Removes iceoryx2's persistent node counter of this private domain, then checks that
     /// nothing else of the domain is left.
     fn assert_clean(&self) {
-        let settings = IpcSettings::new(InstanceName::new("x").unwrap(), "ac3-test")
-            .with_resource_prefix(&self.prefix)
-            .unwrap();
-        let config = settings.config.unwrap();
-        // SAFETY: the domain is private to this test, whose processes have all exited.
-        let removed =
-            unsafe { iceoryx2::testing::remove_global_mgmt_segment::<IpcService>(&config) };
-        assert!(removed.is_ok(), "{removed:?}");
-        let left = leftovers(&self.prefix);
-        assert!(left.is_empty(), "iceoryx2 resources left behind: {left:?}");
+        common::assert_domain_clean(&self.prefix);
     }
 
     /// Writes a checkpoint of a freshly initialised (seeded) policy for `kind`.

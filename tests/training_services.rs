@@ -7,7 +7,6 @@
 //! rate), so that a few thousand steps of training take seconds.
 
 mod common;
-use common::leftovers;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -15,7 +14,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use ac3mpc::cli::train::{LoggedEpisode, parse_episode_log};
-use ac3mpc::ipc::{InstanceName, IpcService, IpcSettings};
 use ac3mpc::rl::checkpoint::Checkpoint;
 
 const AC3: &str = env!("CARGO_BIN_EXE_ac3");
@@ -49,14 +47,7 @@ impl Fixture {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let pid = std::process::id();
-        let dir = tempfile::tempdir().unwrap();
-        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
-        for entry in std::fs::read_dir(&shipped).unwrap() {
-            let entry = entry.unwrap();
-            if entry.path().is_file() {
-                std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
-            }
-        }
+        let dir = common::shipped_config_copy();
         edit(
             &dir.path().join("controllers.toml"),
             &[
@@ -158,16 +149,7 @@ impl Fixture {
     /// Removes iceoryx2's persistent node counter of this private domain, then checks that
     /// nothing else of the domain is left.
     fn assert_clean(&self) {
-        let settings = IpcSettings::new(InstanceName::new("x").unwrap(), "ac3-test")
-            .with_resource_prefix(&self.prefix)
-            .unwrap();
-        let config = settings.config.unwrap();
-        // SAFETY: the domain is private to this test, whose processes have all exited.
-        let removed =
-            unsafe { iceoryx2::testing::remove_global_mgmt_segment::<IpcService>(&config) };
-        assert!(removed.is_ok(), "{removed:?}");
-        let left = leftovers(&self.prefix);
-        assert!(left.is_empty(), "iceoryx2 resources left behind: {left:?}");
+        common::assert_domain_clean(&self.prefix);
     }
 }
 

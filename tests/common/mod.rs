@@ -23,3 +23,34 @@ pub fn leftovers(prefix: &str) -> Vec<PathBuf> {
     walk(Path::new("/tmp/iceoryx2"), prefix, &mut out);
     out
 }
+
+/// A private copy of the shipped config directory (every file of `configs/`, not the
+/// subdirectories), for a test to patch.
+#[allow(dead_code)]
+pub fn shipped_config_copy() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    for entry in std::fs::read_dir(&shipped).unwrap() {
+        let entry = entry.unwrap();
+        if entry.path().is_file() {
+            std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
+        }
+    }
+    dir
+}
+
+/// Removes iceoryx2's persistent node counter of the private domain `prefix`, then checks that
+/// nothing else of the domain is left.
+#[allow(dead_code)]
+pub fn assert_domain_clean(prefix: &str) {
+    use ac3mpc::ipc::{InstanceName, IpcService, IpcSettings};
+    let settings = IpcSettings::new(InstanceName::new("x").unwrap(), "ac3-test")
+        .with_resource_prefix(prefix)
+        .unwrap();
+    let config = settings.config.unwrap();
+    // SAFETY: the domain is private to the calling test, whose processes have all exited.
+    let removed = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<IpcService>(&config) };
+    assert!(removed.is_ok(), "{removed:?}");
+    let left = leftovers(prefix);
+    assert!(left.is_empty(), "iceoryx2 resources left behind: {left:?}");
+}
