@@ -9,8 +9,8 @@ use std::path::PathBuf;
 
 use crate::control::ControllerKind;
 use crate::ipc::WaitMode;
+use crate::runtime::LoopMode;
 use crate::runtime::harness::{self, BenchReport, BenchSpec};
-use crate::runtime::{LoopMode, RuntimeError};
 
 use super::{CliError, Context};
 
@@ -88,10 +88,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             "--wait applies to the services; --in-process has no IPC".into(),
         ));
     }
-    let prepared = harness::prepare(&spec).map_err(cli_error)?;
+    let prepared = harness::prepare(&spec).map_err(CliError::from)?;
     if args.compare {
-        let in_process = harness::run_in_process(&spec, &prepared).map_err(cli_error)?;
-        let services = harness::run_services(&spec, &prepared).map_err(cli_error)?;
+        let in_process = harness::run_in_process(&spec, &prepared).map_err(CliError::from)?;
+        let services = harness::run_services(&spec, &prepared).map_err(CliError::from)?;
         let ratios = Ratios::of(&services, &in_process);
         if let Some(dir) = &args.hdr_out {
             write_outputs(&in_process, &dir.join("in_process"))?;
@@ -115,7 +115,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     } else {
         harness::run_services(&spec, &prepared)
     }
-    .map_err(cli_error)?;
+    .map_err(CliError::from)?;
     if let Some(dir) = &args.hdr_out {
         write_outputs(&report, dir)?;
     }
@@ -135,7 +135,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
 
 /// The per-stage interval logs and the JSON summary of one report into `dir`.
 fn write_outputs(report: &BenchReport, dir: &std::path::Path) -> Result<(), CliError> {
-    report.write_interval_logs(dir).map_err(cli_error)?;
+    report.write_interval_logs(dir).map_err(CliError::from)?;
     super::write_atomic(
         &dir.join("summary.json"),
         report.to_json().to_string().as_bytes(),
@@ -189,12 +189,4 @@ fn compare_json(
             "e2e_p999": ratios.e2e_p999,
         },
     })
-}
-
-fn cli_error(e: RuntimeError) -> CliError {
-    match e {
-        RuntimeError::Config(c) => CliError::Config(c),
-        RuntimeError::Usage(m) => CliError::Usage(m),
-        other => CliError::Failed(other.to_string()),
-    }
 }

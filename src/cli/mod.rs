@@ -84,6 +84,18 @@ pub enum CliError {
     Unimplemented(&'static str),
 }
 
+impl From<crate::runtime::RuntimeError> for CliError {
+    /// A service-layer error keeps its exit code: bad configs and usage are exit 2.
+    fn from(e: crate::runtime::RuntimeError) -> Self {
+        use crate::runtime::RuntimeError;
+        match e {
+            RuntimeError::Config(c) => CliError::Config(c),
+            RuntimeError::Usage(m) => CliError::Usage(m),
+            other => CliError::Failed(other.to_string()),
+        }
+    }
+}
+
 impl CliError {
     /// The process exit code for this error.
     pub fn exit_code(&self) -> u8 {

@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use crate::control::{ControllerKind, Setup};
 use crate::ipc::{InstanceName, PERCENTILES, RunStatus, RunSummary, STAGE_COUNT, Stage, WaitMode};
 use crate::runtime::launcher::{self, LaunchSpec, RestartCounts, SupervisePolicy};
-use crate::runtime::{LoopMode, RuntimeError, ServiceArgs, ServiceOptions};
+use crate::runtime::{LoopMode, ServiceArgs, ServiceOptions};
 
 use super::{CliError, Context};
 
@@ -84,8 +84,8 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         wait: args.wait,
         iox_prefix: args.iox_prefix.clone(),
     };
-    let options = ServiceOptions::resolve(&service_args).map_err(cli_error)?;
-    let setup: Setup = options.load_setup().map_err(cli_error)?;
+    let options = ServiceOptions::resolve(&service_args).map_err(CliError::from)?;
+    let setup: Setup = options.load_setup().map_err(CliError::from)?;
     if setup.scenarios.get(&args.scenario).is_none() {
         return Err(CliError::Usage(format!(
             "unknown scenario `{}`; known: {}",
@@ -93,35 +93,21 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             setup.scenarios.names().join(", ")
         )));
     }
-    let checkpoint = if controller.uses_agent() {
-        let path = args.checkpoint.clone().unwrap_or_else(|| {
-            crate::config::checkpoints_dir(None)
-                .join(controller.name())
-                .join("final.safetensors")
-        });
-        if !path.is_file() {
-            return Err(CliError::Usage(format!(
-                "{}: checkpoint not found; controller {controller} needs a trained policy \
-                 (give one with --checkpoint FILE, or run `--controller mpc`)",
-                path.display()
-            )));
-        }
-        crate::runtime::agent_loop::check_checkpoint(&setup, controller, &path)
-            .map_err(cli_error)?;
-        Some(path)
-    } else {
-        None
-    };
+    let checkpoint = crate::runtime::agent_loop::resolve_checkpoint(
+        &setup,
+        controller,
+        args.checkpoint.as_deref(),
+    )?;
     let spec = LaunchSpec {
         options,
         scenario: args.scenario.clone(),
         controller,
         seed: args.seed,
         checkpoint,
-        bin_dir: launcher::sibling_bin_dir().map_err(cli_error)?,
+        bin_dir: launcher::sibling_bin_dir().map_err(CliError::from)?,
         extra_args: Default::default(),
     };
-    let mut session = launcher::Session::start(&spec, &setup).map_err(cli_error)?;
+    let mut session = launcher::Session::start(&spec, &setup).map_err(CliError::from)?;
     if args.supervise {
         let initial_backoff = std::time::Duration::from_millis(args.restart_backoff_ms);
         session.supervise(SupervisePolicy {
@@ -136,7 +122,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             Ok(summary) => summary,
             Err(e) => {
                 session.abort();
-                return Err(cli_error(e));
+                return Err(CliError::from(e));
             }
         };
         let restarts = session.restarts();
@@ -172,18 +158,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             }
         }
     }
-    session.shutdown().map_err(cli_error)?;
+    session.shutdown().map_err(CliError::from)?;
     match incomplete {
         None => Ok(()),
         Some(message) => Err(CliError::Failed(message)),
-    }
-}
-
-fn cli_error(e: RuntimeError) -> CliError {
-    match e {
-        RuntimeError::Config(c) => CliError::Config(c),
-        RuntimeError::Usage(m) => CliError::Usage(m),
-        other => CliError::Failed(other.to_string()),
     }
 }
 

@@ -244,7 +244,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         wait: None,
         iox_prefix: args.iox_prefix.clone(),
     };
-    let options = ServiceOptions::resolve(&service_args).map_err(cli_error)?;
+    let options = ServiceOptions::resolve(&service_args).map_err(CliError::from)?;
     let setup: Setup = options.load_setup().map_err(|e| match (&derived, e) {
         // Name the user's file and the option, not the private copy.
         (Some(_), RuntimeError::Config(c)) => CliError::Usage(format!(
@@ -252,7 +252,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             args.rate_hz.unwrap_or_default(),
             ctx.config_file("services.toml").display()
         )),
-        (_, other) => cli_error(other),
+        (_, other) => CliError::from(other),
     })?;
     let Some(scenario) = setup.scenarios.get(&args.scenario) else {
         return Err(CliError::Usage(format!(
@@ -262,14 +262,18 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         )));
     };
     let first_seed = args.seed.unwrap_or(scenario.spec.seed);
-    let checkpoint = resolve_checkpoint(args, &setup, controller)?;
+    let checkpoint = crate::runtime::agent_loop::resolve_checkpoint(
+        &setup,
+        controller,
+        args.checkpoint.as_deref(),
+    )?;
     let spec = LaunchSpec {
         options,
         scenario: args.scenario.clone(),
         controller,
         seed: Some(first_seed),
         checkpoint,
-        bin_dir: launcher::sibling_bin_dir().map_err(cli_error)?,
+        bin_dir: launcher::sibling_bin_dir().map_err(CliError::from)?,
         extra_args: [Vec::<OsString>::new(), Vec::new(), Vec::new()],
     };
     let rate_hz = match spec.options.settings.realtime.rate_hz {
@@ -277,9 +281,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         _ => 1.0 / setup.control_period_s(),
     };
     let warmup_s = warmup_s(args);
-    let stop = crate::runtime::signal::stop_flag().map_err(cli_error)?;
+    let stop = crate::runtime::signal::stop_flag().map_err(CliError::from)?;
 
-    let mut session = launcher::Session::start(&spec, &setup).map_err(cli_error)?;
+    let mut session = launcher::Session::start(&spec, &setup).map_err(CliError::from)?;
     let start = Instant::now();
     let pids = session.pids();
     let samples = Arc::new(Mutex::new(Vec::<RssSample>::new()));
@@ -441,38 +445,6 @@ fn check_args(args: &Args) -> Result<(), CliError> {
         )));
     }
     Ok(())
-}
-
-fn resolve_checkpoint(
-    args: &Args,
-    setup: &Setup,
-    controller: ControllerKind,
-) -> Result<Option<PathBuf>, CliError> {
-    if !controller.uses_agent() {
-        return Ok(None);
-    }
-    let path = args.checkpoint.clone().unwrap_or_else(|| {
-        crate::config::checkpoints_dir(None)
-            .join(controller.name())
-            .join("final.safetensors")
-    });
-    if !path.is_file() {
-        return Err(CliError::Usage(format!(
-            "{}: checkpoint not found; controller {controller} needs a trained policy \
-             (give one with --checkpoint FILE, or run `--controller mpc`)",
-            path.display()
-        )));
-    }
-    crate::runtime::agent_loop::check_checkpoint(setup, controller, &path).map_err(cli_error)?;
-    Ok(Some(path))
-}
-
-fn cli_error(e: RuntimeError) -> CliError {
-    match e {
-        RuntimeError::Config(c) => CliError::Config(c),
-        RuntimeError::Usage(m) => CliError::Usage(m),
-        other => CliError::Failed(other.to_string()),
-    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {

@@ -145,6 +145,33 @@ pub fn check_checkpoint(
     agent_stage_from_checkpoint(setup, kind, &checkpoint, path).map(|_| ())
 }
 
+/// The policy checkpoint of controller `kind`: `given`, else the shipped
+/// `checkpoints/<controller>/final.safetensors`; checked against the controller (exit 2 on a
+/// missing or mismatching file). `None` for a controller without an agent.
+pub fn resolve_checkpoint(
+    setup: &Setup,
+    kind: crate::control::ControllerKind,
+    given: Option<&Path>,
+) -> Result<Option<PathBuf>, RuntimeError> {
+    if !kind.uses_agent() {
+        return Ok(None);
+    }
+    let path = given.map(Path::to_path_buf).unwrap_or_else(|| {
+        crate::config::checkpoints_dir(None)
+            .join(kind.name())
+            .join("final.safetensors")
+    });
+    if !path.is_file() {
+        return Err(RuntimeError::Usage(format!(
+            "{}: checkpoint not found; controller {kind} needs a trained policy \
+             (give one with --checkpoint FILE, or run `--controller mpc`)",
+            path.display()
+        )));
+    }
+    check_checkpoint(setup, kind, &path)?;
+    Ok(Some(path))
+}
+
 /// Loads a checkpoint file (exit 2 on a bad one).
 fn load_checkpoint(path: &Path) -> Result<Checkpoint, RuntimeError> {
     Checkpoint::load(path).map_err(|e| RuntimeError::Usage(format!("checkpoint: {e}")))

@@ -215,25 +215,8 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
             ),
         ));
     }
-    let checkpoint = if spec.controller.uses_agent() {
-        let path = spec.checkpoint.clone().unwrap_or_else(|| {
-            config::checkpoints_dir(None)
-                .join(spec.controller.name())
-                .join("final.safetensors")
-        });
-        if !path.is_file() {
-            return Err(RuntimeError::Usage(format!(
-                "{}: checkpoint not found; controller {} needs a trained policy (give one with \
-                 --checkpoint FILE, or use --controller mpc)",
-                path.display(),
-                spec.controller
-            )));
-        }
-        super::agent_loop::check_checkpoint(&setup, spec.controller, &path)?;
-        Some(path)
-    } else {
-        None
-    };
+    let checkpoint =
+        super::agent_loop::resolve_checkpoint(&setup, spec.controller, spec.checkpoint.as_deref())?;
     Ok(Prepared {
         settings,
         services_toml,
