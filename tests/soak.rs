@@ -33,14 +33,7 @@ impl Fixture {
             text.replace("course_length_m = 200.0", "course_length_m = 20.0"),
         )
         .unwrap();
-        // Realtime at 20 Hz (twice real time for Ts = 0.1 s); the e2e budget fits the tick.
-        let services = dir.path().join("services.toml");
-        let text = std::fs::read_to_string(&services).unwrap();
-        let text = text
-            .replace("rate_hz = 0.0 ", "rate_hz = 20.0 ")
-            .replace("e2e_us = 80000 ", "e2e_us = 40000 ");
-        assert!(text.contains("rate_hz = 20.0") && text.contains("e2e_us = 40000"));
-        std::fs::write(&services, text).unwrap();
+        common::realtime_at_20_hz(dir.path());
         Self {
             dir,
             instance: format!("{tag}-{pid}-{n}"),

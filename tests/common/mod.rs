@@ -54,3 +54,16 @@ pub fn assert_domain_clean(prefix: &str) {
     let left = leftovers(prefix);
     assert!(left.is_empty(), "iceoryx2 resources left behind: {left:?}");
 }
+
+/// Patches `services.toml` in `dir` for realtime runs at 20 Hz (twice real time for
+/// Ts = 0.1 s), with an end-to-end budget that fits the tick.
+#[allow(dead_code)]
+pub fn realtime_at_20_hz(dir: &Path) {
+    let services = dir.join("services.toml");
+    let text = std::fs::read_to_string(&services).unwrap();
+    let text = text
+        .replace("rate_hz = 0.0 ", "rate_hz = 20.0 ")
+        .replace("e2e_us = 80000 ", "e2e_us = 40000 ");
+    assert!(text.contains("rate_hz = 20.0") && text.contains("e2e_us = 40000"));
+    std::fs::write(&services, text).unwrap();
+}
