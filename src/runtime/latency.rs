@@ -191,6 +191,100 @@ impl StageHistograms {
     }
 }
 
+/// Most deadline-miss windows the plant keeps per episode (further misses are counted only).
+pub const MAX_MISS_WINDOWS: usize = 4096;
+
+/// Magic first line of a miss-window file (the format version).
+const MISS_FILE_MAGIC: &str = "ac3mpc-miss-windows-v1";
+
+/// Name of the miss-window file the plant writes for episode `episode_id` (`--hdr-out DIR`).
+pub fn miss_file_name(episode_id: u64) -> String {
+    format!("episode-{episode_id}.misses")
+}
+
+/// The CLOCK_MONOTONIC span of every deadline-missed realtime step of an episode, from the
+/// tick (the state about to be published) to the plant's decision (the late command received,
+/// or the budget over): the harness intersects them with its OS probe's stalls to tell the
+/// machine's misses from the pipeline's. Sized at construction; [`MissWindows::push`] does not
+/// allocate.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MissWindows {
+    windows: Vec<[u64; 2]>,
+    dropped: u64,
+}
+
+impl Default for MissWindows {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl MissWindows {
+    /// Empty, with room for [`MAX_MISS_WINDOWS`].
+    pub fn new() -> Self {
+        Self {
+            windows: Vec::with_capacity(MAX_MISS_WINDOWS),
+            dropped: 0,
+        }
+    }
+
+    /// Records one missed step's span, ns.
+    pub fn push(&mut self, start_ns: u64, end_ns: u64) {
+        if self.windows.len() < MAX_MISS_WINDOWS {
+            self.windows.push([start_ns, end_ns.max(start_ns)]);
+        } else {
+            self.dropped += 1;
+        }
+    }
+
+    /// The windows, `[start_ns, end_ns]`, in step order.
+    pub fn windows(&self) -> &[[u64; 2]] {
+        &self.windows
+    }
+
+    /// Misses beyond [`MAX_MISS_WINDOWS`] (counted, no window).
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+
+    /// Writes the windows as text (a header line, `dropped N`, one `start end` line each),
+    /// atomically. Allocates: call it off the step path.
+    pub fn write_file(&self, path: &Path) -> io::Result<()> {
+        let mut text = format!("{MISS_FILE_MAGIC}\ndropped {}\n", self.dropped);
+        for [a, b] in &self.windows {
+            text += &format!("{a} {b}\n");
+        }
+        let tmp = path.with_extension("misses.tmp");
+        std::fs::write(&tmp, text)?;
+        std::fs::rename(&tmp, path)
+    }
+
+    /// Reads a file written by [`MissWindows::write_file`].
+    pub fn read_file(path: &Path) -> io::Result<Self> {
+        let bad = |what: &str| io::Error::new(io::ErrorKind::InvalidData, what.to_string());
+        let text = std::fs::read_to_string(path)?;
+        let mut lines = text.lines();
+        if lines.next() != Some(MISS_FILE_MAGIC) {
+            return Err(bad("not an ac3mpc miss-window file"));
+        }
+        let dropped = lines
+            .next()
+            .and_then(|l| l.strip_prefix("dropped "))
+            .and_then(|n| n.parse().ok())
+            .ok_or_else(|| bad("no `dropped N` line"))?;
+        let mut out = Self::new();
+        out.dropped = dropped;
+        for line in lines {
+            let mut parts = line.split(' ').map(str::parse::<u64>);
+            match (parts.next(), parts.next(), parts.next()) {
+                (Some(Ok(a)), Some(Ok(b)), None) if a <= b => out.windows.push([a, b]),
+                _ => return Err(bad(&format!("bad window line `{line}`"))),
+            }
+        }
+        Ok(out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -246,5 +340,25 @@ mod tests {
         assert_eq!(sum.stage(Stage::EndToEnd).len(), 200);
         std::fs::write(&path, b"junk").unwrap();
         assert!(StageHistograms::read_episode_file(&path).is_err());
+    }
+
+    #[test]
+    fn miss_windows_round_trip_and_stay_bounded() {
+        let mut w = MissWindows::new();
+        w.push(10, 20);
+        w.push(30, 25);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(miss_file_name(3));
+        w.write_file(&path).unwrap();
+        let back = MissWindows::read_file(&path).unwrap();
+        assert_eq!(back, w);
+        assert_eq!(back.windows(), &[[10, 20], [30, 30]]);
+        std::fs::write(&path, "ac3mpc-miss-windows-v1\ndropped 0\n5 x\n").unwrap();
+        assert!(MissWindows::read_file(&path).is_err());
+        for i in 0..MAX_MISS_WINDOWS as u64 + 3 {
+            w.push(i, i);
+        }
+        assert_eq!(w.windows().len(), MAX_MISS_WINDOWS);
+        assert_eq!(w.dropped(), 5);
     }
 }

@@ -12,6 +12,7 @@
 //! - [`plant_loop`], [`mpc_loop`], [`agent_loop`]: the three loops.
 //! - [`realtime_os`]: CPU affinity, SCHED_FIFO priority and mlockall at each service's start.
 //! - [`harness`]: the latency harness of `ac3 bench` (services or in-process).
+//! - [`os_probe`]: the OS wake-up latency probe of realtime `ac3 bench` runs.
 //! - [`agent_training`]: the agent's training mode (rollouts from the live loop, PPO updates
 //!   on a background thread).
 //! - [`systemd`]: READY / STOPPING / STATUS and the watchdog keep-alive (`sd_notify`).
@@ -24,6 +25,7 @@ pub mod harness;
 pub mod latency;
 pub mod launcher;
 pub mod mpc_loop;
+pub mod os_probe;
 pub mod plant_loop;
 pub mod realtime_os;
 pub mod service;

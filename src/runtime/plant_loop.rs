@@ -35,7 +35,7 @@ use crate::ipc::{
 };
 
 use super::error::RuntimeError;
-use super::latency::{StageHistograms, episode_file_name};
+use super::latency::{MissWindows, StageHistograms, episode_file_name, miss_file_name};
 use super::service::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, controller_to_wire, drain_control,
     interruptible, scenario_for, wait_matching,
@@ -58,7 +58,8 @@ pub const SAFE_STOP_PARTS: CommandParts = CommandParts {
 pub struct PlantOptions {
     /// Write each episode's raw per-stage latency histograms to
     /// `DIR/`[`episode_file_name`]`(episode_id)` at the episode's end, before its summary is
-    /// published (the latency harness, `ac3 bench`, reads them).
+    /// published (the latency harness, `ac3 bench`, reads them), and the spans of its
+    /// deadline-missed realtime steps to `DIR/`[`miss_file_name`]`(episode_id)`.
     pub hdr_out: Option<std::path::PathBuf>,
 }
 
@@ -136,6 +137,10 @@ pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(),
                         run.latency.write_episode_file(&path).map_err(|e| {
                             RuntimeError::Failed(format!("{}: cannot write: {e}", path.display()))
                         })?;
+                        let path = dir.join(miss_file_name(run.spec.episode_id));
+                        run.miss_windows.write_file(&path).map_err(|e| {
+                            RuntimeError::Failed(format!("{}: cannot write: {e}", path.display()))
+                        })?;
                     }
                     summary_seq += 1;
                     let mut summary = run.summary(&ports, summary_seq, status);
@@ -189,6 +194,8 @@ struct PlantRun<'a> {
     hash: TrajectoryHash,
     metrics: TrackingMetrics,
     latency: StageHistograms,
+    /// The span of every deadline-missed realtime step (for `ac3 bench`'s OS probe).
+    miss_windows: MissWindows,
     last_parts: CommandParts,
     held_last_step: bool,
     consecutive_misses: u32,
@@ -224,6 +231,7 @@ impl<'a> PlantRun<'a> {
             hash: TrajectoryHash::default(),
             metrics: TrackingMetrics::new(setup.control_period_s()),
             latency: StageHistograms::new(),
+            miss_windows: MissWindows::new(),
             last_parts: CommandParts::default(),
             held_last_step: false,
             consecutive_misses: 0,
@@ -371,7 +379,7 @@ impl<'a> PlantRun<'a> {
                     self.mpc_fallbacks += 1;
                 }
                 if late {
-                    self.deadline_misses += 1;
+                    self.count_miss(tick);
                 }
                 // MPC-only steps for an absent agent are the MPC's decision, not misses (the
                 // MPC itself counts them as misses for AC, which has no MPC, and then sends
@@ -402,7 +410,7 @@ impl<'a> PlantRun<'a> {
             }
             None if self.awaiting_controller => {
                 // Still no controller: the brake stays on.
-                self.deadline_misses += 1;
+                self.count_miss(tick);
                 self.held_last_step = true;
                 SAFE_STOP_PARTS
             }
@@ -424,7 +432,7 @@ impl<'a> PlantRun<'a> {
                     return Ok(StepOutcome::Continue);
                 }
                 // Zero-order hold: the previous command stays on the actuators.
-                self.deadline_misses += 1;
+                self.count_miss(tick);
                 self.consecutive_misses += 1;
                 self.last_parts
             }
@@ -446,6 +454,16 @@ impl<'a> PlantRun<'a> {
         }
         self.apply(&parts);
         Ok(StepOutcome::Continue)
+    }
+
+    /// Counts a deadline miss and, in realtime, keeps its span (tick → now, CLOCK_MONOTONIC).
+    fn count_miss(&mut self, tick: Option<Instant>) {
+        self.deadline_misses += 1;
+        if let Some(t) = tick {
+            let now = ipc::monotonic_ns();
+            let start = now.saturating_sub(t.elapsed().as_nanos() as u64);
+            self.miss_windows.push(start, now);
+        }
     }
 
     /// The controller went silent: brake to standstill, then hold the brake until a command
