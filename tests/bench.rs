@@ -218,7 +218,17 @@ fn compare_reports_every_stage_on_the_services_and_the_compute_stages_in_process
 #[test]
 fn realtime_runs_tick_at_the_rate_and_correct_for_coordinated_omission() {
     let f = Fixture::new();
-    let v = f.bench_json(&["--mode", "realtime", "--rate-hz", "50", "--steps", "100"]);
+    let out = f.out_dir("rt");
+    let v = f.bench_json(&[
+        "--mode",
+        "realtime",
+        "--rate-hz",
+        "50",
+        "--steps",
+        "100",
+        "--hdr-out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(v["mode"], "realtime");
     assert_eq!(v["rate_hz"], 50.0);
     assert!(v["steps"].as_u64().unwrap() >= 100, "{v}");
@@ -228,6 +238,24 @@ fn realtime_runs_tick_at_the_rate_and_correct_for_coordinated_omission() {
     assert_eq!(v["budgets_us"]["e2e"], 18_000, "{v}");
     assert_eq!(v["coordinated_omission"]["method"], "record_correct");
     assert_eq!(v["coordinated_omission"]["expected_interval_us"], 20_000.0);
+    assert_os_probe(&v, 10_000.0);
+    let lines = intervals(&out.join("os_wakeup.hlog"));
+    assert_eq!(lines.len() as u64, v["episodes"].as_u64().unwrap());
+    f.assert_clean();
+
+    // Without the probe: no os_wakeup stage, no attribution.
+    let v = f.bench_json(&[
+        "--mode",
+        "realtime",
+        "--rate-hz",
+        "50",
+        "--steps",
+        "30",
+        "--no-os-probe",
+    ]);
+    assert!(v["stages"].get("os_wakeup").is_none(), "{v}");
+    assert!(v["os_probe"].is_null(), "{v}");
+    assert!(v["deadline_misses_during_os_stalls"].is_null(), "{v}");
     f.assert_clean();
 
     let v = f.bench_json(&[
@@ -242,6 +270,23 @@ fn realtime_runs_tick_at_the_rate_and_correct_for_coordinated_omission() {
     assert_eq!(v["rate_hz"], 100.0);
     assert!(count(&v, "e2e") >= 50, "{v}");
     assert!(count(&v, "tick_interval") > 0, "{v}");
+    assert_os_probe(&v, 5_000.0);
+}
+
+/// The OS probe ran on at least one CPU, woke (a positive count), and attributed no more
+/// deadline misses to OS stalls than there were (counts, not timing).
+fn assert_os_probe(v: &serde_json::Value, stall_threshold_us: f64) {
+    assert!(count(v, "os_wakeup") > 0, "{v}");
+    let probe = &v["os_probe"];
+    assert_eq!(probe["period_us"], 1000.0, "{v}");
+    assert_eq!(probe["stall_threshold_us"], stall_threshold_us, "{v}");
+    assert!(!probe["cpus"].as_array().unwrap().is_empty(), "{v}");
+    assert_eq!(probe["wakeups"], v["stages"]["os_wakeup"]["count"]);
+    let misses = v["deadline_misses"].as_u64().unwrap();
+    let during = v["deadline_misses_during_os_stalls"].as_u64().unwrap();
+    assert!(during <= misses, "{v}");
+    assert_eq!(probe["deadline_misses_with_window"], misses, "{v}");
+    assert!(probe["stalls"].as_u64().is_some(), "{v}");
 }
 
 #[test]
@@ -272,6 +317,17 @@ fn bad_arguments_and_configs_exit_2_with_one_line() {
         &["--controller", "pid"],
         &["--in-process", "--compare"],
         &["--in-process", "--wait", "spin"],
+        &["--os-stall-us", "5000"],
+        &["--mode", "realtime", "--os-probe-period-us", "10"],
+        &["--mode", "realtime", "--os-stall-us", "0"],
+        &["--mode", "realtime", "--os-probe-priority", "100"],
+        &[
+            "--mode",
+            "realtime",
+            "--no-os-probe",
+            "--os-stall-us",
+            "5000",
+        ],
         &[
             "--controller",
             "ac3mpc",

@@ -6,11 +6,12 @@
 //! Exit 0 when the steps were recorded, 1 when a run failed or was interrupted, 2 on bad input.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use crate::control::ControllerKind;
 use crate::ipc::WaitMode;
 use crate::runtime::LoopMode;
-use crate::runtime::harness::{self, BenchReport, BenchSpec};
+use crate::runtime::harness::{self, BenchReport, BenchSpec, OsProbeSpec};
 
 use super::{CliError, Context};
 
@@ -56,6 +57,23 @@ pub struct Args {
     /// iceoryx2 resource prefix of the services (default: iceoryx2's).
     #[arg(long, value_name = "PREFIX")]
     pub iox_prefix: Option<String>,
+    /// Realtime: do not run the OS wake-up latency probe (one sleeping thread per CPU).
+    #[arg(long)]
+    pub no_os_probe: bool,
+    /// Realtime: the OS probe's sleep period, µs (default 1000).
+    #[arg(long, value_name = "US", conflicts_with = "no_os_probe")]
+    pub os_probe_period_us: Option<u64>,
+    /// Realtime: a probe wake-up later than this is an OS stall, µs (default: half the tick).
+    #[arg(long, value_name = "US", conflicts_with = "no_os_probe")]
+    pub os_stall_us: Option<u64>,
+    /// Realtime: SCHED_FIFO priority of the probe threads, 1-99 (default 0: normal scheduler).
+    #[arg(
+        long,
+        value_name = "P",
+        default_value_t = 0,
+        conflicts_with = "no_os_probe"
+    )]
+    pub os_probe_priority: u32,
 }
 
 /// Runs `ac3 bench`.
@@ -82,6 +100,12 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         checkpoint: args.checkpoint.clone(),
         iox_prefix: args.iox_prefix.clone(),
         progress: !args.json,
+        os_probe: OsProbeSpec {
+            enabled: !args.no_os_probe,
+            period: args.os_probe_period_us.map(Duration::from_micros),
+            stall_threshold: args.os_stall_us.map(Duration::from_micros),
+            fifo_priority: args.os_probe_priority,
+        },
     };
     if args.in_process && args.wait.is_some() {
         return Err(CliError::Usage(

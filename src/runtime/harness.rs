@@ -23,6 +23,14 @@
 //! latency sample at all; such steps are counted in `deadline_misses`, and stalls of the plant
 //! itself show in the `tick_interval` histogram.
 //!
+//! **OS probe** (realtime runs, [`super::os_probe`]): while the control steps run, one thread
+//! per CPU of this process sleeps to absolute 1 ms deadlines and records how late it wakes
+//! (`os_wakeup`); a wake-up later than the stall threshold (half the tick by default) is a
+//! stall of the machine. Every deadline-missed step's span (the plant's miss windows, or the
+//! in-process step's) that overlaps a stall is counted in `deadline_misses_during_os_stalls`:
+//! those misses coincided with the machine not running a runnable thread; the others are the
+//! pipeline's (or a stall the probe did not see).
+//!
 //! Budgets: a realtime run at a rate whose tick is shorter than `budgets.e2e_us` scales the
 //! three budgets of `services.toml` by one factor so that `e2e_us` is 90 % of the tick (the
 //! services are given a private copy of the config directory with that `services.toml`).
@@ -46,8 +54,11 @@ use crate::ipc::{self, InstanceName, PERCENTILES, RunStatus, Stage, WaitMode};
 use crate::rl::checkpoint::Checkpoint;
 
 use super::error::RuntimeError;
-use super::latency::{StageHistograms, TICK_INTERVAL, episode_file_name};
+use super::latency::{
+    MissWindows, StageHistograms, TICK_INTERVAL, episode_file_name, miss_file_name, new_histogram,
+};
 use super::launcher::{self, LaunchSpec};
+use super::os_probe::{self, OsProbe, ProbeSettings};
 use super::service::{ServiceArgs, ServiceOptions};
 use super::settings::{LoopMode, ServicesSettings};
 use super::signal::{stop_flag, stop_requested};
@@ -57,6 +68,39 @@ pub const SCALED_E2E_SHARE: f64 = 0.9;
 
 /// Runs shorter than this many steps show no progress bar.
 pub const PROGRESS_MIN_STEPS: u64 = 500;
+
+/// Name of the OS probe's wake-up overshoot in reports and logs.
+pub const OS_WAKEUP: &str = "os_wakeup";
+
+/// The OS probe of a realtime run (see [`super::os_probe`]); unset fields take the defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OsProbeSpec {
+    /// Run the probe (realtime only; default true).
+    pub enabled: bool,
+    /// Probe period (default [`os_probe::DEFAULT_PERIOD`], 1 ms).
+    pub period: Option<Duration>,
+    /// Stall threshold (default half the tick).
+    pub stall_threshold: Option<Duration>,
+    /// SCHED_FIFO priority of the probe threads (0 = normal scheduler, the default).
+    pub fifo_priority: u32,
+}
+
+impl Default for OsProbeSpec {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            period: None,
+            stall_threshold: None,
+            fifo_priority: 0,
+        }
+    }
+}
+
+impl OsProbeSpec {
+    fn customised(&self) -> bool {
+        self.period.is_some() || self.stall_threshold.is_some() || self.fifo_priority > 0
+    }
+}
 
 /// What to measure.
 #[derive(Debug, Clone)]
@@ -79,6 +123,8 @@ pub struct BenchSpec {
     pub iox_prefix: Option<String>,
     /// Show a progress bar on stderr (long runs only).
     pub progress: bool,
+    /// The OS wake-up latency probe (realtime runs).
+    pub os_probe: OsProbeSpec,
 }
 
 /// Where the control step ran.
@@ -113,6 +159,8 @@ pub struct Prepared {
     pub checkpoint: Option<PathBuf>,
     /// Realtime tick period (None in lockstep).
     pub period: Option<Duration>,
+    /// The OS probe's settings (None: lockstep, or disabled).
+    pub os_probe: Option<ProbeSettings>,
     /// What was changed from the config directory's files, one line each.
     pub notes: Vec<String>,
 }
@@ -134,6 +182,11 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
         return Err(RuntimeError::Usage(format!(
             "--rate-hz {rate} is out of range: must be in [0.1, 10000]"
         )));
+    }
+    if spec.mode != LoopMode::Realtime && spec.os_probe.customised() {
+        return Err(RuntimeError::Usage(
+            "the OS probe options need --mode realtime (lockstep has no deadlines)".into(),
+        ));
     }
     let path = spec.config_dir.join("services.toml");
     let configured = ServicesSettings::load(&path)?;
@@ -217,6 +270,17 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
     }
     let checkpoint =
         super::agent_loop::resolve_checkpoint(&setup, spec.controller, spec.checkpoint.as_deref())?;
+    let os_probe = match period {
+        Some(tick) if spec.os_probe.enabled => {
+            let mut p = ProbeSettings::for_tick(tick);
+            p.period = spec.os_probe.period.unwrap_or(p.period);
+            p.stall_threshold = spec.os_probe.stall_threshold.unwrap_or(p.stall_threshold);
+            p.fifo_priority = spec.os_probe.fifo_priority;
+            p.check()?;
+            Some(p)
+        }
+        _ => None,
+    };
     Ok(Prepared {
         settings,
         services_toml,
@@ -224,6 +288,7 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
         scenario,
         checkpoint,
         period,
+        os_probe,
         notes,
     })
 }
@@ -255,6 +320,100 @@ pub struct Interval {
     pub start: SystemTime,
     pub duration: Duration,
     pub histograms: StageHistograms,
+    /// The OS probe's wake-up overshoot during the episode, ns (None without a probe).
+    pub os_wakeup: Option<Histogram<u64>>,
+}
+
+/// What the OS probe saw during a run's episodes.
+#[derive(Debug, Clone)]
+pub struct OsProbeReport {
+    pub settings: ProbeSettings,
+    /// The CPUs probed, one thread each.
+    pub cpus: Vec<usize>,
+    /// Wake-up overshoot over the episodes, every CPU merged, ns.
+    pub overshoot: Histogram<u64>,
+    /// Stalls (overshoot above the threshold) overlapping an episode.
+    pub stalls: u64,
+    /// The longest of them, ns (0 without stalls).
+    pub longest_stall_ns: u64,
+    /// Stalls not kept (beyond the per-CPU bound); not in `stalls`.
+    pub stalls_dropped: u64,
+    /// Deadline misses whose step span overlaps a stall.
+    pub deadline_misses_during_os_stalls: u64,
+    /// Deadline misses with a known span (all of them unless an episode had more than
+    /// `latency::MAX_MISS_WINDOWS`).
+    pub deadline_misses_with_window: u64,
+    /// Probe settings the OS refused, one line each.
+    pub warnings: Vec<String>,
+}
+
+/// Collects, over a run, what the OS probe is intersected with: the episodes' spans and the
+/// deadline-missed steps' spans (CLOCK_MONOTONIC, ns).
+struct ProbeRun {
+    probe: OsProbe,
+    episodes: Vec<[u64; 2]>,
+    misses: Vec<[u64; 2]>,
+    episode_start_ns: u64,
+}
+
+impl ProbeRun {
+    fn start(settings: Option<&ProbeSettings>) -> Result<Option<Self>, RuntimeError> {
+        settings
+            .map(|s| {
+                Ok(Self {
+                    probe: OsProbe::start(s)?,
+                    episodes: Vec::new(),
+                    misses: Vec::new(),
+                    episode_start_ns: 0,
+                })
+            })
+            .transpose()
+    }
+
+    fn begin_episode(&mut self) {
+        self.probe.begin_interval();
+        self.episode_start_ns = ipc::monotonic_ns();
+    }
+
+    /// The episode's overshoot histogram; `misses` are its missed steps' spans.
+    fn end_episode(&mut self, misses: &MissWindows) -> Histogram<u64> {
+        self.episodes
+            .push([self.episode_start_ns, ipc::monotonic_ns()]);
+        self.misses.extend_from_slice(misses.windows());
+        self.probe.end_interval()
+    }
+
+    fn finish(self, intervals: &[Interval]) -> OsProbeReport {
+        let record = self.probe.finish();
+        let in_episodes: Vec<_> = record
+            .stalls
+            .iter()
+            .filter(|s| self.episodes.iter().any(|[a, b]| s.overlaps(*a, *b)))
+            .collect();
+        let mut overshoot = new_histogram();
+        for h in intervals.iter().filter_map(|i| i.os_wakeup.as_ref()) {
+            overshoot.add(h).expect("histograms share their bounds");
+        }
+        OsProbeReport {
+            settings: record.settings.clone(),
+            cpus: record.cpus.clone(),
+            overshoot,
+            stalls: in_episodes.len() as u64,
+            longest_stall_ns: in_episodes
+                .iter()
+                .map(|s| s.overshoot_ns())
+                .max()
+                .unwrap_or(0),
+            stalls_dropped: record.stalls_dropped,
+            deadline_misses_during_os_stalls: self
+                .misses
+                .iter()
+                .filter(|[a, b]| os_probe::any_overlaps(&record.stalls, *a, *b))
+                .count() as u64,
+            deadline_misses_with_window: self.misses.len() as u64,
+            warnings: record.warnings,
+        }
+    }
 }
 
 /// The coordinated-omission correction applied to `e2e` in realtime runs.
@@ -296,6 +455,8 @@ pub struct BenchReport {
     /// The host's 1-minute load average at the start and the end of the measurement
     /// (`/proc/loadavg`; None where unavailable): context for the tails on a shared machine.
     pub load_average: Option<(f64, f64)>,
+    /// The OS probe (realtime runs unless disabled).
+    pub os_probe: Option<OsProbeReport>,
     pub notes: Vec<String>,
 }
 
@@ -333,20 +494,23 @@ impl BenchReport {
 
     /// The JSON summary (schema in `docs/latency.md`).
     pub fn to_json(&self) -> serde_json::Value {
+        let percentiles = |h: &Histogram<u64>| {
+            serde_json::json!({
+                "count": h.len(),
+                "p50_us": us(percentile_ns(h, 50.0)),
+                "p90_us": us(percentile_ns(h, 90.0)),
+                "p99_us": us(percentile_ns(h, 99.0)),
+                "p999_us": us(percentile_ns(h, 99.9)),
+                "p9999_us": us(percentile_ns(h, 99.99)),
+                "max_us": us(h.max()),
+            })
+        };
         let mut stages = serde_json::Map::new();
         for (name, h) in reported_stages(&self.histograms) {
-            stages.insert(
-                name.into(),
-                serde_json::json!({
-                    "count": h.len(),
-                    "p50_us": us(percentile_ns(h, 50.0)),
-                    "p90_us": us(percentile_ns(h, 90.0)),
-                    "p99_us": us(percentile_ns(h, 99.0)),
-                    "p999_us": us(percentile_ns(h, 99.9)),
-                    "p9999_us": us(percentile_ns(h, 99.99)),
-                    "max_us": us(h.max()),
-                }),
-            );
+            stages.insert(name.into(), percentiles(h));
+        }
+        if let Some(p) = &self.os_probe {
+            stages.insert(OS_WAKEUP.into(), percentiles(&p.overshoot));
         }
         serde_json::json!({
             "target": self.target.as_str(),
@@ -377,6 +541,21 @@ impl BenchReport {
             })),
             "wall_s": (self.wall_s * 1000.0).round() / 1000.0,
             "load_average": self.load_average.map(|(a, b)| [a, b]),
+            "deadline_misses_during_os_stalls": self
+                .os_probe
+                .as_ref()
+                .map(|p| p.deadline_misses_during_os_stalls),
+            "os_probe": self.os_probe.as_ref().map(|p| serde_json::json!({
+                "period_us": us(p.settings.period.as_nanos() as u64),
+                "stall_threshold_us": us(p.settings.stall_threshold.as_nanos() as u64),
+                "sched_fifo_priority": p.settings.fifo_priority,
+                "cpus": p.cpus,
+                "wakeups": p.overshoot.len(),
+                "stalls": p.stalls,
+                "longest_stall_us": us(p.longest_stall_ns),
+                "stalls_dropped": p.stalls_dropped,
+                "deadline_misses_with_window": p.deadline_misses_with_window,
+            })),
         })
     }
 
@@ -406,12 +585,18 @@ impl BenchReport {
                 &format!("  host load        {a:.2} at start, {b:.2} at end (1-minute average)\n");
         }
         out += "  stage (µs)          count       p50       p90       p99     p99.9    p99.99       max\n";
-        for (name, h) in reported_stages(&self.histograms) {
-            out += &format!("  {name:<16}{:>9}", h.len());
+        let row = |name: &str, h: &Histogram<u64>| {
+            let mut line = format!("  {name:<16}{:>9}", h.len());
             for p in PERCENTILES {
-                out += &format!(" {:>9.1}", us(percentile_ns(h, p)));
+                line += &format!(" {:>9.1}", us(percentile_ns(h, p)));
             }
-            out += "\n";
+            line + "\n"
+        };
+        for (name, h) in reported_stages(&self.histograms) {
+            out += &row(name, h);
+        }
+        if let Some(p) = &self.os_probe {
+            out += &row(OS_WAKEUP, &p.overshoot);
         }
         if let Some(c) = self.co_correction {
             out += &format!(
@@ -431,6 +616,32 @@ impl BenchReport {
                 ""
             }
         );
+        if let Some(p) = &self.os_probe {
+            let cpus: Vec<String> = p.cpus.iter().map(usize::to_string).collect();
+            out += &format!(
+                "  os probe         {} µs sleeps on CPU {} ({}): {} stalls > {:.0} µs{}\n",
+                p.settings.period.as_micros(),
+                cpus.join(", "),
+                match p.settings.fifo_priority {
+                    0 => "normal scheduler".to_string(),
+                    n => format!("SCHED_FIFO {n}"),
+                },
+                p.stalls,
+                us(p.settings.stall_threshold.as_nanos() as u64),
+                if p.stalls > 0 {
+                    format!(" (longest {:.1} µs)", us(p.longest_stall_ns))
+                } else {
+                    String::new()
+                }
+            );
+            out += &format!(
+                "  misses in stalls {} of {} deadline misses coincided with an OS stall\n",
+                p.deadline_misses_during_os_stalls, self.deadline_misses
+            );
+            for w in &p.warnings {
+                out += &format!("  warning: {w}\n");
+            }
+        }
         out += &format!(
             "  fallbacks        agent {}, mpc {}, safe stop {}\n",
             self.fallbacks.agent, self.fallbacks.mpc, self.fallbacks.safe_stop
@@ -452,13 +663,26 @@ impl BenchReport {
             .map_err(|e| RuntimeError::Failed(format!("{}: cannot create: {e}", dir.display())))?;
         let base = self.intervals.first().map_or(UNIX_EPOCH, |i| i.start);
         let mut written = Vec::new();
-        for (name, _) in reported_stages(&self.histograms) {
+        let mut names: Vec<&str> = reported_stages(&self.histograms)
+            .into_iter()
+            .map(|(name, _)| name)
+            .collect();
+        if self.os_probe.is_some() {
+            names.push(OS_WAKEUP);
+        }
+        let empty = new_histogram();
+        for name in names {
             let mut text = Vec::new();
             let mut serializer = V2DeflateSerializer::new();
             {
                 let mut log = IntervalLogWriterBuilder::new()
                     .add_comment(&format!(
-                        "ac3 bench: stage {name}, {} {} ({}), {} {}, values in ns",
+                        "ac3 bench: {} {name}, {} {} ({}), {} {}, values in ns",
+                        if name == OS_WAKEUP {
+                            "os probe wake-up overshoot"
+                        } else {
+                            "stage"
+                        },
                         self.target.as_str(),
                         self.mode,
                         self.wait.map_or("no ipc", WaitMode::as_str),
@@ -474,6 +698,8 @@ impl BenchReport {
                 for interval in &self.intervals {
                     let h = if name == TICK_INTERVAL {
                         interval.histograms.tick_interval()
+                    } else if name == OS_WAKEUP {
+                        interval.os_wakeup.as_ref().unwrap_or(&empty)
                     } else {
                         let stage = *Stage::ALL
                             .iter()
@@ -638,6 +864,13 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
     let load_start = load_average_1m();
     let started = Instant::now();
     let mut session = launcher::Session::start(&launch, &setup)?;
+    let mut probe = match ProbeRun::start(prepared.os_probe.as_ref()) {
+        Ok(p) => p,
+        Err(e) => {
+            session.abort();
+            return Err(e);
+        }
+    };
     let mut synthetic = 0;
     let mut episode_id = 0u64;
     let result = loop {
@@ -646,12 +879,29 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
         }
         let start = SystemTime::now();
         let t0 = Instant::now();
+        if let Some(p) = &mut probe {
+            p.begin_episode();
+        }
         let summary = match session.run_episode(&spec.scenario, None) {
             Ok(s) => s,
             Err(e) => break Err(e),
         };
         episode_id += 1;
         let duration = t0.elapsed();
+        let misses_path = hdr.join(miss_file_name(summary.episode_id));
+        let os_wakeup = match &mut probe {
+            None => None,
+            Some(p) => match MissWindows::read_file(&misses_path) {
+                Ok(w) => Some(p.end_episode(&w)),
+                Err(e) => {
+                    break Err(RuntimeError::Failed(format!(
+                        "{}: the plant's deadline-miss windows of episode {episode_id}: {e}",
+                        misses_path.display()
+                    )));
+                }
+            },
+        };
+        let _ = std::fs::remove_file(&misses_path);
         let path = hdr.join(episode_file_name(summary.episode_id));
         let mut h = match StageHistograms::read_episode_file(&path) {
             Ok(h) => h,
@@ -669,6 +919,7 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
             start,
             duration,
             histograms: h,
+            os_wakeup,
         });
         report.steps += summary.steps;
         report.episodes += 1;
@@ -703,6 +954,7 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
     }
     report.wall_s = started.elapsed().as_secs_f64();
     report.load_average = load_start.zip(load_average_1m());
+    report.os_probe = probe.map(|p| p.finish(&report.intervals));
     if let Some(period) = prepared.period {
         report.co_correction = Some(CoCorrection {
             expected_interval_ns: period.as_nanos() as u64,
@@ -736,6 +988,7 @@ fn empty_report(
         co_correction: None,
         wall_s: 0.0,
         load_average: None,
+        os_probe: None,
         notes: prepared.notes.clone(),
     }
 }
@@ -896,6 +1149,8 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
     let load_start = load_average_1m();
     let started = Instant::now();
     let mut synthetic = 0;
+    let mut probe = ProbeRun::start(prepared.os_probe.as_ref())?;
+    let mut windows = MissWindows::new();
     while report.steps < spec.steps {
         let mut episode = setup
             .episode(&prepared.scenario)
@@ -905,8 +1160,12 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
         let mut steps = 0u64;
         let mut misses = 0u64;
         let mut mpc_fallbacks = 0u64;
+        windows.clear();
         let start = SystemTime::now();
         let t0 = Instant::now();
+        if let Some(p) = &mut probe {
+            p.begin_episode();
+        }
         let mut one = |h: &mut StageHistograms| {
             let t = step.step(&mut episode);
             if t.agent_ns > 0 {
@@ -918,7 +1177,11 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
             h.record(Stage::EndToEnd, t.e2e_ns);
             steps += 1;
             mpc_fallbacks += u64::from(t.mpc_fallback);
-            misses += u64::from(t.e2e_ns > e2e_budget_ns);
+            if t.e2e_ns > e2e_budget_ns {
+                misses += 1;
+                let now = ipc::monotonic_ns();
+                windows.push(now.saturating_sub(t.e2e_ns), now);
+            }
             if steps % 64 == 0 {
                 progress.set(report.steps + steps);
             }
@@ -947,12 +1210,14 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
                 report.steps + steps
             )));
         }
+        let os_wakeup = probe.as_mut().map(|p| p.end_episode(&windows));
         synthetic += correct_e2e(&mut h, prepared.period);
         report.histograms.add(&h);
         report.intervals.push(Interval {
             start,
             duration: t0.elapsed(),
             histograms: h,
+            os_wakeup,
         });
         report.steps += steps;
         report.episodes += 1;
@@ -962,6 +1227,7 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
     progress.finish();
     report.wall_s = started.elapsed().as_secs_f64();
     report.load_average = load_start.zip(load_average_1m());
+    report.os_probe = probe.map(|p| p.finish(&report.intervals));
     if let Some(period) = prepared.period {
         report.co_correction = Some(CoCorrection {
             expected_interval_ns: period.as_nanos() as u64,
@@ -992,6 +1258,7 @@ mod tests {
             checkpoint: None,
             iox_prefix: None,
             progress: false,
+            os_probe: OsProbeSpec::default(),
         }
     }
 

@@ -228,6 +228,12 @@ impl MissWindows {
         }
     }
 
+    /// Forgets every window (keeps the memory).
+    pub fn clear(&mut self) {
+        self.windows.clear();
+        self.dropped = 0;
+    }
+
     /// Records one missed step's span, ns.
     pub fn push(&mut self, start_ns: u64, end_ns: u64) {
         if self.windows.len() < MAX_MISS_WINDOWS {

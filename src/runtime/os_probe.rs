@@ -195,6 +195,10 @@ impl OsProbe {
                 .name(format!("os-probe-{cpu}"))
                 .spawn(move || {
                     let applied = realtime_os::apply(&os);
+                    // The normal scheduler's default timer slack (50 µs) would be measured as
+                    // overshoot; 1 ns asks for the timer as set (SCHED_FIFO threads have none).
+                    // SAFETY: PR_SET_TIMERSLACK takes one integer argument; no memory is passed.
+                    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
                     let _ = ready.send(applied.warnings(&format!("os probe (CPU {cpu})"), &os));
                     probe_loop(&record, &stop, cpu, period, threshold);
                 })
@@ -401,7 +405,7 @@ mod tests {
         std::thread::sleep(Duration::from_millis(100));
         let h = probe.end_interval();
         // About 100 wake-ups per CPU; a loaded machine may stall some, never add any.
-        assert!(h.len() >= 1, "{}", h.len());
+        assert!(!h.is_empty());
         assert!(h.len() <= 105 * cpus, "{} wake-ups on {cpus} CPUs", h.len());
         let record = probe.finish();
         assert_eq!(record.cpus.len() as u64, cpus);
