@@ -3,14 +3,25 @@
 //! (`raw`, same payloads and sizing, no validation, stamps or sequence checks) as the
 //! reference the harness compares against.
 //!
-//! A "hop" is PlantState published → received (and Command published → received on the way
-//! back), a "round trip" is PlantState published → Command received by the sender. Latencies are
-//! taken from the CLOCK_MONOTONIC stamps (valid across processes) into hdrhistogram and
-//! reported as p50 / p99 / p99.9 / max in µs.
+//! A "hop" is PlantState published → received (the *state hop*, driver → echo) or Command
+//! published → received (the *command hop*, echo → driver); `hop` merges both. A "round trip"
+//! is PlantState published → Command received by the sender. Latencies are taken from the
+//! CLOCK_MONOTONIC stamps (valid across processes) into hdrhistogram and reported as p50 / p99
+//! / p99.9 / max in µs.
+//!
+//! `--think-us T` (default 0; a list such as `0,500` measures each): the echo computes
+//! (busy-waits) T µs between receiving a state and publishing its command, as the MPC does
+//! between its inputs and its command. The driver then waits T µs + a hop for every command,
+//! so with T above the hybrid spin budget (50 µs) a hybrid driver has gone to sleep and its
+//! command hop is an event wake-up: the situation of the control loop's `plant_to_agent` and
+//! `mpc_to_plant`, whose waiters wait a whole solve. The echo's wait for the next state stays
+//! short (the driver answers at once), so the state hop is the spinning case, like
+//! `agent_to_mpc`. With T = 0 both hops are the partner-replies-at-once case.
 //!
 //! ```text
 //! cargo bench --bench ipc                       # everything
 //! cargo bench --bench ipc -- --samples 50000 --mode spin --topology processes --layer raw
+//! cargo bench --bench ipc -- --topology processes --layer raw --think-us 0,500
 //! cargo bench --bench ipc -- --json             # one JSON object per row
 //! ```
 //!
@@ -53,7 +64,8 @@ impl Layer {
     }
 }
 
-/// What the partner needs to join: the instance, resource prefix, mode and sample count.
+/// What the partner needs to join: the instance, resource prefix, mode, sample count and the
+/// echo's think time.
 #[derive(Debug, Clone)]
 struct Job {
     instance: String,
@@ -61,18 +73,32 @@ struct Job {
     mode: WaitMode,
     layer: Layer,
     count: u64,
+    think_us: u64,
 }
 
 impl Job {
     fn encode(&self) -> String {
         format!(
-            "{} {} {} {} {}",
+            "{} {} {} {} {} {}",
             self.instance,
             self.prefix,
             self.mode,
             self.layer.name(),
-            self.count
+            self.count,
+            self.think_us
         )
+    }
+
+    /// The echo's computation between a state and its command: a busy wait of `think_us`
+    /// (the MPC computes, it does not sleep), measured from the state's reception.
+    fn think(&self, received_ns: u64) {
+        if self.think_us == 0 {
+            return;
+        }
+        let until = received_ns + self.think_us * 1000;
+        while monotonic_ns() < until {
+            std::hint::spin_loop();
+        }
     }
 
     fn decode(text: &str) -> Job {
@@ -87,6 +113,7 @@ impl Job {
                 Layer::Ac3
             },
             count: parts[4].parse().unwrap(),
+            think_us: parts[5].parse().unwrap(),
         }
     }
 
@@ -110,6 +137,7 @@ fn ac3_echo(job: &Job, ready: impl FnOnce()) {
     ready();
     for _ in 0..job.count {
         let state = states.wait_for(TIMEOUT).unwrap().expect("echo: no state");
+        job.think(state.hop.receive_ns);
         let mut command = Command {
             seq: state.seq,
             episode_id: state.episode_id,
@@ -120,7 +148,7 @@ fn ac3_echo(job: &Job, ready: impl FnOnce()) {
     }
 }
 
-fn ac3_drive(job: &Job, hops: &mut Histogram<u64>, trips: &mut Histogram<u64>) {
+fn ac3_drive(job: &Job, h: &mut Histograms) {
     let node = job.node("ac3-bench-drive");
     let states = node.publisher::<PlantState>(job.mode).unwrap();
     let commands = node
@@ -139,12 +167,7 @@ fn ac3_drive(job: &Job, hops: &mut Histogram<u64>, trips: &mut Histogram<u64>) {
             .expect("drive: no command");
         assert_eq!(command.seq, seq);
         if seq >= WARMUP {
-            hops.record(command.mpc_state_hop.latency_ns().max(1))
-                .unwrap();
-            hops.record(command.hop.latency_ns().max(1)).unwrap();
-            trips
-                .record(elapsed_ns(state.hop.publish_ns, command.hop.receive_ns).max(1))
-                .unwrap();
+            h.record(&state, &command);
         }
     }
 }
@@ -261,6 +284,7 @@ fn raw_echo(job: &Job, ready: impl FnOnce()) {
     ready();
     for _ in 0..job.count {
         let state = end.receive();
+        job.think(state.hop.receive_ns);
         end.send(&mut Command {
             seq: state.seq,
             mpc_state_hop: state.hop,
@@ -269,7 +293,7 @@ fn raw_echo(job: &Job, ready: impl FnOnce()) {
     }
 }
 
-fn raw_drive(job: &Job, hops: &mut Histogram<u64>, trips: &mut Histogram<u64>) {
+fn raw_drive(job: &Job, h: &mut Histograms) {
     let node = job.node("ac3-bench-drive");
     let end = raw_end::<PlantState, Command>(&node, job, "plant_state", "command");
     let mut state = PlantState::default();
@@ -279,12 +303,7 @@ fn raw_drive(job: &Job, hops: &mut Histogram<u64>, trips: &mut Histogram<u64>) {
         let command = end.receive();
         assert_eq!(command.seq, seq);
         if seq >= WARMUP {
-            hops.record(command.mpc_state_hop.latency_ns().max(1))
-                .unwrap();
-            hops.record(command.hop.latency_ns().max(1)).unwrap();
-            trips
-                .record(elapsed_ns(state.hop.publish_ns, command.hop.receive_ns).max(1))
-                .unwrap();
+            h.record(&state, &command);
         }
     }
 }
@@ -299,22 +318,57 @@ fn echo(job: &Job, ready: impl FnOnce()) {
     }
 }
 
-fn drive(job: &Job, hops: &mut Histogram<u64>, trips: &mut Histogram<u64>) {
+fn drive(job: &Job, h: &mut Histograms) {
     match job.layer {
-        Layer::Ac3 => ac3_drive(job, hops, trips),
-        Layer::Raw => raw_drive(job, hops, trips),
+        Layer::Ac3 => ac3_drive(job, h),
+        Layer::Raw => raw_drive(job, h),
     }
 }
 
-fn run(job: &Job, topology: Topology) -> (Histogram<u64>, Histogram<u64>) {
-    let mut hops = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).unwrap();
-    let mut trips = hops.clone();
+/// One row's histograms, ns.
+struct Histograms {
+    /// Both hops.
+    hops: Histogram<u64>,
+    /// PlantState: driver → echo (the echo waited only for the driver's turnaround).
+    state_hops: Histogram<u64>,
+    /// Command: echo → driver (the driver waited the think time and the state hop).
+    command_hops: Histogram<u64>,
+    /// PlantState published → Command received (includes the think time).
+    trips: Histogram<u64>,
+}
+
+impl Histograms {
+    fn new() -> Self {
+        let h = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).unwrap();
+        Self {
+            hops: h.clone(),
+            state_hops: h.clone(),
+            command_hops: h.clone(),
+            trips: h,
+        }
+    }
+
+    fn record(&mut self, state: &PlantState, command: &Command) {
+        let state_hop = command.mpc_state_hop.latency_ns().max(1);
+        let command_hop = command.hop.latency_ns().max(1);
+        self.hops.record(state_hop).unwrap();
+        self.hops.record(command_hop).unwrap();
+        self.state_hops.record(state_hop).unwrap();
+        self.command_hops.record(command_hop).unwrap();
+        self.trips
+            .record(elapsed_ns(state.hop.publish_ns, command.hop.receive_ns).max(1))
+            .unwrap();
+    }
+}
+
+fn run(job: &Job, topology: Topology) -> Histograms {
+    let mut h = Histograms::new();
     match topology {
         Topology::Threads => std::thread::scope(|s| {
             let (tx, rx) = std::sync::mpsc::channel();
             s.spawn(|| echo(job, move || tx.send(()).unwrap()));
             rx.recv_timeout(TIMEOUT).expect("echo thread not ready");
-            drive(job, &mut hops, &mut trips);
+            drive(job, &mut h);
         }),
         Topology::Processes => {
             let mut child = Process::new(std::env::current_exe().unwrap())
@@ -327,11 +381,11 @@ fn run(job: &Job, topology: Topology) -> (Histogram<u64>, Histogram<u64>) {
                 .read_line(&mut line)
                 .unwrap();
             assert_eq!(line.trim(), "READY", "echo process not ready");
-            drive(job, &mut hops, &mut trips);
+            drive(job, &mut h);
             assert!(child.wait().unwrap().success(), "echo process failed");
         }
     }
-    (hops, trips)
+    h
 }
 
 fn us(ns: u64) -> f64 {
@@ -389,6 +443,11 @@ fn main() {
         Some("ac3") => vec![Layer::Ac3],
         Some(other) => panic!("--layer raw|ac3, not {other}"),
     };
+    let thinks: Vec<u64> = value("--think-us").map_or(vec![0], |v| {
+        v.split(',')
+            .map(|t| t.parse().expect("--think-us T[,T...] (µs)"))
+            .collect()
+    });
     let json = args.iter().any(|a| a == "--json");
     let prefix = format!("ac3b{}_", std::process::id());
     if !json {
@@ -397,38 +456,47 @@ fn main() {
     let mut n = 0;
     for &topology in &topologies {
         for &mode in &modes {
-            for &layer in &layers {
-                n += 1;
-                let job = Job {
-                    instance: format!("bench-{}-{n}", std::process::id()),
-                    prefix: prefix.clone(),
-                    mode,
-                    layer,
-                    count: samples + WARMUP,
-                };
-                let (hops, trips) = run(&job, topology);
-                let topology = match topology {
-                    Topology::Threads => "threads",
-                    Topology::Processes => "processes",
-                };
-                if json {
-                    let record = serde_json::json!({
-                        "layer": layer.name(),
-                        "mode": mode.as_str(),
-                        "topology": topology,
-                        "hop": percentiles_json(&hops),
-                        "round_trip": percentiles_json(&trips),
-                    });
-                    println!("{record}");
-                } else {
-                    println!(
-                        "{:<6} {:<7} {:<9} | {} | {}   (µs)",
-                        layer.name(),
-                        mode.as_str(),
-                        topology,
-                        row(&hops),
-                        row(&trips)
-                    );
+            for &think_us in &thinks {
+                for &layer in &layers {
+                    n += 1;
+                    let job = Job {
+                        instance: format!("bench-{}-{n}", std::process::id()),
+                        prefix: prefix.clone(),
+                        mode,
+                        layer,
+                        count: samples + WARMUP,
+                        think_us,
+                    };
+                    let h = run(&job, topology);
+                    let topology = match topology {
+                        Topology::Threads => "threads",
+                        Topology::Processes => "processes",
+                    };
+                    if json {
+                        let record = serde_json::json!({
+                            "layer": layer.name(),
+                            "mode": mode.as_str(),
+                            "topology": topology,
+                            "think_us": think_us,
+                            "hop": percentiles_json(&h.hops),
+                            "state_hop": percentiles_json(&h.state_hops),
+                            "command_hop": percentiles_json(&h.command_hops),
+                            "round_trip": percentiles_json(&h.trips),
+                        });
+                        println!("{record}");
+                    } else {
+                        println!(
+                            "{:<6} {:<7} {:<9} {:>5} | {} | {:>8.2} {:>8.2} | {}   (µs)",
+                            layer.name(),
+                            mode.as_str(),
+                            topology,
+                            think_us,
+                            row(&h.hops),
+                            us(h.state_hops.value_at_quantile(0.5)),
+                            us(h.command_hops.value_at_quantile(0.5)),
+                            row(&h.trips)
+                        );
+                    }
                 }
             }
         }
@@ -442,14 +510,21 @@ fn print_header(samples: u64) {
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
     println!(
-        "{:<6} {:<7} {:<9} | {:>8} {:>8} {:>8} {:>9} | {:>8} {:>8} {:>8} {:>9}",
+        "think: the echo's busy time per state (µs); state / command: p50 of the state hop \
+         (driver -> echo) and of the command hop (echo -> driver)"
+    );
+    println!(
+        "{:<6} {:<7} {:<9} {:>5} | {:>8} {:>8} {:>8} {:>9} | {:>8} {:>8} | {:>8} {:>8} {:>8} {:>9}",
         "layer",
         "mode",
         "topology",
+        "think",
         "hop p50",
         "p99",
         "p99.9",
         "max",
+        "state",
+        "command",
         "rt p50",
         "p99",
         "p99.9",
