@@ -1344,4 +1344,58 @@ mod tests {
             .count();
         assert_eq!(intervals as u64, r.episodes);
     }
+
+    #[test]
+    fn realtime_in_process_runs_carry_the_os_probe_into_json_and_logs() {
+        let mut s = spec(LoopMode::Realtime, Some(1000.0));
+        s.steps = 30;
+        let p = prepare(&s).unwrap();
+        assert_eq!(
+            p.os_probe.as_ref().unwrap().stall_threshold,
+            Duration::from_micros(500)
+        );
+        let r = run_in_process(&s, &p).unwrap();
+        let probe = r.os_probe.as_ref().unwrap();
+        assert!(!probe.overshoot.is_empty());
+        assert!(probe.deadline_misses_during_os_stalls <= r.deadline_misses);
+        assert_eq!(probe.deadline_misses_with_window, r.deadline_misses);
+        let json = r.to_json();
+        assert_eq!(json["stages"][OS_WAKEUP]["count"], probe.overshoot.len());
+        assert_eq!(json["os_probe"]["wakeups"], probe.overshoot.len());
+        let dir = tempfile::tempdir().unwrap();
+        r.write_interval_logs(dir.path()).unwrap();
+        let text = std::fs::read_to_string(dir.path().join("os_wakeup.hlog")).unwrap();
+        use hdrhistogram::serialization::Deserializer;
+        use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
+        let mut total = 0;
+        for entry in IntervalLogIterator::new(text.as_bytes()) {
+            if let Ok(LogEntry::Interval(i)) = entry {
+                let bytes = base64_decode(i.encoded_histogram());
+                let h: Histogram<u64> = Deserializer::new().deserialize(&mut &bytes[..]).unwrap();
+                total += h.len();
+            }
+        }
+        assert_eq!(total, probe.overshoot.len());
+        // Disabled: no probe.
+        s.os_probe.enabled = false;
+        assert!(prepare(&s).unwrap().os_probe.is_none());
+    }
+
+    /// Standard base64 (the interval logs' histogram encoding), for the test above.
+    fn base64_decode(text: &str) -> Vec<u8> {
+        const ALPHABET: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+        let mut out = Vec::new();
+        let (mut acc, mut bits) = (0u32, 0);
+        for c in text.bytes().filter(|&c| c != b'=') {
+            let v = ALPHABET.iter().position(|&a| a == c).expect("base64") as u32;
+            acc = (acc << 6) | v;
+            bits += 6;
+            if bits >= 8 {
+                bits -= 8;
+                out.push((acc >> bits) as u8);
+                acc &= (1 << bits) - 1;
+            }
+        }
+        out
+    }
 }
