@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
 use ac3mpc::mpc::solver::clarabel_settings;
-use ac3mpc::mpc::{Formulation, Mpc, MpcSettings, OcpKind, References, SolveMode};
+use ac3mpc::mpc::{Formulation, Mpc, MpcSettings, OcpKind, References, SolveMode, SolveStatus};
 use ac3mpc::vehicle::{NX, State, V};
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus};
 use hdrhistogram::Histogram;
@@ -74,8 +74,21 @@ fn thread_cpu_ns() -> u64 {
     0
 }
 
-/// The agent's rate λ in every scenario of this benchmark.
+/// The agent's rate λ of the identical example problem (and the first step of the loops).
 const LAMBDA: f64 = 0.02;
+
+/// The agent's rate λ at time `t_s` of the closed loops: ±0.02 /s, switching every 10 s, so
+/// a_rl is a triangle wave between 0.05 and 0.25 and stays inside what a_mpc ∈ [−1, 1] can
+/// compensate. (A constant λ = 0.02 drove a_rl past 1 after 47.5 s: from then on the speed
+/// could not be held, the soft speed bound was violated by up to 1000 m/s and the multipliers
+/// sat at the penalty, which was not the tracking problem this benchmark is meant to time.)
+fn lambda_at(t_s: f64) -> f64 {
+    if (t_s / 10.0).floor() as i64 % 2 == 0 {
+        LAMBDA
+    } else {
+        -LAMBDA
+    }
+}
 
 fn v_ref(t_s: f64) -> f64 {
     6.0 + 3.0 * (0.4 * t_s).sin()
@@ -109,7 +122,11 @@ fn default_settings() -> clarabel::solver::DefaultSettings<f64> {
 }
 
 /// A fresh clarabel solver for the QP the controller just solved: setup + solve, timed.
-fn one_shot(mpc: &Mpc, settings: clarabel::solver::DefaultSettings<f64>) -> (u64, u64, f64, u32) {
+fn one_shot(
+    mpc: &Mpc,
+    settings: clarabel::solver::DefaultSettings<f64>,
+    lambda: f64,
+) -> (u64, u64, f64, u32) {
     let qp = mpc.qp();
     let c0 = thread_cpu_ns();
     let t0 = Instant::now();
@@ -118,7 +135,16 @@ fn one_shot(mpc: &Mpc, settings: clarabel::solver::DefaultSettings<f64>) -> (u64
     fresh.solve();
     let wall = t0.elapsed().as_nanos() as u64;
     let cpu = thread_cpu_ns() - c0;
-    assert_eq!(fresh.solution.status, SolverStatus::Solved);
+    // With an iteration cap below clarabel's default the same-settings one-shot stops where
+    // the feedback stops; its last iterate is still the comparison.
+    assert!(
+        matches!(
+            fresh.solution.status,
+            SolverStatus::Solved | SolverStatus::AlmostSolved | SolverStatus::MaxIterations
+        ),
+        "one-shot: {:?}",
+        fresh.solution.status
+    );
     // a_mpc[0] of the fresh solution, in either formulation.
     let a0 = match qp.condensed() {
         None => fresh.solution.x[mpc.layout().u(0)],
@@ -127,7 +153,7 @@ fn one_shot(mpc: &Mpc, settings: clarabel::solver::DefaultSettings<f64>) -> (u64
             let s = mpc.settings();
             let x0 = mpc.solution().x()[0];
             let v1 = fresh.solution.x[l.state(1, V)];
-            (v1 - x0[V]) / (s.accel_gain * s.ts_s) + x0[5] + LAMBDA * s.ts_s / 2.0
+            (v1 - x0[V]) / (s.accel_gain * s.ts_s) + x0[5] + lambda * s.ts_s / 2.0
         }
     };
     (wall, cpu, a0, fresh.solution.iterations)
@@ -147,6 +173,15 @@ struct LoopStats {
     max_u_diff: f64,
     max_u_diff_default: f64,
     size: (usize, usize, usize, usize),
+    /// Feedbacks per status: solved, solved_inaccurate, fallback (shifted plan).
+    statuses: [u64; 3],
+    /// Σ (v − v_ref)² of the closed loop (m²/s²), for δV_rms.
+    speed_sq_err: f64,
+    /// Σ of the realised stage cost ‖x − χ_0‖²_Q + ‖u − μ_0‖²_R.
+    stage_cost: f64,
+    /// Largest `max_soft_multiplier` and `max_slack` of any feedback.
+    max_multiplier: f64,
+    max_slack: f64,
 }
 
 impl LoopStats {
@@ -170,6 +205,11 @@ impl LoopStats {
             max_u_diff: 0.0,
             max_u_diff_default: 0.0,
             size: (qp.a().n, qp.a().m, eq, qp.a().nzval.len()),
+            statuses: [0; 3],
+            speed_sq_err: 0.0,
+            stage_cost: 0.0,
+            max_multiplier: 0.0,
+            max_slack: 0.0,
         }
     }
 }
@@ -197,6 +237,7 @@ fn closed_loops(settings: &[MpcSettings], steps: usize, budget_s: f64) -> Vec<Lo
             for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
                 *v = v_ref(t + i as f64 * ts);
             }
+            let lambda = lambda_at(t);
             let t0 = Instant::now();
             mpc.prepare(refs).unwrap();
             let t_prep = t0.elapsed();
@@ -205,16 +246,31 @@ fn closed_loops(settings: &[MpcSettings], steps: usize, budget_s: f64) -> Vec<Lo
             COUNTING.store(true, Ordering::Relaxed);
             let c0 = thread_cpu_ns();
             let t0 = Instant::now();
-            let sol = mpc.feedback(x, LAMBDA);
+            let sol = mpc.feedback(x, lambda);
             let t_fb = t0.elapsed();
             let c_fb = thread_cpu_ns() - c0;
             COUNTING.store(false, Ordering::Relaxed);
             let u0 = sol.u0;
             let fb_it = sol.qp_iterations;
-            assert!(!sol.status.is_fallback(), "step {k}: {:?}", sol.status);
+            let status = match sol.status {
+                SolveStatus::Solved => 0,
+                SolveStatus::SolvedInaccurate => 1,
+                s if s.is_fallback() => 2,
+                s => panic!("step {k}: unexpected RTI status {s:?}"),
+            };
+            let (multiplier, slack) = (sol.max_soft_multiplier, sol.max_slack);
+            let (xr, ur) = (mpc.x_ref()[0], mpc.u_ref()[0]);
+            let o = mpc.ocp();
+            let cost = (0..NX)
+                .map(|j| o.q[j] * (x[j] - xr[j]).powi(2))
+                .sum::<f64>()
+                + (0..2)
+                    .map(|j| o.r[j] * (u0[j] - ur[j]).powi(2))
+                    .sum::<f64>();
 
-            let (w_os, c_os, a_os, it_os) = one_shot(mpc, clarabel_settings(mpc.settings()));
-            let (w_def, _, a_def, _) = one_shot(mpc, default_settings());
+            let (w_os, c_os, a_os, it_os) =
+                one_shot(mpc, clarabel_settings(mpc.settings()), lambda);
+            let (w_def, _, a_def, _) = one_shot(mpc, default_settings(), lambda);
             st.max_u_diff = st.max_u_diff.max((a_os - u0[0]).abs());
             st.max_u_diff_default = st.max_u_diff_default.max((a_def - u0[0]).abs());
             if k >= warmup {
@@ -230,8 +286,13 @@ fn closed_loops(settings: &[MpcSettings], steps: usize, budget_s: f64) -> Vec<Lo
                 st.prepare.record(t_prep.as_nanos() as u64).unwrap();
                 st.fb_iters.push(fb_it);
                 st.os_iters.push(it_os);
+                st.statuses[status] += 1;
+                st.speed_sq_err += (x[V] - refs.v_ref_mps[0]).powi(2);
+                st.stage_cost += cost;
+                st.max_multiplier = st.max_multiplier.max(multiplier);
+                st.max_slack = st.max_slack.max(slack);
             }
-            *x = mpc.ocp().rk4.step(x, &u0, LAMBDA);
+            *x = mpc.ocp().rk4.step(x, &u0, lambda);
         }
     }
     runs.into_iter().map(|(_, _, st, _)| st).collect()
@@ -267,7 +328,7 @@ fn identical(settings: &[MpcSettings], steps: usize) -> Vec<Identical> {
             let c_fb = thread_cpu_ns() - c0;
             assert!(!sol.status.is_fallback());
             *iters = sol.qp_iterations;
-            let (w_os, _, _, _) = one_shot(mpc, clarabel_settings(mpc.settings()));
+            let (w_os, _, _, _) = one_shot(mpc, clarabel_settings(mpc.settings()), LAMBDA);
             if k >= 50 {
                 fb.record(t_fb.as_nanos() as u64).unwrap();
                 fb_cpu.saturating_record(c_fb.max(1));
@@ -299,8 +360,13 @@ fn main() {
     settings.solver.time_budget_s = 1.0;
     let mean = |v: &[u32]| v.iter().map(|&i| i as f64).sum::<f64>() / v.len() as f64;
     println!(
-        "ac3mpc MPC benchmark: N = {}, qp_tolerance = {:e}, equilibrate = {}, {steps} closed-loop steps after 50 warm-up steps",
-        settings.horizon, settings.solver.qp_tolerance, settings.solver.equilibrate
+        "ac3mpc MPC benchmark: N = {}, qp_tolerance = {:e}, reduced_qp_tolerance = {:e}, max_qp_iterations = {}, slack_penalty = {:e}, equilibrate = {}, {steps} closed-loop steps after 50 warm-up steps",
+        settings.horizon,
+        settings.solver.qp_tolerance,
+        settings.solver.reduced_qp_tolerance,
+        settings.solver.max_qp_iterations,
+        settings.slack_penalty,
+        settings.solver.equilibrate
     );
     let formulations = [Formulation::Condensed, Formulation::Sparse];
     let per: Vec<MpcSettings> = formulations
@@ -354,6 +420,21 @@ fn main() {
             "  allocations in the feedback phase: {} over {steps} steps; feedbacks over the {budget_s} s budget: {}",
             st.allocs, st.overruns
         );
+        println!(
+            "  statuses: {} solved, {} solved_inaccurate, {} fallbacks; closed-loop dV_rms = {:.6} m/s, stage cost = {:.6}",
+            st.statuses[0],
+            st.statuses[1],
+            st.statuses[2],
+            (st.speed_sq_err / steps as f64).sqrt(),
+            st.stage_cost
+        );
+        println!(
+            "  largest soft-constraint multiplier (per stage) = {:.4e} (slack_penalty {:e}: margin {:.1}x); largest slack = {:.2e}",
+            st.max_multiplier,
+            settings.slack_penalty,
+            settings.slack_penalty / st.max_multiplier.max(f64::MIN_POSITIVE),
+            st.max_slack
+        );
     }
 
     // Full SQP on the same scenario, separately (offline mode), default formulation.
@@ -363,8 +444,7 @@ fn main() {
     let mut x: State = [0.0; NX];
     x[V] = 2.0;
     x[5] = 0.05;
-    let lambda = LAMBDA;
-    mpc_sqp.reset_guess(&x, lambda);
+    mpc_sqp.reset_guess(&x, LAMBDA);
     let mut refs = References::constant(settings.horizon, 0.0);
     let mut sqp = histogram();
     let mut sqp_iters = 0u64;
@@ -375,6 +455,7 @@ fn main() {
             *v = v_ref(t + i as f64 * settings.ts_s);
         }
         let t0 = Instant::now();
+        let lambda = lambda_at(t);
         let sol = mpc_sqp.solve_sqp(&refs, &x, lambda);
         sqp.record(t0.elapsed().as_nanos() as u64).unwrap();
         sqp_iters += sol.iterations as u64;

@@ -12,7 +12,7 @@ use std::path::Path;
 use std::process::Command;
 
 use ac3mpc::mpc::{
-    Formulation, Mpc, MpcSettings, OcpKind, QpFailure, References, SolveMode, SolveStatus,
+    Formulation, Mpc, MpcSettings, OcpKind, QpFailure, References, Solution, SolveMode, SolveStatus,
 };
 use ac3mpc::vehicle::{A_MPC, DELTA, NX, OMEGA, State, V};
 
@@ -85,6 +85,7 @@ fn tight(mode: SolveMode) -> MpcSettings {
     s.solver.sqp_step_tolerance = 1e-10;
     s.solver.max_sqp_iterations = 50;
     s.solver.max_qp_iterations = 200;
+    s.solver.sqp_max_qp_iterations = 200;
     s.solver.time_budget_s = 5.0;
     s
 }
@@ -418,6 +419,61 @@ fn soft_constraints_keep_an_infeasible_start_solvable() {
         .tracking_cost(mpc.last_variables(), mpc.x_ref_solver_frame(), mpc.u_ref());
     assert!(sol.cost > j);
     assert!(sol.x().iter().flatten().all(|v| v.is_finite()));
+}
+
+/// The SQP solution of the active-bound scenario with penalty `rho`.
+fn solve_with_penalty(rho: f64) -> (Solution, Vec<f64>) {
+    let (mut s, x0, lambda, refs) = active_scenario();
+    s.slack_penalty = rho;
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    mpc.reset_guess(&x0, lambda);
+    let sol = mpc.solve_sqp(&refs, &x0, lambda).clone();
+    assert!(!sol.status.is_fallback(), "rho {rho}: {:?}", sol.status);
+    (sol, mpc.last_variables().to_vec())
+}
+
+#[test]
+fn the_slack_penalty_is_exact_above_the_soft_multipliers() {
+    // The exact ℓ1 penalty gives the hard-constrained solution when the penalty exceeds the
+    // multipliers of the softened constraints (here the active lateral-acceleration bound).
+    let (reference, w_ref) = solve_with_penalty(1e4);
+    let multiplier = reference.max_soft_multiplier;
+    assert!(reference.max_slack <= 1e-9, "slack {}", reference.max_slack);
+    assert!(
+        multiplier > 1e-2,
+        "the lateral bound is active, multiplier {multiplier}"
+    );
+    // The shipped penalty is at least 10 times the multiplier, and gives the same solution
+    // with zero slack.
+    let shipped = MpcSettings::default().slack_penalty;
+    assert!(
+        shipped >= 10.0 * multiplier,
+        "penalty {shipped} vs multiplier {multiplier}"
+    );
+    let (sol, w) = solve_with_penalty(shipped);
+    assert!(sol.max_slack <= 1e-9, "slack {}", sol.max_slack);
+    assert!(
+        (sol.max_soft_multiplier - multiplier).abs() <= 1e-4 * multiplier,
+        "{} vs {multiplier}",
+        sol.max_soft_multiplier
+    );
+    let diff = max_abs(w.iter().zip(&w_ref).map(|(a, b)| a - b));
+    // Equal to the accuracy of the interior point (the QP tolerance bounds the cost, so a
+    // weakly weighted direction such as ω moves by up to ~1e-4 between two exact solves).
+    assert!(diff <= 1e-4, "solutions differ by {diff}");
+    assert!((sol.cost - reference.cost).abs() <= 1e-6 * reference.cost.abs().max(1.0));
+    // Below the multiplier the penalty is no longer exact: the slack opens and the plan
+    // changes (so the two checks above can fail).
+    let (below, w_below) = solve_with_penalty(0.25 * multiplier);
+    assert!(below.max_slack > 1e-4, "slack {}", below.max_slack);
+    let diff = max_abs(w_below.iter().zip(&w_ref).map(|(a, b)| a - b));
+    assert!(diff > 1e-1, "solutions differ by only {diff}");
+    assert!(
+        below.cost < reference.cost,
+        "{} vs {}",
+        below.cost,
+        reference.cost
+    );
 }
 
 #[test]
@@ -766,6 +822,61 @@ fn failures_return_a_status_and_the_shifted_previous_plan() {
             .all(|v| v.is_finite())
     );
     assert!(sol.cost.is_finite());
+}
+
+#[test]
+fn a_qp_stopped_at_the_iteration_cap_is_used_if_it_meets_the_reduced_tolerance() {
+    let s = settings();
+    let refs = References::constant(s.horizon, 5.0);
+    let x0 = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
+    let solve = |s: &MpcSettings| {
+        let mut mpc = Mpc::new(s, OcpKind::Cooperative).unwrap();
+        mpc.reset_guess(&x0, 0.02);
+        mpc.prepare(&refs).unwrap();
+        mpc.feedback(&x0, 0.02).clone()
+    };
+    let full = solve(&s);
+    assert_eq!(full.status, SolveStatus::Solved);
+    let needed = full.qp_iterations;
+    assert!(needed >= 5, "{needed} iterations");
+
+    // Two iterations short of convergence: the iterate meets 1e-3 and is the plan.
+    let mut capped = s.clone();
+    capped.solver.max_qp_iterations = needed - 2;
+    let sol = solve(&capped);
+    assert_eq!(sol.status, SolveStatus::SolvedInaccurate);
+    assert!(!sol.status.is_fallback());
+    assert_eq!(sol.qp_iterations, needed - 2);
+    assert!(
+        (sol.u0[A_MPC] - full.u0[A_MPC]).abs() <= 1e-2,
+        "{:?} vs {:?}",
+        sol.u0,
+        full.u0
+    );
+    assert!(sol.x().iter().flatten().all(|v| v.is_finite()));
+
+    // The same iterate with the reduced tolerance equal to the full one: not usable.
+    capped.solver.reduced_qp_tolerance = capped.solver.qp_tolerance;
+    let sol = solve(&capped);
+    assert_eq!(sol.status, SolveStatus::QpFailed(QpFailure::MaxIterations));
+
+    // A cap at or above what the QP needs changes nothing; the SQP cap is separate.
+    let mut loose = s.clone();
+    loose.solver.max_qp_iterations = needed;
+    let sol = solve(&loose);
+    assert_eq!(sol.status, SolveStatus::Solved);
+    assert_eq!(sol.u0, full.u0);
+    let mut sqp = s.clone();
+    sqp.solver.mode = SolveMode::Sqp;
+    sqp.solver.max_qp_iterations = 1;
+    let mut mpc = Mpc::new(&sqp, OcpKind::Cooperative).unwrap();
+    mpc.reset_guess(&x0, 0.02);
+    let sol = mpc.solve_sqp(&refs, &x0, 0.02);
+    assert_eq!(
+        sol.status,
+        SolveStatus::Solved,
+        "SQP uses sqp_max_qp_iterations"
+    );
 }
 
 #[test]

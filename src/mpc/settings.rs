@@ -80,12 +80,28 @@ pub struct SolverSettings {
     pub max_sqp_iterations: u32,
     /// SQP stops when the ∞-norm of the step in (x, u) is below this. Default 1e-8.
     pub sqp_step_tolerance: f64,
-    /// Interior-point iteration cap per QP: bounds the work of one feedback phase. Default 50.
+    /// Interior-point iteration cap of the QP of an RTI step: bounds the work of one feedback
+    /// phase. A QP stopped at the cap whose iterate meets `reduced_qp_tolerance` is used as the
+    /// plan (status `solved_inaccurate`); otherwise the step falls back to the shifted plan.
+    /// Default 13: about 1.6× the median work (8 iterations); measured in `ac3 eval` (all
+    /// scenarios and controllers) 22 of 12 477 QPs stop there, all usable, and the averages are
+    /// those of the uncapped solver to 1e-4 (docs/mpc.md).
     pub max_qp_iterations: u32,
+    /// Interior-point iteration cap of every QP of an SQP solve (verification and offline use,
+    /// where converging matters more than bounded work). Default 50.
+    pub sqp_max_qp_iterations: u32,
     /// clarabel's gap and feasibility tolerances (`tol_gap_abs`, `tol_gap_rel`, `tol_feas`).
     /// Default 1e-7: loose enough to save interior-point iterations, tight enough that the
     /// controls are exact to far below actuator resolution.
     pub qp_tolerance: f64,
+    /// The reduced tolerance (clarabel's `reduced_tol_gap_abs` / `reduced_tol_gap_rel` /
+    /// `reduced_tol_feas`) a QP stopped at its iteration cap must meet to be used: the gap
+    /// (absolute or relative) and the relative primal and dual residuals below it. Must not be
+    /// below `qp_tolerance`. Default 1e-3: the capped iterates then move a_mpc[0] by at most
+    /// 1.3e-4 (unit command) from a tolerance-1e-8 solve (measured, docs/mpc.md); clarabel's
+    /// own default (5e-5 gap, 1e-4 residuals) rejected capped iterates with a relative gap of
+    /// 1–2e-4 and residuals of 1e-6, which then fell back to the shifted plan.
+    pub reduced_qp_tolerance: f64,
     /// Wall-clock budget of one solve (s): clarabel's `time_limit` per QP and the limit of a
     /// whole SQP solve. Default 0.02 s, a fifth of the 0.1 s control period.
     pub time_budget_s: f64,
@@ -108,8 +124,10 @@ impl Default for SolverSettings {
             formulation: Formulation::Condensed,
             max_sqp_iterations: 20,
             sqp_step_tolerance: 1e-8,
-            max_qp_iterations: 50,
+            max_qp_iterations: 13,
+            sqp_max_qp_iterations: 50,
             qp_tolerance: 1e-7,
+            reduced_qp_tolerance: 1e-3,
             time_budget_s: 0.02,
             qp_refinement_steps: 0,
             equilibrate: true,
@@ -141,7 +159,11 @@ pub struct MpcSettings {
     pub r: [f64; NU],
     /// Diagonal of P, terminal state weight.
     pub p: [f64; NX],
-    /// Exact L1 penalty ρ per unit of slack on the soft state constraints. Default 1e4.
+    /// Exact L1 penalty ρ per unit of slack on the soft state constraints. Exact while it
+    /// exceeds the soft constraints' multipliers (per stage, summed; `Solution::
+    /// max_soft_multiplier`), measured at most 4.3e-5 in the benchmark's closed loop and in
+    /// `ac3 eval`. Default 1e3 (1e4 took 1.5 more interior-point iterations per QP for the
+    /// same trajectories, docs/mpc.md).
     pub slack_penalty: f64,
     /// Constraint bounds.
     pub bounds: Bounds,
@@ -161,7 +183,7 @@ impl Default for MpcSettings {
             q: [0.0, 1.0, 1.0, 0.0, 10.0, 0.0],
             r: [1.0, 1.0],
             p: [0.0, 1.0, 1.0, 0.0, 10.0, 0.0],
-            slack_penalty: 1e4,
+            slack_penalty: 1e3,
             bounds: Bounds::default(),
             solver: SolverSettings::default(),
         }
@@ -256,7 +278,19 @@ impl Validate for SolverSettings {
         )?;
         check.range("sqp_step_tolerance", self.sqp_step_tolerance, 1e-14, 1.0)?;
         check.int_range("max_qp_iterations", self.max_qp_iterations as i64, 1, 1000)?;
+        check.int_range(
+            "sqp_max_qp_iterations",
+            self.sqp_max_qp_iterations as i64,
+            1,
+            1000,
+        )?;
         check.range("qp_tolerance", self.qp_tolerance, 1e-12, 1e-2)?;
+        check.range(
+            "reduced_qp_tolerance",
+            self.reduced_qp_tolerance,
+            self.qp_tolerance,
+            1e-1,
+        )?;
         check.range("time_budget_s", self.time_budget_s, 1e-5, 10.0)?;
         check.int_range(
             "qp_refinement_steps",

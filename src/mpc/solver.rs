@@ -6,17 +6,18 @@
 //! once. See docs/mpc.md for what clarabel itself allocates during `solve` (measured).
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::Instant;
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
-    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+    DefaultInfo, DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
+    SupportedConeT,
 };
 
 use crate::config::ConfigError;
 use crate::mpc::condensed::CondensedQp;
-use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, StraightPath};
+use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, STATE_ROWS, StraightPath};
 use crate::mpc::qp::QpData;
 use crate::mpc::settings::{Formulation, MpcSettings, SolveMode};
 use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, SX, SY, State, V};
@@ -121,6 +122,14 @@ pub struct Solution {
     pub solve_time_s: f64,
     /// Largest soft-constraint violation of the predicted states.
     pub max_slack: f64,
+    /// Largest per-stage sum of the multipliers of the soft-constraint rows of the (last) QP,
+    /// in cost per unit of slack; 0 for a fallback. The KKT condition of slack σ_k reads
+    /// `slack_penalty = Σ_j z_kj + z_σk`, so this never exceeds `slack_penalty`, and the
+    /// penalty is exact (the slacks vanish whenever the hard-constrained QP is feasible) while
+    /// the multipliers of the hard-constrained problem stay below it: the margin
+    /// `slack_penalty / max_soft_multiplier` of a solution with zero slack is that safety
+    /// factor.
+    pub max_soft_multiplier: f64,
     x: Vec<State>,
     u: Vec<Input>,
     a_mpc: Vec<f64>,
@@ -137,6 +146,7 @@ impl Solution {
             qp_iterations: 0,
             solve_time_s: 0.0,
             max_slack: 0.0,
+            max_soft_multiplier: 0.0,
             x: vec![[0.0; NX]; horizon + 1],
             u: vec![[0.0; NU]; horizon],
             a_mpc: vec![0.0; horizon],
@@ -277,36 +287,55 @@ impl MpcQp {
     }
 }
 
-/// Wall-clock deadline of the running QP, read by clarabel's termination callback.
+/// The limits of the running QP (wall-clock deadline and interior-point iteration cap), read
+/// by clarabel's termination callback at every iteration.
 ///
 /// clarabel's own `time_limit` is not usable for a solver that is kept and re-solved: it
 /// compares against the solver's accumulated timer total, which includes the one-time setup
 /// and every previous solve's post-processing, so after some thousands of solves every QP
 /// "times out" at its first iteration (measured: with a 5 ms limit, every QP after about 4000
-/// failed). The budget is therefore enforced here, per QP, from a fresh start time.
+/// failed). The budget is therefore enforced here, per QP, from a fresh start time. The
+/// iteration cap is enforced here too so that RTI and SQP can have different caps on the one
+/// solver without touching clarabel's settings (whose update allocates).
 #[derive(Debug, Clone)]
-struct Deadline {
+struct QpLimits {
     epoch: Instant,
     /// Nanoseconds after `epoch` at which the running QP is stopped.
     at_ns: Arc<AtomicU64>,
+    /// Interior-point iterations after which the running QP is stopped.
+    max_iterations: Arc<AtomicU32>,
 }
 
-impl Deadline {
+impl QpLimits {
     fn new() -> Self {
         Self {
             epoch: Instant::now(),
             at_ns: Arc::new(AtomicU64::new(u64::MAX)),
+            max_iterations: Arc::new(AtomicU32::new(u32::MAX)),
         }
     }
-    fn arm(&self, budget_s: f64) {
+    fn arm(&self, budget_s: f64, max_iterations: u32) {
         let now = self.epoch.elapsed().as_nanos() as u64;
         let budget = (budget_s * 1e9) as u64;
         self.at_ns
             .store(now.saturating_add(budget), Ordering::Relaxed);
+        self.max_iterations.store(max_iterations, Ordering::Relaxed);
     }
-    fn passed(&self) -> bool {
+    fn time_passed(&self) -> bool {
         self.epoch.elapsed().as_nanos() as u64 > self.at_ns.load(Ordering::Relaxed)
     }
+    fn cap_reached(&self, iterations: u32) -> bool {
+        iterations >= self.max_iterations.load(Ordering::Relaxed)
+    }
+}
+
+/// clarabel's convergence test (`DefaultInfo::is_solved` with its κ/τ condition) at tolerance
+/// `tol` for the gap (absolute or relative) and the relative primal and dual residuals.
+fn meets_tolerance(info: &DefaultInfo<f64>, tol: f64) -> bool {
+    info.ktratio <= 1.0
+        && (info.gap_abs < tol || info.gap_rel < tol)
+        && info.res_primal < tol
+        && info.res_dual < tol
 }
 
 /// Nonlinear MPC of paper eq. 4 on clarabel.
@@ -315,7 +344,7 @@ pub struct Mpc {
     ocp: Ocp,
     qp: MpcQp,
     solver: DefaultSolver<f64>,
-    deadline: Deadline,
+    limits: QpLimits,
     refs: References,
     /// World position (m) of the solver frame's origin. The OCP is translation invariant;
     /// solving it in a frame centred on the vehicle keeps the QP data small and clarabel's
@@ -352,9 +381,13 @@ impl std::fmt::Debug for Mpc {
     }
 }
 
-/// clarabel settings tuned for a small, well-scaled, repeatedly solved QP.
+/// clarabel settings tuned for a small, well-scaled, repeatedly solved QP: those of one RTI QP
+/// (`max_iter` = `max_qp_iterations`, the reduced tolerances = `reduced_qp_tolerance`), what a
+/// one-shot solve of the same QP uses. The controller's own solver is built with the larger of
+/// the RTI and SQP caps and stops each QP at its mode's cap from the termination callback.
 pub fn clarabel_settings(s: &MpcSettings) -> DefaultSettings<f64> {
     let tol = s.solver.qp_tolerance;
+    let reduced = s.solver.reduced_qp_tolerance;
     DefaultSettingsBuilder::default()
         .verbose(false)
         .presolve_enable(false)
@@ -368,6 +401,9 @@ pub fn clarabel_settings(s: &MpcSettings) -> DefaultSettings<f64> {
         .tol_gap_abs(tol)
         .tol_gap_rel(tol)
         .tol_feas(tol)
+        .reduced_tol_gap_abs(reduced)
+        .reduced_tol_gap_rel(reduced)
+        .reduced_tol_feas(reduced)
         .max_threads(1)
         .iterative_refinement_enable(s.solver.qp_refinement_steps > 0)
         .iterative_refinement_max_iter(s.solver.qp_refinement_steps.max(1))
@@ -407,13 +443,18 @@ impl Mpc {
         let x0 = layout.state(&guess, 0);
         mpc_qp.set_feedback(&ocp, &x0, 0.0, &x_ref, &u_ref);
         guess.fill(0.0);
+        let mut clarabel = clarabel_settings(settings);
+        clarabel.max_iter = settings
+            .solver
+            .max_qp_iterations
+            .max(settings.solver.sqp_max_qp_iterations);
         let mut solver = DefaultSolver::new(
             mpc_qp.p(),
             mpc_qp.q(),
             mpc_qp.a(),
             mpc_qp.b(),
             &mpc_qp.cones(),
-            clarabel_settings(settings),
+            clarabel,
         )
         .map_err(|e| MpcError::Solver(e.to_string()))?;
         if !solver.is_data_update_allowed() {
@@ -421,9 +462,11 @@ impl Mpc {
                 "clarabel does not allow data updates for this problem".into(),
             ));
         }
-        let deadline = Deadline::new();
-        let watch = deadline.clone();
-        solver.set_termination_callback(move |_| watch.passed());
+        let limits = QpLimits::new();
+        let watch = limits.clone();
+        solver.set_termination_callback(move |info: &DefaultInfo<f64>| {
+            watch.time_passed() || watch.cap_reached(info.iterations)
+        });
         // clarabel resets its root-level "solve" timer at every solve, which drops the nested
         // timer maps and allocates them again (one allocation per solve). Running every solve
         // under an outer timer that is never reset nests "solve" one level down, where it is not
@@ -437,7 +480,7 @@ impl Mpc {
             ocp,
             qp: mpc_qp,
             solver,
-            deadline,
+            limits,
             refs,
             origin: [0.0; 2],
             last: guess.clone(),
@@ -635,7 +678,7 @@ impl Mpc {
             return &self.solution;
         };
         let x0 = self.to_solver_frame(&x0);
-        match self.solve_qp(&x0, lambda) {
+        match self.solve_qp(&x0, lambda, self.settings.solver.max_qp_iterations) {
             Ok(status) => {
                 self.qp.expand(
                     &self.ocp,
@@ -682,7 +725,7 @@ impl Mpc {
                 break;
             }
             self.prepared = false;
-            match self.solve_qp(&x0, lambda) {
+            match self.solve_qp(&x0, lambda, self.settings.solver.sqp_max_qp_iterations) {
                 Ok(qp_status) => {
                     solved += 1;
                     qp_iterations += self.solver.solution.iterations;
@@ -754,8 +797,21 @@ impl Mpc {
         Some((x, lambda))
     }
 
-    /// Inserts the parameters and references into clarabel and solves the current QP.
-    fn solve_qp(&mut self, x0: &State, lambda: f64) -> Result<SolveStatus, QpFailure> {
+    /// Inserts the parameters and references into clarabel and solves the current QP with at
+    /// most `max_iterations` interior-point iterations.
+    ///
+    /// Status mapping: clarabel's `Solved` is `Solved`, `AlmostSolved` (its reduced
+    /// tolerances, set to `reduced_qp_tolerance`) is `SolvedInaccurate`. A QP stopped at the
+    /// iteration cap is judged by the same two tests on its last iterate (the cap is the
+    /// bounded-work design of RTI, like a fixed-iteration real-time solver): `Solved` if it
+    /// meets `qp_tolerance`, `SolvedInaccurate` if it meets `reduced_qp_tolerance`, otherwise a
+    /// failure (`MaxIterations`). A QP stopped by the time budget is a failure (`MaxTime`).
+    fn solve_qp(
+        &mut self,
+        x0: &State,
+        lambda: f64,
+        max_iterations: u32,
+    ) -> Result<SolveStatus, QpFailure> {
         let path = StraightPath {
             origin_m: [
                 self.refs.path.origin_m[0] - self.origin[0],
@@ -777,7 +833,8 @@ impl Mpc {
             .update_q(self.qp.q_vec())
             .and_then(|_| self.solver.update_b(self.qp.b_vec()))
             .map_err(|_| QpFailure::DataUpdate)?;
-        self.deadline.arm(self.settings.solver.time_budget_s);
+        self.limits
+            .arm(self.settings.solver.time_budget_s, max_iterations);
         self.solver.solve();
         let status = match self.solver.solution.status {
             SolverStatus::Solved => SolveStatus::Solved,
@@ -789,7 +846,19 @@ impl Mpc {
                 return Err(QpFailure::DualInfeasible);
             }
             SolverStatus::MaxIterations => return Err(QpFailure::MaxIterations),
-            SolverStatus::MaxTime | SolverStatus::CallbackTerminated => {
+            SolverStatus::CallbackTerminated
+                if self.limits.cap_reached(self.solver.info.iterations) =>
+            {
+                let info = &self.solver.info;
+                if meets_tolerance(info, self.settings.solver.qp_tolerance) {
+                    SolveStatus::Solved
+                } else if meets_tolerance(info, self.settings.solver.reduced_qp_tolerance) {
+                    SolveStatus::SolvedInaccurate
+                } else {
+                    return Err(QpFailure::MaxIterations);
+                }
+            }
+            SolverStatus::CallbackTerminated | SolverStatus::MaxTime => {
                 return Err(QpFailure::MaxTime);
             }
             _ => return Err(QpFailure::Numerical),
@@ -812,6 +881,18 @@ impl Mpc {
             self.solution.qp_iterations = 0;
         }
         self.publish(status, start);
+    }
+
+    /// The largest per-stage sum of the soft-constraint rows' multipliers of the last QP (the
+    /// rows relaxed by σ_k, not `σ_k ≥ 0`). Both formulations end with the same soft rows.
+    fn max_soft_multiplier(&self) -> f64 {
+        let n = self.ocp.layout.horizon();
+        let z = &self.solver.solution.z;
+        let first = z.len() - STATE_ROWS * n;
+        z[first..]
+            .chunks_exact(STATE_ROWS)
+            .map(|stage| stage[..STATE_ROWS - 1].iter().sum::<f64>())
+            .fold(0.0, f64::max)
     }
 
     /// Fills the [`Solution`] from `self.last`.
@@ -848,6 +929,11 @@ impl Mpc {
             .tracking_cost(&self.last, &self.x_ref_local, &self.u_ref)
             + self.ocp.slack_penalty * penalty;
         self.solution.max_slack = max_slack;
+        self.solution.max_soft_multiplier = if status.is_fallback() {
+            0.0
+        } else {
+            self.max_soft_multiplier()
+        };
         self.solution.status = status;
         self.fresh = true;
         self.solution.solve_time_s = start.elapsed().as_secs_f64();
