@@ -44,7 +44,8 @@ pub enum QpFailure {
     PrimalInfeasible,
     /// The QP was reported dual infeasible (unbounded).
     DualInfeasible,
-    /// The interior-point iteration cap was hit.
+    /// The interior-point iteration cap was hit and the last iterate does not meet
+    /// `reduced_qp_tolerance`.
     MaxIterations,
     /// clarabel's time limit (the solve's time budget) was hit.
     MaxTime,
@@ -63,7 +64,9 @@ pub enum SolveStatus {
     Unsolved,
     /// The QP (RTI) or the SQP converged.
     Solved,
-    /// clarabel reported reduced accuracy for the (last) QP; the plan is used.
+    /// The (last) QP met only `reduced_qp_tolerance`: clarabel reported reduced accuracy, or
+    /// the QP stopped at its iteration cap (the bounded work of RTI) with an iterate that
+    /// meets it. The plan is used.
     SolvedInaccurate,
     /// SQP stopped at its iteration cap; the plan is the last QP solution.
     MaxSqpIterations,
