@@ -189,6 +189,7 @@ impl OsProbe {
                 cpu_affinity: vec![cpu],
                 sched_fifo_priority: settings.fifo_priority,
                 mlockall: false,
+                cpu_wakeup_latency_us: None,
             };
             let (period, threshold) = (settings.period, settings.stall_threshold);
             let thread = std::thread::Builder::new()

@@ -1,4 +1,5 @@
-//! Real-time OS settings of a service process: CPU affinity, SCHED_FIFO priority, mlockall.
+//! Real-time OS settings of a service process: CPU affinity, SCHED_FIFO priority, mlockall,
+//! and a CPU wake-up latency request (PM QoS).
 //!
 //! Each service applies its `[realtime_os.<service>]` table of `services.toml` once at start,
 //! before its loop runs, from the thread that then runs the loop (threads created afterwards,
@@ -7,7 +8,8 @@
 //! containers they are usually not permitted.
 //!
 //! A setting that the OS refuses (no `CAP_SYS_NICE` for SCHED_FIFO, an `RLIMIT_MEMLOCK` too
-//! small for mlockall, a CPU that is not online) is not an error: the service prints one
+//! small for mlockall, a CPU that is not online, no write access to `/dev/cpu_dma_latency`) is
+//! not an error: the service prints one
 //! warning line naming the setting and the reason and runs on without it, so the same config
 //! works on the HIL bench (permitted) and in CI (not permitted).
 //!
@@ -16,6 +18,9 @@
 //! only brake). Pin spinning real-time services to isolated cores.
 
 use std::fmt;
+use std::fs::File;
+use std::io::{Read, Write};
+use std::sync::Mutex;
 
 use super::settings::ServiceOsSettings;
 
@@ -24,6 +29,17 @@ pub const MAX_CPU_INDEX: usize = libc::CPU_SETSIZE as usize - 1;
 
 /// Highest SCHED_FIFO priority on Linux.
 pub const MAX_FIFO_PRIORITY: u32 = 99;
+
+/// Largest CPU wake-up latency request accepted, µs (the kernel takes up to 2^31 − 1; beyond a
+/// second a request means nothing).
+pub const MAX_CPU_WAKEUP_LATENCY_US: u32 = 1_000_000;
+
+/// The kernel's PM QoS interface for the CPU wake-up latency: a request lives as long as the
+/// file stays open.
+pub const CPU_DMA_LATENCY_PATH: &str = "/dev/cpu_dma_latency";
+
+/// The open request of this process (kept until it exits; a later request rewrites it).
+static CPU_LATENCY_REQUEST: Mutex<Option<File>> = Mutex::new(None);
 
 /// What happened to one setting.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -52,6 +68,7 @@ pub struct Applied {
     pub cpu_affinity: Outcome,
     pub sched_fifo: Outcome,
     pub mlockall: Outcome,
+    pub cpu_wakeup_latency: Outcome,
 }
 
 impl Applied {
@@ -74,6 +91,14 @@ impl Applied {
         if let Outcome::Refused(why) = &self.mlockall {
             out.push(format!(
                 "{service}: warning: mlockall not permitted ({why}); memory may be paged"
+            ));
+        }
+        if let (Outcome::Refused(why), Some(us)) =
+            (&self.cpu_wakeup_latency, settings.cpu_wakeup_latency_us)
+        {
+            out.push(format!(
+                "{service}: warning: cpu_wakeup_latency_us {us} not applied ({why}); idle CPUs \
+                 may wake slowly"
             ));
         }
         out
@@ -107,7 +132,46 @@ pub fn apply(settings: &ServiceOsSettings) -> Applied {
         } else {
             Outcome::Off
         },
+        cpu_wakeup_latency: match settings.cpu_wakeup_latency_us {
+            Some(us) => request_cpu_wakeup_latency(us),
+            None => Outcome::Off,
+        },
     }
+}
+
+/// Holds a PM QoS request of `us` µs on [`CPU_DMA_LATENCY_PATH`] until the process exits (a
+/// second call replaces the value). The kernel applies the smallest request of all processes.
+fn request_cpu_wakeup_latency(us: u32) -> Outcome {
+    let value = us.min(MAX_CPU_WAKEUP_LATENCY_US) as i32;
+    let mut held = CPU_LATENCY_REQUEST
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if held.is_none() {
+        match File::options().write(true).open(CPU_DMA_LATENCY_PATH) {
+            Ok(file) => *held = Some(file),
+            Err(e) => return Outcome::Refused(format!("{CPU_DMA_LATENCY_PATH}: {e}")),
+        }
+    }
+    let file = held.as_mut().expect("opened above");
+    // The interface takes the value as a binary 32-bit integer.
+    match file.write_all(&value.to_ne_bytes()) {
+        Ok(()) => Outcome::Applied,
+        Err(e) => {
+            *held = None;
+            Outcome::Refused(format!("{CPU_DMA_LATENCY_PATH}: {e}"))
+        }
+    }
+}
+
+/// The machine's effective CPU wake-up latency bound, µs (the smallest request of every
+/// process, or the kernel's default), read from [`CPU_DMA_LATENCY_PATH`]; `None` where it
+/// cannot be read.
+pub fn effective_cpu_wakeup_latency_us() -> Option<i32> {
+    let mut bytes = [0u8; 4];
+    File::open(CPU_DMA_LATENCY_PATH)
+        .and_then(|mut f| f.read_exact(&mut bytes))
+        .ok()?;
+    Some(i32::from_ne_bytes(bytes))
 }
 
 /// [`apply`], then one warning line on stderr per refused setting. The services call this once
@@ -160,6 +224,7 @@ mod tests {
         assert_eq!(applied.cpu_affinity, Outcome::Off);
         assert_eq!(applied.sched_fifo, Outcome::Off);
         assert_eq!(applied.mlockall, Outcome::Off);
+        assert_eq!(applied.cpu_wakeup_latency, Outcome::Off);
         assert!(
             applied
                 .warnings("ac3-plant", &ServiceOsSettings::default())
@@ -217,14 +282,23 @@ mod tests {
             cpu_affinity: vec![0, 1],
             sched_fifo_priority: 50,
             mlockall: true,
+            cpu_wakeup_latency_us: Some(0),
         };
         let applied = Applied {
             cpu_affinity: Outcome::Refused("Invalid argument (os error 22)".into()),
             sched_fifo: Outcome::Refused("Operation not permitted (os error 1)".into()),
             mlockall: Outcome::Applied,
+            cpu_wakeup_latency: Outcome::Refused(
+                "/dev/cpu_dma_latency: Permission denied (os error 13)".into(),
+            ),
         };
         let w = applied.warnings("ac3-mpc", &settings);
-        assert_eq!(w.len(), 2);
+        assert_eq!(w.len(), 3);
+        assert_eq!(
+            w[2],
+            "ac3-mpc: warning: cpu_wakeup_latency_us 0 not applied (/dev/cpu_dma_latency: \
+             Permission denied (os error 13)); idle CPUs may wake slowly"
+        );
         assert_eq!(
             w[0],
             "ac3-mpc: warning: cpu_affinity [0, 1] not applied (Invalid argument (os error 22)); \
@@ -232,5 +306,23 @@ mod tests {
         );
         assert!(w[1].starts_with("ac3-mpc: warning: SCHED_FIFO priority 50 not permitted"));
         assert!(w.iter().all(|l| !l.contains('\n')));
+    }
+
+    #[test]
+    fn a_cpu_wakeup_latency_request_is_held_or_refused_with_a_reason() {
+        let settings = ServiceOsSettings {
+            cpu_wakeup_latency_us: Some(7),
+            ..Default::default()
+        };
+        match apply(&settings).cpu_wakeup_latency {
+            // Held: the kernel's effective bound is at most the request while this process
+            // lives (another process may hold a smaller one).
+            Outcome::Applied => {
+                let effective = effective_cpu_wakeup_latency_us().expect("readable once written");
+                assert!((0..=7).contains(&effective), "effective bound {effective} µs");
+            }
+            Outcome::Refused(why) => assert!(why.starts_with(CPU_DMA_LATENCY_PATH), "{why}"),
+            Outcome::Off => panic!("a requested setting is never Off"),
+        }
     }
 }

@@ -163,6 +163,13 @@ pub struct ServiceOsSettings {
     /// Lock all current and future pages in RAM (`mlockall(MCL_CURRENT | MCL_FUTURE)`), so the
     /// step path never takes a page fault. Default false.
     pub mlockall: bool,
+    /// Hold a CPU wake-up latency request (Linux PM QoS, `/dev/cpu_dma_latency`) of this many
+    /// µs while the service runs: idle CPUs then only enter idle states that wake within it
+    /// (0 = the polling idle state, no halt). Blocked waiters (`wait.mode = "events"`) wake
+    /// through an idle CPU on every hop, and on a virtual machine a halted vCPU can take tens of
+    /// µs to wake. The request is machine-wide and ends with the process. Absent (the default)
+    /// = leave the OS alone.
+    pub cpu_wakeup_latency_us: Option<u32>,
 }
 
 impl Validate for ServiceOsSettings {
@@ -182,7 +189,16 @@ impl Validate for ServiceOsSettings {
             i64::from(self.sched_fifo_priority),
             0,
             i64::from(super::realtime_os::MAX_FIFO_PRIORITY),
-        )
+        )?;
+        if let Some(us) = self.cpu_wakeup_latency_us {
+            check.int_range(
+                "cpu_wakeup_latency_us",
+                i64::from(us),
+                0,
+                i64::from(super::realtime_os::MAX_CPU_WAKEUP_LATENCY_US),
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -357,7 +373,18 @@ mod tests {
         assert_eq!(s.realtime_os.mpc.cpu_affinity, vec![1]);
         assert_eq!(s.realtime_os.mpc.sched_fifo_priority, 80);
         assert!(s.realtime_os.mpc.mlockall);
+        assert_eq!(s.realtime_os.mpc.cpu_wakeup_latency_us, None);
         assert_eq!(s.realtime_os.plant, ServiceOsSettings::default());
+        let s = parse("[realtime_os.plant]\ncpu_wakeup_latency_us = 0\n").unwrap();
+        assert_eq!(s.realtime_os.plant.cpu_wakeup_latency_us, Some(0));
+        let e = parse("[realtime_os.mpc]\ncpu_wakeup_latency_us = 2000000\n")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "services.toml: realtime_os.mpc.cpu_wakeup_latency_us = 2000000 is out of range: \
+             must be in [0, 1000000]"
+        );
         let e = parse("[realtime_os.plant]\nsched_fifo_priority = 100\n")
             .unwrap_err()
             .to_string();
