@@ -319,7 +319,10 @@ mod tests {
             // lives (another process may hold a smaller one).
             Outcome::Applied => {
                 let effective = effective_cpu_wakeup_latency_us().expect("readable once written");
-                assert!((0..=7).contains(&effective), "effective bound {effective} µs");
+                assert!(
+                    (0..=7).contains(&effective),
+                    "effective bound {effective} µs"
+                );
             }
             Outcome::Refused(why) => assert!(why.starts_with(CPU_DMA_LATENCY_PATH), "{why}"),
             Outcome::Off => panic!("a requested setting is never Off"),
