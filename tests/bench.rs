@@ -77,13 +77,7 @@ impl Fixture {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let dir = common::shipped_config_copy();
-        let scenarios = dir.path().join("scenarios.toml");
-        let text = std::fs::read_to_string(&scenarios).unwrap();
-        std::fs::write(
-            &scenarios,
-            text.replace("course_length_m = 200.0", "course_length_m = 20.0"),
-        )
-        .unwrap();
+        common::short_courses(dir.path());
         Self {
             dir,
             prefix: format!("ac3b{}x{n}_", std::process::id()),

@@ -64,12 +64,8 @@ impl Fixture {
             &format!("lockstep_timeout_ms = {lockstep_timeout_ms} "),
         );
         assert!(text.contains(&format!("lockstep_timeout_ms = {lockstep_timeout_ms} ")));
-        // Realtime runs tick at 20 Hz (twice real time for Ts = 0.1 s); e2e fits the tick.
-        let text = text
-            .replace("rate_hz = 0.0 ", "rate_hz = 20.0 ")
-            .replace("e2e_us = 80000 ", "e2e_us = 40000 ");
-        assert!(text.contains("rate_hz = 20.0") && text.contains("e2e_us = 40000"));
         std::fs::write(&services, text).unwrap();
+        common::realtime_at_20_hz(dir.path());
         Self {
             dir,
             instance: format!("{tag}-{pid}-{n}"),

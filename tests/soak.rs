@@ -26,13 +26,7 @@ impl Fixture {
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let pid = std::process::id();
         let dir = common::shipped_config_copy();
-        let scenarios = dir.path().join("scenarios.toml");
-        let text = std::fs::read_to_string(&scenarios).unwrap();
-        std::fs::write(
-            &scenarios,
-            text.replace("course_length_m = 200.0", "course_length_m = 20.0"),
-        )
-        .unwrap();
+        common::short_courses(dir.path());
         common::realtime_at_20_hz(dir.path());
         Self {
             dir,

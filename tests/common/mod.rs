@@ -67,3 +67,16 @@ pub fn realtime_at_20_hz(dir: &Path) {
     assert!(text.contains("rate_hz = 20.0") && text.contains("e2e_us = 40000"));
     std::fs::write(&services, text).unwrap();
 }
+
+/// Patches `scenarios.toml` in `dir` so that every 200 m course is 20 m (episodes of a few
+/// seconds).
+#[allow(dead_code)]
+pub fn short_courses(dir: &Path) {
+    let scenarios = dir.join("scenarios.toml");
+    let text = std::fs::read_to_string(&scenarios).unwrap();
+    std::fs::write(
+        &scenarios,
+        text.replace("course_length_m = 200.0", "course_length_m = 20.0"),
+    )
+    .unwrap();
+}
