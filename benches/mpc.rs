@@ -8,8 +8,14 @@
 //! solves of the QP the feedback just solved (timed). Allocations inside `feedback` are counted
 //! with a counting global allocator.
 //!
-//! `cargo bench --bench mpc [-- STEPS]` (default 2000 steps); `AC3_MPC_TOML=FILE` selects
-//! another settings file (the formulation in it is overridden: both are run).
+//! A second closed loop runs the MPC service's step and nothing else (prepare, feedback, the
+//! model's step): no one-shot solve between two feedbacks evicts the controller's data from the
+//! caches, as in the `ac3-mpc` service. Its feedback p99 / p50 is the bounded-work figure.
+//!
+//! `cargo bench --bench mpc [-- STEPS] [--rt]` (default 2000 steps); `AC3_MPC_TOML=FILE`
+//! selects another settings file (the formulation in it is overridden: both are run). `--rt`
+//! runs the whole benchmark as a real-time service would run (`realtime_os`: SCHED_FIFO 80,
+//! mlockall, pinned to the last CPU), where the OS permits it; refusals are printed.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -17,6 +23,8 @@ use std::time::Instant;
 
 use ac3mpc::mpc::solver::clarabel_settings;
 use ac3mpc::mpc::{Formulation, Mpc, MpcSettings, OcpKind, References, SolveMode, SolveStatus};
+use ac3mpc::runtime::realtime_os;
+use ac3mpc::runtime::settings::ServiceOsSettings;
 use ac3mpc::vehicle::{NX, State, V};
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus};
 use hdrhistogram::Histogram;
@@ -339,6 +347,113 @@ fn identical(settings: &[MpcSettings], steps: usize) -> Vec<Identical> {
     runs.into_iter().map(|(_, h)| h).collect()
 }
 
+/// Per-step feedback times (wall, CPU; ns), interior-point iterations and the applied inputs of
+/// one run of [`service_loop`].
+struct ServiceRun {
+    wall_ns: Vec<u64>,
+    cpu_ns: Vec<u64>,
+    iters: Vec<u32>,
+    u0: Vec<[f64; 2]>,
+}
+
+/// The closed loop of [`closed_loops`] with the MPC service's step only: prepare, feedback
+/// (timed), the model's step. Nothing else touches memory between two feedbacks. The loop is
+/// deterministic: every run solves the same sequence of QPs.
+fn service_loop(settings: &MpcSettings, steps: usize) -> ServiceRun {
+    let mut mpc = Mpc::new(settings, OcpKind::Cooperative).expect("mpc");
+    let mut x: State = [0.0; NX];
+    x[V] = 2.0;
+    x[5] = 0.05;
+    mpc.reset_guess(&x, LAMBDA);
+    let mut refs = References::constant(settings.horizon, 0.0);
+    let mut run = ServiceRun {
+        wall_ns: Vec::with_capacity(steps),
+        cpu_ns: Vec::with_capacity(steps),
+        iters: Vec::with_capacity(steps),
+        u0: Vec::with_capacity(steps),
+    };
+    let warmup = 50;
+    let ts = settings.ts_s;
+    for k in 0..steps + warmup {
+        let t = k as f64 * ts;
+        for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
+            *v = v_ref(t + i as f64 * ts);
+        }
+        let lambda = lambda_at(t);
+        mpc.prepare(&refs).unwrap();
+        let c0 = thread_cpu_ns();
+        let t0 = Instant::now();
+        let sol = mpc.feedback(&x, lambda);
+        let t_fb = t0.elapsed();
+        let c_fb = thread_cpu_ns() - c0;
+        assert!(!sol.status.is_fallback(), "step {k}: {:?}", sol.status);
+        let u0 = sol.u0;
+        if k >= warmup {
+            run.wall_ns.push(t_fb.as_nanos() as u64);
+            run.cpu_ns.push(c_fb.max(1));
+            run.iters.push(sol.qp_iterations);
+            run.u0.push(u0);
+        }
+        x = mpc.ocp().rk4.step(&x, &u0, lambda);
+    }
+    run
+}
+
+/// Repetitions of [`service_loop`] for the per-step work figure.
+const SERVICE_RUNS: usize = 5;
+
+/// Histograms of the service step: the first run's wall and CPU time, and the per-step minimum
+/// of the CPU time over [`SERVICE_RUNS`] identical runs. Step k is the same QP in every run
+/// (asserted: bit-identical inputs), so the minimum over the runs is that QP's work with the
+/// machine's interference (preemption by the host, cache evictions by other tenants) filtered
+/// out; its p99 / p50 shows how much the work itself varies from step to step.
+fn service_stats(
+    settings: &MpcSettings,
+    steps: usize,
+) -> (Histogram<u64>, Histogram<u64>, Histogram<u64>, Vec<u32>) {
+    let runs: Vec<ServiceRun> = (0..SERVICE_RUNS)
+        .map(|_| service_loop(settings, steps))
+        .collect();
+    for r in &runs[1..] {
+        assert!(
+            r.u0.iter()
+                .zip(&runs[0].u0)
+                .all(|(a, b)| a[0].to_bits() == b[0].to_bits() && a[1].to_bits() == b[1].to_bits())
+                && r.iters == runs[0].iters,
+            "the service loop is not deterministic"
+        );
+    }
+    let (mut wall, mut cpu, mut work) = (histogram(), histogram(), histogram());
+    for k in 0..steps {
+        wall.record(runs[0].wall_ns[k]).unwrap();
+        cpu.saturating_record(runs[0].cpu_ns[k]);
+        work.saturating_record(runs.iter().map(|r| r.cpu_ns[k]).min().unwrap());
+    }
+    (wall, cpu, work, runs.into_iter().next().unwrap().iters)
+}
+
+/// `--rt`: the settings a real-time MPC service would run with on a dedicated CPU.
+fn apply_realtime() {
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let rt = ServiceOsSettings {
+        cpu_affinity: vec![cpus - 1],
+        sched_fifo_priority: 80,
+        mlockall: true,
+        cpu_wakeup_latency_us: None,
+    };
+    let applied = realtime_os::apply(&rt);
+    for w in applied.warnings("bench mpc", &rt) {
+        println!("{w}");
+    }
+    println!(
+        "--rt: CPU {} {:?}, SCHED_FIFO 80 {:?}, mlockall {:?}",
+        cpus - 1,
+        applied.cpu_affinity,
+        applied.sched_fifo,
+        applied.mlockall
+    );
+}
+
 fn percentile(v: &[u32], q: f64) -> u32 {
     let mut sorted = v.to_vec();
     sorted.sort_unstable();
@@ -350,6 +465,7 @@ fn main() {
         .skip(1)
         .find_map(|a| a.parse().ok())
         .unwrap_or(2000);
+    let rt = std::env::args().any(|a| a == "--rt");
     // `AC3_MPC_TOML=FILE` benchmarks another settings file (used to compare solver settings).
     let path = std::env::var("AC3_MPC_TOML")
         .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/configs/mpc.toml").to_string());
@@ -377,6 +493,9 @@ fn main() {
             s
         })
         .collect();
+    if rt {
+        apply_realtime();
+    }
     let same = identical(&per, steps);
     let loops = closed_loops(&per, steps, budget_s);
     for ((formulation, (fb, fb_cpu, os, iters)), st) in formulations.iter().zip(&same).zip(&loops) {
@@ -469,6 +588,22 @@ fn main() {
     );
     report("SQP solve", &sqp);
 
+    let (svc, svc_cpu, svc_work, svc_iters) = service_stats(&per[0], steps);
+    println!(
+        "\nclosed loop, the MPC service's step only (prepare, feedback, model step; {:?} QP; {SERVICE_RUNS} identical runs):",
+        per[0].solver.formulation
+    );
+    report("RTI feedback (update + solve)", &svc);
+    report("RTI feedback, thread CPU time", &svc_cpu);
+    report("per-step work: min CPU time over the runs", &svc_work);
+    println!(
+        "  interior-point iterations per feedback: mean {:.2}, p50 {}, p99 {}, max {}",
+        mean(&svc_iters),
+        percentile(&svc_iters, 0.5),
+        percentile(&svc_iters, 0.99),
+        svc_iters.iter().max().unwrap()
+    );
+
     let (c, s) = (&loops[0], &loops[1]);
     let p50 = us(&c.feedback, 0.5);
     let cpu50 = us(&c.feedback_cpu, 0.5);
@@ -481,14 +616,19 @@ fn main() {
         us(&s.one_shot_default, 0.5) / p50
     );
     println!(
-        "  feedback p99 / p50: {:.2} wall, {:.2} CPU  [target <= 1.5]",
+        "  feedback p99 / p50: {:.2} wall, {:.2} CPU (service step only: {:.2} wall, {:.2} CPU; its per-step work {:.2})  [target <= 1.5]",
         us(&c.feedback, 0.99) / p50,
-        us(&c.feedback_cpu, 0.99) / cpu50
+        us(&c.feedback_cpu, 0.99) / cpu50,
+        us(&svc, 0.99) / us(&svc, 0.5),
+        us(&svc_cpu, 0.99) / us(&svc_cpu, 0.5),
+        us(&svc_work, 0.99) / us(&svc_work, 0.5)
     );
     println!(
-        "  20 ms (CasADi+IPOPT figure from the issue, not run here) / feedback p50: {:.0} wall, {:.0} CPU  [target >= 100, i.e. p50 <= 200 us]",
+        "  20 ms (CasADi+IPOPT figure from the issue; benches/casadi_ipopt.py measures it) / feedback p50: {:.0} wall, {:.0} CPU (service step only: {:.0} wall, {:.0} CPU)  [target >= 100, i.e. p50 <= 200 us]",
         20_000.0 / p50,
-        20_000.0 / cpu50
+        20_000.0 / cpu50,
+        20_000.0 / us(&svc, 0.5),
+        20_000.0 / us(&svc_cpu, 0.5)
     );
     println!(
         "  condensed / sparse feedback p50: {:.2} wall, {:.2} CPU",
