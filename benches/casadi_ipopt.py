@@ -40,7 +40,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 PROG = "casadi_ipopt.py"
 
@@ -201,10 +201,10 @@ def parse_output(text: str, label: str) -> Ac3Output:
     g = lambda key: rd.get(pr, key, f"problem.{key}")  # noqa: E731
     ocp = g("ocp")
     if ocp not in ("cooperative", "vanilla"):
-        raise rd.fail("problem.ocp", f"= {json.dumps(ocp)} must be \"cooperative\" or \"vanilla\"")
+        raise rd.fail("problem.ocp", f'= {json.dumps(ocp)} must be "cooperative" or "vanilla"')
     mode = g("mode")
     if mode not in ("rti", "sqp"):
-        raise rd.fail("problem.mode", f"= {json.dumps(mode)} must be \"rti\" or \"sqp\"")
+        raise rd.fail("problem.mode", f'= {json.dumps(mode)} must be "rti" or "sqp"')
     n = rd.integer(g("horizon"), "problem.horizon", 1, 200)
     b = g("bounds")
     gb = lambda key: rd.get(b, key, f"problem.bounds.{key}")  # noqa: E731
@@ -256,8 +256,10 @@ def parse_output(text: str, label: str) -> Ac3Output:
     solve_us = None
     if "solve_us" in top:
         su = top["solve_us"]
-        solve_us = {k: rd.number(rd.get(su, k, f"solve_us.{k}"), f"solve_us.{k}") for k in ("p50", "p99", "max")}
-        solve_us["repeat"] = float(rd.integer(rd.get(su, "repeat", "solve_us.repeat"), "solve_us.repeat", 1, 10**9))
+        solve_us = {
+            k: rd.number(rd.get(su, k, f"solve_us.{k}"), f"solve_us.{k}") for k in ("p50", "p99", "max")
+        }
+        solve_us["repeat"] = rd.integer(rd.get(su, "repeat", "solve_us.repeat"), "solve_us.repeat", 1, 10**9)
     return Ac3Output(problem=problem, solution=solution, solve_us=solve_us)
 
 
@@ -434,7 +436,7 @@ def build_nlp(ca: Any, pr: Problem, symbolic: str, ipopt_options: dict[str, Any]
     )
 
 
-def ipopt_options(warm_start: bool, tol: float | None, strict_bounds: bool) -> dict[str, Any]:
+def ipopt_options(warm_start: bool, tol: float | None, strict_bounds: bool, jit: bool) -> dict[str, Any]:
     """IPOPT as the issue specifies: exact Hessian, MUMPS, silent, default tolerances (tol 1e-8,
     acceptable_tol 1e-6) unless `tol` is given. The warm variant only adds
     `warm_start_init_point` so the given multipliers are used (IPOPT's warm-start bound pushes
@@ -444,7 +446,11 @@ def ipopt_options(warm_start: bool, tol: float | None, strict_bounds: bool) -> d
     (relative, at least absolute 1e-8), so an active a_mpc <= 1 ends at 1 + 1e-8 and the cost
     drops by the bound's multiplier times 1e-8 (measured on the example problem: 7.7e-7 of
     cost, 4e-8 in u). ac3 keeps the bounds exactly; for an accuracy comparison below 1e-7
-    use this."""
+    use this.
+
+    `jit` compiles the NLP's functions (objective, constraints, their derivatives and the
+    Lagrangian Hessian) to C with gcc -O2 instead of running CasADi's virtual machine: the
+    fastest CasADi setup for a fixed OCP, at a one-time compile cost (about 19 s here)."""
     opts: dict[str, Any] = {
         "print_time": False,
         "record_time": True,  # IPOPT's own t_wall_total in stats(), reported beside the call time
@@ -459,6 +465,10 @@ def ipopt_options(warm_start: bool, tol: float | None, strict_bounds: bool) -> d
         opts["ipopt.tol"] = tol
     if strict_bounds:
         opts["ipopt.bound_relax_factor"] = 0.0
+    if jit:
+        opts["jit"] = True
+        opts["compiler"] = "shell"
+        opts["jit_options"] = {"compiler": "gcc", "flags": ["-O2"], "verbose": False}
     return opts
 
 
@@ -515,7 +525,9 @@ def reported_cost(pr: Problem, xs: Sequence[Sequence[float]], us: Sequence[Seque
     return j + pr.slack_penalty * sum(minimal_slack(pr, xs[k]) for k in range(1, n + 1))
 
 
-def unpack(pr: Problem, nlp: Nlp, w: Sequence[float]) -> tuple[list[list[float]], list[list[float]], list[float]]:
+def unpack(
+    pr: Problem, nlp: Nlp, w: Sequence[float]
+) -> tuple[list[list[float]], list[list[float]], list[float]]:
     n = pr.horizon
     xs = [list(w[nlp.x_index(i) : nlp.x_index(i) + NX]) for i in range(n + 1)]
     us = [list(w[nlp.u_index(i) : nlp.u_index(i) + NU]) for i in range(n)]
@@ -523,7 +535,9 @@ def unpack(pr: Problem, nlp: Nlp, w: Sequence[float]) -> tuple[list[list[float]]
     return xs, us, slacks
 
 
-def dynamics_defect(pr: Problem, rk4: Any, xs: Sequence[Sequence[float]], us: Sequence[Sequence[float]]) -> float:
+def dynamics_defect(
+    pr: Problem, rk4: Any, xs: Sequence[Sequence[float]], us: Sequence[Sequence[float]]
+) -> float:
     """max |x_{i+1} - F(x_i, u_i, lambda)| and |x_0 - x0|: how far a plan is from satisfying the
     nonlinear dynamics (IPOPT stops once its scaled violation is below its tolerances)."""
     worst = max(abs(a - b) for a, b in zip(xs[0], pr.x0))
@@ -570,13 +584,15 @@ class Timed:
         if min(self.iterations) != max(self.iterations):
             out["iterations_range"] = [min(self.iterations), max(self.iterations)]
         if ipopt:
-            out["ipopt_wall_ms"] = {"p50": percentile(ipopt, 0.5), "p99": percentile(ipopt, 0.99), "max": ipopt[-1]}
+            out["ipopt_wall_ms"] = {
+                "p50": percentile(ipopt, 0.5),
+                "p99": percentile(ipopt, 0.99),
+                "max": ipopt[-1],
+            }
         return out
 
 
-def run_solves(
-    nlp: Nlp, args: dict[str, Any], repeat: int, on_progress: Callable[[int], None] | None = None
-) -> Timed:
+def run_solves(nlp: Nlp, args: dict[str, Any], repeat: int) -> Timed:
     """Solves the identical problem `repeat` times from the identical start. The wall time is
     time.perf_counter around the solver call: what a CasADi user's control loop waits for,
     including CasADi's argument conversion; IPOPT's own `t_wall_total` is reported beside it."""
@@ -596,10 +612,10 @@ def run_solves(
             ipopt.append(float(stats["t_wall_total"]) * 1e3)
         iterations.append(int(stats["iter_count"]))
         if first is None:
-            first = {key: [float(v) for v in result[key].full().ravel()] for key in ("x", "f", "lam_x", "lam_g")}
+            first = {
+                key: [float(v) for v in result[key].full().ravel()] for key in ("x", "f", "lam_x", "lam_g")
+            }
             first["return_status"] = stats.get("return_status")
-        if on_progress is not None:
-            on_progress(k)
     assert first is not None
     return Timed(wall_ms=wall, ipopt_ms=ipopt, iterations=iterations, result=first)
 
@@ -635,10 +651,12 @@ def run_ac3(binary: str, problem_file: str, config_dir: str | None, mode: str, r
             raise InputError(f"--ac3 {binary}: cannot run: {e.strerror}") from None
     finally:
         os.unlink(path)
+    # ac3 names the temporary file; the user's file is the one to name.
+    stderr = done.stderr.strip().replace(path, problem_file)
     if done.returncode == 2:
-        raise InputError(done.stderr.strip() or f"`ac3 solve` rejected {problem_file}")
+        raise InputError(stderr or f"`ac3 solve` rejected {problem_file}")
     if done.returncode != 0:
-        raise SolveError(f"`ac3 solve` ({mode}) exited {done.returncode}: {done.stderr.strip()}")
+        raise SolveError(f"`ac3 solve` ({mode}) exited {done.returncode}: {stderr}")
     return done.stdout
 
 
@@ -686,10 +704,17 @@ def self_test(ca: Any, out: Ac3Output) -> tuple[bool, list[str]]:
     return ok, lines
 
 
-def compare(ca: Any, out: Ac3Output, args: argparse.Namespace, ac3_rti_us: dict[str, float] | None) -> dict[str, Any]:
+def compare(
+    ca: Any, out: Ac3Output, args: argparse.Namespace, ac3_rti_us: dict[str, float] | None
+) -> dict[str, Any]:
     """Builds the solver(s), times the cold (and warm) solves and compares with ac3."""
     pr, sol = out.problem, out.solution
-    cold_nlp = build_nlp(ca, pr, args.symbolic, ipopt_options(warm_start=False, tol=args.tol, strict_bounds=args.strict_bounds))
+    cold_nlp = build_nlp(
+        ca,
+        pr,
+        args.symbolic,
+        ipopt_options(warm_start=False, tol=args.tol, strict_bounds=args.strict_bounds, jit=args.jit),
+    )
     solve_args: dict[str, Any] = {
         "x0": cold_guess(pr, cold_nlp),
         "p": parameter_vector(pr),
@@ -704,6 +729,9 @@ def compare(ca: Any, out: Ac3Output, args: argparse.Namespace, ac3_rti_us: dict[
         "ocp": pr.ocp,
         "horizon": pr.horizon,
         "symbolic": args.symbolic,
+        "jit": args.jit,
+        "strict_bounds": args.strict_bounds,
+        "tol": args.tol,
         "variables": cold_nlp.n_var,
         "constraints": len(cold_nlp.lbg),
         "build_s": cold_nlp.build_s,
@@ -712,7 +740,10 @@ def compare(ca: Any, out: Ac3Output, args: argparse.Namespace, ac3_rti_us: dict[
     report.update(cold.summary())
     report["cost"] = reported_cost(pr, xs, us)
     report["ipopt_objective"] = cold.result["f"][0]
-    report["max_slack"] = max(max(slacks), 0.0)
+    # ac3's meaning of max_slack: the largest soft-constraint violation of the plan's states
+    # (IPOPT's own slack variables end at about its barrier parameter, ~1e-8, not 0).
+    report["max_slack"] = max(minimal_slack(pr, x) for x in xs[1:])
+    report["max_slack_variable"] = max(slacks)
     report["max_dynamics_defect"] = dynamics_defect(pr, cold_nlp.rk4, xs, us)
     if sol is not None:
         report["ac3_mode"] = pr.mode
@@ -722,7 +753,12 @@ def compare(ca: Any, out: Ac3Output, args: argparse.Namespace, ac3_rti_us: dict[
         report["max_u_diff"] = max_abs_diff(us, sol.u)
         report["max_x_diff"] = max_abs_diff(xs, sol.x)
     if args.warm:
-        warm_nlp = build_nlp(ca, pr, args.symbolic, ipopt_options(warm_start=True, tol=args.tol, strict_bounds=args.strict_bounds))
+        warm_nlp = build_nlp(
+            ca,
+            pr,
+            args.symbolic,
+            ipopt_options(warm_start=True, tol=args.tol, strict_bounds=args.strict_bounds, jit=args.jit),
+        )
         warm_args = dict(solve_args)
         warm_args["x0"] = cold.result["x"]
         warm_args["lam_x0"] = cold.result["lam_x"]
@@ -751,22 +787,29 @@ def compare(ca: Any, out: Ac3Output, args: argparse.Namespace, ac3_rti_us: dict[
 
 def print_text(report: dict[str, Any]) -> None:
     """The human-readable summary."""
+
     def ms(d: dict[str, float]) -> str:
         return f"p50 {d['p50']:.3f}  p99 {d['p99']:.3f}  max {d['max']:.3f} ms"
 
     print(
-        f"CasADi {report['casadi_version']} + IPOPT (MUMPS, exact Hessian), {report['symbolic'].upper()} graph, "
+        f"CasADi {report['casadi_version']} + IPOPT (MUMPS, exact Hessian), {report['symbolic'].upper()} graph"
+        f"{', jit' if report['jit'] else ''}{', strict bounds' if report['strict_bounds'] else ''}"
+        f"{'' if report['tol'] is None else ', tol %g' % report['tol']}, "
         f"{report['ocp']} OCP, N = {report['horizon']}: {report['variables']} variables, "
         f"{report['constraints']} constraints, built in {report['build_s']:.2f} s"
     )
-    print(f"cold ({report['repeat']} solves from ac3's initial guess): {ms(report['solve_ms'])}, "
-          f"{report['iterations']} IPOPT iterations ({report['ipopt_status']})")
+    print(
+        f"cold ({report['repeat']} solves from ac3's initial guess): {ms(report['solve_ms'])}, "
+        f"{report['iterations']} IPOPT iterations ({report['ipopt_status']})"
+    )
     if "ipopt_wall_ms" in report:
         print(f"  IPOPT's own t_wall_total: {ms(report['ipopt_wall_ms'])}")
     if "warm" in report:
         w = report["warm"]
-        print(f"warm ({w['repeat']} solves from the cold solution and its multipliers): {ms(w['solve_ms'])}, "
-              f"{w['iterations']} IPOPT iterations")
+        print(
+            f"warm ({w['repeat']} solves from the cold solution and its multipliers): {ms(w['solve_ms'])}, "
+            f"{w['iterations']} IPOPT iterations"
+        )
     print(
         f"cost {report['cost']:.9f} (IPOPT objective {report['ipopt_objective']:.9f}, max slack {report['max_slack']:.2e}, "
         f"max dynamics defect {report['max_dynamics_defect']:.2e})"
@@ -776,15 +819,25 @@ def print_text(report: dict[str, Any]) -> None:
             f"vs ac3 ({report['ac3_mode']}, {report['ac3_status']}): cost_ac3 {report['cost_ac3']:.9f}, "
             f"cost diff {report['cost_diff']:.3e}, max |u - u_ac3| {report['max_u_diff']:.3e}, "
             f"max |x - x_ac3| {report['max_x_diff']:.3e}"
+            + (
+                "  (an RTI plan is one QP from ac3's initial guess, not the NLP optimum: use --mode sqp problems)"
+                if report["ac3_mode"] == "rti"
+                else ""
+            )
         )
     if "ac3_solve_us" in report:
         a = report["ac3_solve_us"]
-        print(f"ac3 {a['mode']} ({int(a['repeat'])} solves): p50 {a['p50']:.1f}  p99 {a['p99']:.1f}  max {a['max']:.1f} us")
+        print(
+            f"ac3 {a['mode']} ({int(a['repeat'])} solves): p50 {a['p50']:.1f}  p99 {a['p99']:.1f}  max {a['max']:.1f} us"
+        )
     if "ac3_rti_feedback_us" in report:
         a = report["ac3_rti_feedback_us"]
-        print(f"ac3 rti feedback ({int(a['repeat'])} solves): p50 {a['p50']:.1f}  p99 {a['p99']:.1f}  max {a['max']:.1f} us")
+        print(
+            f"ac3 rti feedback ({int(a['repeat'])} solves): p50 {a['p50']:.1f}  p99 {a['p99']:.1f}  max {a['max']:.1f} us"
+        )
     for name, ratio in report.get("ratio_p50", {}).items():
         print(f"p50 ratio {name}: {ratio:.1f}")
+    print("load average (1, 5, 15 min): " + ", ".join(f"{x:.2f}" for x in report["load_average"]))
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
@@ -793,15 +846,39 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         description="Solve the OCP echoed by `ac3 solve --json` with CasADi + IPOPT: timing and accuracy vs ac3.",
     )
     ap.add_argument("--input", metavar="FILE", help="the JSON of `ac3 solve --json` (default: stdin)")
-    ap.add_argument("--ac3", metavar="BIN", help="run BIN solve on --problem in sqp mode (accuracy, SQP timing) and rti mode (feedback timing) first")
-    ap.add_argument("--problem", metavar="FILE", help="with --ac3: the `ac3 solve` problem file (its mode is overridden)")
+    ap.add_argument(
+        "--ac3",
+        metavar="BIN",
+        help="run BIN solve on --problem in sqp mode (accuracy, SQP timing) and rti mode (feedback timing) first",
+    )
+    ap.add_argument(
+        "--problem", metavar="FILE", help="with --ac3: the `ac3 solve` problem file (its mode is overridden)"
+    )
     ap.add_argument("--config", metavar="DIR", help="with --ac3: passed to `ac3 solve --config`")
     ap.add_argument("--repeat", type=int, default=200, metavar="K", help="solves per variant (default 200)")
-    ap.add_argument("--symbolic", choices=("sx", "mx"), default="sx", help="expression graph of the NLP (default sx, the faster)")
+    ap.add_argument(
+        "--symbolic",
+        choices=("sx", "mx"),
+        default="sx",
+        help="expression graph of the NLP (default sx, the faster)",
+    )
     ap.add_argument("--tol", type=float, metavar="TOL", help="IPOPT's tol (default: IPOPT's default, 1e-8)")
-    ap.add_argument("--strict-bounds", action="store_true", help="IPOPT bound_relax_factor 0 (default: IPOPT's 1e-8 relaxation)")
+    ap.add_argument(
+        "--strict-bounds",
+        action="store_true",
+        help="IPOPT bound_relax_factor 0 (default: IPOPT's 1e-8 relaxation)",
+    )
+    ap.add_argument(
+        "--jit",
+        action="store_true",
+        help="compile the NLP's functions with gcc -O2 (default: CasADi's virtual machine)",
+    )
     ap.add_argument("--no-warm", dest="warm", action="store_false", help="skip the warm-started variant")
-    ap.add_argument("--self-test", action="store_true", help="only check that the script's RK4 and cost reproduce ac3's sqp solution")
+    ap.add_argument(
+        "--self-test",
+        action="store_true",
+        help="only check that the script's RK4 and cost reproduce ac3's sqp solution",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     args = ap.parse_args(argv)
     if args.repeat < 1:
@@ -822,10 +899,14 @@ def main(argv: Sequence[str]) -> int:
     try:
         ac3_rti_us = None
         if args.ac3 is not None:
-            sqp_text = run_ac3(args.ac3, args.problem, args.config, "sqp", args.repeat)
+            sqp_repeat = 1 if args.self_test else args.repeat
+            sqp_text = run_ac3(args.ac3, args.problem, args.config, "sqp", sqp_repeat)
             out = parse_output(sqp_text, f"`ac3 solve` on {args.problem}")
             if not args.self_test:
-                rti = parse_output(run_ac3(args.ac3, args.problem, args.config, "rti", args.repeat), f"`ac3 solve` on {args.problem}")
+                rti = parse_output(
+                    run_ac3(args.ac3, args.problem, args.config, "rti", args.repeat),
+                    f"`ac3 solve` on {args.problem}",
+                )
                 ac3_rti_us = rti.solve_us
         elif args.input is not None:
             try:
@@ -845,6 +926,7 @@ def main(argv: Sequence[str]) -> int:
             return 0 if ok else 1
         report = compare(ca, out, args, ac3_rti_us)
         report["casadi_version"] = ca.__version__
+        report["load_average"] = list(os.getloadavg())
     except InputError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
