@@ -25,8 +25,8 @@ Usage (see docs/mpc.md, "Reference: CasADi + IPOPT on the same OCP"):
     ac3 solve --problem P.json --json | python3 benches/casadi_ipopt.py --self-test
 
 Exit codes: 0 done (or self-test passed), 1 a solve failed or the self-test failed, 2 bad input.
-Dependencies: the standard library, numpy and casadi (`pip install casadi==3.8.2`; the wheel
-bundles IPOPT and MUMPS).
+Dependencies: the standard library and casadi (`pip install casadi==3.8.2`, which brings numpy;
+the wheel bundles IPOPT and MUMPS).
 """
 
 from __future__ import annotations
@@ -357,7 +357,7 @@ def parameter_vector(pr: Problem) -> list[float]:
     return out
 
 
-def build_nlp(ca: Any, pr: Problem, symbolic: str, ipopt_options: dict[str, Any]) -> Nlp:
+def build_nlp(ca: Any, pr: Problem, symbolic: str, options: dict[str, Any]) -> Nlp:
     """Builds the NLP with `symbolic` = "sx" (every expression expanded into one SX graph) or
     "mx" (the RK4 function called per stage, what `casadi.Opti` builds) and an IPOPT solver."""
     started = time.perf_counter()
@@ -423,7 +423,7 @@ def build_nlp(ca: Any, pr: Problem, symbolic: str, ipopt_options: dict[str, Any]
     lbg = [0.0] * n_eq + [-big] * (SOFT_ROWS * n)
     ubg = [0.0] * (n_eq + SOFT_ROWS * n)
     nlp = {"x": w, "p": par, "f": cost, "g": ca.vertcat(*g)}
-    solver = ca.nlpsol("ocp", "ipopt", nlp, ipopt_options)
+    solver = ca.nlpsol("ocp", "ipopt", nlp, options)
     return Nlp(
         solver=solver,
         rk4=rk4,
