@@ -81,6 +81,7 @@ fn tight(mode: SolveMode) -> MpcSettings {
     let mut s = settings();
     s.solver.mode = mode;
     s.solver.qp_tolerance = 1e-10;
+    s.solver.sqp_qp_tolerance = 1e-10;
     s.solver.qp_refinement_steps = 10;
     s.solver.sqp_step_tolerance = 1e-10;
     s.solver.max_sqp_iterations = 50;
@@ -496,6 +497,7 @@ fn condensed_and_sparse_formulations_give_the_same_solution() {
                 // 1e-8 the two formulations' a_mpc differ by 6e-4, at 1e-12 by 1e-8), and SQP
                 // cannot resolve steps below that noise.
                 s.solver.qp_tolerance = 1e-12;
+                s.solver.sqp_qp_tolerance = 1e-12;
                 s.solver.sqp_step_tolerance = 1e-8;
                 let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
                 mpc.reset_guess(&x0, lambda);
@@ -876,6 +878,61 @@ fn a_qp_stopped_at_the_iteration_cap_is_used_if_it_meets_the_reduced_tolerance()
         sol.status,
         SolveStatus::Solved,
         "SQP uses sqp_max_qp_iterations"
+    );
+}
+
+/// RTI and SQP have their own QP tolerances on the one clarabel solver: clarabel is built with
+/// the tighter (SQP's) and an RTI QP is stopped by the termination callback as soon as its
+/// iterate passes `qp_tolerance`, which must be the very iterate clarabel itself stops at when
+/// built with that tolerance.
+#[test]
+fn rti_and_sqp_qps_stop_at_their_own_tolerances() {
+    let s = settings();
+    assert!(s.solver.sqp_qp_tolerance < s.solver.qp_tolerance);
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+
+    // RTI: shipped (clarabel at the SQP tolerance, the RTI QP stopped by the callback) against
+    // clarabel built at the RTI tolerance itself: the same closed loop, bit for bit.
+    let mut own = s.clone();
+    own.solver.sqp_qp_tolerance = s.solver.qp_tolerance;
+    let shipped = closed_loop(&s, OcpKind::Cooperative, 1.0, 0.1, 0.0, 120, plateaus);
+    let reference = closed_loop(&own, OcpKind::Cooperative, 1.0, 0.1, 0.0, 120, plateaus);
+    assert_eq!(bits(&shipped.a_mpc), bits(&reference.a_mpc));
+    assert_eq!(shipped.cost.to_bits(), reference.cost.to_bits());
+    // ... and the RTI tolerance is in effect (a looser one changes the plans).
+    let mut loose = s.clone();
+    loose.solver.qp_tolerance = 1e-4;
+    let loose = closed_loop(&loose, OcpKind::Cooperative, 1.0, 0.1, 0.0, 120, plateaus);
+    assert_ne!(bits(&shipped.a_mpc), bits(&loose.a_mpc));
+
+    // SQP solves every QP to `sqp_qp_tolerance`: against the NLP optimum (a verification solve
+    // with refinement and 1e-10 everywhere), the shipped one is an order of magnitude closer
+    // than the RTI tolerance would be.
+    let (tight_s, x0, lambda, refs) = active_scenario();
+    let sqp_u = |s: &MpcSettings| {
+        let mut mpc = Mpc::new(s, OcpKind::Cooperative).unwrap();
+        mpc.reset_guess(&x0, lambda);
+        let sol = mpc.solve_sqp(&refs, &x0, lambda);
+        assert_eq!(sol.status, SolveStatus::Solved);
+        sol.u().iter().flatten().copied().collect::<Vec<f64>>()
+    };
+    let optimum = sqp_u(&tight_s);
+    let mut shipped_sqp = settings();
+    shipped_sqp.solver.mode = SolveMode::Sqp;
+    shipped_sqp.bounds = tight_s.bounds;
+    let mut rti_tol_sqp = shipped_sqp.clone();
+    rti_tol_sqp.solver.sqp_qp_tolerance = rti_tol_sqp.solver.qp_tolerance;
+    let dist = |u: &[f64]| max_abs(u.iter().zip(&optimum).map(|(a, b)| a - b));
+    let (d_shipped, d_rti_tol) = (dist(&sqp_u(&shipped_sqp)), dist(&sqp_u(&rti_tol_sqp)));
+    // Measured: 3.7e-5 (shipped) and 1.9e-3 (the RTI tolerance) on this scenario, whose active
+    // lateral-acceleration bounds make the QPs' primal accuracy much coarser than their gap.
+    assert!(
+        d_shipped <= 1e-4,
+        "shipped SQP {d_shipped:e} from the optimum"
+    );
+    assert!(
+        d_rti_tol > 10.0 * d_shipped,
+        "SQP with the RTI tolerance {d_rti_tol:e} vs shipped {d_shipped:e}"
     );
 }
 

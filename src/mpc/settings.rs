@@ -90,14 +90,21 @@ pub struct SolverSettings {
     /// Interior-point iteration cap of every QP of an SQP solve (verification and offline use,
     /// where converging matters more than bounded work). Default 50.
     pub sqp_max_qp_iterations: u32,
-    /// clarabel's gap and feasibility tolerances (`tol_gap_abs`, `tol_gap_rel`, `tol_feas`).
-    /// Default 1e-7: loose enough to save interior-point iterations, tight enough that the
-    /// controls are exact to far below actuator resolution.
+    /// Convergence tolerance of the QP of an RTI step: clarabel's test (κ/τ ≤ 1, the gap
+    /// absolute or relative and the relative primal and dual residuals below it). Default 1e-7:
+    /// loose enough to save interior-point iterations, tight enough that the controls are exact
+    /// to far below actuator resolution (a_mpc[0] within 1.5e-5 of a tolerance-1e-8 solve).
     pub qp_tolerance: f64,
+    /// The same tolerance for every QP of an SQP solve (verification and offline use, where
+    /// the answer is compared with the NLP's optimum). Default 1e-10: the SQP plan's inputs are
+    /// then within 2e-8 of a tight IPOPT solve of the same OCP on the example problems, where
+    /// they were 3e-5 – 2e-4 off with the RTI tolerance 1e-7 (`benches/casadi_ipopt.py`,
+    /// docs/mpc.md).
+    pub sqp_qp_tolerance: f64,
     /// The reduced tolerance (clarabel's `reduced_tol_gap_abs` / `reduced_tol_gap_rel` /
     /// `reduced_tol_feas`) a QP stopped at its iteration cap must meet to be used: the gap
     /// (absolute or relative) and the relative primal and dual residuals below it. Must not be
-    /// below `qp_tolerance`. Default 1e-3: the capped iterates then move a_mpc[0] by at most
+    /// below `qp_tolerance` or `sqp_qp_tolerance`. Default 1e-3: the capped iterates then move a_mpc[0] by at most
     /// 1.3e-4 (unit command) from a tolerance-1e-8 solve (measured, docs/mpc.md); clarabel's
     /// own default (5e-5 gap, 1e-4 residuals) rejected capped iterates with a relative gap of
     /// 1–2e-4 and residuals of 1e-6, which then fell back to the shifted plan.
@@ -127,6 +134,7 @@ impl Default for SolverSettings {
             max_qp_iterations: 13,
             sqp_max_qp_iterations: 50,
             qp_tolerance: 1e-7,
+            sqp_qp_tolerance: 1e-10,
             reduced_qp_tolerance: 1e-3,
             time_budget_s: 0.02,
             qp_refinement_steps: 0,
@@ -285,10 +293,11 @@ impl Validate for SolverSettings {
             1000,
         )?;
         check.range("qp_tolerance", self.qp_tolerance, 1e-12, 1e-2)?;
+        check.range("sqp_qp_tolerance", self.sqp_qp_tolerance, 1e-12, 1e-2)?;
         check.range(
             "reduced_qp_tolerance",
             self.reduced_qp_tolerance,
-            self.qp_tolerance,
+            self.qp_tolerance.max(self.sqp_qp_tolerance),
             1e-1,
         )?;
         check.range("time_budget_s", self.time_budget_s, 1e-5, 10.0)?;

@@ -298,8 +298,13 @@ impl MpcQp {
 /// and every previous solve's post-processing, so after some thousands of solves every QP
 /// "times out" at its first iteration (measured: with a 5 ms limit, every QP after about 4000
 /// failed). The budget is therefore enforced here, per QP, from a fresh start time. The
-/// iteration cap is enforced here too so that RTI and SQP can have different caps on the one
-/// solver without touching clarabel's settings (whose update allocates).
+/// iteration cap and the convergence tolerance are enforced here too, so that RTI and SQP can
+/// have different caps and tolerances on the one solver without touching clarabel's settings
+/// (whose update allocates): clarabel is built with the tighter of the two tolerances, and a
+/// QP of the looser mode is stopped as soon as its iterate passes that mode's tolerance. The
+/// callback runs right where clarabel runs its own convergence test (after the residuals of
+/// the iterate are updated), so the stopped QP is the one clarabel would have returned as
+/// solved at that tolerance.
 #[derive(Debug, Clone)]
 struct QpLimits {
     epoch: Instant,
@@ -307,6 +312,8 @@ struct QpLimits {
     at_ns: Arc<AtomicU64>,
     /// Interior-point iterations after which the running QP is stopped.
     max_iterations: Arc<AtomicU32>,
+    /// The running QP's convergence tolerance (`f64` bits).
+    tolerance: Arc<AtomicU64>,
 }
 
 impl QpLimits {
@@ -315,14 +322,22 @@ impl QpLimits {
             epoch: Instant::now(),
             at_ns: Arc::new(AtomicU64::new(u64::MAX)),
             max_iterations: Arc::new(AtomicU32::new(u32::MAX)),
+            tolerance: Arc::new(AtomicU64::new(0.0f64.to_bits())),
         }
     }
-    fn arm(&self, budget_s: f64, max_iterations: u32) {
+    fn arm(&self, budget_s: f64, max_iterations: u32, tolerance: f64) {
         let now = self.epoch.elapsed().as_nanos() as u64;
         let budget = (budget_s * 1e9) as u64;
         self.at_ns
             .store(now.saturating_add(budget), Ordering::Relaxed);
         self.max_iterations.store(max_iterations, Ordering::Relaxed);
+        self.tolerance.store(tolerance.to_bits(), Ordering::Relaxed);
+    }
+    fn tolerance(&self) -> f64 {
+        f64::from_bits(self.tolerance.load(Ordering::Relaxed))
+    }
+    fn converged(&self, info: &DefaultInfo<f64>) -> bool {
+        meets_tolerance(info, self.tolerance())
     }
     fn time_passed(&self) -> bool {
         self.epoch.elapsed().as_nanos() as u64 > self.at_ns.load(Ordering::Relaxed)
@@ -451,6 +466,14 @@ impl Mpc {
             .solver
             .max_qp_iterations
             .max(settings.solver.sqp_max_qp_iterations);
+        // The tighter mode's tolerance; the looser mode stops in the callback (`QpLimits`).
+        let tol = settings
+            .solver
+            .qp_tolerance
+            .min(settings.solver.sqp_qp_tolerance);
+        clarabel.tol_gap_abs = tol;
+        clarabel.tol_gap_rel = tol;
+        clarabel.tol_feas = tol;
         let mut solver = DefaultSolver::new(
             mpc_qp.p(),
             mpc_qp.q(),
@@ -468,7 +491,7 @@ impl Mpc {
         let limits = QpLimits::new();
         let watch = limits.clone();
         solver.set_termination_callback(move |info: &DefaultInfo<f64>| {
-            watch.time_passed() || watch.cap_reached(info.iterations)
+            watch.converged(info) || watch.time_passed() || watch.cap_reached(info.iterations)
         });
         // clarabel resets its root-level "solve" timer at every solve, which drops the nested
         // timer maps and allocates them again (one allocation per solve). Running every solve
@@ -681,7 +704,11 @@ impl Mpc {
             return &self.solution;
         };
         let x0 = self.to_solver_frame(&x0);
-        match self.solve_qp(&x0, lambda, self.settings.solver.max_qp_iterations) {
+        let (cap, tol) = (
+            self.settings.solver.max_qp_iterations,
+            self.settings.solver.qp_tolerance,
+        );
+        match self.solve_qp(&x0, lambda, cap, tol) {
             Ok(status) => {
                 self.qp.expand(
                     &self.ocp,
@@ -728,7 +755,11 @@ impl Mpc {
                 break;
             }
             self.prepared = false;
-            match self.solve_qp(&x0, lambda, self.settings.solver.sqp_max_qp_iterations) {
+            let (cap, tol) = (
+                self.settings.solver.sqp_max_qp_iterations,
+                self.settings.solver.sqp_qp_tolerance,
+            );
+            match self.solve_qp(&x0, lambda, cap, tol) {
                 Ok(qp_status) => {
                     solved += 1;
                     qp_iterations += self.solver.solution.iterations;
@@ -801,19 +832,20 @@ impl Mpc {
     }
 
     /// Inserts the parameters and references into clarabel and solves the current QP with at
-    /// most `max_iterations` interior-point iterations.
+    /// most `max_iterations` interior-point iterations, to `tolerance` (the mode's).
     ///
-    /// Status mapping: clarabel's `Solved` is `Solved`, `AlmostSolved` (its reduced
-    /// tolerances, set to `reduced_qp_tolerance`) is `SolvedInaccurate`. A QP stopped at the
-    /// iteration cap is judged by the same two tests on its last iterate (the cap is the
-    /// bounded-work design of RTI, like a fixed-iteration real-time solver): `Solved` if it
-    /// meets `qp_tolerance`, `SolvedInaccurate` if it meets `reduced_qp_tolerance`, otherwise a
-    /// failure (`MaxIterations`). A QP stopped by the time budget is a failure (`MaxTime`).
+    /// Status mapping: an iterate that meets `tolerance` (stopped by the callback, or clarabel's
+    /// own `Solved` at the tighter tolerance it is built with) is `Solved`; `AlmostSolved` (its
+    /// reduced tolerances, set to `reduced_qp_tolerance`) is `SolvedInaccurate`. A QP stopped
+    /// at the iteration cap is judged on its last iterate (the cap is the bounded-work design
+    /// of RTI, like a fixed-iteration real-time solver): `SolvedInaccurate` if it meets
+    /// `reduced_qp_tolerance`, otherwise a failure (`MaxIterations`). A QP stopped by the time budget is a failure (`MaxTime`).
     fn solve_qp(
         &mut self,
         x0: &State,
         lambda: f64,
         max_iterations: u32,
+        tolerance: f64,
     ) -> Result<SolveStatus, QpFailure> {
         let path = StraightPath {
             origin_m: [
@@ -836,8 +868,11 @@ impl Mpc {
             .update_q(self.qp.q_vec())
             .and_then(|_| self.solver.update_b(self.qp.b_vec()))
             .map_err(|_| QpFailure::DataUpdate)?;
-        self.limits
-            .arm(self.settings.solver.time_budget_s, max_iterations);
+        self.limits.arm(
+            self.settings.solver.time_budget_s,
+            max_iterations,
+            tolerance,
+        );
         self.solver.solve();
         let status = match self.solver.solution.status {
             SolverStatus::Solved => SolveStatus::Solved,
@@ -849,13 +884,14 @@ impl Mpc {
                 return Err(QpFailure::DualInfeasible);
             }
             SolverStatus::MaxIterations => return Err(QpFailure::MaxIterations),
+            SolverStatus::CallbackTerminated if self.limits.converged(&self.solver.info) => {
+                SolveStatus::Solved
+            }
             SolverStatus::CallbackTerminated
                 if self.limits.cap_reached(self.solver.info.iterations) =>
             {
                 let info = &self.solver.info;
-                if meets_tolerance(info, self.settings.solver.qp_tolerance) {
-                    SolveStatus::Solved
-                } else if meets_tolerance(info, self.settings.solver.reduced_qp_tolerance) {
+                if meets_tolerance(info, self.settings.solver.reduced_qp_tolerance) {
                     SolveStatus::SolvedInaccurate
                 } else {
                     return Err(QpFailure::MaxIterations);
