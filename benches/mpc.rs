@@ -10,7 +10,9 @@
 //!
 //! A second closed loop runs the MPC service's step and nothing else (prepare, feedback, the
 //! model's step): no one-shot solve between two feedbacks evicts the controller's data from the
-//! caches, as in the `ac3-mpc` service. Its feedback p99 / p50 is the bounded-work figure.
+//! caches, as in the `ac3-mpc` service. It runs five times (deterministic, the same QPs); the
+//! smallest CPU time of each step over the runs is the step's work with the machine's
+//! interference filtered out, and its p99 / p50 is the bounded-work figure.
 //!
 //! `cargo bench --bench mpc [-- STEPS] [--rt]` (default 2000 steps); `AC3_MPC_TOML=FILE`
 //! selects another settings file (the formulation in it is overridden: both are run). `--rt`

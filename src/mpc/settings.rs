@@ -104,10 +104,11 @@ pub struct SolverSettings {
     /// The reduced tolerance (clarabel's `reduced_tol_gap_abs` / `reduced_tol_gap_rel` /
     /// `reduced_tol_feas`) a QP stopped at its iteration cap must meet to be used: the gap
     /// (absolute or relative) and the relative primal and dual residuals below it. Must not be
-    /// below `qp_tolerance` or `sqp_qp_tolerance`. Default 1e-3: the capped iterates then move a_mpc[0] by at most
-    /// 1.3e-4 (unit command) from a tolerance-1e-8 solve (measured, docs/mpc.md); clarabel's
-    /// own default (5e-5 gap, 1e-4 residuals) rejected capped iterates with a relative gap of
-    /// 1–2e-4 and residuals of 1e-6, which then fell back to the shifted plan.
+    /// below `qp_tolerance` or `sqp_qp_tolerance`. Default 1e-3: the capped iterates then move
+    /// a_mpc[0] by at most 1.3e-4 (unit command) from a tolerance-1e-8 solve (measured,
+    /// docs/mpc.md); clarabel's own default (5e-5 gap, 1e-4 residuals) rejected capped iterates
+    /// with a relative gap of 1–2e-4 and residuals of 1e-6, which then fell back to the shifted
+    /// plan.
     pub reduced_qp_tolerance: f64,
     /// Wall-clock budget of one solve (s): clarabel's `time_limit` per QP and the limit of a
     /// whole SQP solve. Default 0.02 s, a fifth of the 0.1 s control period.
