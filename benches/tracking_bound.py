@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The best δV_rms any controller can reach on the evaluation scenarios, next to the measured ones.
+"""A bound on δV_rms for the evaluation scenarios (full-throttle start, then perfect tracking).
 
 Every scenario starts from rest against a reference of 4 m/s (varying) or 8 m/s (constant), and
 no controller can accelerate faster than full throttle. The bound assumes the best a controller
