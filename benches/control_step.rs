@@ -2,8 +2,8 @@
 //! MPC stage, composition), the span `ac3 bench --in-process` reports as `e2e`, and the whole
 //! step including the plant's control period (100 physics steps of 1 ms).
 //!
-//! The step is `runtime::harness::InProcessStep`, the in-process harness's own step (the same
-//! calls, in the same order, as `control::closed_loop::ControlStep`), on scenario T3_V with the
+//! The step is `runtime::harness::TimedStep`, the in-process harness's step (the agent stage in
+//! front of `episode::closed_loop::ControlStep`, the one step of every loop), on scenario T3_V with the
 //! shipped configs and checkpoints; episodes restart when they end. Lockstep settings (the
 //! MPC's wall-clock budget lifted). p50 / p99 / p99.9 / max in µs from an HDR histogram.
 //!
@@ -14,9 +14,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use ac3mpc::config;
-use ac3mpc::control::{ControllerKind, Setup};
-use ac3mpc::runtime::LoopMode;
-use ac3mpc::runtime::harness::InProcessStep;
+use ac3mpc::control::ControllerKind;
+use ac3mpc::control::Timing;
+use ac3mpc::episode::Setup;
+use ac3mpc::runtime::harness::TimedStep;
 use hdrhistogram::Histogram;
 
 fn histogram() -> Histogram<u64> {
@@ -65,7 +66,7 @@ fn main() {
                 .join(kind.name())
                 .join("final.safetensors")
         });
-        let mut step = InProcessStep::new(&setup, kind, checkpoint.as_deref(), LoopMode::Lockstep)
+        let mut step = TimedStep::new(&setup, kind, checkpoint.as_deref(), Timing::Lockstep)
             .expect("control step");
         let mut episode = setup.episode(&scenario).expect("episode");
         step.reset();

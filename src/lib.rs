@@ -12,7 +12,10 @@
 //! - [`rl`]: environments, PPO actor-critic on candle, checkpoints, real-time inference.
 //! - [`ipc`]: message layouts and iceoryx2 services shared by the three processes.
 //! - [`reference`]: reference speed profiles over distance (constant, tables, seeded random).
-//! - [`control`]: the pieces of the control step of the four controllers (Algorithm 1).
+//! - [`control`]: the control step of the four controllers (Algorithm 1), free of plant and
+//!   transport.
+//! - [`episode`]: scenario → plant and reference, and the in-process lockstep loop (eval,
+//!   training env).
 //! - [`runtime`]: the plant, MPC and agent services, their budgets, fallbacks and launcher.
 //! - [`eval`]: the paper's metrics (δV_rms, average jerk) and the trajectory hash.
 //! - [`cli`]: the `ac3` command line.
@@ -20,6 +23,7 @@
 pub mod cli;
 pub mod config;
 pub mod control;
+pub mod episode;
 pub mod eval;
 pub mod ipc;
 pub mod mpc;

@@ -14,11 +14,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use ac3mpc::control::{ControllerKind, Setup};
+use ac3mpc::control::ControllerKind;
+use ac3mpc::control::Timing;
+use ac3mpc::episode::Setup;
 use ac3mpc::ipc::{Command as IpcCommand, Hop, InstanceName, IpcService, IpcSettings, Stage};
-use ac3mpc::runtime::LoopMode;
 use ac3mpc::runtime::StageHistograms;
-use ac3mpc::runtime::harness::InProcessStep;
+use ac3mpc::runtime::harness::TimedStep;
 
 // Allocation counting, per thread (parallel tests do not disturb each other).
 struct CountingAllocator;
@@ -401,7 +402,7 @@ fn recording_and_the_in_process_step_do_not_allocate() {
                 .join("final.safetensors")
         });
         let mut step =
-            InProcessStep::new(&setup, kind, checkpoint.as_deref(), LoopMode::Lockstep).unwrap();
+            TimedStep::new(&setup, kind, checkpoint.as_deref(), Timing::Lockstep).unwrap();
         let mut episode = setup.episode(scenario).unwrap();
         step.reset();
         for _ in 0..20 {

@@ -5,9 +5,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use ac3mpc::cli::eval::{checkpoint_path, load_policy};
-use ac3mpc::control::closed_loop::run_episode;
-use ac3mpc::control::env::{ControllerEnv, spaces};
-use ac3mpc::control::{ControllerKind, Observer, Setup};
+use ac3mpc::control::{ControllerKind, Observer};
+use ac3mpc::episode::Setup;
+use ac3mpc::episode::closed_loop::run_episode;
+use ac3mpc::episode::env::{ControllerEnv, spaces};
 use ac3mpc::eval::scenario::{CheckpointStage, Scenario};
 use ac3mpc::rl::checkpoint::Checkpoint;
 use ac3mpc::rl::env::Env;
@@ -93,10 +94,10 @@ fn shipped_ac3mpc_is_smooth_on_t3_c_and_does_not_brake_the_start() {
     let scenario = setup.scenarios.get("T3_C").unwrap();
     let policy = shipped_policy(&setup, ControllerKind::Ac3Mpc, CheckpointStage::Final);
     let r = run_episode(&setup, ControllerKind::Ac3Mpc, scenario, Some(policy)).unwrap();
-    assert_eq!(r.end, ac3mpc::control::EpisodeEnd::Finished);
+    assert_eq!(r.end, ac3mpc::episode::EpisodeEnd::Finished);
     let steady: Vec<_> = r.trace.iter().filter(|t| t.distance_m > 60.0).collect();
     assert!(steady.len() > 100, "{} steady steps", steady.len());
-    let max_step = |f: fn(&&ac3mpc::control::closed_loop::TraceRow) -> f64| {
+    let max_step = |f: fn(&&ac3mpc::episode::closed_loop::TraceRow) -> f64| {
         steady
             .windows(2)
             .map(|w| (f(&w[1]) - f(&w[0])).abs())
@@ -121,7 +122,7 @@ fn mpc_tracks_a_constant_reference_on_rigid_ground() {
     let setup = setup();
     let scenario = setup.scenarios.get("T0_C").unwrap();
     let r = run_episode(&setup, ControllerKind::Mpc, scenario, None).unwrap();
-    assert_eq!(r.end, ac3mpc::control::EpisodeEnd::Finished);
+    assert_eq!(r.end, ac3mpc::episode::EpisodeEnd::Finished);
     assert_eq!(r.mpc_fallbacks, 0);
     // Most of δV_rms is the start from rest at full throttle; after it the error is small.
     assert!(r.metrics.rms_mps() < 1.2, "rms {}", r.metrics.rms_mps());

@@ -13,7 +13,7 @@ use std::sync::OnceLock;
 
 use ac3mpc::config::{ConfigError, Format, Validate, parse_str};
 use ac3mpc::control::ControllerSettings;
-use ac3mpc::control::Setup;
+use ac3mpc::episode::Setup;
 use ac3mpc::eval::scenario::ScenarioFile;
 use ac3mpc::ipc::messages::{
     AgentAction, Command as CommandMsg, ControllerKind, EpisodeCommand, EpisodeControl, Message,

@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use ac3mpc::control::{ControllerKind, Observer, Setup, closed_loop};
+use ac3mpc::control::{ControllerKind, Observer};
+use ac3mpc::episode::{Setup, closed_loop};
 use ac3mpc::rl::checkpoint::Checkpoint;
 use ac3mpc::rl::config::{Activation, PolicyConfig};
 use ac3mpc::rl::env::Space;

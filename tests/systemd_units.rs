@@ -220,7 +220,7 @@ fn install_into_a_prefix_places_every_file() {
         "units copied as configs"
     );
     // The installed config directory is one the services accept.
-    ac3mpc::control::Setup::load(&root.join("etc/ac3mpc")).unwrap();
+    ac3mpc::episode::Setup::load(&root.join("etc/ac3mpc")).unwrap();
 }
 
 #[test]

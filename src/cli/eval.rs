@@ -9,10 +9,11 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::control::closed_loop::{EpisodeResult, TraceRow, run_episode};
-use crate::control::env::spaces;
-use crate::control::setup::Episode;
-use crate::control::{ControllerKind, Setup};
+use crate::control::ControllerKind;
+use crate::episode::Setup;
+use crate::episode::closed_loop::{EpisodeResult, TraceRow, run_episode};
+use crate::episode::env::spaces;
+use crate::episode::setup::Episode;
 use crate::eval::scenario::{CheckpointStage, Scenario};
 use crate::plant::terrain::{Soil, Terrain, TerrainProfile};
 use crate::reference::SpeedProfile;
@@ -182,7 +183,7 @@ fn episode(
     terrain: Option<&TerrainProfile>,
     profile: Option<&SpeedProfile>,
 ) -> Result<Episode, CliError> {
-    let failed = |e: crate::control::setup::SetupError| CliError::Failed(e.to_string());
+    let failed = |e: crate::episode::setup::SetupError| CliError::Failed(e.to_string());
     let mut episode = match terrain {
         None => setup.episode(scenario).map_err(failed)?,
         Some(t) => Episode::new(

@@ -10,7 +10,8 @@
 
 use std::path::PathBuf;
 
-use crate::control::{ControllerKind, Setup};
+use crate::control::ControllerKind;
+use crate::episode::Setup;
 use crate::ipc::{InstanceName, PERCENTILES, RunStatus, RunSummary, STAGE_COUNT, Stage, WaitMode};
 use crate::runtime::launcher::{self, LaunchSpec, RestartCounts, SupervisePolicy};
 use crate::runtime::{LoopMode, ServiceArgs, ServiceOptions};

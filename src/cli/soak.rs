@@ -22,7 +22,8 @@ use std::sync::mpsc::{self, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use crate::control::{ControllerKind, Setup};
+use crate::control::ControllerKind;
+use crate::episode::Setup;
 use crate::ipc::{InstanceName, PERCENTILES, RunStatus, RunSummary, Stage};
 use crate::runtime::launcher::{self, LaunchSpec, SERVICE_BINARIES};
 use crate::runtime::{LoopMode, RuntimeError, ServiceArgs, ServiceOptions};

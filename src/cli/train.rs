@@ -13,8 +13,9 @@
 
 use std::path::PathBuf;
 
-use crate::control::env::ControllerEnv;
-use crate::control::{ControllerKind, Setup};
+use crate::control::ControllerKind;
+use crate::episode::Setup;
+use crate::episode::env::ControllerEnv;
 use crate::rl::checkpoint::Checkpoint;
 use crate::rl::config::{PpoFile, TrainConfig};
 use crate::rl::env::Env;

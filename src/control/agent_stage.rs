@@ -117,7 +117,7 @@ impl AgentStage {
     }
 
     /// The observer, for the shared step to record into
-    /// ([`crate::control::closed_loop::ControlStep::step`]).
+    /// ([`crate::episode::closed_loop::ControlStep::step`]).
     pub fn observer_mut(&mut self) -> &mut Observer {
         &mut self.observer
     }

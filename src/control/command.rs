@@ -21,21 +21,42 @@ pub struct CommandParts {
     pub saturated: bool,
 }
 
-/// The agent's raw policy output clipped to its action bounds (the env-side clipping of the
-/// SB3 convention), as f64. NaN becomes 0: a broken policy output never reaches the actuator.
-pub fn agent_action(kind: ControllerKind, settings: &ControllerSettings, raw: f32) -> f64 {
-    let bound = match kind {
+/// The bound of controller `kind`'s agent action: |a_rl| (or, for AC, |u|) ≤ this; 0 for the
+/// MPC, which has no agent.
+pub fn action_bound(kind: ControllerKind, settings: &ControllerSettings) -> f64 {
+    match kind {
         ControllerKind::Mpc => 0.0,
         ControllerKind::Ac => settings.ac.action_bound,
         ControllerKind::Ac2Mpc => settings.ac2mpc.action_bound,
         ControllerKind::Ac3Mpc => settings.ac3mpc.action_bound,
-    };
-    let a = f64::from(raw);
-    if a.is_nan() {
+    }
+}
+
+/// An agent action clamped to the controller's action bound; NaN becomes 0, so a broken input
+/// never reaches the actuator.
+pub fn clamp_action(kind: ControllerKind, settings: &ControllerSettings, action: f64) -> f64 {
+    if action.is_nan() {
         0.0
     } else {
-        a.clamp(-bound, bound)
+        let bound = action_bound(kind, settings);
+        action.clamp(-bound, bound)
     }
+}
+
+/// A λ clamped to the cooperative MPC's bound `lambda_max_per_s` (NaN becomes 0); 0 for every
+/// other controller, whose OCP has no a_rl state.
+pub fn clamp_lambda(kind: ControllerKind, settings: &ControllerSettings, lambda_per_s: f64) -> f64 {
+    if !kind.cooperative() || lambda_per_s.is_nan() {
+        return 0.0;
+    }
+    let max = settings.ac3mpc.lambda_max_per_s;
+    lambda_per_s.clamp(-max, max)
+}
+
+/// The agent's raw policy output clipped to its action bounds (the env-side clipping of the
+/// SB3 convention), as f64.
+pub fn agent_action(kind: ControllerKind, settings: &ControllerSettings, raw: f32) -> f64 {
+    clamp_action(kind, settings, f64::from(raw))
 }
 
 /// λ for the cooperative MPC: the agent's latest rate of change of a_rl, bounded by
@@ -54,11 +75,11 @@ pub fn lambda(
     previous_a_rl: f64,
     a_rl: f64,
 ) -> f64 {
-    if !kind.cooperative() {
-        return 0.0;
-    }
-    let max = settings.ac3mpc.lambda_max_per_s;
-    ((a_rl - previous_a_rl) / settings.control_period_s).clamp(-max, max)
+    clamp_lambda(
+        kind,
+        settings,
+        (a_rl - previous_a_rl) / settings.control_period_s,
+    )
 }
 
 /// u = u_mpc + u_rl, saturated to the actuation bounds [−1, 1] (AC: u = the action; MPC:

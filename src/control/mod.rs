@@ -4,24 +4,24 @@
 //! 1. the plant's state i and the reference → [`observation::Measurement`];
 //! 2. agent: [`observation::Observer::observe`] (state, histories, the last plan's predicted
 //!    inputs) → policy → [`command::agent_action`] (clipped a_rl) and [`command::lambda`];
-//! 3. MPC: [`mpc_stage::MpcStage::solve`] with the state and a_rl → plan, u_mpc;
-//! 4. [`command::compose`]: u = u_mpc + u_rl, saturated; [`observation::Observer::record`];
-//!    [`command::reward`] once state i + 1 is known.
+//! 3. MPC and composition: [`step::ControllerStep::decide`] with the state, the reference and
+//!    the agent's input → plan, u = u_mpc + u_rl saturated ([`command::compose`]);
+//! 4. [`observation::Observer::record`]; [`command::reward`] once state i + 1 is known;
+//!    [`step::ControllerStep::prepare`] for step i + 1 while its state is on its way.
 //!
-//! The in-process loop and the three services call these same functions, so both produce the
-//! same trajectory bit for bit.
+//! `control` decides; it never steps the plant nor knows its transport. The in-process loop
+//! (`crate::episode`) and the services (`crate::runtime`) call these same pieces, so both
+//! produce the same trajectory bit for bit.
 
 pub mod agent_stage;
-pub mod closed_loop;
 pub mod command;
-pub mod env;
 pub mod history;
 pub mod kind;
 pub mod mpc_stage;
 pub mod observation;
 pub mod reward;
 pub mod settings;
-pub mod setup;
+pub mod step;
 
 pub use agent_stage::{AgentOutput, AgentStage};
 pub use command::CommandParts;
@@ -29,4 +29,4 @@ pub use kind::ControllerKind;
 pub use mpc_stage::MpcStage;
 pub use observation::{Measurement, Observer};
 pub use settings::ControllerSettings;
-pub use setup::{Episode, EpisodeEnd, Setup};
+pub use step::{ControllerStep, Decision, MpcOutcome, PlanSource, Timing};

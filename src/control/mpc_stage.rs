@@ -2,7 +2,7 @@
 //! plan out. The same code runs in-process (training, `ac3 eval`) and in the `ac3-mpc` service.
 
 use crate::control::kind::ControllerKind;
-use crate::mpc::{Mpc, MpcError, MpcSettings, OcpKind, References, Solution};
+use crate::mpc::{Mpc, MpcError, MpcSettings, OcpKind, References, Solution, SolveMode};
 use crate::vehicle::{NX, State};
 
 /// Measured kinematic state `[s_x, s_y, yaw, delta, v]` (the first five entries of the MPC's
@@ -51,9 +51,23 @@ impl MpcStage {
         self.started = false;
     }
 
+    /// RTI preparation for the next step: shift the last plan and linearise around it. Needs
+    /// neither the next state nor its reference, so a loop runs it while it waits for them. A
+    /// no-op before the first solve of an episode (the first linearisation point is the
+    /// nominal rollout of the first state) and for SQP (which linearises inside its iterations).
+    /// A failed preparation is retried, and reported, by the next [`MpcStage::solve`].
+    pub fn prepare(&mut self) {
+        if self.started && self.mpc.settings().solver.mode == SolveMode::Rti {
+            // An error leaves the QP unprepared; the feedback phase linearises again and
+            // returns the shifted previous plan with its status if that fails too.
+            let _ = self.mpc.prepare_linearisation();
+        }
+    }
+
     /// Solves step i for the measured state, the agent's a_rl (ignored by the vanilla OCP) and
-    /// λ, with the reference last written to [`MpcStage::reference_mut`]. Never NaN: failures
-    /// return a status and the shifted previous plan.
+    /// λ, with the reference last written to [`MpcStage::reference_mut`]. Without a
+    /// [`MpcStage::prepare`] since the last solve, the preparation runs here (same work, same
+    /// result). Never NaN: failures return a status and the shifted previous plan.
     pub fn solve(&mut self, measured: &MeasuredState, a_rl: f64, lambda: f64) -> &Solution {
         let mut x0: State = [0.0; NX];
         x0[..NX - 1].copy_from_slice(measured);
@@ -62,7 +76,10 @@ impl MpcStage {
             self.mpc.reset_guess(&x0, lambda);
             self.started = true;
         }
-        self.mpc.step(&self.refs, &x0, lambda)
+        match self.mpc.settings().solver.mode {
+            SolveMode::Rti => self.mpc.feedback_with(&self.refs, &x0, lambda),
+            SolveMode::Sqp => self.mpc.solve_sqp(&self.refs, &x0, lambda),
+        }
     }
 
     /// The underlying solver (settings, last solution).

@@ -625,6 +625,16 @@ impl Mpc {
         self.shift_and_linearise()
     }
 
+    /// RTI preparation phase without the references: shift the previous solution and
+    /// linearise around it. The linearisation does not depend on the reference speeds, which
+    /// only enter the QP's linear term in the feedback phase, so a loop that learns the
+    /// reference together with the state (the services: the plant sends both) prepares with
+    /// this while it waits, and hands the references to [`Mpc::feedback_with`]. Bounded work,
+    /// no allocation.
+    pub fn prepare_linearisation(&mut self) -> Result<(), MpcError> {
+        self.shift_and_linearise()
+    }
+
     fn shift_and_linearise(&mut self) -> Result<(), MpcError> {
         self.shift_if_fresh();
         // Centre the frame on the predicted current position.
@@ -726,6 +736,18 @@ impl Mpc {
             Err(failure) => self.fallback(SolveStatus::QpFailed(failure), start),
         }
         &self.solution
+    }
+
+    /// RTI feedback phase with this step's references: [`Mpc::feedback`] after the references
+    /// are set. Invalid references (wrong length, non-finite) return `InvalidInput` and the
+    /// shifted previous plan, and the next feedback linearises anew.
+    pub fn feedback_with(&mut self, refs: &References, x0: &State, lambda: f64) -> &Solution {
+        if self.set_references(refs).is_err() {
+            self.prepared = false;
+            self.fallback(SolveStatus::InvalidInput, Instant::now());
+            return &self.solution;
+        }
+        self.feedback(x0, lambda)
     }
 
     /// Full SQP: iterate Gauss–Newton QPs from the (shifted) previous solution until the step

@@ -10,9 +10,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::control::command::CommandParts;
 use crate::control::observation::Measurement;
-use crate::control::{AgentStage, Observer, Setup};
+use crate::control::{AgentStage, Observer};
+use crate::episode::Setup;
 use crate::ipc::messages::INPUT_ACCEL;
 use crate::ipc::{
     AgentAction, Command, EpisodeControl, InputFaults, MPC_HORIZON, MpcPlan, PlantState, Publisher,
@@ -28,6 +28,7 @@ use super::service::{
 use super::settings::LoopMode;
 use super::signal::{stop_flag, stop_requested};
 use super::systemd;
+use super::wire;
 
 /// Options of the agent besides the common ones.
 #[derive(Debug, Clone, Default)]
@@ -371,11 +372,7 @@ impl AgentLoop {
             }
         }
         let command = ports.commands.try_receive_latest()?;
-        let m = Measurement {
-            speed_mps: state.measured_speed_mps,
-            ref_speed_mps: state.ref_speed_mps,
-            accel_mps2: state.accel_mps2,
-        };
+        let m = wire::measurement(state);
         let out = match active.stage.as_mut() {
             Some(stage) => {
                 if let Some((seq, previous)) = active.pending.take() {
@@ -399,7 +396,7 @@ impl AgentLoop {
                     (Some((seq, _)), Some(c))
                         if c.episode_id == active.spec.episode_id && c.seq == seq =>
                     {
-                        Some(applied_parts(&c))
+                        Some(wire::command_parts(&c))
                     }
                     _ => None,
                 };
@@ -425,16 +422,5 @@ impl AgentLoop {
         ports.actions.send(&mut action)?;
         active.pending = Some((state.seq, m));
         Ok(())
-    }
-}
-
-/// The command the plant applied, as the control step composed it.
-fn applied_parts(c: &Command) -> CommandParts {
-    CommandParts {
-        throttle_brake: c.throttle_brake,
-        steering_rate_radps: c.steer_rate_radps,
-        a_mpc: c.a_mpc_mps2,
-        a_rl: c.a_rl_mps2,
-        saturated: c.flags & Command::FLAG_SATURATED != 0,
     }
 }

@@ -35,12 +35,13 @@ use std::thread::JoinHandle;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::control::ControllerKind;
 use crate::control::agent_stage::AgentOutput;
 use crate::control::command::{self, CommandParts};
-use crate::control::env::spaces;
 use crate::control::observation::{Measurement, Observer};
 use crate::control::settings::ControllerSettings;
-use crate::control::{ControllerKind, Setup};
+use crate::episode::Setup;
+use crate::episode::env::spaces;
 use crate::rl::checkpoint::{Checkpoint, write_atomic};
 use crate::rl::config::{LrSchedule, PpoFile, TrainConfig};
 use crate::rl::env::Space;
@@ -816,8 +817,8 @@ impl Worker {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::closed_loop::ControlStep;
-    use crate::control::setup::Episode;
+    use crate::episode::closed_loop::ControlStep;
+    use crate::episode::setup::Episode;
     use crate::reference::SpeedProfile;
     use crate::rl::vec_env::episode_seed;
 

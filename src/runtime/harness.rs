@@ -8,7 +8,7 @@
 //! raw histograms to a private directory (`ac3-plant --hdr-out DIR`); the harness merges them.
 //!
 //! **In-process** ([`run_in_process`]): the same control step (the agent stage, the MPC
-//! stage, the command composition and the plant, in `control::closed_loop::ControlStep`'s
+//! stage, the command composition and the plant, in `episode::closed_loop::ControlStep`'s
 //! order) in this process, with no IPC. It isolates what the framework costs: the hop stages are
 //! absent, `agent_compute` and `mpc_solve` are the two compute parts and `e2e` is "state
 //! available → command ready", the same span as the services' "state published → command
@@ -45,9 +45,9 @@ use hdrhistogram::serialization::interval_log::IntervalLogWriterBuilder;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::config::{self, Check};
-use crate::control::closed_loop::LOCKSTEP_TIME_BUDGET_S;
-use crate::control::command::{self, CommandParts};
-use crate::control::{AgentOutput, AgentStage, ControllerKind, Episode, MpcStage, Setup};
+use crate::control::command::CommandParts;
+use crate::control::{AgentOutput, AgentStage, ControllerKind, Timing};
+use crate::episode::{ControlStep, Episode, Setup};
 use crate::eval::scenario::Scenario;
 use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::{self, InstanceName, PERCENTILES, RunStatus, Stage, WaitMode};
@@ -993,15 +993,14 @@ fn empty_report(
     }
 }
 
-/// The control step of one controller in this process: the agent stage, the MPC stage and the
-/// composition, in the order of `control::closed_loop::ControlStep::step`, with stamps between
-/// the parts. Everything is sized at construction; [`InProcessStep::step`] does not allocate.
-pub struct InProcessStep {
-    kind: ControllerKind,
+/// The in-process loop's control step ([`ControlStep`]) with the agent stage in front of it and
+/// stamps between the parts: agent, decide (MPC and composition), then the agent's record, the
+/// plant's control period and the preparation of the next step (not timed, as in the services,
+/// where preparation runs while the MPC waits for the next state). Everything is sized at
+/// construction; [`TimedStep::step`] does not allocate.
+pub struct TimedStep {
     agent: Option<AgentStage>,
-    mpc: Option<MpcStage>,
-    /// û_mpc of the last plan (zeros before the first solve).
-    predicted: Vec<f64>,
+    control: ControlStep,
 }
 
 /// What one in-process step produced.
@@ -1017,14 +1016,15 @@ pub struct StepTimes {
     pub e2e_ns: u64,
 }
 
-impl InProcessStep {
-    /// The step of `kind`; lockstep lifts the MPC's wall-clock budget as the in-process loop
-    /// does, realtime keeps the configured one (as the services do).
+impl TimedStep {
+    /// The step of `kind`, timed as `timing` (lockstep lifts the MPC's wall-clock budget,
+    /// realtime keeps the configured one and holds the last plan over the MPC budget, as the
+    /// services do).
     pub fn new(
         setup: &Setup,
         kind: ControllerKind,
         checkpoint: Option<&Path>,
-        mode: LoopMode,
+        timing: Timing,
     ) -> Result<Self, RuntimeError> {
         let agent = match (kind.uses_agent(), checkpoint) {
             (false, _) => None,
@@ -1041,18 +1041,9 @@ impl InProcessStep {
                 )));
             }
         };
-        let mut mpc_settings = setup.mpc.clone();
-        if mode == LoopMode::Lockstep {
-            mpc_settings.solver.time_budget_s = LOCKSTEP_TIME_BUDGET_S;
-        }
-        let mpc = MpcStage::new(kind, &mpc_settings)
+        let control = ControlStep::with_timing(kind, &setup.controllers, &setup.mpc, timing)
             .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
-        Ok(Self {
-            kind,
-            agent,
-            mpc,
-            predicted: vec![0.0; setup.mpc.horizon],
-        })
+        Ok(Self { agent, control })
     }
 
     /// Start of an episode.
@@ -1060,50 +1051,27 @@ impl InProcessStep {
         if let Some(a) = &mut self.agent {
             a.reset();
         }
-        if let Some(m) = &mut self.mpc {
-            m.reset();
-        }
-        self.predicted.fill(0.0);
+        self.control.reset();
     }
 
-    /// Step i: measurement → agent → MPC → command (timed), then the agent's record and the
-    /// plant's control period (not timed, as in the services).
+    /// Step i: measurement → agent → decide (timed), then the rest of the step (not timed).
     pub fn step(&mut self, episode: &mut Episode) -> StepTimes {
         let t0 = ipc::monotonic_ns();
         let m = episode.measurement();
         let out = match &mut self.agent {
-            Some(a) => a.act(&m, &self.predicted),
+            Some(a) => a.act(&m, self.control.predicted_a_mpc()),
             None => AgentOutput::default(),
         };
         let t1 = ipc::monotonic_ns();
-        let (a_mpc, omega, mpc_fallback) = match &mut self.mpc {
-            Some(mpc) => {
-                episode.reference_horizon(mpc.reference_mut());
-                let measured = episode.measured_state();
-                let a_rl = if self.kind.cooperative() {
-                    out.action
-                } else {
-                    0.0
-                };
-                let sol = mpc.solve(&measured, a_rl, out.lambda_per_s);
-                let plan = sol.predicted_a_mpc();
-                let n = plan.len().min(self.predicted.len());
-                self.predicted[..n].copy_from_slice(&plan[..n]);
-                (sol.u0[0], sol.u0[1], sol.status.is_fallback())
-            }
-            None => (0.0, 0.0, false),
-        };
-        let parts = command::compose(self.kind, a_mpc, omega, out.action);
+        let decision = self.control.decide(episode, out);
         let t2 = ipc::monotonic_ns();
-        if let Some(a) = &mut self.agent {
-            a.observer_mut().record(&m, parts.a_mpc, parts.a_rl);
-        }
-        episode.step(&parts);
+        let observer = self.agent.as_mut().map(AgentStage::observer_mut);
+        self.control.apply(episode, &m, &decision, observer);
         StepTimes {
-            parts,
-            mpc_fallback,
+            parts: decision.parts,
+            mpc_fallback: decision.mpc_fallback(),
             agent_ns: if self.agent.is_some() { t1 - t0 } else { 0 },
-            mpc_ns: if self.mpc.is_some() { t2 - t1 } else { 0 },
+            mpc_ns: if decision.mpc.is_some() { t2 - t1 } else { 0 },
             e2e_ns: t2 - t0,
         }
     }
@@ -1117,7 +1085,7 @@ pub fn in_process_hash(
     scenario: &Scenario,
     checkpoint: Option<&Path>,
 ) -> Result<(u64, u64), RuntimeError> {
-    let mut step = InProcessStep::new(setup, kind, checkpoint, LoopMode::Lockstep)?;
+    let mut step = TimedStep::new(setup, kind, checkpoint, Timing::Lockstep)?;
     let mut episode = setup
         .episode(scenario)
         .map_err(|e| RuntimeError::Failed(e.to_string()))?;
@@ -1136,11 +1104,17 @@ pub fn in_process_hash(
 /// recorded; realtime paces each step on the same ticker as the plant.
 pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport, RuntimeError> {
     let setup = &prepared.setup;
-    let mut step = InProcessStep::new(
+    let timing = match spec.mode {
+        LoopMode::Lockstep => Timing::Lockstep,
+        LoopMode::Realtime => Timing::Realtime {
+            mpc_budget: prepared.settings.budgets.mpc(),
+        },
+    };
+    let mut step = TimedStep::new(
         setup,
         spec.controller,
         prepared.checkpoint.as_deref(),
-        spec.mode,
+        timing,
     )?;
     let stop = stop_flag()?;
     let mut report = empty_report(spec, prepared, Target::InProcess, None);
@@ -1240,7 +1214,7 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::closed_loop;
+    use crate::episode::closed_loop;
 
     fn shipped() -> PathBuf {
         PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs"))

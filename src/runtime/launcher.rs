@@ -18,7 +18,8 @@ use std::path::PathBuf;
 use std::process::{Child, Command as Process, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::control::{self, Setup};
+use crate::control;
+use crate::episode::Setup;
 use crate::ipc::{EpisodeCommand, EpisodeControl, Publisher, RunSummary, WaitSettings};
 
 use super::error::RuntimeError;

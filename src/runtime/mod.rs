@@ -32,6 +32,7 @@ pub mod service;
 pub mod settings;
 pub mod signal;
 pub mod systemd;
+pub mod wire;
 
 pub use agent_loop::run_agent;
 pub use error::RuntimeError;

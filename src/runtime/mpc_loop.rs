@@ -18,15 +18,12 @@
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
-use crate::control::closed_loop::LOCKSTEP_TIME_BUDGET_S;
-use crate::control::command::{CommandParts, compose};
-use crate::control::mpc_stage::MeasuredState;
-use crate::control::{ControllerKind, MpcStage, Setup};
+use crate::control::{AgentOutput, ControllerStep, Decision, PlanSource, Timing};
+use crate::episode::Setup;
 use crate::ipc::{
-    AgentAction, Command, EpisodeControl, HORIZON_POINTS, Hop, INPUT_DIM, InputFaults, IpcNode,
-    MPC_HORIZON, MpcPlan, PlantState, Publisher, Subscriber,
+    AgentAction, Command, EpisodeControl, HORIZON_POINTS, Hop, InputFaults, IpcNode, MpcPlan,
+    PlantState, Publisher, Subscriber,
 };
-use crate::mpc::{QpFailure, SolveStatus};
 
 use super::error::RuntimeError;
 use super::plant_loop::SAFE_STOP_PARTS;
@@ -36,6 +33,7 @@ use super::service::{
 use super::settings::LoopMode;
 use super::signal::{stop_flag, stop_requested};
 use super::systemd;
+use super::wire;
 
 /// How long a stopping MPC waits for the next state to answer it with a safe stop.
 const SAFE_STOP_ANSWER_WAIT: Duration = Duration::from_millis(500);
@@ -87,7 +85,8 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
             &never,
         )? && state.flags & PlantState::FLAG_TERMINAL == 0
         {
-            let mut command = command_message(&state, &SAFE_STOP_PARTS, Command::FLAG_SAFE_STOP);
+            let mut command =
+                wire::command_message(&state, &SAFE_STOP_PARTS, Command::FLAG_SAFE_STOP);
             ports.commands.send(&mut command)?;
         }
     }
@@ -105,14 +104,41 @@ struct MpcPorts {
 /// The episode being controlled.
 struct Active {
     spec: EpisodeSpec,
-    stage: Option<MpcStage>,
-    /// The last fresh plan's inputs and how many steps it has been shifted since.
-    plan_u: [[f64; INPUT_DIM]; MPC_HORIZON],
-    plan_shift: usize,
+    controller: ControllerStep,
     consecutive_misses: u32,
     safe_stop: bool,
     /// This process's subscriber counts at the Reset.
     faults_baseline: InputFaults,
+}
+
+impl Active {
+    /// Counts this step's misses and, after `limit` consecutive ones, latches the safe stop:
+    /// the command then brakes whatever was decided.
+    fn command_after_misses(
+        &mut self,
+        decision: &Decision,
+        agent: &SettledAgent,
+        limit: u32,
+    ) -> (crate::control::CommandParts, u32) {
+        let mut flags = wire::decision_flags(decision) | agent.flags();
+        // An absent agent is a known state, not a miss: the MPC alone controls the vehicle
+        // (for AC, which has no MPC, nobody does: a miss).
+        let agent_miss = agent.fallback && (!agent.absent || !self.controller.has_mpc());
+        if agent_miss || decision.mpc_fallback() {
+            self.consecutive_misses += 1;
+        } else {
+            self.consecutive_misses = 0;
+        }
+        if self.consecutive_misses >= limit {
+            self.safe_stop = true;
+        }
+        if self.safe_stop {
+            flags = (flags & !Command::FLAG_SATURATED) | Command::FLAG_SAFE_STOP;
+            (SAFE_STOP_PARTS, flags)
+        } else {
+            (decision.parts, flags)
+        }
+    }
 }
 
 /// What the MPC knows about the agent's process.
@@ -149,6 +175,32 @@ enum AgentInput {
     Missed,
     /// The agent's process is gone: a deliberate MPC-only step.
     Absent,
+}
+
+/// The agent's part of a step as the MPC uses it.
+#[derive(Debug, Clone, Copy, Default)]
+struct SettledAgent {
+    /// a_rl and λ (zeros for a fallback or a controller without an agent).
+    output: AgentOutput,
+    action_hop: Hop,
+    state_hop: Hop,
+    /// No usable action: an MPC-only step.
+    fallback: bool,
+    /// The agent's process is gone.
+    absent: bool,
+}
+
+impl SettledAgent {
+    fn flags(&self) -> u32 {
+        let mut flags = 0;
+        if self.fallback {
+            flags |= Command::FLAG_AGENT_FALLBACK;
+        }
+        if self.absent {
+            flags |= Command::FLAG_AGENT_ABSENT;
+        }
+        flags
+    }
 }
 
 struct MpcLoop<'a> {
@@ -249,22 +301,24 @@ impl<'a> MpcLoop<'a> {
         drain_control(&ports.control, |event| {
             match event {
                 ControlEvent::Reset(spec) => {
-                    // Lockstep runs lift the solver's wall-clock budget exactly as the
-                    // in-process loop does, so that the machine's load cannot change a
-                    // trajectory; realtime keeps it.
-                    let mut settings = setup.mpc.clone();
-                    if self.opts.mode == LoopMode::Lockstep {
-                        settings.solver.time_budget_s = LOCKSTEP_TIME_BUDGET_S;
-                    }
-                    let stage = MpcStage::new(spec.controller, &settings)
-                        .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
+                    let timing = match self.opts.mode {
+                        LoopMode::Lockstep => Timing::Lockstep,
+                        LoopMode::Realtime => Timing::Realtime {
+                            mpc_budget: self.opts.settings.budgets.mpc(),
+                        },
+                    };
+                    let controller = ControllerStep::new(
+                        spec.controller,
+                        &setup.controllers,
+                        &setup.mpc,
+                        timing,
+                    )
+                    .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
                     ports.actions.reset_sequence();
                     self.agent = AgentLink::new();
                     self.active = Some(Active {
                         spec,
-                        stage,
-                        plan_u: [[0.0; INPUT_DIM]; MPC_HORIZON],
-                        plan_shift: 0,
+                        controller,
                         consecutive_misses: 0,
                         safe_stop: false,
                         faults_baseline: own_faults(ports),
@@ -285,6 +339,41 @@ impl<'a> MpcLoop<'a> {
         })
     }
 
+    /// The agent's input for `state`: its action, or a counted fallback (see the module docs).
+    fn settle_agent(
+        &mut self,
+        ports: &MpcPorts,
+        state: &PlantState,
+        received: Instant,
+        stop: &AtomicBool,
+    ) -> Result<SettledAgent, RuntimeError> {
+        let deadline = received
+            + match self.opts.mode {
+                LoopMode::Realtime => self.opts.settings.budgets.agent(),
+                LoopMode::Lockstep => self.opts.settings.fallback.lockstep_timeout(),
+            };
+        Ok(match self.agent_input(ports, state, deadline, stop)? {
+            AgentInput::Action(a) => SettledAgent {
+                output: wire::agent_output(&a),
+                action_hop: a.hop,
+                state_hop: a.state_hop,
+                ..SettledAgent::default()
+            },
+            AgentInput::Missed => SettledAgent {
+                fallback: true,
+                ..SettledAgent::default()
+            },
+            AgentInput::Absent => SettledAgent {
+                fallback: true,
+                absent: true,
+                ..SettledAgent::default()
+            },
+        })
+    }
+
+    /// Step i: the agent's input, the controller's decision, the plan (first, so the agent has
+    /// it before state i + 1 can exist) and the command; then the preparation of step i + 1,
+    /// off the critical path, while the next state is on its way.
     fn step(
         &mut self,
         ports: &MpcPorts,
@@ -292,7 +381,6 @@ impl<'a> MpcLoop<'a> {
         stop: &AtomicBool,
     ) -> Result<(), RuntimeError> {
         let received = Instant::now();
-        let opts = self.opts;
         let Some(active) = self.active.as_ref() else {
             return Ok(());
         };
@@ -303,142 +391,74 @@ impl<'a> MpcLoop<'a> {
         {
             return Ok(());
         }
-        let realtime = opts.mode == LoopMode::Realtime;
-        let kind = active.spec.controller;
-
-        // Agent: a_rl and λ of this step, or an MPC-only step.
-        let mut action_hop = Hop::default();
-        let mut agent_state_hop = Hop::default();
-        let mut agent_fallback = false;
-        let mut agent_absent = false;
-        let (action, lambda) = if kind.uses_agent() {
-            let deadline = received
-                + if realtime {
-                    opts.settings.budgets.agent()
-                } else {
-                    opts.settings.fallback.lockstep_timeout()
-                };
-            match self.agent_input(ports, state, deadline, stop)? {
-                AgentInput::Action(a) => {
-                    action_hop = a.hop;
-                    agent_state_hop = a.state_hop;
-                    (a.a_rl_mps2, a.lambda_mps3)
-                }
-                AgentInput::Missed => {
-                    agent_fallback = true;
-                    (0.0, 0.0)
-                }
-                AgentInput::Absent => {
-                    agent_fallback = true;
-                    agent_absent = true;
-                    (0.0, 0.0)
-                }
-            }
+        let agent = if active.spec.controller.uses_agent() {
+            self.settle_agent(ports, state, received, stop)?
         } else {
-            (0.0, 0.0)
+            SettledAgent::default()
         };
         let agent_faults = self.agent.carried.plus(self.agent.reported);
+        let limit = self.opts.settings.fallback.consecutive_misses_to_safe_stop;
         let Some(active) = self.active.as_mut() else {
             return Ok(());
         };
-
-        // MPC: solve, or the shifted previous plan.
-        let mut plan = MpcPlan {
-            seq: state.seq,
-            episode_id: state.episode_id,
-            sim_time_s: state.sim_time_s,
-            state_hop: state.hop,
-            action_hop,
-            ..Default::default()
-        };
-        let mut mpc_fallback = false;
-        let (a_mpc, omega) = match active.stage.as_mut() {
-            Some(stage) => {
-                stage
-                    .reference_mut()
-                    .copy_from_slice(&state.ref_speed_horizon_mps[..HORIZON_POINTS]);
-                let measured = measured_state(state);
-                let solve_start = Instant::now();
-                let solution = stage.solve(&measured, action_rl(kind, action), lambda);
-                let solve_time = solve_start.elapsed();
-                plan.solve_time_ns = solve_time.as_nanos() as u64;
-                plan.iterations = solution.qp_iterations;
-                let late = realtime && solve_time > opts.settings.budgets.mpc();
-                if late {
-                    // Over budget: keep to the previous plan, shifted by one more step.
-                    active.plan_shift += 1;
-                    mpc_fallback = true;
-                    plan.status = crate::ipc::SolveStatus::ShiftedPrevious.to_wire();
-                    let k = active.plan_shift.min(MPC_HORIZON - 1);
-                    plan.u_horizon = active.plan_u;
-                    let u = active.plan_u[k];
-                    plan.u_mpc = u;
-                    (u[0], u[1])
-                } else {
-                    mpc_fallback = solution.status.is_fallback();
-                    plan.status = wire_status(solution.status).to_wire();
-                    for (dst, src) in plan.u_horizon.iter_mut().zip(solution.u()) {
-                        *dst = *src;
-                    }
-                    for (dst, src) in plan
-                        .speed_horizon_mps
-                        .iter_mut()
-                        .zip(solution.predicted_speed_mps())
-                    {
-                        *dst = *src;
-                    }
-                    active.plan_u = plan.u_horizon;
-                    active.plan_shift = 0;
-                    (solution.u0[0], solution.u0[1])
-                }
-            }
-            None => (0.0, 0.0),
-        };
-
-        let mut parts = compose(kind, a_mpc, omega, action);
-        let mut flags = if parts.saturated {
-            Command::FLAG_SATURATED
-        } else {
-            0
-        };
-        if agent_fallback {
-            flags |= Command::FLAG_AGENT_FALLBACK;
-        }
-        if agent_absent {
-            flags |= Command::FLAG_AGENT_ABSENT;
-        }
-        if mpc_fallback {
-            flags |= Command::FLAG_MPC_FALLBACK;
-        }
-        // An absent agent is a known state, not a miss: the MPC alone controls the vehicle
-        // (for AC, which has no MPC, nobody does: a miss).
-        let agent_miss = agent_fallback && (!agent_absent || active.stage.is_none());
-        if agent_miss || mpc_fallback {
-            active.consecutive_misses += 1;
-        } else {
-            active.consecutive_misses = 0;
-        }
-        if active.consecutive_misses >= opts.settings.fallback.consecutive_misses_to_safe_stop {
-            active.safe_stop = true;
-        }
-        if active.safe_stop {
-            parts = SAFE_STOP_PARTS;
-            flags = (flags & !Command::FLAG_SATURATED) | Command::FLAG_SAFE_STOP;
-        }
-        plan.u_mpc = [parts.a_mpc, parts.steering_rate_radps];
-        if active.stage.is_some() {
+        let decision = active.controller.decide(
+            &wire::measured_state(state),
+            &state.ref_speed_horizon_mps[..HORIZON_POINTS],
+            agent.output,
+        );
+        let (parts, flags) = active.command_after_misses(&decision, &agent, limit);
+        if let Some(mut plan) = plan_message(state, &agent, &active.controller, &decision, &parts) {
             ports.plans.send(&mut plan)?;
         }
-        let mut command = command_message(state, &parts, flags);
-        command.agent_state_hop = agent_state_hop;
-        command.action_hop = action_hop;
+        let mut command = wire::command_message(state, &parts, flags);
+        command.agent_state_hop = agent.state_hop;
+        command.action_hop = agent.action_hop;
         let upstream = own_faults(ports)
             .since(active.faults_baseline)
             .plus(agent_faults);
         (command.upstream_rejected, command.upstream_sequence_errors) = upstream.to_wire();
         ports.commands.send(&mut command)?;
+        active.controller.prepare();
         Ok(())
     }
+}
+
+/// The plan message of a decision (`None` for AC, which has no MPC): the inputs of the plan the
+/// command came from, the predicted speeds of a fresh solve, and the MPC part of the command
+/// actually sent (`parts`, a safe stop included).
+fn plan_message(
+    state: &PlantState,
+    agent: &SettledAgent,
+    controller: &ControllerStep,
+    decision: &Decision,
+    parts: &crate::control::CommandParts,
+) -> Option<MpcPlan> {
+    let mpc = decision.mpc?;
+    let mut plan = MpcPlan {
+        seq: state.seq,
+        episode_id: state.episode_id,
+        sim_time_s: state.sim_time_s,
+        state_hop: state.hop,
+        action_hop: agent.action_hop,
+        solve_time_ns: mpc.solve_time_ns,
+        iterations: mpc.qp_iterations,
+        status: wire::plan_status(mpc.source).to_wire(),
+        u_mpc: [parts.a_mpc, parts.steering_rate_radps],
+        ..Default::default()
+    };
+    for (dst, src) in plan.u_horizon.iter_mut().zip(controller.plan_inputs()) {
+        *dst = *src;
+    }
+    if let (PlanSource::Solved(_), Some(solution)) = (mpc.source, controller.solution()) {
+        for (dst, src) in plan
+            .speed_horizon_mps
+            .iter_mut()
+            .zip(solution.predicted_speed_mps())
+        {
+            *dst = *src;
+        }
+    }
+    Some(plan)
 }
 
 /// The MPC's own input faults (states and actions), over the process's lifetime.
@@ -453,12 +473,6 @@ fn usable(a: AgentAction) -> AgentInput {
     } else {
         AgentInput::Missed
     }
-}
-
-/// The a_rl entering the MPC's augmented state: the agent's compensation for the cooperative
-/// OCP (AC³MPC), 0 otherwise, as in `control::closed_loop::ControlStep::step`.
-fn action_rl(kind: ControllerKind, action: f64) -> f64 {
-    if kind.cooperative() { action } else { 0.0 }
 }
 
 /// Waits for the agent's action on this state; older actions are stale and skipped.
@@ -476,96 +490,5 @@ fn wait_action(
             }
             Some(_) => continue,
         }
-    }
-}
-
-/// The command message of step `state.seq`.
-fn command_message(state: &PlantState, parts: &CommandParts, flags: u32) -> Command {
-    Command {
-        seq: state.seq,
-        episode_id: state.episode_id,
-        sim_time_s: state.sim_time_s,
-        throttle_brake: parts.throttle_brake,
-        steer_rate_radps: parts.steering_rate_radps,
-        a_mpc_mps2: parts.a_mpc,
-        a_rl_mps2: parts.a_rl,
-        flags,
-        mpc_state_hop: state.hop,
-        ..Default::default()
-    }
-}
-
-/// The wire status of a solve.
-fn wire_status(status: SolveStatus) -> crate::ipc::SolveStatus {
-    use crate::ipc::SolveStatus as W;
-    match status {
-        SolveStatus::Solved => W::Solved,
-        SolveStatus::SolvedInaccurate => W::SolvedInaccurate,
-        SolveStatus::MaxSqpIterations | SolveStatus::TimeBudgetExceeded => W::MaxIterations,
-        SolveStatus::QpFailed(QpFailure::PrimalInfeasible | QpFailure::DualInfeasible) => {
-            W::Infeasible
-        }
-        SolveStatus::Unsolved | SolveStatus::QpFailed(_) | SolveStatus::InvalidInput => {
-            W::NumericalError
-        }
-    }
-}
-
-/// The MPC's measured state of a state message: position, yaw and steering angle with the
-/// sensor's speed (as `control::setup::measured_state` does in-process).
-fn measured_state(state: &PlantState) -> MeasuredState {
-    let s = &state.state;
-    [s[0], s[1], s[2], s[3], state.measured_speed_mps]
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn measured_state_uses_the_sensor_speed() {
-        let state = PlantState {
-            state: [1.0, 2.0, 0.3, 0.04, 5.0],
-            measured_speed_mps: 5.25,
-            ..Default::default()
-        };
-        assert_eq!(measured_state(&state), [1.0, 2.0, 0.3, 0.04, 5.25]);
-    }
-
-    #[test]
-    fn solver_statuses_map_to_the_wire() {
-        use crate::ipc::SolveStatus as W;
-        assert_eq!(wire_status(SolveStatus::Solved), W::Solved);
-        assert_eq!(
-            wire_status(SolveStatus::QpFailed(QpFailure::PrimalInfeasible)),
-            W::Infeasible
-        );
-        assert_eq!(
-            wire_status(SolveStatus::QpFailed(QpFailure::Numerical)),
-            W::NumericalError
-        );
-        assert_eq!(
-            wire_status(SolveStatus::TimeBudgetExceeded),
-            W::MaxIterations
-        );
-    }
-
-    #[test]
-    fn commands_carry_the_parts_unchanged() {
-        let state = PlantState {
-            seq: 4,
-            episode_id: 2,
-            sim_time_s: 0.4,
-            ..Default::default()
-        };
-        let parts = compose(ControllerKind::Ac3Mpc, 0.7, 0.01, 0.5);
-        let c = command_message(&state, &parts, Command::FLAG_SATURATED);
-        assert_eq!((c.seq, c.episode_id), (4, 2));
-        assert_eq!(c.throttle_brake, 1.0);
-        assert_eq!(c.a_mpc_mps2.to_bits(), parts.a_mpc.to_bits());
-        assert_eq!(c.a_rl_mps2.to_bits(), parts.a_rl.to_bits());
-        assert_eq!(action_rl(ControllerKind::Mpc, 0.5), 0.0);
-        assert_eq!(action_rl(ControllerKind::Ac2Mpc, 0.5), 0.0);
-        assert_eq!(action_rl(ControllerKind::Ac3Mpc, 0.5), 0.5);
     }
 }

@@ -23,9 +23,9 @@ use std::ops::ControlFlow;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use crate::control::Setup;
 use crate::control::command::CommandParts;
-use crate::control::setup::{self, Episode, EpisodeEnd};
+use crate::episode::Setup;
+use crate::episode::setup::{self, Episode, EpisodeEnd};
 use crate::eval::metrics::TrackingMetrics;
 use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::messages::scenario_name_bytes;
@@ -392,13 +392,7 @@ impl<'a> PlantRun<'a> {
                 if c.flags & Command::FLAG_SAFE_STOP != 0 {
                     self.safe_stop = true;
                 }
-                CommandParts {
-                    throttle_brake: c.throttle_brake,
-                    steering_rate_radps: c.steer_rate_radps,
-                    a_mpc: c.a_mpc_mps2,
-                    a_rl: c.a_rl_mps2,
-                    saturated: c.flags & Command::FLAG_SATURATED != 0,
-                }
+                super::wire::command_parts(&c)
             }
             None if stop_requested(stop) || self.stop_received => {
                 self.brake_to_standstill();

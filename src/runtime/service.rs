@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use iceoryx2::port::listener::ListenerWaitError;
 
 use crate::config;
-use crate::control::{self, Setup};
+use crate::control;
+use crate::episode::Setup;
 use crate::eval::scenario::Scenario;
 use crate::ipc::{
     self, EpisodeCommand, EpisodeControl, InstanceName, IpcError, IpcNode, IpcSettings, Message,
@@ -116,25 +117,7 @@ impl ServiceOptions {
     }
 }
 
-/// The control-step controller of a wire controller value.
-pub fn controller_from_wire(kind: ipc::ControllerKind) -> control::ControllerKind {
-    match kind {
-        ipc::ControllerKind::Mpc => control::ControllerKind::Mpc,
-        ipc::ControllerKind::Ac => control::ControllerKind::Ac,
-        ipc::ControllerKind::Ac2Mpc => control::ControllerKind::Ac2Mpc,
-        ipc::ControllerKind::Ac3Mpc => control::ControllerKind::Ac3Mpc,
-    }
-}
-
-/// The wire value of a controller.
-pub fn controller_to_wire(kind: control::ControllerKind) -> ipc::ControllerKind {
-    match kind {
-        control::ControllerKind::Mpc => ipc::ControllerKind::Mpc,
-        control::ControllerKind::Ac => ipc::ControllerKind::Ac,
-        control::ControllerKind::Ac2Mpc => ipc::ControllerKind::Ac2Mpc,
-        control::ControllerKind::Ac3Mpc => ipc::ControllerKind::Ac3Mpc,
-    }
-}
+pub use super::wire::{controller_from_wire, controller_to_wire};
 
 /// One episode as configured by a Reset.
 #[derive(Debug, Clone, PartialEq)]

@@ -9,11 +9,11 @@
 //! bootstraps the value of the last state).
 
 use crate::control::agent_stage::AgentOutput;
-use crate::control::closed_loop::ControlStep;
 use crate::control::kind::ControllerKind;
 use crate::control::observation::Observer;
 use crate::control::settings::ControllerSettings;
-use crate::control::setup::{Episode, Setup, SetupError};
+use crate::episode::closed_loop::ControlStep;
+use crate::episode::setup::{Episode, Setup, SetupError};
 use crate::mpc::MpcError;
 use crate::plant::terrain::TerrainProfile;
 use crate::reference::SpeedProfile;

@@ -1,28 +1,25 @@
 //! The in-process lockstep loop: one controller driving one episode, step by step, in the order
-//! of Algorithm 1. Used by `ac3 eval` and, through [`ControlStep`], by the training env.
+//! of Algorithm 1. Used by `ac3 eval`, the latency harness's in-process mode and, through
+//! [`ControlStep`], by the training env.
 //!
-//! [`ControlStep::step`] is the one implementation of "MPC → compose → record → plant → reward"
-//! shared by evaluation ([`run_episode`]) and training ([`crate::control::env::ControllerEnv`]);
-//! the only difference between the two is where the agent's raw action comes from (the frozen
-//! policy's mean, or PPO's sampler), and both turn it into a_rl and λ with
+//! [`ControlStep`] puts the plant behind [`ControllerStep`]: decide → record → plant step →
+//! reward → prepare. Evaluation ([`run_episode`]) and training
+//! ([`crate::episode::env::ControllerEnv`]) differ only in where the agent's raw action comes
+//! from (the frozen policy's mean, or PPO's sampler), and both turn it into a_rl and λ with
 //! [`AgentOutput::from_raw`].
 
 use crate::control::agent_stage::{AgentOutput, AgentStage, LayoutMismatch};
 use crate::control::command::{self, CommandParts};
 use crate::control::kind::ControllerKind;
-use crate::control::mpc_stage::MpcStage;
 use crate::control::observation::{Measurement, Observer};
 use crate::control::settings::ControllerSettings;
-use crate::control::setup::{Episode, EpisodeEnd, Setup, SetupError};
+use crate::control::step::{ControllerStep, Decision, Timing};
+use crate::episode::setup::{Episode, EpisodeEnd, Setup, SetupError};
 use crate::eval::metrics::TrackingMetrics;
 use crate::eval::scenario::Scenario;
 use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::mpc::{MpcError, MpcSettings};
 use crate::rl::inference::Policy;
-
-/// The MPC's wall-clock budget per solve in lockstep runs [s]: the largest `mpc.toml` accepts,
-/// three orders of magnitude above a solve (~1 ms), so only the iteration caps end a solve.
-pub const LOCKSTEP_TIME_BUDGET_S: f64 = 10.0;
 
 /// What one control step produced.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,67 +32,59 @@ pub struct StepOutcome {
     pub mpc_fallback: bool,
 }
 
-/// The controller-side state of a loop that is not the agent: the MPC (if any), the last plan's
-/// predicted commands û_mpc (the cooperative information of the next step), all sized once.
+/// The controller of an in-process loop with the reference buffer it reads the episode's
+/// reference into, sized once.
 #[derive(Debug)]
 pub struct ControlStep {
-    kind: ControllerKind,
-    settings: ControllerSettings,
-    mpc: Option<MpcStage>,
-    /// û_mpc of the last plan (zeros before the first solve).
-    predicted: Vec<f64>,
+    controller: ControllerStep,
+    reference: Vec<f64>,
 }
 
 impl ControlStep {
-    /// The non-agent part of controller `kind`, for lockstep runs (evaluation, training).
-    ///
-    /// Lockstep runs must be bit-identical whatever the machine's load, so the MPC's wall-clock
-    /// budget (`solver.time_budget_s`, clarabel's `time_limit`) is lifted here: a solve that
-    /// would have run out of time on a busy machine then falls back to the shifted plan in one
-    /// run and not in another. The iteration caps (`max_qp_iterations`, `max_sqp_iterations`)
-    /// still bound every solve. Real-time loops keep the budget (the `runtime` services).
+    /// Controller `kind` for lockstep runs (evaluation, training): [`Timing::Lockstep`].
     pub fn new(
         kind: ControllerKind,
         controllers: &ControllerSettings,
         mpc: &MpcSettings,
     ) -> Result<Self, MpcError> {
-        let mut lockstep = mpc.clone();
-        lockstep.solver.time_budget_s = LOCKSTEP_TIME_BUDGET_S;
+        Self::with_timing(kind, controllers, mpc, Timing::Lockstep)
+    }
+
+    /// Controller `kind` timed as `timing` (the latency harness's realtime in-process runs).
+    pub fn with_timing(
+        kind: ControllerKind,
+        controllers: &ControllerSettings,
+        mpc: &MpcSettings,
+        timing: Timing,
+    ) -> Result<Self, MpcError> {
         Ok(Self {
-            kind,
-            settings: controllers.clone(),
-            mpc: MpcStage::new(kind, &lockstep)?,
-            predicted: vec![0.0; mpc.horizon],
+            controller: ControllerStep::new(kind, controllers, mpc, timing)?,
+            reference: vec![0.0; mpc.horizon + 1],
         })
     }
 
     /// The controller.
     pub fn kind(&self) -> ControllerKind {
-        self.kind
+        self.controller.kind()
     }
 
     /// The controller settings the step uses.
     pub fn settings(&self) -> &ControllerSettings {
-        &self.settings
+        self.controller.settings()
     }
 
     /// Start of an episode: no previous plan.
     pub fn reset(&mut self) {
-        if let Some(m) = &mut self.mpc {
-            m.reset();
-        }
-        self.predicted.fill(0.0);
+        self.controller.reset();
     }
 
     /// The last plan's predicted MPC commands û_mpc (what the agent observes at this step).
     pub fn predicted_a_mpc(&self) -> &[f64] {
-        &self.predicted
+        self.controller.predicted_a_mpc()
     }
 
     /// Step i of Algorithm 1 after the agent has acted on `m` (the measurement of state i):
-    /// the MPC solves with the agent's a_rl and λ (the vanilla OCP ignores them), u = a_mpc +
-    /// a_rl is composed, `observer` records the step, the plant advances one control period,
-    /// and the reward is scored on state i + 1. No allocation, no I/O.
+    /// [`ControlStep::decide`], then [`ControlStep::apply`]. No allocation, no I/O.
     pub fn step(
         &mut self,
         episode: &mut Episode,
@@ -103,40 +92,48 @@ impl ControlStep {
         agent: AgentOutput,
         observer: Option<&mut Observer>,
     ) -> StepOutcome {
-        let (a_mpc, omega, fallback) = match &mut self.mpc {
-            Some(mpc) => {
-                episode.reference_horizon(mpc.reference_mut());
-                let measured = episode.measured_state();
-                let a_rl = if self.kind.cooperative() {
-                    agent.action
-                } else {
-                    0.0
-                };
-                let sol = mpc.solve(&measured, a_rl, agent.lambda_per_s);
-                let plan = sol.predicted_a_mpc();
-                let n = plan.len().min(self.predicted.len());
-                self.predicted[..n].copy_from_slice(&plan[..n]);
-                (sol.u0[0], sol.u0[1], sol.status.is_fallback())
-            }
-            None => (0.0, 0.0, false),
-        };
-        let parts = command::compose(self.kind, a_mpc, omega, agent.action);
+        let decision = self.decide(episode, agent);
+        self.apply(episode, m, &decision, observer)
+    }
+
+    /// The controller's decision on the episode's current state and reference.
+    pub fn decide(&mut self, episode: &Episode, agent: AgentOutput) -> Decision {
+        if self.controller.has_mpc() {
+            episode.reference_horizon(&mut self.reference);
+        }
+        self.controller
+            .decide(&episode.measured_state(), &self.reference, agent)
+    }
+
+    /// The rest of step i once decided: `observer` records the step, the plant advances one
+    /// control period, the reward is scored on state i + 1, and the controller prepares step
+    /// i + 1 (as the MPC service does while it waits for the next state).
+    pub fn apply(
+        &mut self,
+        episode: &mut Episode,
+        m: &Measurement,
+        decision: &Decision,
+        observer: Option<&mut Observer>,
+    ) -> StepOutcome {
+        let parts = decision.parts;
+        let kind = self.controller.kind();
         let reward = match observer {
             Some(observer) => {
                 observer.record(m, parts.a_mpc, parts.a_rl);
                 episode.step(&parts);
                 let next = episode.measurement();
-                command::reward(self.kind, &self.settings, &next, &parts, observer)
+                command::reward(kind, self.controller.settings(), &next, &parts, observer)
             }
             None => {
                 episode.step(&parts);
                 0.0
             }
         };
+        self.controller.prepare();
         StepOutcome {
             parts,
             reward,
-            mpc_fallback: fallback,
+            mpc_fallback: decision.mpc_fallback(),
         }
     }
 }
