@@ -504,7 +504,7 @@ impl Injector {
             seq: at.seq,
             episode_id: at.episode_id,
             sim_time_s: at.sim_time_s,
-            a_rl_mps2: if variant % 2 == 0 {
+            a_rl_cmd: if variant % 2 == 0 {
                 f64::INFINITY
             } else {
                 1.0e6

@@ -910,8 +910,8 @@ fn valid_messages() -> (
         ..Default::default()
     };
     let action = AgentAction {
-        a_rl_mps2: 0.1,
-        lambda_mps3: 0.02,
+        a_rl_cmd: 0.1,
+        lambda_cmd_per_s: 0.02,
         flags: AgentAction::FLAG_VALID,
         ..Default::default()
     };
@@ -925,8 +925,8 @@ fn valid_messages() -> (
     let command = CommandMsg {
         throttle_brake: 0.4,
         steer_rate_radps: 0.1,
-        a_mpc_mps2: 0.5,
-        a_rl_mps2: 0.1,
+        a_mpc_cmd: 0.5,
+        a_rl_cmd: 0.1,
         ..Default::default()
     };
     let episode = EpisodeControl::new(
@@ -969,8 +969,8 @@ fn plant_fields() -> Vec<F64Field<PlantState>> {
 fn action_fields() -> Vec<F64Field<AgentAction>> {
     vec![
         ("sim_time_s", 1, |m, _| &mut m.sim_time_s),
-        ("a_rl_mps2", 1, |m, _| &mut m.a_rl_mps2),
-        ("lambda_mps3", 1, |m, _| &mut m.lambda_mps3),
+        ("a_rl_cmd", 1, |m, _| &mut m.a_rl_cmd),
+        ("lambda_cmd_per_s", 1, |m, _| &mut m.lambda_cmd_per_s),
     ]
 }
 fn plan_fields() -> Vec<F64Field<MpcPlan>> {
@@ -986,8 +986,8 @@ fn command_fields() -> Vec<F64Field<CommandMsg>> {
         ("sim_time_s", 1, |m, _| &mut m.sim_time_s),
         ("throttle_brake", 1, |m, _| &mut m.throttle_brake),
         ("steer_rate_radps", 1, |m, _| &mut m.steer_rate_radps),
-        ("a_mpc_mps2", 1, |m, _| &mut m.a_mpc_mps2),
-        ("a_rl_mps2", 1, |m, _| &mut m.a_rl_mps2),
+        ("a_mpc_cmd", 1, |m, _| &mut m.a_mpc_cmd),
+        ("a_rl_cmd", 1, |m, _| &mut m.a_rl_cmd),
     ]
 }
 fn summary_fields() -> Vec<F64Field<RunSummary>> {

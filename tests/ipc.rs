@@ -311,8 +311,8 @@ fn code_layouts() -> Vec<(&'static str, usize, usize, Vec<Row>)> {
                     seq,
                     episode_id,
                     sim_time_s,
-                    a_rl_mps2,
-                    lambda_mps3,
+                    a_rl_cmd,
+                    lambda_cmd_per_s,
                     compute_time_ns,
                     flags,
                     reserved,
@@ -364,8 +364,8 @@ fn code_layouts() -> Vec<(&'static str, usize, usize, Vec<Row>)> {
                     sim_time_s,
                     throttle_brake,
                     steer_rate_radps,
-                    a_mpc_mps2,
-                    a_rl_mps2,
+                    a_mpc_cmd,
+                    a_rl_cmd,
                     flags,
                     reserved,
                     upstream_rejected,
@@ -510,7 +510,7 @@ fn layout_offsets_are_fixed() {
     assert_eq!(offset_of!(PlantState, ref_speed_horizon_mps), 96);
     assert_eq!(offset_of!(PlantState, hop.publish_ns), 272);
     assert_eq!(size_of::<AgentAction>(), 96);
-    assert_eq!(offset_of!(AgentAction, a_rl_mps2), 24);
+    assert_eq!(offset_of!(AgentAction, a_rl_cmd), 24);
     assert_eq!(size_of::<MpcPlan>(), 592);
     assert_eq!(offset_of!(MpcPlan, u_horizon), 40);
     assert_eq!(offset_of!(MpcPlan, speed_horizon_mps), 360);
@@ -536,6 +536,31 @@ fn layout_offsets_are_fixed() {
     assert_eq!(HORIZON_POINTS, 21);
 }
 
+#[test]
+fn documented_type_names_match_the_code() {
+    fn name<T: iceoryx2::prelude::ZeroCopySend>() -> &'static str {
+        // SAFETY: reads the type name the derive generated; no other requirement.
+        unsafe { T::type_name() }
+    }
+    let code = [
+        ("PlantState", name::<PlantState>()),
+        ("AgentAction", name::<AgentAction>()),
+        ("MpcPlan", name::<MpcPlan>()),
+        ("Command", name::<Command>()),
+        ("EpisodeControl", name::<EpisodeControl>()),
+        ("RunSummary", name::<RunSummary>()),
+    ];
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/messages.md"))
+        .expect("docs/messages.md");
+    for (message, type_name) in code {
+        let line = format!("### {message}\n\nType name `{type_name}`.");
+        assert!(
+            text.contains(&line),
+            "docs/messages.md must document {message} as `{type_name}`"
+        );
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Validation.
 
@@ -544,8 +569,8 @@ fn valid_action() -> AgentAction {
         seq: 3,
         episode_id: 1,
         sim_time_s: 0.15,
-        a_rl_mps2: -0.4,
-        lambda_mps3: 1.0,
+        a_rl_cmd: -0.4,
+        lambda_cmd_per_s: 1.0,
         compute_time_ns: 30_000,
         flags: AgentAction::FLAG_VALID,
         ..Default::default()
@@ -574,8 +599,8 @@ fn valid_command() -> Command {
         sim_time_s: 0.15,
         throttle_brake: -0.3,
         steer_rate_radps: 0.2,
-        a_mpc_mps2: 0.5,
-        a_rl_mps2: -0.4,
+        a_mpc_cmd: 0.5,
+        a_rl_cmd: -0.4,
         flags: Command::FLAG_SATURATED,
         ..Default::default()
     }
@@ -667,8 +692,8 @@ fn agent_action_validation() {
     let v = valid_action();
     rejects_non_finite_and_out_of_range!(v,
         sim_time_s => -0.1,
-        a_rl_mps2 => 1.0e3,
-        lambda_mps3 => -1.0e5,
+        a_rl_cmd => 1.0e3,
+        lambda_cmd_per_s => -1.0e5,
     );
     assert_rejects(v, "compute_time_ns", None, |m| m.compute_time_ns = u64::MAX);
     assert_rejects(v, "flags", None, |m| m.flags = 0x100);
@@ -708,8 +733,8 @@ fn command_validation() {
         sim_time_s => -1.0,
         throttle_brake => 1.5,
         steer_rate_radps => 11.0,
-        a_mpc_mps2 => 101.0,
-        a_rl_mps2 => -101.0,
+        a_mpc_cmd => 101.0,
+        a_rl_cmd => -101.0,
     );
     assert_rejects(v, "flags", None, |m| m.flags = 0x20);
     assert_rejects(v, "flags", None, |m| m.flags = Command::FLAG_AGENT_ABSENT);

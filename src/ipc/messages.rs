@@ -3,7 +3,7 @@
 //! Every payload is `#[repr(C)]`, built from `u64`/`f64`/`u32`/`u8` scalars and fixed-size
 //! arrays only, and laid out without implicit padding (explicit `reserved` words fill the gaps),
 //! so that a client in C, C++ or Python can mirror it byte for byte from `docs/messages.md`. The
-//! iceoryx2 type name (`ac3mpc/<Type>/v1`) is checked by iceoryx2 when a service is opened, so a
+//! iceoryx2 type name (`ac3mpc/<Type>/v<N>`) is checked by iceoryx2 when a service is opened, so a
 //! client with a different layout version is refused rather than misread.
 //!
 //! Every message carries `seq` and the `CLOCK_MONOTONIC` stamps of its own hop ([`Hop`]), and
@@ -27,7 +27,7 @@ pub const MPC_HORIZON: usize = 20;
 pub const HORIZON_POINTS: usize = MPC_HORIZON + 1;
 /// Components of the plant state vector: `[s_x_m, s_y_m, yaw_rad, steer_rad, speed_mps]`.
 pub const STATE_DIM: usize = 5;
-/// Components of the MPC input: `[a_mpc_mps2, steer_rate_radps]`.
+/// Components of the MPC input: `[a_mpc_cmd, steer_rate_radps]`.
 pub const INPUT_DIM: usize = 2;
 /// Bytes of a fixed scenario name, NUL padded; at most `SCENARIO_NAME_LEN - 1` are used so that
 /// the field is always NUL terminated for C clients.
@@ -49,7 +49,7 @@ pub const STATE_YAW: usize = 2;
 pub const STATE_STEER: usize = 3;
 /// Index of the `speed_mps` component of [`PlantState::state`].
 pub const STATE_SPEED: usize = 4;
-/// Index of the acceleration in an MPC input `[a, ω]`.
+/// Index of the acceleration command (a unit command) in an MPC input `[a, ω]`.
 pub const INPUT_ACCEL: usize = 0;
 /// Index of the steering rate in an MPC input `[a, ω]`.
 pub const INPUT_STEER_RATE: usize = 1;
@@ -68,8 +68,12 @@ pub mod limits {
     pub const SPEED_MAX_MPS: f64 = 100.0;
     /// |longitudinal acceleration| in m/s² (about 10 g).
     pub const ACCEL_MAX_MPS2: f64 = 100.0;
-    /// |rate of change of acceleration| in m/s³.
-    pub const JERK_MAX_MPS3: f64 = 1.0e4;
+    /// |unit command| (a_mpc, a_rl: a fraction of full throttle, +1, or full brake, −1). The
+    /// actuators take [−1, 1]; the bound is ten times that, so that it catches corrupted values
+    /// and never a solver's round-off at the actuation limit.
+    pub const UNIT_COMMAND_MAX: f64 = 10.0;
+    /// |rate of change of a unit command| in 1/s (λ).
+    pub const UNIT_COMMAND_RATE_MAX_PER_S: f64 = 1.0e4;
     /// Travelled distance in m.
     pub const DISTANCE_MAX_M: f64 = 1.0e7;
     /// Simulated time in s (about 115 days).
@@ -579,17 +583,19 @@ impl Message for PlantState {
 /// Agent → MPC: the compensation for step `seq`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/AgentAction/v2")]
+#[type_name("ac3mpc/AgentAction/v3")]
 pub struct AgentAction {
     /// Equal to the `PlantState::seq` the action was computed from.
     pub seq: u64,
     pub episode_id: u64,
     /// `sim_time_s` of that PlantState, s.
     pub sim_time_s: f64,
-    /// Acceleration compensation a_rl, m/s².
-    pub a_rl_mps2: f64,
-    /// λ: the bounded rate of change of a_rl over the horizon, m/s³.
-    pub lambda_mps3: f64,
+    /// Compensation a_rl, a unit command (fraction of full throttle / brake, ±0.33 for the
+    /// cooperative controllers; for AC the whole command in [−1, 1]). Not m/s²: the vehicle's
+    /// response to a unit command is the MPC model's `accel_gain` (m/s² per unit command).
+    pub a_rl_cmd: f64,
+    /// λ: the bounded rate of change of a_rl over the horizon, unit command per s.
+    pub lambda_cmd_per_s: f64,
     /// Observation → action compute time, ns.
     pub compute_time_ns: u64,
     /// `AgentAction::FLAG_*` bits.
@@ -624,8 +630,12 @@ impl Message for AgentAction {
             message: "AgentAction",
         };
         c.sim_time(self.sim_time_s)?;
-        c.symmetric("a_rl_mps2", self.a_rl_mps2, ACCEL_MAX_MPS2)?;
-        c.symmetric("lambda_mps3", self.lambda_mps3, JERK_MAX_MPS3)?;
+        c.symmetric("a_rl_cmd", self.a_rl_cmd, UNIT_COMMAND_MAX)?;
+        c.symmetric(
+            "lambda_cmd_per_s",
+            self.lambda_cmd_per_s,
+            UNIT_COMMAND_RATE_MAX_PER_S,
+        )?;
         c.int(
             "compute_time_ns",
             self.compute_time_ns,
@@ -649,15 +659,17 @@ impl Message for AgentAction {
 /// information: the applied u_mpc and the predicted inputs and speeds).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/MpcPlan/v1")]
+#[type_name("ac3mpc/MpcPlan/v2")]
 pub struct MpcPlan {
     /// Equal to the `PlantState::seq` the plan was solved from.
     pub seq: u64,
     pub episode_id: u64,
     pub sim_time_s: f64,
-    /// Applied MPC input `[a_mpc_mps2, steer_rate_radps]`.
+    /// Applied MPC input `[a_mpc_cmd, steer_rate_radps]`: a_mpc as a unit command in [−1, 1]
+    /// (not m/s²), the front wheel steering rate ω in rad/s.
     pub u_mpc: [f64; INPUT_DIM],
-    /// Predicted inputs û_mpc over the horizon, `[k][a_mpc_mps2, steer_rate_radps]`, k = 0..N-1.
+    /// Predicted inputs û_mpc over the horizon, `[k][a_mpc_cmd, steer_rate_radps]` (unit
+    /// command, rad/s), k = 0..N-1.
     pub u_horizon: [[f64; INPUT_DIM]; MPC_HORIZON],
     /// Predicted speeds over the horizon, m/s, k = 0..N.
     pub speed_horizon_mps: [f64; HORIZON_POINTS],
@@ -691,8 +703,8 @@ impl Message for MpcPlan {
             "u_mpc",
             Some(INPUT_ACCEL),
             self.u_mpc[INPUT_ACCEL],
-            -ACCEL_MAX_MPS2,
-            ACCEL_MAX_MPS2,
+            -UNIT_COMMAND_MAX,
+            UNIT_COMMAND_MAX,
         )?;
         c.range_at(
             "u_mpc",
@@ -706,8 +718,8 @@ impl Message for MpcPlan {
                 "u_horizon",
                 Some(k * INPUT_DIM + INPUT_ACCEL),
                 u[INPUT_ACCEL],
-                -ACCEL_MAX_MPS2,
-                ACCEL_MAX_MPS2,
+                -UNIT_COMMAND_MAX,
+                UNIT_COMMAND_MAX,
             )?;
             c.range_at(
                 "u_horizon",
@@ -740,7 +752,7 @@ impl Message for MpcPlan {
 /// MPC → plant: the actuator command for step `seq`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/Command/v2")]
+#[type_name("ac3mpc/Command/v3")]
 pub struct Command {
     /// Equal to the `PlantState::seq` the command answers.
     pub seq: u64,
@@ -750,10 +762,10 @@ pub struct Command {
     pub throttle_brake: f64,
     /// Front wheel steering rate, rad/s.
     pub steer_rate_radps: f64,
-    /// The MPC's acceleration a_mpc, m/s².
-    pub a_mpc_mps2: f64,
-    /// The agent's compensation a_rl that was applied (0 on agent fallback), m/s².
-    pub a_rl_mps2: f64,
+    /// The MPC's command a_mpc, a unit command in [−1, 1] (not m/s²).
+    pub a_mpc_cmd: f64,
+    /// The agent's compensation a_rl that was applied (0 on agent fallback), a unit command.
+    pub a_rl_cmd: f64,
     /// `Command::FLAG_*` bits.
     pub flags: u32,
     pub reserved: u32,
@@ -824,8 +836,8 @@ impl Message for Command {
             self.steer_rate_radps,
             STEER_RATE_MAX_RADPS,
         )?;
-        c.symmetric("a_mpc_mps2", self.a_mpc_mps2, ACCEL_MAX_MPS2)?;
-        c.symmetric("a_rl_mps2", self.a_rl_mps2, ACCEL_MAX_MPS2)?;
+        c.symmetric("a_mpc_cmd", self.a_mpc_cmd, UNIT_COMMAND_MAX)?;
+        c.symmetric("a_rl_cmd", self.a_rl_cmd, UNIT_COMMAND_MAX)?;
         c.flags("flags", self.flags, Self::FLAGS_KNOWN)?;
         if self.flags & Self::FLAG_AGENT_ABSENT != 0 && self.flags & Self::FLAG_AGENT_FALLBACK == 0
         {

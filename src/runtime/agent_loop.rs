@@ -381,7 +381,7 @@ impl AgentLoop {
                 if let Some((seq, previous)) = active.pending.take() {
                     match command {
                         Some(c) if c.episode_id == active.spec.episode_id && c.seq == seq => {
-                            stage.record(&previous, c.a_mpc_mps2, c.a_rl_mps2);
+                            stage.record(&previous, c.a_mpc_cmd, c.a_rl_cmd);
                         }
                         // Realtime: the command of the previous step was not seen; record it
                         // as an MPC-only step with no MPC command known.
@@ -413,8 +413,8 @@ impl AgentLoop {
             seq: state.seq,
             episode_id: state.episode_id,
             sim_time_s: state.sim_time_s,
-            a_rl_mps2: out.action,
-            lambda_mps3: out.lambda_per_s,
+            a_rl_cmd: out.action,
+            lambda_cmd_per_s: out.lambda_per_s,
             compute_time_ns: crate::ipc::elapsed_ns(received_ns, crate::ipc::monotonic_ns()),
             flags: AgentAction::FLAG_VALID,
             state_hop: state.hop,
@@ -433,8 +433,8 @@ fn applied_parts(c: &Command) -> CommandParts {
     CommandParts {
         throttle_brake: c.throttle_brake,
         steering_rate_radps: c.steer_rate_radps,
-        a_mpc: c.a_mpc_mps2,
-        a_rl: c.a_rl_mps2,
+        a_mpc: c.a_mpc_cmd,
+        a_rl: c.a_rl_cmd,
         saturated: c.flags & Command::FLAG_SATURATED != 0,
     }
 }

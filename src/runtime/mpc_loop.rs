@@ -322,7 +322,7 @@ impl<'a> MpcLoop<'a> {
                 AgentInput::Action(a) => {
                     action_hop = a.hop;
                     agent_state_hop = a.state_hop;
-                    (a.a_rl_mps2, a.lambda_mps3)
+                    (a.a_rl_cmd, a.lambda_cmd_per_s)
                 }
                 AgentInput::Missed => {
                     agent_fallback = true;
@@ -487,8 +487,8 @@ fn command_message(state: &PlantState, parts: &CommandParts, flags: u32) -> Comm
         sim_time_s: state.sim_time_s,
         throttle_brake: parts.throttle_brake,
         steer_rate_radps: parts.steering_rate_radps,
-        a_mpc_mps2: parts.a_mpc,
-        a_rl_mps2: parts.a_rl,
+        a_mpc_cmd: parts.a_mpc,
+        a_rl_cmd: parts.a_rl,
         flags,
         mpc_state_hop: state.hop,
         ..Default::default()
@@ -562,8 +562,8 @@ mod tests {
         let c = command_message(&state, &parts, Command::FLAG_SATURATED);
         assert_eq!((c.seq, c.episode_id), (4, 2));
         assert_eq!(c.throttle_brake, 1.0);
-        assert_eq!(c.a_mpc_mps2.to_bits(), parts.a_mpc.to_bits());
-        assert_eq!(c.a_rl_mps2.to_bits(), parts.a_rl.to_bits());
+        assert_eq!(c.a_mpc_cmd.to_bits(), parts.a_mpc.to_bits());
+        assert_eq!(c.a_rl_cmd.to_bits(), parts.a_rl.to_bits());
         assert_eq!(action_rl(ControllerKind::Mpc, 0.5), 0.0);
         assert_eq!(action_rl(ControllerKind::Ac2Mpc, 0.5), 0.0);
         assert_eq!(action_rl(ControllerKind::Ac3Mpc, 0.5), 0.5);

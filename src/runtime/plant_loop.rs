@@ -395,8 +395,8 @@ impl<'a> PlantRun<'a> {
                 CommandParts {
                     throttle_brake: c.throttle_brake,
                     steering_rate_radps: c.steer_rate_radps,
-                    a_mpc: c.a_mpc_mps2,
-                    a_rl: c.a_rl_mps2,
+                    a_mpc: c.a_mpc_cmd,
+                    a_rl: c.a_rl_cmd,
                     saturated: c.flags & Command::FLAG_SATURATED != 0,
                 }
             }
