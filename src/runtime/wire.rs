@@ -30,8 +30,8 @@ pub fn measurement(state: &PlantState) -> Measurement {
 /// The agent's input carried by an action message.
 pub fn agent_output(action: &AgentAction) -> AgentOutput {
     AgentOutput {
-        action: action.a_rl_mps2,
-        lambda_per_s: action.lambda_mps3,
+        action: action.a_rl_cmd,
+        lambda_per_s: action.lambda_cmd_per_s,
     }
 }
 
@@ -41,8 +41,8 @@ pub fn command_parts(c: &Command) -> CommandParts {
     CommandParts {
         throttle_brake: c.throttle_brake,
         steering_rate_radps: c.steer_rate_radps,
-        a_mpc: c.a_mpc_mps2,
-        a_rl: c.a_rl_mps2,
+        a_mpc: c.a_mpc_cmd,
+        a_rl: c.a_rl_cmd,
         saturated: c.flags & Command::FLAG_SATURATED != 0,
     }
 }
@@ -55,8 +55,8 @@ pub fn command_message(state: &PlantState, parts: &CommandParts, flags: u32) -> 
         sim_time_s: state.sim_time_s,
         throttle_brake: parts.throttle_brake,
         steer_rate_radps: parts.steering_rate_radps,
-        a_mpc_mps2: parts.a_mpc,
-        a_rl_mps2: parts.a_rl,
+        a_mpc_cmd: parts.a_mpc,
+        a_rl_cmd: parts.a_rl,
         flags,
         mpc_state_hop: state.hop,
         ..Default::default()
@@ -159,8 +159,8 @@ mod tests {
         let c = command_message(&state, &parts, Command::FLAG_SATURATED);
         assert_eq!((c.seq, c.episode_id), (4, 2));
         assert_eq!(c.throttle_brake, 1.0);
-        assert_eq!(c.a_mpc_mps2.to_bits(), parts.a_mpc.to_bits());
-        assert_eq!(c.a_rl_mps2.to_bits(), parts.a_rl.to_bits());
+        assert_eq!(c.a_mpc_cmd.to_bits(), parts.a_mpc.to_bits());
+        assert_eq!(c.a_rl_cmd.to_bits(), parts.a_rl.to_bits());
         assert_eq!(command_parts(&c), parts);
     }
 
