@@ -588,7 +588,7 @@ fn valid_plan() -> MpcPlan {
         speed_horizon_mps: [3.0; HORIZON_POINTS],
         solve_time_ns: 200_000,
         iterations: 8,
-        status: SolveStatus::Solved.to_wire(),
+        status: PlanStatus::Solved.to_wire(),
         ..Default::default()
     }
 }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use ac3mpc::plant::{
-    self, Plant, PlantCommand, PlantSettings, PlantState, VehicleParams, open_loop,
+    self, Plant, PlantCommand, PlantSettings, VehicleParams, VehicleState, open_loop,
     terrain::{TerrainCatalog, TerrainProfile, soils},
 };
 
@@ -150,7 +150,7 @@ fn braking_stops_the_vehicle_on_every_preset() {
     }
 }
 
-fn drive(p: &mut Plant, steps: usize) -> Vec<PlantState> {
+fn drive(p: &mut Plant, steps: usize) -> Vec<VehicleState> {
     (0..steps)
         .map(|i| {
             let t = i as f64 * 0.1;

@@ -28,11 +28,11 @@ pub struct Cli {
     pub config: Option<PathBuf>,
 
     #[command(subcommand)]
-    pub command: Command,
+    pub command: CliCommand,
 }
 
 #[derive(Debug, Subcommand)]
-pub enum Command {
+pub enum CliCommand {
     /// Wheel-soil quantities (sinkage, resistance, traction) for one wheel of the vehicle.
     Terrain(terrain::Args),
     /// Open-loop plant run with a constant command.
@@ -112,15 +112,15 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         config_dir: config::config_dir(cli.config.as_deref()),
     };
     match &cli.command {
-        Command::Terrain(args) => terrain::run(args, &ctx),
-        Command::Sim(args) => sim::run(args, &ctx),
-        Command::Calibrate(args) => calibrate::run(args, &ctx),
-        Command::Solve(args) => solve::run(args, &ctx),
-        Command::Train(args) => train::run(args, &ctx),
-        Command::Eval(args) => eval::run(args, &ctx),
-        Command::Run(args) => run::run(args, &ctx),
-        Command::Bench(args) => bench::run(args, &ctx),
-        Command::Soak(args) => soak::run(args, &ctx),
+        CliCommand::Terrain(args) => terrain::run(args, &ctx),
+        CliCommand::Sim(args) => sim::run(args, &ctx),
+        CliCommand::Calibrate(args) => calibrate::run(args, &ctx),
+        CliCommand::Solve(args) => solve::run(args, &ctx),
+        CliCommand::Train(args) => train::run(args, &ctx),
+        CliCommand::Eval(args) => eval::run(args, &ctx),
+        CliCommand::Run(args) => run::run(args, &ctx),
+        CliCommand::Bench(args) => bench::run(args, &ctx),
+        CliCommand::Soak(args) => soak::run(args, &ctx),
     }
 }
 

@@ -151,7 +151,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     Ok(())
 }
 
-fn push_row(out: &mut String, s: &plant::PlantState) {
+fn push_row(out: &mut String, s: &plant::VehicleState) {
     let _ = writeln!(
         out,
         "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",

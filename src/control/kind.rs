@@ -4,16 +4,21 @@ use std::fmt;
 use std::str::FromStr;
 
 /// The paper's controllers. All four are the same loop with parts switched on or off.
+///
+/// The discriminants are the wire values (`EpisodeControl::controller`,
+/// `RunSummary::controller`): one enum for the controller and the messages, as in
+/// docs/messages.md. A new controller is a new value and a layout version bump.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u32)]
 pub enum ControllerKind {
     /// Vanilla MPC on the kinematic bicycle (a_rl = 0, λ = 0).
-    Mpc,
+    Mpc = 0,
     /// PPO alone: the agent's action is the whole throttle/brake command (reward r1, eq. 1).
-    Ac,
+    Ac = 1,
     /// Vanilla MPC + PPO compensation the MPC does not know about (reward r2, eq. 2).
-    Ac2Mpc,
+    Ac2Mpc = 2,
     /// Augmented MPC that models a_rl and λ + cooperative PPO (reward r3, eq. 5).
-    Ac3Mpc,
+    Ac3Mpc = 3,
 }
 
 impl ControllerKind {
@@ -21,6 +26,11 @@ impl ControllerKind {
     pub const ALL: [ControllerKind; 4] = [Self::Mpc, Self::Ac, Self::Ac2Mpc, Self::Ac3Mpc];
     /// The three that learn.
     pub const LEARNT: [ControllerKind; 3] = [Self::Ac, Self::Ac2Mpc, Self::Ac3Mpc];
+
+    /// The wire value.
+    pub const fn to_wire(self) -> u32 {
+        self as u32
+    }
 
     /// Lowercase name used on the command line, in files and in JSON.
     pub const fn name(self) -> &'static str {
@@ -55,6 +65,18 @@ impl ControllerKind {
     /// Whether the MPC models the agent's compensation (the augmented OCP).
     pub const fn cooperative(self) -> bool {
         matches!(self, Self::Ac3Mpc)
+    }
+}
+
+impl TryFrom<u32> for ControllerKind {
+    type Error = u32;
+
+    /// The controller of a wire value; the value itself when it names none.
+    fn try_from(value: u32) -> Result<Self, u32> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.to_wire() == value)
+            .ok_or(value)
     }
 }
 
@@ -94,6 +116,15 @@ mod tests {
             e,
             "unknown controller `ac4`; known: mpc, ac, ac2mpc, ac3mpc"
         );
+    }
+
+    #[test]
+    fn wire_values_round_trip() {
+        for k in ControllerKind::ALL {
+            assert_eq!(ControllerKind::try_from(k.to_wire()), Ok(k));
+        }
+        assert_eq!(ControllerKind::Ac3Mpc.to_wire(), 3);
+        assert_eq!(ControllerKind::try_from(4), Err(4));
     }
 
     #[test]

@@ -12,7 +12,7 @@ use crate::eval::scenario::{Scenario, ScenarioCatalog};
 use crate::mpc::MpcSettings;
 use crate::plant::config::{PlantConfig, load_plant, load_vehicle};
 use crate::plant::terrain::{TerrainCatalog, TerrainProfile};
-use crate::plant::{Plant, PlantCommand, PlantSettings, PlantState, VehicleParams};
+use crate::plant::{Plant, PlantCommand, PlantSettings, VehicleParams, VehicleState};
 use crate::reference::SpeedProfile;
 
 /// The loaded config directory.
@@ -154,7 +154,7 @@ impl Episode {
     }
 
     /// The plant's current state.
-    pub fn state(&self) -> &PlantState {
+    pub fn state(&self) -> &VehicleState {
         self.plant.state()
     }
 
@@ -176,7 +176,7 @@ impl Episode {
     }
 
     /// Applies `command` for one control period.
-    pub fn step(&mut self, command: &CommandParts) -> &PlantState {
+    pub fn step(&mut self, command: &CommandParts) -> &VehicleState {
         let cmd = PlantCommand {
             throttle_brake: command.throttle_brake,
             steering_rate_radps: command.steering_rate_radps,
@@ -199,7 +199,7 @@ impl Episode {
 
 /// The controllers' measurement of a plant state against a profile (shared with the services,
 /// which only have the state message).
-pub fn measurement(state: &PlantState, profile: &SpeedProfile) -> Measurement {
+pub fn measurement(state: &VehicleState, profile: &SpeedProfile) -> Measurement {
     Measurement {
         speed_mps: state.measured_speed_mps,
         ref_speed_mps: profile.speed_at(state.distance_m),
@@ -208,7 +208,7 @@ pub fn measurement(state: &PlantState, profile: &SpeedProfile) -> Measurement {
 }
 
 /// The MPC's measured state of a plant state.
-pub fn measured_state(state: &PlantState) -> MeasuredState {
+pub fn measured_state(state: &VehicleState) -> MeasuredState {
     [
         state.x_m,
         state.y_m,

@@ -36,7 +36,7 @@ impl TrajectoryHash {
     /// so equal hashes mean equal trajectories.
     pub fn push_step(
         &mut self,
-        state: &crate::plant::PlantState,
+        state: &crate::plant::VehicleState,
         command: &crate::control::CommandParts,
     ) {
         self.push_all(&[

@@ -20,6 +20,9 @@ use std::fmt;
 use iceoryx2::prelude::ZeroCopySend;
 
 use super::names::Topic;
+/// The controller of an episode: its wire value is the discriminant (one enum for the
+/// controller and the messages).
+pub use crate::control::ControllerKind;
 
 /// MPC prediction horizon N (control intervals).
 pub const MPC_HORIZON: usize = 20;
@@ -386,36 +389,52 @@ wire_enum!(
 );
 
 wire_enum!(
-    /// Which of the four controllers runs the loop (all share the same step code).
-    ControllerKind {
-        /// Vanilla MPC (no compensation).
-        Mpc = 0,
-        /// AC: pure PPO actor-critic.
-        Ac = 1,
-        /// AC²MPC: compensation unaware of the MPC.
-        Ac2Mpc = 2,
-        /// AC³MPC: cooperative compensation (the paper's controller).
-        Ac3Mpc = 3,
+    /// `MpcPlan::status`: where the plan of this step came from. One value per outcome of the
+    /// solver (`mpc::SolveStatus`, QP failures included) plus the service's own over-budget
+    /// hold, so the mapping is one to one (`runtime::wire::plan_status`). Values 0–5 keep
+    /// their earlier meaning; "(previous)" marks the plans that are the shifted previous plan.
+    PlanStatus {
+        /// Converged within tolerance.
+        Solved = 0,
+        /// Converged to a reduced tolerance (RTI at its QP iteration cap, or clarabel's
+        /// AlmostSolved).
+        SolvedInaccurate = 1,
+        /// SQP stopped at its iteration cap; the last iterate is used.
+        MaxIterations = 2,
+        /// The QP was primal infeasible (previous).
+        Infeasible = 3,
+        /// The solve ran over the MPC budget: the last plan held one more step (previous).
+        ShiftedPrevious = 4,
+        /// The QP solver failed numerically (previous).
+        NumericalError = 5,
+        /// SQP ran out of its wall-clock budget after an iterate; that iterate is used.
+        TimeBudgetExceeded = 6,
+        /// The QP was dual infeasible (previous).
+        DualInfeasible = 7,
+        /// The QP hit its iteration cap without the reduced tolerance (previous).
+        QpMaxIterations = 8,
+        /// The QP ran out of time (previous).
+        QpMaxTime = 9,
+        /// The QP solution was not finite (previous).
+        QpNonFinite = 10,
+        /// The QP's data update was rejected (previous).
+        QpDataUpdate = 11,
+        /// Non-finite state, λ or reference (previous).
+        InvalidInput = 12,
+        /// No solve has run (previous).
+        Unsolved = 13,
     }
 );
 
-wire_enum!(
-    /// `MpcPlan::status`: how the plan of this step was obtained.
-    SolveStatus {
-        /// Converged within tolerance.
-        Solved = 0,
-        /// Converged to a reduced tolerance.
-        SolvedInaccurate = 1,
-        /// Stopped at the iteration limit; the iterate is used.
-        MaxIterations = 2,
-        /// The OCP was infeasible; the plan is the shifted previous plan.
-        Infeasible = 3,
-        /// The solve missed its budget; the plan is the shifted previous plan.
-        ShiftedPrevious = 4,
-        /// A numerical failure; the plan is the shifted previous plan.
-        NumericalError = 5,
+impl PlanStatus {
+    /// Whether the plan is the shifted previous plan rather than this step's solution.
+    pub const fn is_fallback(self) -> bool {
+        !matches!(
+            self,
+            Self::Solved | Self::SolvedInaccurate | Self::MaxIterations | Self::TimeBudgetExceeded
+        )
     }
-);
+}
 
 wire_enum!(
     /// `RunSummary::status`: how the episode ended.
@@ -677,7 +696,7 @@ pub struct MpcPlan {
     pub solve_time_ns: u64,
     /// Solver iterations.
     pub iterations: u32,
-    /// A [`SolveStatus`] wire value.
+    /// A [`PlanStatus`] wire value.
     pub status: u32,
     /// The PlantState hop as seen by the MPC.
     pub state_hop: Hop,
@@ -688,8 +707,8 @@ pub struct MpcPlan {
 
 impl MpcPlan {
     /// The decoded status.
-    pub fn solve_status(&self) -> Result<SolveStatus, u32> {
-        SolveStatus::try_from(self.status)
+    pub fn plan_status(&self) -> Result<PlanStatus, u32> {
+        PlanStatus::try_from(self.status)
     }
 }
 
@@ -742,7 +761,7 @@ impl Message for MpcPlan {
             0,
             u64::from(ITERATIONS_MAX),
         )?;
-        c.enumeration::<SolveStatus>("status", self.status)?;
+        c.enumeration::<PlanStatus>("status", self.status)?;
         c.hop("state_hop", &self.state_hop)?;
         c.hop("action_hop", &self.action_hop)?;
         c.hop("hop", &self.hop)
@@ -1055,7 +1074,7 @@ mod tests {
 
     #[test]
     fn wire_enums_round_trip() {
-        for &c in ControllerKind::ALL {
+        for c in ControllerKind::ALL {
             assert_eq!(ControllerKind::try_from(c.to_wire()), Ok(c));
         }
         assert_eq!(EpisodeCommand::try_from(0), Err(0));

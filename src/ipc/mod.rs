@@ -49,7 +49,7 @@ pub use error::{IpcError, TransferFailure};
 pub use messages::{
     AgentAction, Command, ControllerKind, EpisodeCommand, EpisodeControl, Field, HORIZON_POINTS,
     Hop, INPUT_DIM, MPC_HORIZON, Message, MessageError, MpcPlan, PERCENTILE_COUNT, PERCENTILES,
-    PlantState, RunStatus, RunSummary, SCENARIO_NAME_LEN, STAGE_COUNT, STATE_DIM, SolveStatus,
+    PlanStatus, PlantState, RunStatus, RunSummary, SCENARIO_NAME_LEN, STAGE_COUNT, STATE_DIM,
     Stage,
 };
 pub use names::{InstanceName, NameError, Topic, TopicNames};

@@ -34,6 +34,8 @@ pub mod vehicle_params;
 
 pub use vehicle_params::{GRAVITY_MPS2, VehicleParams};
 
+use glam::DVec2;
+
 use crate::config::{Check, Validate};
 use actuator::FirstOrderLag;
 use dynamics::{axle_loads_n, faded_resistance, regularised_slip, wheel_step};
@@ -86,9 +88,10 @@ pub struct PlantCommand {
     pub steering_rate_radps: f64,
 }
 
-/// The plant's state after a control step. Plain data, SI units.
+/// The simulated vehicle's state after a control step (what the plant service publishes as the
+/// `ipc::PlantState` message). Plain data, SI units.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct PlantState {
+pub struct VehicleState {
     /// Simulated time [s].
     pub time_s: f64,
     /// Position of the centre of gravity [m].
@@ -169,7 +172,7 @@ pub struct Plant {
     /// Sine of the chassis pitch in the last physics step.
     sin_pitch: f64,
     kin: KinematicsCache,
-    state: PlantState,
+    state: VehicleState,
 }
 
 /// Trigonometry of the last steering angle and heading, recomputed only when they change.
@@ -180,8 +183,9 @@ struct KinematicsCache {
     beta: f64,
     sin_beta: f64,
     heading_rad: f64,
-    sin_heading: f64,
-    cos_heading: f64,
+    /// Unit vector of the velocity's direction, heading = yaw + β (world frame, x east,
+    /// y north): the planar position integrates `v · heading_dir`.
+    heading_dir: DVec2,
 }
 
 impl KinematicsCache {
@@ -192,8 +196,7 @@ impl KinematicsCache {
         beta: 0.0,
         sin_beta: 0.0,
         heading_rad: f64::NAN,
-        sin_heading: 0.0,
-        cos_heading: 1.0,
+        heading_dir: DVec2::X,
     };
 }
 
@@ -259,7 +262,7 @@ impl Plant {
             steps: 0,
             sin_pitch: 0.0,
             kin: KinematicsCache::EMPTY,
-            state: PlantState::default(),
+            state: VehicleState::default(),
         };
         plant.reset(settings.seed);
         Ok(plant)
@@ -287,18 +290,18 @@ impl Plant {
         self.actuator.reset(0.0);
         self.sensor.reseed(seed);
         let measured = self.sensor.measure(v);
-        self.state = PlantState {
+        self.state = VehicleState {
             speed_mps: v,
             measured_speed_mps: measured,
             engine_rpm: self.gearbox.engine_rpm(self.omega),
             gear: (self.gearbox.gear() + 1) as f64,
             wheel_radps: self.omega,
-            ..PlantState::default()
+            ..VehicleState::default()
         };
     }
 
     /// The state after the last step.
-    pub fn state(&self) -> &PlantState {
+    pub fn state(&self) -> &VehicleState {
         &self.state
     }
 
@@ -325,7 +328,7 @@ impl Plant {
 
     /// Holds `cmd` for one control period (n physics sub-steps) and returns the new state.
     /// No allocation, no I/O; the loop is bounded by [`MAX_SUBSTEPS`].
-    pub fn step(&mut self, cmd: &PlantCommand, control_period_s: f64) -> &PlantState {
+    pub fn step(&mut self, cmd: &PlantCommand, control_period_s: f64) -> &VehicleState {
         let n = self.substeps(control_period_s);
         let u_target = if cmd.throttle_brake.is_finite() {
             cmd.throttle_brake.clamp(-1.0, 1.0)
@@ -445,10 +448,12 @@ impl Plant {
         let heading = s.yaw_rad + k.beta;
         if heading.to_bits() != k.heading_rad.to_bits() {
             k.heading_rad = heading;
-            (k.sin_heading, k.cos_heading) = heading.sin_cos();
+            let (sin, cos) = heading.sin_cos();
+            k.heading_dir = DVec2::new(cos, sin);
         }
-        s.x_m += v_new * k.cos_heading * dt;
-        s.y_m += v_new * k.sin_heading * dt;
+        // Component-wise (v·cos)·dt, the same rounding as the scalar update it replaced.
+        let position = DVec2::new(s.x_m, s.y_m) + k.heading_dir * v_new * dt;
+        (s.x_m, s.y_m) = (position.x, position.y);
         if g.cog_to_rear_m > 0.0 {
             s.yaw_rad += v_new * k.sin_beta / g.cog_to_rear_m * dt;
         } else {

@@ -2,7 +2,7 @@
 
 use serde::Serialize;
 
-use super::{Plant, PlantCommand, PlantState};
+use super::{Plant, PlantCommand, VehicleState};
 
 /// Summary of one open-loop run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -31,7 +31,7 @@ pub fn run(
     cmd: PlantCommand,
     control_period_s: f64,
     duration_s: f64,
-    mut on_step: impl FnMut(&PlantState),
+    mut on_step: impl FnMut(&VehicleState),
 ) -> OpenLoopSummary {
     let steps = ((duration_s / control_period_s).round() as usize).max(1);
     let start = *plant.state();

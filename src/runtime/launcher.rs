@@ -23,7 +23,7 @@ use crate::episode::Setup;
 use crate::ipc::{EpisodeCommand, EpisodeControl, Publisher, RunSummary, WaitSettings};
 
 use super::error::RuntimeError;
-use super::service::{ServiceOptions, controller_to_wire};
+use super::service::ServiceOptions;
 use super::settings::LoopMode;
 
 /// The three service binaries, in start order.
@@ -276,7 +276,7 @@ impl<'a> Session<'a> {
         seed: u64,
     ) -> Result<EpisodeControl, RuntimeError> {
         self.seq += 1;
-        let controller = controller_to_wire(self.spec.controller);
+        let controller = self.spec.controller;
         EpisodeControl::new(
             self.seq,
             self.episode_id,

@@ -37,8 +37,8 @@ use crate::ipc::{
 use super::error::RuntimeError;
 use super::latency::{MissWindows, StageHistograms, episode_file_name, miss_file_name};
 use super::service::{
-    ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, controller_to_wire, drain_control,
-    interruptible, scenario_for, wait_matching,
+    ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, interruptible,
+    scenario_for, wait_matching,
 };
 use super::settings::LoopMode;
 use super::signal::{stop_flag, stop_requested};
@@ -221,6 +221,16 @@ struct PlantRun<'a> {
     upstream_carried: InputFaults,
 }
 
+/// What the plant does with a state no command answered.
+enum Silence {
+    /// Apply these parts (the brake of a lost controller, or the zero-order hold).
+    Apply(CommandParts),
+    /// A stop was requested: brake to standstill and end the episode.
+    Stopped,
+    /// The controller is lost: hold the brake until one answers.
+    ControllerLost,
+}
+
 impl<'a> PlantRun<'a> {
     fn new(setup: &Setup, opts: &'a ServiceOptions, spec: EpisodeSpec, episode: Episode) -> Self {
         Self {
@@ -294,142 +304,28 @@ impl<'a> PlantRun<'a> {
         tick: Option<Instant>,
     ) -> Result<StepOutcome, RuntimeError> {
         systemd::watchdog().keep_alive();
-        let mut stopped = stop_requested(stop);
-        drain_control(&ports.control, |e| {
-            if matches!(e, ControlEvent::Stop { episode_id } if episode_id == self.spec.episode_id)
-            {
-                stopped = true;
-            }
-            Ok(())
-        })?;
-        if stopped {
-            self.brake_to_standstill();
-            self.publish_state(
-                ports,
-                PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP,
-            )?;
-            return Ok(StepOutcome::Done(RunStatus::Stopped));
+        if let Some(status) = self.end_before_step(ports, stop)? {
+            return Ok(StepOutcome::Done(status));
         }
-        if let Some(end) = self.episode.end() {
-            if self.awaiting_controller {
-                // The time limit came while the brake was held: no controller returned.
-                self.publish_state(
-                    ports,
-                    PlantState::FLAG_TERMINAL
-                        | PlantState::FLAG_SAFE_STOP
-                        | PlantState::FLAG_AWAITING_CONTROLLER,
-                )?;
-                return Ok(StepOutcome::Done(RunStatus::SafeStop));
-            }
-            let flags = match end {
-                EpisodeEnd::Finished => PlantState::FLAG_TERMINAL,
-                EpisodeEnd::TimedOut => PlantState::FLAG_TERMINAL | PlantState::FLAG_TRUNCATED,
-            };
-            self.publish_state(ports, flags)?;
-            return Ok(StepOutcome::Done(RunStatus::Completed));
-        }
-        let mut flags = 0;
-        if self.seq == 0 {
-            flags |= PlantState::FLAG_RESET;
-        }
-        if self.held_last_step {
-            flags |= PlantState::FLAG_COMMAND_HELD;
-        }
-        if self.awaiting_controller {
-            flags |= PlantState::FLAG_AWAITING_CONTROLLER;
-        }
-        self.publish_state(ports, flags)?;
-        let fallback_policy = self.opts.settings.fallback;
-        let deadline = match tick {
-            Some(t) => t + self.opts.settings.budgets.e2e(),
-            // Holding the brake for a lost controller: one control period per state.
-            None if self.awaiting_controller => {
-                Instant::now()
-                    + self
-                        .opts
-                        .settings
-                        .tick_period(self.episode.control_period_s)
-            }
-            None => Instant::now() + fallback_policy.lockstep_timeout(),
-        };
-        let command = self.wait_command(ports, deadline, stop)?;
-        let parts = match command {
-            Some(c) => {
-                self.latency.record_command(&c);
-                self.held_last_step = false;
-                self.consecutive_held = 0;
-                self.late_heard = false;
-                if self.awaiting_controller {
-                    // A controller answered: the hold is released and it has control again.
-                    self.awaiting_controller = false;
-                    self.consecutive_misses = 0;
+        self.publish_state(ports, self.state_flags())?;
+        let deadline = self.command_deadline(tick);
+        let parts = match self.wait_command(ports, deadline, stop)? {
+            Some(c) => self.on_command(&c, tick),
+            None => match self.on_silence(tick, stop) {
+                Silence::Apply(parts) => parts,
+                Silence::Stopped => {
+                    self.brake_to_standstill();
+                    self.publish_state(
+                        ports,
+                        PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP,
+                    )?;
+                    return Ok(StepOutcome::Done(RunStatus::Stopped));
                 }
-                self.upstream =
-                    InputFaults::from_wire(c.upstream_rejected, c.upstream_sequence_errors);
-                let late = tick.is_some()
-                    && c.stage_latency_ns(ipc::Stage::EndToEnd)
-                        > self.opts.settings.budgets.e2e_us * 1000;
-                let agent_fallback = c.flags & Command::FLAG_AGENT_FALLBACK != 0;
-                let agent_absent = c.flags & Command::FLAG_AGENT_ABSENT != 0;
-                let mpc_fallback = c.flags & Command::FLAG_MPC_FALLBACK != 0;
-                if agent_fallback {
-                    self.agent_fallbacks += 1;
-                }
-                if mpc_fallback {
-                    self.mpc_fallbacks += 1;
-                }
-                if late {
-                    self.count_miss(tick);
-                }
-                // MPC-only steps for an absent agent are the MPC's decision, not misses (the
-                // MPC itself counts them as misses for AC, which has no MPC, and then sends
-                // SAFE_STOP).
-                if late || mpc_fallback || (agent_fallback && !agent_absent) {
-                    self.consecutive_misses += 1;
-                } else {
-                    self.consecutive_misses = 0;
-                }
-                if c.flags & Command::FLAG_SAFE_STOP != 0 {
-                    self.safe_stop = true;
-                }
-                super::wire::command_parts(&c)
-            }
-            None if stop_requested(stop) || self.stop_received => {
-                self.brake_to_standstill();
-                self.publish_state(
-                    ports,
-                    PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP,
-                )?;
-                return Ok(StepOutcome::Done(RunStatus::Stopped));
-            }
-            None if self.awaiting_controller => {
-                // Still no controller: the brake stays on.
-                self.count_miss(tick);
-                self.held_last_step = true;
-                SAFE_STOP_PARTS
-            }
-            None => {
-                // A controller that answers late is there: its misses lead to a safe stop
-                // (below), not to the brake hold of a lost controller.
-                if std::mem::take(&mut self.late_heard) {
-                    self.consecutive_held = 0;
-                }
-                self.consecutive_held += 1;
-                self.held_last_step = true;
-                // lockstep: the MPC is silent past the liveness timeout; realtime: N ticks
-                // in a row without any command. Either way the controller is lost (counted
-                // as a safe stop, not as a deadline miss: this state is not stepped).
-                if tick.is_none()
-                    || self.consecutive_held >= fallback_policy.consecutive_misses_to_safe_stop
-                {
+                Silence::ControllerLost => {
                     self.controller_lost();
                     return Ok(StepOutcome::Continue);
                 }
-                // Zero-order hold: the previous command stays on the actuators.
-                self.count_miss(tick);
-                self.consecutive_misses += 1;
-                self.last_parts
-            }
+            },
         };
         if self.consecutive_misses >= self.opts.settings.fallback.consecutive_misses_to_safe_stop {
             self.safe_stop = true;
@@ -448,6 +344,148 @@ impl<'a> PlantRun<'a> {
         }
         self.apply(&parts);
         Ok(StepOutcome::Continue)
+    }
+
+    /// Ends the episode before stepping when a Stop arrived or the episode is over: publishes
+    /// the terminal state and returns how the run ended.
+    fn end_before_step(
+        &mut self,
+        ports: &PlantPorts,
+        stop: &AtomicBool,
+    ) -> Result<Option<RunStatus>, RuntimeError> {
+        let mut stopped = stop_requested(stop);
+        drain_control(&ports.control, |e| {
+            if matches!(e, ControlEvent::Stop { episode_id } if episode_id == self.spec.episode_id)
+            {
+                stopped = true;
+            }
+            Ok(())
+        })?;
+        if stopped {
+            self.brake_to_standstill();
+            self.publish_state(
+                ports,
+                PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP,
+            )?;
+            return Ok(Some(RunStatus::Stopped));
+        }
+        let Some(end) = self.episode.end() else {
+            return Ok(None);
+        };
+        if self.awaiting_controller {
+            // The time limit came while the brake was held: no controller returned.
+            self.publish_state(
+                ports,
+                PlantState::FLAG_TERMINAL
+                    | PlantState::FLAG_SAFE_STOP
+                    | PlantState::FLAG_AWAITING_CONTROLLER,
+            )?;
+            return Ok(Some(RunStatus::SafeStop));
+        }
+        let flags = match end {
+            EpisodeEnd::Finished => PlantState::FLAG_TERMINAL,
+            EpisodeEnd::TimedOut => PlantState::FLAG_TERMINAL | PlantState::FLAG_TRUNCATED,
+        };
+        self.publish_state(ports, flags)?;
+        Ok(Some(RunStatus::Completed))
+    }
+
+    /// The flags of the state about to be published.
+    fn state_flags(&self) -> u32 {
+        let mut flags = 0;
+        if self.seq == 0 {
+            flags |= PlantState::FLAG_RESET;
+        }
+        if self.held_last_step {
+            flags |= PlantState::FLAG_COMMAND_HELD;
+        }
+        if self.awaiting_controller {
+            flags |= PlantState::FLAG_AWAITING_CONTROLLER;
+        }
+        flags
+    }
+
+    /// Until when the plant waits for this state's command.
+    fn command_deadline(&self, tick: Option<Instant>) -> Instant {
+        match tick {
+            Some(t) => t + self.opts.settings.budgets.e2e(),
+            // Holding the brake for a lost controller: one control period per state.
+            None if self.awaiting_controller => {
+                Instant::now()
+                    + self
+                        .opts
+                        .settings
+                        .tick_period(self.episode.control_period_s)
+            }
+            None => Instant::now() + self.opts.settings.fallback.lockstep_timeout(),
+        }
+    }
+
+    /// A command of this state arrived: count its latency and fallbacks, return its parts.
+    fn on_command(&mut self, c: &Command, tick: Option<Instant>) -> CommandParts {
+        self.latency.record_command(c);
+        self.held_last_step = false;
+        self.consecutive_held = 0;
+        self.late_heard = false;
+        if self.awaiting_controller {
+            // A controller answered: the hold is released and it has control again.
+            self.awaiting_controller = false;
+            self.consecutive_misses = 0;
+        }
+        self.upstream = InputFaults::from_wire(c.upstream_rejected, c.upstream_sequence_errors);
+        let late = tick.is_some()
+            && c.stage_latency_ns(ipc::Stage::EndToEnd) > self.opts.settings.budgets.e2e_us * 1000;
+        let agent_fallback = c.flags & Command::FLAG_AGENT_FALLBACK != 0;
+        let agent_absent = c.flags & Command::FLAG_AGENT_ABSENT != 0;
+        let mpc_fallback = c.flags & Command::FLAG_MPC_FALLBACK != 0;
+        self.agent_fallbacks += u64::from(agent_fallback);
+        self.mpc_fallbacks += u64::from(mpc_fallback);
+        if late {
+            self.count_miss(tick);
+        }
+        // MPC-only steps for an absent agent are the MPC's decision, not misses (the MPC itself
+        // counts them as misses for AC, which has no MPC, and then sends SAFE_STOP).
+        if late || mpc_fallback || (agent_fallback && !agent_absent) {
+            self.consecutive_misses += 1;
+        } else {
+            self.consecutive_misses = 0;
+        }
+        if c.flags & Command::FLAG_SAFE_STOP != 0 {
+            self.safe_stop = true;
+        }
+        super::wire::command_parts(c)
+    }
+
+    /// No command of this state by the deadline: what the plant does instead.
+    fn on_silence(&mut self, tick: Option<Instant>, stop: &AtomicBool) -> Silence {
+        if stop_requested(stop) || self.stop_received {
+            return Silence::Stopped;
+        }
+        if self.awaiting_controller {
+            // Still no controller: the brake stays on.
+            self.count_miss(tick);
+            self.held_last_step = true;
+            return Silence::Apply(SAFE_STOP_PARTS);
+        }
+        // A controller that answers late is there: its misses lead to a safe stop (below), not
+        // to the brake hold of a lost controller.
+        if std::mem::take(&mut self.late_heard) {
+            self.consecutive_held = 0;
+        }
+        self.consecutive_held += 1;
+        self.held_last_step = true;
+        // lockstep: the MPC is silent past the liveness timeout; realtime: N ticks in a row
+        // without any command. Either way the controller is lost (counted as a safe stop, not
+        // as a deadline miss: this state is not stepped).
+        if tick.is_none()
+            || self.consecutive_held >= self.opts.settings.fallback.consecutive_misses_to_safe_stop
+        {
+            return Silence::ControllerLost;
+        }
+        // Zero-order hold: the previous command stays on the actuators.
+        self.count_miss(tick);
+        self.consecutive_misses += 1;
+        Silence::Apply(self.last_parts)
     }
 
     /// Counts a deadline miss and, in realtime, keeps its span (tick → now, CLOCK_MONOTONIC).
@@ -590,7 +628,7 @@ impl<'a> PlantRun<'a> {
             rejected_messages: faults.rejected,
             sequence_errors: faults.sequence_errors,
             trajectory_hash: self.hash.value(),
-            controller: controller_to_wire(self.spec.controller).to_wire(),
+            controller: self.spec.controller.to_wire(),
             status: status.to_wire(),
             scenario: scenario_name_bytes(&self.spec.scenario).unwrap_or_default(),
             ..Default::default()

@@ -117,8 +117,6 @@ impl ServiceOptions {
     }
 }
 
-pub use super::wire::{controller_from_wire, controller_to_wire};
-
 /// One episode as configured by a Reset.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeSpec {
@@ -142,7 +140,7 @@ pub fn decode_control(msg: &EpisodeControl) -> Option<ControlEvent> {
     Some(match command {
         EpisodeCommand::Reset => ControlEvent::Reset(EpisodeSpec {
             episode_id: msg.episode_id,
-            controller: controller_from_wire(msg.controller_kind().ok()?),
+            controller: msg.controller_kind().ok()?,
             seed: msg.seed,
             scenario: msg.scenario_name().ok()?.to_string(),
         }),
@@ -301,9 +299,6 @@ mod tests {
         let mut bad = msg;
         bad.command = 0;
         assert_eq!(decode_control(&bad), None);
-        for kind in control::ControllerKind::ALL {
-            assert_eq!(controller_from_wire(controller_to_wire(kind)), kind);
-        }
     }
 
     #[test]

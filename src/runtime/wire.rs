@@ -2,12 +2,12 @@
 //! `plant`) in one place, so that the services and the in-process loop read and write the same
 //! numbers and a layout change is made once.
 
+use crate::control::AgentOutput;
 use crate::control::command::CommandParts;
 use crate::control::mpc_stage::MeasuredState;
 use crate::control::observation::Measurement;
 use crate::control::step::{Decision, PlanSource};
-use crate::control::{self, AgentOutput};
-use crate::ipc::{self, AgentAction, Command, PlantState};
+use crate::ipc::{AgentAction, Command, PlanStatus, PlantState};
 use crate::mpc::{QpFailure, SolveStatus};
 
 /// The MPC's measured state of a state message: position, yaw and steering angle with the
@@ -76,42 +76,29 @@ pub fn decision_flags(decision: &Decision) -> u32 {
     flags
 }
 
-/// The wire status of where a plan came from.
-pub fn plan_status(source: PlanSource) -> ipc::SolveStatus {
-    use crate::ipc::SolveStatus as W;
-    match source {
-        PlanSource::HeldOverBudget => W::ShiftedPrevious,
-        PlanSource::Solved(status) => match status {
-            SolveStatus::Solved => W::Solved,
-            SolveStatus::SolvedInaccurate => W::SolvedInaccurate,
-            SolveStatus::MaxSqpIterations | SolveStatus::TimeBudgetExceeded => W::MaxIterations,
-            SolveStatus::QpFailed(QpFailure::PrimalInfeasible | QpFailure::DualInfeasible) => {
-                W::Infeasible
-            }
-            SolveStatus::Unsolved | SolveStatus::QpFailed(_) | SolveStatus::InvalidInput => {
-                W::NumericalError
-            }
+/// The wire status of where a plan came from: one value per solver outcome, plus the
+/// over-budget hold.
+pub fn plan_status(source: PlanSource) -> PlanStatus {
+    use PlanStatus as W;
+    let PlanSource::Solved(status) = source else {
+        return W::ShiftedPrevious;
+    };
+    match status {
+        SolveStatus::Solved => W::Solved,
+        SolveStatus::SolvedInaccurate => W::SolvedInaccurate,
+        SolveStatus::MaxSqpIterations => W::MaxIterations,
+        SolveStatus::TimeBudgetExceeded => W::TimeBudgetExceeded,
+        SolveStatus::QpFailed(failure) => match failure {
+            QpFailure::PrimalInfeasible => W::Infeasible,
+            QpFailure::DualInfeasible => W::DualInfeasible,
+            QpFailure::MaxIterations => W::QpMaxIterations,
+            QpFailure::MaxTime => W::QpMaxTime,
+            QpFailure::Numerical => W::NumericalError,
+            QpFailure::NonFinite => W::QpNonFinite,
+            QpFailure::DataUpdate => W::QpDataUpdate,
         },
-    }
-}
-
-/// The control-step controller of a wire controller value.
-pub fn controller_from_wire(kind: ipc::ControllerKind) -> control::ControllerKind {
-    match kind {
-        ipc::ControllerKind::Mpc => control::ControllerKind::Mpc,
-        ipc::ControllerKind::Ac => control::ControllerKind::Ac,
-        ipc::ControllerKind::Ac2Mpc => control::ControllerKind::Ac2Mpc,
-        ipc::ControllerKind::Ac3Mpc => control::ControllerKind::Ac3Mpc,
-    }
-}
-
-/// The wire value of a controller.
-pub fn controller_to_wire(kind: control::ControllerKind) -> ipc::ControllerKind {
-    match kind {
-        control::ControllerKind::Mpc => ipc::ControllerKind::Mpc,
-        control::ControllerKind::Ac => ipc::ControllerKind::Ac,
-        control::ControllerKind::Ac2Mpc => ipc::ControllerKind::Ac2Mpc,
-        control::ControllerKind::Ac3Mpc => ipc::ControllerKind::Ac3Mpc,
+        SolveStatus::InvalidInput => W::InvalidInput,
+        SolveStatus::Unsolved => W::Unsolved,
     }
 }
 
@@ -131,20 +118,38 @@ mod tests {
     }
 
     #[test]
-    fn solver_statuses_map_to_the_wire() {
-        use crate::ipc::SolveStatus as W;
-        let solved = |s| plan_status(PlanSource::Solved(s));
-        assert_eq!(solved(SolveStatus::Solved), W::Solved);
+    fn every_solver_outcome_has_its_own_wire_status_with_the_same_fallback_meaning() {
+        let failures = [
+            QpFailure::PrimalInfeasible,
+            QpFailure::DualInfeasible,
+            QpFailure::MaxIterations,
+            QpFailure::MaxTime,
+            QpFailure::Numerical,
+            QpFailure::NonFinite,
+            QpFailure::DataUpdate,
+        ];
+        let mut statuses = vec![
+            SolveStatus::Solved,
+            SolveStatus::SolvedInaccurate,
+            SolveStatus::MaxSqpIterations,
+            SolveStatus::TimeBudgetExceeded,
+            SolveStatus::InvalidInput,
+            SolveStatus::Unsolved,
+        ];
+        statuses.extend(failures.map(SolveStatus::QpFailed));
+        let mut seen = std::collections::BTreeSet::new();
+        for status in statuses {
+            let wire = plan_status(PlanSource::Solved(status));
+            assert!(seen.insert(wire), "{status:?} shares {wire:?}");
+            assert_eq!(wire.is_fallback(), status.is_fallback(), "{status:?}");
+        }
+        let held = plan_status(PlanSource::HeldOverBudget);
+        assert!(seen.insert(held) && held.is_fallback());
         assert_eq!(
-            solved(SolveStatus::QpFailed(QpFailure::PrimalInfeasible)),
-            W::Infeasible
+            seen.len(),
+            PlanStatus::ALL.len(),
+            "every wire value is used"
         );
-        assert_eq!(
-            solved(SolveStatus::QpFailed(QpFailure::Numerical)),
-            W::NumericalError
-        );
-        assert_eq!(solved(SolveStatus::TimeBudgetExceeded), W::MaxIterations);
-        assert_eq!(plan_status(PlanSource::HeldOverBudget), W::ShiftedPrevious);
     }
 
     #[test]
@@ -162,12 +167,5 @@ mod tests {
         assert_eq!(c.a_mpc_cmd.to_bits(), parts.a_mpc.to_bits());
         assert_eq!(c.a_rl_cmd.to_bits(), parts.a_rl.to_bits());
         assert_eq!(command_parts(&c), parts);
-    }
-
-    #[test]
-    fn controllers_round_trip_through_the_wire() {
-        for k in ControllerKind::ALL {
-            assert_eq!(controller_from_wire(controller_to_wire(k)), k);
-        }
     }
 }
