@@ -18,12 +18,16 @@
 //! - [`ppo`]: the PPO update (clipped surrogate, Adam, gradient-norm clipping).
 //! - [`config`]: the schema of `configs/ppo.toml`.
 //! - [`checkpoint`]: safetensors checkpoints with layout metadata.
-//! - [`trainer`]: the training loop, evaluation, progress output and episode log.
+//! - [`learner`]: the learner core every way of training composes: the sampling half
+//!   (policy, normalisers, reward scaling, GAE) and the update half (model, PPO, learning-rate
+//!   schedule, checkpoint assembly, training curve).
+//! - [`trainer`]: the in-process training loop, evaluation, progress output and episode log.
 
 pub mod checkpoint;
 pub mod config;
 pub mod env;
 pub mod inference;
+pub mod learner;
 pub mod normalizer;
 pub mod ops;
 pub mod pendulum;

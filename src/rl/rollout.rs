@@ -72,6 +72,11 @@ impl RolloutBuffer {
         self.n_steps * self.n_envs
     }
 
+    /// Steps added since the last [`RolloutBuffer::clear`].
+    pub fn filled(&self) -> usize {
+        self.pos
+    }
+
     /// Whether all `n_steps` have been added.
     pub fn is_full(&self) -> bool {
         self.pos == self.n_steps

@@ -1,14 +1,13 @@
-//! The training loop: rollouts with the allocation-free policy, PPO updates with candle,
-//! progress output, the episode log and the final deterministic evaluation.
+//! The in-process training loop (`ac3 train`): a [`Learner`] and its [`Sampler`] driven by a
+//! [`VecEnv`], progress output, the episode log and the final deterministic evaluation.
 //!
 //! One rollout: for `n_steps`, normalise the observations of all instances (statistics updated
-//! first, as SB3's `VecNormalize`), sample actions with the plain-`f32` [`PolicyNet`] and
+//! first, as SB3's `VecNormalize`), sample actions with the plain-`f32` policy network and
 //! `ChaCha8Rng` Gaussian noise, step the [`VecEnv`], scale rewards, bootstrap truncated episodes
 //! with the critic's value of their terminal observation, store. Then GAE, `n_epochs` of PPO
 //! minibatch updates in candle, and the new weights are copied back into the plain networks.
 //! Everything runs on one thread in a fixed order, so a seed determines the weights bit for bit.
 
-use std::collections::VecDeque;
 use std::io::IsTerminal;
 use std::path::Path;
 use std::time::Instant;
@@ -17,34 +16,19 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::checkpoint::Checkpoint;
-use super::config::{LrSchedule, TrainConfig};
+use super::config::TrainConfig;
 use super::env::Env;
-use super::inference::{Policy, PolicyNet};
-use super::normalizer::{ObsNormalizer, RewardNormalizer};
+use super::inference::Policy;
+pub use super::learner::{EpisodeRecord, RECENT_EPISODES};
+use super::learner::{Learner, Sampler};
 use super::policy::ActorCritic;
-use super::ppo::{Ppo, UpdateStats};
-use super::rollout::{RolloutBuffer, bootstrapped_reward};
+use super::ppo::UpdateStats;
+use super::rollout::RolloutBuffer;
 use super::vec_env::{VecEnv, episode_seed};
 use super::{Result, RlError};
 
-/// Episodes averaged for the progress display (SB3's `ep_info_buffer` length).
-pub const RECENT_EPISODES: usize = 100;
-
 /// Salt that separates evaluation episode seeds from training ones.
 const EVAL_SEED_SALT: u64 = 0x5EED_0E7A_1000_0000;
-
-/// One finished training episode, as logged to CSV.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct EpisodeRecord {
-    /// Total env steps trained when the episode ended.
-    pub steps: u64,
-    /// Env instance.
-    pub instance: usize,
-    /// Undiscounted raw return.
-    pub episode_return: f64,
-    /// Episode length in steps.
-    pub length: u32,
-}
 
 /// What progress reporters are told after every rollout + update.
 #[derive(Debug, Clone, Copy)]
@@ -175,23 +159,19 @@ pub struct TrainSummary {
     pub steps_per_s: f64,
 }
 
-/// The PPO trainer for one environment type.
+/// The PPO trainer for one environment type: a [`Learner`] and its [`Sampler`] on one thread
+/// around a [`VecEnv`].
 pub struct Trainer<E: Env> {
-    env_name: String,
-    cfg: TrainConfig,
-    seed: u64,
+    n_steps: usize,
     venv: VecEnv<E>,
-    model: ActorCritic,
-    net: PolicyNet,
-    ppo: Ppo,
+    learner: Learner,
+    sampler: Sampler,
     buf: RolloutBuffer,
-    obs_norm: ObsNormalizer,
-    ret_norm: Option<RewardNormalizer>,
+    /// Sampling and minibatch shuffling, one stream.
     rng: ChaCha8Rng,
     steps_trained: u64,
     episodes: Vec<EpisodeRecord>,
-    recent: VecDeque<f64>,
-    curve: Vec<(u64, Option<f64>)>,
+    /// Set by [`Trainer::set_lr_horizon`]; otherwise each [`Trainer::train`] call is a run.
     lr_horizon: Option<(u64, u64)>,
     norm_obs: Vec<f32>,
     term_obs: Vec<f32>,
@@ -233,76 +213,27 @@ impl<E: Env> Trainer<E> {
             )));
         }
         let steps0 = ckpt.map_or(0, |(c, _)| c.steps_trained);
-        // Independent streams: weights init, sampling + shuffling. A resumed run draws from a
-        // stream keyed by the steps already trained, so it does not replay the first episodes.
-        let mut init_rng = ChaCha8Rng::seed_from_u64(seed);
+        // Sampling + shuffling share one stream. A resumed run draws from a stream keyed by
+        // the steps already trained, so it does not replay the first episodes.
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(1 + steps0);
         let env_seed = episode_seed(seed, usize::MAX, steps0);
         let venv = VecEnv::new(envs, env_seed)?;
-        let (od, ad) = (venv.observation_space().dim(), venv.action_space().dim());
-        if let Some((c, path)) = ckpt {
-            c.check_layout(path, venv.observation_space(), venv.action_space())?;
-            // Only the architecture must agree; initialisation settings do not matter any more.
-            let arch = |p: &super::config::PolicyConfig| (p.hidden_sizes.clone(), p.activation);
-            if arch(&c.policy) != arch(&cfg.policy) {
-                return Err(super::checkpoint::CheckpointError::LayoutMismatch {
-                    file: path.to_path_buf(),
-                    what: "network architecture".into(),
-                    checkpoint: format!("{:?}", arch(&c.policy)),
-                    expected: format!("{:?}", arch(&cfg.policy)),
-                }
-                .into());
-            }
-        }
-        let model = ActorCritic::new(od, ad, &cfg.policy, &mut init_rng)?;
+        let (observation, action) = (venv.observation_space(), venv.action_space());
+        let learner = Learner::new(env_name, cfg, seed, observation, action, ckpt)?;
         let n = cfg.n_envs;
-        let mut obs_norm = ObsNormalizer::new(
-            od,
-            cfg.normalize.observations,
-            cfg.normalize.clip_obs,
-            cfg.normalize.epsilon,
-        );
-        let mut ret_norm = cfg.normalize.rewards.then(|| {
-            RewardNormalizer::new(
-                n,
-                cfg.gamma,
-                cfg.normalize.clip_reward,
-                cfg.normalize.epsilon,
-            )
-        });
-        let mut ppo = Ppo::new(&model, cfg)?;
-        if let Some((c, path)) = ckpt {
-            model.load_params(&c.params).map_err(|e| {
-                RlError::Invalid(format!("{}: cannot load parameters: {e}", path.display()))
-            })?;
-            ppo.sync_from(&model)?;
-            if let Some(a) = &c.adam {
-                ppo.adam = a.clone();
-            }
-            obs_norm = c.obs_norm.clone();
-            if let (Some(r), Some(stats)) = (ret_norm.as_mut(), &c.ret_norm) {
-                r.stats = stats.clone();
-            }
-        }
-        obs_norm.update(venv.obs());
-        let net = model.to_policy_net()?;
+        let mut sampler = learner.sampler(n, ckpt.map(|(c, _)| c))?;
+        sampler.obs_norm.update(venv.obs());
+        let od = observation.dim();
         Ok(Self {
-            env_name: env_name.to_string(),
-            cfg: cfg.clone(),
-            seed,
-            buf: RolloutBuffer::new(cfg.n_steps, n, od, ad),
+            n_steps: cfg.n_steps,
+            buf: learner.rollout_buffer(n)?,
             venv,
-            model,
-            net,
-            ppo,
-            obs_norm,
-            ret_norm,
+            learner,
+            sampler,
             rng,
             steps_trained: steps0,
             episodes: Vec::new(),
-            recent: VecDeque::with_capacity(RECENT_EPISODES),
-            curve: Vec::new(),
             lr_horizon: None,
             norm_obs: vec![0.0; n * od],
             term_obs: vec![0.0; od],
@@ -319,7 +250,7 @@ impl<E: Env> Trainer<E> {
 
     /// The candle model.
     pub fn model(&self) -> &ActorCritic {
-        &self.model
+        self.learner.model()
     }
 
     /// Episodes finished so far in this process.
@@ -342,20 +273,12 @@ impl<E: Env> Trainer<E> {
     /// The training curve as CSV (`steps,mean_episode_return`): after every rollout, the mean
     /// raw return of the last [`RECENT_EPISODES`] episodes (empty before the first one ends).
     pub fn curve_csv(&self) -> String {
-        let mut s = String::from("steps,mean_episode_return\n");
-        for (steps, m) in &self.curve {
-            match m {
-                Some(m) => s.push_str(&format!("{steps},{m}\n")),
-                None => s.push_str(&format!("{steps},\n")),
-            }
-        }
-        s
+        self.learner.curve().csv()
     }
 
     /// Mean return of the last [`RECENT_EPISODES`] training episodes.
     pub fn mean_recent_return(&self) -> Option<f64> {
-        (!self.recent.is_empty())
-            .then(|| self.recent.iter().sum::<f64>() / self.recent.len() as f64)
+        self.learner.mean_recent_return()
     }
 
     /// Spreads the learning-rate schedule over total steps `begin..end` instead of over each
@@ -371,24 +294,20 @@ impl<E: Env> Trainer<E> {
     pub fn train(&mut self, steps: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let start = Instant::now();
         let begin = self.steps_trained;
-        let rollout = self.cfg.rollout_steps() as u64;
+        let rollout = self.buf.capacity() as u64;
         let n_rollouts = steps.div_ceil(rollout);
         let target = begin + n_rollouts * rollout;
+        let (h0, h1) = self.lr_horizon.unwrap_or((begin, target));
+        self.learner.set_lr_horizon(h0, h1);
         for _ in 0..n_rollouts {
             if progress.should_stop() {
                 break;
             }
             self.collect_rollout();
-            let (h0, h1) = self.lr_horizon.unwrap_or((begin, target));
-            let remaining = 1.0 - self.steps_trained.saturating_sub(h0) as f64 / (h1 - h0) as f64;
-            let lr = match self.cfg.lr_schedule {
-                LrSchedule::Constant => self.cfg.learning_rate,
-                LrSchedule::Linear => self.cfg.learning_rate * remaining.max(0.0),
-            };
-            let update = self.ppo.update(&self.model, &self.buf, lr, &mut self.rng)?;
-            self.net = self.model.to_policy_net()?;
-            self.curve
-                .push((self.steps_trained, self.mean_recent_return()));
+            let (update, net) =
+                self.learner
+                    .update(&self.buf, self.steps_trained, &mut self.rng)?;
+            self.sampler.net = net;
             let secs = start.elapsed().as_secs_f64();
             progress.report(&ProgressReport {
                 steps: self.steps_trained,
@@ -409,94 +328,93 @@ impl<E: Env> Trainer<E> {
     }
 
     fn collect_rollout(&mut self) {
-        let n = self.cfg.n_envs;
-        let (od, ad) = (self.buf.obs_dim, self.buf.act_dim);
-        let gamma = self.cfg.gamma as f32;
+        let (n, od) = (self.venv.len(), self.buf.obs_dim);
         self.buf.clear();
-        for _ in 0..self.cfg.n_steps {
-            self.obs_norm.normalize(self.venv.obs(), &mut self.norm_obs);
-            let (obs, actions, logps, values, rewards, dones) = self.buf.next_slot();
-            obs.copy_from_slice(&self.norm_obs);
-            for i in 0..n {
-                let o = &self.norm_obs[i * od..(i + 1) * od];
-                logps[i] = self
-                    .net
-                    .sample(o, &mut self.rng, &mut actions[i * ad..(i + 1) * ad]);
-                values[i] = self.net.value(o);
-            }
-            self.venv.step(actions);
+        for _ in 0..self.n_steps {
+            self.act();
             self.steps_trained += n as u64;
-            self.obs_norm.update(self.venv.obs());
-            for i in 0..n {
-                let t = self.venv.transition(i);
-                self.raw_rewards[i] = t.reward;
-                self.done_flags[i] = t.done();
-                if let Some(ep) = self.venv.finished_episode(i) {
-                    self.episodes.push(EpisodeRecord {
-                        steps: self.steps_trained,
-                        instance: i,
-                        episode_return: ep.episode_return,
-                        length: ep.length,
-                    });
-                    if self.recent.len() == RECENT_EPISODES {
-                        self.recent.pop_front();
-                    }
-                    self.recent.push_back(ep.episode_return);
-                }
-            }
-            if let Some(rn) = self.ret_norm.as_mut() {
+            self.sampler.obs_norm.update(self.venv.obs());
+            self.log_finished_episodes();
+            if let Some(rn) = self.sampler.ret_norm.as_mut() {
                 rn.update(&self.raw_rewards, &self.done_flags);
             }
-            for i in 0..n {
-                let t = self.venv.transition(i);
-                let r = match &self.ret_norm {
-                    Some(rn) => rn.scale(t.reward),
-                    None => t.reward,
-                };
-                let terminal_value = if t.truncated && !t.terminated {
-                    self.obs_norm
-                        .normalize(self.venv.terminal_obs(i), &mut self.term_obs);
-                    self.net.value(&self.term_obs)
-                } else {
-                    0.0
-                };
-                rewards[i] =
-                    bootstrapped_reward(r, t.truncated && !t.terminated, gamma, terminal_value);
-                dones[i] = t.done();
+            self.store_rewards();
+        }
+        let s = &mut self.sampler;
+        s.obs_norm.normalize(self.venv.obs(), &mut self.norm_obs);
+        for i in 0..n {
+            self.last_values[i] = s.net.value(&self.norm_obs[i * od..(i + 1) * od]);
+        }
+        s.finish_rollout(&mut self.buf, &self.last_values);
+    }
+
+    /// Samples the actions of all instances into the next buffer slot and steps the envs.
+    fn act(&mut self) {
+        let (od, ad) = (self.buf.obs_dim, self.buf.act_dim);
+        let s = &mut self.sampler;
+        s.obs_norm.normalize(self.venv.obs(), &mut self.norm_obs);
+        let (obs, actions, logps, values, _, _) = self.buf.next_slot();
+        obs.copy_from_slice(&self.norm_obs);
+        for i in 0..self.venv.len() {
+            let o = &self.norm_obs[i * od..(i + 1) * od];
+            logps[i] = s
+                .net
+                .sample(o, &mut self.rng, &mut actions[i * ad..(i + 1) * ad]);
+            values[i] = s.net.value(o);
+        }
+        self.venv.step(actions);
+    }
+
+    /// Reads the raw rewards and episode ends of the last step; logs finished episodes.
+    fn log_finished_episodes(&mut self) {
+        for i in 0..self.venv.len() {
+            let t = self.venv.transition(i);
+            self.raw_rewards[i] = t.reward;
+            self.done_flags[i] = t.done();
+            if let Some(ep) = self.venv.finished_episode(i) {
+                self.episodes.push(EpisodeRecord {
+                    steps: self.steps_trained,
+                    instance: i,
+                    episode_return: ep.episode_return,
+                    length: ep.length,
+                });
+                self.learner.record_episode(ep.episode_return);
             }
         }
-        self.obs_norm.normalize(self.venv.obs(), &mut self.norm_obs);
-        for i in 0..n {
-            self.last_values[i] = self.net.value(&self.norm_obs[i * od..(i + 1) * od]);
+    }
+
+    /// Stores the scaled, bootstrapped rewards and episode ends of the last step.
+    fn store_rewards(&mut self) {
+        let step = self.buf.filled() - 1;
+        for i in 0..self.venv.len() {
+            let t = self.venv.transition(i);
+            let truncated = t.truncated && !t.terminated;
+            let terminal_value = if truncated {
+                self.sampler
+                    .value_of_raw(self.venv.terminal_obs(i), &mut self.term_obs)
+            } else {
+                0.0
+            };
+            let k = step * self.venv.len() + i;
+            self.buf.rewards[k] = self
+                .sampler
+                .stored_reward(t.reward, truncated, terminal_value);
+            self.buf.dones[k] = t.done();
         }
-        self.buf
-            .compute_gae(&self.last_values, gamma, self.cfg.gae_lambda as f32);
     }
 
     /// The deployable policy (current weights, frozen copy of the normaliser).
     pub fn policy(&self) -> Result<Policy> {
-        Policy::new(
-            self.net.clone(),
-            self.obs_norm.clone(),
-            self.venv.action_space().clone(),
-        )
+        self.sampler.policy(self.venv.action_space())
     }
 
     /// A checkpoint of the current state (model, normalisers, optimiser).
     pub fn checkpoint(&self) -> Result<Checkpoint> {
-        Ok(Checkpoint {
-            env: self.env_name.clone(),
-            observation: self.venv.observation_space().clone(),
-            action: self.venv.action_space().clone(),
-            policy: self.cfg.policy.clone(),
-            steps_trained: self.steps_trained,
-            config_hash: self.cfg.hash(),
-            seed: self.seed,
-            params: self.model.named_params()?,
-            obs_norm: self.obs_norm.clone(),
-            ret_norm: self.ret_norm.as_ref().map(|r| r.stats.clone()),
-            adam: Some(self.ppo.adam.clone()),
-        })
+        self.learner.checkpoint(
+            self.steps_trained,
+            &self.sampler.obs_norm,
+            self.sampler.ret_stats(),
+        )
     }
 }
 

@@ -6,8 +6,9 @@
 //! sized at construction; it never allocates, never writes a file and never runs candle. The
 //! reward is `control::command::reward`, the function the in-process training env scores with,
 //! applied to the command the plant actually received (`Command[i]`) and the state it led to.
-//! Rewards are scaled, truncated episodes bootstrapped and advantages computed exactly as in
-//! `rl::trainer` (same [`RolloutBuffer`], [`RewardNormalizer`], GAE, [`Ppo::update`], same
+//! Rewards are scaled, truncated episodes bootstrapped, advantages computed, the PPO update
+//! run and checkpoints and the training curve assembled by the learner core `ac3 train` uses
+//! ([`rl::learner`](crate::rl::learner): a [`Sampler`] here, its `Learner` in the worker; same
 //! `configs/ppo.toml` section as `ac3 train --controller`), with one instance
 //! (`n_envs × n_steps` transitions per rollout).
 //!
@@ -27,7 +28,6 @@
 //! must stay below `fallback.lockstep_timeout_ms` (updates of the shipped networks take well
 //! under a second).
 
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError, sync_channel};
 use std::thread::JoinHandle;
@@ -41,15 +41,13 @@ use crate::control::env::spaces;
 use crate::control::observation::{Measurement, Observer};
 use crate::control::settings::ControllerSettings;
 use crate::control::{ControllerKind, Setup};
+use crate::rl::RlError;
 use crate::rl::checkpoint::{Checkpoint, write_atomic};
-use crate::rl::config::{LrSchedule, PpoFile, TrainConfig};
-use crate::rl::env::Space;
+use crate::rl::config::PpoFile;
 use crate::rl::inference::PolicyNet;
-use crate::rl::normalizer::{ObsNormalizer, RewardNormalizer, RunningMeanStd};
-use crate::rl::policy::ActorCritic;
-use crate::rl::ppo::Ppo;
+use crate::rl::learner::{self, EpisodeRecord, Sampler};
+use crate::rl::normalizer::{ObsNormalizer, RunningMeanStd};
 use crate::rl::rollout::{RolloutBuffer, bootstrapped_reward};
-use crate::rl::trainer::{EpisodeRecord, RECENT_EPISODES};
 
 use super::error::RuntimeError;
 use super::settings::LoopMode;
@@ -58,7 +56,8 @@ use super::settings::LoopMode;
 pub const FINAL_CHECKPOINT: &str = "final.safetensors";
 /// One row per finished training episode.
 pub const EPISODES_FILE: &str = "episodes.csv";
-/// Mean return of the last [`RECENT_EPISODES`] episodes after every update.
+/// Mean return of the last [`RECENT_EPISODES`](crate::rl::learner::RECENT_EPISODES) episodes
+/// after every update.
 pub const CURVE_FILE: &str = "curve.csv";
 /// Header of [`EPISODES_FILE`]: `ac3 train`'s columns, then the episode id of the Reset.
 pub const EPISODES_HEADER: &str = "steps,instance,episode_return,length,episode_id";
@@ -148,13 +147,11 @@ pub struct Learner {
     kind: ControllerKind,
     settings: ControllerSettings,
     mode: LoopMode,
-    gamma: f32,
-    gae_lambda: f32,
     checkpoint_every: u64,
     observer: Observer,
-    obs_norm: ObsNormalizer,
-    ret_norm: Option<RewardNormalizer>,
-    net: PolicyNet,
+    /// The acting half of the learner core: policy, normalisers, reward arithmetic, GAE.
+    sampler: Sampler,
+    /// Action noise.
     rng: ChaCha8Rng,
     filling: RolloutBuffer,
     /// Slots of `filling` in use.
@@ -199,67 +196,50 @@ impl Learner {
             .clone();
         let (observation, action) = spaces(kind, &setup.controllers);
         let (od, ad) = (observation.dim(), action.dim());
-        if let Some((c, path)) = resume {
-            check_resume(c, path, kind, &cfg, &observation, &action)?;
+        if let Some((c, path)) = resume
+            && c.env != kind.name()
+        {
+            return Err(RuntimeError::Usage(format!(
+                "{}: checkpoint is for `{}`, not `{kind}`",
+                path.display(),
+                c.env
+            )));
         }
-        let failed = |e: crate::rl::RlError| RuntimeError::Failed(format!("training: {e}"));
+        let failed = |e: RlError| RuntimeError::Failed(format!("training: {e}"));
         let steps0 = resume.map_or(0, |(c, _)| c.steps_trained);
-        // Independent streams: weights init (as `rl::trainer`), action noise, shuffling. A
-        // resumed run draws from streams keyed by the steps already trained.
-        let mut init_rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        let mut core =
+            learner::Learner::new(kind.name(), &cfg, opts.seed, &observation, &action, resume)
+                .map_err(|e| match e {
+                    // A checkpoint that does not fit is the user's input.
+                    RlError::Checkpoint(c) => RuntimeError::Usage(c.to_string()),
+                    other => failed(other),
+                })?;
+        if let Some(h) = opts.lr_horizon_steps {
+            core.set_lr_horizon(steps0, h);
+        }
+        let sampler = core.sampler(1, resume.map(|(c, _)| c)).map_err(failed)?;
+        // Independent streams: weights init (the core's), action noise, shuffling. A resumed
+        // run draws from streams keyed by the steps already trained.
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
         rng.set_stream(2 * steps0 + 1);
         let mut shuffle_rng = ChaCha8Rng::seed_from_u64(opts.seed);
         shuffle_rng.set_stream(2 * steps0 + 2);
-        let model = ActorCritic::new(od, ad, &cfg.policy, &mut init_rng).map_err(failed)?;
-        let mut ppo = Ppo::new(&model, &cfg).map_err(failed)?;
-        let n = &cfg.normalize;
-        let mut obs_norm = ObsNormalizer::new(od, n.observations, n.clip_obs, n.epsilon);
-        let mut ret_norm = n
-            .rewards
-            .then(|| RewardNormalizer::new(1, cfg.gamma, n.clip_reward, n.epsilon));
-        if let Some((c, path)) = resume {
-            model.load_params(&c.params).map_err(|e| {
-                RuntimeError::Usage(format!("{}: cannot load parameters: {e}", path.display()))
-            })?;
-            ppo.sync_from(&model).map_err(failed)?;
-            if let Some(a) = &c.adam {
-                ppo.adam = a.clone();
-            }
-            obs_norm = c.obs_norm.clone();
-            if let (Some(r), Some(stats)) = (ret_norm.as_mut(), &c.ret_norm) {
-                r.stats = stats.clone();
-            }
-        }
-        let net = model.to_policy_net().map_err(failed)?;
         std::fs::create_dir_all(out_dir).map_err(|e| {
             RuntimeError::Failed(format!("{}: cannot create: {e}", out_dir.display()))
         })?;
-        let buffer = RolloutBuffer::new(cfg.rollout_steps(), 1, od, ad);
+        let buffer = core.rollout_buffer(1).map_err(failed)?;
         let snapshot = Snapshot {
-            obs_norm: obs_norm.clone(),
-            ret_norm: ret_norm.as_ref().map(|r| r.stats.clone()),
+            obs_norm: sampler.obs_norm.clone(),
+            ret_norm: sampler.ret_stats().cloned(),
             steps_trained: steps0,
         };
         let (jobs, job_rx) = sync_channel(QUEUE_CAPACITY);
         let (report_tx, reports) = sync_channel(QUEUE_CAPACITY);
         let worker = Worker {
-            meta: CheckpointMeta {
-                env: kind.name().to_string(),
-                observation,
-                action,
-                config_hash: cfg.hash(),
-                seed: opts.seed,
-            },
-            lr_horizon: opts.lr_horizon_steps.map(|h| (steps0, h.max(steps0 + 1))),
-            cfg: cfg.clone(),
-            model,
-            ppo,
+            core,
             rng: shuffle_rng,
             out_dir: out_dir.to_path_buf(),
             episodes: Vec::new(),
-            recent: VecDeque::with_capacity(RECENT_EPISODES),
-            curve: Vec::new(),
             reports: report_tx,
         };
         let worker = std::thread::Builder::new()
@@ -270,13 +250,9 @@ impl Learner {
             kind,
             settings: setup.controllers.clone(),
             mode,
-            gamma: cfg.gamma as f32,
-            gae_lambda: cfg.gae_lambda as f32,
             checkpoint_every: opts.checkpoint_every_steps,
             observer: Observer::new(kind, &setup.controllers),
-            obs_norm,
-            ret_norm,
-            net,
+            sampler,
             rng,
             spare: Some(buffer.clone()),
             filling: buffer,
@@ -337,9 +313,9 @@ impl Learner {
     pub fn abandon_episode(&mut self) {
         if let Some((_, slot)) = self.pending.take() {
             let v = self.filling.values[slot];
-            self.filling.rewards[slot] = bootstrapped_reward(0.0, true, self.gamma, v);
+            self.filling.rewards[slot] = bootstrapped_reward(0.0, true, self.sampler.gamma(), v);
             self.filling.dones[slot] = true;
-            if let Some(rn) = self.ret_norm.as_mut() {
+            if let Some(rn) = self.sampler.ret_norm.as_mut() {
                 rn.returns[0] = 0.0;
             }
         }
@@ -370,21 +346,18 @@ impl Learner {
             self.episode_return += f64::from(raw);
             self.episode_length += 1;
             self.stats.steps_trained += 1;
-            if let Some(rn) = self.ret_norm.as_mut() {
+            if let Some(rn) = self.sampler.ret_norm.as_mut() {
                 rn.update(&[raw], &[terminal]);
             }
-            let scaled = self.ret_norm.as_ref().map_or(raw, |rn| rn.scale(raw));
             // Every episode end is a truncation (the task has no terminal state), as in the
             // training env: bootstrap with the critic's value of the terminal observation.
             let terminal_value = if terminal {
                 self.observer.observe(m, predicted, &mut self.raw_obs);
-                self.obs_norm.normalize(&self.raw_obs, &mut self.term_obs);
-                self.net.value(&self.term_obs)
+                self.sampler.value_of_raw(&self.raw_obs, &mut self.term_obs)
             } else {
                 0.0
             };
-            self.filling.rewards[slot] =
-                bootstrapped_reward(scaled, terminal, self.gamma, terminal_value);
+            self.filling.rewards[slot] = self.sampler.stored_reward(raw, terminal, terminal_value);
             self.filling.dones[slot] = terminal;
             completed = true;
             if self.checkpoint_every > 0 && self.stats.steps_trained % self.checkpoint_every == 0 {
@@ -402,10 +375,12 @@ impl Learner {
             return Ok(None);
         }
         self.observer.observe(m, predicted, &mut self.raw_obs);
-        self.obs_norm.update(&self.raw_obs);
-        self.obs_norm.normalize(&self.raw_obs, &mut self.norm_obs);
+        self.sampler.obs_norm.update(&self.raw_obs);
+        self.sampler
+            .obs_norm
+            .normalize(&self.raw_obs, &mut self.norm_obs);
         if self.filling.is_full() {
-            let last_value = self.net.value(&self.norm_obs);
+            let last_value = self.sampler.net.value(&self.norm_obs);
             self.end_rollout(last_value)?;
         }
         self.request_due_checkpoint()?;
@@ -413,8 +388,11 @@ impl Learner {
         self.filled += 1;
         let (obs, actions, logps, values, rewards, dones) = self.filling.next_slot();
         obs.copy_from_slice(&self.norm_obs);
-        logps[0] = self.net.sample(&self.norm_obs, &mut self.rng, actions);
-        values[0] = self.net.value(&self.norm_obs);
+        logps[0] = self
+            .sampler
+            .net
+            .sample(&self.norm_obs, &mut self.rng, actions);
+        values[0] = self.sampler.net.value(&self.norm_obs);
         rewards[0] = 0.0;
         dones[0] = false;
         self.action.copy_from_slice(actions);
@@ -478,8 +456,8 @@ impl Learner {
     /// The buffer is full: GAE with the critic's value of the next observation, then the
     /// buffer goes to the worker and the spare one is filled next.
     fn end_rollout(&mut self, last_value: f32) -> Result<(), RuntimeError> {
-        self.filling
-            .compute_gae(&[last_value], self.gamma, self.gae_lambda);
+        self.sampler
+            .finish_rollout(&mut self.filling, &[last_value]);
         self.poll_reports(false)?;
         self.swap_if_ready();
         let Some(spare) = self.spare.take() else {
@@ -508,7 +486,7 @@ impl Learner {
 
     fn swap_if_ready(&mut self) {
         if let Some(net) = self.ready.take() {
-            let old = std::mem::replace(&mut self.net, net);
+            let old = std::mem::replace(&mut self.sampler.net, net);
             self.stats.updates += 1;
             // Dropping the old policy frees memory: leave that to the worker. A full queue
             // (impossible with one update in flight) would only mean freeing it here.
@@ -544,9 +522,9 @@ impl Learner {
     /// Copies the normalisers into the recycled snapshot (no allocation).
     fn take_snapshot(&mut self) -> Snapshot {
         let mut s = self.snapshot.take().expect("caller checked");
-        copy_stats(&mut s.obs_norm.stats, &self.obs_norm.stats);
-        if let (Some(dst), Some(src)) = (s.ret_norm.as_mut(), self.ret_norm.as_ref()) {
-            copy_stats(dst, &src.stats);
+        copy_stats(&mut s.obs_norm.stats, &self.sampler.obs_norm.stats);
+        if let (Some(dst), Some(src)) = (s.ret_norm.as_mut(), self.sampler.ret_stats()) {
+            copy_stats(dst, src);
         }
         s.steps_trained = self.stats.steps_trained;
         s
@@ -624,58 +602,14 @@ fn copy_stats(dst: &mut RunningMeanStd, src: &RunningMeanStd) {
     dst.count = src.count;
 }
 
-/// A checkpoint to continue from must be for this controller, layout and network.
-fn check_resume(
-    c: &Checkpoint,
-    path: &Path,
-    kind: ControllerKind,
-    cfg: &TrainConfig,
-    observation: &Space,
-    action: &Space,
-) -> Result<(), RuntimeError> {
-    if c.env != kind.name() {
-        return Err(RuntimeError::Usage(format!(
-            "{}: checkpoint is for `{}`, not `{kind}`",
-            path.display(),
-            c.env
-        )));
-    }
-    c.check_layout(path, observation, action)
-        .map_err(|e| RuntimeError::Usage(e.to_string()))?;
-    let arch = |p: &crate::rl::config::PolicyConfig| (p.hidden_sizes.clone(), p.activation);
-    if arch(&c.policy) != arch(&cfg.policy) {
-        return Err(RuntimeError::Usage(format!(
-            "{}: network architecture {:?} differs from ppo.toml's {:?}",
-            path.display(),
-            arch(&c.policy),
-            arch(&cfg.policy)
-        )));
-    }
-    Ok(())
-}
-
-/// What every checkpoint of a run shares.
-struct CheckpointMeta {
-    env: String,
-    observation: Space,
-    action: Space,
-    config_hash: u64,
-    seed: u64,
-}
-
-/// The background thread: candle model, optimiser, files.
+/// The background thread: the update half of the learner core (candle model, optimiser,
+/// schedule, curve, checkpoints) and every file.
 struct Worker {
-    meta: CheckpointMeta,
-    cfg: TrainConfig,
-    /// Steps `begin..end` of the linear learning-rate schedule.
-    lr_horizon: Option<(u64, u64)>,
-    model: ActorCritic,
-    ppo: Ppo,
+    core: learner::Learner,
+    /// Minibatch shuffling.
     rng: ChaCha8Rng,
     out_dir: PathBuf,
     episodes: Vec<(EpisodeRecord, u64)>,
-    recent: VecDeque<f64>,
-    curve: Vec<(u64, Option<f64>)>,
     reports: SyncSender<Report>,
 }
 
@@ -702,29 +636,23 @@ impl Worker {
                 buffer,
                 steps_trained,
             } => {
-                let lr = self.learning_rate(steps_trained);
-                let stats = self
-                    .ppo
-                    .update(&self.model, &buffer, lr, &mut self.rng)
+                let (stats, net) = self
+                    .core
+                    .update(&buffer, steps_trained, &mut self.rng)
                     .map_err(|e| e.to_string())?;
-                let net = self.model.to_policy_net().map_err(|e| e.to_string())?;
-                self.curve.push((steps_trained, self.mean_recent()));
                 eprintln!(
                     "ac3-agent: update at {steps_trained} steps: mean return {}  value_loss {:.4}  entropy {:.3}",
-                    self.mean_recent()
+                    self.core
+                        .mean_recent_return()
                         .map_or_else(|| "n/a".to_string(), |m| format!("{m:.3}")),
                     stats.value_loss,
                     stats.entropy
                 );
-                write_atomic(&self.out_dir.join(CURVE_FILE), self.curve_csv().as_bytes())
-                    .map_err(|e| e.to_string())?;
+                self.write_curve()?;
                 let _ = self.reports.send(Report::Updated { net, buffer });
             }
             Job::Episode { record, episode_id } => {
-                if self.recent.len() == RECENT_EPISODES {
-                    self.recent.pop_front();
-                }
-                self.recent.push_back(record.episode_return);
+                self.core.record_episode(record.episode_return);
                 self.episodes.push((record, episode_id));
                 write_atomic(
                     &self.out_dir.join(EPISODES_FILE),
@@ -739,7 +667,12 @@ impl Worker {
                         format!("steps-{}.safetensors", snapshot.steps_trained)
                     }
                 };
-                self.checkpoint(&snapshot)
+                self.core
+                    .checkpoint(
+                        snapshot.steps_trained,
+                        &snapshot.obs_norm,
+                        snapshot.ret_norm.as_ref(),
+                    )
                     .map_err(|e| e.to_string())?
                     .save(&self.out_dir.join(file))
                     .map_err(|e| e.to_string())?;
@@ -748,37 +681,6 @@ impl Worker {
             Job::Retire(net) => drop(net),
         }
         Ok(())
-    }
-
-    fn learning_rate(&self, steps: u64) -> f64 {
-        match (self.cfg.lr_schedule, self.lr_horizon) {
-            (LrSchedule::Linear, Some((h0, h1))) => {
-                let remaining = 1.0 - steps.saturating_sub(h0) as f64 / (h1 - h0) as f64;
-                self.cfg.learning_rate * remaining.max(0.0)
-            }
-            _ => self.cfg.learning_rate,
-        }
-    }
-
-    fn mean_recent(&self) -> Option<f64> {
-        (!self.recent.is_empty())
-            .then(|| self.recent.iter().sum::<f64>() / self.recent.len() as f64)
-    }
-
-    fn checkpoint(&self, s: &Snapshot) -> crate::rl::Result<Checkpoint> {
-        Ok(Checkpoint {
-            env: self.meta.env.clone(),
-            observation: self.meta.observation.clone(),
-            action: self.meta.action.clone(),
-            policy: self.cfg.policy.clone(),
-            steps_trained: s.steps_trained,
-            config_hash: self.meta.config_hash,
-            seed: self.meta.seed,
-            params: self.model.named_params()?,
-            obs_norm: s.obs_norm.clone(),
-            ret_norm: s.ret_norm.clone(),
-            adam: Some(self.ppo.adam.clone()),
-        })
     }
 
     fn episodes_csv(&self) -> String {
@@ -792,15 +694,12 @@ impl Worker {
         s
     }
 
-    fn curve_csv(&self) -> String {
-        let mut s = String::from("steps,mean_episode_return\n");
-        for (steps, m) in &self.curve {
-            match m {
-                Some(m) => s.push_str(&format!("{steps},{m}\n")),
-                None => s.push_str(&format!("{steps},\n")),
-            }
-        }
-        s
+    fn write_curve(&self) -> Result<(), String> {
+        write_atomic(
+            &self.out_dir.join(CURVE_FILE),
+            self.core.curve().csv().as_bytes(),
+        )
+        .map_err(|e| e.to_string())
     }
 
     fn write_logs(&self) -> Result<(), String> {
@@ -808,8 +707,8 @@ impl Worker {
             &self.out_dir.join(EPISODES_FILE),
             self.episodes_csv().as_bytes(),
         )
-        .and_then(|()| write_atomic(&self.out_dir.join(CURVE_FILE), self.curve_csv().as_bytes()))
-        .map_err(|e| e.to_string())
+        .map_err(|e| e.to_string())?;
+        self.write_curve()
     }
 }
 
@@ -947,7 +846,7 @@ mod tests {
         assert_eq!(l.filled, 2);
         assert_eq!(l.filling.dones[..2], [false, true]);
         let v = l.filling.values[1];
-        assert_eq!(l.filling.rewards[1], l.gamma * v);
+        assert_eq!(l.filling.rewards[1], l.sampler.gamma() * v);
         l.begin_episode(2).unwrap();
         let stats = l.shutdown().unwrap();
         assert_eq!(stats.episodes, 0);
