@@ -395,6 +395,19 @@ fn checkpoint_round_trip_resume_and_layout_refusal() {
     .to_string();
     assert!(err.contains("network architecture mismatch"), "{err}");
 
+    // The bytes are a function of the checkpoint (the header's map order is not left to a
+    // per-process hash seed), so equal runs leave equal files.
+    let bytes = ck.to_bytes().unwrap();
+    for _ in 0..4 {
+        assert_eq!(ck.to_bytes().unwrap(), bytes);
+    }
+    assert_eq!(std::fs::read(&path).unwrap(), bytes);
+    assert_eq!(
+        back.to_bytes().unwrap(),
+        bytes,
+        "a loaded checkpoint writes the same file"
+    );
+
     // A file that is not a checkpoint: clear error with the file name.
     let junk = dir.path().join("junk.safetensors");
     std::fs::write(&junk, b"not safetensors").unwrap();

@@ -135,8 +135,33 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
         })
 }
 
+/// `bytes` (a safetensors file) with the keys of its JSON header sorted. safetensors writes
+/// the metadata in the order of a `HashMap`, which is seeded differently in every process;
+/// sorted, the file's bytes are a function of the checkpoint alone, so two runs with the same
+/// seed and config leave byte-identical files. Readers do not depend on the order (tensors are
+/// located by their offsets).
+fn sorted_header(bytes: Vec<u8>) -> Vec<u8> {
+    use std::collections::BTreeMap;
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8-byte length")) as usize;
+    let mut header: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).expect("safetensors writes a JSON object");
+    if let Some(meta) = header.get_mut("__metadata__") {
+        let sorted: BTreeMap<String, String> =
+            serde_json::from_value(meta.take()).expect("metadata is a string map");
+        *meta = serde_json::to_value(sorted).expect("a string map serialises");
+    }
+    let mut json = serde_json::to_vec(&header).expect("a JSON object serialises");
+    // safetensors aligns the data to 8 bytes, padding the header with spaces.
+    json.resize(json.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
+}
+
 impl Checkpoint {
-    /// Serialises to safetensors bytes.
+    /// Serialises to safetensors bytes (the same bytes for the same checkpoint).
     pub fn to_bytes(&self) -> Result<Vec<u8>, safetensors::SafeTensorError> {
         let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
         for p in &self.params {
@@ -224,7 +249,7 @@ impl Checkpoint {
                 Ok((n.clone(), TensorView::new(*dt, shape.clone(), bytes)?))
             })
             .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
-        safetensors::serialize(views, Some(meta))
+        safetensors::serialize(views, Some(meta)).map(sorted_header)
     }
 
     /// Writes the checkpoint atomically to `path`.

@@ -40,6 +40,9 @@ pub const RECENT_EPISODES: usize = 100;
 /// Header of the training curve's CSV.
 pub const CURVE_HEADER: &str = "steps,mean_episode_return";
 
+/// Columns of the episode log, one row per finished training episode.
+pub const EPISODE_COLUMNS: &str = "steps,instance,episode_return,length";
+
 /// One finished training episode, as logged to CSV.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EpisodeRecord {
@@ -51,6 +54,19 @@ pub struct EpisodeRecord {
     pub episode_return: f64,
     /// Episode length in steps.
     pub length: u32,
+}
+
+impl EpisodeRecord {
+    /// Appends the row's fields in the order of [`EPISODE_COLUMNS`] (no line end), so that a
+    /// log with more columns can append its own.
+    pub fn write_csv_fields(&self, out: &mut String) {
+        use std::fmt::Write;
+        let _ = write!(
+            out,
+            "{},{},{},{}",
+            self.steps, self.instance, self.episode_return, self.length
+        );
+    }
 }
 
 /// The learning rate at a step count: `learning_rate` throughout, or under

@@ -19,7 +19,7 @@ use super::checkpoint::Checkpoint;
 use super::config::TrainConfig;
 use super::env::Env;
 use super::inference::Policy;
-pub use super::learner::{EpisodeRecord, RECENT_EPISODES};
+pub use super::learner::{EPISODE_COLUMNS, EpisodeRecord, RECENT_EPISODES};
 use super::learner::{Learner, Sampler};
 use super::policy::ActorCritic;
 use super::ppo::UpdateStats;
@@ -260,12 +260,10 @@ impl<E: Env> Trainer<E> {
 
     /// The episode log as CSV (`steps,instance,episode_return,length`).
     pub fn episodes_csv(&self) -> String {
-        let mut s = String::from("steps,instance,episode_return,length\n");
+        let mut s = format!("{EPISODE_COLUMNS}\n");
         for e in &self.episodes {
-            s.push_str(&format!(
-                "{},{},{},{}\n",
-                e.steps, e.instance, e.episode_return, e.length
-            ));
+            e.write_csv_fields(&mut s);
+            s.push('\n');
         }
         s
     }

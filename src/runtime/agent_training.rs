@@ -654,11 +654,7 @@ impl Worker {
             Job::Episode { record, episode_id } => {
                 self.core.record_episode(record.episode_return);
                 self.episodes.push((record, episode_id));
-                write_atomic(
-                    &self.out_dir.join(EPISODES_FILE),
-                    self.episodes_csv().as_bytes(),
-                )
-                .map_err(|e| e.to_string())?;
+                self.write_episodes()?;
             }
             Job::Checkpoint { snapshot, kind } => {
                 let file = match kind {
@@ -686,10 +682,8 @@ impl Worker {
     fn episodes_csv(&self) -> String {
         let mut s = format!("{EPISODES_HEADER}\n");
         for (e, id) in &self.episodes {
-            s.push_str(&format!(
-                "{},{},{},{},{id}\n",
-                e.steps, e.instance, e.episode_return, e.length
-            ));
+            e.write_csv_fields(&mut s);
+            s.push_str(&format!(",{id}\n"));
         }
         s
     }
@@ -702,12 +696,16 @@ impl Worker {
         .map_err(|e| e.to_string())
     }
 
-    fn write_logs(&self) -> Result<(), String> {
+    fn write_episodes(&self) -> Result<(), String> {
         write_atomic(
             &self.out_dir.join(EPISODES_FILE),
             self.episodes_csv().as_bytes(),
         )
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| e.to_string())
+    }
+
+    fn write_logs(&self) -> Result<(), String> {
+        self.write_episodes()?;
         self.write_curve()
     }
 }
@@ -824,6 +822,14 @@ mod tests {
         assert_eq!(
             logs[0], logs[1],
             "lockstep training is bit-identical for a seed"
+        );
+    }
+
+    #[test]
+    fn the_episode_log_has_the_in_process_columns_then_the_episode_id() {
+        assert_eq!(
+            EPISODES_HEADER,
+            format!("{},episode_id", learner::EPISODE_COLUMNS)
         );
     }
 
