@@ -538,9 +538,10 @@ fn layout_offsets_are_fixed() {
 
 #[test]
 fn documented_type_names_match_the_code() {
-    fn name<T: iceoryx2::prelude::ZeroCopySend>() -> &'static str {
+    use iceoryx2::prelude::ZeroCopySend;
+    fn name<T: ZeroCopySend>() -> &'static str {
         // SAFETY: reads the type name the derive generated; no other requirement.
-        unsafe { T::type_name() }
+        unsafe { <T as ZeroCopySend>::type_name() }
     }
     let code = [
         ("PlantState", name::<PlantState>()),
