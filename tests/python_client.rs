@@ -211,7 +211,14 @@ fn python_bridge_drives_mpc_and_agent_in_lockstep() {
     f.start_services("ac3mpc", "lockstep");
     let v = f.bridge(
         &python,
-        &["--controller", "ac3mpc", "--mode", "lockstep", "--duration-s", "20"],
+        &[
+            "--controller",
+            "ac3mpc",
+            "--mode",
+            "lockstep",
+            "--duration-s",
+            "20",
+        ],
     );
     // Every state got its command, in order, with the agent in the loop.
     assert_eq!(u64_of(&v, "states"), 200, "{v}");
@@ -232,7 +239,14 @@ fn python_bridge_drives_mpc_and_agent_in_realtime() {
     // 10 s at the control rate (10 Hz), the services' default budgets.
     let v = f.bridge(
         &python,
-        &["--controller", "ac3mpc", "--mode", "realtime", "--duration-s", "10"],
+        &[
+            "--controller",
+            "ac3mpc",
+            "--mode",
+            "realtime",
+            "--duration-s",
+            "10",
+        ],
     );
     assert_eq!(u64_of(&v, "states"), 100, "{v}");
     assert_eq!(
