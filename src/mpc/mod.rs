@@ -14,6 +14,7 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod active_set;
 pub mod condensed;
 pub mod ocp;
 pub mod qp;
