@@ -12,7 +12,8 @@ use std::path::Path;
 use std::process::Command;
 
 use ac3mpc::mpc::{
-    Formulation, Mpc, MpcSettings, OcpKind, QpFailure, References, Solution, SolveMode, SolveStatus,
+    Formulation, Mpc, MpcSettings, OcpKind, QpBackendKind, QpFailure, References, Solution,
+    SolveMode, SolveStatus,
 };
 use ac3mpc::vehicle::{A_MPC, DELTA, NX, OMEGA, State, V};
 
@@ -938,9 +939,15 @@ fn rti_and_sqp_qps_stop_at_their_own_tolerances() {
 
 #[test]
 fn neither_preparation_nor_feedback_allocates() {
-    for formulation in [Formulation::Sparse, Formulation::Condensed] {
+    for (formulation, backend) in [
+        (Formulation::Sparse, QpBackendKind::Clarabel),
+        (Formulation::Condensed, QpBackendKind::Clarabel),
+        (Formulation::Sparse, QpBackendKind::ActiveSet),
+        (Formulation::Condensed, QpBackendKind::ActiveSet),
+    ] {
         let mut s = settings();
         s.solver.formulation = formulation;
+        s.solver.backend = backend;
         let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
         let rk4 = mpc.ocp().rk4;
         let mut x: State = [0.0, 0.0, 0.0, 0.0, 1.0, 0.1];
@@ -963,8 +970,14 @@ fn neither_preparation_nor_feedback_allocates() {
             }
             x = rk4.step(&x, &u, 0.02);
         }
-        assert_eq!(prep_allocs, 0, "{formulation:?}: prepare allocated");
-        assert_eq!(fb_allocs, 0, "{formulation:?}: feedback allocated");
+        assert_eq!(
+            prep_allocs, 0,
+            "{formulation:?} {backend:?}: prepare allocated"
+        );
+        assert_eq!(
+            fb_allocs, 0,
+            "{formulation:?} {backend:?}: feedback allocated"
+        );
     }
 }
 
@@ -1174,4 +1187,131 @@ fn ac3_solve_rejects_bad_input_with_exit_2_naming_the_field() {
     let (code, _, err) = ac3_solve(&["--problem", "/nonexistent/problem.json"], None);
     assert_eq!(code, 2);
     assert!(err.contains("/nonexistent/problem.json"), "{err}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// The active-set RTI backend against clarabel.
+
+/// Closed loop on the nominal model with the active-set backend; every feedback's QP is solved
+/// again by clarabel at 1e-10. Returns (max |Δu| over the plans of the steps whose plan has
+/// no active slack, the same over the steps with an active slack, steps with an active
+/// lateral-acceleration or steering row, cap hits, largest working set).
+fn active_set_against_clarabel(
+    s: &MpcSettings,
+    x0: State,
+    lambda: f64,
+    steps: usize,
+    v_ref: impl Fn(usize) -> f64,
+) -> (f64, f64, usize, u64, u32) {
+    let mut s = s.clone();
+    s.solver.backend = QpBackendKind::ActiveSet;
+    s.solver.mode = SolveMode::Rti;
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    let rk4 = mpc.ocp().rk4;
+    let mut x = x0;
+    let mut refs = References::constant(s.horizon, 0.0);
+    mpc.reset_guess(&x, lambda);
+    let (mut du_max, mut du_slack, mut bound_active, mut largest) = (0.0f64, 0.0f64, 0, 0);
+    for k in 0..steps {
+        for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
+            *v = v_ref(k + i);
+        }
+        let sol = mpc.step(&refs, &x, lambda);
+        assert_eq!(sol.status, SolveStatus::Solved, "step {k}");
+        assert_eq!(sol.backend, QpBackendKind::ActiveSet, "step {k}");
+        largest = largest.max(sol.active_rows);
+        let u = sol.u0;
+        let slack_active = sol.max_slack > 1e-9;
+        let l = *mpc.layout();
+        let z = mpc.qp_duals();
+        let n_eq = z.len() - l.n_ineq();
+        if (1..=l.horizon()).any(|k| (1..5).any(|j| z[n_eq + l.row_state(k, j) - l.n_eq()] > 1e-9))
+        {
+            bound_active += 1;
+        }
+        let du = mpc
+            .compare_with_clarabel(1e-10)
+            .unwrap_or_else(|| panic!("step {k}: clarabel failed on the same QP"));
+        if slack_active {
+            du_slack = du_slack.max(du);
+        } else {
+            du_max = du_max.max(du);
+        }
+        x = rk4.step(&x, &u, lambda);
+    }
+    let caps = mpc.backend_counters().cap_hits;
+    (du_max, du_slack, bound_active, caps, largest)
+}
+
+#[test]
+fn the_active_set_backend_matches_clarabel_on_the_same_rti_qps() {
+    // Speed steps, a lateral jump, a_rl ramping: both formulations.
+    for formulation in [Formulation::Condensed, Formulation::Sparse] {
+        let mut s = settings();
+        s.solver.formulation = formulation;
+        let (du, du_slack, _, caps, _) =
+            active_set_against_clarabel(&s, [0.0, 1.0, 0.0, 0.0, 2.0, 0.1], 0.02, 150, |k| {
+                if k < 60 { 7.0 } else { 3.0 }
+            });
+        assert!(
+            du.max(du_slack) <= 1e-6,
+            "{formulation:?}: max |Δu| = {du:e} {du_slack:e}"
+        );
+        assert_eq!(caps, 0);
+    }
+}
+
+#[test]
+fn the_active_set_backend_matches_clarabel_with_active_lateral_and_steering_bounds() {
+    // configs/problems/turn_lat_accel.json, run as a closed loop.
+    let text =
+        std::fs::read_to_string(Path::new(CONFIG).join("problems/turn_lat_accel.json")).unwrap();
+    let problem: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let x0: Vec<f64> = serde_json::from_value(problem["x0"].clone()).unwrap();
+    let lambda = problem["lambda"].as_f64().unwrap();
+    let v_ref = problem["v_ref"].as_f64().unwrap();
+    let bounds = &problem["config"]["bounds"];
+    let mut s = settings();
+    s.bounds.lat_accel = serde_json::from_value(bounds["lat_accel"].clone()).unwrap();
+    s.bounds.delta = serde_json::from_value(bounds["delta"].clone()).unwrap();
+    let x0: State = x0.try_into().unwrap();
+    for eps in [1e-4, 1e-8] {
+        let mut s = s.clone();
+        s.solver.active_set_slack_hessian = eps;
+        let r = active_set_against_clarabel(&s, x0, lambda, 80, |_| v_ref);
+        eprintln!(
+            "slack Hessian {eps:e}: max |Δu| {:e} without, {:e} with an active slack",
+            r.0, r.1
+        );
+    }
+    let (du, du_slack, active, caps, largest) =
+        active_set_against_clarabel(&s, x0, lambda, 80, |_| v_ref);
+    eprintln!("default: max |Δu| {du:e} without, {du_slack:e} with an active slack");
+    // Where no slack is active the QPs are the same and so are the plans.
+    assert!(du <= 1e-6, "max |Δu| = {du:e}");
+    // Where one is, the active-set QP carries ½εσ² (see mpc::backend).
+    assert!(
+        du_slack <= 2e-4,
+        "max |Δu| with an active slack = {du_slack:e}"
+    );
+    assert!(active >= 10, "bounds active in only {active} of 80 steps");
+    assert!(largest >= 2, "largest working set {largest}");
+    assert_eq!(caps, 0);
+}
+
+#[test]
+fn the_active_set_backend_falls_back_to_clarabel_at_its_iteration_cap() {
+    let mut s = settings();
+    s.solver.backend = QpBackendKind::ActiveSet;
+    s.solver.active_set_max_iterations = 1;
+    let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
+    let x0 = [0.0, 1.0, 0.0, 0.0, 2.0, 0.1];
+    let refs = References::constant(s.horizon, 9.0);
+    mpc.reset_guess(&x0, 0.0);
+    let sol = mpc.step(&refs, &x0, 0.0);
+    assert_eq!(sol.status, SolveStatus::Solved);
+    assert_eq!(sol.backend, QpBackendKind::Clarabel);
+    assert!(sol.u0.iter().all(|v| v.is_finite()));
+    let c = mpc.backend_counters();
+    assert_eq!((c.cap_hits, c.clarabel_solves), (1, 1));
 }

@@ -1,5 +1,6 @@
 //! Nonlinear MPC of AC³MPC (paper eq. 4): the vanilla and the cooperative (augmented) OCP,
-//! solved by real-time iteration (prepare / feedback) or full SQP, every QP by clarabel.
+//! solved by real-time iteration (prepare / feedback) or full SQP; the RTI QP by clarabel or by
+//! a warm-started dual active-set solver ([`backend`]), every SQP QP by clarabel.
 //!
 //! ```no_run
 //! use ac3mpc::mpc::{Mpc, MpcSettings, OcpKind, References};
@@ -15,6 +16,7 @@
 //! ```
 
 pub mod active_set;
+pub mod backend;
 pub mod condensed;
 pub mod ocp;
 pub mod qp;
@@ -25,6 +27,6 @@ pub use condensed::{CondensedLayout, CondensedQp};
 pub use ocp::{Layout, Ocp, OcpKind, References, StraightPath};
 pub use qp::QpData;
 pub use settings::{
-    Bounds, Formulation, MpcSettings, MpcSettingsBuilder, SolveMode, SolverSettings,
+    Bounds, Formulation, MpcSettings, MpcSettingsBuilder, QpBackendKind, SolveMode, SolverSettings,
 };
-pub use solver::{Mpc, MpcError, MpcQp, QpFailure, Solution, SolveStatus};
+pub use solver::{BackendCounters, Mpc, MpcError, MpcQp, QpFailure, Solution, SolveStatus};

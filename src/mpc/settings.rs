@@ -39,6 +39,29 @@ pub enum Formulation {
     Condensed,
 }
 
+/// Which QP solver runs the RTI feedback. SQP always uses clarabel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum QpBackendKind {
+    /// The dual active-set solver on the fully condensed QP, hot-started from the shifted
+    /// working set ([`crate::mpc::backend::ActiveSetBackend`]); clarabel solves a QP it does
+    /// not finish.
+    ActiveSet,
+    /// The interior-point solver clarabel on the configured formulation (the reference).
+    #[default]
+    Clarabel,
+}
+
+impl QpBackendKind {
+    /// The name in `mpc.toml`.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            QpBackendKind::ActiveSet => "active_set",
+            QpBackendKind::Clarabel => "clarabel",
+        }
+    }
+}
+
 /// Box constraints of the OCP (paper eq. 4b–4f).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -76,6 +99,17 @@ pub struct SolverSettings {
     pub mode: SolveMode,
     /// `condensed` (default) or `sparse`: the QP the step is solved as.
     pub formulation: Formulation,
+    /// `clarabel` (default) or `active_set`: the QP solver of the RTI feedback.
+    pub backend: QpBackendKind,
+    /// Iteration cap (working-set changes) of the active-set backend per feedback; a QP that
+    /// reaches it is solved by clarabel instead (counted). Default 100.
+    pub active_set_max_iterations: u32,
+    /// Primal feasibility tolerance of the active-set backend (distance to a row scaled to
+    /// unit norm). Default 1e-10.
+    pub active_set_tolerance: f64,
+    /// ε of the `½εσ²` the active-set backend adds on every slack (it needs a strictly convex
+    /// QP; exact wherever no slack is active, docs/mpc.md). Default 1e-6.
+    pub active_set_slack_hessian: f64,
     /// SQP iteration cap (`sqp` mode). Default 20.
     pub max_sqp_iterations: u32,
     /// SQP stops when the ∞-norm of the step in (x, u) is below this. Default 1e-8.
@@ -130,6 +164,10 @@ impl Default for SolverSettings {
         Self {
             mode: SolveMode::Rti,
             formulation: Formulation::Condensed,
+            backend: QpBackendKind::Clarabel,
+            active_set_max_iterations: 100,
+            active_set_tolerance: 1e-10,
+            active_set_slack_hessian: 1e-6,
             max_sqp_iterations: 20,
             sqp_step_tolerance: 1e-8,
             max_qp_iterations: 13,
@@ -286,6 +324,24 @@ impl Validate for SolverSettings {
             1000,
         )?;
         check.range("sqp_step_tolerance", self.sqp_step_tolerance, 1e-14, 1.0)?;
+        check.int_range(
+            "active_set_max_iterations",
+            self.active_set_max_iterations as i64,
+            1,
+            100_000,
+        )?;
+        check.range(
+            "active_set_tolerance",
+            self.active_set_tolerance,
+            1e-14,
+            1e-3,
+        )?;
+        check.range(
+            "active_set_slack_hessian",
+            self.active_set_slack_hessian,
+            1e-12,
+            1.0,
+        )?;
         check.int_range("max_qp_iterations", self.max_qp_iterations as i64, 1, 1000)?;
         check.int_range(
             "sqp_max_qp_iterations",
@@ -362,6 +418,12 @@ impl MpcSettingsBuilder {
     /// Sets the QP formulation.
     pub fn formulation(mut self, formulation: Formulation) -> Self {
         self.settings.solver.formulation = formulation;
+        self
+    }
+
+    /// Sets the RTI QP backend.
+    pub fn backend(mut self, backend: QpBackendKind) -> Self {
+        self.settings.solver.backend = backend;
         self
     }
 

@@ -5,21 +5,20 @@
 //! `solve`, so the symbolic factorisation, the workspace and every buffer here are allocated
 //! once. See docs/mpc.md for what clarabel itself allocates during `solve` (measured).
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::Instant;
 
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{
-    DefaultInfo, DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
-    SupportedConeT,
-};
+use clarabel::solver::{DefaultSettings, DefaultSettingsBuilder, SupportedConeT};
 
 use crate::config::ConfigError;
+use crate::mpc::active_set::ActiveSetSettings;
+use crate::mpc::backend::{
+    ActiveSetBackend, ActiveSetBackendSettings, ClarabelBackend, QpBackend, QpSolveLimits,
+};
 use crate::mpc::condensed::CondensedQp;
 use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, STATE_ROWS, StraightPath};
 use crate::mpc::qp::QpData;
-use crate::mpc::settings::{Formulation, MpcSettings, SolveMode};
+use crate::mpc::settings::{Formulation, MpcSettings, QpBackendKind, SolveMode};
 use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, SX, SY, State, V};
 
 /// A controller that could not be built.
@@ -133,6 +132,11 @@ pub struct Solution {
     /// `slack_penalty / max_soft_multiplier` of a solution with zero slack is that safety
     /// factor.
     pub max_soft_multiplier: f64,
+    /// The QP solver that produced the plan (`clarabel` after a fallback of the active-set
+    /// backend).
+    pub backend: QpBackendKind,
+    /// Rows of the QP held active at the solution by the active-set backend (0 for clarabel).
+    pub active_rows: u32,
     x: Vec<State>,
     u: Vec<Input>,
     a_mpc: Vec<f64>,
@@ -150,6 +154,8 @@ impl Solution {
             solve_time_s: 0.0,
             max_slack: 0.0,
             max_soft_multiplier: 0.0,
+            backend: QpBackendKind::Clarabel,
+            active_rows: 0,
             x: vec![[0.0; NX]; horizon + 1],
             u: vec![[0.0; NU]; horizon],
             a_mpc: vec![0.0; horizon],
@@ -242,13 +248,13 @@ impl MpcQp {
             MpcQp::Condensed(qp) => Some(qp),
         }
     }
-    fn q_vec(&self) -> &Vec<f64> {
+    pub(crate) fn q_vec(&self) -> &Vec<f64> {
         match self {
             MpcQp::Sparse(qp) => qp.q_vec(),
             MpcQp::Condensed(qp) => qp.q_vec(),
         }
     }
-    fn b_vec(&self) -> &Vec<f64> {
+    pub(crate) fn b_vec(&self) -> &Vec<f64> {
         match self {
             MpcQp::Sparse(qp) => qp.b_vec(),
             MpcQp::Condensed(qp) => qp.b_vec(),
@@ -290,79 +296,24 @@ impl MpcQp {
     }
 }
 
-/// The limits of the running QP (wall-clock deadline and interior-point iteration cap), read
-/// by clarabel's termination callback at every iteration.
-///
-/// clarabel's own `time_limit` is not usable for a solver that is kept and re-solved: it
-/// compares against the solver's accumulated timer total, which includes the one-time setup
-/// and every previous solve's post-processing, so after some thousands of solves every QP
-/// "times out" at its first iteration (measured: with a 5 ms limit, every QP after about 4000
-/// failed). The budget is therefore enforced here, per QP, from a fresh start time. The
-/// iteration cap and the convergence tolerance are enforced here too, so that RTI and SQP can
-/// have different caps and tolerances on the one solver without touching clarabel's settings
-/// (whose update allocates): clarabel is built with the tighter of the two tolerances, and a
-/// QP of the looser mode is stopped as soon as its iterate passes that mode's tolerance. The
-/// callback runs right where clarabel runs its own convergence test (after the residuals of
-/// the iterate are updated), so the stopped QP is the one clarabel would have returned as
-/// solved at that tolerance.
-#[derive(Debug, Clone)]
-struct QpLimits {
-    epoch: Instant,
-    /// Nanoseconds after `epoch` at which the running QP is stopped.
-    at_ns: Arc<AtomicU64>,
-    /// Interior-point iterations after which the running QP is stopped.
-    max_iterations: Arc<AtomicU32>,
-    /// The running QP's convergence tolerance (`f64` bits).
-    tolerance: Arc<AtomicU64>,
-}
-
-impl QpLimits {
-    fn new() -> Self {
-        Self {
-            epoch: Instant::now(),
-            at_ns: Arc::new(AtomicU64::new(u64::MAX)),
-            max_iterations: Arc::new(AtomicU32::new(u32::MAX)),
-            tolerance: Arc::new(AtomicU64::new(0.0f64.to_bits())),
-        }
-    }
-    fn arm(&self, budget_s: f64, max_iterations: u32, tolerance: f64) {
-        let now = self.epoch.elapsed().as_nanos() as u64;
-        let budget = (budget_s * 1e9) as u64;
-        self.at_ns
-            .store(now.saturating_add(budget), Ordering::Relaxed);
-        self.max_iterations.store(max_iterations, Ordering::Relaxed);
-        self.tolerance.store(tolerance.to_bits(), Ordering::Relaxed);
-    }
-    fn tolerance(&self) -> f64 {
-        f64::from_bits(self.tolerance.load(Ordering::Relaxed))
-    }
-    fn converged(&self, info: &DefaultInfo<f64>) -> bool {
-        meets_tolerance(info, self.tolerance())
-    }
-    fn time_passed(&self) -> bool {
-        self.epoch.elapsed().as_nanos() as u64 > self.at_ns.load(Ordering::Relaxed)
-    }
-    fn cap_reached(&self, iterations: u32) -> bool {
-        iterations >= self.max_iterations.load(Ordering::Relaxed)
-    }
-}
-
-/// clarabel's convergence test (`DefaultInfo::is_solved` with its κ/τ condition) at tolerance
-/// `tol` for the gap (absolute or relative) and the relative primal and dual residuals.
-fn meets_tolerance(info: &DefaultInfo<f64>, tol: f64) -> bool {
-    info.ktratio <= 1.0
-        && (info.gap_abs < tol || info.gap_rel < tol)
-        && info.res_primal < tol
-        && info.res_dual < tol
-}
-
 /// Nonlinear MPC of paper eq. 4 on clarabel.
 pub struct Mpc {
     settings: MpcSettings,
     ocp: Ocp,
     qp: MpcQp,
-    solver: DefaultSolver<f64>,
-    limits: QpLimits,
+    /// The reference solver: SQP, the `clarabel` RTI backend and the fallback of the
+    /// active-set backend.
+    clarabel: ClarabelBackend,
+    /// The `active_set` RTI backend, if configured.
+    active_set: Option<ActiveSetBackend>,
+    /// clarabel holds the current linearisation (its `update_A` is skipped while the
+    /// active-set backend runs RTI, and done before a fallback solve).
+    clarabel_current: bool,
+    /// Which backend's primal and duals belong to the last solution.
+    last_backend: QpBackendKind,
+    /// The linearisation point was shifted since the last prepare.
+    shifted: bool,
+    counters: BackendCounters,
     refs: References,
     /// World position (m) of the solver frame's origin. The OCP is translation invariant;
     /// solving it in a frame centred on the vehicle keeps the QP data small and clarabel's
@@ -429,6 +380,29 @@ pub fn clarabel_settings(s: &MpcSettings) -> DefaultSettings<f64> {
         .expect("clarabel settings from validated MpcSettings")
 }
 
+/// How often the active-set RTI backend did not deliver and clarabel solved the same QP.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BackendCounters {
+    /// Feedbacks that stopped at `active_set_max_iterations`.
+    pub cap_hits: u64,
+    /// Feedbacks that failed otherwise (infeasible, numerical).
+    pub failures: u64,
+    /// clarabel solves that replaced them.
+    pub clarabel_solves: u64,
+}
+
+/// The active-set backend's settings from the controller's.
+pub fn active_set_backend_settings(s: &MpcSettings) -> ActiveSetBackendSettings {
+    ActiveSetBackendSettings {
+        solver: ActiveSetSettings {
+            max_iterations: s.solver.active_set_max_iterations,
+            primal_tolerance: s.solver.active_set_tolerance,
+            ..ActiveSetSettings::default()
+        },
+        slack_hessian: s.solver.active_set_slack_hessian,
+    }
+}
+
 impl Mpc {
     /// A controller for `settings` (validated here) solving the `kind` OCP.
     pub fn new(settings: &MpcSettings, kind: OcpKind) -> Result<Self, MpcError> {
@@ -474,39 +448,19 @@ impl Mpc {
         clarabel.tol_gap_abs = tol;
         clarabel.tol_gap_rel = tol;
         clarabel.tol_feas = tol;
-        let mut solver = DefaultSolver::new(
-            mpc_qp.p(),
-            mpc_qp.q(),
-            mpc_qp.a(),
-            mpc_qp.b(),
-            &mpc_qp.cones(),
-            clarabel,
-        )
-        .map_err(|e| MpcError::Solver(e.to_string()))?;
-        if !solver.is_data_update_allowed() {
-            return Err(MpcError::Solver(
-                "clarabel does not allow data updates for this problem".into(),
-            ));
-        }
-        let limits = QpLimits::new();
-        let watch = limits.clone();
-        solver.set_termination_callback(move |info: &DefaultInfo<f64>| {
-            watch.converged(info) || watch.time_passed() || watch.cap_reached(info.iterations)
-        });
-        // clarabel resets its root-level "solve" timer at every solve, which drops the nested
-        // timer maps and allocates them again (one allocation per solve). Running every solve
-        // under an outer timer that is never reset nests "solve" one level down, where it is not
-        // reset: its maps are built in the first solves and reused. The timer totals are then
-        // meaningless, and nothing reads them (the budget is the callback above).
-        if let Some(timers) = solver.timers.as_mut() {
-            timers.start_as_current("ac3mpc feedback");
-        }
+        let clarabel = ClarabelBackend::new(&mpc_qp, clarabel).map_err(MpcError::Solver)?;
+        let active_set = (settings.solver.backend == QpBackendKind::ActiveSet)
+            .then(|| ActiveSetBackend::new(&mpc_qp, active_set_backend_settings(settings)));
         Ok(Self {
             settings: settings.clone(),
             ocp,
             qp: mpc_qp,
-            solver,
-            limits,
+            clarabel,
+            active_set,
+            clarabel_current: false,
+            last_backend: QpBackendKind::Clarabel,
+            shifted: false,
+            counters: BackendCounters::default(),
             refs,
             origin: [0.0; 2],
             last: guess.clone(),
@@ -565,7 +519,62 @@ impl Mpc {
     /// convention: `P w + q + Aᵀ z = 0`, `z ≥ 0` on the inequalities). The inequality rows are
     /// the same in both formulations; the equality rows are the formulation's own.
     pub fn qp_duals(&self) -> &[f64] {
-        &self.solver.solution.z
+        self.backend(self.last_backend).duals()
+    }
+
+    /// Counts of the RTI backend's failures that were solved by clarabel instead.
+    pub fn backend_counters(&self) -> BackendCounters {
+        self.counters
+    }
+
+    /// The primal solution of the last successful QP of either backend (in the QP's
+    /// variables), for comparisons; see [`Mpc::qp`].
+    pub fn qp_primal(&self) -> &[f64] {
+        self.backend(self.last_backend).primal()
+    }
+
+    /// Solves the QP of the last feedback again with clarabel at `tolerance` (at most
+    /// `sqp_max_qp_iterations` iterations) and returns the largest |Δ| between its inputs
+    /// u_0..u_{N−1} and the last plan's, or `None` if clarabel fails. Verification: the
+    /// comparison of the backends on the same QPs (allocates; not for the control loop).
+    pub fn compare_with_clarabel(&mut self, tolerance: f64) -> Option<f64> {
+        let l = self.ocp.layout;
+        if self.solution.status.is_fallback() {
+            return None;
+        }
+        if !self.clarabel_current {
+            self.clarabel.prepare(&self.qp, false).ok()?;
+            self.clarabel_current = true;
+        }
+        let limits = QpSolveLimits {
+            max_iterations: self.settings.solver.sqp_max_qp_iterations,
+            tolerance,
+            reduced_tolerance: self.settings.solver.reduced_qp_tolerance,
+            time_budget_s: 10.0,
+        };
+        self.clarabel.feedback(&self.qp, &limits).ok()?;
+        let x0 = l.state(&self.last, 0);
+        let mut w = vec![0.0; l.n_var()];
+        self.qp.expand(
+            &self.ocp,
+            self.clarabel.primal(),
+            &x0,
+            self.last_lambda,
+            &self.guess,
+            &mut w,
+        );
+        let mut du: f64 = 0.0;
+        for i in 0..l.horizon() {
+            let (a, b) = (l.input(&w, i), l.input(&self.last, i));
+            for j in 0..NU {
+                du = du.max((a[j] - b[j]).abs());
+            }
+        }
+        Some(du)
+    }
+
+    fn backend(&self, kind: QpBackendKind) -> &dyn QpBackend {
+        backend_of(kind, &self.active_set, &self.clarabel)
     }
     /// The state references χ_0..=χ_N of the last solve (world frame).
     pub fn x_ref(&self) -> &[State] {
@@ -615,6 +624,10 @@ impl Mpc {
         self.guess_lambda = lambda;
         self.fresh = false;
         self.prepared = false;
+        self.shifted = false;
+        if let Some(b) = self.active_set.as_mut() {
+            b.reset();
+        }
     }
 
     /// RTI preparation phase: shift the previous solution (if there is a newer one than the
@@ -633,7 +646,7 @@ impl Mpc {
             self.origin[0] + self.guess[x + SX],
             self.origin[1] + self.guess[x + SY],
         ]);
-        self.linearise_guess()
+        self.linearise_guess(true)
     }
 
     fn shift_if_fresh(&mut self) {
@@ -641,6 +654,7 @@ impl Mpc {
             shift(&self.ocp, &self.last, self.last_lambda, &mut self.guess);
             self.guess_lambda = self.last_lambda;
             self.fresh = false;
+            self.shifted = true;
         }
     }
 
@@ -674,16 +688,26 @@ impl Mpc {
         Ok(())
     }
 
-    fn linearise_guess(&mut self) -> Result<(), MpcError> {
+    /// Linearises at the guess and hands the QP to the RTI backend (`rti`) or to clarabel.
+    fn linearise_guess(&mut self, rti: bool) -> Result<(), MpcError> {
         self.qp.linearise(
             &self.ocp,
             &self.guess,
             self.guess_lambda,
             &mut self.constraint,
         );
-        self.solver
-            .update_A(&self.qp.a().nzval)
-            .map_err(|e| MpcError::Solver(e.to_string()))?;
+        let shifted = std::mem::take(&mut self.shifted);
+        match self.active_set.as_mut() {
+            Some(b) if rti => {
+                self.clarabel_current = false;
+                b.prepare(&self.qp, shifted)
+            }
+            _ => {
+                self.clarabel_current = true;
+                self.clarabel.prepare(&self.qp, shifted)
+            }
+        }
+        .map_err(|e| MpcError::Solver(format!("QP preparation: {e:?}")))?;
         self.prepared = true;
         Ok(())
     }
@@ -708,11 +732,34 @@ impl Mpc {
             self.settings.solver.max_qp_iterations,
             self.settings.solver.qp_tolerance,
         );
-        match self.solve_qp(&x0, lambda, cap, tol) {
+        self.insert_parameters(&x0, lambda);
+        let mut result = Err(QpFailure::Numerical);
+        let limits = QpSolveLimits {
+            max_iterations: self.settings.solver.active_set_max_iterations,
+            ..self.limits(cap, tol)
+        };
+        if let Some(b) = self.active_set.as_mut() {
+            result = b.feedback(&self.qp, &limits);
+            self.last_backend = QpBackendKind::ActiveSet;
+            match result {
+                Ok(_) => {}
+                Err(QpFailure::MaxIterations) => self.counters.cap_hits += 1,
+                Err(_) => self.counters.failures += 1,
+            }
+        }
+        if self.active_set.is_none() || result.is_err() {
+            if self.active_set.is_some() {
+                self.counters.clarabel_solves += 1;
+            }
+            result = self.solve_clarabel(cap, tol);
+        }
+        match result {
             Ok(status) => {
+                let backend = self.backend(self.last_backend);
+                let (iterations, active) = (backend.iterations(), backend.active_rows());
                 self.qp.expand(
                     &self.ocp,
-                    &self.solver.solution.x,
+                    backend_of(self.last_backend, &self.active_set, &self.clarabel).primal(),
                     &x0,
                     lambda,
                     &self.guess,
@@ -720,7 +767,9 @@ impl Mpc {
                 );
                 self.last_lambda = lambda;
                 self.solution.iterations = 1;
-                self.solution.qp_iterations = self.solver.solution.iterations;
+                self.solution.qp_iterations = iterations;
+                self.solution.active_rows = active as u32;
+                self.solution.backend = self.last_backend;
                 self.publish(status, start);
             }
             Err(failure) => self.fallback(SolveStatus::QpFailed(failure), start),
@@ -750,7 +799,7 @@ impl Mpc {
         let mut status = SolveStatus::MaxSqpIterations;
         let mut solved = 0;
         for _ in 0..self.settings.solver.max_sqp_iterations {
-            if self.linearise_guess().is_err() {
+            if self.linearise_guess(false).is_err() {
                 status = SolveStatus::QpFailed(QpFailure::DataUpdate);
                 break;
             }
@@ -759,13 +808,14 @@ impl Mpc {
                 self.settings.solver.sqp_max_qp_iterations,
                 self.settings.solver.sqp_qp_tolerance,
             );
-            match self.solve_qp(&x0, lambda, cap, tol) {
+            self.insert_parameters(&x0, lambda);
+            match self.solve_clarabel(cap, tol) {
                 Ok(qp_status) => {
                     solved += 1;
-                    qp_iterations += self.solver.solution.iterations;
+                    qp_iterations += self.clarabel.iterations();
                     self.qp.expand(
                         &self.ocp,
-                        &self.solver.solution.x,
+                        self.clarabel.primal(),
                         &x0,
                         lambda,
                         &self.guess,
@@ -794,6 +844,8 @@ impl Mpc {
         }
         self.solution.iterations = solved;
         self.solution.qp_iterations = qp_iterations;
+        self.solution.active_rows = 0;
+        self.solution.backend = QpBackendKind::Clarabel;
         if solved == 0 {
             self.fallback(status, start);
         } else {
@@ -831,22 +883,8 @@ impl Mpc {
         Some((x, lambda))
     }
 
-    /// Inserts the parameters and references into clarabel and solves the current QP with at
-    /// most `max_iterations` interior-point iterations, to `tolerance` (the mode's).
-    ///
-    /// Status mapping: an iterate that meets `tolerance` (stopped by the callback, or clarabel's
-    /// own `Solved` at the tighter tolerance it is built with) is `Solved`; `AlmostSolved` (its
-    /// reduced tolerances, set to `reduced_qp_tolerance`) is `SolvedInaccurate`. A QP stopped
-    /// at the iteration cap is judged on its last iterate (the cap is the bounded-work design
-    /// of RTI, like a fixed-iteration real-time solver): `SolvedInaccurate` if it meets
-    /// `reduced_qp_tolerance`, otherwise a failure (`MaxIterations`). A QP stopped by the time budget is a failure (`MaxTime`).
-    fn solve_qp(
-        &mut self,
-        x0: &State,
-        lambda: f64,
-        max_iterations: u32,
-        tolerance: f64,
-    ) -> Result<SolveStatus, QpFailure> {
+    /// Inserts the parameters x0, λ and the references (in the solver frame) into the QP.
+    fn insert_parameters(&mut self, x0: &State, lambda: f64) {
         let path = StraightPath {
             origin_m: [
                 self.refs.path.origin_m[0] - self.origin[0],
@@ -864,57 +902,42 @@ impl Mpc {
         );
         self.qp
             .set_feedback(&self.ocp, x0, lambda, &self.x_ref_local, &self.u_ref);
-        self.solver
-            .update_q(self.qp.q_vec())
-            .and_then(|_| self.solver.update_b(self.qp.b_vec()))
-            .map_err(|_| QpFailure::DataUpdate)?;
-        self.limits.arm(
-            self.settings.solver.time_budget_s,
+    }
+
+    fn limits(&self, max_iterations: u32, tolerance: f64) -> QpSolveLimits {
+        QpSolveLimits {
             max_iterations,
             tolerance,
-        );
-        self.solver.solve();
-        let status = match self.solver.solution.status {
-            SolverStatus::Solved => SolveStatus::Solved,
-            SolverStatus::AlmostSolved => SolveStatus::SolvedInaccurate,
-            SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
-                return Err(QpFailure::PrimalInfeasible);
-            }
-            SolverStatus::DualInfeasible | SolverStatus::AlmostDualInfeasible => {
-                return Err(QpFailure::DualInfeasible);
-            }
-            SolverStatus::MaxIterations => return Err(QpFailure::MaxIterations),
-            SolverStatus::CallbackTerminated if self.limits.converged(&self.solver.info) => {
-                SolveStatus::Solved
-            }
-            SolverStatus::CallbackTerminated
-                if self.limits.cap_reached(self.solver.info.iterations) =>
-            {
-                let info = &self.solver.info;
-                if meets_tolerance(info, self.settings.solver.reduced_qp_tolerance) {
-                    SolveStatus::SolvedInaccurate
-                } else {
-                    return Err(QpFailure::MaxIterations);
-                }
-            }
-            SolverStatus::CallbackTerminated | SolverStatus::MaxTime => {
-                return Err(QpFailure::MaxTime);
-            }
-            _ => return Err(QpFailure::Numerical),
-        };
-        if !self.solver.solution.x.iter().all(|v| v.is_finite()) {
-            return Err(QpFailure::NonFinite);
+            reduced_tolerance: self.settings.solver.reduced_qp_tolerance,
+            time_budget_s: self.settings.solver.time_budget_s,
         }
-        Ok(status)
+    }
+
+    /// Solves the current QP with clarabel with at most `max_iterations` interior-point
+    /// iterations, to `tolerance` (the mode's); the status mapping is
+    /// [`ClarabelBackend`]'s.
+    fn solve_clarabel(
+        &mut self,
+        max_iterations: u32,
+        tolerance: f64,
+    ) -> Result<SolveStatus, QpFailure> {
+        self.last_backend = QpBackendKind::Clarabel;
+        if !self.clarabel_current {
+            self.clarabel.prepare(&self.qp, false)?;
+            self.clarabel_current = true;
+        }
+        let limits = self.limits(max_iterations, tolerance);
+        self.clarabel.feedback(&self.qp, &limits)
     }
 
     /// Publishes the shifted previous plan (the linearisation point) with `status`.
     fn fallback(&mut self, status: SolveStatus, start: Instant) {
         self.last.copy_from_slice(&self.guess);
         self.last_lambda = self.guess_lambda;
+        self.solution.active_rows = 0;
         if status != SolveStatus::InvalidInput {
             self.solution.iterations = 0;
-            self.solution.qp_iterations = self.solver.solution.iterations;
+            self.solution.qp_iterations = self.backend(self.last_backend).iterations();
         } else {
             self.solution.iterations = 0;
             self.solution.qp_iterations = 0;
@@ -926,7 +949,7 @@ impl Mpc {
     /// rows relaxed by σ_k, not `σ_k ≥ 0`). Both formulations end with the same soft rows.
     fn max_soft_multiplier(&self) -> f64 {
         let n = self.ocp.layout.horizon();
-        let z = &self.solver.solution.z;
+        let z = self.qp_duals();
         let first = z.len() - STATE_ROWS * n;
         z[first..]
             .chunks_exact(STATE_ROWS)
@@ -976,6 +999,18 @@ impl Mpc {
         self.solution.status = status;
         self.fresh = true;
         self.solution.solve_time_s = start.elapsed().as_secs_f64();
+    }
+}
+
+/// The backend of `kind` (clarabel if the active-set backend is not configured).
+fn backend_of<'a>(
+    kind: QpBackendKind,
+    active_set: &'a Option<ActiveSetBackend>,
+    clarabel: &'a ClarabelBackend,
+) -> &'a dyn QpBackend {
+    match (kind, active_set) {
+        (QpBackendKind::ActiveSet, Some(b)) => b,
+        _ => clarabel,
     }
 }
 
