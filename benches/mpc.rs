@@ -24,7 +24,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
 use ac3mpc::mpc::solver::clarabel_settings;
-use ac3mpc::mpc::{Formulation, Mpc, MpcSettings, OcpKind, References, SolveMode, SolveStatus};
+use ac3mpc::mpc::{
+    Formulation, Mpc, MpcSettings, OcpKind, QpBackendKind, References, SolveMode, SolveStatus,
+};
 use ac3mpc::runtime::realtime_os;
 use ac3mpc::runtime::settings::ServiceOsSettings;
 use ac3mpc::vehicle::{NX, State, V};
@@ -462,6 +464,91 @@ fn percentile(v: &[u32], q: f64) -> u32 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
+/// One closed loop (the benchmark's scenario) per RTI backend and horizon: prepare and feedback
+/// in thread CPU time, iterations, cap hits and working-set sizes, and every feedback's plan
+/// against clarabel at 1e-10 on the same QP (untimed, after the feedback).
+fn backend_comparison(settings: &MpcSettings, steps: usize) {
+    println!(
+        "\nRTI backends, same closed loop per horizon ({steps} steps after 50 warm-up), thread CPU time:"
+    );
+    println!(
+        "  {:>3} {:<10} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9} {:>5} {:>9} {:>10}",
+        "N",
+        "backend",
+        "prep p50",
+        "prep p99",
+        "fb p50",
+        "fb p99",
+        "it p50",
+        "it max",
+        "caps",
+        "W p50/max",
+        "max|du|"
+    );
+    for horizon in [20, 40, 80] {
+        let mut fb_p50 = [0.0; 2];
+        for (b, backend) in [QpBackendKind::Clarabel, QpBackendKind::ActiveSet]
+            .into_iter()
+            .enumerate()
+        {
+            let mut s = settings.clone();
+            s.horizon = horizon;
+            s.solver.backend = backend;
+            s.solver.mode = SolveMode::Rti;
+            let mut mpc = Mpc::new(&s, OcpKind::Cooperative).expect("MPC");
+            let rk4 = mpc.ocp().rk4;
+            let mut x: State = [0.0, 0.5, 0.0, 0.0, 3.0, 0.15];
+            let mut refs = References::constant(horizon, 0.0);
+            mpc.reset_guess(&x, LAMBDA);
+            let (mut prep, mut fb) = (histogram(), histogram());
+            let (mut iters, mut active) = (Vec::new(), Vec::new());
+            let mut du_max: f64 = 0.0;
+            for k in 0..steps + 50 {
+                let t = k as f64 * s.ts_s;
+                let lambda = lambda_at(t);
+                for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
+                    *v = v_ref(t + i as f64 * s.ts_s);
+                }
+                let c0 = thread_cpu_ns();
+                mpc.prepare(&refs).expect("prepare");
+                let c1 = thread_cpu_ns();
+                let sol = mpc.feedback(&x, lambda);
+                let c2 = thread_cpu_ns();
+                let (u, qp_it, rows) = (sol.u0, sol.qp_iterations, sol.active_rows);
+                if k >= 50 {
+                    prep.record((c1 - c0).max(1)).unwrap();
+                    fb.record((c2 - c1).max(1)).unwrap();
+                    iters.push(qp_it);
+                    active.push(rows);
+                    if backend == QpBackendKind::ActiveSet {
+                        du_max = du_max.max(mpc.compare_with_clarabel(1e-10).unwrap_or(f64::NAN));
+                    }
+                }
+                x = rk4.step(&x, &u, lambda);
+            }
+            fb_p50[b] = us(&fb, 0.5);
+            println!(
+                "  {horizon:>3} {:<10} {:>7.1} us {:>7.1} us {:>7.1} us {:>7.1} us {:>9} {:>9} {:>5} {:>4}/{:<4} {:>10.1e}",
+                backend.as_str(),
+                us(&prep, 0.5),
+                us(&prep, 0.99),
+                us(&fb, 0.5),
+                us(&fb, 0.99),
+                percentile(&iters, 0.5),
+                iters.iter().max().unwrap(),
+                mpc.backend_counters().cap_hits,
+                percentile(&active, 0.5),
+                active.iter().max().unwrap(),
+                du_max,
+            );
+        }
+        println!(
+            "  {horizon:>3} feedback p50 clarabel / active_set = {:.1}",
+            fb_p50[0] / fb_p50[1]
+        );
+    }
+}
+
 fn main() {
     let steps: usize = std::env::args()
         .skip(1)
@@ -637,4 +724,5 @@ fn main() {
         us(&s.feedback, 0.5) / p50,
         us(&s.feedback_cpu, 0.5) / cpu50
     );
+    backend_comparison(&settings, steps);
 }
