@@ -88,13 +88,21 @@ extern "C" {
 #define AC3MPC_CONTROLLER_AC2MPC 2u
 #define AC3MPC_CONTROLLER_AC3MPC 3u
 
-/* MpcPlan.status. */
-#define AC3MPC_SOLVE_SOLVED 0u
-#define AC3MPC_SOLVE_SOLVED_INACCURATE 1u
-#define AC3MPC_SOLVE_MAX_ITERATIONS 2u
-#define AC3MPC_SOLVE_INFEASIBLE 3u
-#define AC3MPC_SOLVE_SHIFTED_PREVIOUS 4u
-#define AC3MPC_SOLVE_NUMERICAL_ERROR 5u
+/* MpcPlan.status (PlanStatus): one value per solver outcome; see docs/messages.md. */
+#define AC3MPC_PLAN_SOLVED 0u
+#define AC3MPC_PLAN_SOLVED_INACCURATE 1u
+#define AC3MPC_PLAN_MAX_ITERATIONS 2u
+#define AC3MPC_PLAN_INFEASIBLE 3u
+#define AC3MPC_PLAN_SHIFTED_PREVIOUS 4u
+#define AC3MPC_PLAN_NUMERICAL_ERROR 5u
+#define AC3MPC_PLAN_TIME_BUDGET_EXCEEDED 6u
+#define AC3MPC_PLAN_DUAL_INFEASIBLE 7u
+#define AC3MPC_PLAN_QP_MAX_ITERATIONS 8u
+#define AC3MPC_PLAN_QP_MAX_TIME 9u
+#define AC3MPC_PLAN_QP_NON_FINITE 10u
+#define AC3MPC_PLAN_QP_DATA_UPDATE 11u
+#define AC3MPC_PLAN_INVALID_INPUT 12u
+#define AC3MPC_PLAN_UNSOLVED 13u
 
 /* RunSummary.status. */
 #define AC3MPC_RUN_COMPLETED 0u
@@ -183,7 +191,7 @@ typedef struct ac3mpc_mpc_plan {
     double speed_horizon_mps[AC3MPC_HORIZON_POINTS];
     uint64_t solve_time_ns;
     uint32_t iterations;
-    uint32_t status;              /* AC3MPC_SOLVE_* */
+    uint32_t status;              /* AC3MPC_PLAN_* */
     ac3mpc_hop state_hop;
     ac3mpc_hop action_hop;
     ac3mpc_hop hop;

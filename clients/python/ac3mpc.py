@@ -33,8 +33,23 @@ INSTANCE_NAME_MAX_LEN = 32
 
 EPISODE_START, EPISODE_STOP, EPISODE_RESET = 1, 2, 3
 CONTROLLERS = {"mpc": 0, "ac": 1, "ac2mpc": 2, "ac3mpc": 3}
-SOLVE_STATUS = ["solved", "solved_inaccurate", "max_iterations", "infeasible",
-                "shifted_previous", "numerical_error"]
+# MpcPlan.status (PlanStatus), by wire value.
+PLAN_STATUS = [
+    "solved",
+    "solved_inaccurate",
+    "max_iterations",
+    "infeasible",
+    "shifted_previous",
+    "numerical_error",
+    "time_budget_exceeded",
+    "dual_infeasible",
+    "qp_max_iterations",
+    "qp_max_time",
+    "qp_non_finite",
+    "qp_data_update",
+    "invalid_input",
+    "unsolved",
+]
 RUN_STATUS = ["completed", "stopped", "safe_stop", "failed"]
 RUN_COMPLETED, RUN_STOPPED, RUN_SAFE_STOP, RUN_FAILED = range(4)
 

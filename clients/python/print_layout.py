@@ -61,9 +61,10 @@ def main():
         "Command::FLAGS_KNOWN": 0x1f,
     }
     for i, status in enumerate(["Solved", "SolvedInaccurate", "MaxIterations", "Infeasible",
-                                "ShiftedPrevious", "NumericalError"]):
-        assert wire.SOLVE_STATUS[i].replace("_", "") == status.lower()
-        constants[f"SolveStatus::{status}"] = i
+                                "ShiftedPrevious", "NumericalError", "TimeBudgetExceeded", "DualInfeasible",
+                                "QpMaxIterations", "QpMaxTime", "QpNonFinite", "QpDataUpdate", "InvalidInput", "Unsolved"]):
+        assert wire.PLAN_STATUS[i].replace("_", "") == status.lower()
+        constants[f"PlanStatus::{status}"] = i
     for i, stage in enumerate(["PlantToAgent", "AgentCompute", "AgentToMpc", "MpcSolve",
                                "MpcToPlant", "EndToEnd"]):
         constants[f"Stage::{stage}"] = i

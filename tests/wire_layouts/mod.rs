@@ -214,8 +214,8 @@ pub fn rust_constants() -> BTreeMap<String, u64> {
     for c in ControllerKind::ALL {
         put(&format!("ControllerKind::{c:?}"), c.to_wire().into());
     }
-    for c in SolveStatus::ALL {
-        put(&format!("SolveStatus::{c:?}"), c.to_wire().into());
+    for c in PlanStatus::ALL {
+        put(&format!("PlanStatus::{c:?}"), c.to_wire().into());
     }
     for c in RunStatus::ALL {
         put(&format!("RunStatus::{c:?}"), c.to_wire().into());
