@@ -15,6 +15,10 @@ use ac3mpc::runtime::{ServiceArgs, ServiceOptions};
 struct Args {
     #[command(flatten)]
     service: ServiceArgs,
+    /// Log filter: a level (error, warn, info, debug, trace) or RUST_LOG directives
+    /// (default: $RUST_LOG, else info).
+    #[arg(long, value_name = "LEVEL")]
+    log_level: Option<String>,
     /// Policy checkpoint (safetensors), required for the learnt controllers; with --train,
     /// the checkpoint training continues from (default: fresh weights).
     #[arg(long, value_name = "FILE")]
@@ -39,6 +43,10 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    if let Err(e) = ac3mpc::runtime::logging::init(args.log_level.as_deref()) {
+        eprintln!("ac3-agent: error: {e}");
+        return ExitCode::from(2);
+    }
     if args.train && std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // Small networks update ~3x faster on one thread (see `ac3 train`), and the update
         // thread must not compete with the loop for the cores. SAFETY: no other thread exists

@@ -12,6 +12,10 @@ use ac3mpc::runtime::{ServiceArgs, ServiceOptions};
 struct Args {
     #[command(flatten)]
     service: ServiceArgs,
+    /// Log filter: a level (error, warn, info, debug, trace) or RUST_LOG directives
+    /// (default: $RUST_LOG, else info).
+    #[arg(long, value_name = "LEVEL")]
+    log_level: Option<String>,
     /// Write each episode's raw latency histograms into DIR (read by `ac3 bench`).
     #[arg(long, value_name = "DIR")]
     hdr_out: Option<std::path::PathBuf>,
@@ -19,6 +23,10 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    if let Err(e) = ac3mpc::runtime::logging::init(args.log_level.as_deref()) {
+        eprintln!("ac3-plant: error: {e}");
+        return ExitCode::from(2);
+    }
     let result = ServiceOptions::resolve(&args.service).and_then(|opts| {
         let plant = ac3mpc::runtime::plant_loop::PlantOptions {
             hdr_out: args.hdr_out.clone(),

@@ -12,6 +12,9 @@ use crate::config::{self, ConfigError};
 pub mod bench;
 pub mod calibrate;
 pub mod eval;
+pub mod latency_json;
+pub mod record;
+pub mod replay;
 pub mod run;
 pub mod sim;
 pub mod soak;
@@ -23,9 +26,15 @@ pub mod train;
 #[derive(Debug, Parser)]
 #[command(name = "ac3", version, about, long_about = None)]
 pub struct Cli {
-    /// Directory of config files (default: $AC3_CONFIG_DIR, else ./configs, else the shipped ones).
+    /// Directory of config files (default: $AC3_CONFIG_DIR, else ./configs, else /etc/ac3mpc,
+    /// else <exe>/../share/ac3mpc/configs).
     #[arg(long, global = true, value_name = "DIR")]
     pub config: Option<PathBuf>,
+
+    /// Log filter: a level (error, warn, info, debug, trace) or RUST_LOG directives
+    /// (default: $RUST_LOG, else info). Reports on stdout are not affected.
+    #[arg(long, global = true, value_name = "LEVEL")]
+    pub log_level: Option<String>,
 
     #[command(subcommand)]
     pub command: CliCommand,
@@ -51,6 +60,10 @@ pub enum CliCommand {
     Bench(bench::Args),
     /// Long realtime run on the services, sampling memory and deadline misses.
     Soak(soak::Args),
+    /// Record an instance's topics to an MCAP file (until Ctrl-C / SIGTERM).
+    Record(record::Args),
+    /// Replay a recording's PlantStates into ac3-mpc and ac3-agent and compare the commands.
+    Replay(replay::Args),
 }
 
 /// What every subcommand gets besides its own arguments.
@@ -121,7 +134,26 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         CliCommand::Run(args) => run::run(args, &ctx),
         CliCommand::Bench(args) => bench::run(args, &ctx),
         CliCommand::Soak(args) => soak::run(args, &ctx),
+        CliCommand::Record(args) => record::run(args, &ctx),
+        CliCommand::Replay(args) => replay::run(args, &ctx),
     }
+}
+
+/// A progress bar on stderr over `len` items, or `None` when `wanted` is false or stderr is
+/// not a terminal (a log file, a pipe, journald, `--json` runs).
+pub fn progress_bar(len: u64, wanted: bool, unit: &str) -> Option<indicatif::ProgressBar> {
+    use std::io::IsTerminal;
+    if !wanted || !std::io::stderr().is_terminal() {
+        return None;
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{bar:30}} {{pos}}/{{len}} {unit}  {{msg}}  [{{elapsed_precise}}, eta {{eta}}]"
+        ))
+        .expect("a valid template"),
+    );
+    Some(bar)
 }
 
 /// Writes `text` to `path` atomically (temporary file in the same directory, then rename), so

@@ -292,6 +292,12 @@ impl Waiter {
         self.settings
     }
 
+    /// The topic's event listener (events and hybrid modes), so that one iceoryx2 `WaitSet`
+    /// can wait on several topics at once (the recorder of `ac3 record`).
+    pub fn listener(&self) -> Option<&Listener<IpcService>> {
+        self.listener.as_ref()
+    }
+
     /// Calls `poll` until it yields a value or `deadline` passes, waiting between polls as the
     /// mode says. `poll` is called at least once, even with a past deadline.
     pub fn wait_until<T, F>(&self, deadline: Instant, mut poll: F) -> Result<Option<T>, IpcError>

@@ -235,7 +235,7 @@ impl<'a> Session<'a> {
                 )));
             }
             let backoff = policy.backoff(used);
-            eprintln!(
+            tracing::warn!(
                 "ac3 run: {name} exited ({}); restart {} of {} in {} ms",
                 describe(status),
                 used + 1,
@@ -582,7 +582,7 @@ fn describe(status: ExitStatus) -> String {
 }
 
 /// Starts service `index` of [`SERVICE_BINARIES`] with the launch options.
-fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError> {
+pub fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError> {
     let opts = &spec.options;
     let bin = SERVICE_BINARIES[index];
     let extra = &spec.extra_args[index];

@@ -1,0 +1,493 @@
+//! `ac3 record`: a separate subscriber process that writes every sample of an instance's
+//! topics to an MCAP file.
+//!
+//! The recorder only subscribes. Every topic's service is created with safe overflow, so a
+//! publisher overwrites the oldest sample in a full subscriber buffer instead of waiting for it
+//! (iceoryx2's `RetryUntilDelivered` back-pressure applies only without safe overflow): a slow,
+//! stalled or killed recorder never delays a publisher. The price is the topic contract's
+//! "latest value" buffer of one sample: a recorder that is descheduled for longer than one
+//! pipeline stage loses a sample, which its sequence tracker counts and the report (and the
+//! file's `ac3mpc.recording` metadata) states per topic. The recorder wakes on every topic's
+//! event (one iceoryx2 WaitSet over the listeners), so in practice it keeps up with lockstep
+//! runs and realtime loops alike.
+//!
+//! The episode-control topic is subscribed only once the first data sample has been seen: the
+//! launcher's start-up handshake counts the subscribers of that topic, and an early recorder
+//! would be counted as a service. The topic's history (the last Reset and Start) reaches the
+//! recorder anyway. That subscription is made and served by a thread of its own (own node,
+//! own port; messages handed over in memory), so opening it never stalls the data topics.
+//!
+//! The file is written as `<out>.part` and renamed to `<out>` when the recorder closes it
+//! (SIGINT, SIGTERM or the end of the stream): a file under the final name is always a
+//! complete MCAP file with its summary section. A killed recorder leaves the `.part` file
+//! (readable up to its last complete chunk by `mcap recover`).
+
+use std::cell::Cell;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, mpsc};
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder};
+
+use crate::ipc::names::topic_service_name;
+use crate::ipc::{
+    AgentAction, Command, EpisodeControl, IpcService, MpcPlan, PlantState, RunSummary, Subscriber,
+    Topic, WaitMode, WaitSettings,
+};
+
+use super::super::error::RuntimeError;
+use super::super::service::ServiceOptions;
+use super::super::signal::stop_requested;
+use super::codec::Recordable;
+use super::{JSON_ENCODING, METADATA_NAME, RecordError, SCHEMA_ENCODING};
+
+/// How long one wait of the recorder lasts before it looks at its stop flag.
+const STOP_POLL: Duration = Duration::from_millis(50);
+
+/// Poll period in spin mode, where publishers do not notify.
+const SPIN_POLL: Duration = Duration::from_micros(200);
+
+/// What one recording wrote, per topic.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RecordReport {
+    /// Per topic (in pipeline order): samples written, samples lost (sequence gaps as the
+    /// recorder saw them), samples refused by validation.
+    pub topics: Vec<TopicCounts>,
+    /// The closed file.
+    pub path: PathBuf,
+}
+
+/// Counts of one recorded topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TopicCounts {
+    pub topic: Topic,
+    pub written: u64,
+    pub lost: u64,
+    pub rejected: u64,
+}
+
+impl RecordReport {
+    /// Samples lost over all topics.
+    pub fn lost(&self) -> u64 {
+        self.topics.iter().map(|t| t.lost).sum()
+    }
+}
+
+type McapWriter = mcap::Writer<BufWriter<File>>;
+
+/// One recorded topic: its subscriber and MCAP channel.
+trait Tap {
+    fn topic(&self) -> Topic;
+    fn listener(&self) -> Option<&Listener<IpcService>>;
+    /// Writes every buffered sample; returns how many.
+    fn drain(&self, writer: &mut McapWriter) -> Result<u64, RecordError>;
+    fn counts(&self) -> TopicCounts;
+}
+
+struct TopicTap<M: Recordable> {
+    sub: Subscriber<M>,
+    channel_id: u16,
+    sequence: Cell<u32>,
+    written: Cell<u64>,
+}
+
+impl<M: Recordable> Tap for TopicTap<M> {
+    fn topic(&self) -> Topic {
+        M::TOPIC
+    }
+
+    fn listener(&self) -> Option<&Listener<IpcService>> {
+        self.sub.waiter().listener()
+    }
+
+    fn drain(&self, writer: &mut McapWriter) -> Result<u64, RecordError> {
+        let mut n = 0;
+        while let Some(msg) = self.sub.try_receive().map_err(RuntimeError::from)? {
+            let hop = *msg.hop();
+            let sequence = self.sequence.get().wrapping_add(1);
+            self.sequence.set(sequence);
+            let header = mcap::records::MessageHeader {
+                channel_id: self.channel_id,
+                sequence,
+                log_time: hop.receive_ns,
+                publish_time: hop.publish_ns,
+            };
+            writer
+                .write_to_known_channel(&header, &msg.encode())
+                .map_err(RecordError::write)?;
+            n += 1;
+        }
+        self.written.set(self.written.get() + n);
+        Ok(n)
+    }
+
+    fn counts(&self) -> TopicCounts {
+        let stats = self.sub.stats();
+        TopicCounts {
+            topic: M::TOPIC,
+            written: self.written.get(),
+            lost: stats.sequence.missing,
+            rejected: stats.rejected,
+        }
+    }
+}
+
+/// The recorder's node, file and taps.
+struct Recorder {
+    node: crate::ipc::IpcNode,
+    wait: WaitSettings,
+    instance: crate::ipc::InstanceName,
+    writer: McapWriter,
+    taps: Vec<Box<dyn Tap>>,
+}
+
+/// Adds `M`'s schema and the channel of its topic; returns the channel id.
+fn add_channel<M: Recordable>(
+    writer: &mut McapWriter,
+    instance: &crate::ipc::InstanceName,
+) -> Result<u16, RecordError> {
+    let schema_id = writer
+        .add_schema(M::wire_type_name(), SCHEMA_ENCODING, &M::schema_document())
+        .map_err(RecordError::write)?;
+    let metadata = BTreeMap::from([("type_name".to_string(), M::wire_type_name().to_string())]);
+    writer
+        .add_channel(
+            schema_id,
+            &topic_service_name(instance, M::TOPIC),
+            JSON_ENCODING,
+            &metadata,
+        )
+        .map_err(RecordError::write)
+}
+
+fn write_message<M: Recordable>(
+    writer: &mut McapWriter,
+    channel_id: u16,
+    sequence: u32,
+    msg: &M,
+) -> Result<(), RecordError> {
+    let hop = *msg.hop();
+    let header = mcap::records::MessageHeader {
+        channel_id,
+        sequence,
+        log_time: hop.receive_ns,
+        publish_time: hop.publish_ns,
+    };
+    writer
+        .write_to_known_channel(&header, &msg.encode())
+        .map_err(RecordError::write)
+}
+
+impl Recorder {
+    fn add<M: Recordable>(&mut self) -> Result<(), RecordError> {
+        let sub = self
+            .node
+            .subscriber::<M>(self.wait)
+            .map_err(RuntimeError::from)?;
+        let channel_id = add_channel::<M>(&mut self.writer, &self.instance)?;
+        self.taps.push(Box::new(TopicTap {
+            sub,
+            channel_id,
+            sequence: Cell::new(0),
+            written: Cell::new(0),
+        }));
+        Ok(())
+    }
+
+    fn add_topic(&mut self, topic: Topic) -> Result<(), RecordError> {
+        match topic {
+            Topic::PlantState => self.add::<PlantState>(),
+            Topic::AgentAction => self.add::<AgentAction>(),
+            Topic::MpcPlan => self.add::<MpcPlan>(),
+            Topic::Command => self.add::<Command>(),
+            Topic::Episode => self.add::<EpisodeControl>(),
+            Topic::Summary => self.add::<RunSummary>(),
+        }
+    }
+
+    /// Waits until a topic notifies (or [`STOP_POLL`] passes), then drains every topic and the
+    /// episode thread's hand-over, until `stop` is set.
+    fn run(&mut self, stop: &AtomicBool, episode: &mut EpisodeTap) -> Result<(), RecordError> {
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<IpcService>()
+            .map_err(|e| RecordError::Ipc(format!("cannot create the wait set: {e:?}")))?;
+        let mut guards = Vec::new();
+        for tap in &self.taps {
+            if let Some(listener) = tap.listener() {
+                guards.push(waitset.attach_notification(listener).map_err(|e| {
+                    RecordError::Ipc(format!("cannot attach {}: {e:?}", tap.topic()))
+                })?);
+            }
+        }
+        loop {
+            if self.wait.mode == WaitMode::Spin || guards.is_empty() {
+                std::thread::sleep(SPIN_POLL);
+            } else {
+                waitset
+                    .wait_and_process_once_with_timeout(
+                        |_| CallbackProgression::Continue,
+                        STOP_POLL,
+                    )
+                    .map_err(|e| RecordError::Ipc(format!("wait set: {e:?}")))?;
+                for tap in &self.taps {
+                    if let Some(listener) = tap.listener() {
+                        // Notifications only wake; the samples are drained below.
+                        let _ = listener.try_wait(|_| {});
+                    }
+                }
+            }
+            let data = drain_taps(&self.taps, &mut self.writer)?;
+            if data > 0 {
+                episode.start();
+            }
+            episode.drain(&mut self.writer)?;
+            if stop_requested(stop) {
+                return Ok(());
+            }
+        }
+    }
+}
+
+fn drain_taps(taps: &[Box<dyn Tap>], writer: &mut McapWriter) -> Result<u64, RecordError> {
+    let mut data = 0;
+    for tap in taps {
+        let n = tap.drain(writer)?;
+        if !matches!(tap.topic(), Topic::Episode | Topic::Summary) {
+            data += n;
+        }
+    }
+    Ok(data)
+}
+
+/// The episode-control topic, subscribed by a thread of its own once data flows.
+struct EpisodeTap {
+    channel_id: u16,
+    sequence: u32,
+    written: u64,
+    start: Arc<AtomicBool>,
+    messages: mpsc::Receiver<EpisodeControl>,
+    thread: Option<std::thread::JoinHandle<Result<TopicCounts, RecordError>>>,
+}
+
+impl EpisodeTap {
+    fn spawn(
+        opts: &ServiceOptions,
+        writer: &mut McapWriter,
+        stop: &'static AtomicBool,
+    ) -> Result<Self, RecordError> {
+        let channel_id = add_channel::<EpisodeControl>(writer, &opts.instance)?;
+        let start = Arc::new(AtomicBool::new(false));
+        let (tx, messages) = mpsc::channel();
+        let opts = opts.clone();
+        let go = Arc::clone(&start);
+        let thread = std::thread::Builder::new()
+            .name("ac3-record-episode".into())
+            .spawn(move || episode_thread(&opts, &go, stop, &tx))
+            .map_err(|e| RecordError::Ipc(format!("cannot start the episode thread: {e}")))?;
+        Ok(Self {
+            channel_id,
+            sequence: 0,
+            written: 0,
+            start,
+            messages,
+            thread: Some(thread),
+        })
+    }
+
+    /// A tap that never receives (the episode topic is not recorded).
+    fn none() -> Self {
+        let (_, messages) = mpsc::channel();
+        Self {
+            channel_id: 0,
+            sequence: 0,
+            written: 0,
+            start: Arc::new(AtomicBool::new(false)),
+            messages,
+            thread: None,
+        }
+    }
+
+    fn start(&self) {
+        self.start.store(true, Ordering::Relaxed);
+    }
+
+    fn drain(&mut self, writer: &mut McapWriter) -> Result<(), RecordError> {
+        while let Ok(msg) = self.messages.try_recv() {
+            self.sequence = self.sequence.wrapping_add(1);
+            write_message(writer, self.channel_id, self.sequence, &msg)?;
+            self.written += 1;
+        }
+        Ok(())
+    }
+
+    /// Waits for the thread (the stop flag is set), writes what it handed over last.
+    fn finish(mut self, writer: &mut McapWriter) -> Result<TopicCounts, RecordError> {
+        let result = self
+            .thread
+            .take()
+            .expect("joined once")
+            .join()
+            .map_err(|_| RecordError::Ipc("the episode thread panicked".into()))?;
+        self.drain(writer)?;
+        let mut counts = result?;
+        counts.written = self.written;
+        Ok(counts)
+    }
+}
+
+fn episode_thread(
+    opts: &ServiceOptions,
+    start: &AtomicBool,
+    stop: &AtomicBool,
+    tx: &mpsc::Sender<EpisodeControl>,
+) -> Result<TopicCounts, RecordError> {
+    let mut counts = TopicCounts {
+        topic: Topic::Episode,
+        written: 0,
+        lost: 0,
+        rejected: 0,
+    };
+    while !start.load(Ordering::Relaxed) {
+        if stop_requested(stop) {
+            return Ok(counts);
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let node = opts.open_node(&format!("ac3-record-{}-episode", std::process::id()))?;
+    let sub = node
+        .subscriber::<EpisodeControl>(opts.wait)
+        .map_err(RuntimeError::from)?;
+    tracing::debug!("subscribed to the episode-control topic");
+    while !stop_requested(stop) {
+        if let Some(msg) = sub.wait_for(STOP_POLL).map_err(RuntimeError::from)? {
+            let _ = tx.send(msg);
+        }
+    }
+    while let Some(msg) = sub.try_receive().map_err(RuntimeError::from)? {
+        let _ = tx.send(msg);
+    }
+    let stats = sub.stats();
+    counts.lost = stats.sequence.missing;
+    counts.rejected = stats.rejected;
+    Ok(counts)
+}
+
+/// Records `topics` of the instance in `opts` into `out` until `stop` is set, then closes the
+/// file (summary, metadata) and renames it into place. `on_ready` is called with the path being
+/// written once every subscriber is in place (samples published from then on are recorded).
+pub fn record(
+    opts: &ServiceOptions,
+    topics: &[Topic],
+    out: &Path,
+    stop: &'static AtomicBool,
+    on_ready: impl FnOnce(&Path),
+) -> Result<RecordReport, RecordError> {
+    let part = part_path(out)?;
+    let file = File::create(&part).map_err(|e| RecordError::File {
+        path: part.clone(),
+        reason: e.to_string(),
+    })?;
+    let writer = mcap::WriteOptions::new()
+        .compression(None)
+        .profile("")
+        .library(concat!("ac3mpc ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(file))
+        .map_err(RecordError::write)?;
+    let node = opts.open_node(&format!("ac3-record-{}", std::process::id()))?;
+    let mut recorder = Recorder {
+        node,
+        wait: opts.wait,
+        instance: opts.instance.clone(),
+        writer,
+        taps: Vec::new(),
+    };
+    let only_control = topics
+        .iter()
+        .all(|t| matches!(t, Topic::Episode | Topic::Summary));
+    let mut episode = None;
+    for &topic in topics {
+        if topic == Topic::Episode && !only_control {
+            episode = Some(EpisodeTap::spawn(opts, &mut recorder.writer, stop)?);
+        } else {
+            recorder.add_topic(topic)?;
+        }
+    }
+    tracing::info!(
+        instance = %opts.instance,
+        file = %part.display(),
+        "recording {} topic(s)",
+        topics.len()
+    );
+    on_ready(&part);
+    let result = match &mut episode {
+        Some(e) => recorder.run(stop, e),
+        None => recorder.run(stop, &mut EpisodeTap::none()),
+    };
+    if result.is_err() {
+        // The thread ends with the flag; an error path must not leave it waiting.
+        stop.store(true, Ordering::Relaxed);
+    }
+    let episode_counts = episode.map(|e| e.finish(&mut recorder.writer));
+    result?;
+    drain_taps(&recorder.taps, &mut recorder.writer)?;
+    let mut counts: Vec<TopicCounts> = recorder.taps.iter().map(|t| t.counts()).collect();
+    if let Some(c) = episode_counts {
+        counts.push(c?);
+    }
+    counts.sort_by_key(|c| c.topic);
+    let metadata = mcap::records::Metadata {
+        name: METADATA_NAME.to_string(),
+        metadata: BTreeMap::from_iter(
+            [
+                ("instance".to_string(), opts.instance.to_string()),
+                ("mode".to_string(), opts.mode.as_str().to_string()),
+                ("wait".to_string(), opts.wait.mode.as_str().to_string()),
+            ]
+            .into_iter()
+            .chain(counts.iter().flat_map(|c| {
+                [
+                    (format!("{}.written", c.topic), c.written.to_string()),
+                    (format!("{}.lost", c.topic), c.lost.to_string()),
+                    (format!("{}.rejected", c.topic), c.rejected.to_string()),
+                ]
+            })),
+        ),
+    };
+    recorder
+        .writer
+        .write_metadata(&metadata)
+        .map_err(RecordError::write)?;
+    recorder.writer.finish().map_err(RecordError::write)?;
+    let Recorder { writer, .. } = recorder;
+    let file = writer
+        .into_inner()
+        .into_inner()
+        .map_err(|e| RecordError::write(e.into_error()))?;
+    file.sync_all().map_err(RecordError::write)?;
+    drop(file);
+    std::fs::rename(&part, out).map_err(|e| RecordError::File {
+        path: out.to_path_buf(),
+        reason: format!("cannot rename {} into place: {e}", part.display()),
+    })?;
+    Ok(RecordReport {
+        topics: counts,
+        path: out.to_path_buf(),
+    })
+}
+
+/// `<out>.part` in the same directory.
+fn part_path(out: &Path) -> Result<PathBuf, RecordError> {
+    let name = out.file_name().ok_or_else(|| RecordError::File {
+        path: out.to_path_buf(),
+        reason: "not a file path".into(),
+    })?;
+    let mut part = name.to_os_string();
+    part.push(".part");
+    Ok(out.with_file_name(part))
+}
