@@ -277,29 +277,76 @@ fn one_line(message: &str) -> String {
     message.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
+/// System-wide config directory (what `configs/systemd/install.sh` installs).
+pub const SYSTEM_CONFIG_DIR: &str = "/etc/ac3mpc";
+
+/// Environment variable naming the config directory.
+pub const CONFIG_DIR_ENV: &str = "AC3_CONFIG_DIR";
+
 /// The directory holding `vehicle.toml`, `terrains.toml`, `mpc.toml`, ...
 ///
-/// Resolution order: the explicit `--config DIR`, then `$AC3_CONFIG_DIR`, then `./configs` if it
-/// exists, then the `configs/` shipped next to this crate's sources.
+/// Resolution order (the first that applies wins):
+/// 1. the explicit `--config DIR`;
+/// 2. `$AC3_CONFIG_DIR`;
+/// 3. `./configs` when it holds a `services.toml` (a source checkout: the README's quick start
+///    and the tests run from the repository root). It comes before `/etc` on purpose: whoever
+///    runs from a directory with its own configs means those;
+/// 4. [`SYSTEM_CONFIG_DIR`] (`/etc/ac3mpc`) when it exists;
+/// 5. the configs shipped with the installed binary, `<exe>/../share/ac3mpc/configs`.
+///
+/// Never the directory the binary was built in: a copied binary finds its configs by the rules
+/// above or not at all. With none found the result is the share directory of step 5, so the
+/// first config read fails naming it.
 pub fn config_dir(explicit: Option<&Path>) -> PathBuf {
+    discover_config_dir(
+        explicit,
+        std::env::var_os(CONFIG_DIR_ENV).map(PathBuf::from),
+        Path::new("configs"),
+        Path::new(SYSTEM_CONFIG_DIR),
+        &installed_share_dir().join("configs"),
+    )
+}
+
+/// [`config_dir`] with every place given (testable without touching the process's
+/// environment or working directory).
+fn discover_config_dir(
+    explicit: Option<&Path>,
+    env: Option<PathBuf>,
+    local: &Path,
+    system: &Path,
+    shipped: &Path,
+) -> PathBuf {
     if let Some(dir) = explicit {
         return dir.to_path_buf();
     }
-    if let Some(dir) = std::env::var_os("AC3_CONFIG_DIR") {
-        return PathBuf::from(dir);
+    if let Some(dir) = env.filter(|d| !d.as_os_str().is_empty()) {
+        return dir;
     }
-    let local = PathBuf::from("configs");
-    if local.is_dir() {
-        return local;
+    if local.join("services.toml").is_file() {
+        return local.to_path_buf();
     }
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs"))
+    if system.is_dir() {
+        return system.to_path_buf();
+    }
+    shipped.to_path_buf()
+}
+
+/// `<exe>/../share/ac3mpc`: where an installation keeps the shipped configs and policies
+/// (`<prefix>/bin/ac3` → `<prefix>/share/ac3mpc`).
+pub fn installed_share_dir() -> PathBuf {
+    let exe = std::env::current_exe().ok();
+    let bin_dir = exe
+        .as_deref()
+        .and_then(Path::parent)
+        .unwrap_or(Path::new("."));
+    bin_dir.join("..").join("share").join("ac3mpc")
 }
 
 /// The directory of trained policies (`<controller>/final.safetensors`, ...).
 ///
-/// Resolution order: the explicit directory, then `./checkpoints` if it exists, then the
-/// policies shipped next to this crate's sources, so the shipped policies are found from any
-/// working directory, as the configs are.
+/// Resolution order: the explicit directory, then `./checkpoints` if it exists (a source
+/// checkout), then the policies installed with the binary, `<exe>/../share/ac3mpc/checkpoints`.
+/// Never the build directory compiled into the binary.
 pub fn checkpoints_dir(explicit: Option<&Path>) -> PathBuf {
     if let Some(dir) = explicit {
         return dir.to_path_buf();
@@ -308,12 +355,49 @@ pub fn checkpoints_dir(explicit: Option<&Path>) -> PathBuf {
     if local.is_dir() {
         return local;
     }
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints"))
+    installed_share_dir().join("checkpoints")
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn config_discovery_follows_the_documented_order() {
+        let root = tempfile::tempdir().unwrap();
+        let dir = |name: &str| {
+            let d = root.path().join(name);
+            std::fs::create_dir_all(&d).unwrap();
+            d
+        };
+        let (explicit, env, local, system, shipped) = (
+            dir("explicit"),
+            dir("env"),
+            dir("local"),
+            root.path().join("etc-absent"),
+            dir("share"),
+        );
+        let find = |e: Option<&Path>, v: Option<PathBuf>, sys: &Path| {
+            discover_config_dir(e, v, &local, sys, &shipped)
+        };
+        assert_eq!(find(Some(&explicit), Some(env.clone()), &system), explicit);
+        assert_eq!(find(None, Some(env.clone()), &system), env);
+        assert_eq!(find(None, Some(PathBuf::new()), &system), shipped);
+        // ./configs counts only with a services.toml in it.
+        assert_eq!(find(None, None, &system), shipped);
+        std::fs::write(local.join("services.toml"), "").unwrap();
+        assert_eq!(find(None, None, &system), local);
+        std::fs::remove_file(local.join("services.toml")).unwrap();
+        let system = dir("etc");
+        assert_eq!(find(None, None, &system), system);
+    }
+
+    #[test]
+    fn installed_configs_are_found_next_to_the_binary_not_in_the_build_tree() {
+        let share = installed_share_dir();
+        assert!(share.ends_with("../share/ac3mpc"), "{}", share.display());
+        assert!(!config_dir(Some(Path::new("x"))).starts_with(env!("CARGO_MANIFEST_DIR")));
+    }
     use serde::Deserialize;
 
     #[derive(Debug, Deserialize)]

@@ -92,7 +92,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         Some(learner) => {
             let out_dir = learner.out_dir().to_path_buf();
             learner.shutdown().map(|s| {
-                eprintln!(
+                tracing::info!(
                     "ac3-agent: trained {} steps ({} episodes, {} updates, {} rollouts dropped); checkpoint {}",
                     s.steps_trained,
                     s.episodes,

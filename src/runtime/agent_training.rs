@@ -641,7 +641,7 @@ impl Worker {
                     .core
                     .update(&buffer, steps_trained, &mut self.rng)
                     .map_err(|e| e.to_string())?;
-                eprintln!(
+                tracing::info!(
                     "ac3-agent: update at {steps_trained} steps: mean return {}  value_loss {:.4}  entropy {:.3}",
                     self.core
                         .mean_recent_return()

@@ -109,7 +109,7 @@ pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(),
                     }) {
                         Ok(episode) => Some((spec, episode)),
                         Err(e) => {
-                            eprintln!("ac3-plant: episode {} refused: {e}", spec.episode_id);
+                            tracing::warn!("ac3-plant: episode {} refused: {e}", spec.episode_id);
                             None
                         }
                     };

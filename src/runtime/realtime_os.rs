@@ -179,7 +179,7 @@ pub fn effective_cpu_wakeup_latency_us() -> Option<i32> {
 pub fn apply_for_service(service: &str, settings: &ServiceOsSettings) -> Applied {
     let applied = apply(settings);
     for line in applied.warnings(service, settings) {
-        eprintln!("{line}");
+        tracing::warn!("{line}");
     }
     applied
 }

@@ -26,7 +26,8 @@ pub const STOP_POLL: Duration = Duration::from_millis(50);
 /// The command line every service binary takes.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServiceArgs {
-    /// Directory of config files (default: $AC3_CONFIG_DIR, else ./configs, else the shipped ones).
+    /// Directory of config files (default: $AC3_CONFIG_DIR, else ./configs, else /etc/ac3mpc,
+    /// else <exe>/../share/ac3mpc/configs).
     #[arg(long, value_name = "DIR")]
     pub config: Option<PathBuf>,
     /// Instance name: services are named ac3/<instance>/... (default: services.toml `instance`).

@@ -48,7 +48,7 @@ pub fn service_ready(service: &str, status: &str) -> Result<(), RuntimeError> {
 /// STOPPING and STATUS, which only inform).
 pub fn notify_or_warn(service: &str, what: &str, result: io::Result<()>) {
     if let Err(e) = result {
-        eprintln!("{service}: warning: systemd {what} notification failed: {e}");
+        tracing::warn!("{service}: warning: systemd {what} notification failed: {e}");
     }
 }
 
@@ -113,7 +113,7 @@ impl Watchdog {
         if let Err(e) = self.ping_if_due()
             && !self.warned.swap(true, Ordering::Relaxed)
         {
-            eprintln!("warning: systemd watchdog ping failed: {e}");
+            tracing::warn!("warning: systemd watchdog ping failed: {e}");
         }
     }
 }
