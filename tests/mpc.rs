@@ -1125,12 +1125,13 @@ fn ac3_solve_repeat_reports_percentiles() {
     let (code, out, err) = ac3_solve(&["--problem", example, "--json", "--repeat", "20"], None);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let t = &v["solve_us"];
+    let t = &v["stages"]["solve"];
+    assert_eq!(t["count"], 20, "{t}");
     let (p50, p99, p999, max) = (
-        t["p50"].as_f64().unwrap(),
-        t["p99"].as_f64().unwrap(),
-        t["p999"].as_f64().unwrap(),
-        t["max"].as_f64().unwrap(),
+        t["p50_us"].as_f64().unwrap(),
+        t["p99_us"].as_f64().unwrap(),
+        t["p999_us"].as_f64().unwrap(),
+        t["max_us"].as_f64().unwrap(),
     );
     assert!(
         p50 > 0.0 && p50 <= p99 && p99 <= p999 && p999 <= max * 1.001,

@@ -125,10 +125,7 @@ fn a_short_soak_samples_every_service_and_passes() {
     assert!(v["steps"].as_u64().unwrap() > 0, "{v}");
     assert_eq!(v["deadline_misses"], 0, "{v}");
     assert_eq!(v["incomplete_episodes"], 0, "{v}");
-    assert!(
-        v["latency_us"]["e2e"]["samples"].as_u64().unwrap() > 0,
-        "{v}"
-    );
+    assert!(v["stages"]["e2e"]["count"].as_u64().unwrap() > 0, "{v}");
     for service in SERVICES {
         let r = &v["rss_kib"][service];
         assert!(

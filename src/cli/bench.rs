@@ -144,7 +144,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         write_outputs(&report, dir)?;
     }
     if args.json {
-        println!("{}", report.to_json());
+        println!("{}", report_json(&report));
     } else {
         print!("{}", report.text());
         if let Some(dir) = &args.hdr_out {
@@ -157,12 +157,30 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     Ok(())
 }
 
+/// The JSON summary of one report, its `stages` in the one latency shape of every report
+/// (`docs/json.md`).
+fn report_json(report: &BenchReport) -> serde_json::Value {
+    use super::latency_json::{LatencyFigures, StageFigures};
+    let mut stages: StageFigures = harness::reported_stages(&report.histograms)
+        .into_iter()
+        .filter_map(|(name, h)| LatencyFigures::from_histogram(h).map(|f| (name.to_string(), f)))
+        .collect();
+    if let Some(probe) = &report.os_probe
+        && let Some(f) = LatencyFigures::from_histogram(&probe.overshoot)
+    {
+        stages.insert(harness::OS_WAKEUP.to_string(), f);
+    }
+    let mut v = report.to_json();
+    v["stages"] = serde_json::to_value(stages).expect("latency figures serialise");
+    v
+}
+
 /// The per-stage interval logs and the JSON summary of one report into `dir`.
 fn write_outputs(report: &BenchReport, dir: &std::path::Path) -> Result<(), CliError> {
     report.write_interval_logs(dir).map_err(CliError::from)?;
     super::write_atomic(
         &dir.join("summary.json"),
-        report.to_json().to_string().as_bytes(),
+        report_json(report).to_string().as_bytes(),
     )
 }
 
@@ -206,8 +224,8 @@ fn compare_json(
     ratios: &Ratios,
 ) -> serde_json::Value {
     serde_json::json!({
-        "services": services.to_json(),
-        "in_process": in_process.to_json(),
+        "services": report_json(services),
+        "in_process": report_json(in_process),
         "ratios": {
             "e2e_p50": ratios.e2e_p50,
             "e2e_p999": ratios.e2e_p999,

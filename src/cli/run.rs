@@ -118,31 +118,45 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         });
     }
     let mut incomplete = None;
+    let progress = super::progress_bar(args.episodes, args.episodes > 1 && !args.json, "episodes");
     for episode in 1..=args.episodes {
         let summary = match session.run_episode(&spec.scenario, spec.seed) {
             Ok(summary) => summary,
             Err(e) => {
+                if let Some(bar) = &progress {
+                    bar.finish_and_clear();
+                }
                 session.abort();
                 return Err(CliError::from(e));
             }
         };
+        if let Some(bar) = &progress {
+            bar.inc(1);
+        }
         let restarts = session.restarts();
-        if args.json {
-            println!("{}", json(&spec, &summary, &restarts));
-        } else {
-            if args.episodes > 1 {
-                println!("episode {episode} of {}", args.episodes);
+        // Reports go to stdout with the bar on stderr hidden meanwhile.
+        let report = || {
+            if args.json {
+                println!("{}", json(&spec, &summary, &restarts));
+            } else {
+                if args.episodes > 1 {
+                    println!("episode {episode} of {}", args.episodes);
+                }
+                print!("{}", text(&spec, &summary));
+                if args.supervise {
+                    println!(
+                        "  restarts         plant {}, mpc {}, agent {}; episodes run again {}",
+                        restarts.plant(),
+                        restarts.mpc(),
+                        restarts.agent(),
+                        restarts.episodes
+                    );
+                }
             }
-            print!("{}", text(&spec, &summary));
-            if args.supervise {
-                println!(
-                    "  restarts         plant {}, mpc {}, agent {}; episodes run again {}",
-                    restarts.plant(),
-                    restarts.mpc(),
-                    restarts.agent(),
-                    restarts.episodes
-                );
-            }
+        };
+        match &progress {
+            Some(bar) => bar.suspend(report),
+            None => report(),
         }
         match summary.status_kind() {
             Ok(RunStatus::Completed) => {}
@@ -158,6 +172,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
                 ));
             }
         }
+    }
+    if let Some(bar) = &progress {
+        bar.finish_and_clear();
     }
     session.shutdown().map_err(CliError::from)?;
     match incomplete {
@@ -198,7 +215,6 @@ impl SummaryExt for RunSummary {
 }
 
 fn json(spec: &LaunchSpec, s: &RunSummary, restarts: &RestartCounts) -> String {
-    let e2e = |p| round3(s.latency_us(Stage::EndToEnd, p));
     serde_json::json!({
         "scenario": spec.scenario,
         "controller": spec.controller.name(),
@@ -222,20 +238,10 @@ fn json(spec: &LaunchSpec, s: &RunSummary, restarts: &RestartCounts) -> String {
             "agent": restarts.agent(),
             "episodes": restarts.episodes,
         },
-        "latency_us": {
-            "e2e": {
-                "p50": e2e(50.0),
-                "p99": e2e(99.0),
-                "p999": e2e(99.9),
-                "max": e2e(100.0),
-            }
-        }
+        // Every stage the text shows, in the shape of all latency reports (docs/json.md).
+        "stages": super::latency_json::LatencyFigures::of_summary(s),
     })
     .to_string()
-}
-
-fn round3(x: f64) -> f64 {
-    (x * 1000.0).round() / 1000.0
 }
 
 fn text(spec: &LaunchSpec, s: &RunSummary) -> String {

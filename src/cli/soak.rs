@@ -180,8 +180,12 @@ pub struct EpisodeTotals {
     /// The largest per-episode e2e p50, ns: an upper bound of the pooled p50 (if every
     /// episode has half its samples at or below x, so has the union).
     pub e2e_p50_ns: u64,
+    /// The largest per-episode e2e p90, ns (an upper bound of the pooled p90, likewise).
+    pub e2e_p90_ns: u64,
     /// The largest per-episode e2e p99, ns (an upper bound of the pooled p99, likewise).
     pub e2e_p99_ns: u64,
+    /// The largest per-episode e2e p99.9, ns (an upper bound of the pooled p99.9, likewise).
+    pub e2e_p999_ns: u64,
     /// The largest e2e latency of any step, ns (exact).
     pub e2e_max_ns: u64,
 }
@@ -211,7 +215,9 @@ impl EpisodeTotals {
         self.e2e_samples += s.latency_count[row];
         if s.latency_count[row] > 0 {
             self.e2e_p50_ns = self.e2e_p50_ns.max(at(50.0));
+            self.e2e_p90_ns = self.e2e_p90_ns.max(at(90.0));
             self.e2e_p99_ns = self.e2e_p99_ns.max(at(99.0));
+            self.e2e_p999_ns = self.e2e_p999_ns.max(at(99.9));
             self.e2e_max_ns = self.e2e_max_ns.max(at(100.0));
         }
     }
@@ -605,9 +611,28 @@ impl Report<'_> {
         failures
     }
 
+    fn stage_figures(&self) -> super::latency_json::StageFigures {
+        let t = self.totals;
+        let us = |ns: u64| (ns as f64).round() / 1000.0;
+        let mut out = super::latency_json::StageFigures::new();
+        if t.e2e_samples > 0 {
+            out.insert(
+                "e2e".into(),
+                super::latency_json::LatencyFigures {
+                    count: t.e2e_samples,
+                    p50_us: us(t.e2e_p50_ns),
+                    p90_us: us(t.e2e_p90_ns),
+                    p99_us: us(t.e2e_p99_ns),
+                    p999_us: us(t.e2e_p999_ns),
+                    max_us: us(t.e2e_max_ns),
+                },
+            );
+        }
+        out
+    }
+
     fn json(&self, failures: &[String]) -> String {
         let t = self.totals;
-        let us = |ns: u64| ns as f64 / 1000.0;
         let rss: serde_json::Map<String, serde_json::Value> = self
             .rss
             .iter()
@@ -646,14 +671,10 @@ impl Report<'_> {
             },
             "rejected_messages": t.rejected_messages,
             "sequence_errors": t.sequence_errors,
-            "latency_us": {
-                "e2e": {
-                    "p50_worst_episode": us(t.e2e_p50_ns),
-                    "p99_worst_episode": us(t.e2e_p99_ns),
-                    "max": us(t.e2e_max_ns),
-                    "samples": t.e2e_samples,
-                }
-            },
+            // The shape of every latency report (docs/json.md). The services report per
+            // episode, so the percentiles are the worst episode's (upper bounds of the pooled
+            // ones), count and max are over the whole soak.
+            "stages": self.stage_figures(),
             "rss_kib": rss,
             "max_rss_growth_kib": self.max_rss_growth_kib,
             "rss_samples": self.samples,

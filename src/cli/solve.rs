@@ -252,13 +252,12 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let mut out = json!({ "problem": problem_json, "solution": solution_json });
     let percentile = |q: f64| histogram.value_at_quantile(q) as f64 / 1000.0;
     if args.repeat.is_some() {
-        out["solve_us"] = json!({
-            "repeat": repeat,
-            "p50": percentile(0.5),
-            "p99": percentile(0.99),
-            "p999": percentile(0.999),
-            "max": histogram.max() as f64 / 1000.0,
-        });
+        // The shape of every latency report (docs/json.md); count = the repeats.
+        let stages = super::latency_json::StageFigures::from_iter(
+            super::latency_json::LatencyFigures::from_histogram(&histogram)
+                .map(|f| ("solve".to_string(), f)),
+        );
+        out["stages"] = serde_json::to_value(stages).expect("latency figures serialise");
     }
     let mut text = String::new();
     if args.json {
