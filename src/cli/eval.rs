@@ -81,6 +81,8 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
 
     let t0 = std::time::Instant::now();
     let mut rows = Vec::new();
+    let total = (scenarios.len() * ControllerKind::ALL.len()) as u64;
+    let progress = super::progress_bar(total, !args.json, "episodes");
     for scenario in &scenarios {
         for kind in ControllerKind::ALL {
             let episode = episode(&setup, scenario, terrain.as_ref(), profile.as_ref())?;
@@ -100,7 +102,13 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
                 kind,
                 result,
             });
+            if let Some(bar) = &progress {
+                bar.inc(1);
+            }
         }
+    }
+    if let Some(bar) = progress {
+        bar.finish_and_clear();
     }
     let seconds = t0.elapsed().as_secs_f64();
 
