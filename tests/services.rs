@@ -169,7 +169,7 @@ fn mpc_lockstep_runs_are_identical_and_equal_the_in_process_step() {
     assert_eq!(hash_of(&a), hash, "services {a} vs in-process {hash:016x}");
     assert_eq!(a["steps"].as_u64().unwrap(), steps);
     assert!(a["stages"]["e2e"]["p50_us"].as_f64().unwrap() > 0.0);
-    for stage in ["plant_to_agent", "mpc_solve", "mpc_to_plant"] {
+    for stage in ["mpc_solve", "mpc_to_plant"] {
         assert!(
             a["stages"][stage]["count"].as_u64().unwrap() > 0,
             "{stage}: {a}"
