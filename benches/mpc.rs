@@ -472,7 +472,7 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
         "\nRTI backends, same closed loop per horizon ({steps} steps after 50 warm-up), thread CPU time:"
     );
     println!(
-        "  {:>3} {:<10} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9} {:>5} {:>9} {:>10}",
+        "  {:>3} {:<10} {:>10} {:>10} {:>10} {:>10} {:>9} {:>9} {:>5} {:>9} {:>10} {:>12}",
         "N",
         "backend",
         "prep p50",
@@ -483,7 +483,8 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
         "it max",
         "caps",
         "W p50/max",
-        "max|du|"
+        "max|du|",
+        "prep+fb p50"
     );
     for horizon in [20, 40, 80] {
         let mut fb_p50 = [0.0; 2];
@@ -500,7 +501,7 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
             let mut x: State = [0.0, 0.5, 0.0, 0.0, 3.0, 0.15];
             let mut refs = References::constant(horizon, 0.0);
             mpc.reset_guess(&x, LAMBDA);
-            let (mut prep, mut fb) = (histogram(), histogram());
+            let (mut prep, mut fb, mut both) = (histogram(), histogram(), histogram());
             let (mut iters, mut active) = (Vec::new(), Vec::new());
             let mut du_max: f64 = 0.0;
             for k in 0..steps + 50 {
@@ -518,6 +519,7 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
                 if k >= 50 {
                     prep.record((c1 - c0).max(1)).unwrap();
                     fb.record((c2 - c1).max(1)).unwrap();
+                    both.record((c2 - c0).max(1)).unwrap();
                     iters.push(qp_it);
                     active.push(rows);
                     if backend == QpBackendKind::ActiveSet {
@@ -528,7 +530,7 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
             }
             fb_p50[b] = us(&fb, 0.5);
             println!(
-                "  {horizon:>3} {:<10} {:>7.1} us {:>7.1} us {:>7.1} us {:>7.1} us {:>9} {:>9} {:>5} {:>4}/{:<4} {:>10.1e}",
+                "  {horizon:>3} {:<10} {:>7.1} us {:>7.1} us {:>7.1} us {:>7.1} us {:>9} {:>9} {:>5} {:>4}/{:<4} {:>10.1e} {:>9.1} us",
                 backend.as_str(),
                 us(&prep, 0.5),
                 us(&prep, 0.99),
@@ -540,6 +542,7 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
                 percentile(&active, 0.5),
                 active.iter().max().unwrap(),
                 du_max,
+                us(&both, 0.5),
             );
         }
         println!(
@@ -563,6 +566,11 @@ fn main() {
     // be measured, not turned into a fallback, so the budget is lifted and overruns counted.
     let budget_s = settings.solver.time_budget_s;
     settings.solver.time_budget_s = 1.0;
+    if std::env::args().any(|a| a == "--backends") {
+        // Only the backend table (prepare and feedback per backend and horizon).
+        backend_comparison(&settings, steps);
+        return;
+    }
     let mean = |v: &[u32]| v.iter().map(|&i| i as f64).sum::<f64>() / v.len() as f64;
     println!(
         "ac3mpc MPC benchmark: N = {}, qp_tolerance = {:e}, reduced_qp_tolerance = {:e}, max_qp_iterations = {}, slack_penalty = {:e}, equilibrate = {}, {steps} closed-loop steps after 50 warm-up steps",
