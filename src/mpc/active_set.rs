@@ -24,9 +24,13 @@
 //!
 //! Why this algorithm here: in model predictive control consecutive QPs differ little, so the
 //! optimal working set of the last one (shifted by one stage) is nearly the next one's, and a
-//! hot-started solve is a handful of rank-one updates. Everything that depends only on H and A
-//! ([`ActiveSetSolver::setup`]: the factorisation and the transformed rows) is done once per
-//! matrix; a [`ActiveSetSolver::solve`] for new `f` and `b` does not allocate.
+//! hot-started solve is a handful of rank-one updates. The factorisation of H depends only on
+//! H and is done once per matrix ([`ActiveSetSolver::setup`], or [`ActiveSetSolver::setup_csr`]
+//! with the rows compressed); it exploits the envelope of H (a column's leading zeros stay zero
+//! in R), so a block-diagonal part costs nothing. A transformed row `mᵢ` is computed when row i
+//! first enters the working set after a setup, and kept until the next: most rows of an MPC QP
+//! never do, and a solve for new `f` and `b` then costs a few triangular solves. A solve does
+//! not allocate.
 //!
 //! Rows are scaled to unit Euclidean norm inside the solver (the tolerances are distances);
 //! the multipliers returned are those of the rows as given.
@@ -196,17 +200,22 @@ pub struct ActiveSetSolver {
     m: usize,
     settings: ActiveSetSettings,
     ready: bool,
-    /// Upper-triangular Cholesky factor R of H (row-major n × n), `H = RᵀR`.
+    /// Upper-triangular Cholesky factor R of H, `H = RᵀR`, column-major (column j at
+    /// `r[j n..]`): rows `first[j]..=j` of column j are its envelope, zero above.
     r: Vec<f64>,
+    first: Vec<usize>,
     /// The rows of A scaled to unit norm, compressed (CSR).
     row_ptr: Vec<usize>,
     col: Vec<usize>,
     val: Vec<f64>,
     /// 1/‖aᵢ‖.
     row_scale: Vec<f64>,
-    /// `mᵢ = R⁻ᵀ aᵢ/‖aᵢ‖`, row-major m × n; entries before `m_start[i]` are zero.
+    /// `mᵢ = R⁻ᵀ aᵢ/‖aᵢ‖`, row-major m × n, computed when row i first enters the working set
+    /// (`m_ready`); entries outside `m_start[i]..m_end[i]` are zero.
     mrow: Vec<f64>,
     m_start: Vec<usize>,
+    m_end: Vec<usize>,
+    m_ready: Vec<bool>,
     /// Scaled b of the current solve.
     b: Vec<f64>,
     /// `R⁻ᵀ f`.
@@ -244,12 +253,15 @@ impl ActiveSetSolver {
             settings,
             ready: false,
             r: vec![0.0; n * n],
+            first: vec![0; n],
             row_ptr: vec![0; m + 1],
             col: vec![0; m * n],
             val: vec![0.0; m * n],
             row_scale: vec![0.0; m],
             mrow: vec![0.0; m * n],
             m_start: vec![0; m],
+            m_end: vec![0; m],
+            m_ready: vec![false; m],
             b: vec![0.0; m],
             v: vec![0.0; n],
             x: vec![0.0; n],
@@ -284,19 +296,12 @@ impl ActiveSetSolver {
         self.settings = settings;
     }
 
-    /// Factorises H (dense row-major n × n, symmetric; its upper triangle is read) and
-    /// transforms the rows of A (dense row-major m × n). Work O(n³ + m n²), no allocation.
-    /// An all-zero row of A is kept as the constraint `0 ≤ b`.
+    /// Factorises H (dense row-major n × n, symmetric; its upper triangle is read) and takes
+    /// the rows of A (dense row-major m × n). No allocation. An all-zero row of A is kept as
+    /// the constraint `0 ≤ b`.
     pub fn setup(&mut self, h: &[f64], a: &[f64]) -> Result<(), ActiveSetError> {
         let (n, m) = (self.n, self.m);
         self.ready = false;
-        if h.len() != n * n {
-            return Err(ActiveSetError::Dimension {
-                what: "H",
-                expected: n * n,
-                got: h.len(),
-            });
-        }
         if a.len() != m * n {
             return Err(ActiveSetError::Dimension {
                 what: "A",
@@ -304,66 +309,157 @@ impl ActiveSetSolver {
                 got: a.len(),
             });
         }
-        if !h.iter().all(|v| v.is_finite()) {
-            return Err(ActiveSetError::NonFinite("H"));
-        }
-        if !a.iter().all(|v| v.is_finite()) {
-            return Err(ActiveSetError::NonFinite("A"));
-        }
-        // Cholesky H = RᵀR, R upper, row-major.
-        let r = &mut self.r;
-        for i in 0..n {
-            for j in i..n {
-                let mut s = h[i * n + j];
-                for k in 0..i {
-                    s -= r[k * n + i] * r[k * n + j];
-                }
-                if j == i {
-                    if s.is_nan() || s <= f64::EPSILON * h[i * n + i].abs() || s <= 0.0 {
-                        return Err(ActiveSetError::NotPositiveDefinite { row: i, pivot: s });
-                    }
-                    r[i * n + i] = s.sqrt();
-                } else {
-                    r[i * n + j] = s / r[i * n + i];
-                }
-            }
-            for j in 0..i {
-                r[i * n + j] = 0.0;
-            }
-        }
-        // Rows: scale, compress, transform.
         let mut nz = 0;
         for i in 0..m {
             self.row_ptr[i] = nz;
-            let row = &a[i * n..(i + 1) * n];
-            let norm = row.iter().map(|v| v * v).sum::<f64>().sqrt();
-            let s = if norm > 0.0 { 1.0 / norm } else { 0.0 };
-            self.row_scale[i] = s;
-            let mi = &mut self.mrow[i * n..(i + 1) * n];
-            mi.fill(0.0);
-            let mut first = n;
-            for (j, &v) in row.iter().enumerate() {
+            for (j, &v) in a[i * n..(i + 1) * n].iter().enumerate() {
                 if v != 0.0 {
                     self.col[nz] = j;
-                    self.val[nz] = v * s;
+                    self.val[nz] = v;
                     nz += 1;
-                    mi[j] = v * s;
-                    first = first.min(j);
                 }
             }
-            // Forward solve Rᵀ mᵢ = aᵢ from the first nonzero on.
-            for j in first..n {
-                let mut s = mi[j];
-                for k in first..j {
-                    s -= self.r[k * n + j] * mi[k];
-                }
-                mi[j] = s / self.r[j * n + j];
-            }
-            self.m_start[i] = first;
         }
         self.row_ptr[m] = nz;
+        self.factor_and_scale(h)
+    }
+
+    /// [`ActiveSetSolver::setup`] with the rows of A compressed: row i has the entries
+    /// `val[row_ptr[i]..row_ptr[i + 1]]` in the columns `col[..]` (increasing, no repeats),
+    /// `row_ptr` of length m + 1. Work O(envelope of H × n) for the factorisation plus
+    /// O(nnz(A)); no allocation.
+    pub fn setup_csr(
+        &mut self,
+        h: &[f64],
+        row_ptr: &[usize],
+        col: &[usize],
+        val: &[f64],
+    ) -> Result<(), ActiveSetError> {
+        let (n, m) = (self.n, self.m);
+        self.ready = false;
+        let nnz = row_ptr.last().copied().unwrap_or(usize::MAX);
+        if row_ptr.len() != m + 1 || nnz > m * n || col.len() < nnz || val.len() < nnz {
+            return Err(ActiveSetError::Dimension {
+                what: "A (compressed rows)",
+                expected: m + 1,
+                got: row_ptr.len(),
+            });
+        }
+        for i in 0..m {
+            let (lo, hi) = (row_ptr[i], row_ptr[i + 1]);
+            let ordered = lo <= hi
+                && col[lo..hi].iter().all(|&c| c < n)
+                && col[lo..hi].windows(2).all(|w| w[0] < w[1]);
+            if !ordered {
+                return Err(ActiveSetError::Dimension {
+                    what: "A row (columns increasing and below n)",
+                    expected: n,
+                    got: i,
+                });
+            }
+        }
+        self.row_ptr.copy_from_slice(row_ptr);
+        self.col[..nnz].copy_from_slice(&col[..nnz]);
+        self.val[..nnz].copy_from_slice(&val[..nnz]);
+        self.factor_and_scale(h)
+    }
+
+    /// Cholesky of H and the row scaling of the compressed rows in `row_ptr`, `col`, `val`.
+    fn factor_and_scale(&mut self, h: &[f64]) -> Result<(), ActiveSetError> {
+        let (n, m) = (self.n, self.m);
+        if h.len() != n * n {
+            return Err(ActiveSetError::Dimension {
+                what: "H",
+                expected: n * n,
+                got: h.len(),
+            });
+        }
+        if !h.iter().all(|v| v.is_finite()) {
+            return Err(ActiveSetError::NonFinite("H"));
+        }
+        if !self.val[..self.row_ptr[m]].iter().all(|v| v.is_finite()) {
+            return Err(ActiveSetError::NonFinite("A"));
+        }
+        // Envelope: the first nonzero of each column of H's upper triangle.
+        for j in 0..n {
+            self.first[j] = (0..j).find(|&k| h[k * n + j] != 0.0).unwrap_or(j);
+        }
+        // Cholesky H = RᵀR, R upper, column-major, inside the envelope:
+        // R_ij = (H_ij − Σ_k R_ki R_kj) / R_ii over k ≥ max(first_i, first_j).
+        let r = &mut self.r;
+        for j in 0..n {
+            let fj = self.first[j];
+            r[j * n..(j + 1) * n].fill(0.0);
+            for i in fj..=j {
+                let lo = self.first[i].max(fj);
+                let (ci, cj) = (i * n, j * n);
+                let mut s = h[i * n + j];
+                for k in lo..i {
+                    s -= r[ci + k] * r[cj + k];
+                }
+                if i == j {
+                    if s.is_nan() || s <= f64::EPSILON * h[j * n + j].abs() || s <= 0.0 {
+                        return Err(ActiveSetError::NotPositiveDefinite { row: j, pivot: s });
+                    }
+                    r[cj + j] = s.sqrt();
+                } else {
+                    r[cj + i] = s / r[ci + i];
+                }
+            }
+        }
+        // Rows: scale to unit norm; their transforms are computed on first use.
+        for i in 0..m {
+            let (lo, hi) = (self.row_ptr[i], self.row_ptr[i + 1]);
+            let norm = self.val[lo..hi].iter().map(|v| v * v).sum::<f64>().sqrt();
+            let s = if norm > 0.0 { 1.0 / norm } else { 0.0 };
+            self.row_scale[i] = s;
+            for v in &mut self.val[lo..hi] {
+                *v *= s;
+            }
+        }
+        self.m_ready.fill(false);
         self.ready = true;
         Ok(())
+    }
+
+    /// Computes `mᵢ = R⁻ᵀ aᵢ` (scaled row) if it is not yet: a forward solve that starts at
+    /// the row's first entry and skips every column whose envelope misses the nonzeros so far.
+    fn ensure_m(&mut self, i: usize) {
+        if self.m_ready[i] {
+            return;
+        }
+        let n = self.n;
+        let (lo, hi) = (self.row_ptr[i], self.row_ptr[i + 1]);
+        let mi = &mut self.mrow[i * n..(i + 1) * n];
+        mi.fill(0.0);
+        if lo == hi {
+            self.m_start[i] = 0;
+            self.m_end[i] = 0;
+            self.m_ready[i] = true;
+            return;
+        }
+        for nz in lo..hi {
+            mi[self.col[nz]] = self.val[nz];
+        }
+        let start = self.col[lo];
+        let mut end = self.col[hi - 1] + 1;
+        for j in start..n {
+            let k_lo = self.first[j].max(start);
+            let k_hi = j.min(end);
+            let cj = j * n;
+            let mut s = mi[j];
+            for k in k_lo..k_hi {
+                s -= self.r[cj + k] * mi[k];
+            }
+            let v = s / self.r[cj + j];
+            mi[j] = v;
+            if v != 0.0 && j >= end {
+                end = j + 1;
+            }
+        }
+        self.m_start[i] = start;
+        self.m_end[i] = end;
+        self.m_ready[i] = true;
     }
 
     /// The primal solution of the last solve (valid if it returned `Solved`).
@@ -408,11 +504,12 @@ impl ActiveSetSolver {
         }
         // v = R⁻ᵀ f.
         for j in 0..n {
+            let cj = j * n;
             let mut s = f[j];
-            for k in 0..j {
-                s -= self.r[k * n + j] * self.v[k];
+            for k in self.first[j]..j {
+                s -= self.r[cj + k] * self.v[k];
             }
-            self.v[j] = s / self.r[j * n + j];
+            self.v[j] = s / self.r[cj + j];
         }
         for &j in warm {
             if j < m
@@ -559,38 +656,47 @@ impl ActiveSetSolver {
         self.work.clear();
     }
 
-    /// `mᵢ·v`.
+    /// `mᵢ·v` (`mᵢ` computed).
     fn dot_mv(&self, i: usize) -> f64 {
         let n = self.n;
         let mi = &self.mrow[i * n..(i + 1) * n];
-        (self.m_start[i]..n).map(|c| mi[c] * self.v[c]).sum()
+        (self.m_start[i]..self.m_end[i])
+            .map(|c| mi[c] * self.v[c])
+            .sum()
     }
 
-    /// `mᵢ·mⱼ`.
+    /// `mᵢ·mⱼ` (both computed).
     fn dot_mm(&self, i: usize, j: usize) -> f64 {
         let n = self.n;
         let start = self.m_start[i].max(self.m_start[j]);
+        let end = self.m_end[i].min(self.m_end[j]);
         let (mi, mj) = (
             &self.mrow[i * n..(i + 1) * n],
             &self.mrow[j * n..(j + 1) * n],
         );
-        (start..n).map(|c| mi[c] * mj[c]).sum()
+        (start..end.max(start)).map(|c| mi[c] * mj[c]).sum()
     }
 
     /// Pushes row j onto W and appends it to the factorisation. Returns false (j stays the
     /// last row of W, unfactored) if it is dependent on the rows before it.
     fn append(&mut self, j: usize) -> bool {
+        self.ensure_m(j);
         let k = self.work.len();
         let cap = self.cap;
+        let mut lead = k;
         for p in 0..k {
             self.t[p] = self.dot_mm(self.work[p], j);
+            if self.t[p] != 0.0 && lead == k {
+                lead = p;
+            }
         }
-        // Forward solve L y = c; l = D⁻¹ y; pivot = M_jj − Σ y²/D.
+        // Forward solve L y = c (zero up to the first nonzero of c); l = D⁻¹ y;
+        // pivot = M_jj − Σ y²/D.
         let mut pivot = self.dot_mm(j, j);
         let diag = pivot;
-        for p in 0..k {
+        for p in lead..k {
             let mut s = self.t[p];
-            for q in 0..p {
+            for q in lead..p {
                 s -= self.l[p * cap + q] * self.t[q];
             }
             self.t[p] = s;
@@ -677,17 +783,21 @@ impl ActiveSetSolver {
             let (i, lp) = (self.work[p], self.lambda[p]);
             if lp != 0.0 {
                 let mi = &self.mrow[i * n..(i + 1) * n];
-                for c in self.m_start[i]..n {
+                for c in self.m_start[i]..self.m_end[i] {
                     self.y[c] += lp * mi[c];
                 }
             }
         }
+        // R x = y by columns (column j of R is contiguous, its envelope starts at first[j]).
         for j in (0..n).rev() {
-            let mut s = self.y[j];
-            for k in j + 1..n {
-                s -= self.r[j * n + k] * self.x[k];
+            let cj = j * n;
+            let xj = self.y[j] / self.r[cj + j];
+            self.x[j] = xj;
+            if xj != 0.0 {
+                for k in self.first[j]..j {
+                    self.y[k] -= self.r[cj + k] * xj;
+                }
             }
-            self.x[j] = s / self.r[j * n + j];
         }
         for v in self.x.iter_mut() {
             *v = -*v;
@@ -720,6 +830,8 @@ mod tests {
         f: Vec<f64>,
         a: Vec<f64>,
         b: Vec<f64>,
+        /// A lower bound on the smallest eigenvalue of H.
+        mu: f64,
     }
 
     fn qp_strategy() -> impl Strategy<Value = Qp> {
@@ -762,12 +874,20 @@ mod tests {
                 let ax: f64 = row.iter().zip(&x_feasible).map(|(a, x)| a * x).sum();
                 b[r] = ax + 0.5 * rnd().abs();
             }
-            Qp { n, m, h, f, a, b }
+            Qp {
+                n,
+                m,
+                h,
+                f,
+                a,
+                b,
+                mu: shift,
+            }
         })
     }
 
-    /// clarabel at tolerance 1e-10 on the same QP.
-    fn clarabel_solve(qp: &Qp) -> Vec<f64> {
+    /// clarabel at tolerance 1e-10 on the same QP: primal and multipliers.
+    fn clarabel_solve(qp: &Qp) -> (Vec<f64>, Vec<f64>) {
         let (n, m) = (qp.n, qp.m);
         let mut pc = vec![0usize];
         let (mut pr, mut pv) = (vec![], vec![]);
@@ -803,7 +923,7 @@ mod tests {
         let mut s = DefaultSolver::new(&p, &qp.f, &a, &qp.b, &cones, settings).unwrap();
         s.solve();
         assert_eq!(s.solution.status, SolverStatus::Solved);
-        s.solution.x.clone()
+        (s.solution.x.clone(), s.solution.z.clone())
     }
 
     fn objective(qp: &Qp, x: &[f64]) -> f64 {
@@ -855,15 +975,24 @@ mod tests {
         #[test]
         fn random_strictly_convex_qps_match_clarabel(qp in qp_strategy()) {
             let s = solved(&qp);
-            let reference = clarabel_solve(&qp);
-            let scale = reference.iter().fold(1.0f64, |a, v| a.max(v.abs()));
-            let dx = s.x().iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-            prop_assert!(dx <= 1e-7 * scale, "|Δx| = {dx:e}");
-            let (fa, fc) = (objective(&qp, s.x()), objective(&qp, &reference));
-            prop_assert!((fa - fc).abs() <= 1e-9 * (1.0 + fc.abs()), "objective {fa} vs {fc}");
+            let (reference, reference_z) = clarabel_solve(&qp);
+            // The active-set solution satisfies the KKT conditions to rounding ...
             let [stat, feas, dual, comp] = kkt(&qp, s.x(), s.multipliers());
             prop_assert!(stat <= 1e-9 && feas <= 1e-9 && dual <= 0.0 && comp <= 1e-9,
                 "KKT {stat:e} {feas:e} {dual:e} {comp:e}");
+            let (fa, fc) = (objective(&qp, s.x()), objective(&qp, &reference));
+            prop_assert!((fa - fc).abs() <= 1e-9 * (1.0 + fc.abs()), "objective {fa} vs {fc}");
+            // ... and is clarabel's to 1e-7 relative, or clarabel's objective is above it by
+            // enough to explain the distance: with H ⪰ μI, a feasible x has
+            // ‖x − x*‖² ≤ 2(f(x) − f(x*))/μ. (Measured: where |Δx| exceeds 1e-7, clarabel's
+            // complementarity residual is ~1e-10 and its objective ~1e-11 above the active
+            // set's, whose KKT residuals are ~1e-15.)
+            let scale = reference.iter().fold(1.0f64, |a, v| a.max(v.abs()));
+            let dx = s.x().iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            let [_, rf, _, _] = kkt(&qp, &reference, &reference_z);
+            let explained = rf <= 1e-12 && dx * dx <= 2.0 * (fc - fa).max(0.0) / qp.mu + 1e-18;
+            prop_assert!(dx <= 1e-7 * scale || explained,
+                "|Δx| = {dx:e}, clarabel's objective {fc} vs {fa}");
         }
 
         #[test]
@@ -891,7 +1020,7 @@ mod tests {
             let mut b = qp.b.clone();
             b.extend_from_slice(&qp.b);
             b.extend(qp.b.iter().map(|v| 3.0 * v));
-            let tripled = Qp { n, m: 3 * m, h: qp.h.clone(), f: qp.f.clone(), a, b };
+            let tripled = Qp { n, m: 3 * m, h: qp.h.clone(), f: qp.f.clone(), a, b, mu: qp.mu };
             let s = solved(&tripled);
             let single = solved(&qp);
             let dx = s.x().iter().zip(single.x()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);

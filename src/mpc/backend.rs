@@ -21,6 +21,7 @@
 
 // Index loops mirror the matrix notation of the formulas.
 #![allow(clippy::needless_range_loop)]
+#![allow(clippy::type_complexity)]
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
@@ -263,41 +264,71 @@ pub struct ActiveSetBackendSettings {
 }
 
 /// The dual active-set solver on the fully condensed QP.
+///
+/// The elimination exploits the stage structure of both formulations: the equality rows are
+/// lower triangular in the eliminated variables (each stage's dynamics give the next stage's
+/// eliminated states from the current ones), with the eliminated variable of row r at position
+/// r, so `E_d` needs no factorisation, and row r of `T = −E_d⁻¹E_f` is nonzero only in the
+/// columns of the inputs up to its stage (`t_lo..t_hi`, fixed by the pattern). P is sparse and
+/// constant. The reduced Hessian `H = P_ff + P_fdT + TᵀP_df + TᵀP_ddT` is accumulated row by
+/// row of T over those windows, the reduced rows are kept compressed, and the slacks come first
+/// among the reduced variables so that their (diagonal) block costs nothing in the envelope
+/// Cholesky of [`ActiveSetSolver::setup_csr`].
 #[derive(Debug, Clone)]
 pub struct ActiveSetBackend {
     settings: ActiveSetBackendSettings,
     horizon: usize,
-    n_var: usize,
     n_eq: usize,
-    /// Reduced (free) variables, in stage order, and the eliminated (dependent) ones.
+    /// Reduced (free) variables: the slacks, then the inputs in stage order; and the
+    /// eliminated (dependent) ones, dependent variable r determined by equality row r.
     free: Vec<usize>,
     dep: Vec<usize>,
-    /// Position of each QP variable among `free` (or `dep`), `usize::MAX` otherwise.
-    free_pos: Vec<usize>,
-    dep_pos: Vec<usize>,
     /// Positions (in `free`) of the slacks.
     slack_free: Vec<usize>,
-    /// P, dense symmetric (n_var × n_var), constant.
-    p: Vec<f64>,
-    /// LU of E_d (n_dep × n_dep, row-major) with row pivots.
-    lu: Vec<f64>,
-    piv: Vec<usize>,
-    /// T = −E_d⁻¹E_f (n_dep × n_f): z_d = t + T z_f.
+    /// P in blocks, constant: upper triangle of P_ff (i ≤ j), P_fd entries (free, dep), and
+    /// P_dd compressed by row (both triangles).
+    p_ff: Vec<(usize, usize, f64)>,
+    p_fd: Vec<(usize, usize, f64)>,
+    pdd_ptr: Vec<usize>,
+    pdd_col: Vec<usize>,
+    pdd_val: Vec<f64>,
+    /// E_d by row: strictly lower entries (dep position, index in `A.nzval`), the diagonal's
+    /// index; E_f by row: (free position, index in `A.nzval`).
+    ed_ptr: Vec<usize>,
+    ed_entries: Vec<(usize, usize)>,
+    ed_diag: Vec<usize>,
+    ef_ptr: Vec<usize>,
+    ef_entries: Vec<(usize, usize)>,
+    /// Inequality rows: entries in free columns (increasing position, index in `A.nzval`) and
+    /// in dependent columns.
+    in_ptr: Vec<usize>,
+    in_entries: Vec<(usize, usize)>,
+    in_dep_ptr: Vec<usize>,
+    in_dep_entries: Vec<(usize, usize)>,
+    /// T (n_d × n_f, row-major), nonzero in row r only in columns `t_lo[r]..t_hi[r]`; P_dd T
+    /// likewise in `pt_lo..pt_hi`.
     t_map: Vec<f64>,
-    /// G = P_fd + TᵀP_dd (n_f × n_dep).
-    g_map: Vec<f64>,
-    /// Scratch for H (n_f × n_f), C (n_in × n_f), PT products.
-    h: Vec<f64>,
-    c: Vec<f64>,
+    t_lo: Vec<usize>,
+    t_hi: Vec<usize>,
     pdd_t: Vec<f64>,
-    /// Entries of A in inequality rows and dependent columns: (row − n_eq, dep position, value).
-    a_in_dep: Vec<(usize, usize, f64)>,
+    pt_lo: Vec<usize>,
+    pt_hi: Vec<usize>,
+    /// H (n_f × n_f, upper triangle used) and the reduced rows C = A_in,f + A_in,d T,
+    /// compressed by row.
+    h: Vec<f64>,
+    c_ptr: Vec<usize>,
+    c_col: Vec<usize>,
+    c_val: Vec<f64>,
+    row_scratch: Vec<f64>,
     solver: ActiveSetSolver,
-    /// Per feedback: t, reduced f and b, the full primal and duals.
+    /// Per feedback: t = E_d⁻¹b_eq, q_d + P_dd t, reduced f and b, the full primal, P z and
+    /// the duals.
     t_vec: Vec<f64>,
+    w_vec: Vec<f64>,
     f_red: Vec<f64>,
     b_red: Vec<f64>,
     z: Vec<f64>,
+    pz: Vec<f64>,
     duals: Vec<f64>,
     scratch: Vec<f64>,
     /// Working set for the next hot start (inequality-row indices).
@@ -305,6 +336,18 @@ pub struct ActiveSetBackend {
     warm_len: usize,
     iterations: u32,
     active: usize,
+}
+
+/// Compressed rows of `(column, value)` lists: pointers and entries.
+fn compress<T: Copy>(rows: &[Vec<T>]) -> (Vec<usize>, Vec<T>) {
+    let mut ptr = Vec::with_capacity(rows.len() + 1);
+    let mut entries = Vec::new();
+    ptr.push(0);
+    for r in rows {
+        entries.extend_from_slice(r);
+        ptr.push(entries.len());
+    }
+    (ptr, entries)
 }
 
 impl ActiveSetBackend {
@@ -315,30 +358,24 @@ impl ActiveSetBackend {
             MpcQp::Sparse(s) => {
                 let l = *s.layout();
                 let n = l.horizon();
-                let mut free = Vec::new();
-                let mut slacks = Vec::new();
+                let mut free: Vec<usize> = (1..=n).map(|k| l.slack(k)).collect();
                 for i in 0..n {
                     for j in 0..NU {
                         free.push(l.u(i) + j);
                     }
-                    slacks.push(free.len());
-                    free.push(l.slack(i + 1));
                 }
                 let dep = (0..=n)
                     .flat_map(|i| (0..NX).map(move |c| l.x(i) + c))
                     .collect();
-                (free, dep, slacks, n, l.n_eq())
+                (free, dep, (0..n).collect::<Vec<_>>(), n, l.n_eq())
             }
             MpcQp::Condensed(c) => {
                 let l = *c.layout();
                 let n = l.horizon();
-                let mut free = Vec::new();
-                let mut slacks = Vec::new();
+                let mut free: Vec<usize> = (1..=n).map(|k| l.slack(k)).collect();
                 for k in 1..=n {
                     free.push(l.state(k, V));
                     free.push(l.state(k, DELTA));
-                    slacks.push(free.len());
-                    free.push(l.slack(k));
                 }
                 let mut dep = Vec::new();
                 for k in 1..=n {
@@ -346,7 +383,7 @@ impl ActiveSetBackend {
                         dep.push(l.state(k, j));
                     }
                 }
-                (free, dep, slacks, n, l.n_eq())
+                (free, dep, (0..n).collect::<Vec<_>>(), n, l.n_eq())
             }
         };
         assert_eq!(
@@ -364,42 +401,142 @@ impl ActiveSetBackend {
             dep_pos[v] = p;
         }
         let (nf, nd, n_in) = (free.len(), dep.len(), n_rows - n_eq);
+
+        // P in blocks.
         let pm = qp.p();
-        let mut p = vec![0.0; n_var * n_var];
+        let (mut p_ff, mut p_fd) = (Vec::new(), Vec::new());
+        let mut pdd_rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nd];
         for col in 0..pm.n {
             for nz in pm.colptr[col]..pm.colptr[col + 1] {
-                let row = pm.rowval[nz];
-                p[row * n_var + col] = pm.nzval[nz];
-                p[col * n_var + row] = pm.nzval[nz];
+                let (row, v) = (pm.rowval[nz], pm.nzval[nz]);
+                if v == 0.0 {
+                    continue;
+                }
+                match (dep_pos[row], dep_pos[col]) {
+                    (usize::MAX, usize::MAX) => {
+                        let (a, b) = (free_pos[row], free_pos[col]);
+                        p_ff.push((a.min(b), a.max(b), v));
+                    }
+                    (usize::MAX, d) => p_fd.push((free_pos[row], d, v)),
+                    (d, usize::MAX) => p_fd.push((free_pos[col], d, v)),
+                    (d1, d2) => {
+                        pdd_rows[d1].push((d2, v));
+                        if d1 != d2 {
+                            pdd_rows[d2].push((d1, v));
+                        }
+                    }
+                }
             }
         }
-        let a_nnz = qp.a().nzval.len();
+        let (pdd_ptr, pdd) = compress(&pdd_rows);
+        let (pdd_col, pdd_val) = pdd.into_iter().unzip();
+
+        // A in blocks (the pattern; values are read from A.nzval at prepare).
+        let a = qp.a();
+        let mut ed_rows: Vec<Vec<(usize, usize)>> = vec![Vec::new(); nd];
+        let mut ef_rows: Vec<Vec<(usize, usize)>> = vec![Vec::new(); nd];
+        let mut in_rows: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n_in];
+        let mut in_dep_rows: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n_in];
+        let mut ed_diag = vec![usize::MAX; nd];
+        for col in 0..a.n {
+            for nz in a.colptr[col]..a.colptr[col + 1] {
+                let row = a.rowval[nz];
+                match (row < n_eq, dep_pos[col]) {
+                    (true, usize::MAX) => ef_rows[row].push((free_pos[col], nz)),
+                    (true, d) if d == row => ed_diag[row] = nz,
+                    (true, d) => {
+                        assert!(
+                            d < row,
+                            "equality row {row} is not lower triangular in the eliminated variables"
+                        );
+                        ed_rows[row].push((d, nz));
+                    }
+                    (false, usize::MAX) => in_rows[row - n_eq].push((free_pos[col], nz)),
+                    (false, d) => in_dep_rows[row - n_eq].push((d, nz)),
+                }
+            }
+        }
+        assert!(
+            ed_diag.iter().all(|&d| d != usize::MAX),
+            "every equality row has its eliminated variable"
+        );
+        for r in &mut in_rows {
+            r.sort_unstable();
+        }
+        // Windows of T's rows and of P_dd T's rows (the pattern's reach).
+        let (mut t_lo, mut t_hi) = (vec![0usize; nd], vec![0usize; nd]);
+        let widen = |lo: &mut usize, hi: &mut usize, a: usize, b: usize| {
+            if a < b {
+                if *lo >= *hi {
+                    (*lo, *hi) = (a, b);
+                } else {
+                    (*lo, *hi) = ((*lo).min(a), (*hi).max(b));
+                }
+            }
+        };
+        for r in 0..nd {
+            let (mut lo, mut hi) = (0, 0);
+            for &(f, _) in &ef_rows[r] {
+                widen(&mut lo, &mut hi, f, f + 1);
+            }
+            for &(c, _) in &ed_rows[r] {
+                widen(&mut lo, &mut hi, t_lo[c], t_hi[c]);
+            }
+            (t_lo[r], t_hi[r]) = (lo, hi);
+        }
+        let (mut pt_lo, mut pt_hi) = (vec![0usize; nd], vec![0usize; nd]);
+        for r in 0..nd {
+            let (mut lo, mut hi) = (0, 0);
+            for &(c, _) in &pdd_rows[r] {
+                widen(&mut lo, &mut hi, t_lo[c], t_hi[c]);
+            }
+            (pt_lo[r], pt_hi[r]) = (lo, hi);
+        }
+        let (ed_ptr, ed_entries) = compress(&ed_rows);
+        let (ef_ptr, ef_entries) = compress(&ef_rows);
+        let (in_ptr, in_entries) = compress(&in_rows);
+        let (in_dep_ptr, in_dep_entries) = compress(&in_dep_rows);
         Self {
             settings,
             horizon,
-            n_var,
             n_eq,
             free,
             dep,
-            free_pos,
-            dep_pos,
             slack_free: slacks,
-            p,
-            lu: vec![0.0; nd * nd],
-            piv: vec![0; nd],
+            p_ff,
+            p_fd,
+            pdd_ptr,
+            pdd_col,
+            pdd_val,
+            ed_ptr,
+            ed_entries,
+            ed_diag,
+            ef_ptr,
+            ef_entries,
+            in_ptr,
+            in_entries,
+            in_dep_ptr,
+            in_dep_entries,
             t_map: vec![0.0; nd * nf],
-            g_map: vec![0.0; nf * nd],
-            h: vec![0.0; nf * nf],
-            c: vec![0.0; n_in * nf],
+            t_lo,
+            t_hi,
             pdd_t: vec![0.0; nd * nf],
-            a_in_dep: Vec::with_capacity(a_nnz),
+            pt_lo,
+            pt_hi,
+            h: vec![0.0; nf * nf],
+            c_ptr: vec![0; n_in + 1],
+            c_col: vec![0; n_in * nf],
+            c_val: vec![0.0; n_in * nf],
+            row_scratch: vec![0.0; nf],
             solver: ActiveSetSolver::new(nf, n_in, settings.solver),
             t_vec: vec![0.0; nd],
+            w_vec: vec![0.0; nd],
             f_red: vec![0.0; nf],
             b_red: vec![0.0; n_in],
             z: vec![0.0; n_var],
+            pz: vec![0.0; n_var],
             duals: vec![0.0; n_rows],
-            scratch: vec![0.0; n_var.max(nd)],
+            scratch: vec![0.0; nd],
             warm: vec![0; n_in],
             warm_len: 0,
             iterations: 0,
@@ -410,51 +547,6 @@ impl ActiveSetBackend {
     /// The reduced QP's dimensions: (variables, inequality rows).
     pub fn reduced_size(&self) -> (usize, usize) {
         (self.solver.n(), self.solver.m())
-    }
-
-    /// Solves `E_d y = r` in place (LU with the stored pivots).
-    fn lu_solve(&self, r: &mut [f64]) {
-        let nd = self.dep.len();
-        for i in 0..nd {
-            r.swap(i, self.piv[i]);
-        }
-        for i in 0..nd {
-            let mut s = r[i];
-            for k in 0..i {
-                s -= self.lu[i * nd + k] * r[k];
-            }
-            r[i] = s;
-        }
-        for i in (0..nd).rev() {
-            let mut s = r[i];
-            for k in i + 1..nd {
-                s -= self.lu[i * nd + k] * r[k];
-            }
-            r[i] = s / self.lu[i * nd + i];
-        }
-    }
-
-    /// Solves `E_dᵀ y = r` in place.
-    fn lu_solve_transposed(&self, r: &mut [f64]) {
-        let nd = self.dep.len();
-        // (P⁻¹LU)ᵀ y = r with P applied as swaps: Uᵀ w = r, Lᵀ v = w, y = Pᵀ v.
-        for i in 0..nd {
-            let mut s = r[i];
-            for k in 0..i {
-                s -= self.lu[k * nd + i] * r[k];
-            }
-            r[i] = s / self.lu[i * nd + i];
-        }
-        for i in (0..nd).rev() {
-            let mut s = r[i];
-            for k in i + 1..nd {
-                s -= self.lu[k * nd + i] * r[k];
-            }
-            r[i] = s;
-        }
-        for i in (0..nd).rev() {
-            r.swap(i, self.piv[i]);
-        }
     }
 
     /// Maps a working set of the previous stage grid one stage forward: input rows of stage
@@ -488,149 +580,171 @@ impl QpBackend for ActiveSetBackend {
         if shifted {
             self.shift_warm_start();
         }
-        let (nf, nd, n_eq) = (self.free.len(), self.dep.len(), self.n_eq);
+        let (nf, nd) = (self.free.len(), self.dep.len());
         let n_in = self.solver.m();
-        let a = qp.a();
-        // E_d (LU scratch) and −E_f (into T, column-major by free position, solved below).
-        self.lu.fill(0.0);
-        self.t_map.fill(0.0);
-        self.c.fill(0.0);
-        self.a_in_dep.clear();
-        for col in 0..a.n {
-            for nz in a.colptr[col]..a.colptr[col + 1] {
-                let (row, v) = (a.rowval[nz], a.nzval[nz]);
-                if row < n_eq {
-                    if self.dep_pos[col] != usize::MAX {
-                        self.lu[row * nd + self.dep_pos[col]] = v;
-                    } else {
-                        self.t_map[row * nf + self.free_pos[col]] = -v;
-                    }
-                } else if self.dep_pos[col] != usize::MAX {
-                    self.a_in_dep.push((row - n_eq, self.dep_pos[col], v));
-                } else {
-                    self.c[(row - n_eq) * nf + self.free_pos[col]] = v;
+        let av = &qp.a().nzval;
+        // T row by row: T_r = (−E_f,r − Σ_c E_d,rc T_c) / E_d,rr over the row's window.
+        for r in 0..nd {
+            let (lo, hi) = (self.t_lo[r], self.t_hi[r]);
+            let row = r * nf;
+            self.t_map[row + lo..row + hi].fill(0.0);
+            for &(f, src) in &self.ef_entries[self.ef_ptr[r]..self.ef_ptr[r + 1]] {
+                self.t_map[row + f] = -av[src];
+            }
+            for &(c, src) in &self.ed_entries[self.ed_ptr[r]..self.ed_ptr[r + 1]] {
+                let v = av[src];
+                if v == 0.0 {
+                    continue;
+                }
+                let (cl, ch) = (self.t_lo[c], self.t_hi[c]);
+                let (head, tail) = self.t_map.split_at_mut(row);
+                let src_row = &head[c * nf + cl..c * nf + ch];
+                for (t, s) in tail[cl..ch].iter_mut().zip(src_row) {
+                    *t -= v * s;
                 }
             }
-        }
-        // LU with partial pivoting (row swaps recorded as in LAPACK's getrf).
-        for k in 0..nd {
-            let mut best = k;
-            for i in k + 1..nd {
-                if self.lu[i * nd + k].abs() > self.lu[best * nd + k].abs() {
-                    best = i;
-                }
-            }
-            self.piv[k] = best;
-            if best != k {
-                for c in 0..nd {
-                    self.lu.swap(k * nd + c, best * nd + c);
-                }
-            }
-            let pivot = self.lu[k * nd + k];
-            if pivot == 0.0 || !pivot.is_finite() {
+            let d = av[self.ed_diag[r]];
+            if d == 0.0 || !d.is_finite() {
                 return Err(QpFailure::Numerical);
             }
-            for i in k + 1..nd {
-                let f = self.lu[i * nd + k] / pivot;
-                self.lu[i * nd + k] = f;
-                if f != 0.0 {
-                    for c in k + 1..nd {
-                        self.lu[i * nd + c] -= f * self.lu[k * nd + c];
-                    }
+            if d != 1.0 {
+                for t in &mut self.t_map[row + lo..row + hi] {
+                    *t /= d;
                 }
             }
         }
-        // T = E_d⁻¹(−E_f), column by column.
-        for j in 0..nf {
-            for i in 0..nd {
-                self.scratch[i] = self.t_map[i * nf + j];
-            }
-            let mut col = std::mem::take(&mut self.scratch);
-            self.lu_solve(&mut col[..nd]);
-            self.scratch = col;
-            for i in 0..nd {
-                self.t_map[i * nf + j] = self.scratch[i];
-            }
-        }
-        // P_dd T (n_d × n_f), G = P_fd + TᵀP_dd, H = P_ff + T'P_df + G T.
-        let nv = self.n_var;
-        for i in 0..nd {
-            let pi = self.dep[i];
-            for j in 0..nf {
-                let mut s = 0.0;
-                for k in 0..nd {
-                    let pk = self.p[pi * nv + self.dep[k]];
-                    if pk != 0.0 {
-                        s += pk * self.t_map[k * nf + j];
-                    }
+        // P_dd T.
+        for r in 0..nd {
+            let (lo, hi) = (self.pt_lo[r], self.pt_hi[r]);
+            let row = r * nf;
+            self.pdd_t[row + lo..row + hi].fill(0.0);
+            for nz in self.pdd_ptr[r]..self.pdd_ptr[r + 1] {
+                let (c, v) = (self.pdd_col[nz], self.pdd_val[nz]);
+                let (cl, ch) = (self.t_lo[c], self.t_hi[c]);
+                let src = &self.t_map[c * nf + cl..c * nf + ch];
+                for (t, s) in self.pdd_t[row + cl..row + ch].iter_mut().zip(src) {
+                    *t += v * s;
                 }
-                self.pdd_t[i * nf + j] = s;
             }
         }
-        for i in 0..nf {
-            let fi = self.free[i];
-            for j in 0..nd {
-                // (TᵀP_dd)_ij = (P_dd T)_ji.
-                self.g_map[i * nd + j] = self.p[fi * nv + self.dep[j]] + self.pdd_t[j * nf + i];
-            }
+        // H (upper triangle): P_ff, TᵀP_ddT accumulated over the rows of T, the P_fd terms,
+        // the slack regulariser.
+        self.h.fill(0.0);
+        for &(i, j, v) in &self.p_ff {
+            self.h[i * nf + j] += v;
         }
-        for i in 0..nf {
-            let fi = self.free[i];
-            for j in 0..nf {
-                let fj = self.free[j];
-                let mut s = self.p[fi * nv + fj];
-                for k in 0..nd {
-                    // (TᵀP_df)_ij = Σ_k T_ki P_{d_k f_j}; (G T)_ij = Σ_k G_ik T_kj.
-                    s += self.t_map[k * nf + i] * self.p[self.dep[k] * nv + fj]
-                        + self.g_map[i * nd + k] * self.t_map[k * nf + j];
+        for k in 0..nd {
+            let (plo, phi) = (self.pt_lo[k], self.pt_hi[k]);
+            let pt = &self.pdd_t[k * nf..(k + 1) * nf];
+            for i in self.t_lo[k]..self.t_hi[k] {
+                let tki = self.t_map[k * nf + i];
+                if tki == 0.0 {
+                    continue;
                 }
-                self.h[i * nf + j] = s;
+                let from = i.max(plo);
+                if from >= phi {
+                    continue;
+                }
+                let hrow = &mut self.h[i * nf + from..i * nf + phi];
+                for (h, p) in hrow.iter_mut().zip(&pt[from..phi]) {
+                    *h += tki * p;
+                }
             }
         }
-        // Symmetrise (rounding) and regularise the slacks.
-        for i in 0..nf {
-            for j in i + 1..nf {
-                let s = 0.5 * (self.h[i * nf + j] + self.h[j * nf + i]);
-                self.h[i * nf + j] = s;
-                self.h[j * nf + i] = s;
+        for &(f, d, v) in &self.p_fd {
+            for j in self.t_lo[d]..self.t_hi[d] {
+                let x = v * self.t_map[d * nf + j];
+                if j >= f {
+                    self.h[f * nf + j] += x;
+                }
+                if j <= f {
+                    self.h[j * nf + f] += x;
+                }
             }
         }
         for &s in &self.slack_free {
             self.h[s * nf + s] += self.settings.slack_hessian;
         }
-        // C = A_in,f + A_in,d T.
-        for &(r, d, v) in &self.a_in_dep {
-            for j in 0..nf {
-                self.c[r * nf + j] += v * self.t_map[d * nf + j];
+        // C = A_in,f + A_in,d T, compressed by row.
+        let mut nz = 0;
+        for r in 0..n_in {
+            self.c_ptr[r] = nz;
+            let deps = &self.in_dep_entries[self.in_dep_ptr[r]..self.in_dep_ptr[r + 1]];
+            let own = &self.in_entries[self.in_ptr[r]..self.in_ptr[r + 1]];
+            if deps.is_empty() {
+                for &(f, src) in own {
+                    self.c_col[nz] = f;
+                    self.c_val[nz] = av[src];
+                    nz += 1;
+                }
+                continue;
+            }
+            self.row_scratch.fill(0.0);
+            for &(f, src) in own {
+                self.row_scratch[f] += av[src];
+            }
+            for &(d, src) in deps {
+                let v = av[src];
+                for j in self.t_lo[d]..self.t_hi[d] {
+                    self.row_scratch[j] += v * self.t_map[d * nf + j];
+                }
+            }
+            for (j, &v) in self.row_scratch.iter().enumerate() {
+                if v != 0.0 {
+                    self.c_col[nz] = j;
+                    self.c_val[nz] = v;
+                    nz += 1;
+                }
             }
         }
-        debug_assert_eq!(self.c.len(), n_in * nf);
+        self.c_ptr[n_in] = nz;
         self.solver
-            .setup(&self.h, &self.c)
+            .setup_csr(&self.h, &self.c_ptr, &self.c_col, &self.c_val)
             .map_err(|_| QpFailure::Numerical)
     }
 
     fn feedback(&mut self, qp: &MpcQp, limits: &QpSolveLimits) -> Result<SolveStatus, QpFailure> {
-        let (nf, nd, n_eq, nv) = (self.free.len(), self.dep.len(), self.n_eq, self.n_var);
+        let (nf, nd, n_eq) = (self.free.len(), self.dep.len(), self.n_eq);
         let (q, b) = (qp.q(), qp.b());
-        // t = E_d⁻¹ b_eq.
-        self.t_vec.copy_from_slice(&b[..n_eq]);
-        let mut t = std::mem::take(&mut self.t_vec);
-        self.lu_solve(&mut t);
-        self.t_vec = t;
-        // f = q_f + Tᵀq_d + G t.
-        for i in 0..nf {
-            let mut s = q[self.free[i]];
-            for k in 0..nd {
-                s += self.t_map[k * nf + i] * q[self.dep[k]]
-                    + self.g_map[i * nd + k] * self.t_vec[k];
+        let av = &qp.a().nzval;
+        // t = E_d⁻¹ b_eq (forward substitution).
+        for r in 0..nd {
+            let mut s = b[r];
+            for &(c, src) in &self.ed_entries[self.ed_ptr[r]..self.ed_ptr[r + 1]] {
+                s -= av[src] * self.t_vec[c];
             }
-            self.f_red[i] = s;
+            self.t_vec[r] = s / av[self.ed_diag[r]];
+        }
+        // f = q_f + P_fd t + Tᵀ(q_d + P_dd t).
+        for r in 0..nd {
+            let mut s = q[self.dep[r]];
+            for nz in self.pdd_ptr[r]..self.pdd_ptr[r + 1] {
+                s += self.pdd_val[nz] * self.t_vec[self.pdd_col[nz]];
+            }
+            self.w_vec[r] = s;
+        }
+        for i in 0..nf {
+            self.f_red[i] = q[self.free[i]];
+        }
+        for &(f, d, v) in &self.p_fd {
+            self.f_red[f] += v * self.t_vec[d];
+        }
+        for k in 0..nd {
+            let w = self.w_vec[k];
+            let (lo, hi) = (self.t_lo[k], self.t_hi[k]);
+            for (f, t) in self.f_red[lo..hi]
+                .iter_mut()
+                .zip(&self.t_map[k * nf + lo..k * nf + hi])
+            {
+                *f += t * w;
+            }
         }
         // b_in − A_in,d t.
         self.b_red.copy_from_slice(&b[n_eq..]);
-        for &(r, d, v) in &self.a_in_dep {
-            self.b_red[r] -= v * self.t_vec[d];
+        for r in 0..self.b_red.len() {
+            for &(d, src) in &self.in_dep_entries[self.in_dep_ptr[r]..self.in_dep_ptr[r + 1]] {
+                self.b_red[r] -= av[src] * self.t_vec[d];
+            }
         }
         let mut settings = *self.solver.settings();
         settings.max_iterations = limits.max_iterations;
@@ -656,9 +770,10 @@ impl QpBackend for ActiveSetBackend {
             self.z[self.free[i]] = x[i];
         }
         for k in 0..nd {
+            let (lo, hi) = (self.t_lo[k], self.t_hi[k]);
             let mut s = self.t_vec[k];
-            for j in 0..nf {
-                s += self.t_map[k * nf + j] * x[j];
+            for (t, xj) in self.t_map[k * nf + lo..k * nf + hi].iter().zip(&x[lo..hi]) {
+                s += t * xj;
             }
             self.z[self.dep[k]] = s;
         }
@@ -666,13 +781,20 @@ impl QpBackend for ActiveSetBackend {
         // in the eliminated variables, E_dᵀ y = −(P z + q + A_inᵀ z_in)_d.
         self.duals[..n_eq].fill(0.0);
         self.duals[n_eq..].copy_from_slice(self.solver.multipliers());
-        let a = qp.a();
+        let (pm, a) = (qp.p(), qp.a());
+        self.pz.fill(0.0);
+        for col in 0..pm.n {
+            for nz in pm.colptr[col]..pm.colptr[col + 1] {
+                let (row, v) = (pm.rowval[nz], pm.nzval[nz]);
+                self.pz[row] += v * self.z[col];
+                if row != col {
+                    self.pz[col] += v * self.z[row];
+                }
+            }
+        }
         for k in 0..nd {
             let d = self.dep[k];
-            let mut s = q[d];
-            for j in 0..nv {
-                s += self.p[d * nv + j] * self.z[j];
-            }
+            let mut s = q[d] + self.pz[d];
             for nz in a.colptr[d]..a.colptr[d + 1] {
                 let row = a.rowval[nz];
                 if row >= n_eq {
@@ -681,11 +803,15 @@ impl QpBackend for ActiveSetBackend {
             }
             self.scratch[k] = -s;
         }
-        let mut y = std::mem::take(&mut self.scratch);
-        self.lu_solve_transposed(&mut y[..nd]);
-        self.scratch = y;
-        // E_d's rows are the equality rows in order, so y is indexed by row.
-        self.duals[..nd].copy_from_slice(&self.scratch[..nd]);
+        // Back substitution with E_dᵀ (its rows are the equality rows in order, so y is
+        // indexed by row).
+        for r in (0..nd).rev() {
+            let y = self.scratch[r] / av[self.ed_diag[r]];
+            self.duals[r] = y;
+            for &(c, src) in &self.ed_entries[self.ed_ptr[r]..self.ed_ptr[r + 1]] {
+                self.scratch[c] -= av[src] * y;
+            }
+        }
         if !self.z.iter().all(|v| v.is_finite()) {
             return Err(QpFailure::NonFinite);
         }
