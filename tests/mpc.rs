@@ -774,7 +774,9 @@ fn cooperative_mpc_raises_a_mpc_to_cancel_a_known_a_rl() {
 
 #[test]
 fn failures_return_a_status_and_the_shifted_previous_plan() {
-    let s = settings();
+    let mut s = settings();
+    // clarabel's interior-point iteration cap, tolerances and budget are under test.
+    s.solver.backend = QpBackendKind::Clarabel;
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
     let refs = References::constant(s.horizon, 5.0);
     let x0 = [0.0, 0.0, 0.0, 0.0, 2.0, 0.0];
@@ -829,7 +831,9 @@ fn failures_return_a_status_and_the_shifted_previous_plan() {
 
 #[test]
 fn a_qp_stopped_at_the_iteration_cap_is_used_if_it_meets_the_reduced_tolerance() {
-    let s = settings();
+    let mut s = settings();
+    // clarabel's interior-point iteration cap, tolerances and budget are under test.
+    s.solver.backend = QpBackendKind::Clarabel;
     let refs = References::constant(s.horizon, 5.0);
     let x0 = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
     let solve = |s: &MpcSettings| {
@@ -888,7 +892,9 @@ fn a_qp_stopped_at_the_iteration_cap_is_used_if_it_meets_the_reduced_tolerance()
 /// built with that tolerance.
 #[test]
 fn rti_and_sqp_qps_stop_at_their_own_tolerances() {
-    let s = settings();
+    let mut s = settings();
+    // clarabel's interior-point iteration cap, tolerances and budget are under test.
+    s.solver.backend = QpBackendKind::Clarabel;
     assert!(s.solver.sqp_qp_tolerance < s.solver.qp_tolerance);
     let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
 
@@ -988,6 +994,8 @@ fn the_time_budget_holds_per_qp_however_many_qps_were_solved() {
     // per QP: after 3000 solves the QPs still solve (a few may be preempted past 2 ms on a
     // loaded machine; before the fix, all of the last 1000 failed).
     let mut s = settings();
+    // clarabel's interior-point iteration cap, tolerances and budget are under test.
+    s.solver.backend = QpBackendKind::Clarabel;
     s.solver.time_budget_s = 2e-3;
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
     let x0: State = [0.0, 0.3, 0.0, 0.0, 3.0, 0.1];
@@ -1192,26 +1200,122 @@ fn ac3_solve_rejects_bad_input_with_exit_2_naming_the_field() {
 // ---------------------------------------------------------------------------------------------
 // The active-set RTI backend against clarabel.
 
+/// KKT residuals of a primal-dual pair of the QP `min ½zᵀPz + qᵀz, Az + s = b, s ∈ {0}ⁿᵉ × ℝ₊`
+/// (clarabel's convention `Pz + q + Aᵀy = 0`, y ≥ 0 on the inequality rows), ∞-norms:
+/// (stationarity, stationarity without the slack components, primal infeasibility, dual
+/// infeasibility, complementarity, objective).
+fn qp_kkt(mpc: &Mpc, z: &[f64], y: &[f64], slacks: &[usize]) -> [f64; 6] {
+    let qp = mpc.qp();
+    let (p, a, q, b) = (qp.p(), qp.a(), qp.q(), qp.b());
+    let n_eq = a.m - mpc.layout().n_ineq();
+    let mut grad = q.to_vec();
+    let mut obj: f64 = q.iter().zip(z).map(|(q, z)| q * z).sum();
+    for col in 0..p.n {
+        for nz in p.colptr[col]..p.colptr[col + 1] {
+            let (row, v) = (p.rowval[nz], p.nzval[nz]);
+            grad[row] += v * z[col];
+            obj += if row == col { 0.5 } else { 1.0 } * v * z[row] * z[col];
+            if row != col {
+                grad[col] += v * z[row];
+            }
+        }
+    }
+    let mut az = vec![0.0; a.m];
+    for col in 0..a.n {
+        for nz in a.colptr[col]..a.colptr[col + 1] {
+            grad[col] += a.nzval[nz] * y[a.rowval[nz]];
+            az[a.rowval[nz]] += a.nzval[nz] * z[col];
+        }
+    }
+    let stat = grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+    let stat_u = grad
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !slacks.contains(i))
+        .fold(0.0f64, |m, (_, g)| m.max(g.abs()));
+    let (mut feas, mut dual, mut comp) = (0.0f64, 0.0f64, 0.0f64);
+    for r in 0..a.m {
+        let res = az[r] - b[r];
+        if r < n_eq {
+            feas = feas.max(res.abs());
+        } else {
+            feas = feas.max(res);
+            dual = dual.max(-y[r]);
+            comp = comp.max((y[r] * res).abs());
+        }
+    }
+    [stat, stat_u, feas, dual, comp, obj]
+}
+
+/// What [`active_set_against_clarabel`] measured.
+#[derive(Debug, Default)]
+struct BackendComparison {
+    /// max |Δu| between the active set's plan and clarabel's at 1e-10 (the RTI comparison of
+    /// the issue) and at 1e-12 (the reference), over all steps.
+    du: f64,
+    du_tight: f64,
+    /// The same over the steps whose QP has an active slack (σ_k > 1e-6 in the reference).
+    du_slack: f64,
+    du_slack_tight: f64,
+    slack_steps: usize,
+    /// max |Δu| between clarabel's plans at 1e-10 and at 1e-12.
+    du_clarabel_10_12: f64,
+    /// Steps with an active lateral-acceleration or steering row.
+    bound_active: usize,
+    cap_hits: u64,
+    largest_working_set: u32,
+    /// The largest KKT residuals (stationarity without the slack components, primal
+    /// infeasibility, complementarity) of each solution on the exact QP (no ½εσ²).
+    kkt_active_set: [f64; 3],
+    kkt_clarabel: [f64; 3],
+    kkt_clarabel_tight: [f64; 3],
+}
+
+fn widen_kkt(m: &mut [f64; 3], k: [f64; 6]) {
+    for (m, v) in m.iter_mut().zip([k[1], k[2], k[4]]) {
+        *m = m.max(v);
+    }
+}
+
+/// The inputs u_0..u_{N−1} of the expansion of QP solution `z` of the last feedback.
+fn plan_inputs(mpc: &Mpc, z: &[f64]) -> Vec<f64> {
+    let l = *mpc.layout();
+    let w = mpc.expand_qp_solution(z);
+    (0..l.horizon()).flat_map(|i| l.input(&w, i)).collect()
+}
+
 /// Closed loop on the nominal model with the active-set backend; every feedback's QP is solved
-/// again by clarabel at 1e-10. Returns (max |Δu| over the plans of the steps whose plan has
-/// no active slack, the same over the steps with an active slack, steps with an active
-/// lateral-acceleration or steering row, cap hits, largest working set).
+/// again by clarabel at 1e-10 and at 1e-12, and every solution is checked on the exact QP.
 fn active_set_against_clarabel(
     s: &MpcSettings,
     x0: State,
     lambda: f64,
     steps: usize,
     v_ref: impl Fn(usize) -> f64,
-) -> (f64, f64, usize, u64, u32) {
+) -> BackendComparison {
     let mut s = s.clone();
     s.solver.backend = QpBackendKind::ActiveSet;
     s.solver.mode = SolveMode::Rti;
+    // clarabel (the reference, not the RTI path) built to reach 1e-12.
+    s.solver.sqp_qp_tolerance = 1e-12;
+    s.solver.sqp_max_qp_iterations = 200;
     let mut mpc = Mpc::new(&s, OcpKind::Cooperative).unwrap();
     let rk4 = mpc.ocp().rk4;
     let mut x = x0;
     let mut refs = References::constant(s.horizon, 0.0);
     mpc.reset_guess(&x, lambda);
-    let (mut du_max, mut du_slack, mut bound_active, mut largest) = (0.0f64, 0.0f64, 0, 0);
+    let mut r = BackendComparison::default();
+    let l = *mpc.layout();
+    let slacks: Vec<usize> = match mpc.qp().condensed() {
+        Some(c) => (1..=l.horizon()).map(|k| c.layout().slack(k)).collect(),
+        None => (1..=l.horizon()).map(|k| l.slack(k)).collect(),
+    };
+    let max_diff = |a: &[f64], b: &[f64]| {
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    };
     for k in 0..steps {
         for (i, v) in refs.v_ref_mps.iter_mut().enumerate() {
             *v = v_ref(k + i);
@@ -1219,28 +1323,45 @@ fn active_set_against_clarabel(
         let sol = mpc.step(&refs, &x, lambda);
         assert_eq!(sol.status, SolveStatus::Solved, "step {k}");
         assert_eq!(sol.backend, QpBackendKind::ActiveSet, "step {k}");
-        largest = largest.max(sol.active_rows);
+        r.largest_working_set = r.largest_working_set.max(sol.active_rows);
         let u = sol.u0;
-        let slack_active = sol.max_slack > 1e-9;
-        let l = *mpc.layout();
         let z = mpc.qp_duals();
         let n_eq = z.len() - l.n_ineq();
         if (1..=l.horizon()).any(|k| (1..5).any(|j| z[n_eq + l.row_state(k, j) - l.n_eq()] > 1e-9))
         {
-            bound_active += 1;
+            r.bound_active += 1;
         }
+        let (z_as, y_as) = (mpc.qp_primal().to_vec(), mpc.qp_duals().to_vec());
+        widen_kkt(&mut r.kkt_active_set, qp_kkt(&mpc, &z_as, &y_as, &slacks));
+        let u_as = plan_inputs(&mpc, &z_as);
         let du = mpc
             .compare_with_clarabel(1e-10)
             .unwrap_or_else(|| panic!("step {k}: clarabel failed on the same QP"));
-        if slack_active {
-            du_slack = du_slack.max(du);
-        } else {
-            du_max = du_max.max(du);
+        let (z10, y10) = mpc.clarabel_qp_solution();
+        widen_kkt(&mut r.kkt_clarabel, qp_kkt(&mpc, z10, y10, &slacks));
+        let u10 = plan_inputs(&mpc, z10);
+        assert!(
+            max_diff(&u10, &u_as) == du,
+            "step {k}: the plan expansion is compare_with_clarabel's"
+        );
+        mpc.compare_with_clarabel(1e-12)
+            .unwrap_or_else(|| panic!("step {k}: clarabel failed at 1e-12"));
+        let (z12, y12) = mpc.clarabel_qp_solution();
+        widen_kkt(&mut r.kkt_clarabel_tight, qp_kkt(&mpc, z12, y12, &slacks));
+        let u12 = plan_inputs(&mpc, z12);
+        let du_tight = max_diff(&u_as, &u12);
+        r.du = r.du.max(du);
+        r.du_tight = r.du_tight.max(du_tight);
+        r.du_clarabel_10_12 = r.du_clarabel_10_12.max(max_diff(&u10, &u12));
+        if slacks.iter().any(|&i| z12[i] > 1e-6) {
+            r.slack_steps += 1;
+            r.du_slack = r.du_slack.max(du);
+            r.du_slack_tight = r.du_slack_tight.max(du_tight);
         }
         x = rk4.step(&x, &u, lambda);
     }
-    let caps = mpc.backend_counters().cap_hits;
-    (du_max, du_slack, bound_active, caps, largest)
+    r.cap_hits = mpc.backend_counters().cap_hits;
+    r
 }
 
 #[test]
@@ -1249,15 +1370,16 @@ fn the_active_set_backend_matches_clarabel_on_the_same_rti_qps() {
     for formulation in [Formulation::Condensed, Formulation::Sparse] {
         let mut s = settings();
         s.solver.formulation = formulation;
-        let (du, du_slack, _, caps, _) =
-            active_set_against_clarabel(&s, [0.0, 1.0, 0.0, 0.0, 2.0, 0.1], 0.02, 150, |k| {
-                if k < 60 { 7.0 } else { 3.0 }
-            });
+        let r = active_set_against_clarabel(&s, [0.0, 1.0, 0.0, 0.0, 2.0, 0.1], 0.02, 150, |k| {
+            if k < 60 { 7.0 } else { 3.0 }
+        });
+        eprintln!("{formulation:?}: {r:?}");
         assert!(
-            du.max(du_slack) <= 1e-6,
-            "{formulation:?}: max |Δu| = {du:e} {du_slack:e}"
+            r.du_tight <= 1e-6,
+            "{formulation:?}: max |Δu| = {:e}",
+            r.du_tight
         );
-        assert_eq!(caps, 0);
+        assert_eq!(r.cap_hits, 0);
     }
 }
 
@@ -1275,28 +1397,28 @@ fn the_active_set_backend_matches_clarabel_with_active_lateral_and_steering_boun
     s.bounds.lat_accel = serde_json::from_value(bounds["lat_accel"].clone()).unwrap();
     s.bounds.delta = serde_json::from_value(bounds["delta"].clone()).unwrap();
     let x0: State = x0.try_into().unwrap();
-    for eps in [1e-4, 1e-8] {
+    for eps in [1e-2, 1e-4, 1e-8] {
         let mut s = s.clone();
         s.solver.active_set_slack_hessian = eps;
         let r = active_set_against_clarabel(&s, x0, lambda, 80, |_| v_ref);
-        eprintln!(
-            "slack Hessian {eps:e}: max |Δu| {:e} without, {:e} with an active slack",
-            r.0, r.1
-        );
+        eprintln!("slack Hessian {eps:e}: {r:?}");
     }
-    let (du, du_slack, active, caps, largest) =
-        active_set_against_clarabel(&s, x0, lambda, 80, |_| v_ref);
-    eprintln!("default: max |Δu| {du:e} without, {du_slack:e} with an active slack");
-    // Where no slack is active the QPs are the same and so are the plans.
-    assert!(du <= 1e-6, "max |Δu| = {du:e}");
-    // Where one is, the active-set QP carries ½εσ² (see mpc::backend).
+    let r = active_set_against_clarabel(&s, x0, lambda, 80, |_| v_ref);
+    eprintln!("default: {r:?}");
+    // Against the 1e-12 reference the plans agree; clarabel at 1e-10 is the less accurate
+    // of the two (docs/mpc.md).
+    assert!(r.du_tight <= 1e-6, "max |Δu| = {:e}", r.du_tight);
     assert!(
-        du_slack <= 2e-4,
-        "max |Δu| with an active slack = {du_slack:e}"
+        r.bound_active >= 10,
+        "bounds active in only {} of 80 steps",
+        r.bound_active
     );
-    assert!(active >= 10, "bounds active in only {active} of 80 steps");
-    assert!(largest >= 2, "largest working set {largest}");
-    assert_eq!(caps, 0);
+    assert!(
+        r.largest_working_set >= 2,
+        "largest working set {}",
+        r.largest_working_set
+    );
+    assert_eq!(r.cap_hits, 0);
 }
 
 #[test]

@@ -127,10 +127,12 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         print!("{markdown}");
     }
     let fallbacks: u64 = rows.iter().map(|r| r.result.mpc_fallbacks).sum();
+    let (as_solves, as_caps, as_failures) = crate::mpc::process_active_set_counts();
     eprintln!(
-        "evaluated {} scenarios x {} controllers in {seconds:.1} s; {fallbacks} MPC fallbacks; results in {}",
+        "evaluated {} scenarios x {} controllers in {seconds:.1} s; {fallbacks} MPC fallbacks; active-set RTI QPs {as_solves}, iteration-cap hits {as_caps} ({:.3} %), other failures {as_failures}; results in {}",
         scenarios.len(),
         ControllerKind::ALL.len(),
+        100.0 * as_caps as f64 / as_solves.max(1) as f64,
         args.out.display()
     );
     match figures {

@@ -29,4 +29,7 @@ pub use qp::QpData;
 pub use settings::{
     Bounds, Formulation, MpcSettings, MpcSettingsBuilder, QpBackendKind, SolveMode, SolverSettings,
 };
-pub use solver::{BackendCounters, Mpc, MpcError, MpcQp, QpFailure, Solution, SolveStatus};
+pub use solver::{
+    BackendCounters, Mpc, MpcError, MpcQp, QpFailure, Solution, SolveStatus,
+    process_active_set_counts,
+};

@@ -108,7 +108,9 @@ pub struct SolverSettings {
     /// unit norm). Default 1e-10.
     pub active_set_tolerance: f64,
     /// ε of the `½εσ²` the active-set backend adds on every slack (it needs a strictly convex
-    /// QP; exact wherever no slack is active, docs/mpc.md). Default 1e-6.
+    /// QP; exact wherever no slack is active, docs/mpc.md). Default 1e-4: the dual's
+    /// conditioning grows as 1/ε (measured: primal residuals ~1e-6 at ε = 1e-6, ~1e-8 at
+    /// 1e-4).
     pub active_set_slack_hessian: f64,
     /// SQP iteration cap (`sqp` mode). Default 20.
     pub max_sqp_iterations: u32,
@@ -167,7 +169,7 @@ impl Default for SolverSettings {
             backend: QpBackendKind::Clarabel,
             active_set_max_iterations: 100,
             active_set_tolerance: 1e-10,
-            active_set_slack_hessian: 1e-6,
+            active_set_slack_hessian: 1e-4,
             max_sqp_iterations: 20,
             sqp_step_tolerance: 1e-8,
             max_qp_iterations: 13,

@@ -12,6 +12,8 @@ use clarabel::solver::{DefaultSettings, DefaultSettingsBuilder, SupportedConeT};
 
 use crate::config::ConfigError;
 use crate::mpc::active_set::ActiveSetSettings;
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use crate::mpc::backend::{
     ActiveSetBackend, ActiveSetBackendSettings, ClarabelBackend, QpBackend, QpSolveLimits,
 };
@@ -19,7 +21,7 @@ use crate::mpc::condensed::CondensedQp;
 use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, STATE_ROWS, StraightPath};
 use crate::mpc::qp::QpData;
 use crate::mpc::settings::{Formulation, MpcSettings, QpBackendKind, SolveMode};
-use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, SX, SY, State, V};
+use crate::vehicle::{A_MPC, A_RL, Input, NU, NX, OMEGA, SX, SY, State, V};
 
 /// A controller that could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -391,6 +393,22 @@ pub struct BackendCounters {
     pub clarabel_solves: u64,
 }
 
+/// Totals over every controller of the process: active-set RTI feedbacks, those that stopped
+/// at the iteration cap and those that failed otherwise (each then solved by clarabel). Run
+/// summaries (`ac3 eval`) report them; relaxed atomics, no allocation or blocking.
+static PROCESS_ACTIVE_SET_FEEDBACKS: AtomicU64 = AtomicU64::new(0);
+static PROCESS_CAP_HITS: AtomicU64 = AtomicU64::new(0);
+static PROCESS_FAILURES: AtomicU64 = AtomicU64::new(0);
+
+/// The process-wide active-set totals: (feedbacks, iteration-cap hits, other failures).
+pub fn process_active_set_counts() -> (u64, u64, u64) {
+    (
+        PROCESS_ACTIVE_SET_FEEDBACKS.load(Ordering::Relaxed),
+        PROCESS_CAP_HITS.load(Ordering::Relaxed),
+        PROCESS_FAILURES.load(Ordering::Relaxed),
+    )
+}
+
 /// The active-set backend's settings from the controller's.
 pub fn active_set_backend_settings(s: &MpcSettings) -> ActiveSetBackendSettings {
     ActiveSetBackendSettings {
@@ -573,6 +591,24 @@ impl Mpc {
         Some(du)
     }
 
+    /// clarabel's primal and multipliers of its last QP solve (after
+    /// [`Mpc::compare_with_clarabel`]: the reference solution of the last feedback's QP), in
+    /// the QP's variables and rows. Verification only.
+    pub fn clarabel_qp_solution(&self) -> (&[f64], &[f64]) {
+        (self.clarabel.primal(), self.clarabel.duals())
+    }
+
+    /// The variable vector ([`Layout`]) of QP solution `z` of the last feedback, expanded
+    /// as the plan is. Verification only (allocates).
+    pub fn expand_qp_solution(&self, z: &[f64]) -> Vec<f64> {
+        let l = self.ocp.layout;
+        let x0 = l.state(&self.last, 0);
+        let mut w = vec![0.0; l.n_var()];
+        self.qp
+            .expand(&self.ocp, z, &x0, self.last_lambda, &self.guess, &mut w);
+        w
+    }
+
     fn backend(&self, kind: QpBackendKind) -> &dyn QpBackend {
         backend_of(kind, &self.active_set, &self.clarabel)
     }
@@ -751,10 +787,17 @@ impl Mpc {
         if let Some(b) = self.active_set.as_mut() {
             result = b.feedback(&self.qp, &limits);
             self.last_backend = QpBackendKind::ActiveSet;
+            PROCESS_ACTIVE_SET_FEEDBACKS.fetch_add(1, Ordering::Relaxed);
             match result {
                 Ok(_) => {}
-                Err(QpFailure::MaxIterations) => self.counters.cap_hits += 1,
-                Err(_) => self.counters.failures += 1,
+                Err(QpFailure::MaxIterations) => {
+                    self.counters.cap_hits += 1;
+                    PROCESS_CAP_HITS.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(_) => {
+                    self.counters.failures += 1;
+                    PROCESS_FAILURES.fetch_add(1, Ordering::Relaxed);
+                }
             }
         }
         if self.active_set.is_none() || result.is_err() {
@@ -997,7 +1040,12 @@ impl Mpc {
             self.x_ref[i] = chi;
             self.solution.speed[i] = x[V];
             if i < n {
-                let u = l.input(&self.last, i);
+                // The hard input bounds hold exactly in the published plan (an active-set
+                // solution sits on an active bound up to rounding, ~1e-16).
+                let mut u = l.input(&self.last, i);
+                let b = &self.ocp.bounds;
+                u[A_MPC] = u[A_MPC].clamp(b.a_mpc[0], b.a_mpc[1]);
+                u[OMEGA] = u[OMEGA].clamp(b.omega[0], b.omega[1]);
                 self.solution.u[i] = u;
                 self.solution.a_mpc[i] = u[A_MPC];
             }
