@@ -2,7 +2,7 @@
 //! MPC stage, composition), the span `ac3 bench --in-process` reports as `e2e`, and the whole
 //! step including the plant's control period (100 physics steps of 1 ms).
 //!
-//! The step is `runtime::harness::TimedStep`, the in-process harness's step (the agent stage in
+//! The step is `runtime::bench::harness::TimedStep`, the in-process harness's step (the agent stage in
 //! front of `episode::closed_loop::ControlStep`, the one step of every loop), on scenario T3_V with the
 //! shipped configs and checkpoints; episodes restart when they end. Lockstep settings (the
 //! MPC's wall-clock budget lifted). p50 / p99 / p99.9 / max in µs from an HDR histogram.
@@ -17,7 +17,7 @@ use ac3mpc::config;
 use ac3mpc::control::ControllerKind;
 use ac3mpc::control::Timing;
 use ac3mpc::episode::Setup;
-use ac3mpc::runtime::harness::TimedStep;
+use ac3mpc::runtime::bench::harness::TimedStep;
 use hdrhistogram::Histogram;
 
 fn histogram() -> Histogram<u64> {

@@ -27,8 +27,8 @@ use ac3mpc::mpc::solver::clarabel_settings;
 use ac3mpc::mpc::{
     Formulation, Mpc, MpcSettings, OcpKind, QpBackendKind, References, SolveMode, SolveStatus,
 };
-use ac3mpc::runtime::realtime_os;
 use ac3mpc::runtime::settings::ServiceOsSettings;
+use ac3mpc::runtime::supervision::realtime_os;
 use ac3mpc::vehicle::{NX, State, V};
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus};
 use hdrhistogram::Histogram;

@@ -5,8 +5,8 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
-use ac3mpc::runtime::agent_loop::AgentOptions;
-use ac3mpc::runtime::agent_training::TrainingOptions;
+use ac3mpc::runtime::services::agent_loop::AgentOptions;
+use ac3mpc::runtime::training::TrainingOptions;
 use ac3mpc::runtime::{ServiceArgs, ServiceOptions};
 
 /// The PPO agent service of ac3mpc (see docs/services.md).

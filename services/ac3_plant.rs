@@ -20,10 +20,10 @@ struct Args {
 fn main() -> ExitCode {
     let args = Args::parse();
     let result = ServiceOptions::resolve(&args.service).and_then(|opts| {
-        let plant = ac3mpc::runtime::plant_loop::PlantOptions {
+        let plant = ac3mpc::runtime::services::plant_loop::PlantOptions {
             hdr_out: args.hdr_out.clone(),
         };
-        ac3mpc::runtime::plant_loop::run_plant_with(&opts, &plant)
+        ac3mpc::runtime::services::plant_loop::run_plant_with(&opts, &plant)
     });
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -18,8 +18,8 @@ use ac3mpc::control::ControllerKind;
 use ac3mpc::control::Timing;
 use ac3mpc::episode::Setup;
 use ac3mpc::ipc::{Command as IpcCommand, Hop, InstanceName, IpcService, IpcSettings, Stage};
-use ac3mpc::runtime::StageHistograms;
-use ac3mpc::runtime::harness::TimedStep;
+use ac3mpc::runtime::bench::StageHistograms;
+use ac3mpc::runtime::bench::harness::TimedStep;
 
 // Allocation counting, per thread (parallel tests do not disturb each other).
 struct CountingAllocator;

@@ -1,5 +1,5 @@
 //! `ac3 bench`: the latency harness. Per stage and end to end, where the time of a control
-//! step goes, on the three services (`runtime::harness::run_services`) or, with
+//! step goes, on the three services (`runtime::bench::harness::run_services`) or, with
 //! `--in-process`, the same step in this process without IPC; `--compare` runs both, one after
 //! the other, and prints the services / in-process ratios. See `docs/latency.md`.
 //!
@@ -11,7 +11,7 @@ use std::time::Duration;
 use crate::control::ControllerKind;
 use crate::ipc::WaitMode;
 use crate::runtime::LoopMode;
-use crate::runtime::harness::{self, BenchReport, BenchSpec, OsProbeSpec};
+use crate::runtime::bench::harness::{self, BenchReport, BenchSpec, OsProbeSpec};
 
 use super::{CliError, Context};
 

@@ -6,14 +6,14 @@
 //! completed episode, 1 on a run that ended otherwise or failed, 2 on bad input.
 //!
 //! `--supervise` restarts a service that dies (bounded, with backoff; see
-//! [`crate::runtime::launcher::SupervisePolicy`]) and reports the restarts.
+//! [`crate::runtime::supervision::launcher::SupervisePolicy`]) and reports the restarts.
 
 use std::path::PathBuf;
 
 use crate::control::ControllerKind;
 use crate::episode::Setup;
 use crate::ipc::{InstanceName, PERCENTILES, RunStatus, RunSummary, STAGE_COUNT, Stage, WaitMode};
-use crate::runtime::launcher::{self, LaunchSpec, RestartCounts, SupervisePolicy};
+use crate::runtime::supervision::launcher::{self, LaunchSpec, RestartCounts, SupervisePolicy};
 use crate::runtime::{LoopMode, ServiceArgs, ServiceOptions};
 
 use super::{CliError, Context};
@@ -94,7 +94,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             setup.scenarios.names().join(", ")
         )));
     }
-    let checkpoint = crate::runtime::agent_loop::resolve_checkpoint(
+    let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
         &setup,
         controller,
         args.checkpoint.as_deref(),

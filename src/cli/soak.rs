@@ -25,7 +25,7 @@ use std::time::{Duration, Instant};
 use crate::control::ControllerKind;
 use crate::episode::Setup;
 use crate::ipc::{InstanceName, PERCENTILES, RunStatus, RunSummary, Stage};
-use crate::runtime::launcher::{self, LaunchSpec, SERVICE_BINARIES};
+use crate::runtime::supervision::launcher::{self, LaunchSpec, SERVICE_BINARIES};
 use crate::runtime::{LoopMode, RuntimeError, ServiceArgs, ServiceOptions};
 
 use super::{CliError, Context};
@@ -263,7 +263,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         )));
     };
     let first_seed = args.seed.unwrap_or(scenario.spec.seed);
-    let checkpoint = crate::runtime::agent_loop::resolve_checkpoint(
+    let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
         &setup,
         controller,
         args.checkpoint.as_deref(),
@@ -282,7 +282,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         _ => 1.0 / setup.control_period_s(),
     };
     let warmup_s = warmup_s(args);
-    let stop = crate::runtime::signal::stop_flag().map_err(CliError::from)?;
+    let stop = crate::runtime::supervision::signal::stop_flag().map_err(CliError::from)?;
 
     let mut session = launcher::Session::start(&spec, &setup).map_err(CliError::from)?;
     let start = Instant::now();
@@ -314,7 +314,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let mut failure: Option<String> = None;
     let mut seed = first_seed;
     while start.elapsed().as_secs_f64() < args.duration_s {
-        if crate::runtime::signal::stop_requested(stop) {
+        if crate::runtime::supervision::signal::stop_requested(stop) {
             failure = Some("interrupted".into());
             break;
         }

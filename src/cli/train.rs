@@ -24,9 +24,9 @@ use crate::rl::trainer::{ConsoleProgress, Progress, TrainSummary, Trainer, evalu
 
 use crate::ipc::{InstanceName, RunStatus, RunSummary};
 use crate::rl::vec_env::episode_seed;
-use crate::runtime::agent_training::{EPISODES_FILE, EPISODES_HEADER, FINAL_CHECKPOINT};
-use crate::runtime::launcher::{self, LaunchSpec, Session};
-use crate::runtime::service::TRAINING_SCENARIO;
+use crate::runtime::services::TRAINING_SCENARIO;
+use crate::runtime::supervision::launcher::{self, LaunchSpec, Session};
+use crate::runtime::training::{EPISODES_FILE, EPISODES_HEADER, FINAL_CHECKPOINT};
 use crate::runtime::{LoopMode, RuntimeError, ServiceArgs, ServiceOptions};
 
 use super::{CliError, Context, write_atomic};
@@ -415,7 +415,10 @@ pub fn train_through_services(args: &Args, ctx: &Context) -> Result<(), CliError
             // Interrupted, and the episode did not end in time (a service had already taken
             // the Stop and left a step unanswered): SIGTERM still stops every service in
             // order, and the agent saves its checkpoint on the way out.
-            Err(_) if crate::runtime::signal::stop_flag().is_ok_and(|f| f.load(Relaxed)) => {
+            Err(_)
+                if crate::runtime::supervision::signal::stop_flag()
+                    .is_ok_and(|f| f.load(Relaxed)) =>
+            {
                 interrupted = true;
                 break;
             }

@@ -47,7 +47,7 @@ use super::wait::{WaitMode, WaitSettings};
 pub const NOTIFY_ATTRIBUTE: &str = "ac3.notify";
 
 /// Episode-control messages a late subscriber receives on connection: enough for the last
-/// Reset and Start behind a few start-up probes (see `runtime::launcher`).
+/// Reset and Start behind a few start-up probes (see `runtime::supervision::launcher`).
 pub const EPISODE_HISTORY: usize = 4;
 
 /// Sizing of a topic's services. Every endpoint of a topic uses the same values (iceoryx2

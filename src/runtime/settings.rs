@@ -151,7 +151,7 @@ impl Default for RealtimeSettings {
 }
 
 /// Real-time OS settings of one service (`[realtime_os.plant]`, `.mpc`, `.agent`), applied at
-/// its start by [`crate::runtime::realtime_os`]. Every default leaves the OS alone.
+/// its start by [`crate::runtime::supervision::realtime_os`]. Every default leaves the OS alone.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ServiceOsSettings {
@@ -174,7 +174,7 @@ pub struct ServiceOsSettings {
 
 impl Validate for ServiceOsSettings {
     fn validate(&self, check: &Check<'_>) -> Result<(), ConfigError> {
-        let max = super::realtime_os::MAX_CPU_INDEX;
+        let max = super::supervision::realtime_os::MAX_CPU_INDEX;
         for (i, &cpu) in self.cpu_affinity.iter().enumerate() {
             check.int_range(&format!("cpu_affinity[{i}]"), cpu as i64, 0, max as i64)?;
             if self.cpu_affinity[..i].contains(&cpu) {
@@ -188,14 +188,14 @@ impl Validate for ServiceOsSettings {
             "sched_fifo_priority",
             i64::from(self.sched_fifo_priority),
             0,
-            i64::from(super::realtime_os::MAX_FIFO_PRIORITY),
+            i64::from(super::supervision::realtime_os::MAX_FIFO_PRIORITY),
         )?;
         if let Some(us) = self.cpu_wakeup_latency_us {
             check.int_range(
                 "cpu_wakeup_latency_us",
                 i64::from(us),
                 0,
-                i64::from(super::realtime_os::MAX_CPU_WAKEUP_LATENCY_US),
+                i64::from(super::supervision::realtime_os::MAX_CPU_WAKEUP_LATENCY_US),
             )?;
         }
         Ok(())

@@ -28,11 +28,11 @@ use std::time::Duration;
 
 use hdrhistogram::Histogram;
 
-use super::error::RuntimeError;
-use super::latency::new_histogram;
-use super::realtime_os::{self, MAX_FIFO_PRIORITY};
-use super::settings::ServiceOsSettings;
 use crate::ipc;
+use crate::runtime::bench::latency::new_histogram;
+use crate::runtime::error::RuntimeError;
+use crate::runtime::settings::ServiceOsSettings;
+use crate::runtime::supervision::realtime_os::{self, MAX_FIFO_PRIORITY};
 
 /// Default probe period: 1 ms (cyclictest's default interval).
 pub const DEFAULT_PERIOD: Duration = Duration::from_millis(1);

@@ -23,7 +23,7 @@
 //! latency sample at all; such steps are counted in `deadline_misses`, and stalls of the plant
 //! itself show in the `tick_interval` histogram.
 //!
-//! **OS probe** (realtime runs, [`super::os_probe`]): while the control steps run, one thread
+//! **OS probe** (realtime runs, [`crate::runtime::bench::os_probe`]): while the control steps run, one thread
 //! per CPU of this process sleeps to absolute 1 ms deadlines and records how late it wakes
 //! (`os_wakeup`); a wake-up later than the stall threshold (half the tick by default) is a
 //! stall of the machine. Every deadline-missed step's span (the plant's miss windows, or the
@@ -53,15 +53,15 @@ use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::{self, InstanceName, PERCENTILES, RunStatus, Stage, WaitMode};
 use crate::rl::checkpoint::Checkpoint;
 
-use super::error::RuntimeError;
-use super::latency::{
+use crate::runtime::bench::latency::{
     MissWindows, StageHistograms, TICK_INTERVAL, episode_file_name, miss_file_name, new_histogram,
 };
-use super::launcher::{self, LaunchSpec};
-use super::os_probe::{self, OsProbe, ProbeSettings};
-use super::service::{ServiceArgs, ServiceOptions};
-use super::settings::{LoopMode, ServicesSettings};
-use super::signal::{stop_flag, stop_requested};
+use crate::runtime::bench::os_probe::{self, OsProbe, ProbeSettings};
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::{ServiceArgs, ServiceOptions};
+use crate::runtime::settings::{LoopMode, ServicesSettings};
+use crate::runtime::supervision::launcher::{self, LaunchSpec};
+use crate::runtime::supervision::signal::{stop_flag, stop_requested};
 
 mod in_process;
 mod report;
@@ -80,7 +80,7 @@ pub const PROGRESS_MIN_STEPS: u64 = 500;
 /// Name of the OS probe's wake-up overshoot in reports and logs.
 pub const OS_WAKEUP: &str = "os_wakeup";
 
-/// The OS probe of a realtime run (see [`super::os_probe`]); unset fields take the defaults.
+/// The OS probe of a realtime run (see [`crate::runtime::bench::os_probe`]); unset fields take the defaults.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct OsProbeSpec {
     /// Run the probe (realtime only; default true).
@@ -276,8 +276,11 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
             ),
         ));
     }
-    let checkpoint =
-        super::agent_loop::resolve_checkpoint(&setup, spec.controller, spec.checkpoint.as_deref())?;
+    let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
+        &setup,
+        spec.controller,
+        spec.checkpoint.as_deref(),
+    )?;
     let os_probe = match period {
         Some(tick) if spec.os_probe.enabled => {
             let mut p = ProbeSettings::for_tick(tick);

@@ -34,15 +34,17 @@ use crate::ipc::{
     RunSummary, Subscriber,
 };
 
-use super::error::RuntimeError;
-use super::latency::{MissWindows, StageHistograms, episode_file_name, miss_file_name};
-use super::service::{
+use crate::runtime::bench::latency::{
+    MissWindows, StageHistograms, episode_file_name, miss_file_name,
+};
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, interruptible,
     scenario_for, wait_matching,
 };
-use super::settings::LoopMode;
-use super::signal::{stop_flag, stop_requested};
-use super::systemd;
+use crate::runtime::settings::LoopMode;
+use crate::runtime::supervision::signal::{stop_flag, stop_requested};
+use crate::runtime::supervision::systemd;
 
 /// The command that brakes to standstill.
 pub const SAFE_STOP_PARTS: CommandParts = CommandParts {
@@ -74,7 +76,10 @@ pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(),
     // Control messages older than this process are history of episodes it did not run.
     let started_ns = ipc::monotonic_ns();
     let setup = opts.load_setup()?;
-    super::realtime_os::apply_for_service("ac3-plant", &opts.settings.realtime_os.plant);
+    crate::runtime::supervision::realtime_os::apply_for_service(
+        "ac3-plant",
+        &opts.settings.realtime_os.plant,
+    );
     let node = opts.open_node("ac3-plant")?;
     let ports = PlantPorts::open(&node, opts)?;
     let watchdog = systemd::watchdog();
@@ -89,11 +94,11 @@ pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(),
         };
         let mut events = Vec::new();
         if msg.hop.publish_ns >= started_ns
-            && let Some(e) = super::service::decode_control(&msg)
+            && let Some(e) = crate::runtime::services::decode_control(&msg)
         {
             events.push(e);
         }
-        super::service::drain_control_published_after(&ports.control, started_ns, |e| {
+        crate::runtime::services::drain_control_published_after(&ports.control, started_ns, |e| {
             events.push(e);
             Ok(())
         })?;
@@ -453,7 +458,7 @@ impl<'a> PlantRun<'a> {
         if c.flags & Command::FLAG_SAFE_STOP != 0 {
             self.safe_stop = true;
         }
-        super::wire::command_parts(c)
+        crate::runtime::wire::command_parts(c)
     }
 
     /// No command of this state by the deadline: what the plant does instead.

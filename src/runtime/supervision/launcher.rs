@@ -22,9 +22,9 @@ use crate::control;
 use crate::episode::Setup;
 use crate::ipc::{EpisodeCommand, EpisodeControl, Publisher, RunSummary, WaitSettings};
 
-use super::error::RuntimeError;
-use super::service::ServiceOptions;
-use super::settings::LoopMode;
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::ServiceOptions;
+use crate::runtime::settings::LoopMode;
 
 /// The three service binaries, in start order.
 pub const SERVICE_BINARIES: [&str; 3] = ["ac3-plant", "ac3-mpc", "ac3-agent"];
@@ -254,10 +254,10 @@ impl<'a> Session<'a> {
     }
 
     fn sleep_unless_stopped(&self, total: Duration) -> Result<(), RuntimeError> {
-        let stop = super::signal::stop_flag()?;
+        let stop = crate::runtime::supervision::signal::stop_flag()?;
         let end = Instant::now() + total;
         loop {
-            if super::signal::stop_requested(stop) {
+            if crate::runtime::supervision::signal::stop_requested(stop) {
                 return Err(RuntimeError::Failed("interrupted during a restart".into()));
             }
             let now = Instant::now();
@@ -295,9 +295,9 @@ impl<'a> Session<'a> {
         let opts = &self.spec.options;
         let startup_deadline =
             Instant::now() + Duration::from_secs_f64(opts.settings.startup_timeout_s);
-        let stop = super::signal::stop_flag()?;
+        let stop = crate::runtime::supervision::signal::stop_flag()?;
         loop {
-            if super::signal::stop_requested(stop) {
+            if crate::runtime::supervision::signal::stop_requested(stop) {
                 return Err(RuntimeError::Failed("interrupted during start-up".into()));
             }
             self.check_services()?;
@@ -345,7 +345,8 @@ impl<'a> Session<'a> {
     ) -> Result<Attempt, RuntimeError> {
         let setup = self.setup;
         let opts = &self.spec.options;
-        let scenario = super::service::scenario_named(setup, scenario_name, seed.unwrap_or(0))?;
+        let scenario =
+            crate::runtime::services::scenario_named(setup, scenario_name, seed.unwrap_or(0))?;
         let seed = seed.unwrap_or(scenario.spec.seed);
         self.episode_id += 1;
         let episode_id = self.episode_id;
@@ -376,10 +377,10 @@ impl<'a> Session<'a> {
             + Duration::from_secs_f64(max_steps * per_step)
             + opts.settings.fallback.lockstep_timeout()
             + Duration::from_secs(60);
-        let stop = super::signal::stop_flag()?;
+        let stop = crate::runtime::supervision::signal::stop_flag()?;
         let mut stop_sent: Option<Instant> = None;
         loop {
-            if stop_sent.is_none() && super::signal::stop_requested(stop) {
+            if stop_sent.is_none() && crate::runtime::supervision::signal::stop_requested(stop) {
                 // SIGINT/SIGTERM: ask the plant to end the episode (it brakes to standstill
                 // and publishes a summary with status Stopped), then shut the services down.
                 let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
@@ -396,7 +397,8 @@ impl<'a> Session<'a> {
             }
             // A restarted MPC or agent receives the last Reset and Start from the history.
             self.control.update_connections()?;
-            if let Some(summary) = super::service::interruptible(self.summaries.wait_for(POLL))?
+            if let Some(summary) =
+                crate::runtime::services::interruptible(self.summaries.wait_for(POLL))?
                 && summary.episode_id == episode_id
             {
                 let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;

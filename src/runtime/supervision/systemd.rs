@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use sd_notify::NotifyState;
 
-use super::error::RuntimeError;
+use crate::runtime::error::RuntimeError;
 
 /// Tells systemd the service is up (ports open, waiting for episodes). `Type=notify` units are
 /// "started" only after this.

@@ -3,7 +3,7 @@
 //! commands of `MpcPlan[i−1]`, then acts and publishes `AgentAction[i]`, the same calls in the
 //! same order as the in-process loop.
 //!
-//! With `--train` the policy learns from the live loop instead ([`super::agent_training`]):
+//! With `--train` the policy learns from the live loop instead ([`crate::runtime::training`]):
 //! PPO's sampler acts, every transition is recorded, updates run on a background thread and
 //! the new weights are swapped in at update boundaries.
 
@@ -20,15 +20,15 @@ use crate::ipc::{
 };
 use crate::rl::checkpoint::Checkpoint;
 
-use super::agent_training::{Learner, TrainingOptions};
-use super::error::RuntimeError;
-use super::service::{
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
-use super::settings::LoopMode;
-use super::signal::{stop_flag, stop_requested};
-use super::systemd;
-use super::wire;
+use crate::runtime::settings::LoopMode;
+use crate::runtime::supervision::signal::{stop_flag, stop_requested};
+use crate::runtime::supervision::systemd;
+use crate::runtime::training::{Learner, TrainingOptions};
+use crate::runtime::wire;
 
 /// Options of the agent besides the common ones.
 #[derive(Debug, Clone, Default)]
@@ -50,7 +50,10 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         Some(path) => Some(load_checkpoint(path)?),
         None => None,
     };
-    super::realtime_os::apply_for_service("ac3-agent", &opts.settings.realtime_os.agent);
+    crate::runtime::supervision::realtime_os::apply_for_service(
+        "ac3-agent",
+        &opts.settings.realtime_os.agent,
+    );
     let training = agent.train.then(|| TrainingSetup {
         mode: opts.mode,
         options: agent.training.clone(),
@@ -98,7 +101,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
                     s.episodes,
                     s.updates,
                     s.dropped_rollouts,
-                    out_dir.join(super::agent_training::FINAL_CHECKPOINT).display()
+                    out_dir.join(crate::runtime::training::FINAL_CHECKPOINT).display()
                 );
             })
         }

@@ -50,8 +50,8 @@ use crate::rl::learner::{self, EpisodeRecord, Sampler};
 use crate::rl::normalizer::{ObsNormalizer, RunningMeanStd};
 use crate::rl::rollout::{RolloutBuffer, bootstrapped_reward};
 
-use super::error::RuntimeError;
-use super::settings::LoopMode;
+use crate::runtime::error::RuntimeError;
+use crate::runtime::settings::LoopMode;
 
 /// The checkpoint written on shutdown (the name `ac3 train` and `ac3 eval` use).
 pub const FINAL_CHECKPOINT: &str = "final.safetensors";

@@ -41,9 +41,11 @@ impl TimedStep {
             (true, Some(path)) => {
                 let c = Checkpoint::load(path)
                     .map_err(|e| RuntimeError::Usage(format!("checkpoint: {e}")))?;
-                Some(crate::runtime::agent_loop::agent_stage_from_checkpoint(
-                    setup, kind, &c, path,
-                )?)
+                Some(
+                    crate::runtime::services::agent_loop::agent_stage_from_checkpoint(
+                        setup, kind, &c, path,
+                    )?,
+                )
             }
             (true, None) => {
                 return Err(RuntimeError::Usage(format!(

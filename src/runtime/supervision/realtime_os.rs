@@ -22,7 +22,7 @@ use std::fs::File;
 use std::io::{Read, Write};
 use std::sync::Mutex;
 
-use super::settings::ServiceOsSettings;
+use crate::runtime::settings::ServiceOsSettings;
 
 /// Highest CPU index accepted (the size of the kernel's `cpu_set_t`, minus one).
 pub const MAX_CPU_INDEX: usize = libc::CPU_SETSIZE as usize - 1;

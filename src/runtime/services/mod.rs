@@ -1,5 +1,6 @@
-//! What the three services share: command-line options, the loaded configs, the iceoryx2
-//! node, the episode-control protocol and waiting that stays responsive to the stop flag.
+//! The three service loops ([`plant_loop`], [`mpc_loop`], [`agent_loop`]) and what they share:
+//! command-line options, the loaded configs, the iceoryx2 node, the episode-control protocol and
+//! waiting that stays responsive to the stop flag.
 
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -16,9 +17,13 @@ use crate::ipc::{
     Subscriber, TransferFailure, WaitMode, WaitSettings,
 };
 
-use super::error::RuntimeError;
-use super::settings::{LoopMode, ServicesSettings};
-use super::signal::stop_requested;
+use crate::runtime::error::RuntimeError;
+use crate::runtime::settings::{LoopMode, ServicesSettings};
+use crate::runtime::supervision::signal::stop_requested;
+
+pub mod agent_loop;
+pub mod mpc_loop;
+pub mod plant_loop;
 
 /// Longest a service blocks before it looks at its stop flag again.
 pub const STOP_POLL: Duration = Duration::from_millis(50);
@@ -219,7 +224,7 @@ pub fn wait_matching<M: Message>(
         }
         // Every wait slice of the MPC and agent loops feeds the systemd watchdog (a time
         // compare unless a ping is due).
-        super::systemd::watchdog().keep_alive();
+        crate::runtime::supervision::systemd::watchdog().keep_alive();
         let slice = (now + STOP_POLL).min(deadline);
         if let Some(msg) = interruptible(sub.wait_until(slice))? {
             if accept(&msg) {

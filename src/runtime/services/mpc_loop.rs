@@ -25,15 +25,15 @@ use crate::ipc::{
     PlantState, Publisher, Subscriber,
 };
 
-use super::error::RuntimeError;
-use super::plant_loop::SAFE_STOP_PARTS;
-use super::service::{
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::plant_loop::SAFE_STOP_PARTS;
+use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
-use super::settings::LoopMode;
-use super::signal::{stop_flag, stop_requested};
-use super::systemd;
-use super::wire;
+use crate::runtime::settings::LoopMode;
+use crate::runtime::supervision::signal::{stop_flag, stop_requested};
+use crate::runtime::supervision::systemd;
+use crate::runtime::wire;
 
 /// How long a stopping MPC waits for the next state to answer it with a safe stop.
 const SAFE_STOP_ANSWER_WAIT: Duration = Duration::from_millis(500);
@@ -47,7 +47,10 @@ pub const LIVENESS_SLICE: Duration = Duration::from_millis(50);
 pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     let stop = stop_flag()?;
     let setup = opts.load_setup()?;
-    super::realtime_os::apply_for_service("ac3-mpc", &opts.settings.realtime_os.mpc);
+    crate::runtime::supervision::realtime_os::apply_for_service(
+        "ac3-mpc",
+        &opts.settings.realtime_os.mpc,
+    );
     let node = opts.open_node("ac3-mpc")?;
     // The state subscriber is created last: every state this MPC receives was published after
     // its action and control subscribers existed, so a restarted MPC never misses the agent's
