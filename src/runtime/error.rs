@@ -1,7 +1,15 @@
-//! Why a service or the launcher stopped with an error.
+//! Why a service, the launcher or the latency harness stopped with an error.
+//!
+//! One variant per cause, each keeping its source (`std::error::Error::source`), so a caller can
+//! walk the chain while the user still reads one line naming the file, the field or the step.
+
+use std::path::PathBuf;
 
 use crate::config::ConfigError;
+use crate::episode::SetupError;
 use crate::ipc::IpcError;
+use crate::mpc::MpcError;
+use crate::rl::RlError;
 
 /// A service error, with the exit code it maps to.
 #[derive(Debug, thiserror::Error)]
@@ -15,7 +23,39 @@ pub enum RuntimeError {
     /// iceoryx2 setup or transfer failed (exit 1).
     #[error("ipc: {0}")]
     Ipc(#[from] IpcError),
-    /// The run failed (exit 1).
+    /// A file or directory could not be read, written or created (exit 1).
+    #[error("{}: cannot {action}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        /// What was attempted: "read", "write", "create", "copy".
+        action: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The MPC of an episode could not be built (exit 1).
+    #[error("mpc: {0}")]
+    Mpc(#[from] MpcError),
+    /// The episode could not be set up from its scenario (exit 1).
+    #[error("episode: {0}")]
+    Setup(#[from] SetupError),
+    /// Training failed (exit 1).
+    #[error("training: {0}")]
+    Training(#[from] RlError),
+    /// A background thread could not be started (exit 1).
+    #[error("cannot start the {what} thread: {source}")]
+    Thread {
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A stop was requested before the work was done (exit 1).
+    #[error("interrupted {during}")]
+    Interrupted {
+        /// Where: "after 1200 steps", "during start-up", ...
+        during: String,
+    },
+    /// The run failed for a reason that has no error of its own, e.g. a service that exited or
+    /// an episode that ran no steps (exit 1).
     #[error("{0}")]
     Failed(String),
     /// Not built yet: fails loudly rather than pretending (exit 1).
@@ -30,5 +70,44 @@ impl RuntimeError {
             RuntimeError::Config(_) | RuntimeError::Usage(_) => 2,
             _ => 1,
         }
+    }
+
+    /// An I/O error on `path` while attempting `action`.
+    pub fn io(path: impl Into<PathBuf>, action: &'static str, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            action,
+            source,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::error::Error;
+
+    #[test]
+    fn wrapped_errors_keep_their_source_and_one_line() {
+        let e = RuntimeError::io(
+            "/x/summary.json",
+            "write",
+            std::io::Error::new(std::io::ErrorKind::StorageFull, "no space left on device"),
+        );
+        assert_eq!(
+            e.to_string(),
+            "/x/summary.json: cannot write: no space left on device"
+        );
+        assert_eq!(e.source().unwrap().to_string(), "no space left on device");
+        assert_eq!(e.exit_code(), 1);
+        let e = RuntimeError::Thread {
+            what: "training",
+            source: std::io::Error::other("resource temporarily unavailable"),
+        };
+        assert!(e.source().is_some() && !e.to_string().contains('\n'));
+        let e = RuntimeError::Interrupted {
+            during: "after 12 steps".into(),
+        };
+        assert_eq!(e.to_string(), "interrupted after 12 steps");
     }
 }

@@ -203,7 +203,10 @@ impl OsProbe {
                     let _ = ready.send(applied.warnings(&format!("os probe (CPU {cpu})"), &os));
                     probe_loop(&record, &stop, cpu, period, threshold);
                 })
-                .map_err(|e| RuntimeError::Failed(format!("os probe thread: {e}")))?;
+                .map_err(|source| RuntimeError::Thread {
+                    what: "os probe",
+                    source,
+                })?;
             probe.threads.push(thread);
         }
         drop(ready_tx);

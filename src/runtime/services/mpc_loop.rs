@@ -315,8 +315,7 @@ impl<'a> MpcLoop<'a> {
                         &setup.controllers,
                         &setup.mpc,
                         timing,
-                    )
-                    .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
+                    )?;
                     ports.actions.reset_sequence();
                     self.agent = AgentLink::new();
                     self.active = Some(Active {

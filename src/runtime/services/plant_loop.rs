@@ -107,11 +107,9 @@ pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(),
                 ControlEvent::Reset(spec) => {
                     // A bad Reset (unknown scenario) is refused, and the service stays up for
                     // the next one.
-                    prepared = match scenario_for(&setup, &spec).and_then(|scenario| {
-                        setup
-                            .episode(&scenario)
-                            .map_err(|e| RuntimeError::Failed(e.to_string()))
-                    }) {
+                    prepared = match scenario_for(&setup, &spec)
+                        .and_then(|scenario| setup.episode(&scenario).map_err(RuntimeError::from))
+                    {
                         Ok(episode) => Some((spec, episode)),
                         Err(e) => {
                             eprintln!("ac3-plant: episode {} refused: {e}", spec.episode_id);
@@ -139,13 +137,13 @@ pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(),
                     if let Some(dir) = &plant.hdr_out {
                         // Off the step path: the episode is over, its summary not yet sent.
                         let path = dir.join(episode_file_name(run.spec.episode_id));
-                        run.latency.write_episode_file(&path).map_err(|e| {
-                            RuntimeError::Failed(format!("{}: cannot write: {e}", path.display()))
-                        })?;
+                        run.latency
+                            .write_episode_file(&path)
+                            .map_err(|e| RuntimeError::io(&path, "write", e))?;
                         let path = dir.join(miss_file_name(run.spec.episode_id));
-                        run.miss_windows.write_file(&path).map_err(|e| {
-                            RuntimeError::Failed(format!("{}: cannot write: {e}", path.display()))
-                        })?;
+                        run.miss_windows
+                            .write_file(&path)
+                            .map_err(|e| RuntimeError::io(&path, "write", e))?;
                     }
                     summary_seq += 1;
                     let mut summary = run.summary(&ports, summary_seq, status);

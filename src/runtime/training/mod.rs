@@ -206,29 +206,26 @@ impl Learner {
                 c.env
             )));
         }
-        let failed = |e: RlError| RuntimeError::Failed(format!("training: {e}"));
         let steps0 = resume.map_or(0, |(c, _)| c.steps_trained);
         let mut core =
             learner::Learner::new(kind.name(), &cfg, opts.seed, &observation, &action, resume)
                 .map_err(|e| match e {
                     // A checkpoint that does not fit is the user's input.
                     RlError::Checkpoint(c) => RuntimeError::Usage(c.to_string()),
-                    other => failed(other),
+                    other => RuntimeError::Training(other),
                 })?;
         if let Some(h) = opts.lr_horizon_steps {
             core.set_lr_horizon(steps0, h);
         }
-        let sampler = core.sampler(1, resume.map(|(c, _)| c)).map_err(failed)?;
+        let sampler = core.sampler(1, resume.map(|(c, _)| c))?;
         // Independent streams: weights init (the core's), action noise, shuffling. A resumed
         // run draws from streams keyed by the steps already trained.
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
         rng.set_stream(2 * steps0 + 1);
         let mut shuffle_rng = ChaCha8Rng::seed_from_u64(opts.seed);
         shuffle_rng.set_stream(2 * steps0 + 2);
-        std::fs::create_dir_all(out_dir).map_err(|e| {
-            RuntimeError::Failed(format!("{}: cannot create: {e}", out_dir.display()))
-        })?;
-        let buffer = core.rollout_buffer(1).map_err(failed)?;
+        std::fs::create_dir_all(out_dir).map_err(|e| RuntimeError::io(out_dir, "create", e))?;
+        let buffer = core.rollout_buffer(1)?;
         let snapshot = Snapshot {
             obs_norm: sampler.obs_norm.clone(),
             ret_norm: sampler.ret_stats().cloned(),
@@ -246,7 +243,10 @@ impl Learner {
         let worker = std::thread::Builder::new()
             .name("ac3-agent-ppo".into())
             .spawn(move || worker.run(job_rx))
-            .map_err(|e| RuntimeError::Failed(format!("cannot start the training thread: {e}")))?;
+            .map_err(|source| RuntimeError::Thread {
+                what: "training",
+                source,
+            })?;
         Ok(Self {
             kind,
             settings: setup.controllers.clone(),

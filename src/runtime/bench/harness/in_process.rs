@@ -53,8 +53,7 @@ impl TimedStep {
                 )));
             }
         };
-        let control = ControlStep::with_timing(kind, &setup.controllers, &setup.mpc, timing)
-            .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
+        let control = ControlStep::with_timing(kind, &setup.controllers, &setup.mpc, timing)?;
         Ok(Self { agent, control })
     }
 
@@ -98,9 +97,7 @@ pub fn in_process_hash(
     checkpoint: Option<&Path>,
 ) -> Result<(u64, u64), RuntimeError> {
     let mut step = TimedStep::new(setup, kind, checkpoint, Timing::Lockstep)?;
-    let mut episode = setup
-        .episode(scenario)
-        .map_err(|e| RuntimeError::Failed(e.to_string()))?;
+    let mut episode = setup.episode(scenario)?;
     step.reset();
     let mut hash = TrajectoryHash::default();
     let mut steps = 0;
@@ -138,9 +135,7 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
     let mut probe = ProbeRun::start(prepared.os_probe.as_ref())?;
     let mut windows = MissWindows::new();
     while report.steps < spec.steps {
-        let mut episode = setup
-            .episode(&prepared.scenario)
-            .map_err(|e| RuntimeError::Failed(e.to_string()))?;
+        let mut episode = setup.episode(&prepared.scenario)?;
         step.reset();
         let mut h = StageHistograms::new();
         let mut steps = 0u64;
@@ -191,10 +186,9 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
         }
         if stop_requested(stop) {
             progress.finish();
-            return Err(RuntimeError::Failed(format!(
-                "interrupted after {} steps",
-                report.steps + steps
-            )));
+            return Err(RuntimeError::Interrupted {
+                during: format!("after {} steps", report.steps + steps),
+            });
         }
         let os_wakeup = probe.as_mut().map(|p| p.end_episode(&windows));
         synthetic += correct_e2e(&mut h, prepared.period);

@@ -44,7 +44,7 @@ use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::IntervalLogWriterBuilder;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::config::{self, Check};
+use crate::config::{self, Check, ConfigError};
 use crate::control::command::CommandParts;
 use crate::control::{AgentOutput, AgentStage, ControllerKind, Timing};
 use crate::episode::{ControlStep, Episode, Setup};
@@ -214,9 +214,13 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
         file: path.clone(),
         source,
     })?;
-    let mut table: toml::Table = text
-        .parse()
-        .map_err(|e: toml::de::Error| RuntimeError::Failed(format!("{}: {e}", path.display())))?;
+    let mut table: toml::Table =
+        text.parse()
+            .map_err(|e: toml::de::Error| ConfigError::Schema {
+                file: path.clone(),
+                field: "(syntax)".into(),
+                message: e.message().trim().replace('\n', " "),
+            })?;
     let mut notes = Vec::new();
     let ts = setup.control_period_s();
     let period = match spec.mode {
@@ -259,8 +263,11 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
         "mode".into(),
         toml::Value::String(spec.mode.as_str().into()),
     );
-    let services_toml = toml::to_string(&table)
-        .map_err(|e| RuntimeError::Failed(format!("{}: {e}", path.display())))?;
+    let services_toml = toml::to_string(&table).map_err(|e| ConfigError::Schema {
+        file: path.clone(),
+        field: "(overrides)".into(),
+        message: e.to_string(),
+    })?;
     let settings: ServicesSettings =
         config::parse_str(&services_toml, &path, config::Format::Toml)?;
     settings.check_against_period(&path, ts)?;
@@ -331,7 +338,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RuntimeError> {
         .and_then(|()| std::fs::rename(&tmp, path))
         .map_err(|e| {
             let _ = std::fs::remove_file(&tmp);
-            RuntimeError::Failed(format!("{}: cannot write: {e}", path.display()))
+            RuntimeError::io(path, "write", e)
         })
 }
 
@@ -380,9 +387,8 @@ impl WorkDir {
             .subsec_nanos();
         let dir = std::env::temp_dir().join(format!("ac3-bench-{}-{nanos}", std::process::id()));
         for sub in ["configs", "hdr"] {
-            std::fs::create_dir_all(dir.join(sub)).map_err(|e| {
-                RuntimeError::Failed(format!("{}: cannot create: {e}", dir.display()))
-            })?;
+            std::fs::create_dir_all(dir.join(sub))
+                .map_err(|e| RuntimeError::io(dir.join(sub), "create", e))?;
         }
         Ok(Self(dir))
     }
@@ -396,7 +402,7 @@ impl Drop for WorkDir {
 
 /// Copies the files of `from` (not its subdirectories) into `to`, then writes `services_toml`.
 fn copy_configs(from: &Path, to: &Path, services_toml: &str) -> Result<(), RuntimeError> {
-    let fail = |e: std::io::Error| RuntimeError::Failed(format!("{}: {e}", from.display()));
+    let fail = |e: std::io::Error| RuntimeError::io(from, "copy", e);
     for entry in std::fs::read_dir(from).map_err(fail)? {
         let entry = entry.map_err(fail)?;
         if entry.path().is_file() {

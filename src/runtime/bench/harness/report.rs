@@ -359,8 +359,7 @@ impl BenchReport {
     /// interval per episode, values in ns, V2 compressed encoding, untagged so that the standard
     /// tools read them by default). Returns the files written.
     pub fn write_interval_logs(&self, dir: &Path) -> Result<Vec<PathBuf>, RuntimeError> {
-        std::fs::create_dir_all(dir)
-            .map_err(|e| RuntimeError::Failed(format!("{}: cannot create: {e}", dir.display())))?;
+        std::fs::create_dir_all(dir).map_err(|e| RuntimeError::io(dir, "create", e))?;
         let base = self.intervals.first().map_or(UNIX_EPOCH, |i| i.start);
         let mut written = Vec::new();
         let mut names: Vec<&str> = reported_stages(&self.histograms)

@@ -104,10 +104,9 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
         match RunStatus::try_from(summary.status) {
             Ok(RunStatus::Completed) => {}
             Ok(RunStatus::Stopped) => {
-                break Err(RuntimeError::Failed(format!(
-                    "interrupted after {} steps",
-                    report.steps
-                )));
+                break Err(RuntimeError::Interrupted {
+                    during: format!("after {} steps", report.steps),
+                });
             }
             _ => report.incomplete_episodes += 1,
         }
