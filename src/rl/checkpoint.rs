@@ -273,169 +273,40 @@ impl Checkpoint {
 
     /// Parses safetensors bytes (`path` labels errors).
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, CheckpointError> {
-        // Metadata values are quoted in messages: escape control characters to keep one line.
-        let bad = |message: String| CheckpointError::Format {
-            file: path.to_path_buf(),
-            message: crate::config::escape_controls(message),
-        };
-        let (_, header) =
-            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
-        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
-        let meta = header
-            .metadata()
-            .clone()
-            .ok_or_else(|| bad("no __metadata__ in the header".into()))?;
-        let get = |k: &str| -> Result<&String, CheckpointError> {
-            meta.get(k)
-                .ok_or_else(|| bad(format!("metadata key `{k}` missing")))
-        };
-        fn parse<T: serde::de::DeserializeOwned>(
-            s: &str,
-            key: &str,
-            bad: &dyn Fn(String) -> CheckpointError,
-        ) -> Result<T, CheckpointError> {
-            serde_json::from_str(s).map_err(|e| bad(format!("metadata `{key}`: {e}")))
+        let r = Reader::new(bytes, path)?;
+        if r.get("format")? != FORMAT {
+            return Err(r.bad(format!("format is `{}`", r.get("format")?)));
         }
-        let pj =
-            |k: &str| -> Result<serde_json::Value, CheckpointError> { parse(get(k)?, k, &bad) };
-        if get("format")? != FORMAT {
-            return Err(bad(format!("format is `{}`", get("format")?)));
-        }
-        let version: u32 = parse(get("format_version")?, "format_version", &bad)?;
+        let version: u32 = r.parse("format_version")?;
         if version != FORMAT_VERSION {
-            return Err(bad(format!(
+            return Err(r.bad(format!(
                 "format_version {version}, this build reads {FORMAT_VERSION}"
             )));
         }
-        let space = |prefix: &str| -> Result<Space, CheckpointError> {
-            let names: Vec<String> = parse(get(&format!("{prefix}_names"))?, prefix, &bad)?;
-            let low: Vec<f32> = parse(get(&format!("{prefix}_low"))?, prefix, &bad)?;
-            let high: Vec<f32> = parse(get(&format!("{prefix}_high"))?, prefix, &bad)?;
-            Space::new(names, low, high).ok_or_else(|| bad(format!("inconsistent {prefix} space")))
-        };
-        let observation = space("observation")?;
-        let action = space("action")?;
-        let policy: PolicyConfig = serde_json::from_value(pj("policy")?)
-            .map_err(|e| bad(format!("metadata `policy`: {e}")))?;
-        let steps_trained: u64 = parse(get("steps_trained")?, "steps_trained", &bad)?;
-        let config_hash = u64::from_str_radix(get("config_hash")?, 16)
-            .map_err(|e| bad(format!("metadata `config_hash`: {e}")))?;
-        let seed: u64 = parse(get("seed")?, "seed", &bad)?;
-        let norm_meta: ObsNormMeta = parse(get("obs_norm")?, "obs_norm", &bad)?;
-
-        let tensor = |name: &str, dtype: Dtype| -> Result<(Vec<usize>, Vec<u8>), CheckpointError> {
-            let t = st
-                .tensor(name)
-                .map_err(|_| bad(format!("tensor `{name}` missing")))?;
-            if t.dtype() != dtype {
-                return Err(bad(format!(
-                    "tensor `{name}` is {:?}, expected {dtype:?}",
-                    t.dtype()
-                )));
-            }
-            Ok((t.shape().to_vec(), t.data().to_vec()))
-        };
-        let f32s = |b: &[u8]| -> Vec<f32> {
-            b.chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect()
-        };
-        let f64s = |b: &[u8]| -> Vec<f64> {
-            b.chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
-                .collect()
-        };
-
-        let od = observation.dim();
-        let ad = action.dim();
-        let mut params = Vec::new();
-        for prefix in ["actor", "critic"] {
-            let n_layers = policy.hidden_sizes.len() + 1;
-            for k in 0..n_layers {
-                for part in ["weight", "bias"] {
-                    let name = format!("{prefix}.{k}.{part}");
-                    let (shape, data) = tensor(&name, Dtype::F32)?;
-                    params.push(NamedParam {
-                        name,
-                        shape,
-                        data: f32s(&data),
-                    });
-                }
-            }
-            if prefix == "actor" {
-                let (shape, data) = tensor("actor.log_std", Dtype::F32)?;
-                params.push(NamedParam {
-                    name: "actor.log_std".into(),
-                    shape,
-                    data: f32s(&data),
-                });
-            }
-        }
+        let observation = r.space("observation")?;
+        let action = r.space("action")?;
+        let policy: PolicyConfig = r.parse("policy")?;
+        let steps_trained: u64 = r.parse("steps_trained")?;
+        let config_hash = u64::from_str_radix(r.get("config_hash")?, 16)
+            .map_err(|e| r.bad(format!("metadata `config_hash`: {e}")))?;
+        let seed: u64 = r.parse("seed")?;
+        let params = r.params(&policy)?;
         // The structure must agree with the metadata, or the inference copy would read garbage.
         let net = policy_net_from_params(&params, policy.activation)
-            .map_err(|e| bad(format!("parameters: {e}")))?;
+            .map_err(|e| r.bad(format!("parameters: {e}")))?;
+        let (od, ad) = (observation.dim(), action.dim());
         if net.obs_dim() != od || net.act_dim() != ad {
-            return Err(bad(format!(
+            return Err(r.bad(format!(
                 "networks are {}→{} but the metadata spaces are {od}→{ad}",
                 net.obs_dim(),
                 net.act_dim()
             )));
         }
-        let (_, mean) = tensor("obs_norm.mean", Dtype::F64)?;
-        let (_, var) = tensor("obs_norm.var", Dtype::F64)?;
-        let (mean, var) = (f64s(&mean), f64s(&var));
-        if mean.len() != od || var.len() != od {
-            return Err(bad(
-                "obs_norm tensors do not match the observation width".into()
-            ));
-        }
-        let obs_norm = ObsNormalizer {
-            stats: RunningMeanStd {
-                mean,
-                var,
-                count: norm_meta.count,
-            },
-            clip: norm_meta.clip,
-            epsilon: norm_meta.epsilon,
-            enabled: norm_meta.enabled,
-        };
-        let ret_norm = match meta.get("ret_norm_count") {
-            None => None,
-            Some(c) => {
-                let count: f64 = parse(c, "ret_norm_count", &bad)?;
-                let (_, m) = tensor("ret_norm.mean", Dtype::F64)?;
-                let (_, v) = tensor("ret_norm.var", Dtype::F64)?;
-                Some(RunningMeanStd {
-                    mean: f64s(&m),
-                    var: f64s(&v),
-                    count,
-                })
-            }
-        };
-        let adam = match meta.get("adam_step") {
-            None => None,
-            Some(s) => {
-                let t: u64 = parse(s, "adam_step", &bad)?;
-                let h: [f64; 3] = parse(get("adam_hyper")?, "adam_hyper", &bad)?;
-                let (_, m) = tensor("adam.m", Dtype::F32)?;
-                let (_, v) = tensor("adam.v", Dtype::F32)?;
-                let n: usize = params.iter().map(|p| p.data.len()).sum();
-                let (m, v) = (f32s(&m), f32s(&v));
-                if m.len() != n || v.len() != n {
-                    return Err(bad("adam moments do not match the parameter count".into()));
-                }
-                Some(Adam {
-                    m,
-                    v,
-                    t,
-                    beta1: h[0],
-                    beta2: h[1],
-                    eps: h[2],
-                })
-            }
-        };
+        let obs_norm = r.obs_norm(od)?;
+        let ret_norm = r.ret_norm()?;
+        let adam = r.adam(params.iter().map(|p| p.data.len()).sum())?;
         Ok(Self {
-            env: get("env")?.clone(),
+            env: r.get("env")?.clone(),
             observation,
             action,
             policy,
@@ -489,5 +360,175 @@ impl Checkpoint {
     pub fn policy(&self) -> super::Result<Policy> {
         let net = policy_net_from_params(&self.params, self.policy.activation)?;
         Policy::new(net, self.obs_norm.clone(), self.action.clone())
+    }
+}
+
+/// The parts of a safetensors checkpoint, read with errors that name the file and the key.
+struct Reader<'a> {
+    path: &'a Path,
+    meta: HashMap<String, String>,
+    tensors: safetensors::SafeTensors<'a>,
+}
+
+impl<'a> Reader<'a> {
+    fn new(bytes: &'a [u8], path: &'a Path) -> Result<Self, CheckpointError> {
+        let bad = |message: String| Self::format_error(path, message);
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
+        let tensors =
+            safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
+        let meta = header
+            .metadata()
+            .clone()
+            .ok_or_else(|| bad("no __metadata__ in the header".into()))?;
+        Ok(Self {
+            path,
+            meta,
+            tensors,
+        })
+    }
+
+    /// Metadata values are quoted in messages: control characters are escaped to keep one line.
+    fn format_error(path: &Path, message: String) -> CheckpointError {
+        CheckpointError::Format {
+            file: path.to_path_buf(),
+            message: crate::config::escape_controls(message),
+        }
+    }
+
+    fn bad(&self, message: String) -> CheckpointError {
+        Self::format_error(self.path, message)
+    }
+
+    fn get(&self, key: &str) -> Result<&String, CheckpointError> {
+        self.meta
+            .get(key)
+            .ok_or_else(|| self.bad(format!("metadata key `{key}` missing")))
+    }
+
+    /// A JSON metadata value.
+    fn parse<T: serde::de::DeserializeOwned>(&self, key: &str) -> Result<T, CheckpointError> {
+        self.parse_value(self.get(key)?, key)
+    }
+
+    fn parse_value<T: serde::de::DeserializeOwned>(
+        &self,
+        value: &str,
+        key: &str,
+    ) -> Result<T, CheckpointError> {
+        serde_json::from_str(value).map_err(|e| self.bad(format!("metadata `{key}`: {e}")))
+    }
+
+    /// The observation or action space stored as `<prefix>_names`, `_low`, `_high`.
+    fn space(&self, prefix: &str) -> Result<Space, CheckpointError> {
+        let part = |suffix: &str| self.get(&format!("{prefix}_{suffix}"));
+        let names: Vec<String> = self.parse_value(part("names")?, prefix)?;
+        let low: Vec<f32> = self.parse_value(part("low")?, prefix)?;
+        let high: Vec<f32> = self.parse_value(part("high")?, prefix)?;
+        Space::new(names, low, high).ok_or_else(|| self.bad(format!("inconsistent {prefix} space")))
+    }
+
+    /// A tensor's shape and raw little-endian bytes, of the expected dtype.
+    fn tensor(&self, name: &str, dtype: Dtype) -> Result<(Vec<usize>, Vec<u8>), CheckpointError> {
+        let t = self
+            .tensors
+            .tensor(name)
+            .map_err(|_| self.bad(format!("tensor `{name}` missing")))?;
+        if t.dtype() != dtype {
+            return Err(self.bad(format!(
+                "tensor `{name}` is {:?}, expected {dtype:?}",
+                t.dtype()
+            )));
+        }
+        Ok((t.shape().to_vec(), t.data().to_vec()))
+    }
+
+    fn f32s(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>), CheckpointError> {
+        let (shape, b) = self.tensor(name, Dtype::F32)?;
+        let data = b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        Ok((shape, data))
+    }
+
+    fn f64s(&self, name: &str) -> Result<Vec<f64>, CheckpointError> {
+        let (_, b) = self.tensor(name, Dtype::F64)?;
+        Ok(b.chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect())
+    }
+
+    /// The actor's and the critic's layers (weight, bias) and the actor's log σ, in order.
+    fn params(&self, policy: &PolicyConfig) -> Result<Vec<NamedParam>, CheckpointError> {
+        let mut params = Vec::new();
+        let mut push = |name: String| -> Result<(), CheckpointError> {
+            let (shape, data) = self.f32s(&name)?;
+            params.push(NamedParam { name, shape, data });
+            Ok(())
+        };
+        for prefix in ["actor", "critic"] {
+            for k in 0..=policy.hidden_sizes.len() {
+                for part in ["weight", "bias"] {
+                    push(format!("{prefix}.{k}.{part}"))?;
+                }
+            }
+            if prefix == "actor" {
+                push("actor.log_std".into())?;
+            }
+        }
+        Ok(params)
+    }
+
+    fn obs_norm(&self, width: usize) -> Result<ObsNormalizer, CheckpointError> {
+        let meta: ObsNormMeta = self.parse("obs_norm")?;
+        let (mean, var) = (self.f64s("obs_norm.mean")?, self.f64s("obs_norm.var")?);
+        if mean.len() != width || var.len() != width {
+            return Err(self.bad("obs_norm tensors do not match the observation width".into()));
+        }
+        Ok(ObsNormalizer {
+            stats: RunningMeanStd {
+                mean,
+                var,
+                count: meta.count,
+            },
+            clip: meta.clip,
+            epsilon: meta.epsilon,
+            enabled: meta.enabled,
+        })
+    }
+
+    fn ret_norm(&self) -> Result<Option<RunningMeanStd>, CheckpointError> {
+        let Some(c) = self.meta.get("ret_norm_count") else {
+            return Ok(None);
+        };
+        let count: f64 = self.parse_value(c, "ret_norm_count")?;
+        Ok(Some(RunningMeanStd {
+            mean: self.f64s("ret_norm.mean")?,
+            var: self.f64s("ret_norm.var")?,
+            count,
+        }))
+    }
+
+    /// Adam's state, whose moments must cover `n_params` parameters.
+    fn adam(&self, n_params: usize) -> Result<Option<Adam>, CheckpointError> {
+        let Some(s) = self.meta.get("adam_step") else {
+            return Ok(None);
+        };
+        let t: u64 = self.parse_value(s, "adam_step")?;
+        let h: [f64; 3] = self.parse("adam_hyper")?;
+        let (_, m) = self.f32s("adam.m")?;
+        let (_, v) = self.f32s("adam.v")?;
+        if m.len() != n_params || v.len() != n_params {
+            return Err(self.bad("adam moments do not match the parameter count".into()));
+        }
+        Ok(Some(Adam {
+            m,
+            v,
+            t,
+            beta1: h[0],
+            beta2: h[1],
+            eps: h[2],
+        }))
     }
 }
