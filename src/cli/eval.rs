@@ -4,15 +4,20 @@
 //! Outputs in `--out DIR` (default `runs/eval`), each written atomically: `table.csv` (one row
 //! per scenario × controller), `table.json` (the object `--json` prints), `table.md` (Table I),
 //! `traces/<scenario>_<controller>.csv` (per step), and the figures `fig2_rms.png`,
-//! `fig2_jerk.png`, `fig3_<scenario>.png`, `fig4_split.png`, `fig5a_rewards.png`.
+//! `fig2_settled_rms.png`, `fig2_jerk.png`, `fig3_<scenario>.png` (speed and speed error),
+//! `fig4_split.png`, `fig5a_rewards.png`. An episode that did not finish is marked † in every
+//! table and figure and is never shown as best.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+use serde::Serialize;
+
 use crate::control::closed_loop::{EpisodeResult, TraceRow, run_episode};
 use crate::control::env::spaces;
-use crate::control::setup::Episode;
+use crate::control::setup::{Episode, EpisodeEnd};
 use crate::control::{ControllerKind, Setup};
+use crate::eval::metrics::{SETTLED_TOLERANCE_MPS, TrackingMetrics};
 use crate::eval::scenario::{CheckpointStage, Scenario};
 use crate::plant::terrain::{Soil, Terrain, TerrainProfile};
 use crate::reference::SpeedProfile;
@@ -267,19 +272,89 @@ pub fn load_policy(setup: &Setup, kind: ControllerKind, path: &Path) -> Result<P
         .map_err(|e| CliError::Failed(format!("{}: {e}", path.display())))
 }
 
-/// Averages and improvements of Table I.
-struct Table {
-    /// Scenarios averaged (deformable, final checkpoints), in order.
-    averaged: Vec<String>,
-    /// Per controller (ALL order): mean δV_rms, mean jerk over `averaged`.
-    averages: Vec<Option<(f64, f64)>>,
-    /// The same over the deformable under-trained scenarios.
-    under_averaged: Vec<String>,
-    under_averages: Vec<Option<(f64, f64)>>,
+/// How an episode ended, as `ac3 eval` reports it. In-process lockstep episodes end on the
+/// course or on the time limit; they have no safe stop (a failed solve falls back to the shifted
+/// plan and is counted in `mpc_fallbacks`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+enum Ending {
+    /// The whole course was travelled.
+    Finished,
+    /// The time limit ran out first.
+    TimeLimit,
 }
 
-fn mean_over(rows: &[Row], kind: ControllerKind, names: &[String]) -> Option<(f64, f64)> {
-    let picked: Vec<_> = rows
+impl From<EpisodeEnd> for Ending {
+    fn from(end: EpisodeEnd) -> Self {
+        match end {
+            EpisodeEnd::Finished => Self::Finished,
+            EpisodeEnd::TimedOut => Self::TimeLimit,
+        }
+    }
+}
+
+impl Ending {
+    /// The name in `table.csv` and `--json`.
+    fn name(self) -> &'static str {
+        match self {
+            Self::Finished => "finished",
+            Self::TimeLimit => "time_limit",
+        }
+    }
+
+    /// The words in Table I.
+    fn words(self) -> &'static str {
+        match self {
+            Self::Finished => "finished",
+            Self::TimeLimit => "time limit",
+        }
+    }
+}
+
+/// The mark of an episode that did not finish, in every table and figure.
+const UNFINISHED_MARK: &str = "†";
+/// What the mark means.
+const UNFINISHED_NOTE: &str =
+    "did not finish the course (time limit): figures over a shorter course, never shown as best";
+
+impl Row {
+    fn metrics(&self) -> &TrackingMetrics {
+        &self.result.metrics
+    }
+
+    fn ending(&self) -> Ending {
+        self.result.end.into()
+    }
+
+    fn finished(&self) -> bool {
+        self.ending() == Ending::Finished
+    }
+
+    /// The controller's label, marked if the episode did not finish.
+    fn label(&self) -> String {
+        if self.finished() {
+            self.kind.label().to_string()
+        } else {
+            format!("{} {UNFINISHED_MARK}", self.kind.label())
+        }
+    }
+}
+
+/// Means of one controller's metrics over a set of scenarios.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+struct Average {
+    rms_mps: f64,
+    jerk_mps3: f64,
+    settled_rms_mps: f64,
+    settled_bias_mps: f64,
+    /// Episodes averaged.
+    episodes: usize,
+    /// Of those, how many did not finish (the average is then marked).
+    unfinished: usize,
+}
+
+fn mean_over(rows: &[Row], kind: ControllerKind, names: &[String]) -> Option<Average> {
+    let picked: Vec<&Row> = rows
         .iter()
         .filter(|r| r.kind == kind && names.contains(&r.scenario))
         .collect();
@@ -287,22 +362,145 @@ fn mean_over(rows: &[Row], kind: ControllerKind, names: &[String]) -> Option<(f6
         return None;
     }
     let n = picked.len() as f64;
-    Some((
-        picked
-            .iter()
-            .map(|r| r.result.metrics.rms_mps())
-            .sum::<f64>()
-            / n,
-        picked
-            .iter()
-            .map(|r| r.result.metrics.jerk_mps3())
-            .sum::<f64>()
-            / n,
-    ))
+    let mean =
+        |f: fn(&TrackingMetrics) -> f64| picked.iter().map(|r| f(r.metrics())).sum::<f64>() / n;
+    Some(Average {
+        rms_mps: mean(TrackingMetrics::rms_mps),
+        jerk_mps3: mean(TrackingMetrics::jerk_mps3),
+        settled_rms_mps: mean(TrackingMetrics::settled_rms_mps),
+        settled_bias_mps: mean(TrackingMetrics::settled_bias_mps),
+        episodes: picked.len(),
+        unfinished: picked.iter().filter(|r| !r.finished()).count(),
+    })
 }
 
-fn num(x: f64) -> String {
-    serde_json::to_string(&x).unwrap_or_else(|_| "null".into())
+/// AC³MPC's averages divided by another controller's (< 1: AC³MPC lower).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+struct Ratio {
+    rms: f64,
+    jerk: f64,
+    settled_rms: f64,
+}
+
+impl Ratio {
+    fn of(ac3: &Average, other: &Average) -> Self {
+        Self {
+            rms: ac3.rms_mps / other.rms_mps,
+            jerk: ac3.jerk_mps3 / other.jerk_mps3,
+            settled_rms: ac3.settled_rms_mps / other.settled_rms_mps,
+        }
+    }
+}
+
+/// Averages (and ratios) of one set of scenarios.
+#[derive(Debug, Clone)]
+struct AverageSet {
+    /// Scenarios averaged, in order.
+    names: Vec<String>,
+    /// Per controller (ALL order), those with at least one of the scenarios.
+    averages: Vec<(ControllerKind, Average)>,
+}
+
+impl AverageSet {
+    fn new(rows: &[Row], names: Vec<String>) -> Self {
+        let averages = ControllerKind::ALL
+            .iter()
+            .filter_map(|&k| mean_over(rows, k, &names).map(|a| (k, a)))
+            .collect();
+        Self { names, averages }
+    }
+
+    fn get(&self, kind: ControllerKind) -> Option<&Average> {
+        self.averages
+            .iter()
+            .find(|(k, _)| *k == kind)
+            .map(|(_, a)| a)
+    }
+
+    /// AC³MPC relative to every other controller averaged.
+    fn ratios(&self) -> Vec<(ControllerKind, Ratio)> {
+        let Some(ac3) = self.get(ControllerKind::Ac3Mpc) else {
+            return Vec::new();
+        };
+        self.averages
+            .iter()
+            .filter(|(k, _)| *k != ControllerKind::Ac3Mpc)
+            .map(|(k, a)| (*k, Ratio::of(ac3, a)))
+            .collect()
+    }
+}
+
+/// A JSON object keyed by controller name, in the table's controller order.
+struct ByController<'a, T>(&'a [(ControllerKind, T)]);
+
+impl<T: Serialize> Serialize for ByController<'_, T> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut map = s.serialize_map(Some(self.0.len()))?;
+        for (k, v) in self.0 {
+            map.serialize_entry(k.name(), v)?;
+        }
+        map.end()
+    }
+}
+
+/// One row of `--json`: the paper's metrics, then the settled ones and how the episode ended.
+#[derive(Serialize)]
+struct JsonRow<'a> {
+    scenario: &'a str,
+    controller: &'static str,
+    rms_mps: f64,
+    jerk_mps3: f64,
+    settled_rms_mps: f64,
+    settled_bias_mps: f64,
+    /// i₀; null if the speed never came within the tolerance (settled = whole course).
+    start_steps: Option<u64>,
+    end: Ending,
+    steps: u64,
+    mpc_fallbacks: u64,
+    trajectory_hash: String,
+}
+
+/// The `--json` object (also `table.json`).
+#[derive(Serialize)]
+struct JsonReport<'a> {
+    rows: Vec<JsonRow<'a>>,
+    /// Over the deformable scenarios with the final checkpoints.
+    averages: ByController<'a, Average>,
+    averaged_over: &'a [String],
+    /// AC³MPC / other, over the same scenarios.
+    ratios: ByController<'a, Ratio>,
+    /// The same over the deformable under-trained (5,000-step) scenarios.
+    under_trained_averages: ByController<'a, Average>,
+    under_trained_averaged_over: &'a [String],
+    under_trained_ratios: ByController<'a, Ratio>,
+}
+
+/// Averages and improvements of Table I.
+struct Table {
+    /// Deformable scenarios, final checkpoints (the paper's Table I average).
+    final_set: AverageSet,
+    /// Deformable scenarios, under-trained checkpoints.
+    under_set: AverageSet,
+}
+
+/// `**x**` for the best, plain otherwise, 3 decimals.
+fn bold(best: bool, x: f64) -> String {
+    if best {
+        format!("**{x:.3}**")
+    } else {
+        format!("{x:.3}")
+    }
+}
+
+/// Whether row `r`'s `f` is the lowest among the finished rows of its scenario. An unfinished
+/// row is never best.
+fn is_best(rows: &[Row], r: &Row, f: fn(&TrackingMetrics) -> f64) -> bool {
+    r.finished()
+        && rows
+            .iter()
+            .filter(|o| o.scenario == r.scenario && o.finished())
+            .all(|o| f(o.metrics()) >= f(r.metrics()))
 }
 
 impl Table {
@@ -316,41 +514,30 @@ impl Table {
             }
             v
         };
-        let averaged = names(CheckpointStage::Final);
-        let under_averaged = names(CheckpointStage::UnderTrained);
-        let avg = |names: &[String]| {
-            ControllerKind::ALL
-                .iter()
-                .map(|&k| mean_over(rows, k, names))
-                .collect()
-        };
         Self {
-            averages: avg(&averaged),
-            under_averages: avg(&under_averaged),
-            averaged,
-            under_averaged,
+            final_set: AverageSet::new(rows, names(CheckpointStage::Final)),
+            under_set: AverageSet::new(rows, names(CheckpointStage::UnderTrained)),
         }
-    }
-
-    fn average(&self, kind: ControllerKind) -> Option<(f64, f64)> {
-        let i = ControllerKind::ALL.iter().position(|&k| k == kind)?;
-        self.averages[i]
     }
 
     fn csv(&self, rows: &[Row]) -> String {
         let mut s = String::from(
-            "scenario,controller,rms_mps,jerk_mps3,steps,end,mpc_fallbacks,trajectory_hash\n",
+            "scenario,controller,rms_mps,jerk_mps3,settled_rms_mps,settled_bias_mps,start_steps,steps,end,mpc_fallbacks,trajectory_hash\n",
         );
         for r in rows {
+            let m = r.metrics();
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{:?},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{}",
                 r.scenario,
                 r.kind.name(),
-                r.result.metrics.rms_mps(),
-                r.result.metrics.jerk_mps3(),
+                m.rms_mps(),
+                m.jerk_mps3(),
+                m.settled_rms_mps(),
+                m.settled_bias_mps(),
+                m.start_steps().map_or_else(String::new, |i| i.to_string()),
                 r.result.steps,
-                r.result.end,
+                r.ending().name(),
                 r.result.mpc_fallbacks,
                 r.result.hash.hex()
             );
@@ -358,44 +545,39 @@ impl Table {
         s
     }
 
-    /// The `--json` object: rows, averages over the deformable final scenarios, and which
-    /// scenarios those are. Fixed key order.
+    /// The `--json` object: rows, averages and ratios over the deformable final (and
+    /// under-trained) scenarios, and which scenarios those are. Fixed key order.
     fn json(&self, rows: &[Row]) -> String {
-        let mut s = String::from("{\"rows\": [");
-        for (i, r) in rows.iter().enumerate() {
-            if i > 0 {
-                s.push_str(", ");
-            }
-            let _ = write!(
-                s,
-                "{{\"scenario\": \"{}\", \"controller\": \"{}\", \"rms_mps\": {}, \"jerk_mps3\": {}, \"trajectory_hash\": \"{}\"}}",
-                r.scenario,
-                r.kind.name(),
-                num(r.result.metrics.rms_mps()),
-                num(r.result.metrics.jerk_mps3()),
-                r.result.hash.hex()
-            );
-        }
-        s.push_str("], \"averages\": {");
-        let mut first = true;
-        for (k, a) in ControllerKind::ALL.iter().zip(&self.averages) {
-            if let Some((rms, jerk)) = a {
-                if !first {
-                    s.push_str(", ");
-                }
-                first = false;
-                let _ = write!(
-                    s,
-                    "\"{}\": {{\"rms_mps\": {}, \"jerk_mps3\": {}}}",
-                    k.name(),
-                    num(*rms),
-                    num(*jerk)
-                );
-            }
-        }
-        let quoted: Vec<String> = self.averaged.iter().map(|n| format!("\"{n}\"")).collect();
-        let _ = write!(s, "}}, \"averaged_over\": [{}]}}", quoted.join(", "));
-        s
+        let final_ratios = self.final_set.ratios();
+        let under_ratios = self.under_set.ratios();
+        let report = JsonReport {
+            rows: rows
+                .iter()
+                .map(|r| {
+                    let m = r.metrics();
+                    JsonRow {
+                        scenario: &r.scenario,
+                        controller: r.kind.name(),
+                        rms_mps: m.rms_mps(),
+                        jerk_mps3: m.jerk_mps3(),
+                        settled_rms_mps: m.settled_rms_mps(),
+                        settled_bias_mps: m.settled_bias_mps(),
+                        start_steps: m.start_steps(),
+                        end: r.ending(),
+                        steps: r.result.steps,
+                        mpc_fallbacks: r.result.mpc_fallbacks,
+                        trajectory_hash: r.result.hash.hex(),
+                    }
+                })
+                .collect(),
+            averages: ByController(&self.final_set.averages),
+            averaged_over: &self.final_set.names,
+            ratios: ByController(&final_ratios),
+            under_trained_averages: ByController(&self.under_set.averages),
+            under_trained_averaged_over: &self.under_set.names,
+            under_trained_ratios: ByController(&under_ratios),
+        };
+        serde_json::to_string(&report).expect("the report serialises (plain numbers and strings)")
     }
 
     /// Table I as markdown (also what is printed).
@@ -416,10 +598,14 @@ impl Table {
                 p.display()
             );
         }
-        s.push_str(
-            "| Scenario | Controller | δV_rms [m/s] | Avg. jerk [m/s³] | end | MPC fallbacks |\n",
+        let _ = writeln!(
+            s,
+            "Settled: from the first step i₀ with |v − v_ref| ≤ {SETTLED_TOLERANCE_MPS} m/s to the end (the whole course if never); bias = mean of v − v_ref there (< 0: lag). Best of the finished episodes in bold.\n"
         );
-        s.push_str("|---|---|---:|---:|---|---:|\n");
+        s.push_str(
+            "| Scenario | Controller | δV_rms [m/s] | Avg. jerk [m/s³] | settled δV_rms [m/s] | settled bias [m/s] | i₀ [steps] | end | MPC fallbacks |\n",
+        );
+        s.push_str("|---|---|---:|---:|---:|---:|---:|---|---:|\n");
         let mut last = "";
         for r in rows {
             let name = if r.scenario != last {
@@ -428,73 +614,85 @@ impl Table {
                 ""
             };
             last = &r.scenario;
-            let best_rms = rows
-                .iter()
-                .filter(|o| o.scenario == r.scenario)
-                .all(|o| o.result.metrics.rms_mps() >= r.result.metrics.rms_mps());
-            let best_jerk = rows
-                .iter()
-                .filter(|o| o.scenario == r.scenario)
-                .all(|o| o.result.metrics.jerk_mps3() >= r.result.metrics.jerk_mps3());
-            let bold = |b: bool, x: f64| {
-                if b {
-                    format!("**{x:.3}**")
-                } else {
-                    format!("{x:.3}")
-                }
+            let m = r.metrics();
+            let end = if r.finished() {
+                r.ending().words().to_string()
+            } else {
+                format!("{} {UNFINISHED_MARK}", r.ending().words())
             };
             let _ = writeln!(
                 s,
-                "| {name} | {} | {} | {} | {:?} | {} |",
-                r.kind.label(),
-                bold(best_rms, r.result.metrics.rms_mps()),
-                bold(best_jerk, r.result.metrics.jerk_mps3()),
-                r.result.end,
+                "| {name} | {} | {} | {} | {} | {:+.3} | {} | {end} | {} |",
+                r.label(),
+                bold(is_best(rows, r, TrackingMetrics::rms_mps), m.rms_mps()),
+                bold(is_best(rows, r, TrackingMetrics::jerk_mps3), m.jerk_mps3()),
+                bold(
+                    is_best(rows, r, TrackingMetrics::settled_rms_mps),
+                    m.settled_rms_mps()
+                ),
+                m.settled_bias_mps(),
+                m.start_steps()
+                    .map_or_else(|| "never".to_string(), |i| i.to_string()),
                 r.result.mpc_fallbacks
             );
         }
-        for (title, names, averages) in [
-            ("deformable scenarios", &self.averaged, &self.averages),
+        if rows.iter().any(|r| !r.finished()) {
+            let _ = writeln!(s, "\n{UNFINISHED_MARK} {UNFINISHED_NOTE}.");
+        }
+        for (title, set) in [
+            ("deformable scenarios", &self.final_set),
             (
                 "deformable scenarios, under-trained (5,000-step) checkpoints",
-                &self.under_averaged,
-                &self.under_averages,
+                &self.under_set,
             ),
         ] {
-            if names.is_empty() {
+            if set.names.is_empty() {
                 continue;
             }
             let _ = writeln!(
                 s,
                 "\n**Average over the {title}** ({}):\n",
-                names.join(", ")
+                set.names.join(", ")
             );
-            s.push_str("| Controller | δV_rms [m/s] | Avg. jerk [m/s³] |\n|---|---:|---:|\n");
-            for (k, a) in ControllerKind::ALL.iter().zip(averages) {
-                if let Some((rms, jerk)) = a {
-                    let _ = writeln!(s, "| {} | {rms:.4} | {jerk:.4} |", k.label());
-                }
-            }
-        }
-        if let Some((rms3, jerk3)) = self.average(ControllerKind::Ac3Mpc) {
-            s.push_str("\n**AC³MPC relative to the others** (averages over the deformable scenarios; ratio = AC³MPC / other, improvement = 1 − ratio):\n\n");
-            s.push_str("| vs | δV_rms ratio | δV_rms improvement | jerk ratio | jerk improvement |\n|---|---:|---:|---:|---:|\n");
-            for k in [
-                ControllerKind::Mpc,
-                ControllerKind::Ac,
-                ControllerKind::Ac2Mpc,
-            ] {
-                if let Some((rms, jerk)) = self.average(k) {
-                    let _ = writeln!(
-                        s,
-                        "| {} | {:.3} | {:+.1} % | {:.3} | {:+.1} % |",
+            s.push_str("| Controller | δV_rms [m/s] | Avg. jerk [m/s³] | settled δV_rms [m/s] | settled bias [m/s] |\n|---|---:|---:|---:|---:|\n");
+            for (k, a) in &set.averages {
+                let label = if a.unfinished == 0 {
+                    k.label().to_string()
+                } else {
+                    format!(
+                        "{} {UNFINISHED_MARK} ({} of {} did not finish)",
                         k.label(),
-                        rms3 / rms,
-                        100.0 * (1.0 - rms3 / rms),
-                        jerk3 / jerk,
-                        100.0 * (1.0 - jerk3 / jerk)
-                    );
-                }
+                        a.unfinished,
+                        a.episodes
+                    )
+                };
+                let _ = writeln!(
+                    s,
+                    "| {label} | {:.4} | {:.4} | {:.4} | {:+.4} |",
+                    a.rms_mps, a.jerk_mps3, a.settled_rms_mps, a.settled_bias_mps
+                );
+            }
+            let ratios = set.ratios();
+            if ratios.is_empty() {
+                continue;
+            }
+            let _ = writeln!(
+                s,
+                "\n**AC³MPC relative to the others** (averages over the {title}; ratio = AC³MPC / other, improvement = 1 − ratio):\n"
+            );
+            s.push_str("| vs | δV_rms ratio | δV_rms improvement | settled δV_rms ratio | settled improvement | jerk ratio | jerk improvement |\n|---|---:|---:|---:|---:|---:|---:|\n");
+            for (k, q) in ratios {
+                let _ = writeln!(
+                    s,
+                    "| {} | {:.3} | {:+.1} % | {:.3} | {:+.1} % | {:.3} | {:+.1} % |",
+                    k.label(),
+                    q.rms,
+                    100.0 * (1.0 - q.rms),
+                    q.settled_rms,
+                    100.0 * (1.0 - q.settled_rms),
+                    q.jerk,
+                    100.0 * (1.0 - q.jerk)
+                );
             }
         }
         s
@@ -541,18 +739,39 @@ fn read_curve(path: &Path) -> Result<Points, String> {
 type Points = Vec<(f64, f64)>;
 /// A labelled line.
 type Line = (String, Points);
-/// Fig. 2 values of one scenario: per controller (label, δV_rms, jerk).
-type BarRow = (String, Vec<(&'static str, f64, f64)>);
+/// One bar of Fig. 2: a controller's metrics on one scenario.
+struct BarValue {
+    kind: ControllerKind,
+    rms_mps: f64,
+    jerk_mps3: f64,
+    settled_rms_mps: f64,
+    finished: bool,
+}
+
+/// Fig. 2 values of one scenario, one per controller.
+type BarRow = (String, Vec<BarValue>);
+
+/// Fig. 3 of one scenario: speed vs distance per controller + the reference, and the speed
+/// error per controller.
+struct SpeedFigure {
+    scenario: String,
+    speed: Vec<Line>,
+    error: Vec<Line>,
+}
+
+/// |v − v_ref| beyond which Fig. 3's error panel clamps [m/s], so that the start does not
+/// squash the differences of 0.1 m/s after it.
+const ERROR_PANEL_CLAMP_MPS: f64 = 5.0;
 
 /// The data of Figs. 2–5, handed to the figure writer.
 struct FigureData {
-    /// Fig. 3: per scenario (T3_C, T3_V), speed vs distance per controller + the reference.
-    speed: Vec<(String, Vec<Line>)>,
-    /// Fig. 4: a_mpc, a_rl, u vs distance of AC³MPC on T3_C.
-    split: Option<Vec<Line>>,
+    /// Fig. 3: T3_C and T3_V.
+    speed: Vec<SpeedFigure>,
+    /// Fig. 4: a_mpc, a_rl, u vs distance of AC³MPC on T3_C, and whether it finished.
+    split: Option<(Vec<Line>, bool)>,
     /// Fig. 5a: training curves per learnt controller.
     curves: Vec<Line>,
-    /// Fig. 2: per scenario, per controller (δV_rms, jerk).
+    /// Fig. 2: per scenario, per controller.
     bars: Vec<BarRow>,
 }
 
@@ -567,27 +786,47 @@ fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
     let mut speed = Vec::new();
     for name in ["T3_C", "T3_V"] {
         let mut lines = Vec::new();
+        let mut error = Vec::new();
         let mut reference = None;
         for r in rows.iter().filter(|r| r.scenario == name) {
             reference
                 .get_or_insert_with(|| ("reference".to_string(), series(r, |t| t.ref_speed_mps)));
-            lines.push((r.kind.label().to_string(), series(r, |t| t.speed_mps)));
+            let label = if r.finished() {
+                r.label()
+            } else {
+                format!("{} ({})", r.label(), r.ending().words())
+            };
+            lines.push((label.clone(), series(r, |t| t.speed_mps)));
+            error.push((
+                label,
+                series(r, |t| {
+                    (t.speed_mps - t.ref_speed_mps)
+                        .clamp(-ERROR_PANEL_CLAMP_MPS, ERROR_PANEL_CLAMP_MPS)
+                }),
+            ));
         }
         // The reference goes last so each controller keeps the colour it has in Fig. 2.
         if let Some(reference) = reference {
             lines.push(reference);
-            speed.push((name.to_string(), lines));
+            speed.push(SpeedFigure {
+                scenario: name.to_string(),
+                speed: lines,
+                error,
+            });
         }
     }
     let split = rows
         .iter()
         .find(|r| r.scenario == "T3_C" && r.kind == ControllerKind::Ac3Mpc)
         .map(|r| {
-            vec![
-                ("a_mpc".to_string(), series(r, |t| t.a_mpc)),
-                ("a_rl".to_string(), series(r, |t| t.a_rl)),
-                ("u".to_string(), series(r, |t| t.u)),
-            ]
+            (
+                vec![
+                    ("a_mpc".to_string(), series(r, |t| t.a_mpc)),
+                    ("a_rl".to_string(), series(r, |t| t.a_rl)),
+                    ("u".to_string(), series(r, |t| t.u)),
+                ],
+                r.finished(),
+            )
         });
     let curves = ControllerKind::LEARNT
         .iter()
@@ -599,11 +838,14 @@ fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
         .collect();
     let mut bars: Vec<BarRow> = Vec::new();
     for r in rows {
-        let v = (
-            r.kind.label(),
-            r.result.metrics.rms_mps(),
-            r.result.metrics.jerk_mps3(),
-        );
+        let m = r.metrics();
+        let v = BarValue {
+            kind: r.kind,
+            rms_mps: m.rms_mps(),
+            jerk_mps3: m.jerk_mps3(),
+            settled_rms_mps: m.settled_rms_mps(),
+            finished: r.finished(),
+        };
         match bars.iter_mut().find(|(n, _)| *n == r.scenario) {
             Some((_, vals)) => vals.push(v),
             None => bars.push((r.scenario.clone(), vec![v])),
@@ -625,7 +867,10 @@ fn write_figures(out: &Path, rows: &[Row], checkpoints: &Path) -> Result<usize, 
 
 /// Draws the figures with [`crate::eval::figures`]; returns how many were written.
 fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
-    use crate::eval::figures::{BarGroup, LinePlot, Series, grouped_bars_png, line_plot_png};
+    use crate::eval::figures::{
+        Bar, BarChart, BarGroup, LinePlot, PanelStyle, Series, grouped_bars_png, line_plot_png,
+        stacked_line_plots_png,
+    };
 
     fn series(lines: &[Line]) -> Vec<Series<'_>> {
         lines
@@ -634,23 +879,53 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
             .collect()
     }
     let mut written = 0;
-    for (scenario, lines) in &data.speed {
-        let title = format!("Fig. 3: speed tracking on {scenario}");
-        let series = series(lines);
-        let plot = LinePlot {
-            title: &title,
-            x_label: "distance [m]",
-            y_label: "speed [m/s]",
-            series: &series,
-        };
-        line_plot_png(&out.join(format!("fig3_{scenario}.png")), &plot)
+    for fig in &data.speed {
+        let speed_title = format!("Fig. 3: speed tracking on {}", fig.scenario);
+        let error_title = format!(
+            "speed error on {} (clamped to ±{ERROR_PANEL_CLAMP_MPS} m/s)",
+            fig.scenario
+        );
+        let speed = series(&fig.speed);
+        let error = series(&fig.error);
+        let panels = [
+            (
+                LinePlot {
+                    title: &speed_title,
+                    x_label: "distance [m]",
+                    y_label: "speed [m/s]",
+                    series: &speed,
+                },
+                PanelStyle {
+                    legend: true,
+                    zero_line: false,
+                },
+            ),
+            (
+                LinePlot {
+                    title: &error_title,
+                    x_label: "distance [m]",
+                    y_label: "v − v_ref [m/s]",
+                    series: &error,
+                },
+                PanelStyle {
+                    legend: false,
+                    zero_line: true,
+                },
+            ),
+        ];
+        stacked_line_plots_png(&out.join(format!("fig3_{}.png", fig.scenario)), &panels)
             .map_err(|e| e.to_string())?;
         written += 1;
     }
-    if let Some(lines) = &data.split {
+    if let Some((lines, finished)) = &data.split {
         let series = series(lines);
+        let title = if *finished {
+            "Fig. 4: AC³MPC control split on T3_C".to_string()
+        } else {
+            format!("Fig. 4: AC³MPC control split on T3_C ({UNFINISHED_MARK} did not finish)")
+        };
         let plot = LinePlot {
-            title: "Fig. 4: AC³MPC control split on T3_C",
+            title: &title,
             x_label: "distance [m]",
             y_label: "command [-]",
             series: &series,
@@ -670,41 +945,58 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
         written += 1;
     }
     if !data.bars.is_empty() {
-        let rms: Vec<Vec<(&str, f64)>> = data
-            .bars
-            .iter()
-            .map(|(_, v)| v.iter().map(|(c, r, _)| (*c, *r)).collect())
-            .collect();
-        let jerk: Vec<Vec<(&str, f64)>> = data
-            .bars
-            .iter()
-            .map(|(_, v)| v.iter().map(|(c, _, j)| (*c, *j)).collect())
-            .collect();
-        for (file, title, y_label, values) in [
+        type Metric = fn(&BarValue) -> f64;
+        let charts: [(&str, &str, &str, Metric); 3] = [
             (
                 "fig2_rms.png",
-                "Fig. 2: RMS speed error per scenario",
+                "Fig. 2: RMS speed error per scenario (whole course)",
                 "δV_rms [m/s]",
-                &rms,
+                |b| b.rms_mps,
+            ),
+            (
+                "fig2_settled_rms.png",
+                "Fig. 2: settled RMS speed error per scenario (from |v − v_ref| ≤ 0.5 m/s on)",
+                "settled δV_rms [m/s]",
+                |b| b.settled_rms_mps,
             ),
             (
                 "fig2_jerk.png",
                 "Fig. 2: average jerk per scenario",
                 "average jerk [m/s³]",
-                &jerk,
+                |b| b.jerk_mps3,
             ),
-        ] {
+        ];
+        for (file, title, y_label, metric) in charts {
+            let bars: Vec<Vec<Bar<'_>>> = data
+                .bars
+                .iter()
+                .map(|(_, values)| {
+                    values
+                        .iter()
+                        .map(|b| Bar {
+                            label: b.kind.label(),
+                            value: metric(b),
+                            marked: !b.finished,
+                        })
+                        .collect()
+                })
+                .collect();
             let groups: Vec<BarGroup<'_>> = data
                 .bars
                 .iter()
-                .zip(values.iter())
-                .map(|((scenario, _), values)| BarGroup {
+                .zip(&bars)
+                .map(|((scenario, _), bars)| BarGroup {
                     group: scenario,
-                    values,
+                    bars,
                 })
                 .collect();
-            grouped_bars_png(&out.join(file), title, y_label, &groups)
-                .map_err(|e| e.to_string())?;
+            let chart = BarChart {
+                title,
+                y_label,
+                groups: &groups,
+                marked_note: UNFINISHED_NOTE,
+            };
+            grouped_bars_png(&out.join(file), &chart).map_err(|e| e.to_string())?;
             written += 1;
         }
     }

@@ -14,6 +14,7 @@
 pub mod agent_stage;
 pub mod closed_loop;
 pub mod command;
+pub mod disturbance_observer;
 pub mod env;
 pub mod history;
 pub mod kind;

@@ -6,6 +6,7 @@ use std::path::Path;
 use serde::Deserialize;
 
 use crate::config::{self, Check, ConfigError, Validate};
+use crate::control::disturbance_observer::DisturbanceObserverSettings;
 use crate::control::reward::{R1Weights, R2Weights, R3Weights};
 use crate::reference::RandomProfileSettings;
 
@@ -25,6 +26,10 @@ pub struct ControllerSettings {
     pub ac: AcSettings,
     pub ac2mpc: Ac2MpcSettings,
     pub ac3mpc: Ac3MpcSettings,
+    /// The offset-free MPC baseline's disturbance observer (`[mpc_dob]`); every field defaults,
+    /// so files without the table still load.
+    #[serde(default)]
+    pub mpc_dob: DisturbanceObserverSettings,
     pub training: TrainingSettings,
 }
 
@@ -129,6 +134,8 @@ impl Validate for ControllerSettings {
         history(&c, "action_history", self.ac3mpc.action_history, 1)?;
         self.ac3mpc.reward.validate(&c.nested("reward"))?;
 
+        self.mpc_dob.validate(&check.nested("mpc_dob"))?;
+
         let c = check.nested("training");
         if self.training.terrain.is_empty() {
             return Err(c.invalid("terrain", "must name a terrain preset"));
@@ -202,6 +209,28 @@ mod tests {
         assert!(
             e.starts_with("controllers.toml: ac3mpc.reward") && e.contains("w3l"),
             "{e}"
+        );
+    }
+
+    #[test]
+    fn mpc_dob_table_is_optional_and_checked() {
+        let shipped = parse(SHIPPED).unwrap();
+        assert_eq!(shipped.mpc_dob, DisturbanceObserverSettings::default());
+        let start = SHIPPED
+            .find("[mpc_dob]")
+            .expect("shipped file has [mpc_dob]");
+        let end = start + SHIPPED[start..].find("\n[training]").unwrap();
+        let without = format!("{}{}", &SHIPPED[..start], &SHIPPED[end..]);
+        assert!(!without.contains("mpc_dob"));
+        assert_eq!(parse(&without).unwrap().mpc_dob, shipped.mpc_dob);
+        let text = SHIPPED.replacen(
+            "measurement_noise_mps = 0.05",
+            "measurement_noise_mps = 0",
+            1,
+        );
+        assert_eq!(
+            parse(&text).unwrap_err().to_string(),
+            "controllers.toml: mpc_dob.measurement_noise_mps = 0 is out of range: must be in [0.0001, 10]"
         );
     }
 }

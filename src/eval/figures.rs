@@ -1,5 +1,6 @@
-//! PNG figures for `ac3 eval`: line plots (speed vs distance, acceleration split, reward curves)
-//! and grouped bar charts (one group per scenario, one bar per controller).
+//! PNG figures for `ac3 eval`: line plots (speed vs distance, acceleration split, reward curves),
+//! panels of line plots stacked in one figure (speed and speed error), and grouped bar charts (one
+//! group per scenario, one bar per controller).
 //!
 //! Text is rendered with the DejaVu Sans font bundled in `assets/fonts/` through `ab_glyph`, so a
 //! fresh machine without fontconfig or freetype draws the same pixels as a developer's.
@@ -19,8 +20,11 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-/// Width and height of every figure [px].
+/// Width and height of every single-panel figure [px].
 pub const FIGURE_SIZE_PX: (u32, u32) = (1280, 800);
+
+/// Height of each panel of a [`stacked_line_plots_png`] figure [px] (same width).
+pub const PANEL_HEIGHT_PX: u32 = 550;
 
 /// Font family name under which the bundled font is registered with plotters.
 const FONT_FAMILY: &str = "sans-serif";
@@ -68,13 +72,42 @@ pub struct LinePlot<'a> {
     pub series: &'a [Series<'a>],
 }
 
-/// One group of a grouped bar chart (one scenario): `(controller, value)` bars left to right.
+/// How a panel of a [`stacked_line_plots_png`] figure is drawn besides its [`LinePlot`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PanelStyle {
+    /// Draw the legend (upper right, above the data). Panels of one figure share colors, so
+    /// one legend is enough.
+    pub legend: bool,
+    /// Draw a black line at y = 0 (for error plots).
+    pub zero_line: bool,
+}
+
+/// One bar of a [`BarGroup`].
+#[derive(Debug, Clone, Copy)]
+pub struct Bar<'a> {
+    /// Legend entry; picks the color.
+    pub label: &'a str,
+    pub value: f64,
+    /// Drawn pale with a dagger after its value (e.g. an episode that did not finish).
+    pub marked: bool,
+}
+
+/// One group of a grouped bar chart (one scenario): bars left to right.
 #[derive(Debug, Clone, Copy)]
 pub struct BarGroup<'a> {
     /// Group name written under the bars.
     pub group: &'a str,
-    /// `(bar label, value)`; the bar label is the legend entry and picks the color.
-    pub values: &'a [(&'a str, f64)],
+    pub bars: &'a [Bar<'a>],
+}
+
+/// A grouped bar chart: title, y axis label (with unit), groups, and the note explaining marked
+/// bars (written under the chart when a bar is marked).
+#[derive(Debug, Clone, Copy)]
+pub struct BarChart<'a> {
+    pub title: &'a str,
+    pub y_label: &'a str,
+    pub groups: &'a [BarGroup<'a>],
+    pub marked_note: &'a str,
 }
 
 /// Why a figure was not written. Every variant names the destination file.
@@ -144,6 +177,7 @@ fn check_finite(path: &Path, what: impl FnOnce() -> String, value: f64) -> Resul
 /// Renders through `draw` into a temporary `.png` next to `path`, then renames it onto `path`.
 fn write_png_atomic(
     path: &Path,
+    size_px: (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<(), FigureError>,
 ) -> Result<(), FigureError> {
     // A process-wide counter keeps concurrent writers of the same path (threads) apart.
@@ -164,7 +198,7 @@ fn write_png_atomic(
         COUNTER.fetch_add(1, Ordering::Relaxed)
     ));
     let rendered = (|| {
-        let root = BitMapBackend::new(&tmp, FIGURE_SIZE_PX).into_drawing_area();
+        let root = BitMapBackend::new(&tmp, size_px).into_drawing_area();
         root.fill(&WHITE).map_err(|e| draw_error(path, e))?;
         draw(&root)?;
         root.present().map_err(|e| draw_error(path, e))
@@ -193,13 +227,10 @@ fn padded_range(lo: f64, hi: f64, margin: f64) -> (f64, f64) {
     }
 }
 
-/// Approximate height of the plotting area [px] (figure minus caption and x label area).
-const PLOT_HEIGHT_PX: f64 = 650.0;
-
-/// Raises `hi` so that the top band of the plot, tall enough for a legend of `entries` rows,
-/// holds no data: the legend (upper right) then never hides a line or a bar.
-fn with_legend_headroom(lo: f64, hi: f64, entries: usize) -> f64 {
-    let fraction = ((entries as f64 * 24.0 + 30.0) / PLOT_HEIGHT_PX).min(0.5);
+/// Raises `hi` so that the top band of a plotting area `plot_height_px` tall, tall enough for a
+/// legend of `entries` rows, holds no data: the legend (upper right) then never hides a line.
+fn with_legend_headroom(lo: f64, hi: f64, entries: usize, plot_height_px: f64) -> f64 {
+    let fraction = ((entries as f64 * 24.0 + 30.0) / plot_height_px.max(1.0)).min(0.5);
     (hi - fraction * lo) / (1.0 - fraction)
 }
 
@@ -221,11 +252,11 @@ fn text(size: f64) -> TextStyle<'static> {
     (FONT_FAMILY, size).into_font().color(&BLACK)
 }
 
-/// Writes a line plot as a PNG of [`FIGURE_SIZE_PX`] to `path`.
-///
-/// Series `i` is drawn in [`series_color`]`(i)` and listed in the legend. Fails (without creating
-/// `path`) if there is no point at all or a coordinate is not finite.
-pub fn line_plot_png(path: &Path, plot: &LinePlot<'_>) -> Result<(), FigureError> {
+/// `((x_min, x_max), (y_min, y_max))` of a line plot's points.
+type DataRanges = ((f64, f64), (f64, f64));
+
+/// The finite data range of a plot's points, or `Empty`.
+fn line_ranges(path: &Path, plot: &LinePlot<'_>) -> Result<DataRanges, FigureError> {
     let mut x_min = f64::INFINITY;
     let mut x_max = f64::NEG_INFINITY;
     let mut y_min = f64::INFINITY;
@@ -246,50 +277,75 @@ pub fn line_plot_png(path: &Path, plot: &LinePlot<'_>) -> Result<(), FigureError
             what: format!("line plot '{}' has no points", plot.title),
         });
     }
+    Ok(((x_min, x_max), (y_min, y_max)))
+}
+
+/// Draws one line plot into `area` (checked by [`line_ranges`] first).
+fn draw_line_plot(
+    path: &Path,
+    area: &DrawingArea<BitMapBackend<'_>, Shift>,
+    plot: &LinePlot<'_>,
+    style: PanelStyle,
+    ranges: DataRanges,
+) -> Result<(), FigureError> {
+    let ((x_min, x_max), (y_min, y_max)) = ranges;
     let (x_lo, x_hi) = padded_range(x_min, x_max, 0.0);
     let (y_lo, y_hi) = padded_range(y_min, y_max, 0.05);
-    let y_hi = with_legend_headroom(y_lo, y_hi, plot.series.len());
+    let height_px = f64::from(area.dim_in_pixel().1);
+    let y_hi = if style.legend {
+        // The plotting area is the panel minus caption and x label area (~150 px).
+        with_legend_headroom(y_lo, y_hi, plot.series.len(), height_px - 150.0)
+    } else {
+        y_hi
+    };
     let x_fmt = tick_formatter(x_hi - x_lo);
     let y_fmt = tick_formatter(y_hi - y_lo);
-
-    write_png_atomic(path, |root| {
-        let de = |e| draw_error(path, e);
-        let mut chart = ChartBuilder::on(root)
-            .caption(plot.title, text(30.0))
-            .margin(20)
-            .x_label_area_size(60)
-            .y_label_area_size(90)
-            .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)
-            .map_err(de)?;
+    let de = |e| draw_error(path, e);
+    let mut chart = ChartBuilder::on(area)
+        .caption(plot.title, text(30.0))
+        .margin(20)
+        .x_label_area_size(60)
+        .y_label_area_size(90)
+        .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)
+        .map_err(de)?;
+    chart
+        .configure_mesh()
+        .x_desc(plot.x_label)
+        .y_desc(plot.y_label)
+        .x_label_formatter(&x_fmt)
+        .y_label_formatter(&y_fmt)
+        .label_style(text(18.0))
+        .axis_desc_style(text(22.0))
+        .light_line_style(RGBColor(235, 235, 235))
+        .bold_line_style(RGBColor(200, 200, 200))
+        .draw()
+        .map_err(de)?;
+    if style.zero_line && y_lo < 0.0 && y_hi > 0.0 {
         chart
-            .configure_mesh()
-            .x_desc(plot.x_label)
-            .y_desc(plot.y_label)
-            .x_label_formatter(&x_fmt)
-            .y_label_formatter(&y_fmt)
-            .label_style(text(18.0))
-            .axis_desc_style(text(22.0))
-            .light_line_style(RGBColor(235, 235, 235))
-            .bold_line_style(RGBColor(200, 200, 200))
-            .draw()
+            .draw_series(std::iter::once(PathElement::new(
+                [(x_lo, 0.0), (x_hi, 0.0)],
+                BLACK.stroke_width(1),
+            )))
             .map_err(de)?;
-        for (i, s) in plot.series.iter().enumerate() {
-            let color = palette_color(i);
-            let style = color.stroke_width(2);
-            let drawn = if s.points.len() == 1 {
-                // A lone point has no line segment; mark it so it is not invisible.
-                chart
-                    .draw_series(std::iter::once(Circle::new(s.points[0], 4, color.filled())))
-                    .map_err(de)?
-            } else {
-                chart
-                    .draw_series(LineSeries::new(s.points.iter().copied(), style))
-                    .map_err(de)?
-            };
-            drawn
-                .label(s.label)
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], style));
-        }
+    }
+    for (i, s) in plot.series.iter().enumerate() {
+        let color = palette_color(i);
+        let line = color.stroke_width(2);
+        let drawn = if s.points.len() == 1 {
+            // A lone point has no line segment; mark it so it is not invisible.
+            chart
+                .draw_series(std::iter::once(Circle::new(s.points[0], 4, color.filled())))
+                .map_err(de)?
+        } else {
+            chart
+                .draw_series(LineSeries::new(s.points.iter().copied(), line))
+                .map_err(de)?
+        };
+        drawn
+            .label(s.label)
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], line));
+    }
+    if style.legend {
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::UpperRight)
@@ -298,36 +354,121 @@ pub fn line_plot_png(path: &Path, plot: &LinePlot<'_>) -> Result<(), FigureError
             .border_style(BLACK.mix(0.5))
             .draw()
             .map_err(de)?;
+    }
+    Ok(())
+}
+
+/// Writes a line plot as a PNG of [`FIGURE_SIZE_PX`] to `path`.
+///
+/// Series `i` is drawn in [`series_color`]`(i)` and listed in the legend. Fails (without creating
+/// `path`) if there is no point at all or a coordinate is not finite.
+pub fn line_plot_png(path: &Path, plot: &LinePlot<'_>) -> Result<(), FigureError> {
+    let ranges = line_ranges(path, plot)?;
+    let style = PanelStyle {
+        legend: true,
+        zero_line: false,
+    };
+    write_png_atomic(path, FIGURE_SIZE_PX, |root| {
+        draw_line_plot(path, root, plot, style, ranges)
+    })
+}
+
+/// Writes line plots stacked top to bottom in one PNG, each panel [`FIGURE_SIZE_PX`]`.0` ×
+/// [`PANEL_HEIGHT_PX`], each with its own title, axes and [`PanelStyle`]. Series `i` has
+/// [`series_color`]`(i)` in every panel, so pass the series in the same order in each. Fails
+/// (without creating `path`) if there is no panel, a panel has no point, or a coordinate is not
+/// finite.
+pub fn stacked_line_plots_png(
+    path: &Path,
+    panels: &[(LinePlot<'_>, PanelStyle)],
+) -> Result<(), FigureError> {
+    if panels.is_empty() {
+        return Err(FigureError::Empty {
+            path: path.to_path_buf(),
+            what: "no panel".into(),
+        });
+    }
+    let ranges = panels
+        .iter()
+        .map(|(plot, _)| line_ranges(path, plot))
+        .collect::<Result<Vec<_>, _>>()?;
+    let size = (FIGURE_SIZE_PX.0, PANEL_HEIGHT_PX * panels.len() as u32);
+    write_png_atomic(path, size, |root| {
+        let areas = root.split_evenly((panels.len(), 1));
+        for ((area, (plot, style)), r) in areas.iter().zip(panels).zip(ranges) {
+            draw_line_plot(path, area, plot, *style, r)?;
+        }
         Ok(())
     })
 }
 
+/// Value labels of a bar chart: font size and orientation that keep neighbouring labels apart.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum ValueLabels {
+    /// Horizontal, centred above the bar.
+    Horizontal(f64),
+    /// Rotated to read bottom to top, one text line per bar (for narrow bars).
+    Vertical(f64),
+    /// Bars too narrow for any readable label.
+    None,
+}
+
+/// Smallest value-label font size [px] drawn; narrower bars get no labels.
+const MIN_VALUE_FONT_PX: f64 = 10.0;
+
+/// Picks [`ValueLabels`] for bars `pitch_px` apart whose longest label is `widest_px` wide at
+/// 14 px: horizontal if every label fits its bar's slot, else vertical with the font shrunk until
+/// a text line (≈ the font size) fits the slot, else none. Labels then never overlap each other.
+fn value_labels(pitch_px: f64, widest_px: f64) -> ValueLabels {
+    if widest_px + 4.0 <= pitch_px {
+        ValueLabels::Horizontal(14.0)
+    } else {
+        let size = (pitch_px - 2.0).min(14.0).floor();
+        if size >= MIN_VALUE_FONT_PX {
+            ValueLabels::Vertical(size)
+        } else {
+            ValueLabels::None
+        }
+    }
+}
+
 /// Writes a grouped bar chart as a PNG of [`FIGURE_SIZE_PX`] to `path`: one cluster per
-/// [`BarGroup`], one bar per `(label, value)` with its value written above it.
+/// [`BarGroup`], one bar per [`Bar`] with its value written above it.
 ///
 /// A bar label's color is [`series_color`] of the order in which that label first appears
 /// across the groups, so the same controller has the same color in every group and the legend
-/// lists each label once. Negative values are drawn below a zero line. Fails (without creating
-/// `path`) if there is no bar at all or a value is not finite.
-pub fn grouped_bars_png(
-    path: &Path,
-    title: &str,
-    y_label: &str,
-    groups: &[BarGroup<'_>],
-) -> Result<(), FigureError> {
+/// lists each label once. Value labels are horizontal when they fit the bar's width, else
+/// rotated (one text line per bar), else left out (bars narrower than a 10 px line): they never
+/// overlap each other, a bar, or the legend. Marked bars are drawn pale with their color as
+/// outline and `†` after their value, and `marked_note` is written under the chart. Negative
+/// values are drawn below a zero line. Fails (without creating `path`) if there is no bar at all
+/// or a value is not finite.
+pub fn grouped_bars_png(path: &Path, chart_spec: &BarChart<'_>) -> Result<(), FigureError> {
+    let BarChart {
+        title,
+        y_label,
+        groups,
+        marked_note,
+    } = *chart_spec;
     // Distinct bar labels in first-appearance order (a Vec: deterministic, and there are few).
     let mut labels: Vec<&str> = Vec::new();
     let mut widest = 0usize;
     let mut v_min = 0.0f64;
     let mut v_max = 0.0f64;
+    let mut any_marked = false;
     for g in groups {
-        widest = widest.max(g.values.len());
-        for &(label, v) in g.values {
-            check_finite(path, || format!("bar '{label}' of group '{}'", g.group), v)?;
-            v_min = v_min.min(v);
-            v_max = v_max.max(v);
-            if !labels.contains(&label) {
-                labels.push(label);
+        widest = widest.max(g.bars.len());
+        for bar in g.bars {
+            check_finite(
+                path,
+                || format!("bar '{}' of group '{}'", bar.label, g.group),
+                bar.value,
+            )?;
+            v_min = v_min.min(bar.value);
+            v_max = v_max.max(bar.value);
+            any_marked |= bar.marked;
+            if !labels.contains(&bar.label) {
+                labels.push(bar.label);
             }
         }
     }
@@ -337,28 +478,63 @@ pub fn grouped_bars_png(
             what: format!("bar chart '{title}' has no bars"),
         });
     }
-    // Bars start at zero, so zero is always in range; headroom above for the value labels.
-    let (y_lo, y_hi) = if v_max > v_min {
-        let span = v_max - v_min;
-        (
-            if v_min < 0.0 { v_min - 0.1 * span } else { 0.0 },
-            if v_max > 0.0 { v_max + 0.1 * span } else { 0.0 },
-        )
-    } else {
-        (-1.0, 1.0)
+    let value_text = |bar: &Bar<'_>| {
+        if bar.marked {
+            format!("{} †", format_value(bar.value))
+        } else {
+            format_value(bar.value)
+        }
     };
-    let y_hi = with_legend_headroom(y_lo, y_hi, labels.len());
-    let y_fmt = tick_formatter(y_hi - y_lo);
     let n_groups = groups.len() as f64;
     // Each group occupies [g, g + 1) on the x axis; bars fill the middle 80 %.
     let bar_width = 0.8 / widest as f64;
+    let x_label_area_px = if any_marked { 80 } else { 50 };
 
-    write_png_atomic(path, |root| {
+    write_png_atomic(path, FIGURE_SIZE_PX, |root| {
         let de = |e| draw_error(path, e);
+        // Label layout from the plot's width (figure minus margins and the y label area).
+        let plot_w_px = f64::from(FIGURE_SIZE_PX.0) - 2.0 * 20.0 - 90.0;
+        let pitch_px = plot_w_px / n_groups * bar_width;
+        let mut widest_label_px = 0.0f64;
+        for g in groups {
+            for bar in g.bars {
+                let (w, _) = root
+                    .estimate_text_size(&value_text(bar), &text(14.0))
+                    .map_err(de)?;
+                widest_label_px = widest_label_px.max(f64::from(w));
+            }
+        }
+        let layout = value_labels(pitch_px, widest_label_px);
+        // Bars start at zero, so zero is always in range. Above the tallest bar: its label (in
+        // pixels) and the legend's band.
+        let label_px = match layout {
+            ValueLabels::Horizontal(size) => size + 6.0,
+            ValueLabels::Vertical(size) => widest_label_px * size / 14.0 + 8.0,
+            ValueLabels::None => 0.0,
+        };
+        let plot_h_px = f64::from(FIGURE_SIZE_PX.1) - 2.0 * 20.0 - 45.0 - x_label_area_px as f64;
+        let (y_lo, y_top) = if v_max > v_min {
+            let span = v_max - v_min;
+            (
+                if v_min < 0.0 {
+                    v_min - 0.1 * span - span * label_px / plot_h_px
+                } else {
+                    0.0
+                },
+                v_max.max(0.0),
+            )
+        } else {
+            (-1.0, 1.0)
+        };
+        let band_px = labels.len() as f64 * 24.0 + 30.0 + label_px;
+        let fraction = (band_px / plot_h_px).min(0.6);
+        let y_hi = (y_top - fraction * y_lo) / (1.0 - fraction);
+        let y_fmt = tick_formatter(y_hi - y_lo);
+
         let mut chart = ChartBuilder::on(root)
             .caption(title, text(30.0))
             .margin(20)
-            .x_label_area_size(50)
+            .x_label_area_size(x_label_area_px)
             .y_label_area_size(90)
             .build_cartesian_2d(0.0..n_groups, y_lo..y_hi)
             .map_err(de)?;
@@ -380,13 +556,16 @@ pub fn grouped_bars_png(
             let color = palette_color(li);
             let mut bars = Vec::new();
             for (gi, g) in groups.iter().enumerate() {
-                for (bi, &(bar_label, v)) in g.values.iter().enumerate() {
-                    if bar_label == label {
+                for (bi, bar) in g.bars.iter().enumerate() {
+                    if bar.label == label {
                         let x0 = gi as f64 + 0.1 + bi as f64 * bar_width;
-                        bars.push(Rectangle::new(
-                            [(x0, 0.0), (x0 + bar_width * 0.92, v)],
-                            color.filled(),
-                        ));
+                        let corners = [(x0, 0.0), (x0 + bar_width * 0.92, bar.value)];
+                        if bar.marked {
+                            bars.push(Rectangle::new(corners, color.mix(0.25).filled()));
+                            bars.push(Rectangle::new(corners, color.stroke_width(2)));
+                        } else {
+                            bars.push(Rectangle::new(corners, color.filled()));
+                        }
                     }
                 }
             }
@@ -409,20 +588,40 @@ pub fn grouped_bars_png(
 
         // Value above (or below, if negative) each bar, and the group name under the axis, both
         // placed in pixels on the root area because they sit outside or at the edge of the plot.
-        let value_style = text(14.0);
         for (gi, g) in groups.iter().enumerate() {
-            for (bi, &(_, v)) in g.values.iter().enumerate() {
+            for (bi, bar) in g.bars.iter().enumerate() {
+                let v = bar.value;
                 let xc = gi as f64 + 0.1 + (bi as f64 + 0.46) * bar_width;
                 let (px, py) = chart.backend_coord(&(xc, v));
-                let (anchor, dy) = if v >= 0.0 {
-                    (VPos::Bottom, -3)
+                let style = match layout {
+                    ValueLabels::None => continue,
+                    ValueLabels::Horizontal(size) => {
+                        let (anchor, dy) = if v >= 0.0 {
+                            (VPos::Bottom, -3)
+                        } else {
+                            (VPos::Top, 3)
+                        };
+                        root.draw(&Text::new(
+                            value_text(bar),
+                            (px, py + dy),
+                            text(size).pos(Pos::new(HPos::Center, anchor)),
+                        ))
+                        .map_err(de)?;
+                        continue;
+                    }
+                    ValueLabels::Vertical(size) => text(size).transform(FontTransform::Rotate270),
+                };
+                // Rotated 270°: the text's start is its lower end; Left/Right pick which end
+                // sits at the anchor point, Center centres the line on the bar.
+                let (h, dy) = if v >= 0.0 {
+                    (HPos::Left, -4)
                 } else {
-                    (VPos::Top, 3)
+                    (HPos::Right, 4)
                 };
                 root.draw(&Text::new(
-                    format_value(v),
+                    value_text(bar),
                     (px, py + dy),
-                    value_style.pos(Pos::new(HPos::Center, anchor)),
+                    style.pos(Pos::new(h, VPos::Center)),
                 ))
                 .map_err(de)?;
             }
@@ -431,6 +630,15 @@ pub fn grouped_bars_png(
                 g.group.to_string(),
                 (px, py + 10),
                 text(20.0).pos(Pos::new(HPos::Center, VPos::Top)),
+            ))
+            .map_err(de)?;
+        }
+        if any_marked {
+            let (px, py) = chart.backend_coord(&(0.0, y_lo));
+            root.draw(&Text::new(
+                format!("† {marked_note}"),
+                (px, py + 44),
+                text(18.0).pos(Pos::new(HPos::Left, VPos::Top)),
             ))
             .map_err(de)?;
         }
@@ -483,6 +691,26 @@ mod tests {
     }
 
     type Points = Vec<(f64, f64)>;
+
+    fn b(values: &[(&'static str, f64)]) -> Vec<Bar<'static>> {
+        values
+            .iter()
+            .map(|&(label, value)| Bar {
+                label,
+                value,
+                marked: false,
+            })
+            .collect()
+    }
+
+    fn chart<'a>(title: &'a str, y_label: &'a str, groups: &'a [BarGroup<'a>]) -> BarChart<'a> {
+        BarChart {
+            title,
+            y_label,
+            groups,
+            marked_note: "did not finish",
+        }
+    }
 
     fn speed_series() -> (Points, Points) {
         let reference: Points = (0..=200)
@@ -539,19 +767,23 @@ mod tests {
         let groups = [
             BarGroup {
                 group: "T1",
-                values: &[("MPC", 0.412), ("RL", 0.9), ("AC3MPC", 0.2)],
+                bars: &b(&[("MPC", 0.412), ("RL", 0.9), ("AC3MPC", 0.2)]),
             },
             BarGroup {
                 group: "T3_C",
-                values: &[("MPC", 1.3), ("RL", 0.05), ("AC3MPC", 0.33)],
+                bars: &b(&[("MPC", 1.3), ("RL", 0.05), ("AC3MPC", 0.33)]),
             },
             // A group missing a controller and one with a negative value.
             BarGroup {
                 group: "T3_V",
-                values: &[("MPC", -0.25), ("AC3MPC", 0.7)],
+                bars: &b(&[("MPC", -0.25), ("AC3MPC", 0.7)]),
             },
         ];
-        grouped_bars_png(&path, "Speed tracking error", "δV_rms [m/s]", &groups).unwrap();
+        grouped_bars_png(
+            &path,
+            &chart("Speed tracking error", "δV_rms [m/s]", &groups),
+        )
+        .unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(png_size(&bytes), FIGURE_SIZE_PX);
         no_temp_files_left(dir.path());
@@ -564,9 +796,9 @@ mod tests {
         std::fs::write(&path, b"old").unwrap();
         let groups = [BarGroup {
             group: "T0",
-            values: &[("MPC", 1.0)],
+            bars: &b(&[("MPC", 1.0)]),
         }];
-        grouped_bars_png(&path, "t", "y", &groups).unwrap();
+        grouped_bars_png(&path, &chart("t", "y", &groups)).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(png_size(&bytes), FIGURE_SIZE_PX);
     }
@@ -594,9 +826,9 @@ mod tests {
 
         let groups = [BarGroup {
             group: "g",
-            values: &[("a", 1.0)],
+            bars: &b(&[("a", 1.0)]),
         }];
-        let err = grouped_bars_png(&path, "t", "y", &groups).unwrap_err();
+        let err = grouped_bars_png(&path, &chart("t", "y", &groups)).unwrap_err();
         assert!(
             err.to_string().contains(&path.display().to_string()),
             "{err}"
@@ -645,13 +877,13 @@ mod tests {
         .unwrap_err();
         assert!(matches!(err, FigureError::Empty { .. }), "{err}");
 
-        let err = grouped_bars_png(&path, "t", "y", &[]).unwrap_err();
+        let err = grouped_bars_png(&path, &chart("t", "y", &[])).unwrap_err();
         assert!(matches!(err, FigureError::Empty { .. }), "{err}");
         let inf = [BarGroup {
             group: "T1",
-            values: &[("RL", f64::INFINITY)],
+            bars: &b(&[("RL", f64::INFINITY)]),
         }];
-        let err = grouped_bars_png(&path, "t", "y", &inf).unwrap_err();
+        let err = grouped_bars_png(&path, &chart("t", "y", &inf)).unwrap_err();
         assert!(err.to_string().contains("bar 'RL' of group 'T1'"), "{err}");
         assert!(!path.exists());
         no_temp_files_left(dir.path());
@@ -678,11 +910,115 @@ mod tests {
         assert_eq!(png_size(&std::fs::read(&path).unwrap()), FIGURE_SIZE_PX);
         let zero = [BarGroup {
             group: "g",
-            values: &[("a", 0.0), ("b", 0.0)],
+            bars: &b(&[("a", 0.0), ("b", 0.0)]),
         }];
         let path = dir.path().join("zero.png");
-        grouped_bars_png(&path, "t", "y", &zero).unwrap();
+        grouped_bars_png(&path, &chart("t", "y", &zero)).unwrap();
         assert_eq!(png_size(&std::fs::read(&path).unwrap()), FIGURE_SIZE_PX);
+    }
+
+    /// Labels that fit their slot stay horizontal; narrower slots rotate them with a font no
+    /// taller than the slot, so neighbours never overlap; slots under 12 px get none.
+    #[test]
+    fn value_labels_fit_their_bar_slot() {
+        assert_eq!(value_labels(60.0, 40.0), ValueLabels::Horizontal(14.0));
+        assert_eq!(value_labels(14.0, 40.0), ValueLabels::Vertical(12.0));
+        assert_eq!(value_labels(30.0, 40.0), ValueLabels::Vertical(14.0));
+        assert_eq!(value_labels(11.0, 40.0), ValueLabels::None);
+        for pitch in [8.0, 12.0, 13.5, 16.0, 25.0, 45.0, 80.0] {
+            match value_labels(pitch, 40.0) {
+                ValueLabels::Horizontal(_) => assert!(40.0 < pitch),
+                ValueLabels::Vertical(size) => assert!(size < pitch && size >= MIN_VALUE_FONT_PX),
+                ValueLabels::None => assert!(pitch - 2.0 < MIN_VALUE_FONT_PX),
+            }
+        }
+    }
+
+    /// The full evaluation's chart: 13 groups of 5 bars, one of them marked.
+    #[test]
+    fn many_bars_with_a_marked_one_draw() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("many.png");
+        let names: Vec<String> = (0..13).map(|i| format!("T{i}_V_u")).collect();
+        let bars: Vec<Vec<Bar<'_>>> = (0..13)
+            .map(|g| {
+                ["MPC", "MPC+DOB", "AC", "AC2MPC", "AC3MPC"]
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &label)| Bar {
+                        label,
+                        value: 0.1 + 0.37 * ((g * 5 + i) as f64).sin().abs(),
+                        marked: g == 4 && i == 2,
+                    })
+                    .collect()
+            })
+            .collect();
+        let groups: Vec<BarGroup<'_>> = names
+            .iter()
+            .zip(&bars)
+            .map(|(group, bars)| BarGroup { group, bars })
+            .collect();
+        grouped_bars_png(&path, &chart("t", "y", &groups)).unwrap();
+        assert_eq!(png_size(&std::fs::read(&path).unwrap()), FIGURE_SIZE_PX);
+    }
+
+    #[test]
+    fn stacked_panels_share_the_width_and_stack_their_heights() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("stacked.png");
+        let (reference, actual) = speed_series();
+        let error: Points = actual
+            .iter()
+            .zip(&reference)
+            .map(|(&(d, v), &(_, r))| (d, v - r))
+            .collect();
+        let speed = [
+            Series {
+                label: "AC3MPC",
+                points: &actual,
+            },
+            Series {
+                label: "reference",
+                points: &reference,
+            },
+        ];
+        let err = [Series {
+            label: "AC3MPC",
+            points: &error,
+        }];
+        let plot = |title, series| LinePlot {
+            title,
+            x_label: "distance [m]",
+            y_label: "y",
+            series,
+        };
+        stacked_line_plots_png(
+            &path,
+            &[
+                (
+                    plot("speed", &speed[..]),
+                    PanelStyle {
+                        legend: true,
+                        zero_line: false,
+                    },
+                ),
+                (
+                    plot("error", &err[..]),
+                    PanelStyle {
+                        legend: false,
+                        zero_line: true,
+                    },
+                ),
+            ],
+        )
+        .unwrap();
+        assert_eq!(
+            png_size(&std::fs::read(&path).unwrap()),
+            (FIGURE_SIZE_PX.0, 2 * PANEL_HEIGHT_PX)
+        );
+        let e = stacked_line_plots_png(&path, &[]).unwrap_err();
+        assert!(matches!(e, FigureError::Empty { .. }), "{e}");
+        no_temp_files_left(dir.path());
     }
 
     #[test]
@@ -695,8 +1031,8 @@ mod tests {
 
     #[test]
     fn legend_headroom_keeps_data_below_the_legend_band() {
-        let hi = with_legend_headroom(0.0, 1.0, 3);
-        let band = (3.0 * 24.0 + 30.0) / PLOT_HEIGHT_PX;
+        let hi = with_legend_headroom(0.0, 1.0, 3, 650.0);
+        let band = (3.0 * 24.0 + 30.0) / 650.0;
         assert!(((hi - 1.0) / hi - band).abs() < 1e-12);
     }
 
