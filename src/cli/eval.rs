@@ -737,8 +737,27 @@ fn read_curve(path: &Path) -> Result<Points, String> {
 
 /// (x, y) points of one line.
 type Points = Vec<(f64, f64)>;
-/// A labelled line.
-type Line = (String, Points);
+/// A labelled line and its palette index (`None`: its position in the figure).
+type Line = (String, Points, Option<usize>);
+
+/// The palette index of a controller: its position in [`ControllerKind::ALL`], so that it has
+/// the same color in every figure, including those that show only some controllers.
+fn color_of(kind: ControllerKind) -> Option<usize> {
+    ControllerKind::ALL.iter().position(|&k| k == kind)
+}
+
+/// Fig. 2 cuts bars taller than this many times the median bar of the chart, so that a few
+/// outliers (the under-trained AC at 2–4 m/s) do not squash differences of 0.05 m/s.
+const BAR_CUT_MEDIANS: f64 = 4.0;
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    match values.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => values[n / 2],
+        n => 0.5 * (values[n / 2 - 1] + values[n / 2]),
+    }
+}
 /// One bar of Fig. 2: a controller's metrics on one scenario.
 struct BarValue {
     kind: ControllerKind,
@@ -789,20 +808,26 @@ fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
         let mut error = Vec::new();
         let mut reference = None;
         for r in rows.iter().filter(|r| r.scenario == name) {
-            reference
-                .get_or_insert_with(|| ("reference".to_string(), series(r, |t| t.ref_speed_mps)));
+            reference.get_or_insert_with(|| {
+                (
+                    "reference".to_string(),
+                    series(r, |t| t.ref_speed_mps),
+                    Some(ControllerKind::ALL.len()),
+                )
+            });
             let label = if r.finished() {
                 r.label()
             } else {
                 format!("{} ({})", r.label(), r.ending().words())
             };
-            lines.push((label.clone(), series(r, |t| t.speed_mps)));
+            lines.push((label.clone(), series(r, |t| t.speed_mps), color_of(r.kind)));
             error.push((
                 label,
                 series(r, |t| {
                     (t.speed_mps - t.ref_speed_mps)
                         .clamp(-ERROR_PANEL_CLAMP_MPS, ERROR_PANEL_CLAMP_MPS)
                 }),
+                color_of(r.kind),
             ));
         }
         // The reference goes last so each controller keeps the colour it has in Fig. 2.
@@ -821,9 +846,9 @@ fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
         .map(|r| {
             (
                 vec![
-                    ("a_mpc".to_string(), series(r, |t| t.a_mpc)),
-                    ("a_rl".to_string(), series(r, |t| t.a_rl)),
-                    ("u".to_string(), series(r, |t| t.u)),
+                    ("a_mpc".to_string(), series(r, |t| t.a_mpc), None),
+                    ("a_rl".to_string(), series(r, |t| t.a_rl), None),
+                    ("u".to_string(), series(r, |t| t.u), None),
                 ],
                 r.finished(),
             )
@@ -833,7 +858,7 @@ fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
         .filter_map(|k| {
             read_curve(&checkpoints.join(k.name()).join("curve.csv"))
                 .ok()
-                .map(|c| (k.label().to_string(), c))
+                .map(|c| (k.label().to_string(), c, color_of(*k)))
         })
         .collect();
     let mut bars: Vec<BarRow> = Vec::new();
@@ -875,7 +900,11 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
     fn series(lines: &[Line]) -> Vec<Series<'_>> {
         lines
             .iter()
-            .map(|(label, points)| Series { label, points })
+            .map(|(label, points, color)| Series {
+                label,
+                points,
+                color: *color,
+            })
             .collect()
     }
     let mut written = 0;
@@ -990,11 +1019,16 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
                     bars,
                 })
                 .collect();
+            let mut values: Vec<f64> = groups
+                .iter()
+                .flat_map(|g| g.bars.iter().map(|b| b.value))
+                .collect();
             let chart = BarChart {
                 title,
                 y_label,
                 groups: &groups,
                 marked_note: UNFINISHED_NOTE,
+                cut_above: Some(BAR_CUT_MEDIANS * median(&mut values)),
             };
             grouped_bars_png(&out.join(file), &chart).map_err(|e| e.to_string())?;
             written += 1;

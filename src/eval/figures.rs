@@ -34,12 +34,14 @@ static FONT_TTF: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 
 /// Okabe–Ito palette (distinguishable with the common color-vision deficiencies), yellow left out
 /// because it is unreadable on white. Series beyond its length wrap around.
+/// Vermillion and orange are far apart in the order, so that neighbouring controllers of a
+/// table (series 1 and 3) are told apart at a glance.
 const PALETTE: [(u8, u8, u8); 7] = [
     (0, 114, 178),   // blue
     (213, 94, 0),    // vermillion
     (0, 158, 115),   // bluish green
-    (230, 159, 0),   // orange
     (204, 121, 167), // reddish purple
+    (230, 159, 0),   // orange
     (86, 180, 233),  // sky blue
     (0, 0, 0),       // black
 ];
@@ -61,6 +63,9 @@ pub struct Series<'a> {
     pub label: &'a str,
     /// Points `(x, y)`, drawn in the order given; all coordinates must be finite.
     pub points: &'a [(f64, f64)],
+    /// Palette index of its color ([`series_color`]); `None`: the series' position. Give it
+    /// when a figure shows a subset of the controllers, so each keeps its color.
+    pub color: Option<usize>,
 }
 
 /// A line plot: title, axis labels (with units) and one or more series.
@@ -108,6 +113,10 @@ pub struct BarChart<'a> {
     pub y_label: &'a str,
     pub groups: &'a [BarGroup<'a>],
     pub marked_note: &'a str,
+    /// Top of the y axis when a few bars would otherwise squash the rest: taller bars are cut
+    /// there (a white break near their top, `↑` before their true value). `None`, or a value
+    /// at or above the tallest bar: no cut.
+    pub cut_above: Option<f64>,
 }
 
 /// Why a figure was not written. Every variant names the destination file.
@@ -304,6 +313,8 @@ fn draw_line_plot(
     let mut chart = ChartBuilder::on(area)
         .caption(plot.title, text(30.0))
         .margin(20)
+        // Room for the last x tick label, centred on the right edge.
+        .margin_right(45)
         .x_label_area_size(60)
         .y_label_area_size(90)
         .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)
@@ -329,7 +340,7 @@ fn draw_line_plot(
             .map_err(de)?;
     }
     for (i, s) in plot.series.iter().enumerate() {
-        let color = palette_color(i);
+        let color = palette_color(s.color.unwrap_or(i));
         let line = color.stroke_width(2);
         let drawn = if s.points.len() == 1 {
             // A lone point has no line segment; mark it so it is not invisible.
@@ -449,6 +460,7 @@ pub fn grouped_bars_png(path: &Path, chart_spec: &BarChart<'_>) -> Result<(), Fi
         y_label,
         groups,
         marked_note,
+        cut_above,
     } = *chart_spec;
     // Distinct bar labels in first-appearance order (a Vec: deterministic, and there are few).
     let mut labels: Vec<&str> = Vec::new();
@@ -478,17 +490,35 @@ pub fn grouped_bars_png(path: &Path, chart_spec: &BarChart<'_>) -> Result<(), Fi
             what: format!("bar chart '{title}' has no bars"),
         });
     }
+    let cut = cut_above.filter(|&c| c.is_finite() && c > 0.0 && c < v_max);
+    let is_cut = |v: f64| cut.is_some_and(|c| v > c);
+    let any_cut = groups
+        .iter()
+        .any(|g| g.bars.iter().any(|b| is_cut(b.value)));
+    if let Some(c) = cut {
+        v_max = c;
+    }
     let value_text = |bar: &Bar<'_>| {
-        if bar.marked {
-            format!("{} †", format_value(bar.value))
-        } else {
-            format_value(bar.value)
+        let mut t = format_value(bar.value);
+        if is_cut(bar.value) {
+            t = format!("↑ {t}");
         }
+        if bar.marked {
+            t.push_str(" †");
+        }
+        t
     };
     let n_groups = groups.len() as f64;
     // Each group occupies [g, g + 1) on the x axis; bars fill the middle 80 %.
     let bar_width = 0.8 / widest as f64;
-    let x_label_area_px = if any_marked { 80 } else { 50 };
+    let notes: Vec<String> = [
+        any_marked.then(|| format!("† {marked_note}")),
+        any_cut.then(|| "↑ bar cut at the top of the axis; its value is written above it".into()),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    let x_label_area_px = 50 + 26 * notes.len() as u32;
 
     write_png_atomic(path, FIGURE_SIZE_PX, |root| {
         let de = |e| draw_error(path, e);
@@ -559,12 +589,22 @@ pub fn grouped_bars_png(path: &Path, chart_spec: &BarChart<'_>) -> Result<(), Fi
                 for (bi, bar) in g.bars.iter().enumerate() {
                     if bar.label == label {
                         let x0 = gi as f64 + 0.1 + bi as f64 * bar_width;
-                        let corners = [(x0, 0.0), (x0 + bar_width * 0.92, bar.value)];
+                        let x1 = x0 + bar_width * 0.92;
+                        let top = cut.map_or(bar.value, |c| bar.value.min(c));
+                        let corners = [(x0, 0.0), (x1, top)];
                         if bar.marked {
                             bars.push(Rectangle::new(corners, color.mix(0.25).filled()));
                             bars.push(Rectangle::new(corners, color.stroke_width(2)));
                         } else {
                             bars.push(Rectangle::new(corners, color.filled()));
+                        }
+                        if is_cut(bar.value) {
+                            // The break: a white band 4 px high, 8 px below the cut.
+                            let px = (y_hi - y_lo) / plot_h_px;
+                            bars.push(Rectangle::new(
+                                [(x0 - 0.01, top - 12.0 * px), (x1 + 0.01, top - 8.0 * px)],
+                                WHITE.filled(),
+                            ));
                         }
                     }
                 }
@@ -590,7 +630,7 @@ pub fn grouped_bars_png(path: &Path, chart_spec: &BarChart<'_>) -> Result<(), Fi
         // placed in pixels on the root area because they sit outside or at the edge of the plot.
         for (gi, g) in groups.iter().enumerate() {
             for (bi, bar) in g.bars.iter().enumerate() {
-                let v = bar.value;
+                let v = cut.map_or(bar.value, |c| bar.value.min(c));
                 let xc = gi as f64 + 0.1 + (bi as f64 + 0.46) * bar_width;
                 let (px, py) = chart.backend_coord(&(xc, v));
                 let style = match layout {
@@ -633,11 +673,11 @@ pub fn grouped_bars_png(path: &Path, chart_spec: &BarChart<'_>) -> Result<(), Fi
             ))
             .map_err(de)?;
         }
-        if any_marked {
-            let (px, py) = chart.backend_coord(&(0.0, y_lo));
+        let (px, py) = chart.backend_coord(&(0.0, y_lo));
+        for (i, note) in notes.iter().enumerate() {
             root.draw(&Text::new(
-                format!("† {marked_note}"),
-                (px, py + 44),
+                note.as_str(),
+                (px, py + 44 + 26 * i as i32),
                 text(18.0).pos(Pos::new(HPos::Left, VPos::Top)),
             ))
             .map_err(de)?;
@@ -709,6 +749,7 @@ mod tests {
             y_label,
             groups,
             marked_note: "did not finish",
+            cut_above: None,
         }
     }
 
@@ -735,14 +776,17 @@ mod tests {
             Series {
                 label: "reference",
                 points: &reference,
+                color: None,
             },
             Series {
                 label: "AC3MPC",
                 points: &actual,
+                color: None,
             },
             Series {
                 label: "single point",
                 points: &[(100.0, 9.0)],
+                color: None,
             },
         ];
         line_plot_png(
@@ -810,6 +854,7 @@ mod tests {
         let series = [Series {
             label: "a",
             points: &[(0.0, 0.0), (1.0, 1.0)],
+            color: None,
         }];
         let plot = LinePlot {
             title: "t",
@@ -843,6 +888,7 @@ mod tests {
         let nan = [Series {
             label: "speed",
             points: &[(0.0, 1.0), (1.0, f64::NAN)],
+            color: None,
         }];
         let err = line_plot_png(
             &path,
@@ -864,6 +910,7 @@ mod tests {
         let empty = [Series {
             label: "e",
             points: &[],
+            color: None,
         }];
         let err = line_plot_png(
             &path,
@@ -895,6 +942,7 @@ mod tests {
         let flat = [Series {
             label: "flat",
             points: &[(0.0, 5.0), (0.0, 5.0)],
+            color: None,
         }];
         let path = dir.path().join("flat.png");
         line_plot_png(
@@ -960,6 +1008,13 @@ mod tests {
             .collect();
         grouped_bars_png(&path, &chart("t", "y", &groups)).unwrap();
         assert_eq!(png_size(&std::fs::read(&path).unwrap()), FIGURE_SIZE_PX);
+        // Cut above 0.3: the taller bars are cut, the chart still draws.
+        let cut = BarChart {
+            cut_above: Some(0.3),
+            ..chart("t", "y", &groups)
+        };
+        grouped_bars_png(&path, &cut).unwrap();
+        assert_eq!(png_size(&std::fs::read(&path).unwrap()), FIGURE_SIZE_PX);
     }
 
     #[test]
@@ -976,15 +1031,18 @@ mod tests {
             Series {
                 label: "AC3MPC",
                 points: &actual,
+                color: None,
             },
             Series {
                 label: "reference",
                 points: &reference,
+                color: None,
             },
         ];
         let err = [Series {
             label: "AC3MPC",
             points: &error,
+            color: None,
         }];
         let plot = |title, series| LinePlot {
             title,
