@@ -965,7 +965,7 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
     if !data.curves.is_empty() {
         let series = series(&data.curves);
         let plot = LinePlot {
-            title: "Fig. 5a: training reward",
+            title: "Fig. 5a: training reward (r1, r2, r3: each on its own scale)",
             x_label: "training steps",
             y_label: "mean episode reward",
             series: &series,
