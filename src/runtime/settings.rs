@@ -235,6 +235,11 @@ pub struct ServicesSettings {
     pub startup_timeout_s: f64,
     /// CPU affinity, SCHED_FIFO priority and mlockall per service (all off by default).
     pub realtime_os: RealtimeOsSettings,
+    /// Whether the MPC service runs the RTI preparation of the next step (linearisation around
+    /// the shifted plan) right after it sends a command, while it waits for the next state.
+    /// `false` leaves the same work inside the next step's solve, on the critical path: the
+    /// trajectory is bit for bit the same, only the `mpc_solve` stage grows. Default true.
+    pub mpc_prepare_ahead: bool,
 }
 
 impl Default for ServicesSettings {
@@ -248,6 +253,7 @@ impl Default for ServicesSettings {
             wait: WaitSettings::default(),
             startup_timeout_s: 20.0,
             realtime_os: RealtimeOsSettings::default(),
+            mpc_prepare_ahead: true,
         }
     }
 }

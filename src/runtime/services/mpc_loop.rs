@@ -420,7 +420,9 @@ impl<'a> MpcLoop<'a> {
             .plus(agent_faults);
         (command.upstream_rejected, command.upstream_sequence_errors) = upstream.to_wire();
         ports.commands.send(&mut command)?;
-        active.controller.prepare();
+        if self.opts.settings.mpc_prepare_ahead {
+            active.controller.prepare();
+        }
         Ok(())
     }
 }
