@@ -205,14 +205,6 @@ pub fn run_in_process(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchRepo
         progress.set(report.steps);
     }
     progress.finish();
-    report.wall_s = started.elapsed().as_secs_f64();
-    report.load_average = load_start.zip(load_average_1m());
-    report.os_probe = probe.map(|p| p.finish(&report.intervals));
-    if let Some(period) = prepared.period {
-        report.co_correction = Some(CoCorrection {
-            expected_interval_ns: period.as_nanos() as u64,
-            synthetic_samples: synthetic,
-        });
-    }
+    report.close(started, load_start, probe, prepared.period, synthetic);
     Ok(report)
 }

@@ -186,6 +186,27 @@ fn percentile_ns(h: &Histogram<u64>, p: f64) -> u64 {
 }
 
 impl BenchReport {
+    /// Ends a run: its wall time, the load average over it (start and end), the OS probe's
+    /// findings and, in realtime, the coordinated-omission correction applied.
+    pub(super) fn close(
+        &mut self,
+        started: std::time::Instant,
+        load_start: Option<f64>,
+        probe: Option<ProbeRun>,
+        period: Option<Duration>,
+        synthetic_samples: u64,
+    ) {
+        self.wall_s = started.elapsed().as_secs_f64();
+        self.load_average = load_start.zip(load_average_1m());
+        self.os_probe = probe.map(|p| p.finish(&self.intervals));
+        if let Some(period) = period {
+            self.co_correction = Some(CoCorrection {
+                expected_interval_ns: period.as_nanos() as u64,
+                synthetic_samples,
+            });
+        }
+    }
+
     /// `e2e` at percentile `p` (100 = max), µs; None without samples.
     pub fn e2e_us(&self, p: f64) -> Option<f64> {
         let h = self.histograms.stage(Stage::EndToEnd);

@@ -124,15 +124,7 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
             return Err(e);
         }
     }
-    report.wall_s = started.elapsed().as_secs_f64();
-    report.load_average = load_start.zip(load_average_1m());
-    report.os_probe = probe.map(|p| p.finish(&report.intervals));
-    if let Some(period) = prepared.period {
-        report.co_correction = Some(CoCorrection {
-            expected_interval_ns: period.as_nanos() as u64,
-            synthetic_samples: synthetic,
-        });
-    }
+    report.close(started, load_start, probe, prepared.period, synthetic);
     Ok(report)
 }
 
