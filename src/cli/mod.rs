@@ -76,6 +76,19 @@ pub enum CliError {
     /// Bad input that is not a file's field: an unknown name, inconsistent arguments (exit 2).
     #[error("{0}")]
     Usage(String),
+    /// A service-layer error (the launcher, the harness, training through the services), with
+    /// its cause chain and its own exit code.
+    #[error(transparent)]
+    Runtime(#[from] crate::runtime::RuntimeError),
+    /// A file or directory could not be read, written or created (exit 1).
+    #[error("{}: cannot {action}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        /// What was attempted: "read", "write", "create".
+        action: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
     /// The run itself failed (exit 1).
     #[error("{0}")]
     Failed(String),
@@ -84,24 +97,23 @@ pub enum CliError {
     Unimplemented(&'static str),
 }
 
-impl From<crate::runtime::RuntimeError> for CliError {
-    /// A service-layer error keeps its exit code: bad configs and usage are exit 2.
-    fn from(e: crate::runtime::RuntimeError) -> Self {
-        use crate::runtime::RuntimeError;
-        match e {
-            RuntimeError::Config(c) => CliError::Config(c),
-            RuntimeError::Usage(m) => CliError::Usage(m),
-            other => CliError::Failed(other.to_string()),
-        }
-    }
-}
-
 impl CliError {
-    /// The process exit code for this error.
+    /// The process exit code for this error: 2 for bad input (a config, an argument, a
+    /// service-layer usage error), 1 otherwise.
     pub fn exit_code(&self) -> u8 {
         match self {
             CliError::Config(_) | CliError::Usage(_) => 2,
-            CliError::Failed(_) | CliError::Unimplemented(_) => 1,
+            CliError::Runtime(e) => e.exit_code(),
+            CliError::Io { .. } | CliError::Failed(_) | CliError::Unimplemented(_) => 1,
+        }
+    }
+
+    /// An I/O error on `path` while attempting `action`.
+    pub fn io(path: impl Into<PathBuf>, action: &'static str, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            action,
+            source,
         }
     }
 }
@@ -143,6 +155,6 @@ pub fn write_atomic(path: &Path, text: &[u8]) -> Result<(), CliError> {
         .and_then(|_| std::fs::rename(&tmp, path))
         .map_err(|e| {
             let _ = std::fs::remove_file(&tmp);
-            CliError::Failed(format!("{}: cannot write: {e}", path.display()))
+            CliError::io(path, "write", e)
         })
 }
