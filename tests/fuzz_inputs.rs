@@ -19,6 +19,7 @@ use ac3mpc::ipc::messages::{
     AgentAction, Command as CommandMsg, ControllerKind, EpisodeCommand, EpisodeControl, Message,
     MessageError, MpcPlan, PlantState, RunStatus, RunSummary, scenario_name_bytes,
 };
+use ac3mpc::ipc::sequence::{MAX_EPISODE_AHEAD, MAX_SEQ_AHEAD, RESYNC_RUN};
 use ac3mpc::ipc::{InstanceName, NameError, SeqEvent, SeqTracker};
 use ac3mpc::mpc::{Mpc, MpcSettings, OcpKind};
 use ac3mpc::plant::VehicleParams;
@@ -1159,16 +1160,36 @@ proptest! {
         let mut t = SeqTracker::new();
         let mut last: Option<(u64, u64)> = None;
         let (mut gaps, mut missing, mut dups, mut reordered) = (0u128, 0u128, 0u128, 0u128);
+        let mut jumps = 0u128;
+        let mut prev_jump: Option<(u64, u64, u32)> = None;
         for &(episode, seq) in &events {
             let event = t.observe(episode, seq);
             let expected = match last {
                 None => SeqEvent::First,
+                Some((le, _)) if episode > le + MAX_EPISODE_AHEAD => SeqEvent::Jump,
                 Some((le, _)) if episode > le => SeqEvent::NewEpisode,
                 Some((le, _)) if episode < le => SeqEvent::Reordered { behind: 0 },
+                Some((_, ls)) if seq > ls.saturating_add(MAX_SEQ_AHEAD) => SeqEvent::Jump,
                 Some((_, ls)) if seq == ls.wrapping_add(1) => SeqEvent::InOrder,
                 Some((_, ls)) if seq > ls => SeqEvent::Gap { missing: seq - ls - 1 },
                 Some((_, ls)) if seq == ls => SeqEvent::Duplicate,
                 Some((_, ls)) => SeqEvent::Reordered { behind: ls - seq },
+            };
+            // RESYNC_RUN in-order jumps in a row are followed (episodes 0..4 never jump).
+            let expected = match (expected, prev_jump) {
+                (SeqEvent::Jump, Some((e, s, n)))
+                    if e == episode && seq == s.wrapping_add(1) && n + 1 >= RESYNC_RUN =>
+                {
+                    SeqEvent::Resync
+                }
+                (e, _) => e,
+            };
+            prev_jump = match (expected, prev_jump) {
+                (SeqEvent::Jump, Some((e, s, n))) if e == episode && seq == s.wrapping_add(1) => {
+                    Some((episode, seq, n + 1))
+                }
+                (SeqEvent::Jump, _) => Some((episode, seq, 1)),
+                _ => None,
             };
             prop_assert_eq!(event, expected);
             match event {
@@ -1178,6 +1199,7 @@ proptest! {
                 }
                 SeqEvent::Duplicate => dups += 1,
                 SeqEvent::Reordered { .. } => reordered += 1,
+                SeqEvent::Jump => jumps += 1,
                 _ => {}
             }
             if event.is_fresh() {
@@ -1190,6 +1212,7 @@ proptest! {
         prop_assert_eq!(t.missing, sat(missing));
         prop_assert_eq!(t.duplicates, sat(dups));
         prop_assert_eq!(t.reordered, sat(reordered));
-        prop_assert_eq!(t.errors(), sat(gaps + dups + reordered));
+        prop_assert_eq!(t.jumps, sat(jumps));
+        prop_assert_eq!(t.errors(), sat(gaps + dups + reordered + jumps));
     }
 }

@@ -821,6 +821,115 @@ fn subscriber_detects_gaps_drops_stale_and_rejects_invalid() {
     fixture.finish();
 }
 
+/// A state of episode `episode_id`, step `seq`.
+fn state_of(episode_id: u64, seq: u64) -> PlantState {
+    PlantState {
+        episode_id,
+        ..valid_state(seq)
+    }
+}
+
+fn control(seq: u64, episode_id: u64, command: EpisodeCommand) -> EpisodeControl {
+    EpisodeControl::new(seq, episode_id, command, ControllerKind::Mpc, 1, "T3_V").unwrap()
+}
+
+#[test]
+fn one_forged_future_message_cannot_wedge_a_stream() {
+    // Regression: one state with episode 2^64 − 2 became the tracker's reference and every
+    // genuine state after it was dropped as stale, uncounted as an error.
+    let fixture = Fixture::new("wedge");
+    {
+        let node = fixture.node("ac3-test");
+        let publisher = node.publisher::<PlantState>(WaitMode::Events).unwrap();
+        let subscriber = node
+            .subscriber::<PlantState>(WaitSettings::default())
+            .unwrap();
+        let send = |episode: u64, seq: u64| {
+            publisher.send(&mut state_of(episode, seq)).unwrap();
+            subscriber
+                .try_receive()
+                .unwrap()
+                .map(|s| (s.episode_id, s.seq))
+        };
+        assert_eq!(send(1, 0), Some((1, 0)));
+        assert_eq!(send(u64::MAX - 1, 0), None);
+        assert_eq!(send(1, 100_001), None);
+        assert_eq!(send(1, 1), Some((1, 1)));
+        assert_eq!(send(2, 0), Some((2, 0)));
+        assert_eq!(subscriber.stats().sequence.jumps, 2);
+        assert_eq!(InputFaults::of(&subscriber).sequence_errors, 2);
+    }
+    fixture.finish();
+}
+
+#[test]
+fn an_accepted_reset_restarts_every_data_stream_also_for_a_restarted_client() {
+    let fixture = Fixture::new("reset");
+    {
+        let service = fixture.node("ac3-test-service");
+        let control_sub = service
+            .subscriber::<EpisodeControl>(WaitSettings::default())
+            .unwrap();
+        let states = service
+            .subscriber::<PlantState>(WaitSettings::default())
+            .unwrap();
+        let plant = fixture.node("ac3-test-plant");
+        let state_pub = plant.publisher::<PlantState>(WaitMode::Events).unwrap();
+        let send_state = |episode: u64, seq: u64| {
+            state_pub.send(&mut state_of(episode, seq)).unwrap();
+            states.try_receive().unwrap().map(|s| (s.episode_id, s.seq))
+        };
+        let receive_control = || {
+            control_sub
+                .try_receive()
+                .unwrap()
+                .map(|c| (c.episode_id, c.episode_command().unwrap()))
+        };
+        {
+            // The first client ran up to episode 5.
+            let client = fixture.node("ac3-test-client-1");
+            let control_pub = client
+                .publisher::<EpisodeControl>(WaitMode::Events)
+                .unwrap();
+            control_pub
+                .send(&mut control(40, 5, EpisodeCommand::Reset))
+                .unwrap();
+            assert_eq!(receive_control(), Some((5, EpisodeCommand::Reset)));
+            assert_eq!(send_state(5, 0), Some((5, 0)));
+            assert_eq!(send_state(5, 1), Some((5, 1)));
+        }
+        // A restarted client numbers its control messages and episodes from 1 again.
+        let client = fixture.node("ac3-test-client-2");
+        let control_pub = client
+            .publisher::<EpisodeControl>(WaitMode::Events)
+            .unwrap();
+        control_pub
+            .send(&mut control(1, 0, EpisodeCommand::Stop))
+            .unwrap();
+        assert_eq!(receive_control(), Some((0, EpisodeCommand::Stop)));
+        control_pub
+            .send(&mut control(2, 1, EpisodeCommand::Reset))
+            .unwrap();
+        assert_eq!(receive_control(), Some((1, EpisodeCommand::Reset)));
+        // The state subscriber follows the Reset it never saw itself: episode 1 starts over,
+        // a late state of episode 5 is a leftover (dropped, not an error), and the jump bound
+        // counts from the Reset's episode.
+        assert_eq!(send_state(5, 8), None);
+        assert_eq!(send_state(u64::MAX - 1, 0), None);
+        assert_eq!(send_state(1, 0), Some((1, 0)));
+        assert_eq!(send_state(1, 1), Some((1, 1)));
+        let faults = InputFaults::of(&states);
+        assert_eq!(faults.sequence_errors, 1, "{:?}", states.stats());
+        assert_eq!(
+            InputFaults::of(&control_sub),
+            InputFaults::default(),
+            "{:?}",
+            control_sub.stats()
+        );
+    }
+    fixture.finish();
+}
+
 #[test]
 fn latest_value_channel_keeps_only_the_newest_sample() {
     let fixture = Fixture::new("latest");

@@ -22,9 +22,12 @@
 //! that connects late still reads the result. iceoryx2 delivers history from the publisher's
 //! side, when it next sends or calls [`Publisher::update_connections`].
 
+use std::cell::Cell;
 use std::hint;
+use std::rc::Rc;
 use std::time::{Duration, Instant};
 
+use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as RawPublisher;
@@ -40,7 +43,7 @@ use super::clock::monotonic_ns;
 use super::error::{IpcError, TransferFailure};
 use super::messages::{Message, MessageError};
 use super::names::{InstanceName, Topic, TopicNames};
-use super::sequence::{SeqEvent, SeqTracker};
+use super::sequence::SeqTracker;
 use super::wait::{WaitMode, WaitSettings};
 
 /// Attribute of a topic's event service saying whether its publishers notify.
@@ -97,6 +100,30 @@ impl ChannelSettings {
             },
         }
     }
+}
+
+/// The last episode Reset a process's subscribers accepted, shared by every subscriber of
+/// one [`super::IpcNode`]: the episode-control subscriber that accepts a Reset bumps the
+/// generation, and each data subscriber, at its next message, pins its sequence tracker to
+/// the Reset's episode ([`SeqTracker::pin_episode`]). The loops need not reset their
+/// subscribers one by one, and none can be forgotten.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EpisodeEpoch {
+    /// Resets accepted so far.
+    pub generation: u64,
+    /// The episode of the last one.
+    pub episode_id: u64,
+}
+
+/// The [`EpisodeEpoch`] of one node (its ports are single-threaded).
+pub(super) type SharedEpoch = Rc<Cell<EpisodeEpoch>>;
+
+/// Whether a topic's sequence restarts at every episode Reset: the data topics.
+const fn follows_resets(topic: Topic) -> bool {
+    matches!(
+        topic,
+        Topic::PlantState | Topic::AgentAction | Topic::MpcPlan | Topic::Command
+    )
 }
 
 type DataFactory<M> = publish_subscribe::PortFactory<IpcService, M, ()>;
@@ -356,7 +383,12 @@ impl Waiter {
 pub struct Subscriber<M: Message> {
     port: RawSubscriber<IpcService, M, ()>,
     waiter: Waiter,
-    stats: std::cell::Cell<ReceiveStats>,
+    stats: Cell<ReceiveStats>,
+    /// The node's episode Resets, and the generation this subscriber last followed.
+    epoch: SharedEpoch,
+    seen_generation: Cell<u64>,
+    /// The publisher of the stream being tracked: another one starts a new sequence.
+    publisher: Cell<Option<UniquePublisherId>>,
     names: TopicNames,
     _data: DataFactory<M>,
     _event: EventFactory,
@@ -367,6 +399,7 @@ impl<M: Message> Subscriber<M> {
         node: &Node<IpcService>,
         instance: &InstanceName,
         wait: WaitSettings,
+        epoch: SharedEpoch,
     ) -> Result<Self, IpcError> {
         let (names, data, event) = open_topic::<M>(node, instance, wait.mode)?;
         let settings = ChannelSettings::for_topic(M::TOPIC);
@@ -400,7 +433,10 @@ impl<M: Message> Subscriber<M> {
                 listener,
                 topic: M::TOPIC,
             },
-            stats: std::cell::Cell::new(ReceiveStats::default()),
+            stats: Cell::new(ReceiveStats::default()),
+            seen_generation: Cell::new(epoch.get().generation),
+            epoch,
+            publisher: Cell::new(None),
             names,
             _data: data,
             _event: event,
@@ -419,9 +455,10 @@ impl<M: Message> Subscriber<M> {
                 return Ok(None);
             };
             let mut msg: M = *sample;
+            let from = sample.header().publisher_id();
             drop(sample);
             msg.hop_mut().receive_ns = monotonic_ns();
-            if let Some(msg) = self.accept(msg) {
+            if let Some(msg) = self.accept(msg, from) {
                 return Ok(Some(msg));
             }
         }
@@ -488,8 +525,15 @@ impl<M: Message> Subscriber<M> {
         &self.names
     }
 
-    fn accept(&self, msg: M) -> Option<M> {
+    fn accept(&self, msg: M, from: UniquePublisherId) -> Option<M> {
         let mut stats = self.stats.get();
+        if follows_resets(M::TOPIC) {
+            let epoch = self.epoch.get();
+            if epoch.generation != self.seen_generation.get() {
+                self.seen_generation.set(epoch.generation);
+                stats.sequence.pin_episode(epoch.episode_id);
+            }
+        }
         let accepted = match msg.validate() {
             Err(e) => {
                 stats.rejected += 1;
@@ -497,11 +541,25 @@ impl<M: Message> Subscriber<M> {
                 false
             }
             Ok(()) => {
+                // Another publisher (a restarted process, a new client) numbers on its own.
+                if self.publisher.get() != Some(from) {
+                    if self.publisher.get().is_some() {
+                        stats.sequence.reset();
+                    }
+                    self.publisher.set(Some(from));
+                }
                 let event = stats.sequence.observe(msg.episode_id(), msg.seq());
                 if event.is_fresh() {
                     stats.accepted += 1;
+                    if msg.starts_episode() {
+                        let epoch = self.epoch.get();
+                        self.epoch.set(EpisodeEpoch {
+                            generation: epoch.generation.wrapping_add(1),
+                            episode_id: msg.episode_id(),
+                        });
+                    }
                 }
-                !matches!(event, SeqEvent::Duplicate | SeqEvent::Reordered { .. })
+                event.is_fresh()
             }
         };
         self.stats.set(stats);

@@ -473,6 +473,11 @@ pub trait Message: Copy + fmt::Debug + Default + ZeroCopySend + Send + Sync + 's
     fn hop_mut(&mut self) -> &mut Hop;
     /// Rejects non-finite, out-of-range and unknown values, naming the first bad field.
     fn validate(&self) -> Result<(), MessageError>;
+    /// Whether this message starts an episode (an episode-control Reset): when a subscriber
+    /// accepts one, every data subscriber of the same node starts its sequence afresh.
+    fn starts_episode(&self) -> bool {
+        false
+    }
 }
 
 /// Plant → agent, MPC: the measured state at step `seq` and the reference ahead.
@@ -901,6 +906,9 @@ impl EpisodeControl {
 
 impl Message for EpisodeControl {
     message_header!(Topic::Episode);
+    fn starts_episode(&self) -> bool {
+        self.episode_command() == Ok(EpisodeCommand::Reset)
+    }
     fn validate(&self) -> Result<(), MessageError> {
         let c = Checker {
             message: "EpisodeControl",

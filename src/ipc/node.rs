@@ -107,6 +107,8 @@ pub struct IpcNode {
     node: Node<IpcService>,
     instance: InstanceName,
     startup_cleanup: CleanupReport,
+    /// The episode Resets this node's subscribers accepted (see `channel::EpisodeEpoch`).
+    epoch: super::channel::SharedEpoch,
 }
 
 impl IpcNode {
@@ -138,6 +140,7 @@ impl IpcNode {
                 cleaned: state.cleanups,
                 failed: state.failed_cleanups,
             },
+            epoch: Default::default(),
         })
     }
 
@@ -169,7 +172,7 @@ impl IpcNode {
 
     /// A subscriber of `M` that waits as `wait` says.
     pub fn subscriber<M: Message>(&self, wait: WaitSettings) -> Result<Subscriber<M>, IpcError> {
-        Subscriber::create(&self.node, &self.instance, wait)
+        Subscriber::create(&self.node, &self.instance, wait, self.epoch.clone())
     }
 
     /// The underlying iceoryx2 node, for patterns this module does not wrap.
