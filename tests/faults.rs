@@ -16,8 +16,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use ac3mpc::ipc::{
-    AgentAction, Command as CommandMsg, Hop, InstanceName, IpcNode, IpcSettings, MpcPlan,
-    PlantState, Publisher, Subscriber, WaitMode, WaitSettings,
+    AgentAction, ChannelSettings, Command as CommandMsg, ControllerKind, EpisodeCommand,
+    EpisodeControl, Hop, InstanceName, IpcNode, IpcSettings, MpcPlan, PlantState, Publisher,
+    Subscriber, WaitMode, WaitSettings,
 };
 
 const AC3: &str = env!("CARGO_BIN_EXE_ac3");
@@ -478,13 +479,25 @@ struct Injector {
     commands: Publisher<CommandMsg>,
 }
 
+/// A publisher next to the owner's: the topic is created (before the services start) with a
+/// second publisher slot, as an intruder on the host could.
+fn intruder<M: ac3mpc::ipc::Message>(node: &IpcNode) -> Publisher<M> {
+    let settings = ChannelSettings {
+        max_publishers: 2,
+        ..ChannelSettings::for_topic(M::TOPIC)
+    };
+    node.publisher_with_settings(WaitMode::Events, settings)
+        .unwrap()
+}
+
 impl Injector {
+    /// Must be created before the run's services (see [`intruder`]).
     fn new(node: &IpcNode) -> Self {
         Self {
-            states: node.publisher(WaitMode::Events).unwrap(),
-            actions: node.publisher(WaitMode::Events).unwrap(),
-            plans: node.publisher(WaitMode::Events).unwrap(),
-            commands: node.publisher(WaitMode::Events).unwrap(),
+            states: intruder(node),
+            actions: intruder(node),
+            plans: intruder(node),
+            commands: intruder(node),
         }
     }
 
@@ -532,8 +545,9 @@ impl Injector {
         6
     }
 
-    /// One valid but stale sample (5 steps old) on each topic: dropped and counted as a
-    /// sequence error by the same subscribers. Returns the number of sequence errors.
+    /// One valid but stale sample (5 steps old) on each topic: dropped as coming from
+    /// another publisher than the topic's and counted as rejected by the same subscribers.
+    /// Returns the number of rejections.
     fn stale(&self, at: &PlantState) -> u64 {
         let (episode_id, seq, sim_time_s) = (at.episode_id, at.seq - 5, at.sim_time_s);
         let mut state = *at;
@@ -598,8 +612,8 @@ fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
     watcher.until_exit(&mut run);
     let (v, out) = summary_json(&mut run);
     assert_eq!(v["status"], "completed", "{out}");
-    assert_eq!(v["rejected_messages"], invalid, "{out}");
-    assert_eq!(v["sequence_errors"], stale, "{out}");
+    assert_eq!(v["rejected_messages"], invalid + stale, "{out}");
+    assert_eq!(v["sequence_errors"], 0, "{out}");
     // Nothing reached the solver or the actuator: the trajectory is the clean run's.
     assert_eq!(v["trajectory_hash"], reference["trajectory_hash"], "{out}");
     assert_eq!(v["steps"], reference["steps"], "{out}");
@@ -607,6 +621,112 @@ fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
     assert_eq!(v["fallbacks"]["mpc"], 0, "{out}");
     drop(watcher);
     drop(injector);
+    drop(node);
+    f.assert_clean();
+}
+
+/// The attacks of a process of the same user on a running loop: a plant state of a far
+/// future episode, a forged Stop and Reset of the running episode, an action with a_rl = 90
+/// (valid on the wire, far beyond the controller's bound), and a full-throttle command
+/// answering every state. Each comes from a publisher that is not the topic's, so each is
+/// dropped and counted, and the run is bit for bit the clean one.
+#[test]
+fn forged_messages_of_another_process_are_dropped_counted_and_change_nothing() {
+    let f = Fixture::new("forge", 300.0, 10_000);
+    let mut clean = f.spawn_run(&[]);
+    let (reference, out) = summary_json(&mut clean);
+    assert_eq!(reference["status"], "completed", "{out}");
+
+    let node = f.node();
+    let injector = Injector::new(&node);
+    let control: Publisher<EpisodeControl> = intruder(&node);
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&[]);
+    let at = watcher.until_seq(&mut run, 20);
+    let mut future = at;
+    future.episode_id = u64::MAX - 1;
+    future.hop = Hop::default();
+    injector.states.send_validated(&mut future).unwrap();
+    for (seq, episode_id, command) in [
+        (1_000, at.episode_id, EpisodeCommand::Stop),
+        (1_001, at.episode_id + 1, EpisodeCommand::Reset),
+    ] {
+        let mut m = EpisodeControl::new(
+            seq,
+            episode_id,
+            command,
+            ControllerKind::Ac3Mpc,
+            0,
+            SCENARIO,
+        )
+        .unwrap();
+        control.send_validated(&mut m).unwrap();
+    }
+    let at = watcher.until_seq(&mut run, at.seq + 15);
+    let mut action = AgentAction {
+        seq: at.seq + 1,
+        episode_id: at.episode_id,
+        sim_time_s: at.sim_time_s,
+        a_rl_mps2: 90.0,
+        flags: AgentAction::FLAG_VALID,
+        ..Default::default()
+    };
+    injector.actions.send_validated(&mut action).unwrap();
+    let mut next = at.seq + 15;
+    let mut forged_commands = 0;
+    for _ in 0..20 {
+        let s = watcher.until_seq(&mut run, next);
+        let mut command = CommandMsg {
+            seq: s.seq,
+            episode_id: s.episode_id,
+            sim_time_s: s.sim_time_s,
+            throttle_brake: 1.0,
+            ..Default::default()
+        };
+        injector.commands.send_validated(&mut command).unwrap();
+        forged_commands += 1;
+        next = s.seq + 1;
+    }
+    watcher.until_exit(&mut run);
+    let (v, out) = summary_json(&mut run);
+    assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["trajectory_hash"], reference["trajectory_hash"], "{out}");
+    assert_eq!(v["steps"], reference["steps"], "{out}");
+    assert_eq!(v["fallbacks"]["safe_stop"], 0, "{out}");
+    assert_eq!(v["sequence_errors"], 0, "{out}");
+    // The state (MPC, agent), Stop and Reset (each by the three services) and the action
+    // (MPC) once each; every forged command at least once by the plant or the agent (a
+    // latest-value slot may hold only the newest of two).
+    let rejected = v["rejected_messages"].as_u64().unwrap();
+    assert!(
+        rejected >= 2 + 6 + 1 + forged_commands / 2 && rejected <= 2 + 6 + 1 + 2 * forged_commands,
+        "{rejected} rejected: {out}"
+    );
+    drop(watcher);
+    drop(control);
+    drop(injector);
+    drop(node);
+    f.assert_clean();
+}
+
+/// Two clients on one instance would drive each other's episodes: the second `ac3 run` is
+/// refused before it starts anything, and the first one is not disturbed.
+#[test]
+fn a_second_client_on_a_busy_instance_is_refused_with_exit_2() {
+    let f = Fixture::new("busy", 300.0, 10_000);
+    let node = f.node();
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&[]);
+    watcher.until_seq(&mut run, 10);
+    let mut second = f.spawn_run(&[]);
+    let (status, out) = finish(&mut second);
+    assert_eq!(status.code(), Some(2), "{out}");
+    assert!(out.contains("is busy"), "{out}");
+    watcher.until_exit(&mut run);
+    let (v, out) = summary_json(&mut run);
+    assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["rejected_messages"], 0, "{out}");
+    drop(watcher);
     drop(node);
     f.assert_clean();
 }

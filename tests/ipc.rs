@@ -931,6 +931,61 @@ fn an_accepted_reset_restarts_every_data_stream_also_for_a_restarted_client() {
 }
 
 #[test]
+fn a_topic_has_one_publisher_and_its_subscribers_drop_any_other() {
+    let fixture = Fixture::new("ident");
+    {
+        let owner_node = fixture.node("ac3-test-owner");
+        let intruder_node = fixture.node("ac3-test-intruder");
+        // With the shipped sizing a second publisher cannot even join.
+        let owner = owner_node.publisher::<Command>(WaitMode::Events).unwrap();
+        assert!(matches!(
+            intruder_node.publisher::<Command>(WaitMode::Events),
+            Err(IpcError::PublisherTaken { .. })
+        ));
+        drop(owner);
+        // A topic created by someone else with a spare slot.
+        let settings = ChannelSettings {
+            max_publishers: 2,
+            ..ChannelSettings::for_topic(Topic::Command)
+        };
+        let intruder = intruder_node
+            .publisher_with_settings::<Command>(WaitMode::Events, settings)
+            .unwrap();
+        let owner = owner_node.publisher::<Command>(WaitMode::Events).unwrap();
+        let subscriber = owner_node
+            .subscriber::<Command>(WaitSettings::default())
+            .unwrap();
+        let command = |seq: u64| Command {
+            seq,
+            episode_id: 1,
+            ..Default::default()
+        };
+        owner.send(&mut command(0)).unwrap();
+        assert_eq!(subscriber.try_receive().unwrap().map(|c| c.seq), Some(0));
+        // Forged answers, in order or far ahead, are dropped while the owner is there.
+        intruder.send(&mut command(1)).unwrap();
+        intruder.send(&mut command(100_000)).unwrap();
+        owner.send(&mut command(1)).unwrap();
+        let mut got = Vec::new();
+        while let Some(c) = subscriber.try_receive().unwrap() {
+            got.push(c.seq);
+        }
+        assert_eq!(got, [1]);
+        let stats = subscriber.stats();
+        assert!(
+            stats.foreign >= 1 && stats.rejected == stats.foreign,
+            "{stats:?}"
+        );
+        assert_eq!(InputFaults::of(&subscriber).sequence_errors, 0);
+        // The owner leaves (a restarted process): its successor is accepted, counting afresh.
+        drop(owner);
+        intruder.send(&mut command(0)).unwrap();
+        assert_eq!(subscriber.try_receive().unwrap().map(|c| c.seq), Some(0));
+    }
+    fixture.finish();
+}
+
+#[test]
 fn latest_value_channel_keeps_only_the_newest_sample() {
     let fixture = Fixture::new("latest");
     {

@@ -30,10 +30,10 @@ use std::time::{Duration, Instant};
 use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher as RawPublisher;
+use iceoryx2::port::publisher::{Publisher as RawPublisher, PublisherCreateError};
 use iceoryx2::port::subscriber::Subscriber as RawSubscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
-use iceoryx2::prelude::{AttributeVerifier, Node, PortFactory};
+use iceoryx2::prelude::{AttributeVerifier, CallbackProgression, Node, PortFactory};
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
@@ -61,8 +61,10 @@ pub struct ChannelSettings {
     pub buffer_size: usize,
     /// Samples a late subscriber receives on connection.
     pub history_size: usize,
-    /// Publishers per topic: the owner, plus one for a restarted or replacement process
-    /// (a HIL bridge) while the old one is being cleaned up.
+    /// Publishers per topic: 1, the owner. A restarted or replacement process (a HIL
+    /// bridge) takes over once the old one's resources are cleaned (the services clean dead
+    /// nodes at start, the launcher before a restart). A topic created by someone else with
+    /// more slots still has one accepted publisher: subscribers drop the others' samples.
     pub max_publishers: usize,
     /// Subscribers per topic: the consumers, a recorder (bench harness) and a spare.
     pub max_subscribers: usize,
@@ -77,7 +79,7 @@ impl ChannelSettings {
             Topic::PlantState | Topic::AgentAction | Topic::MpcPlan | Topic::Command => Self {
                 buffer_size: 1,
                 history_size: 0,
-                max_publishers: 2,
+                max_publishers: 1,
                 max_subscribers: 4,
                 max_nodes: 8,
             },
@@ -86,7 +88,7 @@ impl ChannelSettings {
             Topic::Episode => Self {
                 buffer_size: 8,
                 history_size: EPISODE_HISTORY,
-                max_publishers: 2,
+                max_publishers: 1,
                 max_subscribers: 8,
                 max_nodes: 8,
             },
@@ -94,7 +96,7 @@ impl ChannelSettings {
             Topic::Summary => Self {
                 buffer_size: 4,
                 history_size: 1,
-                max_publishers: 2,
+                max_publishers: 1,
                 max_subscribers: 4,
                 max_nodes: 8,
             },
@@ -133,9 +135,9 @@ fn open_topic<M: Message>(
     node: &Node<IpcService>,
     instance: &InstanceName,
     mode: WaitMode,
+    settings: ChannelSettings,
 ) -> Result<(TopicNames, DataFactory<M>, EventFactory), IpcError> {
     let names = TopicNames::new(instance, M::TOPIC)?;
-    let settings = ChannelSettings::for_topic(M::TOPIC);
     let data = node
         .service_builder(&names.data)
         .publish_subscribe::<M>()
@@ -200,16 +202,22 @@ impl<M: Message> Publisher<M> {
         node: &Node<IpcService>,
         instance: &InstanceName,
         mode: WaitMode,
+        settings: ChannelSettings,
     ) -> Result<Self, IpcError> {
-        let (names, data, event) = open_topic::<M>(node, instance, mode)?;
+        let (names, data, event) = open_topic::<M>(node, instance, mode, settings)?;
         let port = data
             .publisher_builder()
             .max_loaned_samples(1)
             .create()
-            .map_err(|e| IpcError::Port {
-                service: names.data.to_string(),
-                port: "publisher",
-                reason: format!("{e:?}"),
+            .map_err(|e| match e {
+                PublisherCreateError::ExceedsMaxSupportedPublishers => IpcError::PublisherTaken {
+                    service: names.data.to_string(),
+                },
+                e => IpcError::Port {
+                    service: names.data.to_string(),
+                    port: "publisher",
+                    reason: format!("{e:?}"),
+                },
             })?;
         let notifier = if mode.notifies() {
             Some(
@@ -296,8 +304,12 @@ impl<M: Message> Publisher<M> {
 pub struct ReceiveStats {
     /// Valid, fresh messages handed out.
     pub accepted: u64,
-    /// Messages refused by `validate()`.
+    /// Messages refused: by `validate()`, or because they came from another publisher than
+    /// the accepted one (`foreign`).
     pub rejected: u64,
+    /// Valid messages from a publisher other than the topic's accepted one, dropped (also
+    /// counted in `rejected`).
+    pub foreign: u64,
     /// The last validation failure.
     pub last_rejection: Option<MessageError>,
     /// Sequence state: gaps, duplicates, reorderings (duplicates and reordered messages are
@@ -401,8 +413,8 @@ impl<M: Message> Subscriber<M> {
         wait: WaitSettings,
         epoch: SharedEpoch,
     ) -> Result<Self, IpcError> {
-        let (names, data, event) = open_topic::<M>(node, instance, wait.mode)?;
         let settings = ChannelSettings::for_topic(M::TOPIC);
+        let (names, data, event) = open_topic::<M>(node, instance, wait.mode, settings)?;
         let port = data
             .subscriber_builder()
             .buffer_size(settings.buffer_size)
@@ -513,6 +525,7 @@ impl<M: Message> Subscriber<M> {
         let mut stats = self.stats.get();
         stats.sequence.reset();
         self.stats.set(stats);
+        self.publisher.set(None);
     }
 
     /// The waiter (mode and listener) of this subscriber.
@@ -525,6 +538,43 @@ impl<M: Message> Subscriber<M> {
         &self.names
     }
 
+    /// Whether `from` is the topic's accepted publisher: the first one seen (after a Reset,
+    /// for the data topics), or its successor once it has left the topic (a restarted
+    /// process, a new client; its sequence starts afresh). While the accepted publisher is
+    /// registered, every other one is an intruder. The registry is read only when the
+    /// publisher differs (shared memory, no allocation).
+    fn from_accepted_publisher(&self, from: UniquePublisherId, stats: &mut ReceiveStats) -> bool {
+        match self.publisher.get() {
+            Some(accepted) if accepted == from => true,
+            Some(accepted) if self.publisher_registered(accepted) => false,
+            previous => {
+                if previous.is_some() {
+                    stats.sequence.reset();
+                }
+                self.publisher.set(Some(from));
+                true
+            }
+        }
+    }
+
+    fn publisher_registered(&self, id: UniquePublisherId) -> bool {
+        let mut found = false;
+        self._data.dynamic_config().list_publishers(|details| {
+            found = details.publisher_id == id;
+            if found {
+                CallbackProgression::Stop
+            } else {
+                CallbackProgression::Continue
+            }
+        });
+        found
+    }
+
+    /// The publisher whose samples this subscriber accepts, once one was seen.
+    pub fn accepted_publisher(&self) -> Option<UniquePublisherId> {
+        self.publisher.get()
+    }
+
     fn accept(&self, msg: M, from: UniquePublisherId) -> Option<M> {
         let mut stats = self.stats.get();
         if follows_resets(M::TOPIC) {
@@ -532,6 +582,8 @@ impl<M: Message> Subscriber<M> {
             if epoch.generation != self.seen_generation.get() {
                 self.seen_generation.set(epoch.generation);
                 stats.sequence.pin_episode(epoch.episode_id);
+                // Each episode takes the first publisher seen after its Reset.
+                self.publisher.set(None);
             }
         }
         let accepted = match msg.validate() {
@@ -540,14 +592,12 @@ impl<M: Message> Subscriber<M> {
                 stats.last_rejection = Some(e);
                 false
             }
+            Ok(()) if !self.from_accepted_publisher(from, &mut stats) => {
+                stats.rejected += 1;
+                stats.foreign += 1;
+                false
+            }
             Ok(()) => {
-                // Another publisher (a restarted process, a new client) numbers on its own.
-                if self.publisher.get() != Some(from) {
-                    if self.publisher.get().is_some() {
-                        stats.sequence.reset();
-                    }
-                    self.publisher.set(Some(from));
-                }
                 let event = stats.sequence.observe(msg.episode_id(), msg.seq());
                 if event.is_fresh() {
                     stats.accepted += 1;
@@ -564,6 +614,47 @@ impl<M: Message> Subscriber<M> {
         };
         self.stats.set(stats);
         accepted.then_some(msg)
+    }
+}
+
+/// A topic opened without ports, to see which processes are connected to it (the
+/// launcher's start-up handshake: an episode starts only once every service's subscribers
+/// exist, so that no first message can be missed).
+#[derive(Debug)]
+pub struct TopicMonitor<M: Message> {
+    data: DataFactory<M>,
+    _event: EventFactory,
+}
+
+impl<M: Message> TopicMonitor<M> {
+    pub(super) fn open(
+        node: &Node<IpcService>,
+        instance: &InstanceName,
+        mode: WaitMode,
+    ) -> Result<Self, IpcError> {
+        let (_, data, event) =
+            open_topic::<M>(node, instance, mode, ChannelSettings::for_topic(M::TOPIC))?;
+        Ok(Self {
+            data,
+            _event: event,
+        })
+    }
+
+    /// Whether the process `pid` has a subscriber on the topic.
+    pub fn has_subscriber_of(&self, pid: u32) -> bool {
+        let mut found = false;
+        self.data.dynamic_config().list_subscribers(|details| {
+            found = details
+                .node_id
+                .pid::<IpcService>()
+                .is_ok_and(|p| u32::try_from(p.value()) == Ok(pid));
+            if found {
+                CallbackProgression::Stop
+            } else {
+                CallbackProgression::Continue
+            }
+        });
+        found
     }
 }
 
@@ -585,6 +676,16 @@ impl InputFaults {
         Self {
             rejected: stats.rejected,
             sequence_errors: stats.sequence.errors(),
+        }
+    }
+
+    /// The counts of an episode-control subscriber: its rejections (invalid messages, and
+    /// control from another publisher than the launcher's: a forged Stop or Reset). Its gaps
+    /// are left out: a slow service may let start-up probes overflow its queue, harmlessly.
+    pub fn of_control<M: Message>(sub: &Subscriber<M>) -> Self {
+        Self {
+            rejected: sub.stats().rejected,
+            sequence_errors: 0,
         }
     }
 

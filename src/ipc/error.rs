@@ -32,6 +32,12 @@ pub enum IpcError {
     Node { name: String, reason: String },
     #[error("service {service}: cannot open or create: {reason}")]
     Service { service: String, reason: String },
+    /// The topic's only publisher slot is taken: another process (a running launcher, a
+    /// service of the same instance) publishes there.
+    #[error(
+        "service {service} already has its publisher: another process of this instance publishes there"
+    )]
+    PublisherTaken { service: String },
     #[error("service {service}: cannot create the {port}: {reason}")]
     Port {
         service: String,

@@ -42,7 +42,8 @@ pub mod wait;
 pub type IpcService = iceoryx2::service::ipc::Service;
 
 pub use channel::{
-    ChannelSettings, EPISODE_HISTORY, InputFaults, Publisher, ReceiveStats, Subscriber, Waiter,
+    ChannelSettings, EPISODE_HISTORY, EpisodeEpoch, InputFaults, Publisher, ReceiveStats,
+    Subscriber, TopicMonitor, Waiter,
 };
 pub use clock::{elapsed_ns, monotonic_ns};
 pub use error::{IpcError, TransferFailure};

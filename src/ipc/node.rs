@@ -11,7 +11,7 @@ use iceoryx2::prelude::{FileName, FilePath, NodeBuilder, NodeName, SignalHandlin
 use iceoryx2::prelude::{Node, SemanticString};
 
 use super::IpcService;
-use super::channel::{Publisher, Subscriber};
+use super::channel::{ChannelSettings, Publisher, Subscriber, TopicMonitor};
 use super::error::IpcError;
 use super::messages::Message;
 use super::names::InstanceName;
@@ -167,12 +167,34 @@ impl IpcNode {
     /// A publisher of `M` on `ac3/<instance>/<M::TOPIC>`. `mode` must match the topic's
     /// subscribers (`spin` publishers do not notify).
     pub fn publisher<M: Message>(&self, mode: WaitMode) -> Result<Publisher<M>, IpcError> {
-        Publisher::create(&self.node, &self.instance, mode)
+        Publisher::create(
+            &self.node,
+            &self.instance,
+            mode,
+            ChannelSettings::for_topic(M::TOPIC),
+        )
+    }
+
+    /// A publisher of `M` on a topic sized by `settings` (which creates the topic if it does
+    /// not exist yet, else must not ask for more than it has). With more than one publisher
+    /// slot a second publisher can join a topic; the subscribers accept only one of them per
+    /// episode (see [`super::Subscriber`]). Tests model an intruder on the host this way.
+    pub fn publisher_with_settings<M: Message>(
+        &self,
+        mode: WaitMode,
+        settings: ChannelSettings,
+    ) -> Result<Publisher<M>, IpcError> {
+        Publisher::create(&self.node, &self.instance, mode, settings)
     }
 
     /// A subscriber of `M` that waits as `wait` says.
     pub fn subscriber<M: Message>(&self, wait: WaitSettings) -> Result<Subscriber<M>, IpcError> {
         Subscriber::create(&self.node, &self.instance, wait, self.epoch.clone())
+    }
+
+    /// A port-less view of `M`'s topic (who is subscribed); creates the topic if needed.
+    pub fn monitor<M: Message>(&self, mode: WaitMode) -> Result<TopicMonitor<M>, IpcError> {
+        TopicMonitor::open(&self.node, &self.instance, mode)
     }
 
     /// The underlying iceoryx2 node, for patterns this module does not wrap.

@@ -228,6 +228,7 @@ impl AgentPorts {
         InputFaults::of(&self.states)
             .plus(InputFaults::of(&self.plans))
             .plus(InputFaults::of(&self.commands))
+            .plus(InputFaults::of_control(&self.control))
     }
 }
 

@@ -19,7 +19,10 @@ use std::process::{Child, Command as Process, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::control::{self, Setup};
-use crate::ipc::{EpisodeCommand, EpisodeControl, Publisher, RunSummary, WaitSettings};
+use crate::ipc::{
+    AgentAction, Command, EpisodeCommand, EpisodeControl, MpcPlan, PlantState, Publisher,
+    RunSummary, Topic, TopicMonitor, WaitMode, WaitSettings,
+};
 
 use super::error::RuntimeError;
 use super::service::{ServiceOptions, controller_to_wire};
@@ -154,6 +157,8 @@ pub struct Session<'a> {
     node: crate::ipc::IpcNode,
     control: Publisher<EpisodeControl>,
     summaries: crate::ipc::Subscriber<RunSummary>,
+    /// The data topics, to see that every service has subscribed before an episode starts.
+    data_topics: DataTopics,
     children: Children,
     /// Control-message sequence number (the last one sent).
     seq: u64,
@@ -180,8 +185,19 @@ impl<'a> Session<'a> {
         }
         let node = opts.open_node(&format!("ac3-run-{}", std::process::id()))?;
         let wait = opts.wait;
-        let control = node.publisher::<EpisodeControl>(wait.mode)?;
+        // One launcher per instance: the episode topic has one publisher slot. A second
+        // `ac3 run` on a busy instance is refused (exit 2) before it starts anything.
+        let control = node
+            .publisher::<EpisodeControl>(wait.mode)
+            .map_err(|e| match e {
+                crate::ipc::IpcError::PublisherTaken { .. } => RuntimeError::Usage(format!(
+                    "instance {} is busy: another client drives its episodes ({e})",
+                    opts.instance
+                )),
+                e => e.into(),
+            })?;
         let summaries = node.subscriber::<RunSummary>(WaitSettings::new(wait.mode))?;
+        let data_topics = DataTopics::open(&node, wait.mode)?;
         let children = Children::spawn(spec)?;
         let mut session = Self {
             spec,
@@ -189,6 +205,7 @@ impl<'a> Session<'a> {
             node,
             control,
             summaries,
+            data_topics,
             children,
             seq: 0,
             episode_id: 0,
@@ -289,7 +306,10 @@ impl<'a> Session<'a> {
 
     /// Start-up handshake: a subscriber count is only known to the publisher on delivery, so
     /// a harmless Stop of episode 0 (no episode has that id) is sent until all three services
-    /// receive it.
+    /// receive it, and until every data subscriber of every service exists (a service
+    /// creates its data subscribers after its control subscriber: an episode started in
+    /// between would lose its first state, and the plant would wait for a command that
+    /// never comes).
     fn wait_for_services(&mut self) -> Result<(), RuntimeError> {
         let opts = &self.spec.options;
         let startup_deadline =
@@ -302,14 +322,26 @@ impl<'a> Session<'a> {
             self.check_services()?;
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
-            if delivered >= SERVICE_BINARIES.len() {
+            let missing = self.data_topics.missing(&self.children);
+            if delivered >= SERVICE_BINARIES.len() && missing.is_none() {
                 return Ok(());
             }
             if Instant::now() >= startup_deadline {
+                let detail = match missing {
+                    Some((service, topic)) if delivered >= SERVICE_BINARIES.len() => {
+                        format!(
+                            "{service} has not subscribed to ac3/{}/{topic}",
+                            opts.instance
+                        )
+                    }
+                    _ => format!(
+                        "only {delivered} of {} services subscribed to ac3/{}/episode",
+                        SERVICE_BINARIES.len(),
+                        opts.instance
+                    ),
+                };
                 return Err(RuntimeError::Failed(format!(
-                    "only {delivered} of {} services subscribed to ac3/{}/episode within {} s",
-                    SERVICE_BINARIES.len(),
-                    opts.instance,
+                    "{detail} within {} s",
                     opts.settings.startup_timeout_s
                 )));
             }
@@ -446,6 +478,50 @@ impl<'a> Session<'a> {
             .iceoryx2_node()
             .blocking_cleanup_dead_nodes(crate::ipc::node::DEFAULT_CLEANUP_TIMEOUT);
         self.node.cleanup_dead_nodes();
+    }
+}
+
+/// Port-less views of the data topics, and which service subscribes to which.
+struct DataTopics {
+    states: TopicMonitor<PlantState>,
+    actions: TopicMonitor<AgentAction>,
+    plans: TopicMonitor<MpcPlan>,
+    commands: TopicMonitor<Command>,
+}
+
+impl DataTopics {
+    fn open(node: &crate::ipc::IpcNode, mode: WaitMode) -> Result<Self, RuntimeError> {
+        Ok(Self {
+            states: node.monitor(mode)?,
+            actions: node.monitor(mode)?,
+            plans: node.monitor(mode)?,
+            commands: node.monitor(mode)?,
+        })
+    }
+
+    /// The first (service, topic) whose subscriber does not exist yet, in
+    /// [`SERVICE_BINARIES`] order: the plant reads commands; the MPC states and actions; the
+    /// agent states, plans and commands.
+    fn missing(&self, children: &Children) -> Option<(&'static str, Topic)> {
+        for (name, child) in &children.procs {
+            let pid = child.id();
+            let needs: &[(Topic, bool)] = match *name {
+                "ac3-plant" => &[(Topic::Command, self.commands.has_subscriber_of(pid))],
+                "ac3-mpc" => &[
+                    (Topic::PlantState, self.states.has_subscriber_of(pid)),
+                    (Topic::AgentAction, self.actions.has_subscriber_of(pid)),
+                ],
+                _ => &[
+                    (Topic::PlantState, self.states.has_subscriber_of(pid)),
+                    (Topic::MpcPlan, self.plans.has_subscriber_of(pid)),
+                    (Topic::Command, self.commands.has_subscriber_of(pid)),
+                ],
+            };
+            if let Some((topic, _)) = needs.iter().find(|(_, present)| !present) {
+                return Some((name, *topic));
+            }
+        }
+        None
     }
 }
 

@@ -443,7 +443,9 @@ impl<'a> MpcLoop<'a> {
 
 /// The MPC's own input faults (states and actions), over the process's lifetime.
 fn own_faults(ports: &MpcPorts) -> InputFaults {
-    InputFaults::of(&ports.states).plus(InputFaults::of(&ports.actions))
+    InputFaults::of(&ports.states)
+        .plus(InputFaults::of(&ports.actions))
+        .plus(InputFaults::of_control(&ports.control))
 }
 
 /// An action of this state: used if the agent marked it valid, a miss otherwise.

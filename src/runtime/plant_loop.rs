@@ -252,7 +252,8 @@ impl<'a> PlantRun<'a> {
 
     fn run(&mut self, ports: &PlantPorts, stop: &AtomicBool) -> Result<RunStatus, RuntimeError> {
         ports.commands.reset_sequence();
-        self.faults_baseline = InputFaults::of(&ports.commands);
+        self.faults_baseline =
+            InputFaults::of(&ports.commands).plus(InputFaults::of_control(&ports.control));
         match self.opts.mode {
             LoopMode::Lockstep => loop {
                 if let StepOutcome::Done(status) = self.step(ports, stop, None)? {
@@ -579,6 +580,7 @@ impl<'a> PlantRun<'a> {
 
     fn summary(&self, ports: &PlantPorts, seq: u64, status: RunStatus) -> RunSummary {
         let faults = InputFaults::of(&ports.commands)
+            .plus(InputFaults::of_control(&ports.control))
             .since(self.faults_baseline)
             .plus(self.upstream)
             .plus(self.upstream_carried);
