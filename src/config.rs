@@ -233,12 +233,49 @@ pub fn deserialize<T: DeserializeOwned>(
     }
 }
 
-/// Reads, parses and validates one file; the format follows the extension (`.json` or TOML).
-pub fn load_file<T: DeserializeOwned + Validate>(path: &Path) -> Result<T, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+/// Largest config, problem or profile file read, in bytes (16 MiB): far more than any valid
+/// one needs (a 100 km profile at 1 m spacing is ~2 MB), and refused before anything is
+/// parsed, so that a huge file cannot take memory and minutes first.
+pub const MAX_INPUT_BYTES: u64 = 16 << 20;
+
+/// Reads the text of `path`, refusing (before reading it all) a file larger than `limit`.
+pub fn read_bounded(path: &Path, limit: u64) -> Result<String, ConfigError> {
+    let io = |source| ConfigError::Io {
         file: path.to_path_buf(),
         source,
-    })?;
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    read_text_bounded(file, limit, path)
+}
+
+/// [`read_bounded`] for any reader (standard input); `name` names it in errors.
+pub fn read_text_bounded(
+    reader: impl std::io::Read,
+    limit: u64,
+    name: &Path,
+) -> Result<String, ConfigError> {
+    use std::io::Read;
+    let mut text = String::new();
+    reader
+        .take(limit.saturating_add(1))
+        .read_to_string(&mut text)
+        .map_err(|source| ConfigError::Io {
+            file: name.to_path_buf(),
+            source,
+        })?;
+    if text.len() as u64 > limit {
+        return Err(ConfigError::Invalid {
+            file: name.to_path_buf(),
+            field: "(file size)".into(),
+            message: format!("larger than {limit} bytes: refused before parsing"),
+        });
+    }
+    Ok(text)
+}
+
+/// Reads, parses and validates one file; the format follows the extension (`.json` or TOML).
+pub fn load_file<T: DeserializeOwned + Validate>(path: &Path) -> Result<T, ConfigError> {
+    let text = read_bounded(path, MAX_INPUT_BYTES)?;
     let format = if path.extension().is_some_and(|e| e == "json") {
         Format::Json
     } else {

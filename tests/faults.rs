@@ -849,3 +849,100 @@ fn stop_while_the_plant_waits_for_a_command_ends_the_episode_at_once() {
     drop(node);
     f.assert_clean();
 }
+
+/// `kill -9` of `ac3 run` takes its services with it (parent-death signal): no orphans keep
+/// the instance busy, and they still remove their shared memory on the way out.
+#[test]
+fn services_die_with_a_killed_launcher() {
+    let f = Fixture::new("orphan", 1500.0, 10_000);
+    let node = f.node();
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&[]);
+    watcher.until_seq(&mut run, 10);
+    let pids: Vec<i32> = ["ac3-plant", "ac3-mpc", "ac3-agent"]
+        .iter()
+        .map(|comm| child_pid(run.id(), comm).unwrap())
+        .collect();
+    kill9(run.id() as i32);
+    run.wait().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    // SAFETY: kill(pid, 0) only asks whether the process exists.
+    let alive = |pid: i32| unsafe { libc::kill(pid, 0) } == 0 && !is_zombie(pid);
+    while pids.iter().any(|&p| alive(p)) {
+        assert!(
+            Instant::now() < deadline,
+            "services outlived their launcher"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    drop(watcher);
+    // The killed launcher's own node is left behind: opening a node cleans it.
+    let cleaner = f.node();
+    drop(cleaner);
+    drop(node);
+    f.assert_clean();
+}
+
+fn is_zombie(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| {
+            s.rsplit_once(')')
+                .is_some_and(|(_, t)| t.trim_start().starts_with('Z'))
+        })
+        .unwrap_or(true)
+}
+
+/// Regression: a Reset for a controller the agent's checkpoint does not fit made `ac3-agent`
+/// exit 2 (and systemd then kept it down). It is refused, and the agent serves the next one.
+#[test]
+fn an_agent_refuses_a_reset_it_cannot_serve_and_stays_up() {
+    let f = Fixture::new("refuse", 20.0, 10_000);
+    let mut agent = Command::new(AGENT)
+        .arg("--config")
+        .arg(f.config())
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+        .arg("--checkpoint")
+        .arg(shipped_checkpoint())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let node = f.node();
+    let control = node.publisher::<EpisodeControl>(WaitMode::Events).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let reset = |seq: u64, kind: ControllerKind| {
+        EpisodeControl::new(seq, seq, EpisodeCommand::Reset, kind, 1, SCENARIO).unwrap()
+    };
+    // Until the agent has subscribed (the Reset is delivered to one subscriber).
+    while control.send(&mut reset(1, ControllerKind::Ac2Mpc)).unwrap() == 0 {
+        assert!(Instant::now() < deadline, "the agent did not subscribe");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(1000));
+    assert!(agent.try_wait().unwrap().is_none(), "the agent exited");
+    control.send(&mut reset(2, ControllerKind::Ac3Mpc)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(agent.try_wait().unwrap().is_none(), "the agent exited");
+    // SAFETY: SIGTERM to the process this test started.
+    unsafe {
+        assert_eq!(libc::kill(agent.id() as i32, libc::SIGTERM), 0);
+    }
+    let status = agent.wait().unwrap();
+    let mut err = String::new();
+    agent
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    assert!(status.success(), "{status:?}: {err}");
+    assert!(
+        err.contains("ac3-agent: episode 1 refused (T3_V ac2mpc): ")
+            && err.contains("observation layout mismatch"),
+        "{err}"
+    );
+    assert!(!err.contains("episode 2 refused"), "{err}");
+    drop(control);
+    drop(node);
+    f.assert_clean();
+}

@@ -1132,7 +1132,7 @@ fn ac3_solve_repeat_reports_percentiles() {
 #[test]
 fn ac3_solve_rejects_bad_input_with_exit_2_naming_the_field() {
     let ok = r#""x0": [0, 0, 0, 0, 1, 0], "lambda": 0, "v_ref": 3, "mode": "rti""#;
-    let cases: [(String, &str); 8] = [
+    let cases: [(String, &str); 10] = [
         (
             r#"{"x0": [0, 0, 0, 0, 1], "lambda": 0, "v_ref": 3, "mode": "rti"}"#.into(),
             "x0",
@@ -1162,6 +1162,15 @@ fn ac3_solve_rejects_bad_input_with_exit_2_naming_the_field() {
             "config.bounds.omega",
         ),
         (format!(r#"{{{ok}, "extra": 1}}"#), "extra"),
+        // Regression: finite but overflowing values exited 1 from inside the solve.
+        (
+            r#"{"x0": [0, 0, 0, 0, 1, 0], "lambda": 1e308, "v_ref": 3, "mode": "rti"}"#.into(),
+            "lambda",
+        ),
+        (
+            r#"{"x0": [1e308, 0, 0, 0, 1, 0], "lambda": 0, "v_ref": 3, "mode": "sqp"}"#.into(),
+            "x0[0]",
+        ),
     ];
     for (text, field) in &cases {
         let (code, out, err) = ac3_solve(&["--problem", "-", "--json"], Some(text));
@@ -1174,4 +1183,15 @@ fn ac3_solve_rejects_bad_input_with_exit_2_naming_the_field() {
     let (code, _, err) = ac3_solve(&["--problem", "/nonexistent/problem.json"], None);
     assert_eq!(code, 2);
     assert!(err.contains("/nonexistent/problem.json"), "{err}");
+    // A problem larger than the input bound is refused before it is parsed.
+    let dir = tempfile::tempdir().unwrap();
+    let big = dir.path().join("big.json");
+    std::fs::write(
+        &big,
+        format!(r#"{{{ok}, "pad": "{}"}}"#, " ".repeat(17 << 20)),
+    )
+    .unwrap();
+    let (code, _, err) = ac3_solve(&["--problem", big.to_str().unwrap()], None);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("big.json: (file size): larger than"), "{err}");
 }

@@ -688,3 +688,26 @@ fn real_time_and_rollout_paths_do_not_allocate() {
     // The counter does count.
     assert!(allocations_in(|| drop(std::hint::black_box(vec![1u8; 16]))) >= 1);
 }
+
+/// Regression: a run into a directory with a finished run replaced its `final.safetensors`
+/// (Ctrl-C wrote the partial checkpoint under the same name). Now it is refused before
+/// anything is trained or written.
+#[test]
+fn cli_train_never_overwrites_a_finished_run() {
+    let exe = env!("CARGO_BIN_EXE_ac3");
+    let dir = tempfile::tempdir().unwrap();
+    let finished = dir.path().join("final.safetensors");
+    std::fs::write(&finished, b"a finished run").unwrap();
+    let out = std::process::Command::new(exe)
+        .args(["train", "--env", "pendulum", "--steps", "10", "--out"])
+        .arg(dir.path())
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("would be overwritten"), "{stderr}");
+    assert!(stderr.contains("--resume"), "{stderr}");
+    assert_eq!(std::fs::read(&finished).unwrap(), b"a finished run");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+}

@@ -98,6 +98,34 @@ fn service_units_carry_the_required_keys() {
             "ac3@%i.target",
             "{label}"
         );
+        // Hardening (systemd-analyze security rates each unit 0.8 with these; see
+        // docs/deployment.md): a dedicated user, the iceoryx2 root under the runtime
+        // directory, a read-only system, and no exit status that disables restarts.
+        for (key, value) in [
+            ("User", "ac3mpc"),
+            ("RuntimeDirectory", "ac3mpc/iceoryx2"),
+            ("RuntimeDirectoryPreserve", "yes"),
+            ("Environment", "AC3_IOX_ROOT=/run/ac3mpc/iceoryx2"),
+            ("NoNewPrivileges", "yes"),
+            ("ProtectSystem", "strict"),
+            ("ProtectHome", "yes"),
+            ("PrivateTmp", "yes"),
+            ("PrivateNetwork", "yes"),
+            ("MemoryDenyWriteExecute", "yes"),
+            ("CapabilityBoundingSet", ""),
+            ("LimitRTPRIO", "90"),
+        ] {
+            let values = unit.get("Service").and_then(|s| s.get(key));
+            assert!(
+                values.is_some_and(|v| v.iter().any(|x| x == value)),
+                "{label}: {key}={value} missing ({values:?})"
+            );
+        }
+        assert!(
+            !unit["Service"].contains_key("RestartPreventExitStatus"),
+            "{label}: an exit status must not disable restarts"
+        );
+        assert_eq!(one(&unit, "Unit", "StartLimitBurst"), "5", "{label}");
         // The real-time settings are there, commented out.
         let text = std::fs::read_to_string(&path).unwrap();
         for key in [

@@ -5,7 +5,8 @@
 #   checkpoints  checkpoints/                     -> <prefix>/usr/local/share/ac3mpc/checkpoints
 #   docs         docs/deployment.md               -> <prefix>/usr/local/share/doc/ac3mpc
 #   units        configs/systemd/*.service/target -> <prefix>/etc/systemd/system
-# then `systemctl daemon-reload` (only with the default prefix /).
+# then (only with the default prefix /) creates the system user ac3mpc the units run as and
+# runs `systemctl daemon-reload`.
 #
 # Usage: configs/systemd/install.sh [--dry-run] [--bin-dir DIR] [--prefix DIR]
 #   --dry-run      print what would be done, change nothing
@@ -83,9 +84,14 @@ for u in "$here"/*.service "$here"/*.target; do
 done
 
 if [[ "$root" == "" ]]; then
+    # The units run as this system user (no login, no home); clients run as it too.
+    if ! getent passwd ac3mpc >/dev/null; then
+        run useradd --system --no-create-home --home-dir /nonexistent \
+            --shell /usr/sbin/nologin --user-group ac3mpc
+    fi
     run systemctl daemon-reload
 else
-    echo "below $prefix, not the live system: systemctl daemon-reload skipped"
+    echo "below $prefix, not the live system: user ac3mpc and systemctl daemon-reload skipped"
 fi
 if [[ $dry_run -eq 1 ]]; then
     echo "dry run: nothing was changed"

@@ -124,8 +124,9 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
     }
 }
 
-/// Writes `text` to `path` atomically (temporary file in the same directory, then rename), so
-/// an interrupted run never leaves a half-written output behind.
+/// Writes `text` to `path` atomically (temporary file in the same directory, synced, then
+/// rename and a synced directory), so an interrupted run never leaves a half-written output
+/// behind.
 pub fn write_atomic(path: &Path, text: &[u8]) -> Result<(), CliError> {
     let dir = path
         .parent()
@@ -139,10 +140,8 @@ pub fn write_atomic(path: &Path, text: &[u8]) -> Result<(), CliError> {
         name.to_string_lossy(),
         std::process::id()
     ));
-    std::fs::write(&tmp, text)
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            CliError::Failed(format!("{}: cannot write: {e}", path.display()))
-        })
+    crate::rl::checkpoint::replace_durably(&tmp, path, text).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        CliError::Failed(format!("{}: cannot write: {e}", path.display()))
+    })
 }

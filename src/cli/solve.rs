@@ -13,7 +13,6 @@
 //! is `cooperative` (default) or `vanilla`. The output echoes every parameter that defines the
 //! OCP, so another tool can rebuild it, and the solution.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use hdrhistogram::Histogram;
@@ -74,10 +73,26 @@ const V_REF_MAX_MPS: f64 = 100.0;
 
 impl ProblemFile {
     fn validate(&self, check: &Check<'_>, horizon: usize) -> Result<Vec<f64>, ConfigError> {
-        for (i, v) in self.x0.iter().enumerate() {
-            check.finite(&format!("x0[{i}]"), *v)?;
+        // The wire limits of the same quantities (docs/messages.md): finite values beyond
+        // them (λ = 1e308) would overflow inside the solve instead of being refused here.
+        use crate::ipc::messages::limits;
+        let x0_max = [
+            limits::POSITION_MAX_M,
+            limits::POSITION_MAX_M,
+            limits::YAW_MAX_RAD,
+            limits::STEER_MAX_RAD,
+            limits::SPEED_MAX_MPS,
+            limits::ACCEL_MAX_MPS2,
+        ];
+        for (i, (v, max)) in self.x0.iter().zip(x0_max).enumerate() {
+            check.range(&format!("x0[{i}]"), *v, -max, max)?;
         }
-        check.finite("lambda", self.lambda)?;
+        check.range(
+            "lambda",
+            self.lambda,
+            -limits::JERK_MAX_MPS3,
+            limits::JERK_MAX_MPS3,
+        )?;
         let profile = match &self.v_ref {
             SpeedReference::Constant(v) => {
                 check.range("v_ref", *v, 0.0, V_REF_MAX_MPS)?;
@@ -149,17 +164,12 @@ fn merged_settings(
 
 fn read_problem(source: &str) -> Result<(String, PathBuf), CliError> {
     if source == "-" {
-        let mut text = String::new();
-        std::io::stdin()
-            .read_to_string(&mut text)
-            .map_err(|e| CliError::Usage(format!("<stdin>: cannot read: {e}")))?;
-        Ok((text, PathBuf::from("<stdin>")))
+        let name = PathBuf::from("<stdin>");
+        let text = config::read_text_bounded(std::io::stdin(), config::MAX_INPUT_BYTES, &name)?;
+        Ok((text, name))
     } else {
         let path = PathBuf::from(source);
-        let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Io {
-            file: path.clone(),
-            source,
-        })?;
+        let text = config::read_bounded(&path, config::MAX_INPUT_BYTES)?;
         Ok((text, path))
     }
 }

@@ -11,7 +11,7 @@
 //! episode) and `curve.csv` (steps, mean return of the last 100 episodes, per rollout). Progress goes to stderr; with
 //! `--json` the last stdout line is one JSON object with the run's result.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::control::env::ControllerEnv;
 use crate::control::{ControllerKind, Setup};
@@ -136,6 +136,25 @@ fn single_threaded_candle() {
     }
 }
 
+/// A finished (or interrupted) run's `final.safetensors` in `out` is never overwritten by
+/// another run: only by the run that continues it (`--resume` of that very file).
+fn refuse_finished_run(out: &Path, resume: Option<&Path>) -> Result<(), CliError> {
+    let existing = out.join(FINAL_CHECKPOINT);
+    if !existing.exists() {
+        return Ok(());
+    }
+    let same = |p: &Path| std::fs::canonicalize(p).ok() == std::fs::canonicalize(&existing).ok();
+    if resume.is_some_and(same) {
+        return Ok(());
+    }
+    Err(CliError::Usage(format!(
+        "{}: a previous run's checkpoint is there and would be overwritten; \
+         choose another --out, or continue that run with --resume {}",
+        existing.display(),
+        existing.display()
+    )))
+}
+
 /// Runs `ac3 train`.
 pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     if args.services {
@@ -201,6 +220,7 @@ fn train<E: Env>(
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("runs/{env_name}-seed{}", args.seed)));
+    refuse_finished_run(&out, args.resume.as_deref())?;
     std::fs::create_dir_all(&out)
         .map_err(|e| CliError::Failed(format!("{}: cannot create: {e}", out.display())))?;
 
@@ -279,7 +299,7 @@ fn train<E: Env>(
         steps_per_s: done as f64 / seconds.max(1e-9),
     };
 
-    let ckpt_path = out.join("final.safetensors");
+    let ckpt_path = out.join(FINAL_CHECKPOINT);
     trainer
         .checkpoint()
         .map_err(failed)?
@@ -375,6 +395,7 @@ pub fn train_through_services(args: &Args, ctx: &Context) -> Result<(), CliError
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from(format!("runs/{}-services-seed{}", kind.name(), args.seed))
     });
+    refuse_finished_run(&out, args.resume.as_deref())?;
     std::fs::create_dir_all(&out)
         .map_err(|e| CliError::Failed(format!("{}: cannot create: {e}", out.display())))?;
     // A previous run's log must not be mistaken for this one's.

@@ -84,6 +84,37 @@ impl IpcSettings {
         Ok(self)
     }
 
+    /// Keeps iceoryx2's node, service and socket files under `dir` instead of
+    /// `/tmp/iceoryx2/` (shared memory stays in `/dev/shm`). The systemd units use their
+    /// `RuntimeDirectory=` (`/run/ac3mpc/iceoryx2`), since each unit has a private `/tmp`.
+    pub fn with_root_dir(mut self, dir: &Path) -> Result<Self, IpcError> {
+        let config_error = |reason: String| IpcError::Config {
+            path: dir.to_path_buf(),
+            reason,
+        };
+        let mut text = dir
+            .to_str()
+            .ok_or_else(|| config_error("path is not UTF-8".into()))?
+            .to_string();
+        if !text.starts_with('/') {
+            return Err(config_error(
+                "the iceoryx2 root must be an absolute path".into(),
+            ));
+        }
+        if !text.ends_with('/') {
+            text.push('/');
+        }
+        let root = iceoryx2::prelude::Path::new(text.as_bytes())
+            .map_err(|e| config_error(format!("invalid path: {e:?}")))?;
+        let mut config = self
+            .config
+            .take()
+            .unwrap_or_else(|| Config::global_config().clone());
+        config.global.set_root_path(&root);
+        self.config = Some(config);
+        Ok(self)
+    }
+
     /// The resource prefix in effect.
     pub fn resource_prefix(&self) -> String {
         let config = self.config.as_ref().unwrap_or(Config::global_config());

@@ -28,6 +28,12 @@ pub enum Interpolation {
 }
 
 /// A reference speed as a function of distance travelled [m → m/s].
+/// Largest |distance| of a profile knot, m: the 100 km course bound of `scenarios.toml`.
+pub const PROFILE_MAX_DISTANCE_M: f64 = 100_000.0;
+
+/// Most knots a profile may have: one every 0.1 m over the longest course.
+pub const MAX_PROFILE_KNOTS: usize = 1_000_000;
+
 #[derive(Debug, Clone, PartialEq)]
 pub enum SpeedProfile {
     /// The same speed everywhere.
@@ -142,6 +148,15 @@ impl SpeedProfile {
         if distance_m.is_empty() {
             return Err(check.invalid("distance_m", "a profile needs at least one knot"));
         }
+        if distance_m.len() > MAX_PROFILE_KNOTS {
+            return Err(check.invalid(
+                "distance_m",
+                format!(
+                    "{} knots: at most {MAX_PROFILE_KNOTS} are allowed",
+                    distance_m.len()
+                ),
+            ));
+        }
         if distance_m.len() != speed_mps.len() {
             return Err(check.invalid(
                 "speed_mps",
@@ -153,7 +168,13 @@ impl SpeedProfile {
             ));
         }
         for (i, (&d, &v)) in distance_m.iter().zip(&speed_mps).enumerate() {
-            check.finite(&format!("distance_m[{i}]"), d)?;
+            // The course bound of scenarios.toml: a profile cannot outlast any course.
+            check.range(
+                &format!("distance_m[{i}]"),
+                d,
+                -PROFILE_MAX_DISTANCE_M,
+                PROFILE_MAX_DISTANCE_M,
+            )?;
             check.range(&format!("speed_mps[{i}]"), v, 0.0, 40.0)?;
             if i > 0 && d <= distance_m[i - 1] {
                 return Err(check.invalid(
@@ -203,10 +224,7 @@ impl SpeedProfile {
 
     /// Loads a CSV profile file (see [`SpeedProfile::from_csv`]).
     pub fn load_csv(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            file: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::config::read_bounded(path, crate::config::MAX_INPUT_BYTES)?;
         Self::from_csv(&text, path)
     }
 
@@ -245,6 +263,30 @@ mod tests {
 
     fn check() -> Check<'static> {
         Check::new(Path::new("p.csv"))
+    }
+
+    #[test]
+    fn profiles_beyond_the_course_bound_are_refused() {
+        // Regression: a valid 3-million-knot profile bypassed the 100 km course bound.
+        let e = SpeedProfile::table(
+            vec![0.0, 150_000.0],
+            vec![1.0, 1.0],
+            Interpolation::Linear,
+            &check(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("distance_m[1] = 150000"), "{e}");
+        let n = MAX_PROFILE_KNOTS + 1;
+        let e = SpeedProfile::table(
+            (0..n).map(|i| i as f64 * 0.05).collect(),
+            vec![1.0; n],
+            Interpolation::Linear,
+            &check(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("at most 1000000"), "{e}");
     }
 
     #[test]

@@ -267,7 +267,11 @@ impl AgentLoop {
                         return Ok(());
                     }
                     if self.training.is_some() {
-                        self.begin_training(setup, &spec, checkpoint, agent)?;
+                        let begun = self.begin_training(setup, &spec, checkpoint, agent);
+                        if super::service::served_or_refused("ac3-agent", &spec, begun).is_none() {
+                            self.active = None;
+                            return Ok(());
+                        }
                         self.predicted = [0.0; MPC_HORIZON];
                         self.active = Some(Active {
                             spec,
@@ -277,15 +281,22 @@ impl AgentLoop {
                         });
                         return Ok(());
                     }
-                    let (Some(checkpoint), Some(path)) = (checkpoint, agent.checkpoint.as_ref())
-                    else {
-                        return Err(RuntimeError::Usage(format!(
+                    // A Reset this agent cannot serve is refused; the agent stays up.
+                    let stage = match (checkpoint, agent.checkpoint.as_ref()) {
+                        (Some(checkpoint), Some(path)) => {
+                            agent_stage_from_checkpoint(setup, spec.controller, checkpoint, path)
+                        }
+                        _ => Err(RuntimeError::Usage(format!(
                             "controller {} needs a policy: start ac3-agent with --checkpoint FILE",
                             spec.controller
-                        )));
+                        ))),
                     };
-                    let mut stage =
-                        agent_stage_from_checkpoint(setup, spec.controller, checkpoint, path)?;
+                    let Some(mut stage) =
+                        super::service::served_or_refused("ac3-agent", &spec, stage)
+                    else {
+                        self.active = None;
+                        return Ok(());
+                    };
                     stage.reset();
                     // û_mpc is zero before the first plan, as in the in-process loop.
                     self.predicted = [0.0; MPC_HORIZON];

@@ -656,6 +656,29 @@ fn describe(status: ExitStatus) -> String {
     }
 }
 
+/// A child gets SIGTERM (its orderly shutdown: the episode ends in a safe stop, its shared
+/// memory is removed) when the launcher dies, even by `kill -9`: no orphaned services keep an
+/// instance busy. Linux's parent-death signal is tied to the thread that spawned the child,
+/// so sessions spawn and respawn their services from the thread that owns them.
+fn die_with_launcher(cmd: &mut Process) {
+    use std::os::unix::process::CommandExt;
+    let launcher = libc::pid_t::try_from(std::process::id()).unwrap_or(0);
+    // SAFETY: prctl and getppid are async-signal-safe; nothing is allocated between fork and
+    // exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The launcher died before the signal was armed.
+            if libc::getppid() != launcher {
+                return Err(std::io::Error::other("the launcher exited"));
+            }
+            Ok(())
+        });
+    }
+}
+
 /// Starts service `index` of [`SERVICE_BINARIES`] with the launch options.
 fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError> {
     let opts = &spec.options;
@@ -684,6 +707,7 @@ fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError>
         cmd.arg("--checkpoint").arg(path);
     }
     cmd.args(extra);
+    die_with_launcher(&mut cmd);
     cmd.spawn().map_err(|e| {
         RuntimeError::Failed(format!(
             "cannot start {}: {e}",

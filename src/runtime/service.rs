@@ -19,6 +19,11 @@ use super::error::RuntimeError;
 use super::settings::{LoopMode, ServicesSettings};
 use super::signal::stop_requested;
 
+/// Environment variable naming the directory of iceoryx2's node, service and socket files
+/// (default `/tmp/iceoryx2/`); every process of an instance must use the same one. The
+/// systemd units set it to their `RuntimeDirectory=`, `/run/ac3mpc/iceoryx2`.
+pub const IOX_ROOT_ENV: &str = "AC3_IOX_ROOT";
+
 /// Longest a service blocks before it looks at its stop flag again.
 pub const STOP_POLL: Duration = Duration::from_millis(50);
 
@@ -85,6 +90,10 @@ impl ServiceOptions {
             &self.config_dir.join("services.toml"),
             setup.control_period_s(),
         )?;
+        // The longest silence of a healthy loop: a realtime tick, plus its end-to-end budget.
+        super::systemd::watchdog().allow_silence(
+            self.settings.tick_period(setup.control_period_s()) + self.settings.budgets.e2e(),
+        );
         if setup.mpc.horizon != ipc::MPC_HORIZON {
             return Err(RuntimeError::Config(
                 config::Check::new(&self.config_dir.join("mpc.toml")).invalid(
@@ -103,7 +112,10 @@ impl ServiceOptions {
     /// The iceoryx2 settings of a node named `node_name`.
     pub fn ipc_settings(&self, node_name: &str) -> Result<IpcSettings, RuntimeError> {
         ipc::init_iceoryx2_logging();
-        let settings = IpcSettings::new(self.instance.clone(), node_name);
+        let mut settings = IpcSettings::new(self.instance.clone(), node_name);
+        if let Some(root) = std::env::var_os(IOX_ROOT_ENV).filter(|v| !v.is_empty()) {
+            settings = settings.with_root_dir(std::path::Path::new(&root))?;
+        }
         Ok(match &self.iox_prefix {
             Some(prefix) => settings.with_resource_prefix(prefix)?,
             None => settings,
@@ -208,6 +220,26 @@ pub fn scenario_named(setup: &Setup, name: &str, seed: u64) -> Result<Scenario, 
             setup.scenarios.names().join(", ")
         ))
     })
+}
+
+/// The episode a service prepared for a Reset, or `None` after printing why it refuses the
+/// Reset (one line on stderr, naming the episode): a bad Reset from a client must not take a
+/// long-lived service down, since a restart could not serve it either.
+pub fn served_or_refused<T>(
+    service: &str,
+    spec: &EpisodeSpec,
+    prepared: Result<T, RuntimeError>,
+) -> Option<T> {
+    match prepared {
+        Ok(v) => Some(v),
+        Err(e) => {
+            eprintln!(
+                "{service}: episode {} refused ({} {}): {e}",
+                spec.episode_id, spec.scenario, spec.controller
+            );
+            None
+        }
+    }
 }
 
 /// Waits for a message until `deadline`, in slices of [`STOP_POLL`] so that a stop request is

@@ -6,15 +6,19 @@
 //! Everything is a no-op returning `Ok` when the process is not started by systemd
 //! (`NOTIFY_SOCKET` unset), so the same binaries run by hand, from `ac3 run` and from tests.
 //!
-//! Why the watchdog is pinged from the service loops and not from a timer thread: a thread
-//! would keep pinging while the loop itself hangs, which is exactly what the watchdog is
-//! there to catch. The loops call [`Watchdog::keep_alive`] on every wait slice and step; it
-//! costs one monotonic clock read and an atomic compare, and sends a datagram only when a
-//! ping is due (every half watchdog interval, as `sd_watchdog_enabled(3)` recommends).
+//! The watchdog is fed by a timer thread, every half watchdog interval as
+//! `sd_watchdog_enabled(3)` recommends, but only while the service loop shows signs of life:
+//! the loops call [`Watchdog::keep_alive`] on every wait slice and step (one clock read and
+//! an atomic store, no system call on the step path), and the thread stops pinging once the
+//! loop has been silent for longer than its stall limit, so a hung loop is still caught. The
+//! stall limit covers the longest legitimate silence of a loop (a realtime plant at
+//! `rate_hz = 0.2` sleeps 5 s between ticks, longer than `WatchdogSec=2s`): see
+//! [`Watchdog::allow_silence`].
 
 use std::io;
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread;
 use std::time::{Duration, Instant};
 
 use sd_notify::NotifyState;
@@ -54,9 +58,18 @@ pub fn notify_or_warn(service: &str, what: &str, result: io::Result<()>) {
 
 /// The process's watchdog, read from the environment on first use (`WATCHDOG_USEC`,
 /// `WATCHDOG_PID`). Call it once at service start so the environment is read before the loop.
+/// The first call starts the pinging thread when the unit has a watchdog.
 pub fn watchdog() -> &'static Watchdog {
     static WATCHDOG: OnceLock<Watchdog> = OnceLock::new();
-    WATCHDOG.get_or_init(Watchdog::from_env)
+    let mut first = false;
+    let dog = WATCHDOG.get_or_init(|| {
+        first = true;
+        Watchdog::from_env()
+    });
+    if first {
+        dog.start_thread();
+    }
+    dog
 }
 
 /// Keeps systemd's watchdog fed: at most one `WATCHDOG=1` per half interval.
@@ -67,6 +80,10 @@ pub struct Watchdog {
     origin: Instant,
     /// Nanoseconds since `origin` at which the next ping is due.
     next_due_ns: AtomicU64,
+    /// Nanoseconds since `origin` of the loop's last sign of life.
+    alive_ns: AtomicU64,
+    /// Longest silence of the loop after which the pings stop, ns.
+    stall_limit_ns: AtomicU64,
     warned: AtomicBool,
 }
 
@@ -83,7 +100,57 @@ impl Watchdog {
             ping_every: interval.map(|d| d / 2).filter(|d| !d.is_zero()),
             origin: Instant::now(),
             next_due_ns: AtomicU64::new(0),
+            alive_ns: AtomicU64::new(0),
+            // The interval itself (twice the ping period) until the service says more.
+            stall_limit_ns: AtomicU64::new(interval.map_or(0, duration_ns)),
             warned: AtomicBool::new(false),
+        }
+    }
+
+    /// Lets the loop be silent for up to `silence` (plus the watchdog interval) without the
+    /// pings stopping: the longest wait between two [`Self::keep_alive`] calls of a healthy
+    /// loop (the realtime plant's tick period).
+    pub fn allow_silence(&self, silence: Duration) {
+        let interval = self.ping_every.map_or(Duration::ZERO, |d| d * 2);
+        self.stall_limit_ns
+            .store(duration_ns(silence + interval), Ordering::Relaxed);
+    }
+
+    /// Whether the loop showed a sign of life within the stall limit.
+    pub fn loop_alive(&self) -> bool {
+        let now = duration_ns(self.origin.elapsed());
+        now.saturating_sub(self.alive_ns.load(Ordering::Relaxed))
+            <= self.stall_limit_ns.load(Ordering::Relaxed)
+    }
+
+    /// One round of the pinging thread: a ping if one is due and the loop is alive.
+    pub fn tick(&self) -> io::Result<bool> {
+        if !self.loop_alive() {
+            return Ok(false);
+        }
+        self.ping_if_due()
+    }
+
+    fn start_thread(&'static self) {
+        let Some(every) = self.ping_every else {
+            return;
+        };
+        self.keep_alive();
+        let spawned = thread::Builder::new()
+            .name("ac3-watchdog".into())
+            .spawn(move || {
+                loop {
+                    if let Err(e) = self.tick()
+                        && !self.warned.swap(true, Ordering::Relaxed)
+                    {
+                        eprintln!("warning: systemd watchdog ping failed: {e}");
+                    }
+                    // Four rounds per ping period: a ping is never more than a quarter late.
+                    thread::sleep(every / 4);
+                }
+            });
+        if let Err(e) = spawned {
+            eprintln!("warning: cannot start the systemd watchdog thread: {e}");
         }
     }
 
@@ -107,14 +174,12 @@ impl Watchdog {
         Ok(true)
     }
 
-    /// [`Self::ping_if_due`] for the loops: a failed ping is reported once on stderr (systemd
-    /// then restarts the service when the interval runs out, which is the intended outcome).
+    /// The loop's sign of life (the pinging thread sends the pings; a failed one is
+    /// reported once on stderr, and systemd then restarts the service when the interval
+    /// runs out, which is the intended outcome).
     pub fn keep_alive(&self) {
-        if let Err(e) = self.ping_if_due()
-            && !self.warned.swap(true, Ordering::Relaxed)
-        {
-            eprintln!("warning: systemd watchdog ping failed: {e}");
-        }
+        self.alive_ns
+            .store(duration_ns(self.origin.elapsed()), Ordering::Relaxed);
     }
 }
 
@@ -210,6 +275,27 @@ mod tests {
             sock.set_nonblocking(true).unwrap();
             let mut buf = [0u8; 64];
             assert!(sock.recv(&mut buf).is_err());
+        });
+    }
+
+    #[test]
+    fn pings_continue_through_a_long_tick_and_stop_when_the_loop_hangs() {
+        // Regression: the realtime plant pinged once per tick, so rate_hz = 0.2 left 5 s gaps
+        // against WatchdogSec=2s. Now a silence within the allowed one keeps the pings.
+        with_env([None, None, None], || {
+            let dog = Watchdog::with_interval(Some(Duration::from_millis(200)));
+            dog.keep_alive();
+            assert!(dog.tick().unwrap());
+            dog.allow_silence(Duration::from_millis(600));
+            std::thread::sleep(Duration::from_millis(500));
+            assert!(dog.loop_alive(), "0.5 s of a 0.6 s tick is not a hang");
+            assert!(dog.tick().unwrap());
+            // Silent for longer than the tick and the interval: a hang, no more pings.
+            std::thread::sleep(Duration::from_millis(600));
+            assert!(!dog.loop_alive());
+            assert!(!dog.tick().unwrap());
+            dog.keep_alive();
+            assert!(dog.tick().unwrap());
         });
     }
 
