@@ -543,7 +543,11 @@ impl<M: Message> Subscriber<M> {
     /// process, a new client; its sequence starts afresh). While the accepted publisher is
     /// registered, every other one is an intruder. The registry is read only when the
     /// publisher differs (shared memory, no allocation).
-    fn from_accepted_publisher(&self, from: UniquePublisherId, stats: &mut ReceiveStats) -> bool {
+    fn sent_by_accepted_publisher(
+        &self,
+        from: UniquePublisherId,
+        stats: &mut ReceiveStats,
+    ) -> bool {
         match self.publisher.get() {
             Some(accepted) if accepted == from => true,
             Some(accepted) if self.publisher_registered(accepted) => false,
@@ -592,7 +596,7 @@ impl<M: Message> Subscriber<M> {
                 stats.last_rejection = Some(e);
                 false
             }
-            Ok(()) if !self.from_accepted_publisher(from, &mut stats) => {
+            Ok(()) if !self.sent_by_accepted_publisher(from, &mut stats) => {
                 stats.rejected += 1;
                 stats.foreign += 1;
                 false
