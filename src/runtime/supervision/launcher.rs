@@ -20,7 +20,10 @@ use std::time::{Duration, Instant};
 
 use crate::control;
 use crate::episode::Setup;
-use crate::ipc::{EpisodeCommand, EpisodeControl, Publisher, RunSummary, WaitSettings};
+use crate::ipc::{
+    AgentAction, Command, EpisodeCommand, EpisodeControl, MpcPlan, PlantState, Publisher,
+    RunSummary, Topic, TopicMonitor, WaitMode, WaitSettings,
+};
 
 use crate::runtime::error::RuntimeError;
 use crate::runtime::services::ServiceOptions;
@@ -155,6 +158,8 @@ pub struct Session<'a> {
     node: crate::ipc::IpcNode,
     control: Publisher<EpisodeControl>,
     summaries: crate::ipc::Subscriber<RunSummary>,
+    /// The data topics, to see that every service has subscribed before an episode starts.
+    data_topics: DataTopics,
     children: Children,
     /// Control-message sequence number (the last one sent).
     seq: u64,
@@ -181,8 +186,19 @@ impl<'a> Session<'a> {
         }
         let node = opts.open_node(&format!("ac3-run-{}", std::process::id()))?;
         let wait = opts.wait;
-        let control = node.publisher::<EpisodeControl>(wait.mode)?;
+        // One launcher per instance: the episode topic has one publisher slot. A second
+        // `ac3 run` on a busy instance is refused (exit 2) before it starts anything.
+        let control = node
+            .publisher::<EpisodeControl>(wait.mode)
+            .map_err(|e| match e {
+                crate::ipc::IpcError::PublisherTaken { .. } => RuntimeError::Usage(format!(
+                    "instance {} is busy: another client drives its episodes ({e})",
+                    opts.instance
+                )),
+                e => e.into(),
+            })?;
         let summaries = node.subscriber::<RunSummary>(WaitSettings::new(wait.mode))?;
+        let data_topics = DataTopics::open(&node, wait.mode)?;
         let children = Children::spawn(spec)?;
         let mut session = Self {
             spec,
@@ -190,6 +206,7 @@ impl<'a> Session<'a> {
             node,
             control,
             summaries,
+            data_topics,
             children,
             seq: 0,
             episode_id: 0,
@@ -290,7 +307,10 @@ impl<'a> Session<'a> {
 
     /// Start-up handshake: a subscriber count is only known to the publisher on delivery, so
     /// a harmless Stop of episode 0 (no episode has that id) is sent until all three services
-    /// receive it.
+    /// receive it, and until every data subscriber of every service exists (a service
+    /// creates its data subscribers after its control subscriber: an episode started in
+    /// between would lose its first state, and the plant would wait for a command that
+    /// never comes).
     fn wait_for_services(&mut self) -> Result<(), RuntimeError> {
         let opts = &self.spec.options;
         let startup_deadline =
@@ -303,14 +323,26 @@ impl<'a> Session<'a> {
             self.check_services()?;
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
-            if delivered >= SERVICE_BINARIES.len() {
+            let missing = self.data_topics.missing(&self.children);
+            if delivered >= SERVICE_BINARIES.len() && missing.is_none() {
                 return Ok(());
             }
             if Instant::now() >= startup_deadline {
+                let detail = match missing {
+                    Some((service, topic)) if delivered >= SERVICE_BINARIES.len() => {
+                        format!(
+                            "{service} has not subscribed to ac3/{}/{topic}",
+                            opts.instance
+                        )
+                    }
+                    _ => format!(
+                        "only {delivered} of {} services subscribed to ac3/{}/episode",
+                        SERVICE_BINARIES.len(),
+                        opts.instance
+                    ),
+                };
                 return Err(RuntimeError::Failed(format!(
-                    "only {delivered} of {} services subscribed to ac3/{}/episode within {} s",
-                    SERVICE_BINARIES.len(),
-                    opts.instance,
+                    "{detail} within {} s",
                     opts.settings.startup_timeout_s
                 )));
             }
@@ -452,6 +484,50 @@ impl<'a> Session<'a> {
     }
 }
 
+/// Port-less views of the data topics, and which service subscribes to which.
+struct DataTopics {
+    states: TopicMonitor<PlantState>,
+    actions: TopicMonitor<AgentAction>,
+    plans: TopicMonitor<MpcPlan>,
+    commands: TopicMonitor<Command>,
+}
+
+impl DataTopics {
+    fn open(node: &crate::ipc::IpcNode, mode: WaitMode) -> Result<Self, RuntimeError> {
+        Ok(Self {
+            states: node.monitor(mode)?,
+            actions: node.monitor(mode)?,
+            plans: node.monitor(mode)?,
+            commands: node.monitor(mode)?,
+        })
+    }
+
+    /// The first (service, topic) whose subscriber does not exist yet, in
+    /// [`SERVICE_BINARIES`] order: the plant reads commands; the MPC states and actions; the
+    /// agent states, plans and commands.
+    fn missing(&self, children: &Children) -> Option<(&'static str, Topic)> {
+        for (name, child) in &children.procs {
+            let pid = child.id();
+            let needs: &[(Topic, bool)] = match *name {
+                "ac3-plant" => &[(Topic::Command, self.commands.has_subscriber_of(pid))],
+                "ac3-mpc" => &[
+                    (Topic::PlantState, self.states.has_subscriber_of(pid)),
+                    (Topic::AgentAction, self.actions.has_subscriber_of(pid)),
+                ],
+                _ => &[
+                    (Topic::PlantState, self.states.has_subscriber_of(pid)),
+                    (Topic::MpcPlan, self.plans.has_subscriber_of(pid)),
+                    (Topic::Command, self.commands.has_subscriber_of(pid)),
+                ],
+            };
+            if let Some((topic, _)) = needs.iter().find(|(_, present)| !present) {
+                return Some((name, *topic));
+            }
+        }
+        None
+    }
+}
+
 /// The service processes of one run.
 struct Children {
     procs: Vec<(&'static str, Child)>,
@@ -583,6 +659,29 @@ fn describe(status: ExitStatus) -> String {
     }
 }
 
+/// A child gets SIGTERM (its orderly shutdown: the episode ends in a safe stop, its shared
+/// memory is removed) when the launcher dies, even by `kill -9`: no orphaned services keep an
+/// instance busy. Linux's parent-death signal is tied to the thread that spawned the child,
+/// so sessions spawn and respawn their services from the thread that owns them.
+fn die_with_launcher(cmd: &mut Process) {
+    use std::os::unix::process::CommandExt;
+    let launcher = libc::pid_t::try_from(std::process::id()).unwrap_or(0);
+    // SAFETY: prctl and getppid are async-signal-safe; nothing is allocated between fork and
+    // exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The launcher died before the signal was armed.
+            if libc::getppid() != launcher {
+                return Err(std::io::Error::other("the launcher exited"));
+            }
+            Ok(())
+        });
+    }
+}
+
 /// Starts service `index` of [`SERVICE_BINARIES`] with the launch options.
 fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError> {
     let opts = &spec.options;
@@ -611,6 +710,7 @@ fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError>
         cmd.arg("--checkpoint").arg(path);
     }
     cmd.args(extra);
+    die_with_launcher(&mut cmd);
     cmd.spawn().map_err(|e| {
         RuntimeError::Failed(format!(
             "cannot start {}: {e}",
