@@ -54,8 +54,8 @@ extern "C" {
 #define AC3MPC_AGENT_ACTION_TYPE_NAME "ac3mpc/AgentAction/v3"
 #define AC3MPC_MPC_PLAN_TYPE_NAME "ac3mpc/MpcPlan/v2"
 #define AC3MPC_COMMAND_TYPE_NAME "ac3mpc/Command/v3"
-#define AC3MPC_EPISODE_CONTROL_TYPE_NAME "ac3mpc/EpisodeControl/v1"
-#define AC3MPC_RUN_SUMMARY_TYPE_NAME "ac3mpc/RunSummary/v1"
+#define AC3MPC_EPISODE_CONTROL_TYPE_NAME "ac3mpc/EpisodeControl/v2"
+#define AC3MPC_RUN_SUMMARY_TYPE_NAME "ac3mpc/RunSummary/v2"
 
 /* ---- Dimensions --------------------------------------------------------------------------- */
 
@@ -87,6 +87,7 @@ extern "C" {
 #define AC3MPC_CONTROLLER_AC 1u
 #define AC3MPC_CONTROLLER_AC2MPC 2u
 #define AC3MPC_CONTROLLER_AC3MPC 3u
+#define AC3MPC_CONTROLLER_MPC_DOB 4u
 
 /* MpcPlan.status (PlanStatus): one value per solver outcome; see docs/messages.md. */
 #define AC3MPC_PLAN_SOLVED 0u

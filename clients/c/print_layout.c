@@ -145,6 +145,7 @@ int main(void) {
     CONST("ControllerKind::Ac", AC3MPC_CONTROLLER_AC);
     CONST("ControllerKind::Ac2Mpc", AC3MPC_CONTROLLER_AC2MPC);
     CONST("ControllerKind::Ac3Mpc", AC3MPC_CONTROLLER_AC3MPC);
+    CONST("ControllerKind::MpcDob", AC3MPC_CONTROLLER_MPC_DOB);
     CONST("PlanStatus::Solved", AC3MPC_PLAN_SOLVED);
     CONST("PlanStatus::SolvedInaccurate", AC3MPC_PLAN_SOLVED_INACCURATE);
     CONST("PlanStatus::MaxIterations", AC3MPC_PLAN_MAX_ITERATIONS);

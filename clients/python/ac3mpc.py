@@ -32,7 +32,7 @@ NOTIFY_ATTRIBUTE = "ac3.notify"
 INSTANCE_NAME_MAX_LEN = 32
 
 EPISODE_START, EPISODE_STOP, EPISODE_RESET = 1, 2, 3
-CONTROLLERS = {"mpc": 0, "ac": 1, "ac2mpc": 2, "ac3mpc": 3}
+CONTROLLERS = {"mpc": 0, "ac": 1, "ac2mpc": 2, "ac3mpc": 3, "mpc_dob": 4}
 # MpcPlan.status (PlanStatus), by wire value.
 PLAN_STATUS = [
     "solved",
@@ -164,7 +164,7 @@ class EpisodeControl(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "ac3mpc/EpisodeControl/v1"
+        return "ac3mpc/EpisodeControl/v2"
 
 
 class RunSummary(ctypes.Structure):
@@ -184,7 +184,7 @@ class RunSummary(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "ac3mpc/RunSummary/v1"
+        return "ac3mpc/RunSummary/v2"
 
 
 MESSAGES = [PlantState, AgentAction, MpcPlan, Command, EpisodeControl, RunSummary]

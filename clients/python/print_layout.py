@@ -40,6 +40,7 @@ def main():
         "ControllerKind::Ac": wire.CONTROLLERS["ac"],
         "ControllerKind::Ac2Mpc": wire.CONTROLLERS["ac2mpc"],
         "ControllerKind::Ac3Mpc": wire.CONTROLLERS["ac3mpc"],
+        "ControllerKind::MpcDob": wire.CONTROLLERS["mpc_dob"],
         "RunStatus::Completed": wire.RUN_COMPLETED, "RunStatus::Stopped": wire.RUN_STOPPED,
         "RunStatus::SafeStop": wire.RUN_SAFE_STOP, "RunStatus::Failed": wire.RUN_FAILED,
         "PlantState::FLAG_TERMINAL": Flags.STATE_TERMINAL,

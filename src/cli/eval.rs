@@ -700,12 +700,14 @@ impl Table {
     }
 }
 
+/// One trace as CSV; `d_hat` (MPC+DOB's disturbance estimate) is empty for the others.
 fn trace_csv(trace: &[TraceRow]) -> String {
-    let mut s = String::from("time_s,distance_m,speed_mps,ref_speed_mps,accel_mps2,u,a_mpc,a_rl\n");
+    let mut s =
+        String::from("time_s,distance_m,speed_mps,ref_speed_mps,accel_mps2,u,a_mpc,a_rl,d_hat\n");
     for t in trace {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{}",
             t.time_s,
             t.distance_m,
             t.speed_mps,
@@ -713,7 +715,8 @@ fn trace_csv(trace: &[TraceRow]) -> String {
             t.accel_mps2,
             t.u,
             t.a_mpc,
-            t.a_rl
+            t.a_rl,
+            t.d_hat.map_or_else(String::new, |d| d.to_string())
         );
     }
     s

@@ -24,7 +24,7 @@ pub struct Args {
     /// Scenario of `scenarios.toml`.
     #[arg(long, default_value = "T3_V")]
     pub scenario: String,
-    /// Controller: mpc, ac, ac2mpc or ac3mpc.
+    /// Controller: mpc, ac, ac2mpc, ac3mpc or mpc_dob (MPC+DOB, no agent).
     #[arg(long, default_value = "ac3mpc")]
     pub controller: String,
     /// lockstep (simulated time, bit-identical) or realtime (wall clock).

@@ -22,10 +22,10 @@ pub struct CommandParts {
 }
 
 /// The bound of controller `kind`'s agent action: |a_rl| (or, for AC, |u|) ≤ this; 0 for the
-/// MPC, which has no agent.
+/// MPC and MPC+DOB, which have no agent.
 pub fn action_bound(kind: ControllerKind, settings: &ControllerSettings) -> f64 {
     match kind {
-        ControllerKind::Mpc => 0.0,
+        ControllerKind::Mpc | ControllerKind::MpcDob => 0.0,
         ControllerKind::Ac => settings.ac.action_bound,
         ControllerKind::Ac2Mpc => settings.ac2mpc.action_bound,
         ControllerKind::Ac3Mpc => settings.ac3mpc.action_bound,
@@ -82,12 +82,12 @@ pub fn lambda(
     )
 }
 
-/// u = u_mpc + u_rl, saturated to the actuation bounds [−1, 1] (AC: u = the action; MPC:
-/// u = a_mpc).
+/// u = u_mpc + u_rl, saturated to the actuation bounds [−1, 1] (AC: u = the action; MPC and
+/// MPC+DOB: u = a_mpc, whose d̂ is inside a_mpc, not added to it).
 pub fn compose(kind: ControllerKind, a_mpc: f64, omega_radps: f64, action: f64) -> CommandParts {
     let bounds = CommandBounds::default();
     let (a_mpc, a_rl, omega) = match kind {
-        ControllerKind::Mpc => (a_mpc, 0.0, omega_radps),
+        ControllerKind::Mpc | ControllerKind::MpcDob => (a_mpc, 0.0, omega_radps),
         ControllerKind::Ac => (0.0, action, 0.0),
         ControllerKind::Ac2Mpc | ControllerKind::Ac3Mpc => (a_mpc, action, omega_radps),
     };
@@ -103,7 +103,7 @@ pub fn compose(kind: ControllerKind, a_mpc: f64, omega_radps: f64, action: f64) 
 }
 
 /// The reward of the step that applied `parts` and led to measurement `m` (r1, r2 or r3 by
-/// controller; 0 for the MPC). `observer` must already hold this step's action
+/// controller; 0 for the MPC and MPC+DOB, which do not learn). `observer` must already hold this step's action
 /// ([`Observer::record`]), since σ(a) covers the history including it.
 pub fn reward(
     kind: ControllerKind,
@@ -122,7 +122,7 @@ pub fn reward(
         action_history: &hist[..n],
     };
     match kind {
-        ControllerKind::Mpc => 0.0,
+        ControllerKind::Mpc | ControllerKind::MpcDob => 0.0,
         ControllerKind::Ac => reward::r1(&settings.ac.reward, &signals),
         ControllerKind::Ac2Mpc => reward::r2(&settings.ac2mpc.reward, &signals),
         ControllerKind::Ac3Mpc => {
@@ -155,6 +155,10 @@ mod tests {
         );
         let c = compose(ControllerKind::Mpc, 0.5, 0.2, 0.3);
         assert_eq!((c.throttle_brake, c.a_rl), (0.5, 0.0));
+        // MPC+DOB: the plant gets a_mpc only, saturated.
+        let c = compose(ControllerKind::MpcDob, 1.2, 0.2, 0.3);
+        assert_eq!((c.throttle_brake, c.a_mpc, c.a_rl), (1.0, 1.2, 0.0));
+        assert!(c.saturated);
     }
 
     #[test]
@@ -163,6 +167,8 @@ mod tests {
         assert_eq!(agent_action(ControllerKind::Ac3Mpc, &s, 2.0), 0.33);
         assert_eq!(agent_action(ControllerKind::Ac, &s, -2.0), -1.0);
         assert_eq!(agent_action(ControllerKind::Ac2Mpc, &s, f32::NAN), 0.0);
+        assert_eq!(agent_action(ControllerKind::MpcDob, &s, 0.2), 0.0);
+        assert_eq!(clamp_lambda(ControllerKind::MpcDob, &s, 0.2), 0.0);
         // The shipped bound holds a_rl over the MPC's horizon.
         assert_eq!(s.ac3mpc.lambda_max_per_s, 0.0);
         assert_eq!(lambda(ControllerKind::Ac3Mpc, &s, 0.0, 0.33), 0.0);

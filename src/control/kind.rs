@@ -1,9 +1,10 @@
-//! Which of the paper's four controllers runs.
+//! Which controller runs: the paper's four and the offset-free MPC baseline.
 
 use std::fmt;
 use std::str::FromStr;
 
-/// The paper's controllers. All four are the same loop with parts switched on or off.
+/// The paper's four controllers and the offset-free MPC baseline. All five are the same loop
+/// with parts switched on or off.
 ///
 /// The discriminants are the wire values (`EpisodeControl::controller`,
 /// `RunSummary::controller`): one enum for the controller and the messages, as in
@@ -19,11 +20,21 @@ pub enum ControllerKind {
     Ac2Mpc = 2,
     /// Augmented MPC that models a_rl and λ + cooperative PPO (reward r3, eq. 5).
     Ac3Mpc = 3,
+    /// Offset-free MPC, the classical rival of AC³MPC: the augmented OCP with its a_rl state
+    /// driven by a disturbance observer's estimate d̂ of the longitudinal model error (λ = 0),
+    /// no agent; the plant gets a_mpc only.
+    MpcDob = 4,
 }
 
 impl ControllerKind {
-    /// All four, in the paper's table order.
-    pub const ALL: [ControllerKind; 4] = [Self::Mpc, Self::Ac, Self::Ac2Mpc, Self::Ac3Mpc];
+    /// All five, in the paper's table order, the baseline MPC+DOB last.
+    pub const ALL: [ControllerKind; 5] = [
+        Self::Mpc,
+        Self::Ac,
+        Self::Ac2Mpc,
+        Self::Ac3Mpc,
+        Self::MpcDob,
+    ];
     /// The three that learn.
     pub const LEARNT: [ControllerKind; 3] = [Self::Ac, Self::Ac2Mpc, Self::Ac3Mpc];
 
@@ -39,6 +50,7 @@ impl ControllerKind {
             Self::Ac => "ac",
             Self::Ac2Mpc => "ac2mpc",
             Self::Ac3Mpc => "ac3mpc",
+            Self::MpcDob => "mpc_dob",
         }
     }
 
@@ -49,6 +61,7 @@ impl ControllerKind {
             Self::Ac => "AC",
             Self::Ac2Mpc => "AC²MPC",
             Self::Ac3Mpc => "AC³MPC",
+            Self::MpcDob => "MPC+DOB",
         }
     }
 
@@ -59,12 +72,24 @@ impl ControllerKind {
 
     /// Whether a PPO agent computes (part of) the command.
     pub const fn uses_agent(self) -> bool {
-        !matches!(self, Self::Mpc)
+        !matches!(self, Self::Mpc | Self::MpcDob)
     }
 
-    /// Whether the MPC models the agent's compensation (the augmented OCP).
+    /// Whether the MPC models the agent's compensation: the agent's a_rl and λ feed the
+    /// augmented OCP (AC³MPC only).
     pub const fn cooperative(self) -> bool {
         matches!(self, Self::Ac3Mpc)
+    }
+
+    /// Whether the MPC solves the augmented OCP (a_rl state, ȧ_rl = λ): AC³MPC, whose a_rl is
+    /// the agent's, and MPC+DOB, whose a_rl is the disturbance observer's d̂.
+    pub const fn augmented_ocp(self) -> bool {
+        matches!(self, Self::Ac3Mpc | Self::MpcDob)
+    }
+
+    /// Whether a disturbance observer drives the augmented OCP's a_rl (MPC+DOB).
+    pub const fn uses_disturbance_observer(self) -> bool {
+        matches!(self, Self::MpcDob)
     }
 }
 
@@ -88,7 +113,7 @@ impl fmt::Display for ControllerKind {
 
 /// An unknown controller name; lists the known ones.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown controller `{0}`; known: mpc, ac, ac2mpc, ac3mpc")]
+#[error("unknown controller `{0}`; known: mpc, ac, ac2mpc, ac3mpc, mpc_dob")]
 pub struct UnknownController(pub String);
 
 impl FromStr for ControllerKind {
@@ -114,7 +139,7 @@ mod tests {
         let e = "ac4".parse::<ControllerKind>().unwrap_err().to_string();
         assert_eq!(
             e,
-            "unknown controller `ac4`; known: mpc, ac, ac2mpc, ac3mpc"
+            "unknown controller `ac4`; known: mpc, ac, ac2mpc, ac3mpc, mpc_dob"
         );
     }
 
@@ -124,7 +149,8 @@ mod tests {
             assert_eq!(ControllerKind::try_from(k.to_wire()), Ok(k));
         }
         assert_eq!(ControllerKind::Ac3Mpc.to_wire(), 3);
-        assert_eq!(ControllerKind::try_from(4), Err(4));
+        assert_eq!(ControllerKind::MpcDob.to_wire(), 4);
+        assert_eq!(ControllerKind::try_from(5), Err(5));
     }
 
     #[test]
@@ -133,6 +159,14 @@ mod tests {
         assert!(Mpc.uses_mpc() && !Mpc.uses_agent());
         assert!(!Ac.uses_mpc() && Ac.uses_agent());
         assert!(Ac2Mpc.uses_mpc() && Ac2Mpc.uses_agent() && !Ac2Mpc.cooperative());
-        assert!(Ac3Mpc.cooperative());
+        assert!(Ac3Mpc.cooperative() && Ac3Mpc.augmented_ocp());
+        assert!(MpcDob.uses_mpc() && !MpcDob.uses_agent());
+        assert!(MpcDob.augmented_ocp() && !MpcDob.cooperative());
+        assert!(MpcDob.uses_disturbance_observer());
+        for k in [Mpc, Ac, Ac2Mpc, Ac3Mpc] {
+            assert!(!k.uses_disturbance_observer(), "{k}");
+        }
+        assert!(!Mpc.augmented_ocp() && !Ac2Mpc.augmented_ocp());
+        assert!(!ControllerKind::LEARNT.contains(&MpcDob));
     }
 }

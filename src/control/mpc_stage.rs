@@ -18,12 +18,13 @@ pub struct MpcStage {
 }
 
 impl MpcStage {
-    /// The vanilla OCP for MPC and AC²MPC, the augmented one for AC³MPC. `None` for AC.
+    /// The vanilla OCP for MPC and AC²MPC, the augmented one for AC³MPC and MPC+DOB. `None` for
+    /// AC.
     pub fn new(kind: ControllerKind, settings: &MpcSettings) -> Result<Option<Self>, MpcError> {
         if !kind.uses_mpc() {
             return Ok(None);
         }
-        let ocp = if kind.cooperative() {
+        let ocp = if kind.augmented_ocp() {
             OcpKind::Cooperative
         } else {
             OcpKind::Vanilla

@@ -48,11 +48,14 @@ pub struct Observer {
 }
 
 impl Observer {
-    /// The observer of a learnt controller. Panics for [`ControllerKind::Mpc`], which has no
-    /// agent (callers branch on [`ControllerKind::uses_agent`]).
+    /// The observer of a learnt controller. Panics for [`ControllerKind::Mpc`] and
+    /// [`ControllerKind::MpcDob`], which have no agent (callers branch on
+    /// [`ControllerKind::uses_agent`]).
     pub fn new(kind: ControllerKind, s: &ControllerSettings) -> Self {
         let (errors, mpc_commands, actions, predicted) = match kind {
-            ControllerKind::Mpc => panic!("the MPC controller has no agent to observe for"),
+            ControllerKind::Mpc | ControllerKind::MpcDob => {
+                panic!("the {kind} controller has no agent to observe for")
+            }
             ControllerKind::Ac => (Some(s.ac.error_history), None, s.ac.action_history, 0),
             ControllerKind::Ac2Mpc => (
                 Some(s.ac2mpc.error_history),
@@ -98,7 +101,9 @@ impl Observer {
             }
         };
         match self.kind {
-            ControllerKind::Mpc => unreachable!("no observer for the MPC"),
+            ControllerKind::Mpc | ControllerKind::MpcDob => {
+                unreachable!("no observer for {}", self.kind)
+            }
             ControllerKind::Ac => {
                 names.extend(["speed_error".into(), "accel".into()]);
                 hist(&mut names, "speed_error", &self.errors);
@@ -139,7 +144,9 @@ impl Observer {
         obs[1] = (m.ref_speed_mps / vs) as f32;
         let mut n = 2;
         let extra = match self.kind {
-            ControllerKind::Mpc => unreachable!("no observer for the MPC"),
+            ControllerKind::Mpc | ControllerKind::MpcDob => {
+                unreachable!("no observer for {}", self.kind)
+            }
             ControllerKind::Ac => Some(m.accel_mps2 / self.accel_scale),
             ControllerKind::Ac2Mpc => None,
             ControllerKind::Ac3Mpc => Some(self.last_action),

@@ -8,6 +8,12 @@
 //! the command, and prepares the next step while it waits for the next state. The agent's side
 //! (observation → policy → action, and recording its histories) is [`crate::control::AgentStage`].
 //!
+//! MPC+DOB runs here too: its disturbance observer is part of the step (the `ac3-mpc` service
+//! runs it, the agent idles). Each [`ControllerStep::decide`] first updates the observer with the
+//! measured speed and the command u the previous decision sent (saturated, as the plant applied
+//! it over the period that just ended; ignored at the first step of an episode, when no command
+//! has acted yet), then hands d̂ to the augmented OCP as its a_rl state, with λ = 0.
+//!
 //! Why `prepare` takes no reference: the reference over the horizon depends on the distance the
 //! vehicle has travelled, which arrives with the state. The RTI linearisation around the shifted
 //! plan does not depend on it (the reference only enters the QP's linear term), so preparing
@@ -16,8 +22,10 @@
 
 use std::time::{Duration, Instant};
 
+use crate::config::Check;
 use crate::control::agent_stage::AgentOutput;
 use crate::control::command::{self, CommandParts};
+use crate::control::disturbance_observer::{DisturbanceObserver, DisturbanceObserverError};
 use crate::control::kind::ControllerKind;
 use crate::control::mpc_stage::{MeasuredState, MpcStage};
 use crate::control::settings::ControllerSettings;
@@ -79,8 +87,11 @@ impl MpcOutcome {
 /// What one step decided.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Decision {
-    /// The command and its parts.
+    /// The command and its parts (for MPC+DOB: a_rl = 0, d̂ is in [`Decision::disturbance`]).
     pub parts: CommandParts,
+    /// MPC+DOB: the observer's d̂ [unit command] this step's OCP used as its a_rl state;
+    /// `None` for the other controllers.
+    pub disturbance: Option<f64>,
     /// The MPC's part (`None` for AC, which has no MPC).
     pub mpc: Option<MpcOutcome>,
     /// Whether the agent's input was outside the controller's bounds and was clamped.
@@ -111,6 +122,12 @@ pub struct ControllerStep {
     held: usize,
     /// Agent inputs clamped to the controller's bounds since construction.
     clamped: u64,
+    /// MPC+DOB's disturbance observer (`None` for the other controllers).
+    observer: Option<DisturbanceObserver>,
+    /// The command u of the last decision (saturated, as sent to the plant): what acted over
+    /// the period that ends with the next measurement. 0 after a reset (unused then: the first
+    /// observer update of an episode only takes the speed).
+    last_command: f64,
 }
 
 impl ControllerStep {
@@ -125,15 +142,27 @@ impl ControllerStep {
         if timing == Timing::Lockstep {
             mpc_settings.solver.time_budget_s = LOCKSTEP_TIME_BUDGET_S;
         }
+        // The MPC first: it validates `accel_gain` and `ts_s`, which the observer then shares.
+        let stage = MpcStage::new(kind, &mpc_settings)?;
+        let observer = if kind.uses_disturbance_observer() {
+            Some(
+                DisturbanceObserver::new(&controllers.mpc_dob, mpc.accel_gain, mpc.ts_s)
+                    .map_err(observer_error)?,
+            )
+        } else {
+            None
+        };
         Ok(Self {
             kind,
             settings: controllers.clone(),
             timing,
-            mpc: MpcStage::new(kind, &mpc_settings)?,
+            mpc: stage,
             predicted: vec![0.0; mpc.horizon],
             plan: vec![[0.0; 2]; mpc.horizon],
             held: 0,
             clamped: 0,
+            observer,
+            last_command: 0.0,
         })
     }
 
@@ -160,6 +189,10 @@ impl ControllerStep {
         self.predicted.fill(0.0);
         self.plan.fill([0.0; 2]);
         self.held = 0;
+        if let Some(o) = &mut self.observer {
+            o.reset();
+        }
+        self.last_command = 0.0;
     }
 
     /// Everything of the next step that does not need its state: the RTI linearisation around
@@ -176,8 +209,10 @@ impl ControllerStep {
     ///
     /// The agent's input is first clamped to this controller's own bounds (action bound, λ
     /// bound; NaN becomes 0), whatever its source, and the clamping is counted. The cooperative
-    /// OCP gets a_rl and λ as its augmented state; the vanilla OCP gets 0. u = a_mpc + a_rl is
-    /// saturated to the actuation bounds.
+    /// OCP gets a_rl and λ as its augmented state; the vanilla OCP gets 0; MPC+DOB's augmented
+    /// OCP gets the observer's d̂ (updated here from the measured speed and the last command
+    /// sent) and λ = 0. u = a_mpc + a_rl is saturated to the actuation bounds (MPC+DOB: u =
+    /// a_mpc).
     pub fn decide(
         &mut self,
         measured: &MeasuredState,
@@ -186,14 +221,20 @@ impl ControllerStep {
     ) -> Decision {
         let (agent, agent_clamped) = self.bounded(agent);
         self.clamped += u64::from(agent_clamped);
+        let last_command = self.last_command;
+        let disturbance = self
+            .observer
+            .as_mut()
+            .map(|o| o.update(measured[SPEED], last_command));
         let mut outcome = None;
         let (a_mpc, omega) = match &mut self.mpc {
             Some(stage) => {
                 stage.reference_mut().copy_from_slice(reference_mps);
-                let a_rl = if self.kind.cooperative() {
-                    agent.action
-                } else {
-                    0.0
+                // λ is 0 for every controller but AC³MPC (`command::clamp_lambda`).
+                let a_rl = match disturbance {
+                    Some(d) => d,
+                    None if self.kind.cooperative() => agent.action,
+                    None => 0.0,
                 };
                 let start = Instant::now();
                 let solution = stage.solve(measured, a_rl, agent.lambda_per_s);
@@ -222,8 +263,11 @@ impl ControllerStep {
             }
             None => (0.0, 0.0),
         };
+        let parts = command::compose(self.kind, a_mpc, omega, agent.action);
+        self.last_command = parts.throttle_brake;
         Decision {
-            parts: command::compose(self.kind, a_mpc, omega, agent.action),
+            parts,
+            disturbance,
             mpc: outcome,
             agent_clamped,
         }
@@ -260,6 +304,29 @@ impl ControllerStep {
     pub fn clamped_inputs(&self) -> u64 {
         self.clamped
     }
+
+    /// MPC+DOB's disturbance observer (`None` for the other controllers).
+    pub fn disturbance_observer(&self) -> Option<&DisturbanceObserver> {
+        self.observer.as_ref()
+    }
+}
+
+/// Index of the speed in [`MeasuredState`].
+const SPEED: usize = 4;
+
+/// An observer that cannot be built from the MPC's model: only reachable with MPC settings that
+/// were not validated (the MPC checks `accel_gain` and `ts_s` first).
+fn observer_error(e: DisturbanceObserverError) -> MpcError {
+    let check = Check::new(std::path::Path::new("mpc.toml"));
+    let (field, value) = match e {
+        DisturbanceObserverError::AccelGain(g) => ("accel_gain", g),
+        DisturbanceObserverError::ControlPeriod(t) => ("ts_s", t),
+    };
+    MpcError::Settings(check.out_of_range(
+        field,
+        value,
+        "finite and > 0 (the disturbance observer's model)".into(),
+    ))
 }
 
 #[cfg(test)]

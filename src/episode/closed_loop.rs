@@ -30,6 +30,8 @@ pub struct StepOutcome {
     pub reward: f64,
     /// Whether the MPC returned its shifted previous plan instead of a fresh solution.
     pub mpc_fallback: bool,
+    /// MPC+DOB: the observer's d̂ the OCP used (`None` for the other controllers).
+    pub disturbance: Option<f64>,
 }
 
 /// The controller of an in-process loop with the reference buffer it reads the episode's
@@ -134,6 +136,7 @@ impl ControlStep {
             parts,
             reward,
             mpc_fallback: decision.mpc_fallback(),
+            disturbance: decision.disturbance,
         }
     }
 }
@@ -155,8 +158,11 @@ pub struct TraceRow {
     pub u: f64,
     /// The MPC's part [-].
     pub a_mpc: f64,
-    /// The agent's part (the whole command for AC) [-].
+    /// The agent's part (the whole command for AC; 0 for MPC+DOB, whose plant gets a_mpc
+    /// only) [-].
     pub a_rl: f64,
+    /// MPC+DOB: the observer's d̂ the OCP used at this step [-] (`None` for the others).
+    pub d_hat: Option<f64>,
 }
 
 /// The result of [`run_episode`].
@@ -212,7 +218,7 @@ impl From<Episode> for EpisodeSource<'_> {
 
 /// Runs controller `kind` over one episode in lockstep, deterministically: the same setup,
 /// episode and policy give a bit-identical [`TrajectoryHash`]. `policy` is required for the
-/// learnt controllers and ignored for the MPC.
+/// learnt controllers and ignored for the MPC and MPC+DOB.
 pub fn run_episode<'a>(
     setup: &Setup,
     kind: ControllerKind,
@@ -268,6 +274,7 @@ pub fn run_episode<'a>(
             u: outcome.parts.throttle_brake,
             a_mpc: outcome.parts.a_mpc,
             a_rl: outcome.parts.a_rl,
+            d_hat: outcome.disturbance,
         });
     };
     Ok(EpisodeResult {

@@ -37,7 +37,7 @@ pub enum EnvError {
 }
 
 /// The observation and action spaces of learnt controller `kind` (the layout checkpoints are
-/// checked against). Panics for the MPC, which has no agent.
+/// checked against). Panics for the MPC and MPC+DOB, which have no agent.
 pub fn spaces(kind: ControllerKind, settings: &ControllerSettings) -> (Space, Space) {
     let names = Observer::new(kind, settings).names();
     let n = names.len();
@@ -47,7 +47,9 @@ pub fn spaces(kind: ControllerKind, settings: &ControllerSettings) -> (Space, Sp
         ControllerKind::Ac => ("u", settings.ac.action_bound),
         ControllerKind::Ac2Mpc => ("a_rl", settings.ac2mpc.action_bound),
         ControllerKind::Ac3Mpc => ("a_rl", settings.ac3mpc.action_bound),
-        ControllerKind::Mpc => panic!("the MPC has no agent"),
+        ControllerKind::Mpc | ControllerKind::MpcDob => {
+            panic!("the {kind} controller has no agent")
+        }
     };
     let action_space = Space::new(
         vec![action_name.to_string()],

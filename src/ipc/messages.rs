@@ -876,7 +876,7 @@ impl Message for Command {
 /// Launcher → services: start, stop or reset an episode.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/EpisodeControl/v1")]
+#[type_name("ac3mpc/EpisodeControl/v2")]
 pub struct EpisodeControl {
     /// Counter of control messages from this launcher, from 1.
     pub seq: u64,
@@ -946,7 +946,7 @@ impl Message for EpisodeControl {
 /// End of episode → launcher: the figures `ac3 run` prints.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/RunSummary/v1")]
+#[type_name("ac3mpc/RunSummary/v2")]
 pub struct RunSummary {
     /// Counter of summaries from this publisher, from 1.
     pub seq: u64,
