@@ -1,4 +1,4 @@
-//! Integration tests of the four controllers: the closed loop, the training env, the shipped
+//! Integration tests of the five controllers: the closed loop, the training env, the shipped
 //! checkpoints and `ac3 eval`.
 
 use std::path::{Path, PathBuf};
@@ -135,6 +135,48 @@ fn mpc_tracks_a_constant_reference_on_rigid_ground() {
     assert!(steady < 0.1, "steady-state error {steady} m/s");
 }
 
+/// The offset-free MPC removes the plain MPC's steady lag on a deformable soil it was not tuned
+/// on (the observer is tuned on T1). Measured with `ac3 eval` (shipped configs): T3_C settled
+/// δV_rms 0.0449 m/s (bias −0.0015) against the MPC's 0.1875 (bias −0.1851), a ratio of 0.24.
+/// Asserted: below 0.5 × the MPC's and a bias within ±0.03 m/s. Without the observer (d̂ = 0)
+/// the augmented OCP is the vanilla one and the lag stays: this fails.
+#[test]
+fn mpc_dob_removes_the_mpcs_steady_lag_on_t3_c() {
+    let setup = setup();
+    let scenario = setup.scenarios.get("T3_C").unwrap();
+    let mpc = run_episode(&setup, ControllerKind::Mpc, scenario, None).unwrap();
+    let dob = run_episode(&setup, ControllerKind::MpcDob, scenario, None).unwrap();
+    assert_eq!(dob.end, ac3mpc::episode::EpisodeEnd::Finished);
+    assert_eq!(dob.mpc_fallbacks, 0);
+    let (m, d) = (&mpc.metrics, &dob.metrics);
+    assert!(
+        d.settled_rms_mps() < 0.5 * m.settled_rms_mps(),
+        "settled δV_rms MPC+DOB {} vs MPC {}",
+        d.settled_rms_mps(),
+        m.settled_rms_mps()
+    );
+    assert!(
+        d.settled_bias_mps().abs() < 0.03,
+        "bias {}",
+        d.settled_bias_mps()
+    );
+    assert!(
+        m.settled_bias_mps() < -0.1,
+        "the MPC lags: {}",
+        m.settled_bias_mps()
+    );
+    // The plant got a_mpc only; the trace carries d̂, which estimates the soil's extra
+    // command (positive: the plant needs more than the model).
+    assert!(
+        dob.trace
+            .iter()
+            .all(|t| t.a_rl == 0.0 && t.u == t.a_mpc.clamp(-1.0, 1.0))
+    );
+    let last = dob.trace.last().unwrap().d_hat.unwrap();
+    assert!((0.05..0.5).contains(&last), "d̂ at the end {last}");
+    assert!(mpc.trace.iter().all(|t| t.d_hat.is_none()));
+}
+
 #[test]
 fn env_spaces_match_the_observation_layout() {
     let setup = setup();
@@ -229,11 +271,11 @@ fn eval_json_on_a_scenario_subset() {
     };
     let v = run();
     let rows = v["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 8);
+    assert_eq!(rows.len(), 10);
     for (row, (scenario, controller)) in rows.iter().zip(
         ["T0_C", "T1_C"]
             .iter()
-            .flat_map(|s| ["mpc", "ac", "ac2mpc", "ac3mpc"].map(|c| (*s, c))),
+            .flat_map(|s| ["mpc", "ac", "ac2mpc", "ac3mpc", "mpc_dob"].map(|c| (*s, c))),
     ) {
         assert_eq!(row["scenario"], scenario);
         assert_eq!(row["controller"], controller);
@@ -242,14 +284,24 @@ fn eval_json_on_a_scenario_subset() {
         assert_eq!(row["trajectory_hash"].as_str().unwrap().len(), 16);
     }
     // Averages are over the deformable scenarios only: T1_C.
-    let t1_ac3 = rows[7]["rms_mps"].as_f64().unwrap();
+    let t1_ac3 = rows[8]["rms_mps"].as_f64().unwrap();
     assert_eq!(v["averages"]["ac3mpc"]["rms_mps"].as_f64().unwrap(), t1_ac3);
+    // MPC+DOB has no checkpoint and is averaged and compared like the others.
+    let t1_dob = rows[9]["settled_rms_mps"].as_f64().unwrap();
+    assert_eq!(
+        v["averages"]["mpc_dob"]["settled_rms_mps"]
+            .as_f64()
+            .unwrap(),
+        t1_dob
+    );
+    assert!(v["ratios"]["mpc_dob"]["settled_rms"].as_f64().unwrap() > 0.0);
     assert_eq!(v["averaged_over"], serde_json::json!(["T1_C"]));
     for f in [
         "table.csv",
         "table.json",
         "table.md",
         "traces/T1_C_ac3mpc.csv",
+        "traces/T1_C_mpc_dob.csv",
     ] {
         assert!(Path::new(out).join(f).is_file(), "{f}");
     }
@@ -299,7 +351,7 @@ fn eval_on_a_custom_soil_and_profile() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(v["rows"].as_array().unwrap().len(), 4);
+    assert_eq!(v["rows"].as_array().unwrap().len(), 5);
     let md = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert!(md.contains("Terrain replaced by `my_soil`"), "{md}");
     // The course ends at the profile's last distance.

@@ -220,6 +220,25 @@ fn ac3mpc_lockstep_through_the_agent_equals_the_in_process_step() {
     f.assert_clean();
 }
 
+/// MPC+DOB on the services: the MPC service runs the disturbance observer inside its
+/// `ControllerStep`, the agent idles (no checkpoint), and the trajectory is the in-process one.
+#[test]
+fn mpc_dob_lockstep_runs_equal_the_in_process_step() {
+    let f = Fixture::new("dob-ls");
+    let a = f.run_json(&["--controller", "mpc_dob"]);
+    let b = f.run_json(&["--controller", "mpc_dob"]);
+    assert_clean_run(&a);
+    assert_eq!(a["controller"], "mpc_dob");
+    assert_eq!(a["trajectory_hash"], b["trajectory_hash"]);
+    let (hash, steps) = in_process_hash(&f.setup(), ControllerKind::MpcDob, None);
+    assert_eq!(hash_of(&a), hash, "services {a} vs in-process {hash:016x}");
+    assert_eq!(a["steps"].as_u64().unwrap(), steps);
+    // The observer changes the trajectory: not the plain MPC's.
+    let (mpc_hash, _) = in_process_hash(&f.setup(), ControllerKind::Mpc, None);
+    assert_ne!(hash, mpc_hash);
+    f.assert_clean();
+}
+
 #[test]
 fn shipped_checkpoints_through_the_services_equal_the_in_process_loop() {
     let f = Fixture::new("shipped");

@@ -36,10 +36,11 @@ use crate::config::{Check, ConfigError, Validate};
 #[serde(deny_unknown_fields, default)]
 pub struct DisturbanceObserverSettings {
     /// q_v: standard deviation of the unmodelled speed change per control period [m/s], in
-    /// [0, 10]. Default 0.02.
+    /// [0, 10]. Default 0.005 (tuned on T1, docs/controllers.md).
     pub speed_process_noise_mps: f64,
     /// q_d: standard deviation of the disturbance's change per control period [unit command],
-    /// in [1e-6, 1]. Must be > 0, or the gain on d decays to 0 and d̂ freezes. Default 0.01.
+    /// in [1e-6, 1]. Must be > 0, or the gain on d decays to 0 and d̂ freezes. Default 0.007
+    /// (tuned on T1, docs/controllers.md).
     pub disturbance_process_noise: f64,
     /// r: standard deviation of the speed measurement [m/s], in [1e-4, 10]. A tuning value, not
     /// only the sensor's: it also stands for the plant's fast speed ripple. Default 0.05.
@@ -54,14 +55,16 @@ pub struct DisturbanceObserverSettings {
 }
 
 impl Default for DisturbanceObserverSettings {
-    /// With the shipped `accel_gain` (4.0325) and Ts = 0.1 s the steady-state filter's error
-    /// decays with a double pole at 0.754 per period: d̂ is within 1 % of a step change of d
-    /// after about 16 periods (1.6 s) once the filter has settled, and its steady standard
-    /// deviation is 0.027 (unit command) if the noise model were true.
+    /// The values tuned on T1 (T1_C, T1_V) for the lowest settled δV_rms of MPC+DOB
+    /// (docs/controllers.md). With the shipped `accel_gain` (4.0325) and Ts = 0.1 s the
+    /// steady-state filter's error decays with the poles 0.828 ± 0.134i (modulus 0.839) per
+    /// period: d̂ is within 1 % of a step change of d after 28 periods (2.8 s) once the filter
+    /// has settled, and its steady standard deviation is 0.0175 (unit command) if the noise
+    /// model were true. Only the ratios q_v / r and q_d / r matter once the filter has settled.
     fn default() -> Self {
         Self {
-            speed_process_noise_mps: 0.02,
-            disturbance_process_noise: 0.01,
+            speed_process_noise_mps: 0.005,
+            disturbance_process_noise: 0.007,
             measurement_noise_mps: 0.05,
             initial_disturbance: 0.0,
             initial_disturbance_std: 0.3,
@@ -255,8 +258,8 @@ mod tests {
     /// A constant disturbance of 0.25 (about T1's steady model error) under a varying command.
     /// Tolerance 0.005 unit command = 0.02 m/s² of acceleration, a speed drift of 0.002 m/s per
     /// period: far below the 0.1 m/s the settled metrics resolve. Bound 40 periods (4 s): the
-    /// steady filter's double pole at 0.754 (see `Default`) takes an error of 0.25 below 0.005
-    /// in about 30 periods (k·0.754^k·0.25 < 0.005), and the start (large initial P) is faster.
+    /// steady filter (poles of modulus 0.839, see `Default`) takes an error of 0.25 below 0.005
+    /// in 25 periods, and the start (large initial P) is faster.
     #[test]
     fn converges_on_a_constant_disturbance() {
         let d = 0.25;
@@ -280,9 +283,9 @@ mod tests {
     }
 
     /// With sensor noise of r = 0.05 m/s (the filter's own assumption): the estimate's mean
-    /// over the last 300 periods is within 0.01 of d (its steady standard deviation is 0.027
-    /// with correlation time ~ 4 periods, so the mean of 300 has std ≈ 0.027·sqrt(8/300) ≈
-    /// 0.004: 0.01 is 2.5 σ), and no single estimate is off by more than 0.12 (4.4 σ).
+    /// over the last 300 periods is within 0.01 of d (its steady standard deviation is 0.0175
+    /// with correlation time ~ 6 periods, so the mean of 300 has std ≈ 0.0175·sqrt(12/300) ≈
+    /// 0.0035: 0.01 is 2.9 σ), and no single estimate is off by more than 0.12 (6.9 σ).
     #[test]
     fn converges_under_sensor_noise() {
         let d = 0.25;
@@ -293,7 +296,7 @@ mod tests {
         assert!((mean - d).abs() < 0.01, "mean {mean}");
         assert!(tail.iter().all(|e| (e - d).abs() < 0.12));
         assert!(
-            (obs.disturbance_std() - 0.027).abs() < 0.002,
+            (obs.disturbance_std() - 0.0175).abs() < 0.001,
             "{}",
             obs.disturbance_std()
         );
@@ -353,7 +356,7 @@ mod tests {
         assert_eq!(parse("").unwrap(), DisturbanceObserverSettings::default());
         let s = parse("measurement_noise_mps = 0.1").unwrap();
         assert_eq!(s.measurement_noise_mps, 0.1);
-        assert_eq!(s.disturbance_process_noise, 0.01);
+        assert_eq!(s.disturbance_process_noise, 0.007);
         for (text, message) in [
             (
                 "disturbance_process_noise = 0.0",

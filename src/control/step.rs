@@ -412,6 +412,58 @@ mod tests {
         );
     }
 
+    /// MPC+DOB: the observer inside the step sees the measured speed and the command sent at
+    /// the previous step (the bounded u the plant got: the start from rest is at full
+    /// throttle, the MPC's input bound active), d̂
+    /// only takes the speed at an episode's first step, the agent's input is ignored, the
+    /// plant gets a_mpc only, and a reset starts the observer over.
+    #[test]
+    fn mpc_dob_feeds_its_observer_the_previous_saturated_command() {
+        let mpc = MpcSettings::default();
+        let refs = vec![8.0; mpc.horizon + 1];
+        let mut s = step(ControllerKind::MpcDob, Timing::Lockstep);
+        assert!(s.has_mpc() && s.disturbance_observer().is_some());
+        let mut reference =
+            DisturbanceObserver::new(&settings::shipped().mpc_dob, mpc.accel_gain, mpc.ts_s)
+                .unwrap();
+        // A plant that answers u with less than the model's acceleration: d = 0.2.
+        let forged = AgentOutput {
+            action: 0.3,
+            lambda_per_s: 0.5,
+        };
+        let run = |s: &mut ControllerStep, reference: &mut DisturbanceObserver| {
+            let (mut v, mut previous_u, mut full_throttle) = (0.0, 0.0, false);
+            for i in 0..30 {
+                let expected = reference.update(v, previous_u);
+                let d = s.decide(&measured(v), &refs, forged);
+                assert_eq!(d.disturbance, Some(expected), "step {i}");
+                assert_eq!(d.parts.a_rl, 0.0);
+                assert_eq!(d.parts.throttle_brake, d.parts.a_mpc.clamp(-1.0, 1.0));
+                assert!(
+                    d.agent_clamped,
+                    "the agent's input is not this controller's"
+                );
+                full_throttle |= d.parts.throttle_brake >= 1.0 - 1e-9;
+                s.prepare();
+                previous_u = d.parts.throttle_brake;
+                v += mpc.accel_gain * mpc.ts_s * (previous_u - 0.2);
+            }
+            assert!(full_throttle, "the start is at full throttle");
+            reference.disturbance()
+        };
+        let first = run(&mut s, &mut reference);
+        assert!((first - 0.2).abs() < 0.05, "d̂ = {first} after 30 steps");
+        // The first step of an episode: d̂ is the initial one, the command is not used.
+        s.reset();
+        reference.reset();
+        assert_eq!(run(&mut s, &mut reference), first);
+        assert!(
+            step(ControllerKind::Mpc, Timing::Lockstep)
+                .disturbance_observer()
+                .is_none()
+        );
+    }
+
     #[test]
     fn ac_has_no_mpc_and_passes_the_action_through() {
         let mut s = step(ControllerKind::Ac, Timing::Lockstep);
