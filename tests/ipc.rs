@@ -754,7 +754,11 @@ fn episode_control_validation() {
     assert_eq!(v.scenario_name(), Ok("T3_V"));
     assert_rejects(v, "command", None, |m| m.command = 0);
     assert_rejects(v, "command", None, |m| m.command = 9);
-    assert_rejects(v, "controller", None, |m| m.controller = 4);
+    assert_rejects(v, "controller", None, |m| m.controller = 5);
+    let mut dob = v;
+    dob.controller = ControllerKind::MpcDob.to_wire();
+    dob.validate().unwrap();
+    assert_eq!(dob.controller_kind(), Ok(ControllerKind::MpcDob));
     assert_rejects(v, "scenario", None, |m| m.scenario = [0; SCENARIO_NAME_LEN]);
     assert_rejects(v, "scenario", None, |m| m.scenario[2] = b' ');
     assert_rejects(v, "scenario", None, |m| {
