@@ -26,7 +26,7 @@ fn settled_fields_sit_next_to_the_papers_metrics() {
     let dir = tempfile::tempdir().unwrap();
     let v = eval_json("T1_C", dir.path());
     let rows = v["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 4);
+    assert_eq!(rows.len(), 5);
     for row in rows {
         let rms = row["rms_mps"].as_f64().unwrap();
         let settled = row["settled_rms_mps"].as_f64().unwrap();
