@@ -626,7 +626,7 @@ fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
 }
 
 /// The attacks of a process of the same user on a running loop: a plant state of a far
-/// future episode, a forged Stop and Reset of the running episode, an action with a_rl = 90
+/// future episode, a forged Stop and Reset of the running episode, an action with a_rl = 9
 /// (valid on the wire, far beyond the controller's bound), and a full-throttle command
 /// answering every state. Each comes from a publisher that is not the topic's, so each is
 /// dropped and counted, and the run is bit for bit the clean one.
@@ -667,7 +667,8 @@ fn forged_messages_of_another_process_are_dropped_counted_and_change_nothing() {
         seq: at.seq + 1,
         episode_id: at.episode_id,
         sim_time_s: at.sim_time_s,
-        a_rl_cmd: 90.0,
+        // Inside the wire bound (|unit command| ≤ 10), far outside AC³MPC's own (0.33).
+        a_rl_cmd: 9.0,
         flags: AgentAction::FLAG_VALID,
         ..Default::default()
     };
