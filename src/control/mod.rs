@@ -15,6 +15,7 @@
 
 pub mod agent_stage;
 pub mod command;
+pub mod disturbance_observer;
 pub mod history;
 pub mod kind;
 pub mod mpc_stage;

@@ -496,6 +496,11 @@ pub trait Message: Copy + fmt::Debug + Default + ZeroCopySend + Send + Sync + 's
     fn hop_mut(&mut self) -> &mut Hop;
     /// Rejects non-finite, out-of-range and unknown values, naming the first bad field.
     fn validate(&self) -> Result<(), MessageError>;
+    /// Whether this message starts an episode (an episode-control Reset): when a subscriber
+    /// accepts one, every data subscriber of the same node starts its sequence afresh.
+    fn starts_episode(&self) -> bool {
+        false
+    }
 }
 
 /// Plant → agent, MPC: the measured state at step `seq` and the reference ahead.
@@ -876,7 +881,7 @@ impl Message for Command {
 /// Launcher → services: start, stop or reset an episode.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/EpisodeControl/v1")]
+#[type_name("ac3mpc/EpisodeControl/v2")]
 pub struct EpisodeControl {
     /// Counter of control messages from this launcher, from 1.
     pub seq: u64,
@@ -932,6 +937,9 @@ impl EpisodeControl {
 
 impl Message for EpisodeControl {
     message_header!(Topic::Episode);
+    fn starts_episode(&self) -> bool {
+        self.episode_command() == Ok(EpisodeCommand::Reset)
+    }
     fn validate(&self) -> Result<(), MessageError> {
         let c = Checker {
             message: "EpisodeControl",
@@ -946,7 +954,7 @@ impl Message for EpisodeControl {
 /// End of episode → launcher: the figures `ac3 run` prints.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/RunSummary/v1")]
+#[type_name("ac3mpc/RunSummary/v2")]
 pub struct RunSummary {
     /// Counter of summaries from this publisher, from 1.
     pub seq: u64,

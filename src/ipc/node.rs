@@ -11,7 +11,7 @@ use iceoryx2::prelude::{FileName, FilePath, NodeBuilder, NodeName, SignalHandlin
 use iceoryx2::prelude::{Node, SemanticString};
 
 use super::IpcService;
-use super::channel::{Publisher, Subscriber};
+use super::channel::{ChannelSettings, Publisher, Subscriber, TopicMonitor};
 use super::error::IpcError;
 use super::messages::Message;
 use super::names::InstanceName;
@@ -84,6 +84,37 @@ impl IpcSettings {
         Ok(self)
     }
 
+    /// Keeps iceoryx2's node, service and socket files under `dir` instead of
+    /// `/tmp/iceoryx2/` (shared memory stays in `/dev/shm`). The systemd units use their
+    /// `RuntimeDirectory=` (`/run/ac3mpc/iceoryx2`), since each unit has a private `/tmp`.
+    pub fn with_root_dir(mut self, dir: &Path) -> Result<Self, IpcError> {
+        let config_error = |reason: String| IpcError::Config {
+            path: dir.to_path_buf(),
+            reason,
+        };
+        let mut text = dir
+            .to_str()
+            .ok_or_else(|| config_error("path is not UTF-8".into()))?
+            .to_string();
+        if !text.starts_with('/') {
+            return Err(config_error(
+                "the iceoryx2 root must be an absolute path".into(),
+            ));
+        }
+        if !text.ends_with('/') {
+            text.push('/');
+        }
+        let root = iceoryx2::prelude::Path::new(text.as_bytes())
+            .map_err(|e| config_error(format!("invalid path: {e:?}")))?;
+        let mut config = self
+            .config
+            .take()
+            .unwrap_or_else(|| Config::global_config().clone());
+        config.global.set_root_path(&root);
+        self.config = Some(config);
+        Ok(self)
+    }
+
     /// The resource prefix in effect.
     pub fn resource_prefix(&self) -> String {
         let config = self.config.as_ref().unwrap_or(Config::global_config());
@@ -107,6 +138,8 @@ pub struct IpcNode {
     node: Node<IpcService>,
     instance: InstanceName,
     startup_cleanup: CleanupReport,
+    /// The episode Resets this node's subscribers accepted (see `channel::EpisodeEpoch`).
+    epoch: super::channel::SharedEpoch,
 }
 
 impl IpcNode {
@@ -138,6 +171,7 @@ impl IpcNode {
                 cleaned: state.cleanups,
                 failed: state.failed_cleanups,
             },
+            epoch: Default::default(),
         })
     }
 
@@ -164,12 +198,34 @@ impl IpcNode {
     /// A publisher of `M` on `ac3/<instance>/<M::TOPIC>`. `mode` must match the topic's
     /// subscribers (`spin` publishers do not notify).
     pub fn publisher<M: Message>(&self, mode: WaitMode) -> Result<Publisher<M>, IpcError> {
-        Publisher::create(&self.node, &self.instance, mode)
+        Publisher::create(
+            &self.node,
+            &self.instance,
+            mode,
+            ChannelSettings::for_topic(M::TOPIC),
+        )
+    }
+
+    /// A publisher of `M` on a topic sized by `settings` (which creates the topic if it does
+    /// not exist yet, else must not ask for more than it has). With more than one publisher
+    /// slot a second publisher can join a topic; the subscribers accept only one of them per
+    /// episode (see [`super::Subscriber`]). Tests model an intruder on the host this way.
+    pub fn publisher_with_settings<M: Message>(
+        &self,
+        mode: WaitMode,
+        settings: ChannelSettings,
+    ) -> Result<Publisher<M>, IpcError> {
+        Publisher::create(&self.node, &self.instance, mode, settings)
     }
 
     /// A subscriber of `M` that waits as `wait` says.
     pub fn subscriber<M: Message>(&self, wait: WaitSettings) -> Result<Subscriber<M>, IpcError> {
-        Subscriber::create(&self.node, &self.instance, wait)
+        Subscriber::create(&self.node, &self.instance, wait, self.epoch.clone())
+    }
+
+    /// A port-less view of `M`'s topic (who is subscribed); creates the topic if needed.
+    pub fn monitor<M: Message>(&self, mode: WaitMode) -> Result<TopicMonitor<M>, IpcError> {
+        TopicMonitor::open(&self.node, &self.instance, mode)
     }
 
     /// The underlying iceoryx2 node, for patterns this module does not wrap.

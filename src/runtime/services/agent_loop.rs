@@ -3,7 +3,7 @@
 //! commands of `MpcPlan[i−1]`, then acts and publishes `AgentAction[i]`, the same calls in the
 //! same order as the in-process loop.
 //!
-//! With `--train` the policy learns from the live loop instead ([`super::agent_training`]):
+//! With `--train` the policy learns from the live loop instead ([`crate::runtime::training`]):
 //! PPO's sampler acts, every transition is recorded, updates run on a background thread and
 //! the new weights are swapped in at update boundaries.
 
@@ -20,15 +20,15 @@ use crate::ipc::{
 };
 use crate::rl::checkpoint::Checkpoint;
 
-use super::agent_training::{Learner, TrainingOptions};
-use super::error::RuntimeError;
-use super::service::{
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
-use super::settings::LoopMode;
-use super::signal::{stop_flag, stop_requested};
-use super::systemd;
-use super::wire;
+use crate::runtime::settings::LoopMode;
+use crate::runtime::supervision::signal::{stop_flag, stop_requested};
+use crate::runtime::supervision::systemd;
+use crate::runtime::training::{Learner, TrainingOptions};
+use crate::runtime::wire;
 
 /// Options of the agent besides the common ones.
 #[derive(Debug, Clone, Default)]
@@ -50,7 +50,10 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         Some(path) => Some(load_checkpoint(path)?),
         None => None,
     };
-    super::realtime_os::apply_for_service("ac3-agent", &opts.settings.realtime_os.agent);
+    crate::runtime::supervision::realtime_os::apply_for_service(
+        "ac3-agent",
+        &opts.settings.realtime_os.agent,
+    );
     let training = agent.train.then(|| TrainingSetup {
         mode: opts.mode,
         options: agent.training.clone(),
@@ -98,7 +101,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
                     s.episodes,
                     s.updates,
                     s.dropped_rollouts,
-                    out_dir.join(super::agent_training::FINAL_CHECKPOINT).display()
+                    out_dir.join(crate::runtime::training::FINAL_CHECKPOINT).display()
                 );
             })
         }
@@ -229,6 +232,7 @@ impl AgentPorts {
         InputFaults::of(&self.states)
             .plus(InputFaults::of(&self.plans))
             .plus(InputFaults::of(&self.commands))
+            .plus(InputFaults::of_control(&self.control))
     }
 }
 
@@ -267,7 +271,13 @@ impl AgentLoop {
                         return Ok(());
                     }
                     if self.training.is_some() {
-                        self.begin_training(setup, &spec, checkpoint, agent)?;
+                        let begun = self.begin_training(setup, &spec, checkpoint, agent);
+                        if crate::runtime::services::served_or_refused("ac3-agent", &spec, begun)
+                            .is_none()
+                        {
+                            self.active = None;
+                            return Ok(());
+                        }
                         self.predicted = [0.0; MPC_HORIZON];
                         self.active = Some(Active {
                             spec,
@@ -277,15 +287,22 @@ impl AgentLoop {
                         });
                         return Ok(());
                     }
-                    let (Some(checkpoint), Some(path)) = (checkpoint, agent.checkpoint.as_ref())
-                    else {
-                        return Err(RuntimeError::Usage(format!(
+                    // A Reset this agent cannot serve is refused; the agent stays up.
+                    let stage = match (checkpoint, agent.checkpoint.as_ref()) {
+                        (Some(checkpoint), Some(path)) => {
+                            agent_stage_from_checkpoint(setup, spec.controller, checkpoint, path)
+                        }
+                        _ => Err(RuntimeError::Usage(format!(
                             "controller {} needs a policy: start ac3-agent with --checkpoint FILE",
                             spec.controller
-                        )));
+                        ))),
                     };
-                    let mut stage =
-                        agent_stage_from_checkpoint(setup, spec.controller, checkpoint, path)?;
+                    let Some(mut stage) =
+                        crate::runtime::services::served_or_refused("ac3-agent", &spec, stage)
+                    else {
+                        self.active = None;
+                        return Ok(());
+                    };
                     stage.reset();
                     // û_mpc is zero before the first plan, as in the in-process loop.
                     self.predicted = [0.0; MPC_HORIZON];
