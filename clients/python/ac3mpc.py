@@ -191,13 +191,14 @@ MESSAGES = [PlantState, AgentAction, MpcPlan, Command, EpisodeControl, RunSummar
 
 # Publish-subscribe settings per topic: subscriber buffer, history, max publishers, max
 # subscribers, max nodes. Every endpoint must request the same (docs/messages.md).
+# One publisher per topic (the owner; subscribers also drop samples of any other publisher).
 CHANNEL_SETTINGS = {
-    "plant_state": (1, 0, 2, 4, 8),
-    "agent_action": (1, 0, 2, 4, 8),
-    "mpc_plan": (1, 0, 2, 4, 8),
-    "command": (1, 0, 2, 4, 8),
-    "episode": (8, 4, 2, 8, 8),
-    "summary": (4, 1, 2, 4, 8),
+    "plant_state": (1, 0, 1, 4, 8),
+    "agent_action": (1, 0, 1, 4, 8),
+    "mpc_plan": (1, 0, 1, 4, 8),
+    "command": (1, 0, 1, 4, 8),
+    "episode": (8, 4, 1, 8, 8),
+    "summary": (4, 1, 1, 4, 8),
 }
 
 
