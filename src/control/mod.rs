@@ -10,8 +10,9 @@
 //!    [`step::ControllerStep::prepare`] for step i + 1 while its state is on its way.
 //!
 //! `control` decides; it never steps the plant nor knows its transport. The in-process loop
-//! (`crate::episode`) and the services (`crate::runtime`) call these same pieces, so both
-//! produce the same trajectory bit for bit.
+//! (the `episode` module) and the services (the `runtime` module) call these same pieces, so
+//! both produce the same trajectory bit for bit; they reach the MPC only through this module
+//! (the solver's statuses and errors are re-exported here).
 
 pub mod agent_stage;
 pub mod command;
@@ -24,6 +25,7 @@ pub mod reward;
 pub mod settings;
 pub mod step;
 
+pub use crate::mpc::{MpcError, QpFailure, SolveStatus};
 pub use agent_stage::{AgentOutput, AgentStage};
 pub use command::CommandParts;
 pub use kind::ControllerKind;

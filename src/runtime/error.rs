@@ -6,9 +6,9 @@
 use std::path::PathBuf;
 
 use crate::config::ConfigError;
+use crate::control::MpcError;
 use crate::episode::SetupError;
 use crate::ipc::IpcError;
-use crate::mpc::MpcError;
 use crate::rl::RlError;
 
 /// A service error, with the exit code it maps to.

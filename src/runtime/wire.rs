@@ -7,8 +7,8 @@ use crate::control::command::CommandParts;
 use crate::control::mpc_stage::MeasuredState;
 use crate::control::observation::Measurement;
 use crate::control::step::{Decision, PlanSource};
+use crate::control::{QpFailure, SolveStatus};
 use crate::ipc::{AgentAction, Command, PlanStatus, PlantState};
-use crate::mpc::{QpFailure, SolveStatus};
 
 /// The MPC's measured state of a state message: position, yaw and steering angle with the
 /// sensor's speed (as `episode::setup::measured_state` does in-process).
