@@ -32,7 +32,7 @@ NOTIFY_ATTRIBUTE = "ac3.notify"
 INSTANCE_NAME_MAX_LEN = 32
 
 EPISODE_START, EPISODE_STOP, EPISODE_RESET = 1, 2, 3
-CONTROLLERS = {"mpc": 0, "ac": 1, "ac2mpc": 2, "ac3mpc": 3}
+CONTROLLERS = {"mpc": 0, "ac": 1, "ac2mpc": 2, "ac3mpc": 3, "mpc_dob": 4}
 # MpcPlan.status (PlanStatus), by wire value.
 PLAN_STATUS = [
     "solved",
@@ -164,7 +164,7 @@ class EpisodeControl(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "ac3mpc/EpisodeControl/v1"
+        return "ac3mpc/EpisodeControl/v2"
 
 
 class RunSummary(ctypes.Structure):
@@ -184,20 +184,21 @@ class RunSummary(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "ac3mpc/RunSummary/v1"
+        return "ac3mpc/RunSummary/v2"
 
 
 MESSAGES = [PlantState, AgentAction, MpcPlan, Command, EpisodeControl, RunSummary]
 
 # Publish-subscribe settings per topic: subscriber buffer, history, max publishers, max
 # subscribers, max nodes. Every endpoint must request the same (docs/messages.md).
+# One publisher per topic (the owner; subscribers also drop samples of any other publisher).
 CHANNEL_SETTINGS = {
-    "plant_state": (1, 0, 2, 4, 8),
-    "agent_action": (1, 0, 2, 4, 8),
-    "mpc_plan": (1, 0, 2, 4, 8),
-    "command": (1, 0, 2, 4, 8),
-    "episode": (8, 4, 2, 8, 8),
-    "summary": (4, 1, 2, 4, 8),
+    "plant_state": (1, 0, 1, 4, 8),
+    "agent_action": (1, 0, 1, 4, 8),
+    "mpc_plan": (1, 0, 1, 4, 8),
+    "command": (1, 0, 1, 4, 8),
+    "episode": (8, 4, 1, 8, 8),
+    "summary": (4, 1, 1, 4, 8),
 }
 
 

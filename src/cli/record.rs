@@ -72,7 +72,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     };
     topics.sort();
     topics.dedup();
-    let stop = crate::runtime::signal::stop_flag()?;
+    let stop = crate::runtime::supervision::signal::stop_flag()?;
     let report = recorder::record(&options, &topics, &args.out, stop, |part| {
         use std::io::Write;
         // One line when the subscribers are in place, for scripts that start a run next.

@@ -59,15 +59,15 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         .find(|e| e.incomplete().is_none())
         .and_then(|e| e.reset.and_then(|r| r.controller_kind().ok()));
     let checkpoint = match controller {
-        Some(kind) => crate::runtime::agent_loop::resolve_checkpoint(
+        Some(kind) => crate::runtime::services::agent_loop::resolve_checkpoint(
             &setup,
             kind,
             args.checkpoint.as_deref(),
         )?,
         None => None,
     };
-    let stop = crate::runtime::signal::stop_flag()?;
-    let bin_dir = crate::runtime::launcher::sibling_bin_dir()?;
+    let stop = crate::runtime::supervision::signal::stop_flag()?;
+    let bin_dir = crate::runtime::supervision::launcher::sibling_bin_dir()?;
     let results = replayer::replay(&recording, &options, checkpoint, bin_dir, stop)?;
     println!(
         "ac3 replay: {} (instance {}, {} episode(s))",

@@ -40,9 +40,9 @@ use crate::ipc::{
     Topic, WaitMode, WaitSettings,
 };
 
-use super::super::error::RuntimeError;
-use super::super::service::ServiceOptions;
-use super::super::signal::stop_requested;
+use crate::runtime::RuntimeError;
+use crate::runtime::ServiceOptions;
+use crate::runtime::supervision::signal::stop_requested;
 use super::codec::Recordable;
 use super::{JSON_ENCODING, METADATA_NAME, RecordError, SCHEMA_ENCODING};
 

@@ -27,10 +27,10 @@ use crate::ipc::{
     WaitSettings,
 };
 
-use super::super::error::RuntimeError;
-use super::super::launcher::{self, LaunchSpec, TERMINATE_GRACE};
-use super::super::service::ServiceOptions;
-use super::super::signal::stop_requested;
+use crate::runtime::RuntimeError;
+use crate::runtime::supervision::launcher::{self, LaunchSpec, TERMINATE_GRACE};
+use crate::runtime::ServiceOptions;
+use crate::runtime::supervision::signal::stop_requested;
 use super::codec::Recordable;
 use super::{JSON_ENCODING, RecordError};
 

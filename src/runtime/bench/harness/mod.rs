@@ -23,7 +23,7 @@
 //! latency sample at all; such steps are counted in `deadline_misses`, and stalls of the plant
 //! itself show in the `tick_interval` histogram.
 //!
-//! **OS probe** (realtime runs, [`super::os_probe`]): while the control steps run, one thread
+//! **OS probe** (realtime runs, [`crate::runtime::bench::os_probe`]): while the control steps run, one thread
 //! per CPU of this process sleeps to absolute 1 ms deadlines and records how late it wakes
 //! (`os_wakeup`); a wake-up later than the stall threshold (half the tick by default) is a
 //! stall of the machine. Every deadline-missed step's span (the plant's miss windows, or the
@@ -44,7 +44,7 @@ use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::IntervalLogWriterBuilder;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::config::{self, Check};
+use crate::config::{self, Check, ConfigError};
 use crate::control::command::CommandParts;
 use crate::control::{AgentOutput, AgentStage, ControllerKind, Timing};
 use crate::episode::{ControlStep, Episode, Setup};
@@ -53,15 +53,15 @@ use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::{self, InstanceName, PERCENTILES, RunStatus, Stage, WaitMode};
 use crate::rl::checkpoint::Checkpoint;
 
-use super::error::RuntimeError;
-use super::latency::{
+use crate::runtime::bench::latency::{
     MissWindows, StageHistograms, TICK_INTERVAL, episode_file_name, miss_file_name, new_histogram,
 };
-use super::launcher::{self, LaunchSpec};
-use super::os_probe::{self, OsProbe, ProbeSettings};
-use super::service::{ServiceArgs, ServiceOptions};
-use super::settings::{LoopMode, ServicesSettings};
-use super::signal::{stop_flag, stop_requested};
+use crate::runtime::bench::os_probe::{self, OsProbe, ProbeSettings};
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::{ServiceArgs, ServiceOptions};
+use crate::runtime::settings::{LoopMode, ServicesSettings};
+use crate::runtime::supervision::launcher::{self, LaunchSpec};
+use crate::runtime::supervision::signal::{stop_flag, stop_requested};
 
 mod in_process;
 mod report;
@@ -80,7 +80,7 @@ pub const PROGRESS_MIN_STEPS: u64 = 500;
 /// Name of the OS probe's wake-up overshoot in reports and logs.
 pub const OS_WAKEUP: &str = "os_wakeup";
 
-/// The OS probe of a realtime run (see [`super::os_probe`]); unset fields take the defaults.
+/// The OS probe of a realtime run (see [`crate::runtime::bench::os_probe`]); unset fields take the defaults.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct OsProbeSpec {
     /// Run the probe (realtime only; default true).
@@ -214,9 +214,13 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
         file: path.clone(),
         source,
     })?;
-    let mut table: toml::Table = text
-        .parse()
-        .map_err(|e: toml::de::Error| RuntimeError::Failed(format!("{}: {e}", path.display())))?;
+    let mut table: toml::Table =
+        text.parse()
+            .map_err(|e: toml::de::Error| ConfigError::Schema {
+                file: path.clone(),
+                field: "(syntax)".into(),
+                message: e.message().trim().replace('\n', " "),
+            })?;
     let mut notes = Vec::new();
     let ts = setup.control_period_s();
     let period = match spec.mode {
@@ -259,8 +263,11 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
         "mode".into(),
         toml::Value::String(spec.mode.as_str().into()),
     );
-    let services_toml = toml::to_string(&table)
-        .map_err(|e| RuntimeError::Failed(format!("{}: {e}", path.display())))?;
+    let services_toml = toml::to_string(&table).map_err(|e| ConfigError::Schema {
+        file: path.clone(),
+        field: "(overrides)".into(),
+        message: e.to_string(),
+    })?;
     let settings: ServicesSettings =
         config::parse_str(&services_toml, &path, config::Format::Toml)?;
     settings.check_against_period(&path, ts)?;
@@ -276,8 +283,11 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
             ),
         ));
     }
-    let checkpoint =
-        super::agent_loop::resolve_checkpoint(&setup, spec.controller, spec.checkpoint.as_deref())?;
+    let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
+        &setup,
+        spec.controller,
+        spec.checkpoint.as_deref(),
+    )?;
     let os_probe = match period {
         Some(tick) if spec.os_probe.enabled => {
             let mut p = ProbeSettings::for_tick(tick);
@@ -328,7 +338,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RuntimeError> {
         .and_then(|()| std::fs::rename(&tmp, path))
         .map_err(|e| {
             let _ = std::fs::remove_file(&tmp);
-            RuntimeError::Failed(format!("{}: cannot write: {e}", path.display()))
+            RuntimeError::io(path, "write", e)
         })
 }
 
@@ -377,9 +387,8 @@ impl WorkDir {
             .subsec_nanos();
         let dir = std::env::temp_dir().join(format!("ac3-bench-{}-{nanos}", std::process::id()));
         for sub in ["configs", "hdr"] {
-            std::fs::create_dir_all(dir.join(sub)).map_err(|e| {
-                RuntimeError::Failed(format!("{}: cannot create: {e}", dir.display()))
-            })?;
+            std::fs::create_dir_all(dir.join(sub))
+                .map_err(|e| RuntimeError::io(dir.join(sub), "create", e))?;
         }
         Ok(Self(dir))
     }
@@ -393,7 +402,7 @@ impl Drop for WorkDir {
 
 /// Copies the files of `from` (not its subdirectories) into `to`, then writes `services_toml`.
 fn copy_configs(from: &Path, to: &Path, services_toml: &str) -> Result<(), RuntimeError> {
-    let fail = |e: std::io::Error| RuntimeError::Failed(format!("{}: {e}", from.display()));
+    let fail = |e: std::io::Error| RuntimeError::io(from, "copy", e);
     for entry in std::fs::read_dir(from).map_err(fail)? {
         let entry = entry.map_err(fail)?;
         if entry.path().is_file() {

@@ -20,11 +20,14 @@ use std::time::{Duration, Instant};
 
 use crate::control;
 use crate::episode::Setup;
-use crate::ipc::{EpisodeCommand, EpisodeControl, Publisher, RunSummary, WaitSettings};
+use crate::ipc::{
+    AgentAction, Command, EpisodeCommand, EpisodeControl, MpcPlan, PlantState, Publisher,
+    RunSummary, Topic, TopicMonitor, WaitMode, WaitSettings,
+};
 
-use super::error::RuntimeError;
-use super::service::ServiceOptions;
-use super::settings::LoopMode;
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::ServiceOptions;
+use crate::runtime::settings::LoopMode;
 
 /// The three service binaries, in start order.
 pub const SERVICE_BINARIES: [&str; 3] = ["ac3-plant", "ac3-mpc", "ac3-agent"];
@@ -155,6 +158,8 @@ pub struct Session<'a> {
     node: crate::ipc::IpcNode,
     control: Publisher<EpisodeControl>,
     summaries: crate::ipc::Subscriber<RunSummary>,
+    /// The data topics, to see that every service has subscribed before an episode starts.
+    data_topics: DataTopics,
     children: Children,
     /// Control-message sequence number (the last one sent).
     seq: u64,
@@ -181,8 +186,19 @@ impl<'a> Session<'a> {
         }
         let node = opts.open_node(&format!("ac3-run-{}", std::process::id()))?;
         let wait = opts.wait;
-        let control = node.publisher::<EpisodeControl>(wait.mode)?;
+        // One launcher per instance: the episode topic has one publisher slot. A second
+        // `ac3 run` on a busy instance is refused (exit 2) before it starts anything.
+        let control = node
+            .publisher::<EpisodeControl>(wait.mode)
+            .map_err(|e| match e {
+                crate::ipc::IpcError::PublisherTaken { .. } => RuntimeError::Usage(format!(
+                    "instance {} is busy: another client drives its episodes ({e})",
+                    opts.instance
+                )),
+                e => e.into(),
+            })?;
         let summaries = node.subscriber::<RunSummary>(WaitSettings::new(wait.mode))?;
+        let data_topics = DataTopics::open(&node, wait.mode)?;
         let children = Children::spawn(spec)?;
         let mut session = Self {
             spec,
@@ -190,6 +206,7 @@ impl<'a> Session<'a> {
             node,
             control,
             summaries,
+            data_topics,
             children,
             seq: 0,
             episode_id: 0,
@@ -254,10 +271,10 @@ impl<'a> Session<'a> {
     }
 
     fn sleep_unless_stopped(&self, total: Duration) -> Result<(), RuntimeError> {
-        let stop = super::signal::stop_flag()?;
+        let stop = crate::runtime::supervision::signal::stop_flag()?;
         let end = Instant::now() + total;
         loop {
-            if super::signal::stop_requested(stop) {
+            if crate::runtime::supervision::signal::stop_requested(stop) {
                 return Err(RuntimeError::Failed("interrupted during a restart".into()));
             }
             let now = Instant::now();
@@ -290,27 +307,42 @@ impl<'a> Session<'a> {
 
     /// Start-up handshake: a subscriber count is only known to the publisher on delivery, so
     /// a harmless Stop of episode 0 (no episode has that id) is sent until all three services
-    /// receive it.
+    /// receive it, and until every data subscriber of every service exists (a service
+    /// creates its data subscribers after its control subscriber: an episode started in
+    /// between would lose its first state, and the plant would wait for a command that
+    /// never comes).
     fn wait_for_services(&mut self) -> Result<(), RuntimeError> {
         let opts = &self.spec.options;
         let startup_deadline =
             Instant::now() + Duration::from_secs_f64(opts.settings.startup_timeout_s);
-        let stop = super::signal::stop_flag()?;
+        let stop = crate::runtime::supervision::signal::stop_flag()?;
         loop {
-            if super::signal::stop_requested(stop) {
+            if crate::runtime::supervision::signal::stop_requested(stop) {
                 return Err(RuntimeError::Failed("interrupted during start-up".into()));
             }
             self.check_services()?;
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
-            if delivered >= SERVICE_BINARIES.len() {
+            let missing = self.data_topics.missing(&self.children);
+            if delivered >= SERVICE_BINARIES.len() && missing.is_none() {
                 return Ok(());
             }
             if Instant::now() >= startup_deadline {
+                let detail = match missing {
+                    Some((service, topic)) if delivered >= SERVICE_BINARIES.len() => {
+                        format!(
+                            "{service} has not subscribed to ac3/{}/{topic}",
+                            opts.instance
+                        )
+                    }
+                    _ => format!(
+                        "only {delivered} of {} services subscribed to ac3/{}/episode",
+                        SERVICE_BINARIES.len(),
+                        opts.instance
+                    ),
+                };
                 return Err(RuntimeError::Failed(format!(
-                    "only {delivered} of {} services subscribed to ac3/{}/episode within {} s",
-                    SERVICE_BINARIES.len(),
-                    opts.instance,
+                    "{detail} within {} s",
                     opts.settings.startup_timeout_s
                 )));
             }
@@ -345,7 +377,8 @@ impl<'a> Session<'a> {
     ) -> Result<Attempt, RuntimeError> {
         let setup = self.setup;
         let opts = &self.spec.options;
-        let scenario = super::service::scenario_named(setup, scenario_name, seed.unwrap_or(0))?;
+        let scenario =
+            crate::runtime::services::scenario_named(setup, scenario_name, seed.unwrap_or(0))?;
         let seed = seed.unwrap_or(scenario.spec.seed);
         self.episode_id += 1;
         let episode_id = self.episode_id;
@@ -376,10 +409,10 @@ impl<'a> Session<'a> {
             + Duration::from_secs_f64(max_steps * per_step)
             + opts.settings.fallback.lockstep_timeout()
             + Duration::from_secs(60);
-        let stop = super::signal::stop_flag()?;
+        let stop = crate::runtime::supervision::signal::stop_flag()?;
         let mut stop_sent: Option<Instant> = None;
         loop {
-            if stop_sent.is_none() && super::signal::stop_requested(stop) {
+            if stop_sent.is_none() && crate::runtime::supervision::signal::stop_requested(stop) {
                 // SIGINT/SIGTERM: ask the plant to end the episode (it brakes to standstill
                 // and publishes a summary with status Stopped), then shut the services down.
                 let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
@@ -396,7 +429,8 @@ impl<'a> Session<'a> {
             }
             // A restarted MPC or agent receives the last Reset and Start from the history.
             self.control.update_connections()?;
-            if let Some(summary) = super::service::interruptible(self.summaries.wait_for(POLL))?
+            if let Some(summary) =
+                crate::runtime::services::interruptible(self.summaries.wait_for(POLL))?
                 && summary.episode_id == episode_id
             {
                 let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
@@ -447,6 +481,50 @@ impl<'a> Session<'a> {
             .iceoryx2_node()
             .blocking_cleanup_dead_nodes(crate::ipc::node::DEFAULT_CLEANUP_TIMEOUT);
         self.node.cleanup_dead_nodes();
+    }
+}
+
+/// Port-less views of the data topics, and which service subscribes to which.
+struct DataTopics {
+    states: TopicMonitor<PlantState>,
+    actions: TopicMonitor<AgentAction>,
+    plans: TopicMonitor<MpcPlan>,
+    commands: TopicMonitor<Command>,
+}
+
+impl DataTopics {
+    fn open(node: &crate::ipc::IpcNode, mode: WaitMode) -> Result<Self, RuntimeError> {
+        Ok(Self {
+            states: node.monitor(mode)?,
+            actions: node.monitor(mode)?,
+            plans: node.monitor(mode)?,
+            commands: node.monitor(mode)?,
+        })
+    }
+
+    /// The first (service, topic) whose subscriber does not exist yet, in
+    /// [`SERVICE_BINARIES`] order: the plant reads commands; the MPC states and actions; the
+    /// agent states, plans and commands.
+    fn missing(&self, children: &Children) -> Option<(&'static str, Topic)> {
+        for (name, child) in &children.procs {
+            let pid = child.id();
+            let needs: &[(Topic, bool)] = match *name {
+                "ac3-plant" => &[(Topic::Command, self.commands.has_subscriber_of(pid))],
+                "ac3-mpc" => &[
+                    (Topic::PlantState, self.states.has_subscriber_of(pid)),
+                    (Topic::AgentAction, self.actions.has_subscriber_of(pid)),
+                ],
+                _ => &[
+                    (Topic::PlantState, self.states.has_subscriber_of(pid)),
+                    (Topic::MpcPlan, self.plans.has_subscriber_of(pid)),
+                    (Topic::Command, self.commands.has_subscriber_of(pid)),
+                ],
+            };
+            if let Some((topic, _)) = needs.iter().find(|(_, present)| !present) {
+                return Some((name, *topic));
+            }
+        }
+        None
     }
 }
 
@@ -581,6 +659,29 @@ fn describe(status: ExitStatus) -> String {
     }
 }
 
+/// A child gets SIGTERM (its orderly shutdown: the episode ends in a safe stop, its shared
+/// memory is removed) when the launcher dies, even by `kill -9`: no orphaned services keep an
+/// instance busy. Linux's parent-death signal is tied to the thread that spawned the child,
+/// so sessions spawn and respawn their services from the thread that owns them.
+fn die_with_launcher(cmd: &mut Process) {
+    use std::os::unix::process::CommandExt;
+    let launcher = libc::pid_t::try_from(std::process::id()).unwrap_or(0);
+    // SAFETY: prctl and getppid are async-signal-safe; nothing is allocated between fork and
+    // exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The launcher died before the signal was armed.
+            if libc::getppid() != launcher {
+                return Err(std::io::Error::other("the launcher exited"));
+            }
+            Ok(())
+        });
+    }
+}
+
 /// Starts service `index` of [`SERVICE_BINARIES`] with the launch options.
 pub fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeError> {
     let opts = &spec.options;
@@ -609,6 +710,7 @@ pub fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeEr
         cmd.arg("--checkpoint").arg(path);
     }
     cmd.args(extra);
+    die_with_launcher(&mut cmd);
     cmd.spawn().map_err(|e| {
         RuntimeError::Failed(format!(
             "cannot start {}: {e}",

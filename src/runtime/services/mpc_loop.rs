@@ -25,15 +25,15 @@ use crate::ipc::{
     PlantState, Publisher, Subscriber,
 };
 
-use super::error::RuntimeError;
-use super::plant_loop::SAFE_STOP_PARTS;
-use super::service::{
+use crate::runtime::error::RuntimeError;
+use crate::runtime::services::plant_loop::SAFE_STOP_PARTS;
+use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
-use super::settings::LoopMode;
-use super::signal::{stop_flag, stop_requested};
-use super::systemd;
-use super::wire;
+use crate::runtime::settings::LoopMode;
+use crate::runtime::supervision::signal::{stop_flag, stop_requested};
+use crate::runtime::supervision::systemd;
+use crate::runtime::wire;
 
 /// How long a stopping MPC waits for the next state to answer it with a safe stop.
 const SAFE_STOP_ANSWER_WAIT: Duration = Duration::from_millis(500);
@@ -47,7 +47,10 @@ pub const LIVENESS_SLICE: Duration = Duration::from_millis(50);
 pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     let stop = stop_flag()?;
     let setup = opts.load_setup()?;
-    super::realtime_os::apply_for_service("ac3-mpc", &opts.settings.realtime_os.mpc);
+    crate::runtime::supervision::realtime_os::apply_for_service(
+        "ac3-mpc",
+        &opts.settings.realtime_os.mpc,
+    );
     let node = opts.open_node("ac3-mpc")?;
     // The state subscriber is created last: every state this MPC receives was published after
     // its action and control subscribers existed, so a restarted MPC never misses the agent's
@@ -312,8 +315,7 @@ impl<'a> MpcLoop<'a> {
                         &setup.controllers,
                         &setup.mpc,
                         timing,
-                    )
-                    .map_err(|e| RuntimeError::Failed(format!("mpc: {e}")))?;
+                    )?;
                     ports.actions.reset_sequence();
                     self.agent = AgentLink::new();
                     self.active = Some(Active {
@@ -418,7 +420,9 @@ impl<'a> MpcLoop<'a> {
             .plus(agent_faults);
         (command.upstream_rejected, command.upstream_sequence_errors) = upstream.to_wire();
         ports.commands.send(&mut command)?;
-        active.controller.prepare();
+        if self.opts.settings.mpc_prepare_ahead {
+            active.controller.prepare();
+        }
         Ok(())
     }
 }
@@ -463,7 +467,9 @@ fn plan_message(
 
 /// The MPC's own input faults (states and actions), over the process's lifetime.
 fn own_faults(ports: &MpcPorts) -> InputFaults {
-    InputFaults::of(&ports.states).plus(InputFaults::of(&ports.actions))
+    InputFaults::of(&ports.states)
+        .plus(InputFaults::of(&ports.actions))
+        .plus(InputFaults::of_control(&ports.control))
 }
 
 /// An action of this state: used if the agent marked it valid, a miss otherwise.
