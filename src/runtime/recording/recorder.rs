@@ -40,11 +40,11 @@ use crate::ipc::{
     Topic, WaitMode, WaitSettings,
 };
 
+use super::codec::Recordable;
+use super::{JSON_ENCODING, METADATA_NAME, RecordError, SCHEMA_ENCODING};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
 use crate::runtime::supervision::signal::stop_requested;
-use super::codec::Recordable;
-use super::{JSON_ENCODING, METADATA_NAME, RecordError, SCHEMA_ENCODING};
 
 /// How long one wait of the recorder lasts before it looks at its stop flag.
 const STOP_POLL: Duration = Duration::from_millis(50);

@@ -27,12 +27,12 @@ use crate::ipc::{
     WaitSettings,
 };
 
-use crate::runtime::RuntimeError;
-use crate::runtime::supervision::launcher::{self, LaunchSpec, TERMINATE_GRACE};
-use crate::runtime::ServiceOptions;
-use crate::runtime::supervision::signal::stop_requested;
 use super::codec::Recordable;
 use super::{JSON_ENCODING, RecordError};
+use crate::runtime::RuntimeError;
+use crate::runtime::ServiceOptions;
+use crate::runtime::supervision::launcher::{self, LaunchSpec, TERMINATE_GRACE};
+use crate::runtime::supervision::signal::stop_requested;
 
 /// One recorded episode.
 #[derive(Debug, Clone)]

@@ -222,7 +222,9 @@ pub fn served_or_refused<T>(
         Err(e) => {
             tracing::warn!(
                 "{service}: episode {} refused ({} {}): {e}",
-                spec.episode_id, spec.scenario, spec.controller
+                spec.episode_id,
+                spec.scenario,
+                spec.controller
             );
             None
         }
