@@ -311,7 +311,7 @@ fn closed_loops(settings: &[MpcSettings], steps: usize, budget_s: f64) -> Vec<Lo
 }
 
 /// Feedback (wall, CPU) and one-shot histograms of the identical example problem, and its
-/// interior-point iterations.
+/// QP iterations.
 type Identical = (Histogram<u64>, Histogram<u64>, Histogram<u64>, u32);
 
 /// The identical example problem solved repeatedly from the same initial guess (what `ac3
@@ -351,7 +351,7 @@ fn identical(settings: &[MpcSettings], steps: usize) -> Vec<Identical> {
     runs.into_iter().map(|(_, h)| h).collect()
 }
 
-/// Per-step feedback times (wall, CPU; ns), interior-point iterations and the applied inputs of
+/// Per-step feedback times (wall, CPU; ns), QP iterations and the applied inputs of
 /// one run of [`service_loop`].
 struct ServiceRun {
     wall_ns: Vec<u64>,
@@ -487,7 +487,7 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
         "prep+fb p50"
     );
     for horizon in [20, 40, 80] {
-        let mut fb_p50 = [0.0; 2];
+        let (mut fb_p50, mut fb_p99) = ([0.0; 2], [0.0; 2]);
         for (b, backend) in [QpBackendKind::Clarabel, QpBackendKind::ActiveSet]
             .into_iter()
             .enumerate()
@@ -528,7 +528,7 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
                 }
                 x = rk4.step(&x, &u, lambda);
             }
-            fb_p50[b] = us(&fb, 0.5);
+            (fb_p50[b], fb_p99[b]) = (us(&fb, 0.5), us(&fb, 0.99));
             println!(
                 "  {horizon:>3} {:<10} {:>7.1} us {:>7.1} us {:>7.1} us {:>7.1} us {:>9} {:>9} {:>5} {:>4}/{:<4} {:>10.1e} {:>9.1} us",
                 backend.as_str(),
@@ -546,8 +546,10 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
             );
         }
         println!(
-            "  {horizon:>3} feedback p50 clarabel / active_set = {:.1}",
-            fb_p50[0] / fb_p50[1]
+            "  {horizon:>3} feedback p50 clarabel / active_set = {:.1} [target >= 10]; active_set p99 {:.1} us vs clarabel p50 / 4 = {:.1} us [target <=]",
+            fb_p50[0] / fb_p50[1],
+            fb_p99[1],
+            fb_p50[0] / 4.0
         );
     }
 }
@@ -573,8 +575,9 @@ fn main() {
     }
     let mean = |v: &[u32]| v.iter().map(|&i| i as f64).sum::<f64>() / v.len() as f64;
     println!(
-        "ac3mpc MPC benchmark: N = {}, qp_tolerance = {:e}, reduced_qp_tolerance = {:e}, max_qp_iterations = {}, slack_penalty = {:e}, equilibrate = {}, {steps} closed-loop steps after 50 warm-up steps",
+        "ac3mpc MPC benchmark: N = {}, RTI backend {}, qp_tolerance = {:e}, reduced_qp_tolerance = {:e}, max_qp_iterations = {}, slack_penalty = {:e}, equilibrate = {}, {steps} closed-loop steps after 50 warm-up steps",
         settings.horizon,
+        settings.solver.backend.as_str(),
         settings.solver.qp_tolerance,
         settings.solver.reduced_qp_tolerance,
         settings.solver.max_qp_iterations,
@@ -600,7 +603,10 @@ fn main() {
         println!(
             "\n{formulation:?} QP: {nv} variables, {nr} rows ({ne} equalities), nnz(A) = {nnz}"
         );
-        println!("identical example problem ({iters} interior-point iterations each):");
+        println!(
+            "identical example problem ({iters} {} iterations each):",
+            settings.solver.backend.as_str()
+        );
         report("RTI feedback", fb);
         report("RTI feedback, thread CPU time", fb_cpu);
         report("one-shot setup+solve, same settings", os);
@@ -621,7 +627,8 @@ fn main() {
             &st.one_shot_default,
         );
         println!(
-            "  interior-point iterations per feedback: mean {:.2}, p50 {}, p99 {}, max {} (one-shot mean {:.2})",
+            "  {} iterations per feedback: mean {:.2}, p50 {}, p99 {}, max {} (clarabel one-shot mean {:.2})",
+            settings.solver.backend.as_str(),
             mean(&st.fb_iters),
             percentile(&st.fb_iters, 0.5),
             percentile(&st.fb_iters, 0.99),
@@ -694,7 +701,8 @@ fn main() {
     report("RTI feedback, thread CPU time", &svc_cpu);
     report("per-step work: min CPU time over the runs", &svc_work);
     println!(
-        "  interior-point iterations per feedback: mean {:.2}, p50 {}, p99 {}, max {}",
+        "  {} iterations per feedback: mean {:.2}, p50 {}, p99 {}, max {}",
+        settings.solver.backend.as_str(),
         mean(&svc_iters),
         percentile(&svc_iters, 0.5),
         percentile(&svc_iters, 0.99),

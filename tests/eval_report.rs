@@ -119,3 +119,90 @@ fn unfinished_episode_is_marked_and_never_best() {
     assert!(md.contains("† did not finish the course"), "{md}");
     assert!(md.contains("| AC † (1 of 1 did not finish) |"), "{md}");
 }
+
+/// Runs `ac3 [--config DIR] eval --scenarios <list> --json --out <dir> [extra]`: (exit code,
+/// stdout, stderr).
+fn eval_with(
+    config: Option<&Path>,
+    scenarios: &str,
+    out: &Path,
+    extra: &[&str],
+) -> (i32, String, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_ac3"));
+    if let Some(c) = config {
+        cmd.arg("--config").arg(c);
+    }
+    let o = cmd
+        .args(["eval", "--scenarios", scenarios, "--json", "--out"])
+        .arg(out)
+        .args(extra)
+        .current_dir(root())
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("ac3 runs");
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8(o.stdout).unwrap(),
+        String::from_utf8(o.stderr).unwrap(),
+    )
+}
+
+fn comparison(out: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(out.join("backend_comparison.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+/// `--compare-backends` solves every active-set RTI QP again by clarabel to 1e-12: the plans
+/// agree to the 1e-6 on every QP, and the trajectories are those of a run without it.
+#[test]
+fn compare_backends_finds_the_active_set_plans_within_the_bound_and_changes_nothing() {
+    let (plain, compared) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let scenarios = "T1_V,T2_C";
+    let (code, reference, err) = eval_with(None, scenarios, plain.path(), &[]);
+    assert_eq!(code, 0, "{err}");
+    assert!(!plain.path().join("backend_comparison.json").exists());
+    let (code, out, err) = eval_with(None, scenarios, compared.path(), &["--compare-backends"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(out, reference, "the comparison changed a trajectory");
+    let c = comparison(compared.path());
+    assert_eq!(c["backend"], "active_set");
+    assert_eq!(c["reference_tolerance"], 1e-12);
+    // Every MPC-based controller's RTI QPs (4 of 5 controllers, 2 scenarios, some hundred
+    // steps each) were compared, none failed.
+    let n = c["compared_qps"].as_u64().unwrap();
+    assert!(n > 1000, "{c}");
+    assert!(err.contains(&format!("active-set RTI QPs {n},")), "{err}");
+    assert_eq!(c["reference_failures"], 0);
+    assert_eq!(c["above_bound"], 0);
+    let max = c["max_du"].as_f64().unwrap();
+    assert!(max > 0.0 && max <= 1e-6, "{c}");
+}
+
+/// With the clarabel backend the comparison measures clarabel's own RTI error (its QPs stop at
+/// `qp_tolerance` 1e-7): visible against the 1e-12 reference, reported and not judged.
+#[test]
+fn compare_backends_sees_clarabels_rti_tolerance() {
+    let config = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(root().join("configs")).unwrap() {
+        let entry = entry.unwrap();
+        if entry.file_type().unwrap().is_file() {
+            std::fs::copy(entry.path(), config.path().join(entry.file_name())).unwrap();
+        }
+    }
+    let mpc = std::fs::read_to_string(root().join("configs/mpc.toml")).unwrap();
+    let edited = mpc.replace("backend = \"active_set\"", "backend = \"clarabel\"");
+    assert_ne!(edited, mpc, "configs/mpc.toml names its backend");
+    std::fs::write(config.path().join("mpc.toml"), edited).unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let (code, _, err) = eval_with(
+        Some(config.path()),
+        "T1_V",
+        out.path(),
+        &["--compare-backends"],
+    );
+    assert_eq!(code, 0, "{err}");
+    let c = comparison(out.path());
+    assert_eq!(c["backend"], "clarabel");
+    assert!(c["compared_qps"].as_u64().unwrap() > 500, "{c}");
+    assert!(c["max_du"].as_f64().unwrap() > 1e-9, "{c}");
+}

@@ -27,6 +27,8 @@ use crate::rl::inference::Policy;
 
 use super::{CliError, Context, write_atomic};
 
+mod compare;
+
 /// Arguments of `ac3 eval`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -52,6 +54,11 @@ pub struct Args {
     /// Print the results as one JSON object on stdout (instead of the table).
     #[arg(long)]
     pub json: bool,
+    /// Also solve every RTI QP with clarabel to 1e-12 on the same linearisation and report the
+    /// largest |Δu| between the plans, in `OUT/backend_comparison.json` too (verification:
+    /// slower, same trajectories); exit 1 if an active-set plan is more than 1e-6 off.
+    #[arg(long)]
+    pub compare_backends: bool,
 }
 
 /// The under-trained checkpoint's file stem (`ac3 train` always writes it).
@@ -84,6 +91,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let checkpoints = crate::config::checkpoints_dir(args.checkpoints.as_deref());
     let policies = Policies::load(&setup, &checkpoints, &scenarios)?;
 
+    let setup = match args.compare_backends {
+        true => compare::enable(setup),
+        false => setup,
+    };
     let t0 = std::time::Instant::now();
     let mut rows = Vec::new();
     for scenario in &scenarios {
@@ -140,6 +151,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         100.0 * as_caps as f64 / as_solves.max(1) as f64,
         args.out.display()
     );
+    if args.compare_backends {
+        compare::report(&setup, &args.out)?;
+    }
     match figures {
         Ok(n) => eprintln!("wrote {n} figures to {}", args.out.display()),
         Err(e) => return Err(CliError::Failed(format!("figures not written: {e}"))),

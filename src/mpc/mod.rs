@@ -17,6 +17,7 @@
 
 pub mod active_set;
 pub mod backend;
+pub mod comparison;
 pub mod condensed;
 pub mod ocp;
 pub mod qp;

@@ -45,10 +45,11 @@ pub enum Formulation {
 pub enum QpBackendKind {
     /// The dual active-set solver on the fully condensed QP, hot-started from the shifted
     /// working set ([`crate::mpc::backend::ActiveSetBackend`]); clarabel solves a QP it does
-    /// not finish.
+    /// not finish. The default: it solves the RTI QP an order of magnitude faster than
+    /// clarabel, to the same plan (docs/mpc.md).
+    #[default]
     ActiveSet,
     /// The interior-point solver clarabel on the configured formulation (the reference).
-    #[default]
     Clarabel,
 }
 
@@ -99,7 +100,8 @@ pub struct SolverSettings {
     pub mode: SolveMode,
     /// `condensed` (default) or `sparse`: the QP the step is solved as.
     pub formulation: Formulation,
-    /// `clarabel` (default) or `active_set`: the QP solver of the RTI feedback.
+    /// `active_set` (default) or `clarabel`: the QP solver of the RTI feedback (SQP always
+    /// uses clarabel).
     pub backend: QpBackendKind,
     /// Iteration cap (working-set changes) of the active-set backend per feedback; a QP that
     /// reaches it is solved by clarabel instead (counted). Default 100.
@@ -166,7 +168,7 @@ impl Default for SolverSettings {
         Self {
             mode: SolveMode::Rti,
             formulation: Formulation::Condensed,
-            backend: QpBackendKind::Clarabel,
+            backend: QpBackendKind::ActiveSet,
             active_set_max_iterations: 100,
             active_set_tolerance: 1e-10,
             active_set_slack_hessian: 1e-4,

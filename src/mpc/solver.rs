@@ -17,6 +17,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use crate::mpc::backend::{
     ActiveSetBackend, ActiveSetBackendSettings, ClarabelBackend, QpBackend, QpSolveLimits,
 };
+use crate::mpc::comparison;
 use crate::mpc::condensed::CondensedQp;
 use crate::mpc::ocp::{Layout, Ocp, OcpKind, References, STATE_ROWS, StraightPath};
 use crate::mpc::qp::QpData;
@@ -824,6 +825,12 @@ impl Mpc {
                 self.solution.active_rows = active as u32;
                 self.solution.backend = self.last_backend;
                 self.publish(status, start);
+                if self.last_backend == self.settings.solver.backend
+                    && let Some(tolerance) = comparison::armed()
+                {
+                    let du = self.compare_with_clarabel(tolerance);
+                    comparison::record(du);
+                }
             }
             Err(failure) => self.fallback(SolveStatus::QpFailed(failure), start),
         }
