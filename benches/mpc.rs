@@ -23,6 +23,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
+use ac3mpc::mpc::comparison::REFERENCE_TOLERANCE;
 use ac3mpc::mpc::solver::clarabel_settings;
 use ac3mpc::mpc::{
     Formulation, Mpc, MpcSettings, OcpKind, QpBackendKind, References, SolveMode, SolveStatus,
@@ -466,7 +467,7 @@ fn percentile(v: &[u32], q: f64) -> u32 {
 
 /// One closed loop (the benchmark's scenario) per RTI backend and horizon: prepare and feedback
 /// in thread CPU time, iterations, cap hits and working-set sizes, and every feedback's plan
-/// against clarabel at 1e-10 on the same QP (untimed, after the feedback).
+/// against clarabel at 1e-12 on the same QP (untimed, after the feedback).
 fn backend_comparison(settings: &MpcSettings, steps: usize) {
     println!(
         "\nRTI backends, same closed loop per horizon ({steps} steps after 50 warm-up), thread CPU time:"
@@ -496,6 +497,8 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
             s.horizon = horizon;
             s.solver.backend = backend;
             s.solver.mode = SolveMode::Rti;
+            // clarabel built to reach the reference tolerance (the RTI QPs stop at theirs).
+            s.solver.sqp_qp_tolerance = REFERENCE_TOLERANCE;
             let mut mpc = Mpc::new(&s, OcpKind::Cooperative).expect("MPC");
             let rk4 = mpc.ocp().rk4;
             let mut x: State = [0.0, 0.5, 0.0, 0.0, 3.0, 0.15];
@@ -523,7 +526,10 @@ fn backend_comparison(settings: &MpcSettings, steps: usize) {
                     iters.push(qp_it);
                     active.push(rows);
                     if backend == QpBackendKind::ActiveSet {
-                        du_max = du_max.max(mpc.compare_with_clarabel(1e-10).unwrap_or(f64::NAN));
+                        du_max = du_max.max(
+                            mpc.compare_with_clarabel(REFERENCE_TOLERANCE)
+                                .unwrap_or(f64::NAN),
+                        );
                     }
                 }
                 x = rk4.step(&x, &u, lambda);
