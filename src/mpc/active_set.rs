@@ -1030,6 +1030,33 @@ mod tests {
         }
     }
 
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+
+        /// Tight bounds: both rows of a box pair hold one value (lo = hi, the pair is a
+        /// hidden equality, as a_mpc with equal bounds would be). The multipliers of the pair
+        /// are not unique; the optimum is, and it satisfies the KKT conditions.
+        #[test]
+        fn a_box_pair_with_equal_bounds_fixes_its_variable(qp in qp_strategy(), pick in any::<usize>()) {
+            let mut qp = qp;
+            let i = pick % qp.n;
+            let n = qp.n;
+            // Fix x_i at its value in the optimum: the QP stays feasible and its optimum
+            // stays where it was, now with both rows of the pair active.
+            let free = solved(&qp);
+            let c = free.x()[i];
+            qp.b[2 * i] = c;
+            qp.b[2 * i + 1] = -c;
+            let s = solved(&qp);
+            prop_assert!((s.x()[i] - c).abs() <= 1e-9, "x_{i} = {} vs {c}", s.x()[i]);
+            let [stat, feas, dual, comp] = kkt(&qp, s.x(), s.multipliers());
+            prop_assert!(stat <= 1e-9 && feas <= 1e-9 && dual <= 0.0 && comp <= 1e-9,
+                "KKT {stat:e} {feas:e} {dual:e} {comp:e}");
+            let dx = s.x().iter().zip(free.x()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            prop_assert!(dx <= 1e-8 * (1.0 + n as f64), "|Δx| = {dx:e}");
+        }
+    }
+
     #[test]
     fn inconsistent_rows_are_reported_infeasible_with_finite_iterates() {
         // x₀ ≤ −1 and −x₀ ≤ −1 (x₀ ≥ 1).
