@@ -1,4 +1,5 @@
-//! The controller: RTI (prepare / feedback) and full SQP on clarabel, warm-started by shifting.
+//! The controller: RTI (prepare / feedback) on the configured QP backend (the active-set solver
+//! by default, clarabel as the alternative) and full SQP on clarabel, warm-started by shifting.
 //!
 //! One clarabel solver is built at construction and kept for the controller's life; every QP
 //! afterwards goes through `update_A` (prepare), `update_q` / `update_b` (feedback) and
