@@ -9,7 +9,11 @@ use crate::config::ConfigError;
 use crate::control::MpcError;
 use crate::episode::SetupError;
 use crate::ipc::IpcError;
+use crate::ipc::names::NameError;
 use crate::rl::RlError;
+use crate::runtime::bench::BenchError;
+use crate::runtime::supervision::LaunchError;
+use crate::runtime::training::TrainingThreadError;
 
 /// A service error, with the exit code it maps to.
 #[derive(Debug, thiserror::Error)]
@@ -41,6 +45,26 @@ pub enum RuntimeError {
     /// Training failed (exit 1).
     #[error("training: {0}")]
     Training(#[from] RlError),
+    /// The training thread of `ac3-agent --train` stopped serving the agent (exit 1).
+    #[error(transparent)]
+    TrainingThread(#[from] TrainingThreadError),
+    /// Starting, driving or stopping the service processes failed (exit 1).
+    #[error(transparent)]
+    Launch(#[from] LaunchError),
+    /// The latency harness could not read or write what it measured (exit 1).
+    #[error(transparent)]
+    Bench(#[from] BenchError),
+    /// A generated instance name was refused (exit 1; a user's name is checked when parsed).
+    #[error(transparent)]
+    InstanceName(#[from] NameError),
+    /// systemd's READY notification could not be sent: under `Type=notify` the unit would
+    /// time out starting anyway (exit 1).
+    #[error("{service}: systemd READY notification: {source}")]
+    Ready {
+        service: String,
+        #[source]
+        source: std::io::Error,
+    },
     /// A background thread could not be started (exit 1).
     #[error("cannot start the {what} thread: {source}")]
     Thread {
@@ -48,16 +72,16 @@ pub enum RuntimeError {
         #[source]
         source: std::io::Error,
     },
+    /// The SIGINT/SIGTERM handler could not be installed (exit 1). The installation runs once
+    /// per process and every later caller gets the same answer, so the cause is kept as text.
+    #[error("cannot install the SIGINT/SIGTERM handler: {reason}")]
+    SignalHandler { reason: String },
     /// A stop was requested before the work was done (exit 1).
     #[error("interrupted {during}")]
     Interrupted {
         /// Where: "after 1200 steps", "during start-up", ...
         during: String,
     },
-    /// The run failed for a reason that has no error of its own, e.g. a service that exited or
-    /// an episode that ran no steps (exit 1).
-    #[error("{0}")]
-    Failed(String),
     /// Not built yet: fails loudly rather than pretending (exit 1).
     #[error("{0} is not implemented yet")]
     Unimplemented(&'static str),

@@ -214,9 +214,7 @@ impl OsProbe {
             match ready_rx.recv_timeout(Duration::from_secs(5)) {
                 Ok(lines) => probe.warnings.extend(lines),
                 Err(_) => {
-                    return Err(RuntimeError::Failed(
-                        "os probe: a probe thread did not start".into(),
-                    ));
+                    return Err(crate::runtime::bench::BenchError::ProbeThreadSilent.into());
                 }
             }
         }

@@ -31,6 +31,9 @@ use super::codec::Recordable;
 use super::{JSON_ENCODING, RecordError};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
+use crate::runtime::supervision::error::{
+    LaunchError, ServiceExit, ShutdownFailure, ShutdownFailures, StartupWait,
+};
 use crate::runtime::supervision::launcher::{self, LaunchSpec, TERMINATE_GRACE};
 use crate::runtime::supervision::signal::stop_requested;
 
@@ -421,7 +424,11 @@ impl<'a> Lockstep<'a> {
     fn check_alive(&mut self) -> Result<(), RecordError> {
         for (name, child) in &mut self.children {
             if let Ok(Some(status)) = child.try_wait() {
-                return Err(RuntimeError::Failed(format!("{name} exited early ({status})")).into());
+                return Err(RuntimeError::from(LaunchError::ExitedEarly {
+                    service: name,
+                    exit: ServiceExit(status),
+                })
+                .into());
             }
         }
         Ok(())
@@ -434,7 +441,10 @@ impl<'a> Lockstep<'a> {
         let probe_reset = EpisodeControl::default();
         loop {
             if stop_requested(stop) {
-                return Err(RuntimeError::Failed("interrupted during start-up".into()).into());
+                return Err(RuntimeError::Interrupted {
+                    during: "during start-up".into(),
+                }
+                .into());
             }
             self.check_alive()?;
             let mut probe = self.message(EpisodeCommand::Stop, 0, &probe_reset)?;
@@ -443,12 +453,14 @@ impl<'a> Lockstep<'a> {
                 return Ok(());
             }
             if Instant::now() >= deadline {
-                return Err(RuntimeError::Failed(format!(
-                    "only {delivered} of {} services subscribed to ac3/{}/episode within {} s",
-                    self.children.len(),
-                    opts.instance,
-                    opts.settings.startup_timeout_s
-                ))
+                return Err(RuntimeError::from(LaunchError::StartupTimeout {
+                    waiting_for: StartupWait::Control {
+                        delivered,
+                        of: self.children.len(),
+                        instance: opts.instance.to_string(),
+                    },
+                    timeout_s: opts.settings.startup_timeout_s,
+                })
                 .into());
             }
             std::thread::sleep(Duration::from_millis(20));
@@ -465,10 +477,11 @@ impl<'a> Lockstep<'a> {
         let mut m = self.message(EpisodeCommand::Reset, id, &reset)?;
         let delivered = self.control.send(&mut m).map_err(RuntimeError::from)?;
         if delivered < self.children.len() {
-            return Err(RuntimeError::Failed(format!(
-                "episode {id}: only {delivered} of {} services received the reset",
-                self.children.len()
-            ))
+            return Err(RuntimeError::from(LaunchError::ResetNotDelivered {
+                episode: id,
+                delivered,
+                of: self.children.len(),
+            })
             .into());
         }
         let mut m = self.message(EpisodeCommand::Start, id, &reset)?;
@@ -478,7 +491,10 @@ impl<'a> Lockstep<'a> {
         let mut steps = Vec::with_capacity(episode.states.len());
         for state in &episode.states {
             if stop_requested(stop) {
-                return Err(RuntimeError::Failed("interrupted".into()).into());
+                return Err(RuntimeError::Interrupted {
+                    during: format!("during episode {id}"),
+                }
+                .into());
             }
             let recorded = episode.commands.get(&state.seq).copied();
             let mut msg = *state;
@@ -548,8 +564,14 @@ impl<'a> Lockstep<'a> {
             };
             match status {
                 Some(s) if s.success() => {}
-                Some(s) => failures.push(format!("{name} exited with {s}")),
-                None => failures.push(format!("{name} did not exit after SIGTERM and was killed")),
+                Some(s) => failures.push(ShutdownFailure::Exited {
+                    service: name,
+                    exit: ServiceExit(s),
+                }),
+                None => failures.push(ShutdownFailure::Killed {
+                    service: name,
+                    grace: TERMINATE_GRACE,
+                }),
             }
         }
         self.node
@@ -559,7 +581,7 @@ impl<'a> Lockstep<'a> {
         if failures.is_empty() {
             Ok(())
         } else {
-            Err(RuntimeError::Failed(failures.join("; ")).into())
+            Err(RuntimeError::from(LaunchError::Shutdown(ShutdownFailures(failures))).into())
         }
     }
 }

@@ -28,6 +28,9 @@ use crate::ipc::{
 use crate::runtime::error::RuntimeError;
 use crate::runtime::services::ServiceOptions;
 use crate::runtime::settings::LoopMode;
+use crate::runtime::supervision::error::{
+    LaunchError, ServiceExit, ShutdownFailure, ShutdownFailures, StartupWait,
+};
 
 /// The three service binaries, in start order.
 pub const SERVICE_BINARIES: [&str; 3] = ["ac3-plant", "ac3-mpc", "ac3-agent"];
@@ -125,11 +128,11 @@ pub struct LaunchSpec {
 
 /// The directory of the running executable, where the service binaries are installed.
 pub fn sibling_bin_dir() -> Result<PathBuf, RuntimeError> {
-    let exe = std::env::current_exe()
-        .map_err(|e| RuntimeError::Failed(format!("cannot locate the running executable: {e}")))?;
-    exe.parent()
-        .map(PathBuf::from)
-        .ok_or_else(|| RuntimeError::Failed(format!("{}: no parent directory", exe.display())))
+    let exe = std::env::current_exe().map_err(LaunchError::LocateExecutable)?;
+    match exe.parent() {
+        Some(dir) => Ok(dir.to_path_buf()),
+        None => Err(LaunchError::NoBinDir { path: exe }.into()),
+    }
 }
 
 /// Runs one episode on freshly started services and returns its summary. `setup` is the
@@ -178,10 +181,7 @@ impl<'a> Session<'a> {
         for bin in SERVICE_BINARIES {
             let path = spec.bin_dir.join(bin);
             if !path.is_file() {
-                return Err(RuntimeError::Failed(format!(
-                    "{}: service binary not found (build with `cargo build --release --bins`)",
-                    path.display()
-                )));
+                return Err(LaunchError::BinaryMissing { path }.into());
             }
         }
         let node = opts.open_node(&format!("ac3-run-{}", std::process::id()))?;
@@ -245,16 +245,18 @@ impl<'a> Session<'a> {
             };
             let used = self.restarts.services[index];
             if used >= policy.max_restarts {
-                return Err(RuntimeError::Failed(format!(
-                    "{name} exited ({}) after {used} restarts; the limit is {}",
-                    describe(status),
-                    policy.max_restarts
-                )));
+                return Err(LaunchError::RestartsUsedUp {
+                    service: name,
+                    exit: ServiceExit(status),
+                    restarts: used,
+                    limit: policy.max_restarts,
+                }
+                .into());
             }
             let backoff = policy.backoff(used);
             tracing::warn!(
                 "ac3 run: {name} exited ({}); restart {} of {} in {} ms",
-                describe(status),
+                ServiceExit(status),
                 used + 1,
                 policy.max_restarts,
                 backoff.as_millis()
@@ -275,7 +277,9 @@ impl<'a> Session<'a> {
         let end = Instant::now() + total;
         loop {
             if crate::runtime::supervision::signal::stop_requested(stop) {
-                return Err(RuntimeError::Failed("interrupted during a restart".into()));
+                return Err(RuntimeError::Interrupted {
+                    during: "during a restart".into(),
+                });
             }
             let now = Instant::now();
             if now >= end {
@@ -318,7 +322,9 @@ impl<'a> Session<'a> {
         let stop = crate::runtime::supervision::signal::stop_flag()?;
         loop {
             if crate::runtime::supervision::signal::stop_requested(stop) {
-                return Err(RuntimeError::Failed("interrupted during start-up".into()));
+                return Err(RuntimeError::Interrupted {
+                    during: "during start-up".into(),
+                });
             }
             self.check_services()?;
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
@@ -328,23 +334,26 @@ impl<'a> Session<'a> {
                 return Ok(());
             }
             if Instant::now() >= startup_deadline {
-                let detail = match missing {
+                let instance = opts.instance.to_string();
+                let waiting_for = match missing {
                     Some((service, topic)) if delivered >= SERVICE_BINARIES.len() => {
-                        format!(
-                            "{service} has not subscribed to ac3/{}/{topic}",
-                            opts.instance
-                        )
+                        StartupWait::DataTopic {
+                            service,
+                            instance,
+                            topic,
+                        }
                     }
-                    _ => format!(
-                        "only {delivered} of {} services subscribed to ac3/{}/episode",
-                        SERVICE_BINARIES.len(),
-                        opts.instance
-                    ),
+                    _ => StartupWait::Control {
+                        delivered,
+                        of: SERVICE_BINARIES.len(),
+                        instance,
+                    },
                 };
-                return Err(RuntimeError::Failed(format!(
-                    "{detail} within {} s",
-                    opts.settings.startup_timeout_s
-                )));
+                return Err(LaunchError::StartupTimeout {
+                    waiting_for,
+                    timeout_s: opts.settings.startup_timeout_s,
+                }
+                .into());
             }
             std::thread::sleep(Duration::from_millis(20));
         }
@@ -390,10 +399,12 @@ impl<'a> Session<'a> {
             if self.check_services()? {
                 return Ok(Attempt::PlantRestarted);
             }
-            return Err(RuntimeError::Failed(format!(
-                "episode {episode_id}: only {delivered} of {} services received the reset",
-                SERVICE_BINARIES.len()
-            )));
+            return Err(LaunchError::ResetNotDelivered {
+                episode: episode_id,
+                delivered,
+                of: SERVICE_BINARIES.len(),
+            }
+            .into());
         }
         let mut start = self.message(EpisodeCommand::Start, scenario_name, seed)?;
         self.control.send(&mut start)?;
@@ -420,9 +431,7 @@ impl<'a> Session<'a> {
                 stop_sent = Some(Instant::now());
             }
             if stop_sent.is_some_and(|t| t.elapsed() > Duration::from_secs(5)) {
-                return Err(RuntimeError::Failed(
-                    "interrupted, and the plant sent no summary".into(),
-                ));
+                return Err(LaunchError::NoSummaryAfterStop.into());
             }
             if self.check_services()? {
                 return Ok(Attempt::PlantRestarted);
@@ -438,10 +447,10 @@ impl<'a> Session<'a> {
                 return Ok(Attempt::Finished(Box::new(summary)));
             }
             if Instant::now() >= run_deadline {
-                return Err(RuntimeError::Failed(format!(
-                    "no run summary on ac3/{}/summary before the run's time limit",
-                    opts.instance
-                )));
+                return Err(LaunchError::NoSummary {
+                    instance: opts.instance.to_string(),
+                }
+                .into());
             }
         }
     }
@@ -551,9 +560,13 @@ impl Children {
     /// The exit status of service `index` if it has exited (and has been reaped).
     fn exited(&mut self, index: usize) -> Result<Option<ExitStatus>, RuntimeError> {
         let (name, child) = &mut self.procs[index];
-        child
-            .try_wait()
-            .map_err(|e| RuntimeError::Failed(format!("{name}: {e}")))
+        child.try_wait().map_err(|source| {
+            LaunchError::Wait {
+                service: name,
+                source,
+            }
+            .into()
+        })
     }
 
     /// Starts service `index` again in place of its exited process.
@@ -566,14 +579,16 @@ impl Children {
     /// An error if any service has exited.
     fn check_alive(&mut self) -> Result<(), RuntimeError> {
         for (name, child) in &mut self.procs {
-            if let Some(status) = child
-                .try_wait()
-                .map_err(|e| RuntimeError::Failed(format!("{name}: {e}")))?
-            {
-                return Err(RuntimeError::Failed(format!(
-                    "{name} exited early ({})",
-                    describe(status)
-                )));
+            let exited = child.try_wait().map_err(|source| LaunchError::Wait {
+                service: name,
+                source,
+            })?;
+            if let Some(status) = exited {
+                return Err(LaunchError::ExitedEarly {
+                    service: name,
+                    exit: ServiceExit(status),
+                }
+                .into());
             }
         }
         Ok(())
@@ -612,16 +627,20 @@ impl Children {
             };
             match status {
                 Some(s) if s.success() => {}
-                Some(s) => failures.push(format!("{name} exited with {}", describe(s))),
-                None => failures.push(format!(
-                    "{name} did not exit within {grace:?} of SIGTERM and was killed"
-                )),
+                Some(s) => failures.push(ShutdownFailure::Exited {
+                    service: name,
+                    exit: ServiceExit(s),
+                }),
+                None => failures.push(ShutdownFailure::Killed {
+                    service: name,
+                    grace,
+                }),
             }
         }
         if failures.is_empty() {
             Ok(())
         } else {
-            Err(RuntimeError::Failed(failures.join("; ")))
+            Err(LaunchError::Shutdown(ShutdownFailures(failures)).into())
         }
     }
 
@@ -647,15 +666,6 @@ pub fn send_sigterm(child: &Child) {
         unsafe {
             libc::kill(pid, libc::SIGTERM);
         }
-    }
-}
-
-fn describe(status: ExitStatus) -> String {
-    use std::os::unix::process::ExitStatusExt;
-    match (status.code(), status.signal()) {
-        (Some(code), _) => format!("exit code {code}"),
-        (None, Some(sig)) => format!("signal {sig}"),
-        _ => status.to_string(),
     }
 }
 
@@ -711,11 +721,12 @@ pub fn spawn_service(spec: &LaunchSpec, index: usize) -> Result<Child, RuntimeEr
     }
     cmd.args(extra);
     die_with_launcher(&mut cmd);
-    cmd.spawn().map_err(|e| {
-        RuntimeError::Failed(format!(
-            "cannot start {}: {e}",
-            spec.bin_dir.join(bin).display()
-        ))
+    cmd.spawn().map_err(|source| {
+        LaunchError::Spawn {
+            path: spec.bin_dir.join(bin),
+            source,
+        }
+        .into()
     })
 }
 

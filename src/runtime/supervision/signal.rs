@@ -14,11 +14,10 @@ static INSTALLED: OnceLock<Result<(), String>> = OnceLock::new();
 pub fn stop_flag() -> Result<&'static AtomicBool, RuntimeError> {
     INSTALLED
         .get_or_init(|| {
-            ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed))
-                .map_err(|e| format!("cannot install the SIGINT/SIGTERM handler: {e}"))
+            ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed)).map_err(|e| e.to_string())
         })
         .clone()
-        .map_err(RuntimeError::Failed)?;
+        .map_err(|reason| RuntimeError::SignalHandler { reason })?;
     Ok(&STOP)
 }
 

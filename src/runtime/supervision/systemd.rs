@@ -44,8 +44,12 @@ pub fn notify_status(status: &str) -> io::Result<()> {
 /// READY plus a status line for `service`, once its ports are open. A READY that cannot be
 /// sent is an error: under `Type=notify` the unit would time out starting anyway.
 pub fn service_ready(service: &str, status: &str) -> Result<(), RuntimeError> {
-    sd_notify::notify(&[NotifyState::Ready, NotifyState::Status(status)])
-        .map_err(|e| RuntimeError::Failed(format!("{service}: systemd READY notification: {e}")))
+    sd_notify::notify(&[NotifyState::Ready, NotifyState::Status(status)]).map_err(|source| {
+        RuntimeError::Ready {
+            service: service.to_string(),
+            source,
+        }
+    })
 }
 
 /// Sends a notification and reports a failure on stderr instead of stopping the service (for

@@ -127,7 +127,26 @@ enum Report {
         buffer: RolloutBuffer,
     },
     Saved(Snapshot),
-    Failed(String),
+    /// The update, a checkpoint or a log file failed; the worker takes no further jobs.
+    Failed(RlError),
+}
+
+/// Why the training thread can no longer serve the agent (its own failures arrive as
+/// [`RuntimeError::Training`] with their cause). Exit 1.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum TrainingThreadError {
+    /// The thread panicked.
+    #[error("the training thread panicked")]
+    Panicked,
+    /// A job was handed over after the queue was closed (the learner is shutting down).
+    #[error("the training thread is stopped")]
+    Closed,
+    /// The thread ended without reporting why.
+    #[error("the training thread stopped")]
+    Stopped,
+    /// The bounded job queue is full: updates take longer than the rollouts they learn from.
+    #[error("the training thread is {jobs} jobs behind")]
+    Behind { jobs: usize },
 }
 
 /// What the learner reports at the end of a run.
@@ -416,12 +435,12 @@ impl Learner {
         let joined = match self.worker.take() {
             Some(handle) => handle
                 .join()
-                .map_err(|_| RuntimeError::Failed("the training thread panicked".into())),
+                .map_err(|_| RuntimeError::from(TrainingThreadError::Panicked)),
             None => Ok(()),
         };
         while let Ok(report) = self.reports.try_recv() {
             if let Report::Failed(e) = report {
-                return Err(RuntimeError::Failed(e));
+                return Err(RuntimeError::Training(e));
             }
         }
         result.and(joined).map(|()| self.stats)
@@ -533,15 +552,14 @@ impl Learner {
 
     fn send(&mut self, job: Job) -> Result<(), RuntimeError> {
         let Some(jobs) = &self.jobs else {
-            return Err(RuntimeError::Failed(
-                "the training thread is stopped".into(),
-            ));
+            return Err(TrainingThreadError::Closed.into());
         };
         match jobs.try_send(job) {
             Ok(()) => Ok(()),
-            Err(TrySendError::Full(_)) => Err(RuntimeError::Failed(format!(
-                "the training thread is {QUEUE_CAPACITY} jobs behind"
-            ))),
+            Err(TrySendError::Full(_)) => Err(TrainingThreadError::Behind {
+                jobs: QUEUE_CAPACITY,
+            }
+            .into()),
             Err(TrySendError::Disconnected(_)) => self.worker_gone(),
         }
     }
@@ -569,7 +587,7 @@ impl Learner {
                     self.spare = Some(buffer);
                 }
                 Report::Saved(snapshot) => self.snapshot = Some(snapshot),
-                Report::Failed(e) => return Err(RuntimeError::Failed(e)),
+                Report::Failed(e) => return Err(RuntimeError::Training(e)),
             }
         }
     }
@@ -581,10 +599,10 @@ impl Learner {
         // A failure report may have been the last thing it sent.
         while let Ok(report) = self.reports.try_recv() {
             if let Report::Failed(e) = report {
-                return Err(RuntimeError::Failed(e));
+                return Err(RuntimeError::Training(e));
             }
         }
-        Err(RuntimeError::Failed("the training thread stopped".into()))
+        Err(TrainingThreadError::Stopped.into())
     }
 }
 
@@ -623,24 +641,21 @@ impl Worker {
             }
             if let Err(e) = self.handle(job) {
                 failed = true;
-                let _ = self.reports.send(Report::Failed(format!("training: {e}")));
+                let _ = self.reports.send(Report::Failed(e));
             }
         }
         if !failed && let Err(e) = self.write_logs() {
-            let _ = self.reports.send(Report::Failed(format!("training: {e}")));
+            let _ = self.reports.send(Report::Failed(e));
         }
     }
 
-    fn handle(&mut self, job: Job) -> Result<(), String> {
+    fn handle(&mut self, job: Job) -> Result<(), RlError> {
         match job {
             Job::Update {
                 buffer,
                 steps_trained,
             } => {
-                let (stats, net) = self
-                    .core
-                    .update(&buffer, steps_trained, &mut self.rng)
-                    .map_err(|e| e.to_string())?;
+                let (stats, net) = self.core.update(&buffer, steps_trained, &mut self.rng)?;
                 tracing::info!(
                     "ac3-agent: update at {steps_trained} steps: mean return {}  value_loss {:.4}  entropy {:.3}",
                     self.core
@@ -669,10 +684,8 @@ impl Worker {
                         snapshot.steps_trained,
                         &snapshot.obs_norm,
                         snapshot.ret_norm.as_ref(),
-                    )
-                    .map_err(|e| e.to_string())?
-                    .save(&self.out_dir.join(file))
-                    .map_err(|e| e.to_string())?;
+                    )?
+                    .save(&self.out_dir.join(file))?;
                 let _ = self.reports.send(Report::Saved(snapshot));
             }
             Job::Retire(net) => drop(net),
@@ -689,23 +702,23 @@ impl Worker {
         s
     }
 
-    fn write_curve(&self) -> Result<(), String> {
+    fn write_curve(&self) -> Result<(), RlError> {
         write_atomic(
             &self.out_dir.join(CURVE_FILE),
             self.core.curve().csv().as_bytes(),
         )
-        .map_err(|e| e.to_string())
+        .map_err(RlError::from)
     }
 
-    fn write_episodes(&self) -> Result<(), String> {
+    fn write_episodes(&self) -> Result<(), RlError> {
         write_atomic(
             &self.out_dir.join(EPISODES_FILE),
             self.episodes_csv().as_bytes(),
         )
-        .map_err(|e| e.to_string())
+        .map_err(RlError::from)
     }
 
-    fn write_logs(&self) -> Result<(), String> {
+    fn write_logs(&self) -> Result<(), RlError> {
         self.write_episodes()?;
         self.write_curve()
     }

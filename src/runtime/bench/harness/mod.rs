@@ -53,6 +53,7 @@ use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::{self, InstanceName, PERCENTILES, RunStatus, Stage, WaitMode};
 use crate::rl::checkpoint::Checkpoint;
 
+use crate::runtime::bench::BenchError;
 use crate::runtime::bench::latency::{
     MissWindows, StageHistograms, TICK_INTERVAL, episode_file_name, miss_file_name, new_histogram,
 };

@@ -414,7 +414,7 @@ impl BenchReport {
                     .with_base_time(base)
                     .with_max_value_divisor(1e6)
                     .begin_log_with(&mut text, &mut serializer)
-                    .map_err(|e| RuntimeError::Failed(format!("interval log: {e}")))?;
+                    .map_err(BenchError::IntervalLogStart)?;
                 for interval in &self.intervals {
                     let h = if name == TICK_INTERVAL {
                         interval.histograms.tick_interval()
@@ -429,7 +429,7 @@ impl BenchReport {
                     };
                     let offset = interval.start.duration_since(base).unwrap_or_default();
                     log.write_histogram(h, offset, interval.duration, None)
-                        .map_err(|e| RuntimeError::Failed(format!("interval log: {e:?}")))?;
+                        .map_err(BenchError::IntervalLogWrite)?;
                 }
             }
             let path = dir.join(format!("{name}.hlog"));

@@ -8,8 +8,7 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
     let configs = work.0.join("configs");
     let hdr = work.0.join("hdr");
     copy_configs(&spec.config_dir, &configs, &prepared.services_toml)?;
-    let instance = InstanceName::new(&format!("bench-{}", std::process::id()))
-        .map_err(|e| RuntimeError::Failed(e.to_string()))?;
+    let instance = InstanceName::new(&format!("bench-{}", std::process::id()))?;
     let options = ServiceOptions::resolve(&ServiceArgs {
         config: Some(configs),
         instance: Some(instance),
@@ -67,10 +66,12 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
             Some(p) => match MissWindows::read_file(&misses_path) {
                 Ok(w) => Some(p.end_episode(&w)),
                 Err(e) => {
-                    break Err(RuntimeError::Failed(format!(
-                        "{}: the plant's deadline-miss windows of episode {episode_id}: {e}",
-                        misses_path.display()
-                    )));
+                    break Err(BenchError::MissWindows {
+                        path: misses_path,
+                        episode: episode_id,
+                        source: e,
+                    }
+                    .into());
                 }
             },
         };
@@ -79,10 +80,12 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
         let mut h = match StageHistograms::read_episode_file(&path) {
             Ok(h) => h,
             Err(e) => {
-                break Err(RuntimeError::Failed(format!(
-                    "{}: the plant's latency histograms of episode {episode_id}: {e}",
-                    path.display()
-                )));
+                break Err(BenchError::Histograms {
+                    path,
+                    episode: episode_id,
+                    source: e,
+                }
+                .into());
             }
         };
         let _ = std::fs::remove_file(&path);
@@ -111,9 +114,10 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
             _ => report.incomplete_episodes += 1,
         }
         if summary.steps == 0 {
-            break Err(RuntimeError::Failed(format!(
-                "episode {episode_id} ran no steps"
-            )));
+            break Err(BenchError::NoSteps {
+                episode: episode_id,
+            }
+            .into());
         }
     };
     progress.finish();
