@@ -78,10 +78,7 @@ pub struct Args {
 
 /// Runs `ac3 bench`.
 pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
-    let controller: ControllerKind = args
-        .controller
-        .parse()
-        .map_err(|e: crate::control::kind::UnknownController| CliError::Usage(e.to_string()))?;
+    let controller: ControllerKind = args.controller.parse().map_err(CliError::from)?;
     if let Some(r) = args.rate_hz
         && !r.is_finite()
     {
@@ -121,8 +118,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             write_outputs(&in_process, &dir.join("in_process"))?;
             write_outputs(&services, &dir.join("services"))?;
             let all = compare_json(&services, &in_process, &ratios);
-            std::fs::create_dir_all(dir)
-                .map_err(|e| CliError::Failed(format!("{}: {e}", dir.display())))?;
+            std::fs::create_dir_all(dir).map_err(|e| CliError::io(dir, "create", e))?;
             super::write_atomic(&dir.join("summary.json"), all.to_string().as_bytes())?;
         }
         if args.json {

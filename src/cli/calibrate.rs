@@ -76,16 +76,14 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         control_period_s: plant_cfg.control_period_s,
         ..CalibrationSettings::default()
     };
-    let result = calibration::calibrate(&vehicle, &profile, plant_cfg.settings(), &settings)
-        .map_err(|e| CliError::Usage(e.to_string()))?;
+    let result = calibration::calibrate(&vehicle, &profile, plant_cfg.settings(), &settings)?;
     if args.json {
         let report = Report {
             terrain: &args.terrain,
             settings,
             result,
         };
-        let text =
-            serde_json::to_string_pretty(&report).map_err(|e| CliError::Failed(e.to_string()))?;
+        let text = serde_json::to_string_pretty(&report)?;
         println!("{text}");
     } else {
         println!(

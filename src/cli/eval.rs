@@ -98,8 +98,12 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
                 .iter()
                 .any(|p| matches!(p.terrain, Terrain::Deformable(_)));
             let policy = policies.get(kind, scenario.spec.checkpoint);
-            let result = run_episode(&setup, kind, episode, policy)
-                .map_err(|e| CliError::Failed(format!("{} {kind}: {e}", scenario.spec.name)))?;
+            let result =
+                run_episode(&setup, kind, episode, policy).map_err(|source| CliError::Episode {
+                    scenario: scenario.spec.name.clone(),
+                    controller: kind,
+                    source: Box::new(source),
+                })?;
             rows.push(Row {
                 scenario: scenario.spec.name.clone(),
                 stage: scenario.spec.checkpoint,
@@ -119,7 +123,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
 
     let table = Table::new(&rows);
     std::fs::create_dir_all(args.out.join("traces"))
-        .map_err(|e| CliError::Failed(format!("{}: cannot create: {e}", args.out.display())))?;
+        .map_err(|e| CliError::io(&args.out, "create", e))?;
     write_atomic(&args.out.join("table.csv"), table.csv(&rows).as_bytes())?;
     let json = table.json(&rows);
     write_atomic(&args.out.join("table.json"), json.as_bytes())?;
@@ -198,11 +202,10 @@ fn episode(
     terrain: Option<&TerrainProfile>,
     profile: Option<&SpeedProfile>,
 ) -> Result<Episode, CliError> {
-    let failed = |e: crate::episode::setup::SetupError| CliError::Failed(e.to_string());
     let mut episode = match terrain {
-        None => setup.episode(scenario).map_err(failed)?,
+        None => setup.episode(scenario)?,
         Some(t) => Episode::new(
-            setup.plant(t.clone(), scenario.spec.seed).map_err(failed)?,
+            setup.plant(t.clone(), scenario.spec.seed)?,
             scenario.profile.clone(),
             scenario.spec.course_length_m,
             scenario.spec.max_duration_s,
@@ -262,12 +265,12 @@ pub fn checkpoint_path(dir: &Path, kind: ControllerKind, stage: CheckpointStage)
 
 /// Loads a checkpoint of `kind` and refuses one for another controller or layout.
 pub fn load_policy(setup: &Setup, kind: ControllerKind, path: &Path) -> Result<Policy, CliError> {
-    let ckpt = Checkpoint::load(path).map_err(|e| {
-        CliError::Usage(format!(
-            "{e} (train it with `ac3 train --controller {kind} --out {}`)",
-            path.parent()
-                .map_or(".".into(), |p| p.display().to_string())
-        ))
+    let ckpt = Checkpoint::load(path).map_err(|source| CliError::PolicyCheckpoint {
+        controller: kind,
+        dir: path
+            .parent()
+            .map_or(".".into(), |p| p.display().to_string()),
+        source,
     })?;
     if ckpt.env != kind.name() {
         return Err(CliError::Usage(format!(
@@ -278,9 +281,11 @@ pub fn load_policy(setup: &Setup, kind: ControllerKind, path: &Path) -> Result<P
     }
     let (obs, act) = spaces(kind, &setup.controllers);
     ckpt.check_layout(path, &obs, &act)
-        .map_err(|e| CliError::Usage(e.to_string()))?;
-    ckpt.policy()
-        .map_err(|e| CliError::Failed(format!("{}: {e}", path.display())))
+        .map_err(CliError::Checkpoint)?;
+    ckpt.policy().map_err(|source| CliError::Policy {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// How an episode ended, as `ac3 eval` reports it. In-process lockstep episodes end on the

@@ -8,6 +8,17 @@ use std::path::{Path, PathBuf};
 use clap::{Parser, Subcommand};
 
 use crate::config::{self, ConfigError};
+use crate::control::ControllerKind;
+use crate::control::MpcError;
+use crate::control::kind::UnknownController;
+use crate::episode::SetupError;
+use crate::episode::closed_loop::ClosedLoopError;
+use crate::episode::env::EnvError;
+use crate::plant::PlantError;
+use crate::rl::RlError;
+use crate::rl::checkpoint::CheckpointError;
+use crate::runtime::RuntimeError;
+use crate::runtime::recording::RecordError;
 
 pub mod bench;
 pub mod calibrate;
@@ -80,7 +91,9 @@ impl Context {
     }
 }
 
-/// A failed subcommand, with the exit code it maps to.
+/// A failed subcommand, with the exit code it maps to. A variant wraps the domain error that
+/// caused it (`std::error::Error::source` walks the chain); its message stays one line naming
+/// the file, the field or the option and the rule.
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
     /// Bad input: a config, a problem file, a checkpoint or an argument value (exit 2).
@@ -89,20 +102,111 @@ pub enum CliError {
     /// Bad input that is not a file's field: an unknown name, inconsistent arguments (exit 2).
     #[error("{0}")]
     Usage(String),
+    /// A controller name that is not one of the controllers (exit 2).
+    #[error(transparent)]
+    Controller(#[from] UnknownController),
+    /// A checkpoint given as input cannot be read or does not fit (exit 2).
+    #[error(transparent)]
+    Checkpoint(CheckpointError),
+    /// A controller's checkpoint is missing or unreadable; says how to train one (exit 2).
+    #[error("{source} (train it with `ac3 train --controller {controller} --out {dir}`)")]
+    PolicyCheckpoint {
+        controller: ControllerKind,
+        /// Where `ac3 train` would write it.
+        dir: String,
+        #[source]
+        source: CheckpointError,
+    },
+    /// The plant's settings do not make a plant (exit 2).
+    #[error(transparent)]
+    Plant(#[from] PlantError),
+    /// `--rate-hz` makes the services' settings invalid (exit 2).
+    #[error("--rate-hz {rate_hz}: {source} (in {})", file.display())]
+    RateOverride {
+        rate_hz: f64,
+        /// The user's services.toml (not the private copy that carries the override).
+        file: PathBuf,
+        #[source]
+        source: Box<ConfigError>,
+    },
     /// A service-layer error (the launcher, the harness, training through the services), with
     /// its cause chain and its own exit code.
     #[error(transparent)]
-    Runtime(#[from] crate::runtime::RuntimeError),
+    Runtime(#[from] RuntimeError),
+    /// Recording or replaying failed (exit 2 for a file that is not a valid recording).
+    #[error(transparent)]
+    Record(#[from] RecordError),
     /// A file or directory could not be read, written or created (exit 1).
     #[error("{}: cannot {action}: {source}", path.display())]
     Io {
         path: PathBuf,
-        /// What was attempted: "read", "write", "create".
+        /// What was attempted: "read", "write", "create", "copy".
         action: &'static str,
         #[source]
         source: std::io::Error,
     },
-    /// The run itself failed (exit 1).
+    /// The report could not be written to stdout (exit 1).
+    #[error("cannot write the output: {0}")]
+    Stdout(#[source] std::io::Error),
+    /// A JSON report could not be formatted (exit 1).
+    #[error("cannot format the JSON report: {0}")]
+    Json(#[from] serde_json::Error),
+    /// A derived config file could not be formatted (exit 1).
+    #[error("{}: cannot format as TOML: {source}", path.display())]
+    Toml {
+        path: PathBuf,
+        #[source]
+        source: toml::ser::Error,
+    },
+    /// The MPC could not be built or prepared (exit 1).
+    #[error(transparent)]
+    Mpc(#[from] MpcError),
+    /// An episode could not be set up from its scenario (exit 1).
+    #[error(transparent)]
+    Setup(#[from] SetupError),
+    /// A training environment could not be built (exit 1).
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// Training, a policy or a checkpoint write failed (exit 1).
+    #[error(transparent)]
+    Training(#[from] RlError),
+    /// A checkpoint's policy could not be built (exit 1).
+    #[error("{}: {source}", path.display())]
+    Policy {
+        path: PathBuf,
+        #[source]
+        source: RlError,
+    },
+    /// One episode of `ac3 eval` failed (exit 1).
+    #[error("{scenario} {controller}: {source}")]
+    Episode {
+        scenario: String,
+        controller: ControllerKind,
+        #[source]
+        source: Box<ClosedLoopError>,
+    },
+    /// Training through the services ended without a final checkpoint it can read (exit 1).
+    #[error("the agent left no usable final checkpoint: {0}")]
+    NoFinalCheckpoint(#[source] CheckpointError),
+    /// The agent's episode log is not in its format (exit 1).
+    #[error("{}: {problem}", path.display())]
+    EpisodeLog { path: PathBuf, problem: String },
+    /// The agent did not log an episode's return in time (exit 1).
+    #[error("{}: the agent logged no return for episode {episode} within {timeout:?}", path.display())]
+    EpisodeNotLogged {
+        path: PathBuf,
+        episode: u64,
+        timeout: std::time::Duration,
+    },
+    /// Training was stopped by SIGINT/SIGTERM; what was trained is saved (exit 1).
+    #[error("interrupted after {after}; checkpoint saved to {} (continue with --resume)", checkpoint.display())]
+    Interrupted {
+        /// "1200 steps", "3 episodes".
+        after: String,
+        checkpoint: PathBuf,
+    },
+    /// The run finished, and its verdict is a failure (deadline misses, commands that differ,
+    /// an episode that did not complete): there is no error to wrap (exit 1).
     #[error("{0}")]
     Failed(String),
     /// Not built yet: fails loudly rather than pretending (exit 1).
@@ -112,12 +216,38 @@ pub enum CliError {
 
 impl CliError {
     /// The process exit code for this error: 2 for bad input (a config, an argument, a
-    /// service-layer usage error), 1 otherwise.
+    /// checkpoint, a recording, a service-layer usage error), 1 otherwise.
     pub fn exit_code(&self) -> u8 {
         match self {
-            CliError::Config(_) | CliError::Usage(_) => 2,
+            CliError::Config(_)
+            | CliError::Usage(_)
+            | CliError::Controller(_)
+            | CliError::Checkpoint(_)
+            | CliError::PolicyCheckpoint { .. }
+            | CliError::Plant(_)
+            | CliError::RateOverride { .. } => 2,
             CliError::Runtime(e) => e.exit_code(),
-            CliError::Io { .. } | CliError::Failed(_) | CliError::Unimplemented(_) => 1,
+            CliError::Record(e) => match e {
+                RecordError::Invalid { .. } => 2,
+                RecordError::Runtime(e) => e.exit_code(),
+                _ => 1,
+            },
+            CliError::Io { .. }
+            | CliError::Stdout(_)
+            | CliError::Json(_)
+            | CliError::Toml { .. }
+            | CliError::Mpc(_)
+            | CliError::Setup(_)
+            | CliError::Env(_)
+            | CliError::Training(_)
+            | CliError::Policy { .. }
+            | CliError::Episode { .. }
+            | CliError::NoFinalCheckpoint(_)
+            | CliError::EpisodeLog { .. }
+            | CliError::EpisodeNotLogged { .. }
+            | CliError::Interrupted { .. }
+            | CliError::Failed(_)
+            | CliError::Unimplemented(_) => 1,
         }
     }
 
@@ -188,4 +318,109 @@ pub fn write_atomic(path: &Path, text: &[u8]) -> Result<(), CliError> {
         let _ = std::fs::remove_file(&tmp);
         CliError::io(path, "write", e)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::supervision::LaunchError;
+    use std::error::Error;
+
+    /// The messages of the chain below `e`, outermost first.
+    fn causes(e: &dyn Error) -> Vec<String> {
+        std::iter::successors(e.source(), |e| (*e).source())
+            .map(|e| e.to_string())
+            .collect()
+    }
+
+    #[test]
+    fn a_launch_failure_keeps_its_chain_its_line_and_exit_code() {
+        let e = CliError::from(RuntimeError::from(LaunchError::Spawn {
+            path: "/opt/ac3/ac3-plant".into(),
+            source: std::io::Error::other("exec format error"),
+        }));
+        assert_eq!(
+            e.to_string(),
+            "cannot start /opt/ac3/ac3-plant: exec format error"
+        );
+        // CliError → RuntimeError → LaunchError → io::Error.
+        let chain = causes(&e);
+        assert_eq!(chain.last().map(String::as_str), Some("exec format error"));
+        assert_eq!(chain.len(), 3, "{chain:?}");
+        let io = std::iter::successors(e.source(), |e| (*e).source())
+            .find_map(|e| e.downcast_ref::<std::io::Error>());
+        assert!(io.is_some());
+        assert_eq!(e.exit_code(), 1);
+    }
+
+    #[test]
+    fn a_missing_policy_names_the_file_and_how_to_train_it() {
+        let e = CliError::PolicyCheckpoint {
+            controller: ControllerKind::Ac3Mpc,
+            dir: "checkpoints/ac3mpc".into(),
+            source: CheckpointError::Io {
+                file: "checkpoints/ac3mpc/final.safetensors".into(),
+                action: "checkpoint not found",
+                source: std::io::Error::from(std::io::ErrorKind::NotFound),
+            },
+        };
+        let text = e.to_string();
+        assert!(
+            text.starts_with("checkpoints/ac3mpc/final.safetensors: checkpoint not found: ")
+                && text.ends_with(
+                    "(train it with `ac3 train --controller ac3mpc --out checkpoints/ac3mpc`)"
+                )
+                && !text.contains('\n'),
+            "{text}"
+        );
+        assert!(
+            e.source()
+                .unwrap()
+                .downcast_ref::<CheckpointError>()
+                .is_some()
+        );
+        assert_eq!(e.exit_code(), 2);
+    }
+
+    #[test]
+    fn exit_codes_follow_the_cause() {
+        let config = || ConfigError::Invalid {
+            file: "services.toml".into(),
+            field: "budgets.mpc_us".into(),
+            message: "must exceed the solve time".into(),
+        };
+        let e = CliError::RateOverride {
+            rate_hz: 50.0,
+            file: "configs/services.toml".into(),
+            source: Box::new(config()),
+        };
+        assert_eq!(
+            e.to_string(),
+            "--rate-hz 50: services.toml: budgets.mpc_us: must exceed the solve time (in configs/services.toml)"
+        );
+        assert_eq!(e.source().unwrap().to_string(), config().to_string());
+        assert_eq!(e.exit_code(), 2);
+        let e = CliError::Episode {
+            scenario: "T1_C".into(),
+            controller: ControllerKind::Ac3Mpc,
+            source: Box::new(ClosedLoopError::Setup(SetupError::Config(config()))),
+        };
+        assert!(
+            e.to_string().starts_with("T1_C ac3mpc: services.toml: "),
+            "{e}"
+        );
+        assert_eq!(causes(&e).len(), 2);
+        assert_eq!(e.exit_code(), 1);
+        let invalid = RecordError::Invalid {
+            path: "x.mcap".into(),
+            reason: "not a complete MCAP file".into(),
+        };
+        assert_eq!(CliError::from(invalid).exit_code(), 2);
+        let usage = RecordError::Runtime(RuntimeError::Usage("busy".into()));
+        assert_eq!(CliError::from(usage).exit_code(), 2);
+        let write = RecordError::Write("disk full".into());
+        assert_eq!(CliError::from(write).exit_code(), 1);
+        let e = CliError::from("pid".parse::<ControllerKind>().unwrap_err());
+        assert_eq!(e.exit_code(), 2);
+    }
 }

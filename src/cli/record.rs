@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 
 use crate::ipc::{InstanceName, Topic, WaitMode};
-use crate::runtime::recording::{RecordError, recorder};
+use crate::runtime::recording::recorder;
 use crate::runtime::{ServiceArgs, ServiceOptions};
 
 use super::{CliError, Context};
@@ -44,16 +44,6 @@ pub fn parse_topic(s: &str) -> Result<Topic, String> {
             let known: Vec<&str> = Topic::ALL.iter().map(|t| t.suffix()).collect();
             format!("unknown topic `{s}`; known: {}", known.join(", "))
         })
-}
-
-impl From<RecordError> for CliError {
-    fn from(e: RecordError) -> Self {
-        match e {
-            RecordError::Invalid { .. } => CliError::Usage(e.to_string()),
-            RecordError::Runtime(r) => CliError::from(r),
-            other => CliError::Failed(other.to_string()),
-        }
-    }
 }
 
 /// Runs `ac3 record`.

@@ -44,7 +44,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let recording = Recording::load(&args.file, args.instance.as_ref().map(|i| i.as_str()))?;
     // The replay runs under its own instance name, so it never meets the recorded one.
     let instance = InstanceName::new(&format!("replay-{}", std::process::id()))
-        .map_err(|e| CliError::Failed(e.to_string()))?;
+        .map_err(crate::runtime::RuntimeError::from)?;
     let options = ServiceOptions::resolve(&ServiceArgs {
         config: Some(ctx.config_dir.clone()),
         instance: Some(instance),

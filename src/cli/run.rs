@@ -69,14 +69,11 @@ pub struct Args {
 
 /// Runs `ac3 run`.
 pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
-    let controller: ControllerKind = args
-        .controller
-        .parse()
-        .map_err(|e: crate::control::kind::UnknownController| CliError::Usage(e.to_string()))?;
+    let controller: ControllerKind = args.controller.parse().map_err(CliError::from)?;
     let instance = match &args.instance {
         Some(i) => i.clone(),
         None => InstanceName::new(&format!("run-{}", std::process::id()))
-            .map_err(|e| CliError::Failed(e.to_string()))?,
+            .map_err(crate::runtime::RuntimeError::from)?,
     };
     let service_args = ServiceArgs {
         config: Some(ctx.config_dir.clone()),

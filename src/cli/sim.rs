@@ -95,8 +95,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     if let Some(seed) = args.seed {
         settings.seed = seed;
     }
-    let mut p =
-        Plant::new(&vehicle, profile, settings).map_err(|e| CliError::Usage(e.to_string()))?;
+    let mut p = Plant::new(&vehicle, profile, settings)?;
     p.reset_with_speed(settings.seed, args.initial_speed_mps);
     let cmd = PlantCommand {
         throttle_brake: args.command,
@@ -124,8 +123,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             terrain: &args.terrain,
             summary,
         };
-        let text =
-            serde_json::to_string_pretty(&report).map_err(|e| CliError::Failed(e.to_string()))?;
+        let text = serde_json::to_string_pretty(&report)?;
         println!("{text}");
     } else {
         let s = &summary;

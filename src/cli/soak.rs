@@ -226,133 +226,30 @@ impl EpisodeTotals {
 /// Runs `ac3 soak`.
 pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     check_args(args)?;
-    let controller: ControllerKind = args
-        .controller
-        .parse()
-        .map_err(|e: crate::control::kind::UnknownController| CliError::Usage(e.to_string()))?;
-    let instance = match &args.instance {
-        Some(i) => i.clone(),
-        None => InstanceName::new(&format!("soak-{}", std::process::id()))
-            .map_err(|e| CliError::Failed(e.to_string()))?,
-    };
-    // A tick rate other than the configured one goes to the services through a private copy
-    // of the config directory (the services read `[realtime] rate_hz` from services.toml).
-    let derived = match args.rate_hz {
-        Some(rate_hz) => Some(DerivedConfig::with_rate(&ctx.config_dir, rate_hz)?),
-        None => None,
-    };
-    let config_dir = derived
-        .as_ref()
-        .map_or_else(|| ctx.config_dir.clone(), |d| d.dir.clone());
-    let service_args = ServiceArgs {
-        config: Some(config_dir),
-        instance: Some(instance),
-        mode: Some(LoopMode::Realtime),
-        wait: None,
-        iox_prefix: args.iox_prefix.clone(),
-    };
-    let options = ServiceOptions::resolve(&service_args).map_err(CliError::from)?;
-    let setup: Setup = options.load_setup().map_err(|e| match (&derived, e) {
-        // Name the user's file and the option, not the private copy.
-        (Some(_), RuntimeError::Config(c)) => CliError::Usage(format!(
-            "--rate-hz {}: {c} (in {})",
-            args.rate_hz.unwrap_or_default(),
-            ctx.config_file("services.toml").display()
-        )),
-        (_, other) => CliError::from(other),
-    })?;
-    let Some(scenario) = setup.scenarios.get(&args.scenario) else {
-        return Err(CliError::Usage(format!(
-            "unknown scenario `{}`; known: {}",
-            args.scenario,
-            setup.scenarios.names().join(", ")
-        )));
-    };
-    let first_seed = args.seed.unwrap_or(scenario.spec.seed);
-    let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
-        &setup,
-        controller,
-        args.checkpoint.as_deref(),
-    )?;
-    let spec = LaunchSpec {
-        options,
-        scenario: args.scenario.clone(),
-        controller,
-        seed: Some(first_seed),
-        checkpoint,
-        bin_dir: launcher::sibling_bin_dir().map_err(CliError::from)?,
-        extra_args: [Vec::<OsString>::new(), Vec::new(), Vec::new()],
-    };
-    let rate_hz = match spec.options.settings.realtime.rate_hz {
-        r if r > 0.0 => r,
-        _ => 1.0 / setup.control_period_s(),
-    };
-    let warmup_s = warmup_s(args);
-    let stop = crate::runtime::supervision::signal::stop_flag().map_err(CliError::from)?;
-
-    let mut session = launcher::Session::start(&spec, &setup).map_err(CliError::from)?;
+    let plan = SoakPlan::prepare(args, ctx)?;
+    let stop = crate::runtime::supervision::signal::stop_flag()?;
+    let mut session = launcher::Session::start(&plan.spec, &plan.setup)?;
     let start = Instant::now();
-    let pids = session.pids();
     let samples = Arc::new(Mutex::new(Vec::<RssSample>::new()));
-    let progress = (!args.json && std::io::stderr().is_terminal()).then(|| {
-        let bar = indicatif::ProgressBar::new(args.duration_s.ceil() as u64);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:30} {pos}/{len} s  {msg}  [{elapsed_precise}]",
-            )
-            .expect("static template"),
-        );
-        bar
-    });
-    let (stop_sampler, stopped) = mpsc::channel::<()>();
-    let sampler = {
-        let samples = Arc::clone(&samples);
-        let progress = progress.clone();
-        let every = Duration::from_secs_f64(args.sample_every_s);
-        let pids = pids.clone();
-        std::thread::Builder::new()
-            .name("rss-sampler".into())
-            .spawn(move || sample_loop(&pids, start, every, &stopped, &samples, progress.as_ref()))
-            .map_err(|e| CliError::Failed(format!("cannot start the RSS sampler: {e}")))?
-    };
-
-    let mut totals = EpisodeTotals::default();
-    let mut failure: Option<String> = None;
-    let mut seed = first_seed;
-    while start.elapsed().as_secs_f64() < args.duration_s {
-        if crate::runtime::supervision::signal::stop_requested(stop) {
-            failure = Some("interrupted".into());
-            break;
-        }
-        match session.run_episode(&spec.scenario, Some(seed)) {
-            Ok(summary) => {
-                totals.add(&summary);
-                if let Some(bar) = &progress {
-                    bar.set_message(format!(
-                        "episodes {}  steps {}  deadline misses {}",
-                        totals.episodes, totals.steps, totals.deadline_misses
-                    ));
-                }
-            }
-            Err(e) => {
-                failure = Some(format!("episode {}: {e}", totals.episodes + 1));
-                break;
-            }
-        }
-        seed = seed.wrapping_add(1);
-        if let Some(path) = &args.out {
-            let csv = samples_csv(&lock(&samples));
-            if let Err(e) = write_csv(path, csv.as_bytes()) {
-                failure = Some(e.to_string());
-                break;
-            }
-        }
-    }
+    let progress = progress_bar(args);
+    let sampler = RssSampler::start(
+        session.pids(),
+        start,
+        Duration::from_secs_f64(args.sample_every_s),
+        &samples,
+        progress.clone(),
+    )?;
+    let (totals, failure) = run_episodes(
+        &mut session,
+        &plan,
+        args,
+        start,
+        stop,
+        &samples,
+        progress.as_ref(),
+    );
     // The last sample is taken now, with the services still up.
-    let _ = stop_sampler.send(());
-    let sampler_error = sampler
-        .join()
-        .unwrap_or_else(|_| Some("the RSS sampler panicked".into()));
+    let sampler_error = sampler.finish();
     let elapsed_s = start.elapsed().as_secs_f64();
     if let Some(bar) = &progress {
         bar.finish_and_clear();
@@ -363,25 +260,23 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     } else {
         session.shutdown()
     };
-    drop(derived);
-
     let samples = lock(&samples).clone();
     if let Some(path) = &args.out {
         write_csv(path, samples_csv(&samples).as_bytes())?;
     }
     let report = Report {
-        scenario: &spec.scenario,
-        controller,
-        rate_hz,
+        scenario: &plan.spec.scenario,
+        controller: plan.spec.controller,
+        rate_hz: plan.rate_hz,
         requested_duration_s: args.duration_s,
         elapsed_s,
-        warmup_s,
+        warmup_s: plan.warmup_s,
         sample_every_s: args.sample_every_s,
         max_rss_growth_kib: args.max_rss_growth_kib,
         totals: &totals,
         rss: SERVICE_BINARIES
             .iter()
-            .map(|&name| (name, rss_figures(&samples, name, warmup_s)))
+            .map(|&name| (name, rss_figures(&samples, name, plan.warmup_s)))
             .collect(),
         samples: samples.len(),
         out: args.out.as_deref(),
@@ -404,6 +299,179 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             "soak failed: {}",
             failures.join("; ")
         )))
+    }
+}
+
+/// A soak, resolved and checked before any service starts.
+struct SoakPlan {
+    /// The private config copy that carries `--rate-hz` (removed on drop).
+    _derived: Option<DerivedConfig>,
+    setup: Setup,
+    spec: LaunchSpec,
+    /// The services' tick rate, Hz.
+    rate_hz: f64,
+    warmup_s: f64,
+}
+
+impl SoakPlan {
+    fn prepare(args: &Args, ctx: &Context) -> Result<Self, CliError> {
+        let controller: ControllerKind = args.controller.parse()?;
+        let instance = match &args.instance {
+            Some(i) => i.clone(),
+            None => InstanceName::new(&format!("soak-{}", std::process::id()))
+                .map_err(RuntimeError::from)?,
+        };
+        // A tick rate other than the configured one goes to the services through a private
+        // copy of the config directory (the services read `[realtime] rate_hz` from
+        // services.toml).
+        let derived = match args.rate_hz {
+            Some(rate_hz) => Some(DerivedConfig::with_rate(&ctx.config_dir, rate_hz)?),
+            None => None,
+        };
+        let config_dir = derived
+            .as_ref()
+            .map_or_else(|| ctx.config_dir.clone(), |d| d.dir.clone());
+        let options = ServiceOptions::resolve(&ServiceArgs {
+            config: Some(config_dir),
+            instance: Some(instance),
+            mode: Some(LoopMode::Realtime),
+            wait: None,
+            iox_prefix: args.iox_prefix.clone(),
+        })?;
+        let setup: Setup = options.load_setup().map_err(|e| match (&derived, e) {
+            // Name the user's file and the option, not the private copy.
+            (Some(_), RuntimeError::Config(source)) => CliError::RateOverride {
+                rate_hz: args.rate_hz.unwrap_or_default(),
+                file: ctx.config_file("services.toml"),
+                source: Box::new(source),
+            },
+            (_, other) => CliError::from(other),
+        })?;
+        let Some(scenario) = setup.scenarios.get(&args.scenario) else {
+            return Err(CliError::Usage(format!(
+                "unknown scenario `{}`; known: {}",
+                args.scenario,
+                setup.scenarios.names().join(", ")
+            )));
+        };
+        let first_seed = args.seed.unwrap_or(scenario.spec.seed);
+        let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
+            &setup,
+            controller,
+            args.checkpoint.as_deref(),
+        )?;
+        let spec = LaunchSpec {
+            options,
+            scenario: args.scenario.clone(),
+            controller,
+            seed: Some(first_seed),
+            checkpoint,
+            bin_dir: launcher::sibling_bin_dir()?,
+            extra_args: [Vec::<OsString>::new(), Vec::new(), Vec::new()],
+        };
+        let rate_hz = match spec.options.settings.realtime.rate_hz {
+            r if r > 0.0 => r,
+            _ => 1.0 / setup.control_period_s(),
+        };
+        Ok(Self {
+            _derived: derived,
+            setup,
+            spec,
+            rate_hz,
+            warmup_s: warmup_s(args),
+        })
+    }
+}
+
+/// The progress line on stderr (not with `--json` or without a terminal).
+fn progress_bar(args: &Args) -> Option<indicatif::ProgressBar> {
+    (!args.json && std::io::stderr().is_terminal()).then(|| {
+        let bar = indicatif::ProgressBar::new(args.duration_s.ceil() as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} s  {msg}  [{elapsed_precise}]",
+            )
+            .expect("static template"),
+        );
+        bar
+    })
+}
+
+/// Runs episodes back to back until the duration has passed, rewriting the samples' CSV after
+/// each. Returns the totals and why the run stopped early, if it did.
+fn run_episodes(
+    session: &mut launcher::Session<'_>,
+    plan: &SoakPlan,
+    args: &Args,
+    start: Instant,
+    stop: &std::sync::atomic::AtomicBool,
+    samples: &Mutex<Vec<RssSample>>,
+    progress: Option<&indicatif::ProgressBar>,
+) -> (EpisodeTotals, Option<String>) {
+    let mut totals = EpisodeTotals::default();
+    let mut seed = plan.spec.seed.expect("the plan sets the first seed");
+    while start.elapsed().as_secs_f64() < args.duration_s {
+        if crate::runtime::supervision::signal::stop_requested(stop) {
+            return (totals, Some("interrupted".into()));
+        }
+        match session.run_episode(&plan.spec.scenario, Some(seed)) {
+            Ok(summary) => {
+                totals.add(&summary);
+                if let Some(bar) = progress {
+                    bar.set_message(format!(
+                        "episodes {}  steps {}  deadline misses {}",
+                        totals.episodes, totals.steps, totals.deadline_misses
+                    ));
+                }
+            }
+            Err(e) => {
+                let failure = format!("episode {}: {e}", totals.episodes + 1);
+                return (totals, Some(failure));
+            }
+        }
+        seed = seed.wrapping_add(1);
+        if let Some(path) = &args.out {
+            let csv = samples_csv(&lock(samples));
+            if let Err(e) = write_csv(path, csv.as_bytes()) {
+                return (totals, Some(e.to_string()));
+            }
+        }
+    }
+    (totals, None)
+}
+
+/// The RSS sampler thread ([`sample_loop`]) and the channel that stops it.
+struct RssSampler {
+    stop: mpsc::Sender<()>,
+    thread: std::thread::JoinHandle<Option<String>>,
+}
+
+impl RssSampler {
+    fn start(
+        pids: Vec<(&'static str, u32)>,
+        start: Instant,
+        every: Duration,
+        samples: &Arc<Mutex<Vec<RssSample>>>,
+        progress: Option<indicatif::ProgressBar>,
+    ) -> Result<Self, CliError> {
+        let (stop, stopped) = mpsc::channel::<()>();
+        let samples = Arc::clone(samples);
+        let thread = std::thread::Builder::new()
+            .name("rss-sampler".into())
+            .spawn(move || sample_loop(&pids, start, every, &stopped, &samples, progress.as_ref()))
+            .map_err(|source| RuntimeError::Thread {
+                what: "RSS sampler",
+                source,
+            })?;
+        Ok(Self { stop, thread })
+    }
+
+    /// Takes the last sample, stops the thread and returns its first read error, if any.
+    fn finish(self) -> Option<String> {
+        let _ = self.stop.send(());
+        self.thread
+            .join()
+            .unwrap_or_else(|_| Some("the RSS sampler panicked".into()))
     }
 }
 
@@ -521,38 +589,37 @@ struct DerivedConfig {
 impl DerivedConfig {
     fn with_rate(source: &Path, rate_hz: f64) -> Result<Self, CliError> {
         let dir = std::env::temp_dir().join(format!("ac3-soak-{}-configs", std::process::id()));
-        let failed =
-            |what: &Path, e: std::io::Error| CliError::Failed(format!("{}: {e}", what.display()));
-        std::fs::create_dir_all(&dir).map_err(|e| failed(&dir, e))?;
+        std::fs::create_dir_all(&dir).map_err(|e| CliError::io(&dir, "create", e))?;
         let derived = Self { dir };
-        let entries = std::fs::read_dir(source).map_err(|e| failed(source, e))?;
+        let entries = std::fs::read_dir(source).map_err(|e| CliError::io(source, "read", e))?;
         for entry in entries {
-            let entry = entry.map_err(|e| failed(source, e))?;
+            let entry = entry.map_err(|e| CliError::io(source, "read", e))?;
             let path = entry.path();
             if path.is_file() {
                 let to = derived.dir.join(entry.file_name());
-                std::fs::copy(&path, &to).map_err(|e| failed(&path, e))?;
+                std::fs::copy(&path, &to).map_err(|e| CliError::io(&path, "copy", e))?;
             }
         }
         let services = source.join("services.toml");
-        let text = std::fs::read_to_string(&services).map_err(|e| failed(&services, e))?;
-        let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
-            CliError::Usage(format!("{}: {}", services.display(), e.message()))
-        })?;
+        let text =
+            std::fs::read_to_string(&services).map_err(|e| CliError::io(&services, "read", e))?;
+        let mut table: toml::Table =
+            crate::config::deserialize(&text, &services, crate::config::Format::Toml)?;
         let realtime = table
             .entry("realtime")
             .or_insert_with(|| toml::Value::Table(toml::Table::new()));
         let Some(realtime) = realtime.as_table_mut() else {
-            return Err(CliError::Usage(format!(
-                "{}: realtime must be a table",
-                services.display()
-            )));
+            return Err(crate::config::Check::new(&services)
+                .invalid("realtime", "must be a table")
+                .into());
         };
         realtime.insert("rate_hz".into(), toml::Value::Float(rate_hz));
-        let text = toml::to_string(&table)
-            .map_err(|e| CliError::Failed(format!("{}: {e}", services.display())))?;
+        let text = toml::to_string(&table).map_err(|source| CliError::Toml {
+            path: services.clone(),
+            source,
+        })?;
         let to = derived.dir.join("services.toml");
-        std::fs::write(&to, text).map_err(|e| failed(&to, e))?;
+        std::fs::write(&to, text).map_err(|e| CliError::io(&to, "write", e))?;
         Ok(derived)
     }
 }

@@ -190,7 +190,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         OcpName::Cooperative => OcpKind::Cooperative,
         OcpName::Vanilla => OcpKind::Vanilla,
     };
-    let mut mpc = Mpc::new(&settings, kind).map_err(|e| CliError::Failed(e.to_string()))?;
+    let mut mpc = Mpc::new(&settings, kind)?;
     let refs = References {
         v_ref_mps: v_ref,
         path: Default::default(),
@@ -203,14 +203,13 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
 
     let repeat = args.repeat.unwrap_or(1);
     let mut histogram = Histogram::<u64>::new_with_bounds(1, 100_000_000_000, 3)
-        .map_err(|e| CliError::Failed(format!("histogram: {e}")))?;
+        .expect("1 ns to 100 s at 3 significant digits are valid histogram bounds");
     let mut first: Option<Solution> = None;
     for _ in 0..repeat {
         mpc.reset_guess(&x0, lambda);
         let solution = match settings.solver.mode {
             SolveMode::Rti => {
-                mpc.prepare(&refs)
-                    .map_err(|e| CliError::Failed(e.to_string()))?;
+                mpc.prepare(&refs)?;
                 mpc.feedback(&x0, lambda)
             }
             SolveMode::Sqp => mpc.solve_sqp(&refs, &x0, lambda),
@@ -320,7 +319,7 @@ fn write_stdout(text: &str) -> Result<(), CliError> {
     match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
         Ok(()) => Ok(()),
         Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
-        Err(e) => Err(CliError::Failed(format!("cannot write the output: {e}"))),
+        Err(e) => Err(CliError::Stdout(e)),
     }
 }
 

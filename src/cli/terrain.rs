@@ -99,8 +99,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         drawbar_pull_n: h - r_c,
     };
     if args.json {
-        let text =
-            serde_json::to_string_pretty(&report).map_err(|e| CliError::Failed(e.to_string()))?;
+        let text = serde_json::to_string_pretty(&report)?;
         println!("{text}");
     } else {
         println!(

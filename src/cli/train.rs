@@ -172,8 +172,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         (None, Some(c)) => {
             let kind = c.kind();
             let setup = Setup::load(&ctx.config_dir)?;
-            let make =
-                || ControllerEnv::new(&setup, kind).map_err(|e| CliError::Failed(e.to_string()));
+            let make = || ControllerEnv::new(&setup, kind).map_err(CliError::from);
             let n = ppo_section(ctx, kind.name())?.n_envs;
             let envs = (0..n).map(|_| make()).collect::<Result<Vec<_>, _>>()?;
             let eval_env = make()?;
@@ -222,14 +221,12 @@ fn train<E: Env>(
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("runs/{env_name}-seed{}", args.seed)));
     refuse_finished_run(&out, args.resume.as_deref())?;
-    std::fs::create_dir_all(&out)
-        .map_err(|e| CliError::Failed(format!("{}: cannot create: {e}", out.display())))?;
+    std::fs::create_dir_all(&out).map_err(|e| CliError::io(&out, "create", e))?;
 
-    let failed = |e: crate::rl::RlError| CliError::Failed(e.to_string());
     let mut trainer = match &args.resume {
-        None => Trainer::new(env_name, &cfg, args.seed, envs).map_err(failed)?,
+        None => Trainer::new(env_name, &cfg, args.seed, envs)?,
         Some(path) => {
-            let ckpt = Checkpoint::load(path).map_err(|e| CliError::Usage(e.to_string()))?;
+            let ckpt = Checkpoint::load(path).map_err(CliError::Checkpoint)?;
             if ckpt.env != env_name {
                 return Err(CliError::Usage(format!(
                     "{}: checkpoint is for env `{}`, not `{env_name}`",
@@ -247,8 +244,8 @@ fn train<E: Env>(
                 );
             }
             Trainer::resume(env_name, &cfg, args.seed, envs, &ckpt, path).map_err(|e| match e {
-                crate::rl::RlError::Checkpoint(c) => CliError::Usage(c.to_string()),
-                other => CliError::Failed(other.to_string()),
+                crate::rl::RlError::Checkpoint(c) => CliError::Checkpoint(c),
+                other => CliError::Training(other),
             })?
         }
     };
@@ -275,20 +272,15 @@ fn train<E: Env>(
         if trainer.steps_trained() >= m || progress.should_stop() {
             continue;
         }
-        trainer
-            .train(m - trainer.steps_trained(), &mut progress)
-            .map_err(failed)?;
+        trainer.train(m - trainer.steps_trained(), &mut progress)?;
         let path = out.join(format!("steps-{}.safetensors", trainer.steps_trained()));
         trainer
-            .checkpoint()
-            .map_err(failed)?
+            .checkpoint()?
             .save(&path)
-            .map_err(|e| CliError::Failed(e.to_string()))?;
+            .map_err(crate::rl::RlError::from)?;
     }
     if trainer.steps_trained() < target && !progress.should_stop() {
-        trainer
-            .train(target - trainer.steps_trained(), &mut progress)
-            .map_err(failed)?;
+        trainer.train(target - trainer.steps_trained(), &mut progress)?;
     }
     progress.finish();
     let seconds = t0.elapsed().as_secs_f64();
@@ -302,21 +294,19 @@ fn train<E: Env>(
 
     let ckpt_path = out.join(FINAL_CHECKPOINT);
     trainer
-        .checkpoint()
-        .map_err(failed)?
+        .checkpoint()?
         .save(&ckpt_path)
-        .map_err(|e| CliError::Failed(e.to_string()))?;
+        .map_err(crate::rl::RlError::from)?;
     write_atomic(&out.join("episodes.csv"), trainer.episodes_csv().as_bytes())?;
     write_atomic(&out.join("curve.csv"), trainer.curve_csv().as_bytes())?;
     if progress.should_stop() {
-        return Err(CliError::Failed(format!(
-            "interrupted after {} steps; checkpoint saved to {} (continue with --resume)",
-            trainer.steps_trained(),
-            ckpt_path.display()
-        )));
+        return Err(CliError::Interrupted {
+            after: format!("{} steps", trainer.steps_trained()),
+            checkpoint: ckpt_path,
+        });
     }
 
-    let mut policy = trainer.policy().map_err(failed)?;
+    let mut policy = trainer.policy()?;
     let mut eval_env = eval_env();
     let eval = evaluate(&mut policy, &mut eval_env, cfg.eval_episodes, args.seed);
     eprintln!(
@@ -355,172 +345,244 @@ const STOPPED_EPISODE_LOG_TIMEOUT: std::time::Duration = std::time::Duration::fr
 /// episode's return as the agent logged it, then stops the services, which makes the agent
 /// write `final.safetensors`, `episodes.csv` and `curve.csv` into `--out`.
 pub fn train_through_services(args: &Args, ctx: &Context) -> Result<(), CliError> {
-    use std::sync::atomic::Ordering::Relaxed;
     single_threaded_candle();
-    let kind = args
-        .controller
-        .expect("clap requires --controller with --services")
-        .kind();
-    let episodes = args
-        .episodes
-        .expect("clap requires --episodes with --services");
-    let instance = match &args.instance {
-        Some(i) => i.clone(),
-        None => InstanceName::new(&format!("train-{}", std::process::id()))
-            .map_err(|e| CliError::Failed(e.to_string()))?,
-    };
-    let options = ServiceOptions::resolve(&ServiceArgs {
-        config: Some(ctx.config_dir.clone()),
-        instance: Some(instance),
-        mode: Some(args.mode),
-        wait: None,
-        iox_prefix: args.iox_prefix.clone(),
-    })
-    .map_err(runtime_error)?;
-    let setup = options.load_setup().map_err(runtime_error)?;
-    ppo_section(ctx, kind.name())?;
-    let resumed_steps = match &args.resume {
-        Some(path) => {
-            let ckpt = Checkpoint::load(path).map_err(|e| CliError::Usage(e.to_string()))?;
-            if ckpt.env != kind.name() {
-                return Err(CliError::Usage(format!(
-                    "{}: checkpoint is for `{}`, not `{kind}`",
-                    path.display(),
-                    ckpt.env
-                )));
-            }
-            ckpt.steps_trained
-        }
-        None => 0,
-    };
-    let out = args.out.clone().unwrap_or_else(|| {
-        PathBuf::from(format!("runs/{}-services-seed{}", kind.name(), args.seed))
-    });
-    refuse_finished_run(&out, args.resume.as_deref())?;
-    std::fs::create_dir_all(&out)
-        .map_err(|e| CliError::Failed(format!("{}: cannot create: {e}", out.display())))?;
-    // A previous run's log must not be mistaken for this one's.
-    let log_path = out.join(EPISODES_FILE);
-    let _ = std::fs::remove_file(&log_path);
-    // The linear schedule decays over the most steps N episodes can take (their time limit).
-    let max_steps = (setup.controllers.training.max_duration_s / setup.control_period_s()).ceil();
-    let lr_horizon = resumed_steps + episodes * max_steps as u64;
-    let agent_args: Vec<std::ffi::OsString> = vec![
-        "--train".into(),
-        "--train-out".into(),
-        out.clone().into_os_string(),
-        "--train-seed".into(),
-        args.seed.to_string().into(),
-        "--checkpoint-every-steps".into(),
-        args.checkpoint_every_steps.to_string().into(),
-        "--lr-horizon-steps".into(),
-        lr_horizon.to_string().into(),
-    ];
-    let spec = LaunchSpec {
-        options,
-        scenario: TRAINING_SCENARIO.to_string(),
-        controller: kind,
-        seed: None,
-        checkpoint: args.resume.clone(),
-        bin_dir: launcher::sibling_bin_dir().map_err(runtime_error)?,
-        extra_args: [Vec::new(), Vec::new(), agent_args],
-    };
+    let run = ServicesRun::prepare(args, ctx)?;
     let t0 = std::time::Instant::now();
-    let mut session = Session::start(&spec, &setup).map_err(runtime_error)?;
-    let mut returns = Vec::with_capacity(episodes as usize);
-    let mut interrupted = false;
-    for k in 0..episodes {
-        let seed = episode_seed(args.seed, 0, resumed_steps.wrapping_add(k));
-        let summary = match session.run_episode(TRAINING_SCENARIO, Some(seed)) {
-            Ok(summary) => summary,
-            // Interrupted, and the episode did not end in time (a service had already taken
-            // the Stop and left a step unanswered): SIGTERM still stops every service in
-            // order, and the agent saves its checkpoint on the way out.
-            Err(_)
-                if crate::runtime::supervision::signal::stop_flag()
-                    .is_ok_and(|f| f.load(Relaxed)) =>
-            {
-                interrupted = true;
-                break;
-            }
-            Err(e) => {
-                session.abort();
-                return Err(runtime_error(e));
-            }
+    let mut session = Session::start(&run.spec, &run.setup)?;
+    let outcome = match run.episodes(&mut session, args.seed) {
+        Ok(outcome) => outcome,
+        Err(e) => {
+            session.abort();
+            return Err(e);
+        }
+    };
+    session.shutdown()?;
+    run.report(args, &outcome, t0.elapsed().as_secs_f64())
+}
+
+/// Training through the services, set up and checked before any service starts.
+struct ServicesRun {
+    kind: ControllerKind,
+    /// Training episodes to run.
+    episodes: u64,
+    setup: Setup,
+    /// Steps the resumed checkpoint had trained (0 for a fresh run).
+    resumed_steps: u64,
+    /// The agent's `episodes.csv`, where each episode's return appears.
+    log_path: PathBuf,
+    /// The agent's `final.safetensors`.
+    checkpoint_path: PathBuf,
+    spec: LaunchSpec,
+}
+
+/// What the training episodes returned.
+struct EpisodesOutcome {
+    /// The logged return of each episode, in order (episodes stopped before their last state
+    /// have none).
+    returns: Vec<f64>,
+    /// A signal stopped the run before its last episode.
+    interrupted: bool,
+}
+
+impl ServicesRun {
+    /// Resolves the options and the configs, checks a checkpoint to resume and the output
+    /// directory, and builds the agent's training arguments.
+    fn prepare(args: &Args, ctx: &Context) -> Result<Self, CliError> {
+        let kind = args
+            .controller
+            .expect("clap requires --controller with --services")
+            .kind();
+        let episodes = args
+            .episodes
+            .expect("clap requires --episodes with --services");
+        let instance = match &args.instance {
+            Some(i) => i.clone(),
+            None => InstanceName::new(&format!("train-{}", std::process::id()))
+                .map_err(RuntimeError::from)?,
         };
-        let stopped = matches!(RunStatus::try_from(summary.status), Ok(RunStatus::Stopped));
-        // An episode stopped by a signal is logged only if the agent saw its last state
-        // before the Stop; it is not waited for long.
+        let options = ServiceOptions::resolve(&ServiceArgs {
+            config: Some(ctx.config_dir.clone()),
+            instance: Some(instance),
+            mode: Some(args.mode),
+            wait: None,
+            iox_prefix: args.iox_prefix.clone(),
+        })?;
+        let setup = options.load_setup()?;
+        ppo_section(ctx, kind.name())?;
+        let resumed_steps = match &args.resume {
+            Some(path) => resumed_steps(path, kind)?,
+            None => 0,
+        };
+        let out = args.out.clone().unwrap_or_else(|| {
+            PathBuf::from(format!("runs/{}-services-seed{}", kind.name(), args.seed))
+        });
+        refuse_finished_run(&out, args.resume.as_deref())?;
+        std::fs::create_dir_all(&out).map_err(|e| CliError::io(&out, "create", e))?;
+        // A previous run's log must not be mistaken for this one's.
+        let log_path = out.join(EPISODES_FILE);
+        let _ = std::fs::remove_file(&log_path);
+        // The linear schedule decays over the most steps N episodes can take (their time
+        // limit).
+        let max_steps =
+            (setup.controllers.training.max_duration_s / setup.control_period_s()).ceil();
+        let lr_horizon = resumed_steps + episodes * max_steps as u64;
+        let agent_args: Vec<std::ffi::OsString> = vec![
+            "--train".into(),
+            "--train-out".into(),
+            out.clone().into_os_string(),
+            "--train-seed".into(),
+            args.seed.to_string().into(),
+            "--checkpoint-every-steps".into(),
+            args.checkpoint_every_steps.to_string().into(),
+            "--lr-horizon-steps".into(),
+            lr_horizon.to_string().into(),
+        ];
+        let spec = LaunchSpec {
+            options,
+            scenario: TRAINING_SCENARIO.to_string(),
+            controller: kind,
+            seed: None,
+            checkpoint: args.resume.clone(),
+            bin_dir: launcher::sibling_bin_dir()?,
+            extra_args: [Vec::new(), Vec::new(), agent_args],
+        };
+        Ok(Self {
+            kind,
+            episodes,
+            setup,
+            resumed_steps,
+            log_path,
+            checkpoint_path: out.join(FINAL_CHECKPOINT),
+            spec,
+        })
+    }
+
+    /// Runs the training episodes on `session`, printing one line per episode. An error
+    /// leaves the session to the caller to abort.
+    fn episodes(&self, session: &mut Session<'_>, seed: u64) -> Result<EpisodesOutcome, CliError> {
+        let mut returns = Vec::with_capacity(self.episodes as usize);
+        for k in 0..self.episodes {
+            let seed = episode_seed(seed, 0, self.resumed_steps.wrapping_add(k));
+            let summary = match session.run_episode(TRAINING_SCENARIO, Some(seed)) {
+                Ok(summary) => summary,
+                // Interrupted, and the episode did not end in time (a service had already
+                // taken the Stop and left a step unanswered): SIGTERM still stops every
+                // service in order, and the agent saves its checkpoint on the way out.
+                Err(_) if stop_was_requested() => {
+                    return Ok(EpisodesOutcome {
+                        returns,
+                        interrupted: true,
+                    });
+                }
+                Err(e) => return Err(e.into()),
+            };
+            let stopped = matches!(RunStatus::try_from(summary.status), Ok(RunStatus::Stopped));
+            let logged = self.logged_return(&summary, stopped)?;
+            let episode_return = match logged {
+                Some(row) => {
+                    returns.push(row.episode_return);
+                    format!("steps {}  return {:.4}", row.length, row.episode_return)
+                }
+                None => "return not logged (stopped before its last state)".to_string(),
+            };
+            println!(
+                "episode {}/{}  seed {seed:#018x}  {episode_return}  rms {:.4} m/s  deadline misses {}  {}",
+                k + 1,
+                self.episodes,
+                summary.rms_speed_error_mps,
+                summary.deadline_misses,
+                status_name(&summary)
+            );
+            if stopped {
+                return Ok(EpisodesOutcome {
+                    returns,
+                    interrupted: true,
+                });
+            }
+        }
+        Ok(EpisodesOutcome {
+            returns,
+            interrupted: false,
+        })
+    }
+
+    /// The agent's log row of the episode `summary` ends. An episode stopped by a signal is
+    /// logged only if the agent saw its last state before the Stop; it is not waited for long.
+    fn logged_return(
+        &self,
+        summary: &RunSummary,
+        stopped: bool,
+    ) -> Result<Option<LoggedEpisode>, CliError> {
         let timeout = if stopped {
             STOPPED_EPISODE_LOG_TIMEOUT
         } else {
             EPISODE_LOG_TIMEOUT
         };
-        let logged = match wait_for_episode_log(&log_path, summary.episode_id, timeout) {
-            Ok(logged) => logged,
-            Err(_) if stopped => None,
-            Err(e) => {
-                session.abort();
-                return Err(e);
-            }
-        };
-        let episode_return = match logged {
-            Some(row) => {
-                returns.push(row.episode_return);
-                format!("steps {}  return {:.4}", row.length, row.episode_return)
-            }
-            None => "return not logged (stopped before its last state)".to_string(),
-        };
-        println!(
-            "episode {}/{episodes}  seed {seed:#018x}  {episode_return}  rms {:.4} m/s  deadline misses {}  {}",
-            k + 1,
-            summary.rms_speed_error_mps,
-            summary.deadline_misses,
-            status_name(&summary)
-        );
-        if stopped {
-            interrupted = true;
-            break;
+        match wait_for_episode_log(&self.log_path, summary.episode_id, timeout) {
+            Ok(logged) => Ok(logged),
+            Err(_) if stopped => Ok(None),
+            Err(e) => Err(e),
         }
     }
-    session.shutdown().map_err(runtime_error)?;
-    let ckpt_path = out.join(FINAL_CHECKPOINT);
-    let ckpt = Checkpoint::load(&ckpt_path)
-        .map_err(|e| CliError::Failed(format!("the agent left no usable final checkpoint: {e}")))?;
-    let seconds = t0.elapsed().as_secs_f64();
-    let trained = ckpt.steps_trained - resumed_steps;
-    let quarter = returns.len().div_ceil(4).max(1);
-    let mean = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
-    let first = mean(&returns[..quarter.min(returns.len())]);
-    let last = mean(&returns[returns.len().saturating_sub(quarter)..]);
-    eprintln!(
-        "trained {trained} steps ({} total) in {} episodes through the services in {seconds:.1} s ({:.0} steps/s); mean return of the first {quarter} episodes {first:.4}, of the last {quarter} {last:.4}; checkpoint {}",
-        ckpt.steps_trained,
-        returns.len(),
-        trained as f64 / seconds.max(1e-9),
-        ckpt_path.display()
-    );
-    if interrupted {
-        return Err(CliError::Failed(format!(
-            "interrupted after {} episodes; checkpoint saved to {} (continue with --resume)",
+
+    /// Reads the checkpoint the agent wrote on its way out and prints the run's result.
+    fn report(&self, args: &Args, outcome: &EpisodesOutcome, seconds: f64) -> Result<(), CliError> {
+        let ckpt_path = &self.checkpoint_path;
+        let ckpt = Checkpoint::load(ckpt_path).map_err(CliError::NoFinalCheckpoint)?;
+        let trained = ckpt.steps_trained - self.resumed_steps;
+        let returns = &outcome.returns;
+        let quarter = returns.len().div_ceil(4).max(1);
+        let mean = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
+        let first = mean(&returns[..quarter.min(returns.len())]);
+        let last = mean(&returns[returns.len().saturating_sub(quarter)..]);
+        let steps_per_s = trained as f64 / seconds.max(1e-9);
+        eprintln!(
+            "trained {trained} steps ({} total) in {} episodes through the services in {seconds:.1} s ({steps_per_s:.0} steps/s); mean return of the first {quarter} episodes {first:.4}, of the last {quarter} {last:.4}; checkpoint {}",
+            ckpt.steps_trained,
             returns.len(),
             ckpt_path.display()
+        );
+        if outcome.interrupted {
+            return Err(CliError::Interrupted {
+                after: format!("{} episodes", returns.len()),
+                checkpoint: ckpt_path.clone(),
+            });
+        }
+        if args.json {
+            let num = |x: f64| serde_json::to_string(&x).unwrap_or_else(|_| "null".into());
+            println!(
+                "{{\"controller\": \"{}\", \"mode\": \"{}\", \"episodes\": {}, \"steps\": {}, \"seed\": {}, \"first_mean_return\": {}, \"last_mean_return\": {}, \"steps_per_s\": {}}}",
+                self.kind,
+                args.mode.as_str(),
+                returns.len(),
+                ckpt.steps_trained,
+                args.seed,
+                num(first),
+                num(last),
+                num(steps_per_s)
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Whether SIGINT/SIGTERM asked this process to stop.
+fn stop_was_requested() -> bool {
+    crate::runtime::supervision::signal::stop_flag()
+        .is_ok_and(|f| f.load(std::sync::atomic::Ordering::Relaxed))
+}
+
+/// The steps a checkpoint to resume has trained; refuses one of another controller.
+fn resumed_steps(path: &Path, kind: ControllerKind) -> Result<u64, CliError> {
+    let ckpt = Checkpoint::load(path).map_err(CliError::Checkpoint)?;
+    if ckpt.env != kind.name() {
+        return Err(CliError::Usage(format!(
+            "{}: checkpoint is for `{}`, not `{kind}`",
+            path.display(),
+            ckpt.env
         )));
     }
-    if args.json {
-        let num = |x: f64| serde_json::to_string(&x).unwrap_or_else(|_| "null".into());
-        println!(
-            "{{\"controller\": \"{kind}\", \"mode\": \"{}\", \"episodes\": {}, \"steps\": {}, \"seed\": {}, \"first_mean_return\": {}, \"last_mean_return\": {}, \"steps_per_s\": {}}}",
-            args.mode.as_str(),
-            returns.len(),
-            ckpt.steps_trained,
-            args.seed,
-            num(first),
-            num(last),
-            num(trained as f64 / seconds.max(1e-9))
-        );
-    }
-    Ok(())
+    Ok(ckpt.steps_trained)
 }
 
 /// One row of the agent's `episodes.csv`.
@@ -569,17 +631,20 @@ fn wait_for_episode_log(
     let deadline = std::time::Instant::now() + timeout;
     loop {
         if let Ok(text) = std::fs::read_to_string(path) {
-            let rows = parse_episode_log(&text)
-                .map_err(|e| CliError::Failed(format!("{}: {e}", path.display())))?;
+            let rows = parse_episode_log(&text).map_err(|problem| CliError::EpisodeLog {
+                path: path.to_path_buf(),
+                problem,
+            })?;
             if let Some(row) = rows.iter().find(|r| r.episode_id == episode_id) {
                 return Ok(Some(*row));
             }
         }
         if std::time::Instant::now() >= deadline {
-            return Err(CliError::Failed(format!(
-                "{}: the agent logged no return for episode {episode_id} within {timeout:?}",
-                path.display(),
-            )));
+            return Err(CliError::EpisodeNotLogged {
+                path: path.to_path_buf(),
+                episode: episode_id,
+                timeout,
+            });
         }
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
@@ -591,13 +656,5 @@ fn status_name(summary: &RunSummary) -> &'static str {
         Ok(RunStatus::Stopped) => "stopped",
         Ok(RunStatus::SafeStop) => "safe stop",
         _ => "unknown status",
-    }
-}
-
-fn runtime_error(e: RuntimeError) -> CliError {
-    match e {
-        RuntimeError::Config(c) => CliError::Config(c),
-        RuntimeError::Usage(m) => CliError::Usage(m),
-        other => CliError::Failed(other.to_string()),
     }
 }

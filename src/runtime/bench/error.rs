@@ -56,7 +56,7 @@ mod tests {
             e.to_string(),
             "/tmp/hdr/episode-3.hist: the plant's latency histograms of episode 3: bad magic"
         );
-        let chain: Vec<String> = std::iter::successors(e.source(), |e| e.source())
+        let chain: Vec<String> = std::iter::successors(e.source(), |e| (*e).source())
             .map(|e| e.to_string())
             .collect();
         assert_eq!(chain.last().map(String::as_str), Some("bad magic"));
