@@ -6,11 +6,14 @@
 //! `child_process_entry` test then plays the child's role and exits.
 
 mod common;
+// Also compiled by the client tests, which use the rest of it.
+#[allow(dead_code)]
+mod wire_layouts;
 use common::leftovers;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::io::{BufRead, BufReader};
-use std::mem::{offset_of, size_of, size_of_val};
+use std::mem::{offset_of, size_of};
 use std::process::{Child, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -263,175 +266,23 @@ struct Row {
     size: usize,
 }
 
-macro_rules! rows {
-    ($t:ty, $value:expr, [$($($field:ident).+),+ $(,)?]) => {{
-        let v: $t = $value;
-        vec![$(Row {
-            field: stringify!($($field).+).replace(' ', ""),
-            offset: offset_of!($t, $($field).+),
-            size: size_of_val(&v.$($field).+),
-        }),+]
-    }};
-}
-
+/// The messages of the code, in order, from the one field table of `wire_layouts`.
 fn code_layouts() -> Vec<(&'static str, usize, usize, Vec<Row>)> {
-    vec![
-        (
-            "PlantState",
-            size_of::<PlantState>(),
-            align_of::<PlantState>(),
-            rows!(
-                PlantState,
-                PlantState::default(),
-                [
-                    seq,
-                    episode_id,
-                    sim_time_s,
-                    state,
-                    measured_speed_mps,
-                    accel_mps2,
-                    distance_m,
-                    ref_speed_mps,
-                    ref_speed_horizon_mps,
-                    flags,
-                    reserved,
-                    hop.publish_ns,
-                    hop.receive_ns,
-                ]
-            ),
-        ),
-        (
-            "AgentAction",
-            size_of::<AgentAction>(),
-            align_of::<AgentAction>(),
-            rows!(
-                AgentAction,
-                AgentAction::default(),
-                [
-                    seq,
-                    episode_id,
-                    sim_time_s,
-                    a_rl_cmd,
-                    lambda_cmd_per_s,
-                    compute_time_ns,
-                    flags,
-                    reserved,
-                    rejected_messages,
-                    sequence_errors,
-                    state_hop.publish_ns,
-                    state_hop.receive_ns,
-                    hop.publish_ns,
-                    hop.receive_ns,
-                ]
-            ),
-        ),
-        (
-            "MpcPlan",
-            size_of::<MpcPlan>(),
-            align_of::<MpcPlan>(),
-            rows!(
-                MpcPlan,
-                MpcPlan::default(),
-                [
-                    seq,
-                    episode_id,
-                    sim_time_s,
-                    u_mpc,
-                    u_horizon,
-                    speed_horizon_mps,
-                    solve_time_ns,
-                    iterations,
-                    status,
-                    state_hop.publish_ns,
-                    state_hop.receive_ns,
-                    action_hop.publish_ns,
-                    action_hop.receive_ns,
-                    hop.publish_ns,
-                    hop.receive_ns,
-                ]
-            ),
-        ),
-        (
-            "Command",
-            size_of::<Command>(),
-            align_of::<Command>(),
-            rows!(
-                Command,
-                Command::default(),
-                [
-                    seq,
-                    episode_id,
-                    sim_time_s,
-                    throttle_brake,
-                    steer_rate_radps,
-                    a_mpc_cmd,
-                    a_rl_cmd,
-                    flags,
-                    reserved,
-                    upstream_rejected,
-                    upstream_sequence_errors,
-                    agent_state_hop.publish_ns,
-                    agent_state_hop.receive_ns,
-                    mpc_state_hop.publish_ns,
-                    mpc_state_hop.receive_ns,
-                    action_hop.publish_ns,
-                    action_hop.receive_ns,
-                    hop.publish_ns,
-                    hop.receive_ns,
-                ]
-            ),
-        ),
-        (
-            "EpisodeControl",
-            size_of::<EpisodeControl>(),
-            align_of::<EpisodeControl>(),
-            rows!(
-                EpisodeControl,
-                EpisodeControl::default(),
-                [
-                    seq,
-                    episode_id,
-                    command,
-                    controller,
-                    seed,
-                    scenario,
-                    hop.publish_ns,
-                    hop.receive_ns,
-                ]
-            ),
-        ),
-        (
-            "RunSummary",
-            size_of::<RunSummary>(),
-            align_of::<RunSummary>(),
-            rows!(
-                RunSummary,
-                RunSummary::default(),
-                [
-                    seq,
-                    episode_id,
-                    sim_time_s,
-                    steps,
-                    rms_speed_error_mps,
-                    mean_abs_jerk_mps3,
-                    agent_fallbacks,
-                    mpc_fallbacks,
-                    safe_stops,
-                    deadline_misses,
-                    rejected_messages,
-                    sequence_errors,
-                    trajectory_hash,
-                    controller,
-                    status,
-                    scenario,
-                    latency_ns,
-                    latency_count,
-                    hop.publish_ns,
-                    hop.receive_ns,
-                ]
-            ),
-        ),
-    ]
+    wire_layouts::rust_layouts_in_order()
+        .into_iter()
+        .map(|(name, layout)| {
+            let rows = layout
+                .fields
+                .into_iter()
+                .map(|(field, offset, size)| Row {
+                    field,
+                    offset,
+                    size,
+                })
+                .collect();
+            (name, layout.size, layout.align, rows)
+        })
+        .collect()
 }
 
 /// Parses the `### <Message>` sections of docs/messages.md: size, alignment and field rows.

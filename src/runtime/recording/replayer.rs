@@ -31,9 +31,7 @@ use super::codec::Recordable;
 use super::{JSON_ENCODING, RecordError};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
-use crate::runtime::supervision::error::{
-    LaunchError, ServiceExit, ShutdownFailure, ShutdownFailures, StartupWait,
-};
+use crate::runtime::supervision::error::{LaunchError, ServiceExit, StartupWait};
 use crate::runtime::supervision::launcher::{self, LaunchSpec, TERMINATE_GRACE};
 use crate::runtime::supervision::signal::stop_requested;
 
@@ -543,46 +541,13 @@ impl<'a> Lockstep<'a> {
 
     /// SIGTERM to both services, waits (killing one that overstays), cleans dead nodes.
     fn shutdown(mut self) -> Result<(), RecordError> {
-        for (_, child) in &self.children {
-            launcher::send_sigterm(child);
-        }
-        let deadline = Instant::now() + TERMINATE_GRACE;
-        let mut failures = Vec::new();
-        for (name, mut child) in self.children.drain(..) {
-            let status = loop {
-                match child.try_wait() {
-                    Ok(Some(status)) => break Some(status),
-                    Ok(None) if Instant::now() < deadline => {
-                        std::thread::sleep(Duration::from_millis(10));
-                    }
-                    _ => {
-                        let _ = child.kill();
-                        let _ = child.wait();
-                        break None;
-                    }
-                }
-            };
-            match status {
-                Some(s) if s.success() => {}
-                Some(s) => failures.push(ShutdownFailure::Exited {
-                    service: name,
-                    exit: ServiceExit(s),
-                }),
-                None => failures.push(ShutdownFailure::Killed {
-                    service: name,
-                    grace: TERMINATE_GRACE,
-                }),
-            }
-        }
+        let children = std::mem::take(&mut self.children);
+        let result = launcher::terminate_within(children, TERMINATE_GRACE);
         self.node
             .iceoryx2_node()
             .blocking_cleanup_dead_nodes(crate::ipc::node::DEFAULT_CLEANUP_TIMEOUT);
         self.node.cleanup_dead_nodes();
-        if failures.is_empty() {
-            Ok(())
-        } else {
-            Err(RuntimeError::from(LaunchError::Shutdown(ShutdownFailures(failures))).into())
-        }
+        result.map_err(|e| RuntimeError::from(e).into())
     }
 }
 

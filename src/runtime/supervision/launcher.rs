@@ -602,46 +602,7 @@ impl Children {
 
     /// [`Children::terminate`] with a grace period of `grace`.
     fn terminate_within(&mut self, grace: Duration) -> Result<(), RuntimeError> {
-        for (_, child) in &mut self.procs {
-            // A child already reaped (it died, supervision noticed) must not be signalled:
-            // its pid may belong to another process by now.
-            if matches!(child.try_wait(), Ok(None)) {
-                send_sigterm(child);
-            }
-        }
-        let deadline = Instant::now() + grace;
-        let mut failures = Vec::new();
-        for (name, mut child) in self.procs.drain(..) {
-            let status = loop {
-                match child.try_wait() {
-                    Ok(Some(status)) => break Some(status),
-                    Ok(None) if Instant::now() < deadline => {
-                        std::thread::sleep(Duration::from_millis(10));
-                    }
-                    _ => {
-                        let _ = child.kill();
-                        let _ = child.wait();
-                        break None;
-                    }
-                }
-            };
-            match status {
-                Some(s) if s.success() => {}
-                Some(s) => failures.push(ShutdownFailure::Exited {
-                    service: name,
-                    exit: ServiceExit(s),
-                }),
-                None => failures.push(ShutdownFailure::Killed {
-                    service: name,
-                    grace,
-                }),
-            }
-        }
-        if failures.is_empty() {
-            Ok(())
-        } else {
-            Err(LaunchError::Shutdown(ShutdownFailures(failures)).into())
-        }
+        terminate_within(self.procs.drain(..).collect(), grace).map_err(RuntimeError::from)
     }
 
     fn kill_all(&mut self) {
@@ -655,6 +616,52 @@ impl Children {
 impl Drop for Children {
     fn drop(&mut self) {
         self.kill_all();
+    }
+}
+
+/// SIGTERM to every child of `procs` (named by service), then waits; a child that does not
+/// exit within `grace` is killed. Every child is reaped on return. An error lists each that
+/// exited unsuccessfully or had to be killed.
+pub fn terminate_within(
+    mut procs: Vec<(&'static str, Child)>,
+    grace: Duration,
+) -> Result<(), LaunchError> {
+    for (_, child) in &mut procs {
+        // A child already reaped (it died, supervision noticed) must not be signalled: its
+        // pid may belong to another process by now.
+        if matches!(child.try_wait(), Ok(None)) {
+            send_sigterm(child);
+        }
+    }
+    let deadline = Instant::now() + grace;
+    let mut failures = Vec::new();
+    for (service, mut child) in procs {
+        let status = loop {
+            match child.try_wait() {
+                Ok(Some(status)) => break Some(status),
+                Ok(None) if Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                _ => {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    break None;
+                }
+            }
+        };
+        match status {
+            Some(s) if s.success() => {}
+            Some(s) => failures.push(ShutdownFailure::Exited {
+                service,
+                exit: ServiceExit(s),
+            }),
+            None => failures.push(ShutdownFailure::Killed { service, grace }),
+        }
+    }
+    if failures.is_empty() {
+        Ok(())
+    } else {
+        Err(LaunchError::Shutdown(ShutdownFailures(failures)))
     }
 }
 
