@@ -31,6 +31,7 @@ use super::codec::Recordable;
 use super::{JSON_ENCODING, RecordError};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
+use crate::runtime::supervision::error::{LaunchError, ServiceExit, StartupWait};
 use crate::runtime::supervision::launcher::{self, LaunchSpec, TERMINATE_GRACE};
 use crate::runtime::supervision::signal::stop_requested;
 
@@ -421,7 +422,11 @@ impl<'a> Lockstep<'a> {
     fn check_alive(&mut self) -> Result<(), RecordError> {
         for (name, child) in &mut self.children {
             if let Ok(Some(status)) = child.try_wait() {
-                return Err(RuntimeError::Failed(format!("{name} exited early ({status})")).into());
+                return Err(RuntimeError::from(LaunchError::ExitedEarly {
+                    service: name,
+                    exit: ServiceExit(status),
+                })
+                .into());
             }
         }
         Ok(())
@@ -434,7 +439,10 @@ impl<'a> Lockstep<'a> {
         let probe_reset = EpisodeControl::default();
         loop {
             if stop_requested(stop) {
-                return Err(RuntimeError::Failed("interrupted during start-up".into()).into());
+                return Err(RuntimeError::Interrupted {
+                    during: "during start-up".into(),
+                }
+                .into());
             }
             self.check_alive()?;
             let mut probe = self.message(EpisodeCommand::Stop, 0, &probe_reset)?;
@@ -443,12 +451,14 @@ impl<'a> Lockstep<'a> {
                 return Ok(());
             }
             if Instant::now() >= deadline {
-                return Err(RuntimeError::Failed(format!(
-                    "only {delivered} of {} services subscribed to ac3/{}/episode within {} s",
-                    self.children.len(),
-                    opts.instance,
-                    opts.settings.startup_timeout_s
-                ))
+                return Err(RuntimeError::from(LaunchError::StartupTimeout {
+                    waiting_for: StartupWait::Control {
+                        delivered,
+                        of: self.children.len(),
+                        instance: opts.instance.to_string(),
+                    },
+                    timeout_s: opts.settings.startup_timeout_s,
+                })
                 .into());
             }
             std::thread::sleep(Duration::from_millis(20));
@@ -465,10 +475,11 @@ impl<'a> Lockstep<'a> {
         let mut m = self.message(EpisodeCommand::Reset, id, &reset)?;
         let delivered = self.control.send(&mut m).map_err(RuntimeError::from)?;
         if delivered < self.children.len() {
-            return Err(RuntimeError::Failed(format!(
-                "episode {id}: only {delivered} of {} services received the reset",
-                self.children.len()
-            ))
+            return Err(RuntimeError::from(LaunchError::ResetNotDelivered {
+                episode: id,
+                delivered,
+                of: self.children.len(),
+            })
             .into());
         }
         let mut m = self.message(EpisodeCommand::Start, id, &reset)?;
@@ -478,7 +489,10 @@ impl<'a> Lockstep<'a> {
         let mut steps = Vec::with_capacity(episode.states.len());
         for state in &episode.states {
             if stop_requested(stop) {
-                return Err(RuntimeError::Failed("interrupted".into()).into());
+                return Err(RuntimeError::Interrupted {
+                    during: format!("during episode {id}"),
+                }
+                .into());
             }
             let recorded = episode.commands.get(&state.seq).copied();
             let mut msg = *state;
@@ -527,40 +541,13 @@ impl<'a> Lockstep<'a> {
 
     /// SIGTERM to both services, waits (killing one that overstays), cleans dead nodes.
     fn shutdown(mut self) -> Result<(), RecordError> {
-        for (_, child) in &self.children {
-            launcher::send_sigterm(child);
-        }
-        let deadline = Instant::now() + TERMINATE_GRACE;
-        let mut failures = Vec::new();
-        for (name, mut child) in self.children.drain(..) {
-            let status = loop {
-                match child.try_wait() {
-                    Ok(Some(status)) => break Some(status),
-                    Ok(None) if Instant::now() < deadline => {
-                        std::thread::sleep(Duration::from_millis(10));
-                    }
-                    _ => {
-                        let _ = child.kill();
-                        let _ = child.wait();
-                        break None;
-                    }
-                }
-            };
-            match status {
-                Some(s) if s.success() => {}
-                Some(s) => failures.push(format!("{name} exited with {s}")),
-                None => failures.push(format!("{name} did not exit after SIGTERM and was killed")),
-            }
-        }
+        let children = std::mem::take(&mut self.children);
+        let result = launcher::terminate_within(children, TERMINATE_GRACE);
         self.node
             .iceoryx2_node()
             .blocking_cleanup_dead_nodes(crate::ipc::node::DEFAULT_CLEANUP_TIMEOUT);
         self.node.cleanup_dead_nodes();
-        if failures.is_empty() {
-            Ok(())
-        } else {
-            Err(RuntimeError::Failed(failures.join("; ")).into())
-        }
+        result.map_err(|e| RuntimeError::from(e).into())
     }
 }
 
