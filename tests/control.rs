@@ -39,7 +39,7 @@ fn shipped_checkpoints_load_and_match_the_observation_layout() {
     for kind in ControllerKind::LEARNT {
         for stage in [CheckpointStage::Final, CheckpointStage::UnderTrained] {
             let policy = shipped_policy(&setup, kind, stage);
-            let names = Observer::new(kind, &setup.controllers).names();
+            let names = Observer::new(kind, &setup.controllers, setup.mpc.accel_gain).names();
             assert_eq!(policy.net.obs_dim(), names.len(), "{kind} {stage:?}");
             let ckpt = Checkpoint::load(&checkpoint_path(&root().join("checkpoints"), kind, stage))
                 .unwrap();
@@ -182,7 +182,7 @@ fn env_spaces_match_the_observation_layout() {
     let setup = setup();
     for kind in ControllerKind::LEARNT {
         let env = ControllerEnv::new(&setup, kind).unwrap();
-        let names = Observer::new(kind, &setup.controllers).names();
+        let names = Observer::new(kind, &setup.controllers, setup.mpc.accel_gain).names();
         assert_eq!(env.observation_space().names, names);
         let (obs, act) = spaces(kind, &setup.controllers);
         assert_eq!(env.observation_space(), &obs);

@@ -85,7 +85,7 @@ impl Fixture {
     /// Writes a checkpoint of a freshly initialised (seeded) policy for `kind`.
     fn checkpoint(&self, kind: ControllerKind) -> PathBuf {
         let setup = self.setup();
-        let names = Observer::new(kind, &setup.controllers).names();
+        let names = Observer::new(kind, &setup.controllers, setup.mpc.accel_gain).names();
         let dim = names.len();
         let cfg = PolicyConfig {
             hidden_sizes: vec![16, 16],

@@ -66,9 +66,10 @@ impl AgentStage {
     pub fn new(
         kind: ControllerKind,
         settings: &ControllerSettings,
+        model_accel_gain_mps2: f64,
         policy: Policy,
     ) -> Result<Self, LayoutMismatch> {
-        let observer = Observer::new(kind, settings);
+        let observer = Observer::new(kind, settings, model_accel_gain_mps2);
         let dim = observer.dim();
         if policy.net.obs_dim() != dim || policy.net.act_dim() != 1 {
             return Err(LayoutMismatch {

@@ -191,7 +191,7 @@ mod tests {
             accel_mps2: 0.0,
         };
         let parts = compose(ControllerKind::Ac3Mpc, 0.5, 0.0, 0.1);
-        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s);
+        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, 4.0325);
         o.record(&m, parts.a_mpc, parts.a_rl);
         let r = reward(ControllerKind::Ac3Mpc, &s, &m, &parts, &o);
         // The action history h_a = 2 holds [0, 0.1] (zeros before the first pushes): σ = 0.05.

@@ -11,6 +11,7 @@
 //! The names of the entries are the checkpoint's observation layout: a policy trained on one
 //! layout is refused by a build with another.
 
+use crate::control::disturbance_observer::DisturbanceObserver;
 use crate::control::history::History;
 use crate::control::kind::ControllerKind;
 use crate::control::settings::ControllerSettings;
@@ -45,13 +46,21 @@ pub struct Observer {
     predicted_inputs: usize,
     /// The agent's last action a_rl (the augmented state of AC³MPC).
     last_action: f64,
+    /// AC³MPC with `observe_disturbance`: the `[mpc_dob]` Kalman filter of the MPC's model error,
+    /// run on the measured speed and the applied command; its d̂ is the last entry.
+    disturbance: Option<DisturbanceObserver>,
+    /// The command u (saturated) of the last recorded step, which the filter sees acting over
+    /// the next period.
+    applied_command: f64,
 }
 
 impl Observer {
-    /// The observer of a learnt controller. Panics for [`ControllerKind::Mpc`] and
-    /// [`ControllerKind::MpcDob`], which have no agent (callers branch on
-    /// [`ControllerKind::uses_agent`]).
-    pub fn new(kind: ControllerKind, s: &ControllerSettings) -> Self {
+    /// The observer of a learnt controller; `model_accel_gain_mps2` is the MPC's `accel_gain`
+    /// (the model the disturbance estimate of AC³MPC's `observe_disturbance` refers to).
+    /// Panics for [`ControllerKind::Mpc`] and [`ControllerKind::MpcDob`], which have no agent
+    /// (callers branch on [`ControllerKind::uses_agent`]), and for a gain that is not finite
+    /// and > 0 when the disturbance is observed.
+    pub fn new(kind: ControllerKind, s: &ControllerSettings, model_accel_gain_mps2: f64) -> Self {
         let (errors, mpc_commands, actions, predicted) = match kind {
             ControllerKind::Mpc | ControllerKind::MpcDob => {
                 panic!("the {kind} controller has no agent to observe for")
@@ -79,6 +88,17 @@ impl Observer {
             actions: History::new(actions),
             predicted_inputs: predicted,
             last_action: 0.0,
+            disturbance: (kind == ControllerKind::Ac3Mpc && s.ac3mpc.observe_disturbance).then(
+                || {
+                    DisturbanceObserver::new(
+                        &s.mpc_dob,
+                        model_accel_gain_mps2,
+                        s.control_period_s,
+                    )
+                    .unwrap_or_else(|e| panic!("AC³MPC's observed disturbance: {e}"))
+                },
+            ),
+            applied_command: 0.0,
         }
     }
 
@@ -119,6 +139,9 @@ impl Observer {
             }
         }
         hist(&mut names, "action", &Some(self.actions));
+        if self.disturbance.is_some() {
+            names.push("d_hat".into());
+        }
         names
     }
 
@@ -132,6 +155,10 @@ impl Observer {
         }
         self.actions.clear();
         self.last_action = 0.0;
+        if let Some(d) = &mut self.disturbance {
+            d.reset();
+        }
+        self.applied_command = 0.0;
     }
 
     /// Writes the observation of step i into `obs` (length [`Observer::dim`]).
@@ -174,6 +201,9 @@ impl Observer {
             n += 1;
         }
         self.actions.write_scaled(&mut obs[n..], 1.0);
+        if let Some(d) = &self.disturbance {
+            obs[n + self.actions.len()] = d.disturbance() as f32;
+        }
     }
 
     /// Records step i once its command is known: the speed error, the MPC's command a_mpc and
@@ -187,6 +217,12 @@ impl Observer {
         }
         self.actions.push(action);
         self.last_action = action;
+        if let Some(d) = &mut self.disturbance {
+            // m is state i, reached under the command of step i − 1; the estimate the next
+            // observation carries is therefore one period old (the filter settles over ~28).
+            d.update(m.speed_mps, self.applied_command);
+            self.applied_command = (a_mpc + action).clamp(-1.0, 1.0);
+        }
     }
 
     /// The agent's recent actions (for the σ terms of r1 and r2).
@@ -204,6 +240,9 @@ impl Observer {
 mod tests {
     use super::*;
 
+    /// The shipped MPC's `accel_gain`.
+    const GAIN: f64 = 4.0325;
+
     fn settings() -> ControllerSettings {
         crate::control::settings::shipped()
     }
@@ -211,7 +250,7 @@ mod tests {
     #[test]
     fn layouts_have_the_documented_entries() {
         let s = settings();
-        let ac3 = Observer::new(ControllerKind::Ac3Mpc, &s);
+        let ac3 = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
         let names = ac3.names();
         assert_eq!(names[..4], ["speed", "ref_speed", "speed_error", "a_rl"]);
         assert_eq!(
@@ -219,19 +258,19 @@ mod tests {
             4 + s.ac3mpc.mpc_history + s.ac3mpc.predicted_inputs + s.ac3mpc.action_history
         );
         assert!(names.contains(&"a_mpc_pred[+1]".to_string()));
-        let ac2 = Observer::new(ControllerKind::Ac2Mpc, &s);
+        let ac2 = Observer::new(ControllerKind::Ac2Mpc, &s, GAIN);
         assert_eq!(
             ac2.dim(),
             2 + s.ac2mpc.error_history + s.ac2mpc.mpc_history + s.ac2mpc.action_history
         );
-        let ac = Observer::new(ControllerKind::Ac, &s);
+        let ac = Observer::new(ControllerKind::Ac, &s, GAIN);
         assert_eq!(ac.dim(), 4 + s.ac.error_history + s.ac.action_history);
     }
 
     #[test]
     fn ac3mpc_observation_carries_the_cooperative_information() {
         let s = settings();
-        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s);
+        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
         let m = Measurement {
             speed_mps: 5.0,
             ref_speed_mps: 8.0,
@@ -253,5 +292,41 @@ mod tests {
         o.observe(&m, &[], &mut obs);
         assert_eq!(obs[3], 0.0);
         assert!(obs[4..].iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn observed_disturbance_follows_the_model_error_of_the_applied_command() {
+        let mut s = settings();
+        assert!(!Observer::new(ControllerKind::Ac3Mpc, &s, GAIN)
+            .names()
+            .contains(&"d_hat".to_string()));
+        s.ac3mpc.observe_disturbance = true;
+        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
+        let names = o.names();
+        assert_eq!(names.last().map(String::as_str), Some("d_hat"));
+        // The plant follows v' = GAIN·(u − d) with d = 0.25; u = a_mpc + a_rl = 0.5 + 0.1.
+        let (d, u) = (0.25, 0.6);
+        let mut obs = vec![0.0f32; o.dim()];
+        let mut v = 2.0;
+        for _ in 0..60 {
+            let m = Measurement {
+                speed_mps: v,
+                ref_speed_mps: 8.0,
+                accel_mps2: 0.0,
+            };
+            o.record(&m, 0.5, 0.1);
+            v += s.control_period_s * GAIN * (u - d);
+        }
+        let m = Measurement {
+            speed_mps: v,
+            ref_speed_mps: 8.0,
+            accel_mps2: 0.0,
+        };
+        o.observe(&m, &[], &mut obs);
+        let d_hat = f64::from(*obs.last().unwrap());
+        assert!((d_hat - d).abs() < 0.005, "d_hat {d_hat}");
+        o.reset();
+        o.observe(&m, &[], &mut obs);
+        assert_eq!(*obs.last().unwrap(), s.mpc_dob.initial_disturbance as f32);
     }
 }

@@ -93,6 +93,11 @@ pub struct Ac3MpcSettings {
     pub predicted_inputs: usize,
     /// h_a: past agent actions observed (shorter than AC²MPC's, as in the paper).
     pub action_history: usize,
+    /// Not in the paper: the observation also carries d̂, the estimate of the MPC's model
+    /// error by the `[mpc_dob]` Kalman filter, run by the agent on the measured speed and the
+    /// applied command (docs/controllers.md). Default false: the paper's layout.
+    #[serde(default)]
+    pub observe_disturbance: bool,
     pub reward: R3Weights,
 }
 

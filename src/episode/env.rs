@@ -39,7 +39,8 @@ pub enum EnvError {
 /// The observation and action spaces of learnt controller `kind` (the layout checkpoints are
 /// checked against). Panics for the MPC and MPC+DOB, which have no agent.
 pub fn spaces(kind: ControllerKind, settings: &ControllerSettings) -> (Space, Space) {
-    let names = Observer::new(kind, settings).names();
+    // The layout's names do not depend on the model gain the observer's filter runs with.
+    let names = Observer::new(kind, settings, 1.0).names();
     let n = names.len();
     let observation_space = Space::new(names, vec![-OBS_BOUND; n], vec![OBS_BOUND; n])
         .expect("observer layouts are non-empty");
@@ -94,7 +95,7 @@ impl ControllerEnv {
             training.max_duration_s,
             setup.control_period_s(),
         );
-        let observer = Observer::new(kind, &setup.controllers);
+        let observer = Observer::new(kind, &setup.controllers, setup.mpc.accel_gain);
         let (observation_space, action_space) = spaces(kind, &setup.controllers);
         Ok(Self {
             kind,

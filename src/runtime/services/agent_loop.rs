@@ -189,7 +189,7 @@ pub fn agent_stage_from_checkpoint(
     checkpoint: &Checkpoint,
     path: &Path,
 ) -> Result<AgentStage, RuntimeError> {
-    let observer = Observer::new(spec_kind, &setup.controllers);
+    let observer = Observer::new(spec_kind, &setup.controllers, setup.mpc.accel_gain);
     let expected = observer.names();
     if checkpoint.observation.names != expected {
         return Err(RuntimeError::Usage(format!(
@@ -204,7 +204,7 @@ pub fn agent_stage_from_checkpoint(
     let policy = checkpoint
         .policy()
         .map_err(|e| RuntimeError::Usage(format!("{}: {e}", path.display())))?;
-    AgentStage::new(spec_kind, &setup.controllers, policy)
+    AgentStage::new(spec_kind, &setup.controllers, setup.mpc.accel_gain, policy)
         .map_err(|e| RuntimeError::Usage(format!("{}: {e}", path.display())))
 }
 

@@ -252,7 +252,7 @@ impl Learner {
             settings: setup.controllers.clone(),
             mode,
             checkpoint_every: opts.checkpoint_every_steps,
-            observer: Observer::new(kind, &setup.controllers),
+            observer: Observer::new(kind, &setup.controllers, setup.mpc.accel_gain),
             sampler,
             rng,
             spare: Some(buffer.clone()),
@@ -748,7 +748,7 @@ mod tests {
             control.reset();
             learner.begin_episode(k + 1).unwrap();
             // The reward as the in-process env scores it, with its own observer.
-            let mut shadow = Observer::new(kind, &setup.controllers);
+            let mut shadow = Observer::new(kind, &setup.controllers, setup.mpc.accel_gain);
             let (mut applied, mut total) = (None, 0.0);
             loop {
                 let m = episode.measurement();
