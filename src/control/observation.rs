@@ -49,6 +49,9 @@ pub struct Observer {
     /// AC³MPC with `observe_disturbance`: the `[mpc_dob]` Kalman filter of the MPC's model error,
     /// run on the measured speed and the applied command; its d̂ is the last entry.
     disturbance: Option<DisturbanceObserver>,
+    /// Whether v and v_ref lead the observation (false only for AC³MPC with
+    /// `observe_speeds = false`).
+    speeds: bool,
     /// The command u (saturated) of the last recorded step, which the filter sees acting over
     /// the next period.
     applied_command: f64,
@@ -98,6 +101,7 @@ impl Observer {
                     .unwrap_or_else(|e| panic!("AC³MPC's observed disturbance: {e}"))
                 },
             ),
+            speeds: kind != ControllerKind::Ac3Mpc || s.ac3mpc.observe_speeds,
             applied_command: 0.0,
         }
     }
@@ -114,7 +118,11 @@ impl Observer {
 
     /// Names of the observation entries, in order (the checkpoint's layout).
     pub fn names(&self) -> Vec<String> {
-        let mut names = vec!["speed".to_string(), "ref_speed".to_string()];
+        let mut names = if self.speeds {
+            vec!["speed".to_string(), "ref_speed".to_string()]
+        } else {
+            Vec::new()
+        };
         let hist = |names: &mut Vec<String>, base: &str, h: &Option<History>| {
             if let Some(h) = h {
                 names.extend((0..h.len()).map(|i| format!("{base}[-{}]", h.len() - i)));
@@ -167,9 +175,12 @@ impl Observer {
     /// AC³MPC reads it, and a shorter slice is padded with its last value (zeros if empty).
     pub fn observe(&self, m: &Measurement, predicted_a_mpc: &[f64], obs: &mut [f32]) {
         let vs = self.speed_scale;
-        obs[0] = (m.speed_mps / vs) as f32;
-        obs[1] = (m.ref_speed_mps / vs) as f32;
-        let mut n = 2;
+        let mut n = 0;
+        if self.speeds {
+            obs[0] = (m.speed_mps / vs) as f32;
+            obs[1] = (m.ref_speed_mps / vs) as f32;
+            n = 2;
+        }
         let extra = match self.kind {
             ControllerKind::Mpc | ControllerKind::MpcDob => {
                 unreachable!("no observer for {}", self.kind)

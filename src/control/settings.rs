@@ -98,7 +98,16 @@ pub struct Ac3MpcSettings {
     /// applied command (docs/controllers.md). Default false: the paper's layout.
     #[serde(default)]
     pub observe_disturbance: bool,
+    /// Whether the observation starts with v and v_ref (the paper's layout, default true).
+    /// Without them the policy cannot tie its compensation to the speed at which T1 needed it,
+    /// only to what it measures of the model error (e, a_mpc, a_rl, d̂): docs/controllers.md.
+    #[serde(default = "default_true")]
+    pub observe_speeds: bool,
     pub reward: R3Weights,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 impl ControllerSettings {
