@@ -4,7 +4,11 @@
 //! - AC: `[v, v_ref, e, a, e history (h_e), action history (h_a)]`
 //! - AC²MPC: `[v, v_ref, e history (h_e), MPC command history (h_m), action history (h_a)]`
 //! - AC³MPC: `[v, v_ref, e, a_rl, MPC command history (k), predicted MPC commands û_mpc,i+1..i+k,
-//!   action history (h_a)]` — the augmented state plus the cooperative information.
+//!   action history (h_a)]` — the augmented state plus the cooperative information (the
+//!   paper's layout). Shipped (not in the paper): without v and v_ref (`observe_speeds =
+//!   false`) and with d̂ last (`observe_disturbance = true`), the disturbance observer's
+//!   estimate of the MPC's model error (`control::disturbance_observer`, the `[mpc_dob]`
+//!   settings), which the agent runs itself on the measured speed and the applied command.
 //!
 //! with v the measured speed, e = v − v_ref, a the measured acceleration; speeds are divided by
 //! `speed_scale_mps`, accelerations by `accel_scale_mps2`, commands are unscaled.
@@ -93,12 +97,8 @@ impl Observer {
             last_action: 0.0,
             disturbance: (kind == ControllerKind::Ac3Mpc && s.ac3mpc.observe_disturbance).then(
                 || {
-                    DisturbanceObserver::new(
-                        &s.mpc_dob,
-                        model_accel_gain_mps2,
-                        s.control_period_s,
-                    )
-                    .unwrap_or_else(|e| panic!("AC³MPC's observed disturbance: {e}"))
+                    DisturbanceObserver::new(&s.mpc_dob, model_accel_gain_mps2, s.control_period_s)
+                        .unwrap_or_else(|e| panic!("AC³MPC's observed disturbance: {e}"))
                 },
             ),
             speeds: kind != ControllerKind::Ac3Mpc || s.ac3mpc.observe_speeds,
@@ -260,7 +260,10 @@ mod tests {
 
     #[test]
     fn layouts_have_the_documented_entries() {
-        let s = settings();
+        let mut s = settings();
+        // The paper's AC³MPC layout; the shipped one is checked below.
+        s.ac3mpc.observe_speeds = true;
+        s.ac3mpc.observe_disturbance = false;
         let ac3 = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
         let names = ac3.names();
         assert_eq!(names[..4], ["speed", "ref_speed", "speed_error", "a_rl"]);
@@ -280,7 +283,9 @@ mod tests {
 
     #[test]
     fn ac3mpc_observation_carries_the_cooperative_information() {
-        let s = settings();
+        let mut s = settings();
+        s.ac3mpc.observe_speeds = true;
+        s.ac3mpc.observe_disturbance = false;
         let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
         let m = Measurement {
             speed_mps: 5.0,
@@ -306,15 +311,57 @@ mod tests {
     }
 
     #[test]
+    fn shipped_ac3mpc_layout_has_d_hat_and_no_speeds() {
+        let s = settings();
+        let names = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN).names();
+        assert_eq!(names[..2], ["speed_error", "a_rl"]);
+        assert_eq!(names.last().map(String::as_str), Some("d_hat"));
+        assert_eq!(
+            names.len(),
+            3 + s.ac3mpc.mpc_history + s.ac3mpc.predicted_inputs + s.ac3mpc.action_history
+        );
+        // AC and AC²MPC keep v and v_ref.
+        let ac2 = Observer::new(ControllerKind::Ac2Mpc, &s, GAIN).names();
+        assert_eq!(ac2[..2], ["speed", "ref_speed"]);
+    }
+
+    #[test]
     fn observed_disturbance_follows_the_model_error_of_the_applied_command() {
         let mut s = settings();
-        assert!(!Observer::new(ControllerKind::Ac3Mpc, &s, GAIN)
-            .names()
-            .contains(&"d_hat".to_string()));
+        s.ac3mpc.observe_disturbance = false;
+        assert!(
+            !Observer::new(ControllerKind::Ac3Mpc, &s, GAIN)
+                .names()
+                .contains(&"d_hat".to_string())
+        );
         s.ac3mpc.observe_disturbance = true;
         let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
         let names = o.names();
         assert_eq!(names.last().map(String::as_str), Some("d_hat"));
+        // Without the speeds the error comes first.
+        s.ac3mpc.observe_speeds = false;
+        let mut short = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
+        let mut short_obs = vec![0.0f32; short.dim()];
+        short.record(
+            &Measurement {
+                speed_mps: 5.0,
+                ref_speed_mps: 8.0,
+                accel_mps2: 0.0,
+            },
+            0.5,
+            0.1,
+        );
+        short.observe(
+            &Measurement {
+                speed_mps: 5.0,
+                ref_speed_mps: 8.0,
+                accel_mps2: 0.0,
+            },
+            &[],
+            &mut short_obs,
+        );
+        assert_eq!(short_obs[..2], [-0.3, 0.1]);
+        assert_eq!(short.dim() + 2, o.dim());
         // The plant follows v' = GAIN·(u − d) with d = 0.25; u = a_mpc + a_rl = 0.5 + 0.1.
         let (d, u) = (0.25, 0.6);
         let mut obs = vec![0.0f32; o.dim()];

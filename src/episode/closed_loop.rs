@@ -231,7 +231,12 @@ pub fn run_episode<'a>(
     };
     let mut agent = if kind.uses_agent() {
         let policy = policy.ok_or(ClosedLoopError::MissingPolicy(kind))?;
-        Some(AgentStage::new(kind, &setup.controllers, setup.mpc.accel_gain, policy)?)
+        Some(AgentStage::new(
+            kind,
+            &setup.controllers,
+            setup.mpc.accel_gain,
+            policy,
+        )?)
     } else {
         None
     };
