@@ -328,6 +328,7 @@ mod tests {
     #[test]
     fn observed_disturbance_follows_the_model_error_of_the_applied_command() {
         let mut s = settings();
+        s.ac3mpc.observe_speeds = true;
         s.ac3mpc.observe_disturbance = false;
         assert!(
             !Observer::new(ControllerKind::Ac3Mpc, &s, GAIN)
