@@ -93,7 +93,21 @@ pub struct Ac3MpcSettings {
     pub predicted_inputs: usize,
     /// h_a: past agent actions observed (shorter than AC²MPC's, as in the paper).
     pub action_history: usize,
+    /// Not in the paper: the observation also carries d̂, the estimate of the MPC's model
+    /// error by the `[mpc_dob]` Kalman filter, run by the agent on the measured speed and the
+    /// applied command (docs/controllers.md). Default false: the paper's layout.
+    #[serde(default)]
+    pub observe_disturbance: bool,
+    /// Whether the observation starts with v and v_ref (the paper's layout, default true).
+    /// Without them the policy cannot tie its compensation to the speed at which T1 needed it,
+    /// only to what it measures of the model error (e, a_mpc, a_rl, d̂): docs/controllers.md.
+    #[serde(default = "default_true")]
+    pub observe_speeds: bool,
     pub reward: R3Weights,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 impl ControllerSettings {
