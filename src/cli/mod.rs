@@ -343,13 +343,19 @@ mod tests {
             e.to_string(),
             "cannot start /opt/ac3/ac3-plant: exec format error"
         );
-        // CliError → RuntimeError → LaunchError → io::Error.
-        let chain = causes(&e);
-        assert_eq!(chain.last().map(String::as_str), Some("exec format error"));
-        assert_eq!(chain.len(), 3, "{chain:?}");
-        let io = std::iter::successors(e.source(), |e| (*e).source())
-            .find_map(|e| e.downcast_ref::<std::io::Error>());
-        assert!(io.is_some());
+        // CliError and RuntimeError wrap transparently: the message is the launch error's and
+        // the chain continues with its cause, the io::Error, once.
+        assert!(matches!(
+            &e,
+            CliError::Runtime(RuntimeError::Launch(LaunchError::Spawn { .. }))
+        ));
+        assert_eq!(causes(&e), ["exec format error"]);
+        assert!(
+            e.source()
+                .unwrap()
+                .downcast_ref::<std::io::Error>()
+                .is_some()
+        );
         assert_eq!(e.exit_code(), 1);
     }
 

@@ -7,10 +7,12 @@ use std::path::PathBuf;
 
 use crate::config::ConfigError;
 use crate::control::MpcError;
+use crate::control::agent_stage::LayoutMismatch;
 use crate::episode::SetupError;
 use crate::ipc::IpcError;
 use crate::ipc::names::NameError;
 use crate::rl::RlError;
+use crate::rl::checkpoint::CheckpointError;
 use crate::runtime::bench::BenchError;
 use crate::runtime::supervision::LaunchError;
 use crate::runtime::training::TrainingThreadError;
@@ -24,6 +26,30 @@ pub enum RuntimeError {
     /// Bad input that is not a file's field (exit 2).
     #[error("{0}")]
     Usage(String),
+    /// The instance already has a client that drives its episodes (exit 2).
+    #[error("instance {instance} is busy: another client drives its episodes ({source})")]
+    Busy {
+        instance: String,
+        #[source]
+        source: Box<IpcError>,
+    },
+    /// The instance name configured in services.toml is not a valid name (exit 2).
+    #[error("{}: instance: {source}", file.display())]
+    ConfiguredInstance {
+        file: PathBuf,
+        #[source]
+        source: Box<NameError>,
+    },
+    /// A policy checkpoint cannot be read (exit 2).
+    #[error("checkpoint: {0}")]
+    Checkpoint(#[source] CheckpointError),
+    /// A checkpoint's policy cannot drive the controller (exit 2).
+    #[error("{}: {source}", path.display())]
+    Policy {
+        path: PathBuf,
+        #[source]
+        source: Box<PolicyError>,
+    },
     /// iceoryx2 setup or transfer failed (exit 1).
     #[error("ipc: {0}")]
     Ipc(#[from] IpcError),
@@ -87,11 +113,27 @@ pub enum RuntimeError {
     Unimplemented(&'static str),
 }
 
+/// Why a checkpoint's policy cannot drive a controller.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    /// The network could not be built from the checkpoint's weights.
+    #[error(transparent)]
+    Network(#[from] RlError),
+    /// The policy's inputs or outputs do not fit the controller.
+    #[error(transparent)]
+    Layout(#[from] LayoutMismatch),
+}
+
 impl RuntimeError {
     /// The process exit code for this error.
     pub fn exit_code(&self) -> u8 {
         match self {
-            RuntimeError::Config(_) | RuntimeError::Usage(_) => 2,
+            RuntimeError::Config(_)
+            | RuntimeError::Usage(_)
+            | RuntimeError::Busy { .. }
+            | RuntimeError::ConfiguredInstance { .. }
+            | RuntimeError::Checkpoint(_)
+            | RuntimeError::Policy { .. } => 2,
             _ => 1,
         }
     }

@@ -20,7 +20,7 @@ use crate::ipc::{
 };
 use crate::rl::checkpoint::Checkpoint;
 
-use crate::runtime::error::RuntimeError;
+use crate::runtime::error::{PolicyError, RuntimeError};
 use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
@@ -178,7 +178,7 @@ pub fn resolve_checkpoint(
 
 /// Loads a checkpoint file (exit 2 on a bad one).
 fn load_checkpoint(path: &Path) -> Result<Checkpoint, RuntimeError> {
-    Checkpoint::load(path).map_err(|e| RuntimeError::Usage(format!("checkpoint: {e}")))
+    Checkpoint::load(path).map_err(RuntimeError::Checkpoint)
 }
 
 /// The agent stage of a controller from a checkpoint, after checking the checkpoint's
@@ -201,11 +201,12 @@ pub fn agent_stage_from_checkpoint(
             expected
         )));
     }
-    let policy = checkpoint
-        .policy()
-        .map_err(|e| RuntimeError::Usage(format!("{}: {e}", path.display())))?;
-    AgentStage::new(spec_kind, &setup.controllers, policy)
-        .map_err(|e| RuntimeError::Usage(format!("{}: {e}", path.display())))
+    let policy_error = |e: PolicyError| RuntimeError::Policy {
+        path: path.to_path_buf(),
+        source: Box::new(e),
+    };
+    let policy = checkpoint.policy().map_err(|e| policy_error(e.into()))?;
+    AgentStage::new(spec_kind, &setup.controllers, policy).map_err(|e| policy_error(e.into()))
 }
 
 struct AgentPorts {

@@ -70,11 +70,16 @@ impl ServiceOptions {
     /// Loads `services.toml` from the config directory and applies the command-line overrides.
     pub fn resolve(args: &ServiceArgs) -> Result<Self, RuntimeError> {
         let config_dir = config::config_dir(args.config.as_deref());
-        let settings = ServicesSettings::load(&config_dir.join("services.toml"))?;
+        let file = config_dir.join("services.toml");
+        let settings = ServicesSettings::load(&file)?;
         let instance = match &args.instance {
             Some(i) => i.clone(),
-            None => InstanceName::new(&settings.instance)
-                .map_err(|e| RuntimeError::Usage(e.to_string()))?,
+            None => InstanceName::new(&settings.instance).map_err(|e| {
+                RuntimeError::ConfiguredInstance {
+                    file,
+                    source: Box::new(e),
+                }
+            })?,
         };
         let mut wait = settings.wait;
         if let Some(mode) = args.wait {

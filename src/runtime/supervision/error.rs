@@ -190,14 +190,15 @@ mod tests {
             text.starts_with("cannot start /opt/ac3/ac3-mpc: ") && !text.contains('\n'),
             "{text}"
         );
-        // RuntimeError → LaunchError → io::Error.
-        let launch = e.source().expect("the launch error");
-        assert!(launch.downcast_ref::<LaunchError>().is_some());
-        let io = launch.source().expect("the io error");
+        // The wrapper is transparent: its message is the launch error's, and the chain goes
+        // on with the launch error's cause, the io::Error, so no line is said twice.
+        assert!(matches!(e, RuntimeError::Launch(LaunchError::Spawn { .. })));
+        let io = e.source().expect("the io error");
         assert_eq!(
             io.downcast_ref::<std::io::Error>().map(|e| e.kind()),
             Some(std::io::ErrorKind::PermissionDenied)
         );
+        assert!(io.source().is_none());
         assert_eq!(e.exit_code(), 1);
     }
 

@@ -191,10 +191,10 @@ impl<'a> Session<'a> {
         let control = node
             .publisher::<EpisodeControl>(wait.mode)
             .map_err(|e| match e {
-                crate::ipc::IpcError::PublisherTaken { .. } => RuntimeError::Usage(format!(
-                    "instance {} is busy: another client drives its episodes ({e})",
-                    opts.instance
-                )),
+                crate::ipc::IpcError::PublisherTaken { .. } => RuntimeError::Busy {
+                    instance: opts.instance.to_string(),
+                    source: Box::new(e),
+                },
                 e => e.into(),
             })?;
         let summaries = node.subscriber::<RunSummary>(WaitSettings::new(wait.mode))?;
