@@ -100,6 +100,15 @@ impl ChannelSettings {
                 max_subscribers: 4,
                 max_nodes: 8,
             },
+            // Reports are cumulative: a reader needs the newest of each process; a short
+            // queue keeps a dead process's last one behind its successor's first.
+            Topic::MpcReport | Topic::AgentReport => Self {
+                buffer_size: 4,
+                history_size: 0,
+                max_publishers: 1,
+                max_subscribers: 4,
+                max_nodes: 8,
+            },
         }
     }
 }

@@ -954,7 +954,7 @@ impl Message for EpisodeControl {
 /// End of episode → launcher: the figures `ac3 run` prints.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("ac3mpc/RunSummary/v2")]
+#[type_name("ac3mpc/RunSummary/v3")]
 pub struct RunSummary {
     /// Counter of summaries from this publisher, from 1.
     pub seq: u64,
@@ -979,12 +979,17 @@ pub struct RunSummary {
     pub rejected_messages: u64,
     /// Sequence gaps and reorderings detected.
     pub sequence_errors: u64,
+    /// Values of valid messages (a_rl, λ) the controller clamped to its own bounds.
+    pub clamped_inputs: u64,
     /// Hash of the trajectory (bit-identical runs have equal hashes).
     pub trajectory_hash: u64,
     /// A [`ControllerKind`] wire value.
     pub controller: u32,
     /// A [`RunStatus`] wire value.
     pub status: u32,
+    /// `RunSummary::FLAG_*` bits.
+    pub flags: u32,
+    pub reserved: u32,
     pub scenario: [u8; SCENARIO_NAME_LEN],
     /// Latency per [`Stage`] (rows) at the [`PERCENTILES`] (columns), ns.
     pub latency_ns: [[u64; PERCENTILE_COUNT]; STAGE_COUNT],
@@ -994,6 +999,18 @@ pub struct RunSummary {
 }
 
 impl RunSummary {
+    /// The MPC refused the episode's Reset (a controller it cannot build): no MPC ran it.
+    pub const FLAG_MPC_REFUSED: u32 = 1 << 0;
+    /// The agent refused the episode's Reset (no policy, or one that does not fit the
+    /// controller): no agent ran it.
+    pub const FLAG_AGENT_REFUSED: u32 = 1 << 1;
+    /// Partial: the plant died in this episode, and the launcher assembled this summary from
+    /// the MPC's and the agent's reports (steps, fallbacks and faults as they saw them; no
+    /// trajectory, tracking or latency figures, hash 0). The episode was run again.
+    pub const FLAG_PARTIAL: u32 = 1 << 2;
+    /// Every defined flag.
+    pub const FLAGS_KNOWN: u32 = 0x7;
+
     /// Fills the [`Stage`] row of `latency_ns` at [`PERCENTILES`] (100 = maximum) and its count
     /// from a histogram of nanosecond latencies.
     pub fn record_latency(&mut self, stage: Stage, histogram: &hdrhistogram::Histogram<u64>) {
@@ -1040,6 +1057,8 @@ impl Message for RunSummary {
         c.int("deadline_misses", self.deadline_misses, 0, self.steps)?;
         c.enumeration::<ControllerKind>("controller", self.controller)?;
         c.enumeration::<RunStatus>("status", self.status)?;
+        c.flags("flags", self.flags, Self::FLAGS_KNOWN)?;
+        c.reserved("reserved", self.reserved)?;
         c.scenario("scenario", &self.scenario, true)?;
         for (stage, row) in self.latency_ns.iter().enumerate() {
             if row.windows(2).any(|w| w[0] > w[1]) {
@@ -1049,6 +1068,93 @@ impl Message for RunSummary {
                 });
             }
         }
+        c.hop("hop", &self.hop)
+    }
+}
+
+/// Which service a [`ServiceReport`] comes from (its const parameter).
+pub mod report_source {
+    /// [`super::MpcReport`].
+    pub const MPC: u32 = 1;
+    /// [`super::AgentReport`].
+    pub const AGENT: u32 = 2;
+}
+
+/// MPC or agent → plant, launcher: the service's own figures of one episode, cumulative from
+/// the episode's Reset, for this process. Published when a figure changes (faults only: a
+/// fault-free episode sends none mid-way) and at the episode's end for this service (its
+/// terminal state, a Stop, or the next Reset: `FLAG_FINAL`), so that rejections and sequence
+/// errors reach the run summary even when the service never publishes a data message, and a
+/// launcher can report an episode whose plant died. One layout on two topics
+/// (`mpc_report`, `agent_report`): [`MpcReport`] and [`AgentReport`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("ac3mpc/ServiceReport/v1")]
+pub struct ServiceReport<const SOURCE: u32> {
+    /// Counter of reports from this publisher, from 1.
+    pub seq: u64,
+    /// The episode of the service's last Reset (served or refused).
+    pub episode_id: u64,
+    /// `sim_time_s` of the last state of the episode the service answered (0 before one).
+    pub sim_time_s: f64,
+    /// States answered: commands (MPC) or actions (agent) published in the episode.
+    pub steps: u64,
+    /// MPC: commands flagged AGENT_FALLBACK. Agent: 0.
+    pub agent_fallbacks: u64,
+    /// MPC: commands flagged MPC_FALLBACK. Agent: 0.
+    pub mpc_fallbacks: u64,
+    /// MPC: commands flagged SAFE_STOP. Agent: 0.
+    pub safe_stops: u64,
+    /// Messages this process refused (`validate()`, or another publisher than the topic's).
+    pub rejected_messages: u64,
+    /// Sequence gaps, duplicates, reorderings and jumps this process saw.
+    pub sequence_errors: u64,
+    /// MPC: a_rl and λ values its controller clamped to its own bounds. Agent: 0.
+    pub clamped_inputs: u64,
+    /// The reporting process's id (a restarted service is a new process with new counts).
+    pub pid: u32,
+    /// `ServiceReport::FLAG_*` bits.
+    pub flags: u32,
+    pub hop: Hop,
+}
+
+/// The MPC's report, on `ac3/<instance>/mpc_report`.
+pub type MpcReport = ServiceReport<{ report_source::MPC }>;
+/// The agent's report, on `ac3/<instance>/agent_report`.
+pub type AgentReport = ServiceReport<{ report_source::AGENT }>;
+
+impl<const SOURCE: u32> ServiceReport<SOURCE> {
+    /// The episode is over for this service (terminal state, Stop or next Reset).
+    pub const FLAG_FINAL: u32 = 1 << 0;
+    /// The service refused the episode's Reset and does not take part in it.
+    pub const FLAG_REFUSED: u32 = 1 << 1;
+    /// Every defined flag.
+    pub const FLAGS_KNOWN: u32 = 0x3;
+}
+
+const fn report_topic(source: u32) -> Topic {
+    if source == report_source::MPC {
+        Topic::MpcReport
+    } else {
+        Topic::AgentReport
+    }
+}
+
+impl<const SOURCE: u32> Message for ServiceReport<SOURCE> {
+    message_header!(report_topic(SOURCE));
+    fn validate(&self) -> Result<(), MessageError> {
+        let c = Checker {
+            message: if SOURCE == report_source::MPC {
+                "MpcReport"
+            } else {
+                "AgentReport"
+            },
+        };
+        c.sim_time(self.sim_time_s)?;
+        c.int("agent_fallbacks", self.agent_fallbacks, 0, self.steps)?;
+        c.int("mpc_fallbacks", self.mpc_fallbacks, 0, self.steps)?;
+        c.int("safe_stops", self.safe_stops, 0, self.steps)?;
+        c.flags("flags", self.flags, Self::FLAGS_KNOWN)?;
         c.hop("hop", &self.hop)
     }
 }
@@ -1065,7 +1171,9 @@ mod tests {
         assert_eq!(std::mem::size_of::<MpcPlan>(), 592);
         assert_eq!(std::mem::size_of::<Command>(), 136);
         assert_eq!(std::mem::size_of::<EpisodeControl>(), 80);
-        assert_eq!(std::mem::size_of::<RunSummary>(), 496);
+        assert_eq!(std::mem::size_of::<RunSummary>(), 512);
+        assert_eq!(std::mem::size_of::<MpcReport>(), 104);
+        assert_eq!(std::mem::size_of::<AgentReport>(), 104);
     }
 
     #[test]

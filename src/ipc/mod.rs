@@ -48,10 +48,10 @@ pub use channel::{
 pub use clock::{elapsed_ns, monotonic_ns};
 pub use error::{IpcError, TransferFailure};
 pub use messages::{
-    AgentAction, Command, ControllerKind, EpisodeCommand, EpisodeControl, Field, HORIZON_POINTS,
-    Hop, INPUT_DIM, MPC_HORIZON, Message, MessageError, MpcPlan, PERCENTILE_COUNT, PERCENTILES,
-    PlanStatus, PlantState, RunStatus, RunSummary, SCENARIO_NAME_LEN, STAGE_COUNT, STATE_DIM,
-    Stage,
+    AgentAction, AgentReport, Command, ControllerKind, EpisodeCommand, EpisodeControl, Field,
+    HORIZON_POINTS, Hop, INPUT_DIM, MPC_HORIZON, Message, MessageError, MpcPlan, MpcReport,
+    PERCENTILE_COUNT, PERCENTILES, PlanStatus, PlantState, RunStatus, RunSummary,
+    SCENARIO_NAME_LEN, STAGE_COUNT, STATE_DIM, ServiceReport, Stage,
 };
 pub use names::{InstanceName, NameError, Topic, TopicNames};
 pub use node::{CleanupReport, IpcNode, IpcSettings, init_iceoryx2_logging};

@@ -113,17 +113,23 @@ pub enum Topic {
     Episode,
     /// `RunSummary`: plant (or MPC) → launcher.
     Summary,
+    /// `MpcReport`: the MPC's own figures of an episode → plant, launcher.
+    MpcReport,
+    /// `AgentReport`: the agent's own figures of an episode → plant, launcher.
+    AgentReport,
 }
 
 impl Topic {
     /// Every topic, in pipeline order.
-    pub const ALL: [Topic; 6] = [
+    pub const ALL: [Topic; 8] = [
         Topic::PlantState,
         Topic::AgentAction,
         Topic::MpcPlan,
         Topic::Command,
         Topic::Episode,
         Topic::Summary,
+        Topic::MpcReport,
+        Topic::AgentReport,
     ];
 
     /// The last path segment of the topic's service name.
@@ -135,6 +141,8 @@ impl Topic {
             Topic::Command => "command",
             Topic::Episode => "episode",
             Topic::Summary => "summary",
+            Topic::MpcReport => "mpc_report",
+            Topic::AgentReport => "agent_report",
         }
     }
 }

@@ -16,7 +16,8 @@
 use serde_json::{Map, Value};
 
 use crate::ipc::{
-    AgentAction, Command, EpisodeControl, Hop, Message, MpcPlan, PlantState, RunSummary,
+    AgentAction, AgentReport, Command, EpisodeControl, Hop, Message, MpcPlan, MpcReport,
+    PlantState, RunSummary,
 };
 
 /// A recorded message that does not decode: where and why.
@@ -263,12 +264,46 @@ json_message!(RunSummary {
     deadline_misses,
     rejected_messages,
     sequence_errors,
+    clamped_inputs,
     trajectory_hash,
     controller,
     status,
+    flags,
+    reserved,
     scenario,
     latency_ns,
     latency_count,
+    hop,
+});
+
+json_message!(MpcReport {
+    seq,
+    episode_id,
+    sim_time_s,
+    steps,
+    agent_fallbacks,
+    mpc_fallbacks,
+    safe_stops,
+    rejected_messages,
+    sequence_errors,
+    clamped_inputs,
+    pid,
+    flags,
+    hop,
+});
+json_message!(AgentReport {
+    seq,
+    episode_id,
+    sim_time_s,
+    steps,
+    agent_fallbacks,
+    mpc_fallbacks,
+    safe_stops,
+    rejected_messages,
+    sequence_errors,
+    clamped_inputs,
+    pid,
+    flags,
     hop,
 });
 
@@ -315,6 +350,8 @@ impl Recordable for MpcPlan {}
 impl Recordable for Command {}
 impl Recordable for EpisodeControl {}
 impl Recordable for RunSummary {}
+impl Recordable for MpcReport {}
+impl Recordable for AgentReport {}
 
 #[cfg(test)]
 mod tests {

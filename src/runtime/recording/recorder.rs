@@ -36,7 +36,8 @@ use iceoryx2::prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder}
 
 use crate::ipc::names::topic_service_name;
 use crate::ipc::{
-    AgentAction, Command, EpisodeControl, IpcService, MpcPlan, PlantState, RunSummary, Subscriber,
+    AgentAction, AgentReport, Command, EpisodeControl, IpcService, MpcPlan, MpcReport, PlantState,
+    RunSummary, Subscriber,
     Topic, WaitMode, WaitSettings,
 };
 
@@ -207,6 +208,8 @@ impl Recorder {
             Topic::Command => self.add::<Command>(),
             Topic::Episode => self.add::<EpisodeControl>(),
             Topic::Summary => self.add::<RunSummary>(),
+            Topic::MpcReport => self.add::<MpcReport>(),
+            Topic::AgentReport => self.add::<AgentReport>(),
         }
     }
 
@@ -258,7 +261,10 @@ fn drain_taps(taps: &[Box<dyn Tap>], writer: &mut McapWriter) -> Result<u64, Rec
     let mut data = 0;
     for tap in taps {
         let n = tap.drain(writer)?;
-        if !matches!(tap.topic(), Topic::Episode | Topic::Summary) {
+        if !matches!(
+            tap.topic(),
+            Topic::Episode | Topic::Summary | Topic::MpcReport | Topic::AgentReport
+        ) {
             data += n;
         }
     }
@@ -409,7 +415,12 @@ pub fn record(
     };
     let only_control = topics
         .iter()
-        .all(|t| matches!(t, Topic::Episode | Topic::Summary));
+        .all(|t| {
+            matches!(
+                t,
+                Topic::Episode | Topic::Summary | Topic::MpcReport | Topic::AgentReport
+            )
+        });
     let mut episode = None;
     for &topic in topics {
         if topic == Topic::Episode && !only_control {

@@ -14,13 +14,15 @@ use crate::control::observation::Measurement;
 use crate::control::{AgentStage, Observer};
 use crate::episode::Setup;
 use crate::ipc::messages::INPUT_ACCEL;
+use crate::ipc::messages::report_source;
 use crate::ipc::{
-    AgentAction, Command, EpisodeControl, InputFaults, MPC_HORIZON, MpcPlan, PlantState, Publisher,
-    Subscriber,
+    AgentAction, AgentReport, Command, EpisodeControl, InputFaults, MPC_HORIZON, MpcPlan,
+    PlantState, Publisher, Subscriber,
 };
 use crate::rl::checkpoint::Checkpoint;
 
 use crate::runtime::error::RuntimeError;
+use crate::runtime::services::report::Reporter;
 use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
@@ -76,6 +78,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         predicted: [0.0; MPC_HORIZON],
         training,
         learner: None,
+        reporter: Reporter::new(node.publisher::<AgentReport>(opts.wait.mode)?),
     };
     systemd::watchdog();
     systemd::service_ready(
@@ -126,6 +129,12 @@ fn serve(
         let state = match state {
             Some(s) if s.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0 => {
                 agent_loop.step(ports, &s)?;
+                if s.flags & PlantState::FLAG_TERMINAL != 0
+                    && s.episode_id == agent_loop.reporter.episode_id()
+                {
+                    // The episode is over: its final report, before the plant's summary.
+                    agent_loop.reporter.finish(ports.input_faults())?;
+                }
                 None
             }
             other => other,
@@ -134,6 +143,7 @@ fn serve(
         if let Some(state) = state {
             agent_loop.step(ports, &state)?;
         }
+        agent_loop.reporter.publish_if_changed(ports.input_faults())?;
     }
     Ok(())
 }
@@ -243,6 +253,8 @@ struct AgentLoop {
     /// controller).
     training: Option<TrainingSetup>,
     learner: Option<Learner>,
+    /// This process's figures of the last Reset's episode (served, refused or not its own).
+    reporter: Reporter<{ report_source::AGENT }>,
 }
 
 /// What training mode needs to build its learner.
@@ -263,55 +275,12 @@ impl AgentLoop {
         drain_control(&ports.control, |event| {
             match event {
                 ControlEvent::Reset(spec) => {
-                    if !spec.controller.uses_agent() {
-                        if let Some(learner) = self.learner.as_mut() {
-                            learner.abandon_episode();
-                        }
-                        self.active = None;
-                        return Ok(());
-                    }
-                    if self.training.is_some() {
-                        let begun = self.begin_training(setup, &spec, checkpoint, agent);
-                        if crate::runtime::services::served_or_refused("ac3-agent", &spec, begun)
-                            .is_none()
-                        {
-                            self.active = None;
-                            return Ok(());
-                        }
-                        self.predicted = [0.0; MPC_HORIZON];
-                        self.active = Some(Active {
-                            spec,
-                            stage: None,
-                            pending: None,
-                            faults_baseline: ports.input_faults(),
-                        });
-                        return Ok(());
-                    }
-                    // A Reset this agent cannot serve is refused; the agent stays up.
-                    let stage = match (checkpoint, agent.checkpoint.as_ref()) {
-                        (Some(checkpoint), Some(path)) => {
-                            agent_stage_from_checkpoint(setup, spec.controller, checkpoint, path)
-                        }
-                        _ => Err(RuntimeError::Usage(format!(
-                            "controller {} needs a policy: start ac3-agent with --checkpoint FILE",
-                            spec.controller
-                        ))),
-                    };
-                    let Some(mut stage) =
-                        crate::runtime::services::served_or_refused("ac3-agent", &spec, stage)
-                    else {
-                        self.active = None;
-                        return Ok(());
-                    };
-                    stage.reset();
-                    // û_mpc is zero before the first plan, as in the in-process loop.
-                    self.predicted = [0.0; MPC_HORIZON];
-                    self.active = Some(Active {
-                        spec,
-                        stage: Some(stage),
-                        pending: None,
-                        faults_baseline: ports.input_faults(),
-                    });
+                    // A Reset this agent cannot serve is refused and reported (the run
+                    // summary's AGENT_REFUSED); the agent stays up for the next one.
+                    let episode_id = spec.episode_id;
+                    let served = self.prepare_reset(ports, setup, checkpoint, agent, spec);
+                    self.reporter
+                        .begin(episode_id, ports.input_faults(), !served)?;
                 }
                 ControlEvent::Stop { episode_id } => {
                     if self
@@ -324,11 +293,72 @@ impl AgentLoop {
                         }
                         self.active = None;
                     }
+                    if self.reporter.episode_id() == episode_id {
+                        self.reporter.finish(ports.input_faults())?;
+                    }
                 }
                 ControlEvent::Start { .. } => {}
             }
             Ok(())
         })
+    }
+
+    /// Prepares the episode of a Reset: false when the agent refuses it. An episode whose
+    /// controller has no agent is not refused: the agent only reports its input faults.
+    fn prepare_reset(
+        &mut self,
+        ports: &AgentPorts,
+        setup: &Setup,
+        checkpoint: Option<&Checkpoint>,
+        agent: &AgentOptions,
+        spec: EpisodeSpec,
+    ) -> bool {
+        if !spec.controller.uses_agent() {
+            if let Some(learner) = self.learner.as_mut() {
+                learner.abandon_episode();
+            }
+            self.active = None;
+            return true;
+        }
+        if self.training.is_some() {
+            let begun = self.begin_training(setup, &spec, checkpoint, agent);
+            if crate::runtime::services::served_or_refused("ac3-agent", &spec, begun).is_none() {
+                self.active = None;
+                return false;
+            }
+            self.predicted = [0.0; MPC_HORIZON];
+            self.active = Some(Active {
+                spec,
+                stage: None,
+                pending: None,
+                faults_baseline: ports.input_faults(),
+            });
+            return true;
+        }
+        let stage = match (checkpoint, agent.checkpoint.as_ref()) {
+            (Some(checkpoint), Some(path)) => {
+                agent_stage_from_checkpoint(setup, spec.controller, checkpoint, path)
+            }
+            _ => Err(RuntimeError::Usage(format!(
+                "controller {} needs a policy: start ac3-agent with --checkpoint FILE",
+                spec.controller
+            ))),
+        };
+        let Some(mut stage) = crate::runtime::services::served_or_refused("ac3-agent", &spec, stage)
+        else {
+            self.active = None;
+            return false;
+        };
+        stage.reset();
+        // û_mpc is zero before the first plan, as in the in-process loop.
+        self.predicted = [0.0; MPC_HORIZON];
+        self.active = Some(Active {
+            spec,
+            stage: Some(stage),
+            pending: None,
+            faults_baseline: ports.input_faults(),
+        });
+        true
     }
 
     /// Training mode at a Reset: the learner of the episode's controller (built at the first
@@ -438,6 +468,7 @@ impl AgentLoop {
             ports.input_faults().since(active.faults_baseline).to_wire();
         ports.actions.send(&mut action)?;
         active.pending = Some((state.seq, m));
+        self.reporter.record_step(state.sim_time_s, 0);
         Ok(())
     }
 }

@@ -24,6 +24,7 @@ use crate::runtime::supervision::signal::stop_requested;
 pub mod agent_loop;
 pub mod mpc_loop;
 pub mod plant_loop;
+pub mod report;
 
 /// Environment variable naming the directory of iceoryx2's node, service and socket files
 /// (default `/tmp/iceoryx2/`); every process of an instance must use the same one. The

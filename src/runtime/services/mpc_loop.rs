@@ -22,11 +22,12 @@ use crate::control::{AgentOutput, ControllerStep, Decision, PlanSource, Timing};
 use crate::episode::Setup;
 use crate::ipc::{
     AgentAction, Command, EpisodeControl, HORIZON_POINTS, Hop, InputFaults, IpcNode, MpcPlan,
-    PlantState, Publisher, Subscriber,
+    MpcReport, PlantState, Publisher, Subscriber,
 };
 
 use crate::runtime::error::RuntimeError;
 use crate::runtime::services::plant_loop::SAFE_STOP_PARTS;
+use crate::runtime::services::report::Reporter;
 use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
@@ -64,7 +65,8 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
         plans: node.publisher(opts.wait.mode)?,
         commands: node.publisher(opts.wait.mode)?,
     };
-    let mut mpc_loop = MpcLoop::new(opts, &node);
+    let reporter = Reporter::new(node.publisher::<MpcReport>(opts.wait.mode)?);
+    let mut mpc_loop = MpcLoop::new(opts, &node, reporter);
     systemd::watchdog();
     systemd::service_ready(
         "ac3-mpc",
@@ -76,6 +78,7 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
         if let Some(state) = state {
             mpc_loop.step(&ports, &state, stop)?;
         }
+        mpc_loop.reporter.publish_if_changed(own_faults(&ports))?;
     }
     systemd::notify_or_warn("ac3-mpc", "STOPPING", systemd::notify_stopping());
     // Finish: answer the next state of a running episode with a safe stop, so the plant
@@ -211,15 +214,22 @@ struct MpcLoop<'a> {
     node: &'a IpcNode,
     active: Option<Active>,
     agent: AgentLink,
+    /// This process's figures of the last Reset's episode (served or refused).
+    reporter: Reporter<{ crate::ipc::messages::report_source::MPC }>,
 }
 
 impl<'a> MpcLoop<'a> {
-    fn new(opts: &'a ServiceOptions, node: &'a IpcNode) -> Self {
+    fn new(
+        opts: &'a ServiceOptions,
+        node: &'a IpcNode,
+        reporter: Reporter<{ crate::ipc::messages::report_source::MPC }>,
+    ) -> Self {
         Self {
             opts,
             node,
             active: None,
             agent: AgentLink::new(),
+            reporter,
         }
     }
 
@@ -310,12 +320,22 @@ impl<'a> MpcLoop<'a> {
                             mpc_budget: self.opts.settings.budgets.mpc(),
                         },
                     };
-                    let controller = ControllerStep::new(
+                    // A Reset this MPC cannot serve is refused and reported; the MPC stays up.
+                    let built = ControllerStep::new(
                         spec.controller,
                         &setup.controllers,
                         &setup.mpc,
                         timing,
-                    )?;
+                    )
+                    .map_err(RuntimeError::from);
+                    let served =
+                        crate::runtime::services::served_or_refused("ac3-mpc", &spec, built);
+                    self.reporter
+                        .begin(spec.episode_id, own_faults(ports), served.is_none())?;
+                    let Some(controller) = served else {
+                        self.active = None;
+                        return Ok(());
+                    };
                     ports.actions.reset_sequence();
                     self.agent = AgentLink::new();
                     self.active = Some(Active {
@@ -333,6 +353,9 @@ impl<'a> MpcLoop<'a> {
                         .is_some_and(|a| a.spec.episode_id == episode_id)
                     {
                         self.active = None;
+                    }
+                    if self.reporter.episode_id() == episode_id {
+                        self.reporter.finish(own_faults(ports))?;
                     }
                 }
                 ControlEvent::Start { .. } => {}
@@ -383,6 +406,12 @@ impl<'a> MpcLoop<'a> {
         stop: &AtomicBool,
     ) -> Result<(), RuntimeError> {
         let received = Instant::now();
+        if state.flags & PlantState::FLAG_TERMINAL != 0
+            && state.episode_id == self.reporter.episode_id()
+        {
+            // The episode is over: its final report, before the plant's summary.
+            self.reporter.finish(own_faults(ports))?;
+        }
         let Some(active) = self.active.as_ref() else {
             return Ok(());
         };
@@ -420,6 +449,9 @@ impl<'a> MpcLoop<'a> {
             .plus(agent_faults);
         (command.upstream_rejected, command.upstream_sequence_errors) = upstream.to_wire();
         ports.commands.send(&mut command)?;
+        self.reporter.record_step(state.sim_time_s, flags);
+        self.reporter
+            .set_clamped_inputs(active.controller.clamped_inputs());
         if self.opts.settings.mpc_prepare_ahead {
             active.controller.prepare();
         }

@@ -30,14 +30,15 @@ use crate::eval::metrics::TrackingMetrics;
 use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::messages::scenario_name_bytes;
 use crate::ipc::{
-    self, Command, EpisodeControl, InputFaults, IpcNode, PlantState, Publisher, RunStatus,
-    RunSummary, Subscriber,
+    self, AgentReport, Command, EpisodeControl, InputFaults, IpcNode, MpcReport, PlantState,
+    Publisher, RunStatus, RunSummary, Subscriber,
 };
 
 use crate::runtime::bench::latency::{
     MissWindows, StageHistograms, episode_file_name, miss_file_name,
 };
 use crate::runtime::error::RuntimeError;
+use crate::runtime::services::report::EpisodeReports;
 use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, interruptible,
     scenario_for, wait_matching,
@@ -134,6 +135,7 @@ pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(),
                     );
                     let mut run = PlantRun::new(&setup, opts, spec, episode);
                     let status = run.run(&ports, stop)?;
+                    run.collect_final_reports(&ports)?;
                     if let Some(dir) = &plant.hdr_out {
                         // Off the step path: the episode is over, its summary not yet sent.
                         let path = dir.join(episode_file_name(run.spec.episode_id));
@@ -168,18 +170,37 @@ struct PlantPorts {
     commands: Subscriber<Command>,
     control: Subscriber<EpisodeControl>,
     summaries: Publisher<RunSummary>,
+    mpc_reports: Subscriber<MpcReport>,
+    agent_reports: Subscriber<AgentReport>,
 }
 
 impl PlantPorts {
     fn open(node: &IpcNode, opts: &ServiceOptions) -> Result<Self, RuntimeError> {
+        // The report subscribers exist before the command subscriber, which the launcher
+        // waits for: no report of an episode can precede them.
+        let mpc_reports = node.subscriber(opts.wait)?;
+        let agent_reports = node.subscriber(opts.wait)?;
         Ok(Self {
             states: node.publisher(opts.wait.mode)?,
             commands: node.subscriber(opts.wait)?,
             control: node.subscriber(opts.wait)?,
             summaries: node.publisher(opts.wait.mode)?,
+            mpc_reports,
+            agent_reports,
         })
     }
+
+    /// Takes every pending report of the MPC and the agent (no allocation, no wait).
+    fn drain_reports(&self, reports: &mut EpisodeReports) -> Result<(), RuntimeError> {
+        reports.mpc.drain(&self.mpc_reports)?;
+        reports.agent.drain(&self.agent_reports)
+    }
 }
+
+/// How long the plant waits, at the end of an episode, for the final reports of the MPC and
+/// the agent (sent when they see the terminal state: well under a millisecond on a healthy
+/// host). Only a frozen or dead service makes the plant wait this long.
+pub const FINAL_REPORT_WAIT: std::time::Duration = std::time::Duration::from_millis(1000);
 
 /// Why a step loop ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -213,15 +234,13 @@ struct PlantRun<'a> {
     awaiting_controller: bool,
     /// The command subscriber's counts at the start of the episode.
     faults_baseline: InputFaults,
-    /// The MPC's and the agent's counts of this episode, from the last command.
-    upstream: InputFaults,
+    /// The MPC's and the agent's reports of this episode (their own faults and clamps).
+    reports: EpisodeReports,
     /// A Stop of this episode arrived while the plant waited for a command.
     stop_received: bool,
     /// A late command of this episode (an answer to an earlier state) arrived since the last
     /// matching one.
     late_heard: bool,
-    /// Counts reported by MPC processes of this episode that have since gone silent.
-    upstream_carried: InputFaults,
 }
 
 /// What the plant does with a state no command answered.
@@ -236,6 +255,7 @@ enum Silence {
 
 impl<'a> PlantRun<'a> {
     fn new(setup: &Setup, opts: &'a ServiceOptions, spec: EpisodeSpec, episode: Episode) -> Self {
+        let reports = EpisodeReports::new(spec.episode_id);
         Self {
             opts,
             spec,
@@ -256,10 +276,9 @@ impl<'a> PlantRun<'a> {
             safe_stop: false,
             awaiting_controller: false,
             faults_baseline: InputFaults::default(),
-            upstream: InputFaults::default(),
+            reports,
             stop_received: false,
             late_heard: false,
-            upstream_carried: InputFaults::default(),
         }
     }
 
@@ -308,6 +327,9 @@ impl<'a> PlantRun<'a> {
         tick: Option<Instant>,
     ) -> Result<StepOutcome, RuntimeError> {
         systemd::watchdog().keep_alive();
+        // Reports are rare (faults only); taking them as they come keeps a killed service's
+        // last one, whatever its successor sends.
+        ports.drain_reports(&mut self.reports)?;
         if let Some(status) = self.end_before_step(ports, stop)? {
             return Ok(StepOutcome::Done(status));
         }
@@ -436,7 +458,6 @@ impl<'a> PlantRun<'a> {
             self.awaiting_controller = false;
             self.consecutive_misses = 0;
         }
-        self.upstream = InputFaults::from_wire(c.upstream_rejected, c.upstream_sequence_errors);
         let late = tick.is_some()
             && c.stage_latency_ns(ipc::Stage::EndToEnd) > self.opts.settings.budgets.e2e_us * 1000;
         let agent_fallback = c.flags & Command::FLAG_AGENT_FALLBACK != 0;
@@ -511,9 +532,6 @@ impl<'a> PlantRun<'a> {
         // held they do not count (it is released only by a command).
         self.consecutive_misses = 0;
         self.consecutive_held = 0;
-        // A returning MPC is a new process whose counts start from zero.
-        self.upstream_carried = self.upstream_carried.plus(self.upstream);
-        self.upstream = InputFaults::default();
         self.brake_to_standstill();
     }
 
@@ -613,12 +631,35 @@ impl<'a> PlantRun<'a> {
         Ok(())
     }
 
+    /// After the terminal state: waits (at most [`FINAL_REPORT_WAIT`]) until every service
+    /// that is there has sent its final report of the episode.
+    fn collect_final_reports(&mut self, ports: &PlantPorts) -> Result<(), RuntimeError> {
+        let deadline = Instant::now() + FINAL_REPORT_WAIT;
+        loop {
+            ports.drain_reports(&mut self.reports)?;
+            let mpc_due = ports.mpc_reports.publisher_count() > 0 && !self.reports.mpc.is_final();
+            let agent_due =
+                ports.agent_reports.publisher_count() > 0 && !self.reports.agent.is_final();
+            let now = Instant::now();
+            if !(mpc_due || agent_due) || now >= deadline {
+                return Ok(());
+            }
+            let slice = (now + std::time::Duration::from_millis(5)).min(deadline);
+            if mpc_due {
+                if let Some(r) = interruptible(ports.mpc_reports.wait_until(slice))? {
+                    self.reports.mpc.take(&r);
+                }
+            } else if let Some(r) = interruptible(ports.agent_reports.wait_until(slice))? {
+                self.reports.agent.take(&r);
+            }
+        }
+    }
+
     fn summary(&self, ports: &PlantPorts, seq: u64, status: RunStatus) -> RunSummary {
+        // The plant's own faults; the MPC's and the agent's come from their reports.
         let faults = InputFaults::of(&ports.commands)
             .plus(InputFaults::of_control(&ports.control))
-            .since(self.faults_baseline)
-            .plus(self.upstream)
-            .plus(self.upstream_carried);
+            .since(self.faults_baseline);
         let mut summary = RunSummary {
             seq,
             episode_id: self.spec.episode_id,
@@ -638,6 +679,7 @@ impl<'a> PlantRun<'a> {
             scenario: scenario_name_bytes(&self.spec.scenario).unwrap_or_default(),
             ..Default::default()
         };
+        self.reports.fill_summary(&mut summary);
         self.latency.fill_summary(&mut summary);
         summary
     }

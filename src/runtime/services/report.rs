@@ -1,0 +1,300 @@
+//! The MPC's and the agent's own figures of an episode ([`ServiceReport`]), and how the plant
+//! and the launcher add them up.
+//!
+//! Each service counts its own input faults (rejections, sequence errors) and, for the MPC,
+//! its decisions (steps, fallbacks, safe stops, clamped inputs). [`Reporter`] publishes them
+//! on the service's report topic when a fault count changes (never on a fault-free step) and
+//! once more, flagged final, when the episode is over for the service: its terminal state, a
+//! Stop, or the next Reset. So the counts reach the run summary whether or not the service
+//! ever published a data message, and a launcher whose plant died still has the MPC's and
+//! the agent's view of the episode. [`ReportTally`] keeps the newest report of each process
+//! of one episode (a restarted service is a new process with its own counts) and sums them.
+
+use crate::ipc::messages::ServiceReport;
+use crate::ipc::{Command, InputFaults, Publisher, RunSummary, Subscriber};
+use crate::runtime::error::RuntimeError;
+
+/// The figures of one report that decide whether it is worth sending: faults and flags.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Trigger {
+    faults: InputFaults,
+    clamped_inputs: u64,
+    flags: u32,
+}
+
+/// One service's report of its current episode, published on its topic.
+pub struct Reporter<const SOURCE: u32> {
+    publisher: Publisher<ServiceReport<SOURCE>>,
+    seq: u64,
+    /// The report of the last Reset's episode (episode 0: none yet, nothing is reported).
+    report: ServiceReport<SOURCE>,
+    /// This process's input faults at that Reset.
+    baseline: InputFaults,
+    /// What the last published report said.
+    sent: Option<Trigger>,
+}
+
+impl<const SOURCE: u32> Reporter<SOURCE> {
+    pub fn new(publisher: Publisher<ServiceReport<SOURCE>>) -> Self {
+        Self {
+            publisher,
+            seq: 0,
+            report: ServiceReport::default(),
+            baseline: InputFaults::default(),
+            sent: None,
+        }
+    }
+
+    /// The episode being reported (0 before the first Reset).
+    pub fn episode_id(&self) -> u64 {
+        self.report.episode_id
+    }
+
+    /// A Reset of `episode_id` was accepted (`refused`: the service does not take part in
+    /// it). The previous episode's report is finished first; the refusal is published at
+    /// once, so that the plant and the launcher learn it before the episode's end.
+    pub fn begin(
+        &mut self,
+        episode_id: u64,
+        faults: InputFaults,
+        refused: bool,
+    ) -> Result<(), RuntimeError> {
+        self.finish(faults)?;
+        self.report = ServiceReport {
+            episode_id,
+            pid: std::process::id(),
+            flags: if refused {
+                ServiceReport::<SOURCE>::FLAG_REFUSED
+            } else {
+                0
+            },
+            ..Default::default()
+        };
+        self.baseline = faults;
+        self.sent = None;
+        if refused {
+            self.publish(faults)?;
+        }
+        Ok(())
+    }
+
+    /// One state of the episode answered (the MPC's command flags; 0 for the agent).
+    pub fn record_step(&mut self, sim_time_s: f64, command_flags: u32) {
+        let r = &mut self.report;
+        r.steps += 1;
+        r.sim_time_s = sim_time_s;
+        r.agent_fallbacks += u64::from(command_flags & Command::FLAG_AGENT_FALLBACK != 0);
+        r.mpc_fallbacks += u64::from(command_flags & Command::FLAG_MPC_FALLBACK != 0);
+        r.safe_stops += u64::from(command_flags & Command::FLAG_SAFE_STOP != 0);
+    }
+
+    /// The controller's clamp count of this episode (MPC).
+    pub fn set_clamped_inputs(&mut self, clamped: u64) {
+        self.report.clamped_inputs = clamped;
+    }
+
+    /// Publishes the report if a fault count or a flag changed since the last one (a
+    /// comparison on the fault-free path).
+    pub fn publish_if_changed(&mut self, faults: InputFaults) -> Result<(), RuntimeError> {
+        if self.report.episode_id == 0 {
+            return Ok(());
+        }
+        // Nothing sent yet: a report is due once anything differs from a fault-free start.
+        if self.trigger(faults) != self.sent.unwrap_or_default() {
+            self.publish(faults)?;
+        }
+        Ok(())
+    }
+
+    /// The episode is over for this service: the final report (once; later changes are
+    /// published by [`Reporter::publish_if_changed`] as before).
+    pub fn finish(&mut self, faults: InputFaults) -> Result<(), RuntimeError> {
+        let final_flag = ServiceReport::<SOURCE>::FLAG_FINAL;
+        if self.report.episode_id == 0 || self.report.flags & final_flag != 0 {
+            return Ok(());
+        }
+        self.report.flags |= final_flag;
+        self.publish(faults)
+    }
+
+    fn trigger(&self, faults: InputFaults) -> Trigger {
+        Trigger {
+            faults: faults.since(self.baseline),
+            clamped_inputs: self.report.clamped_inputs,
+            flags: self.report.flags,
+        }
+    }
+
+    fn publish(&mut self, faults: InputFaults) -> Result<(), RuntimeError> {
+        let trigger = self.trigger(faults);
+        self.seq += 1;
+        let mut msg = ServiceReport {
+            seq: self.seq,
+            rejected_messages: trigger.faults.rejected,
+            sequence_errors: trigger.faults.sequence_errors,
+            ..self.report
+        };
+        self.publisher.send(&mut msg)?;
+        self.sent = Some(trigger);
+        Ok(())
+    }
+}
+
+/// The reports of one service for one episode: the newest of the current process, and the
+/// sum of the processes before it (restarts).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ReportTally<const SOURCE: u32> {
+    episode_id: u64,
+    current: Option<ServiceReport<SOURCE>>,
+    carried: ServiceReport<SOURCE>,
+}
+
+impl<const SOURCE: u32> ReportTally<SOURCE> {
+    /// An empty tally of `episode_id`.
+    pub fn new(episode_id: u64) -> Self {
+        Self {
+            episode_id,
+            ..Default::default()
+        }
+    }
+
+    /// Takes every pending report (those of other episodes are skipped).
+    pub fn drain(&mut self, sub: &Subscriber<ServiceReport<SOURCE>>) -> Result<(), RuntimeError> {
+        while let Some(r) = sub.try_receive()? {
+            self.take(&r);
+        }
+        Ok(())
+    }
+
+    /// Takes one report.
+    pub fn take(&mut self, r: &ServiceReport<SOURCE>) {
+        if r.episode_id != self.episode_id {
+            return;
+        }
+        if let Some(previous) = self.current
+            && previous.pid != r.pid
+        {
+            self.carried = sum(&self.carried, &previous);
+        }
+        self.current = Some(*r);
+    }
+
+    /// Whether the current process has sent its final report.
+    pub fn is_final(&self) -> bool {
+        self.current
+            .is_some_and(|r| r.flags & ServiceReport::<SOURCE>::FLAG_FINAL != 0)
+    }
+
+    /// Whether the current process refused the episode.
+    pub fn refused(&self) -> bool {
+        self.current
+            .is_some_and(|r| r.flags & ServiceReport::<SOURCE>::FLAG_REFUSED != 0)
+    }
+
+    /// Whether any report of the episode arrived.
+    pub fn heard(&self) -> bool {
+        self.current.is_some()
+    }
+
+    /// The figures of every process of the episode, summed.
+    pub fn total(&self) -> ServiceReport<SOURCE> {
+        match &self.current {
+            Some(current) => sum(&self.carried, current),
+            None => self.carried,
+        }
+    }
+
+    /// The input faults of every process of the episode.
+    pub fn faults(&self) -> InputFaults {
+        let t = self.total();
+        InputFaults {
+            rejected: t.rejected_messages,
+            sequence_errors: t.sequence_errors,
+        }
+    }
+}
+
+fn sum<const S: u32>(a: &ServiceReport<S>, b: &ServiceReport<S>) -> ServiceReport<S> {
+    ServiceReport {
+        steps: a.steps.saturating_add(b.steps),
+        agent_fallbacks: a.agent_fallbacks.saturating_add(b.agent_fallbacks),
+        mpc_fallbacks: a.mpc_fallbacks.saturating_add(b.mpc_fallbacks),
+        safe_stops: a.safe_stops.saturating_add(b.safe_stops),
+        rejected_messages: a.rejected_messages.saturating_add(b.rejected_messages),
+        sequence_errors: a.sequence_errors.saturating_add(b.sequence_errors),
+        clamped_inputs: a.clamped_inputs.saturating_add(b.clamped_inputs),
+        sim_time_s: a.sim_time_s.max(b.sim_time_s),
+        ..*b
+    }
+}
+
+/// The MPC's and the agent's reports of one episode.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EpisodeReports {
+    pub mpc: ReportTally<{ crate::ipc::messages::report_source::MPC }>,
+    pub agent: ReportTally<{ crate::ipc::messages::report_source::AGENT }>,
+}
+
+impl EpisodeReports {
+    pub fn new(episode_id: u64) -> Self {
+        Self {
+            mpc: ReportTally::new(episode_id),
+            agent: ReportTally::new(episode_id),
+        }
+    }
+
+    /// The faults both services reported.
+    pub fn faults(&self) -> InputFaults {
+        self.mpc.faults().plus(self.agent.faults())
+    }
+
+    /// Adds the services' faults, clamps and refusals to a summary.
+    pub fn fill_summary(&self, summary: &mut RunSummary) {
+        let faults = self.faults();
+        summary.rejected_messages = summary.rejected_messages.saturating_add(faults.rejected);
+        summary.sequence_errors = summary
+            .sequence_errors
+            .saturating_add(faults.sequence_errors);
+        summary.clamped_inputs = self.mpc.total().clamped_inputs;
+        if self.mpc.refused() {
+            summary.flags |= RunSummary::FLAG_MPC_REFUSED;
+        }
+        if self.agent.refused() {
+            summary.flags |= RunSummary::FLAG_AGENT_REFUSED;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ipc::MpcReport;
+
+    fn report(pid: u32, rejected: u64, flags: u32) -> MpcReport {
+        MpcReport {
+            episode_id: 3,
+            pid,
+            rejected_messages: rejected,
+            steps: 10,
+            flags,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_tally_keeps_the_newest_report_per_process_and_sums_the_processes() {
+        let mut t = ReportTally::new(3);
+        t.take(&report(7, 1, 0));
+        t.take(&report(7, 2, 0));
+        assert_eq!(t.faults().rejected, 2, "cumulative: the newest replaces");
+        t.take(&report(8, 5, MpcReport::FLAG_FINAL));
+        assert_eq!(t.faults().rejected, 7, "a restarted process adds its own");
+        assert_eq!(t.total().steps, 20);
+        assert!(t.is_final() && !t.refused());
+        t.take(&MpcReport {
+            episode_id: 4,
+            ..report(9, 100, 0)
+        });
+        assert_eq!(t.faults().rejected, 7, "another episode's report is skipped");
+    }
+}
