@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use ac3mpc::ipc::{
     AgentAction, ChannelSettings, Command as CommandMsg, ControllerKind, EpisodeCommand,
     EpisodeControl, Hop, InstanceName, IpcNode, IpcSettings, MpcPlan, PlantState, Publisher,
-    Subscriber, WaitMode, WaitSettings,
+    RunStatus, RunSummary, Subscriber, WaitMode, WaitSettings,
 };
 
 const AC3: &str = env!("CARGO_BIN_EXE_ac3");
@@ -81,14 +81,21 @@ impl Fixture {
     /// `ac3 run` of T3_V with the shipped AC³MPC policy, this fixture's config, instance and
     /// domain, plus `extra`; stdout and stderr captured.
     fn spawn_run(&self, extra: &[&str]) -> Child {
+        let checkpoint = shipped_checkpoint();
+        let mut args = vec!["--controller", "ac3mpc", "--checkpoint"];
+        args.push(checkpoint.to_str().unwrap());
+        args.extend_from_slice(extra);
+        self.spawn_run_with(&args)
+    }
+
+    /// `ac3 run` of T3_V with this fixture's config, instance and domain, plus `args`.
+    fn spawn_run_with(&self, args: &[&str]) -> Child {
         Command::new(AC3)
             .arg("--config")
             .arg(self.config())
             .args(["run", "--scenario", SCENARIO, "--json"])
-            .args(["--controller", "ac3mpc", "--checkpoint"])
-            .arg(shipped_checkpoint())
             .args(["--instance", &self.instance, "--iox-prefix", &self.prefix])
-            .args(extra)
+            .args(args)
             .env("RAYON_NUM_THREADS", "1")
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -459,6 +466,19 @@ fn killed_plant_leaves_mpc_and_agent_idle_and_a_new_episode_runs_when_it_returns
     assert_eq!(v["fallbacks"]["safe_stop"], 0, "{out}");
     // The episode run again on the surviving MPC and agent is bit for bit a clean run.
     assert_eq!(v["trajectory_hash"], reference["trajectory_hash"], "{out}");
+    // The killed episode is reported, not lost: its partial summary, as the MPC saw it (it
+    // answered every state up to the kill, and no more than the plant ran).
+    let killed = v["killed_episodes"].as_array().expect("killed_episodes");
+    assert_eq!(killed.len(), 1, "{out}");
+    let k = &killed[0];
+    assert_eq!(k["episode_id"], at_kill.episode_id, "{out}");
+    assert_eq!(k["partial"], true, "{out}");
+    let steps = k["steps"].as_u64().unwrap();
+    assert!(steps >= at_kill.seq, "{steps} steps before the kill at {}: {out}", at_kill.seq);
+    assert!(steps < reference["steps"].as_u64().unwrap(), "{out}");
+    assert_eq!(k["fallbacks"]["agent"], 0, "{out}");
+    assert_eq!(k["rejected_messages"], 0, "{out}");
+    assert!(out.contains("lost its plant after"), "{out}");
     let new_episode = watcher
         .seen
         .states
@@ -946,4 +966,313 @@ fn an_agent_refuses_a_reset_it_cannot_serve_and_stays_up() {
     drop(control);
     drop(node);
     f.assert_clean();
+}
+
+/// Regression: the agent of an MPC-only episode publishes nothing, so the states it refused
+/// never reached the summary (the services' counts travelled only inside actions and
+/// commands). Its own report carries them.
+#[test]
+fn faults_seen_by_a_service_that_publishes_nothing_reach_the_summary() {
+    let f = Fixture::new("silent", 300.0, 10_000);
+    let node = f.node();
+    let injector = Injector::new(&node);
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run_with(&["--controller", "mpc"]);
+    let (mut next, mut forged) = (20, 0u64);
+    for _ in 0..4 {
+        // Spaced like the other injections (latest-value slots).
+        let at = watcher.until_seq(&mut run, next);
+        next = at.seq + 15;
+        let mut state = at;
+        state.hop = Hop::default();
+        // Valid, from another publisher than the plant: refused by the MPC and the agent.
+        injector.states.send_validated(&mut state).unwrap();
+        forged += 1;
+    }
+    watcher.until_exit(&mut run);
+    let (v, out) = summary_json(&mut run);
+    assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["rejected_messages"], 2 * forged, "{out}");
+    assert_eq!(v["sequence_errors"], 0, "{out}");
+    drop(watcher);
+    drop(injector);
+    drop(node);
+    f.assert_clean();
+}
+
+/// The test as the launcher of hand-started services (and, with `a_rl`, as the agent: each
+/// state is answered with that compensation). Returns the episode's summary.
+fn drive_episode(f: &Fixture, controller: ControllerKind, a_rl: Option<f64>) -> RunSummary {
+    let node = f.node();
+    let control = node.publisher::<EpisodeControl>(WaitMode::Events).unwrap();
+    let summaries: Subscriber<RunSummary> = node
+        .subscriber(WaitSettings::new(WaitMode::Events))
+        .unwrap();
+    let states: Subscriber<PlantState> = node
+        .subscriber(WaitSettings::new(WaitMode::Events))
+        .unwrap();
+    // The test's action publisher takes the topic's one slot: it is the agent.
+    let actions = a_rl.map(|_| node.publisher::<AgentAction>(WaitMode::Events).unwrap());
+    let state_monitor = node.monitor::<PlantState>(WaitMode::Events).unwrap();
+    let command_monitor = node.monitor::<CommandMsg>(WaitMode::Events).unwrap();
+    let mut bins = vec![PLANT, MPC];
+    if a_rl.is_none() {
+        bins.push(AGENT);
+    }
+    let mut children: Vec<Child> = bins.iter().map(|bin| spawn_service(f, bin)).collect();
+    let message = |seq: u64, episode_id: u64, command: EpisodeCommand| {
+        EpisodeControl::new(seq, episode_id, command, controller, 1, SCENARIO).unwrap()
+    };
+    let deadline = Instant::now() + TEST_LIMIT;
+    let mut seq = 0;
+    // Every service has its control subscriber (a probe of episode 0 reaches all) and its
+    // data subscribers.
+    loop {
+        seq += 1;
+        let delivered = control
+            .send(&mut message(seq, 0, EpisodeCommand::Stop))
+            .unwrap();
+        let ready = delivered == children.len()
+            && command_monitor.has_subscriber_of(children[0].id())
+            && children[1..]
+                .iter()
+                .all(|c| state_monitor.has_subscriber_of(c.id()));
+        if ready {
+            break;
+        }
+        assert!(Instant::now() < deadline, "services did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    for command in [EpisodeCommand::Reset, EpisodeCommand::Start] {
+        seq += 1;
+        control.send(&mut message(seq, 1, command)).unwrap();
+    }
+    let summary = loop {
+        assert!(Instant::now() < deadline, "no summary in time");
+        if let (Some(a_rl), Some(actions)) = (a_rl, &actions) {
+            while let Some(s) = states.try_receive().unwrap() {
+                if s.episode_id == 1 && s.flags & PlantState::FLAG_TERMINAL == 0 {
+                    let mut action = AgentAction {
+                        seq: s.seq,
+                        episode_id: s.episode_id,
+                        sim_time_s: s.sim_time_s,
+                        a_rl_cmd: a_rl,
+                        flags: AgentAction::FLAG_VALID,
+                        state_hop: s.hop,
+                        ..Default::default()
+                    };
+                    actions.send(&mut action).unwrap();
+                }
+            }
+        }
+        if let Some(summary) = summaries.wait_for(Duration::from_millis(2)).unwrap()
+            && summary.episode_id == 1
+        {
+            break summary;
+        }
+    };
+    for child in &mut children {
+        // SAFETY: SIGTERM to processes this test started.
+        unsafe {
+            assert_eq!(libc::kill(child.id() as i32, libc::SIGTERM), 0);
+        }
+        assert!(child.wait().unwrap().success(), "a service failed");
+    }
+    summary
+}
+
+/// An action inside the wire bound but far outside the controller's own (a_rl = 9 against
+/// AC³MPC's 0.33), from the topic's accepted publisher: clamped by the controller, and every
+/// clamp is counted in the run summary.
+#[test]
+fn clamped_agent_inputs_are_counted_in_the_summary() {
+    let f = Fixture::new("clamp", 20.0, 2_000);
+    let s = drive_episode(&f, ControllerKind::Ac3Mpc, Some(9.0));
+    assert_eq!(s.status, RunStatus::Completed.to_wire(), "{s:?}");
+    assert!(s.steps > 10, "{s:?}");
+    // Every answered state was clamped; a state the test answered late is an MPC-only step.
+    assert_eq!(s.clamped_inputs + s.agent_fallbacks, s.steps, "{s:?}");
+    assert!(s.clamped_inputs > 0, "{s:?}");
+    assert_eq!(s.flags, 0, "{s:?}");
+    f.assert_clean();
+}
+
+/// A Reset the agent cannot serve (its checkpoint does not fit AC²MPC) is refused, the agent
+/// stays up, and the run summary says so (not only the agent's log).
+#[test]
+fn a_reset_the_agent_refuses_is_reported_in_the_summary() {
+    let f = Fixture::new("refsum", 5.0, 200);
+    let s = drive_episode(&f, ControllerKind::Ac2Mpc, None);
+    assert_eq!(s.flags, RunSummary::FLAG_AGENT_REFUSED, "{s:?}");
+    // Without actions the MPC's misses end the episode in a safe stop.
+    assert_eq!(s.status, RunStatus::SafeStop.to_wire(), "{s:?}");
+    f.assert_clean();
+}
+
+/// One attack of the table below on a fresh run: its summary and output.
+fn attack_run(
+    f: &Fixture,
+    attack: impl FnOnce(&Injector, &Publisher<EpisodeControl>, &mut Watcher, &mut Child),
+) -> (serde_json::Value, String) {
+    let node = f.node();
+    let injector = Injector::new(&node);
+    let control: Publisher<EpisodeControl> = intruder(&node);
+    let mut watcher = Watcher::new(&node);
+    let mut run = f.spawn_run(&[]);
+    attack(&injector, &control, &mut watcher, &mut run);
+    watcher.until_exit(&mut run);
+    let result = summary_json(&mut run);
+    drop(watcher);
+    drop(control);
+    drop(injector);
+    drop(node);
+    result
+}
+
+/// The attack table of docs/services.md ("Attacks from the same host"): each attack of this
+/// file on its own run, with what it was counted as and whether the trajectory hash is the
+/// clean run's. Prints the table; run with `--ignored --nocapture`.
+#[test]
+#[ignore = "prints the attack table of docs/services.md (about 2 min)"]
+fn attack_table() {
+    let f = Fixture::new("table", 300.0, 10_000);
+    let mut clean = f.spawn_run(&[]);
+    let (reference, _) = summary_json(&mut clean);
+    let control_message = |seq, episode_id, command| {
+        EpisodeControl::new(
+            seq,
+            episode_id,
+            command,
+            ControllerKind::Ac3Mpc,
+            0,
+            SCENARIO,
+        )
+        .unwrap()
+    };
+    type Attack = Box<dyn FnOnce(&Injector, &Publisher<EpisodeControl>, &mut Watcher, &mut Child)>;
+    let attacks: Vec<(&str, Attack)> = vec![
+        (
+            "PlantState of episode 2^64-2",
+            Box::new(|i, _, w, run| {
+                let mut s = w.until_seq(run, 20);
+                s.episode_id = u64::MAX - 1;
+                s.hop = Hop::default();
+                i.states.send_validated(&mut s).unwrap();
+            }),
+        ),
+        (
+            "20 full-throttle Commands, one per state",
+            Box::new(|i, _, w, run| {
+                let mut next = 20;
+                for _ in 0..20 {
+                    let s = w.until_seq(run, next);
+                    let mut c = CommandMsg {
+                        seq: s.seq,
+                        episode_id: s.episode_id,
+                        sim_time_s: s.sim_time_s,
+                        throttle_brake: 1.0,
+                        ..Default::default()
+                    };
+                    i.commands.send_validated(&mut c).unwrap();
+                    next = s.seq + 1;
+                }
+            }),
+        ),
+        (
+            "Stop of the running episode",
+            Box::new(move |_, c, w, run| {
+                let s = w.until_seq(run, 20);
+                c.send_validated(&mut control_message(1_000, s.episode_id, EpisodeCommand::Stop))
+                    .unwrap();
+            }),
+        ),
+        (
+            "Reset of the next episode",
+            Box::new(move |_, c, w, run| {
+                let s = w.until_seq(run, 20);
+                c.send_validated(&mut control_message(
+                    1_000,
+                    s.episode_id + 1,
+                    EpisodeCommand::Reset,
+                ))
+                .unwrap();
+            }),
+        ),
+        (
+            "AgentAction a_rl = 9 (wire bound 10, controller 0.33)",
+            Box::new(|i, _, w, run| {
+                let s = w.until_seq(run, 20);
+                let mut a = AgentAction {
+                    seq: s.seq + 1,
+                    episode_id: s.episode_id,
+                    sim_time_s: s.sim_time_s,
+                    a_rl_cmd: 9.0,
+                    flags: AgentAction::FLAG_VALID,
+                    ..Default::default()
+                };
+                i.actions.send_validated(&mut a).unwrap();
+            }),
+        ),
+        (
+            "AgentAction a_rl = 90 (beyond the wire bound)",
+            Box::new(|i, _, w, run| {
+                let s = w.until_seq(run, 20);
+                let mut a = AgentAction {
+                    seq: s.seq + 1,
+                    episode_id: s.episode_id,
+                    sim_time_s: s.sim_time_s,
+                    a_rl_cmd: 90.0,
+                    flags: AgentAction::FLAG_VALID,
+                    ..Default::default()
+                };
+                // Unvalidated send: the subscriber's validate() refuses it.
+                i.actions.send(&mut a).unwrap();
+            }),
+        ),
+    ];
+    let row = |name: &str, v: &serde_json::Value, note: String| {
+        format!(
+            "| {name} | {} | {} | {} | {} | {note} |",
+            v["rejected_messages"],
+            v["sequence_errors"],
+            v["clamped_inputs"],
+            if v["trajectory_hash"] == reference["trajectory_hash"] {
+                "unchanged"
+            } else {
+                "CHANGED"
+            },
+        )
+    };
+    let mut rows = Vec::new();
+    for (name, attack) in attacks {
+        let (v, out) = attack_run(&f, attack);
+        assert_eq!(v["status"], "completed", "{name}: {out}");
+        rows.push(row(name, &v, String::new()));
+    }
+    let mut second_exit = None;
+    let (v, out) = attack_run(&f, |_, _, w, run| {
+        w.until_seq(run, 10);
+        let mut other = f.spawn_run(&[]);
+        second_exit = finish(&mut other).0.code();
+    });
+    assert_eq!(v["status"], "completed", "{out}");
+    rows.push(row(
+        "second `ac3 run` on the instance",
+        &v,
+        format!("second run exit {second_exit:?}"),
+    ));
+    // The one a_rl = 9 that reaches the controller: from the accepted agent publisher.
+    let g = Fixture::new("tclamp", 20.0, 2_000);
+    let s = drive_episode(&g, ControllerKind::Ac3Mpc, Some(9.0));
+    rows.push(format!(
+        "| a_rl = 9 on every step from the accepted agent publisher | {} | {} | {} | n/a (the trajectory is the clamped one) | {} steps |",
+        s.rejected_messages, s.sequence_errors, s.clamped_inputs, s.steps
+    ));
+    println!("| attack | rejected | sequence errors | clamped | trajectory hash | note |");
+    println!("|---|---:|---:|---:|---|---|");
+    for row in rows {
+        println!("{row}");
+    }
+    f.assert_clean();
+    g.assert_clean();
 }

@@ -420,12 +420,40 @@ fn code_layouts() -> Vec<(&'static str, usize, usize, Vec<Row>)> {
                     deadline_misses,
                     rejected_messages,
                     sequence_errors,
+                    clamped_inputs,
                     trajectory_hash,
                     controller,
                     status,
+                    flags,
+                    reserved,
                     scenario,
                     latency_ns,
                     latency_count,
+                    hop.publish_ns,
+                    hop.receive_ns,
+                ]
+            ),
+        ),
+        (
+            "ServiceReport",
+            size_of::<MpcReport>(),
+            align_of::<MpcReport>(),
+            rows!(
+                MpcReport,
+                MpcReport::default(),
+                [
+                    seq,
+                    episode_id,
+                    sim_time_s,
+                    steps,
+                    agent_fallbacks,
+                    mpc_fallbacks,
+                    safe_stops,
+                    rejected_messages,
+                    sequence_errors,
+                    clamped_inputs,
+                    pid,
+                    flags,
                     hop.publish_ns,
                     hop.receive_ns,
                 ]
@@ -520,8 +548,13 @@ fn layout_offsets_are_fixed() {
     assert_eq!(offset_of!(Command, hop.receive_ns), 128);
     assert_eq!(size_of::<EpisodeControl>(), 80);
     assert_eq!(offset_of!(EpisodeControl, scenario), 32);
-    assert_eq!(size_of::<RunSummary>(), 496);
-    assert_eq!(offset_of!(RunSummary, latency_ns), 144);
+    assert_eq!(size_of::<RunSummary>(), 512);
+    assert_eq!(offset_of!(RunSummary, clamped_inputs), 96);
+    assert_eq!(offset_of!(RunSummary, flags), 120);
+    assert_eq!(offset_of!(RunSummary, latency_ns), 160);
+    assert_eq!(size_of::<MpcReport>(), 104);
+    assert_eq!(size_of::<AgentReport>(), 104);
+    assert_eq!(offset_of!(MpcReport, pid), 80);
     for align in [
         align_of::<PlantState>(),
         align_of::<AgentAction>(),
@@ -550,6 +583,8 @@ fn documented_type_names_match_the_code() {
         ("Command", name::<Command>()),
         ("EpisodeControl", name::<EpisodeControl>()),
         ("RunSummary", name::<RunSummary>()),
+        ("ServiceReport", name::<MpcReport>()),
+        ("ServiceReport", name::<AgentReport>()),
     ];
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/messages.md"))
         .expect("docs/messages.md");

@@ -45,6 +45,8 @@ extern "C" {
 #define AC3MPC_TOPIC_COMMAND "command"
 #define AC3MPC_TOPIC_EPISODE "episode"
 #define AC3MPC_TOPIC_SUMMARY "summary"
+#define AC3MPC_TOPIC_MPC_REPORT "mpc_report"
+#define AC3MPC_TOPIC_AGENT_REPORT "agent_report"
 /* Attribute of every event service: "true" for events/hybrid endpoints, "false" for spin. */
 #define AC3MPC_NOTIFY_ATTRIBUTE "ac3.notify"
 
@@ -55,7 +57,9 @@ extern "C" {
 #define AC3MPC_MPC_PLAN_TYPE_NAME "ac3mpc/MpcPlan/v2"
 #define AC3MPC_COMMAND_TYPE_NAME "ac3mpc/Command/v3"
 #define AC3MPC_EPISODE_CONTROL_TYPE_NAME "ac3mpc/EpisodeControl/v2"
-#define AC3MPC_RUN_SUMMARY_TYPE_NAME "ac3mpc/RunSummary/v2"
+#define AC3MPC_RUN_SUMMARY_TYPE_NAME "ac3mpc/RunSummary/v3"
+/* One layout (ac3mpc_service_report) on the topics mpc_report and agent_report. */
+#define AC3MPC_SERVICE_REPORT_TYPE_NAME "ac3mpc/ServiceReport/v1"
 
 /* ---- Dimensions --------------------------------------------------------------------------- */
 
@@ -140,6 +144,15 @@ extern "C" {
 #define AC3MPC_COMMAND_FLAG_SAFE_STOP (1u << 3)
 #define AC3MPC_COMMAND_FLAG_AGENT_ABSENT (1u << 4)
 #define AC3MPC_COMMAND_FLAGS_KNOWN 0x1fu
+
+#define AC3MPC_RUN_SUMMARY_FLAG_MPC_REFUSED (1u << 0)
+#define AC3MPC_RUN_SUMMARY_FLAG_AGENT_REFUSED (1u << 1)
+#define AC3MPC_RUN_SUMMARY_FLAG_PARTIAL (1u << 2)
+#define AC3MPC_RUN_SUMMARY_FLAGS_KNOWN 0x7u
+
+#define AC3MPC_SERVICE_REPORT_FLAG_FINAL (1u << 0)
+#define AC3MPC_SERVICE_REPORT_FLAG_REFUSED (1u << 1)
+#define AC3MPC_SERVICE_REPORT_FLAGS_KNOWN 0x3u
 
 /* ---- Messages ----------------------------------------------------------------------------- */
 
@@ -243,14 +256,35 @@ typedef struct ac3mpc_run_summary {
     uint64_t deadline_misses;
     uint64_t rejected_messages;
     uint64_t sequence_errors;
+    uint64_t clamped_inputs;      /* a_rl, lambda clamped to the controller's bounds */
     uint64_t trajectory_hash;
     uint32_t controller;          /* AC3MPC_CONTROLLER_* */
     uint32_t status;              /* AC3MPC_RUN_* */
+    uint32_t flags;               /* AC3MPC_RUN_SUMMARY_FLAG_* */
+    uint32_t reserved;
     uint8_t scenario[AC3MPC_SCENARIO_NAME_LEN];
     uint64_t latency_ns[AC3MPC_STAGE_COUNT][AC3MPC_PERCENTILE_COUNT];
     uint64_t latency_count[AC3MPC_STAGE_COUNT];
     ac3mpc_hop hop;
 } ac3mpc_run_summary;
+
+/* MPC or agent -> plant, launcher: the service's own figures of one episode (cumulative from
+ * its Reset, per process), on mpc_report / agent_report. */
+typedef struct ac3mpc_service_report {
+    uint64_t seq;
+    uint64_t episode_id;
+    double sim_time_s;
+    uint64_t steps;               /* commands (MPC) or actions (agent) published */
+    uint64_t agent_fallbacks;
+    uint64_t mpc_fallbacks;
+    uint64_t safe_stops;
+    uint64_t rejected_messages;
+    uint64_t sequence_errors;
+    uint64_t clamped_inputs;
+    uint32_t pid;
+    uint32_t flags;               /* AC3MPC_SERVICE_REPORT_FLAG_* */
+    ac3mpc_hop hop;
+} ac3mpc_service_report;
 
 /* ---- Compile-time layout checks ----------------------------------------------------------- */
 
@@ -332,7 +366,7 @@ AC3MPC_CHECK_OFFSET(ac3mpc_episode_control, seed, 24);
 AC3MPC_CHECK_OFFSET(ac3mpc_episode_control, scenario, 32);
 AC3MPC_CHECK_OFFSET(ac3mpc_episode_control, hop, 64);
 
-AC3MPC_CHECK_SIZE(ac3mpc_run_summary, 496);
+AC3MPC_CHECK_SIZE(ac3mpc_run_summary, 512);
 AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, seq, 0);
 AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, episode_id, 8);
 AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, sim_time_s, 16);
@@ -345,13 +379,31 @@ AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, safe_stops, 64);
 AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, deadline_misses, 72);
 AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, rejected_messages, 80);
 AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, sequence_errors, 88);
-AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, trajectory_hash, 96);
-AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, controller, 104);
-AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, status, 108);
-AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, scenario, 112);
-AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, latency_ns, 144);
-AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, latency_count, 432);
-AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, hop, 480);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, clamped_inputs, 96);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, trajectory_hash, 104);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, controller, 112);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, status, 116);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, flags, 120);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, reserved, 124);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, scenario, 128);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, latency_ns, 160);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, latency_count, 448);
+AC3MPC_CHECK_OFFSET(ac3mpc_run_summary, hop, 496);
+
+AC3MPC_CHECK_SIZE(ac3mpc_service_report, 104);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, seq, 0);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, episode_id, 8);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, sim_time_s, 16);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, steps, 24);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, agent_fallbacks, 32);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, mpc_fallbacks, 40);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, safe_stops, 48);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, rejected_messages, 56);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, sequence_errors, 64);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, clamped_inputs, 72);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, pid, 80);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, flags, 84);
+AC3MPC_CHECK_OFFSET(ac3mpc_service_report, hop, 88);
 
 #ifdef __cplusplus
 } /* extern "C" */

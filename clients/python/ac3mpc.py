@@ -71,6 +71,11 @@ class Flags:
     COMMAND_AGENT_FALLBACK = 1 << 2
     COMMAND_SAFE_STOP = 1 << 3
     COMMAND_AGENT_ABSENT = 1 << 4
+    SUMMARY_MPC_REFUSED = 1 << 0
+    SUMMARY_AGENT_REFUSED = 1 << 1
+    SUMMARY_PARTIAL = 1 << 2
+    REPORT_FINAL = 1 << 0
+    REPORT_REFUSED = 1 << 1
 
 
 # ---- Messages ------------------------------------------------------------------------------
@@ -176,7 +181,8 @@ class RunSummary(ctypes.Structure):
         ("rms_speed_error_mps", f64), ("mean_abs_jerk_mps3", f64),
         ("agent_fallbacks", u64), ("mpc_fallbacks", u64), ("safe_stops", u64),
         ("deadline_misses", u64), ("rejected_messages", u64), ("sequence_errors", u64),
-        ("trajectory_hash", u64), ("controller", u32), ("status", u32),
+        ("clamped_inputs", u64), ("trajectory_hash", u64), ("controller", u32),
+        ("status", u32), ("flags", u32), ("reserved", u32),
         ("scenario", u8 * SCENARIO_NAME_LEN),
         ("latency_ns", (u64 * PERCENTILE_COUNT) * STAGE_COUNT),
         ("latency_count", u64 * STAGE_COUNT), ("hop", Hop),
@@ -184,10 +190,32 @@ class RunSummary(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "ac3mpc/RunSummary/v2"
+        return "ac3mpc/RunSummary/v3"
 
 
-MESSAGES = [PlantState, AgentAction, MpcPlan, Command, EpisodeControl, RunSummary]
+SERVICE_REPORT_FIELDS = [
+    ("seq", u64), ("episode_id", u64), ("sim_time_s", f64), ("steps", u64),
+    ("agent_fallbacks", u64), ("mpc_fallbacks", u64), ("safe_stops", u64),
+    ("rejected_messages", u64), ("sequence_errors", u64), ("clamped_inputs", u64),
+    ("pid", u32), ("flags", u32), ("hop", Hop),
+]
+
+
+def _service_report(name, topic, doc):
+    """MPC or agent -> plant, launcher: the service's own figures of one episode. One layout
+    (`ac3mpc/ServiceReport/v1`) on two topics."""
+    return type(name, (ctypes.Structure,), {
+        "__doc__": doc, "TOPIC": topic, "_fields_": SERVICE_REPORT_FIELDS,
+        "type_name": staticmethod(lambda: "ac3mpc/ServiceReport/v1"),
+    })
+
+
+MpcReport = _service_report("MpcReport", "mpc_report", "The MPC's report.")
+AgentReport = _service_report("AgentReport", "agent_report", "The agent's report.")
+
+
+MESSAGES = [PlantState, AgentAction, MpcPlan, Command, EpisodeControl, RunSummary, MpcReport,
+            AgentReport]
 
 # Publish-subscribe settings per topic: subscriber buffer, history, max publishers, max
 # subscribers, max nodes. Every endpoint must request the same (docs/messages.md).
@@ -199,6 +227,8 @@ CHANNEL_SETTINGS = {
     "command": (1, 0, 1, 4, 8),
     "episode": (8, 4, 1, 8, 8),
     "summary": (4, 1, 1, 4, 8),
+    "mpc_report": (4, 0, 1, 4, 8),
+    "agent_report": (4, 0, 1, 4, 8),
 }
 
 

@@ -60,6 +60,13 @@ def main():
         "Command::FLAG_SAFE_STOP": Flags.COMMAND_SAFE_STOP,
         "Command::FLAG_AGENT_ABSENT": Flags.COMMAND_AGENT_ABSENT,
         "Command::FLAGS_KNOWN": 0x1f,
+        "RunSummary::FLAG_MPC_REFUSED": Flags.SUMMARY_MPC_REFUSED,
+        "RunSummary::FLAG_AGENT_REFUSED": Flags.SUMMARY_AGENT_REFUSED,
+        "RunSummary::FLAG_PARTIAL": Flags.SUMMARY_PARTIAL,
+        "RunSummary::FLAGS_KNOWN": 0x7,
+        "ServiceReport::FLAG_FINAL": Flags.REPORT_FINAL,
+        "ServiceReport::FLAG_REFUSED": Flags.REPORT_REFUSED,
+        "ServiceReport::FLAGS_KNOWN": 0x3,
     }
     for i, status in enumerate(["Solved", "SolvedInaccurate", "MaxIterations", "Infeasible",
                                 "ShiftedPrevious", "NumericalError", "TimeBudgetExceeded", "DualInfeasible",
@@ -74,7 +81,8 @@ def main():
     names = {"SERVICE_ROOT": wire.SERVICE_ROOT, "EVENT_SUFFIX": wire.EVENT_SUFFIX,
              "NOTIFY_ATTRIBUTE": wire.NOTIFY_ATTRIBUTE}
     for message, topic in zip(wire.MESSAGES, ["PlantState", "AgentAction", "MpcPlan",
-                                              "Command", "Episode", "Summary"]):
+                                              "Command", "Episode", "Summary", "MpcReport",
+                                              "AgentReport"]):
         names[f"Topic::{topic}"] = message.TOPIC
     for name, value in names.items():
         print(f"name {name} {value}")

@@ -118,6 +118,8 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         });
     }
     let mut incomplete = None;
+    // Partial summaries of episodes whose plant died, reported with the episode run again.
+    let mut killed_reported = 0;
     let progress = super::progress_bar(args.episodes, args.episodes > 1 && !args.json, "episodes");
     for episode in 1..=args.episodes {
         let summary = match session.run_episode(&spec.scenario, spec.seed) {
@@ -134,15 +136,33 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             bar.inc(1);
         }
         let restarts = session.restarts();
+        let killed = &session.killed_episodes()[killed_reported..];
+        killed_reported += killed.len();
         // Reports go to stdout with the bar on stderr hidden meanwhile.
         let report = || {
             if args.json {
-                println!("{}", json(&spec, &summary, &restarts));
+                println!("{}", json(&spec, &summary, &restarts, killed));
             } else {
                 if args.episodes > 1 {
                     println!("episode {episode} of {}", args.episodes);
                 }
                 print!("{}", text(&spec, &summary));
+                for k in killed {
+                    println!(
+                        "  plant lost in episode {} (partial, as the MPC and agent saw it): \
+                         {} steps ({:.1} s), fallbacks agent {}, mpc {}, safe stop {}; \
+                         rejected {}, sequence errors {}, clamped {}",
+                        k.episode_id,
+                        k.steps,
+                        k.sim_time_s,
+                        k.agent_fallbacks,
+                        k.mpc_fallbacks,
+                        k.safe_stops,
+                        k.rejected_messages,
+                        k.sequence_errors,
+                        k.clamped_inputs
+                    );
+                }
                 if args.supervise {
                     println!(
                         "  restarts         plant {}, mpc {}, agent {}; episodes run again {}",
@@ -214,8 +234,46 @@ impl SummaryExt for RunSummary {
     }
 }
 
-fn json(spec: &LaunchSpec, s: &RunSummary, restarts: &RestartCounts) -> String {
+/// The figures a summary and a partial one (a killed episode's) share.
+fn faults_json(s: &RunSummary) -> serde_json::Value {
     serde_json::json!({
+        "rejected_messages": s.rejected_messages,
+        "sequence_errors": s.sequence_errors,
+        "clamped_inputs": s.clamped_inputs,
+        "refused": {
+            "mpc": s.flags & RunSummary::FLAG_MPC_REFUSED != 0,
+            "agent": s.flags & RunSummary::FLAG_AGENT_REFUSED != 0,
+        },
+    })
+}
+
+fn json(
+    spec: &LaunchSpec,
+    s: &RunSummary,
+    restarts: &RestartCounts,
+    killed: &[RunSummary],
+) -> String {
+    let killed: Vec<serde_json::Value> = killed
+        .iter()
+        .map(|k| {
+            let mut v = serde_json::json!({
+                "episode_id": k.episode_id,
+                "partial": k.flags & RunSummary::FLAG_PARTIAL != 0,
+                "steps": k.steps,
+                "sim_time_s": k.sim_time_s,
+                "fallbacks": {
+                    "agent": k.agent_fallbacks,
+                    "mpc": k.mpc_fallbacks,
+                    "safe_stop": k.safe_stops,
+                },
+            });
+            if let (Some(m), serde_json::Value::Object(f)) = (v.as_object_mut(), faults_json(k)) {
+                m.extend(f);
+            }
+            v
+        })
+        .collect();
+    let mut v = serde_json::json!({
         "scenario": spec.scenario,
         "controller": spec.controller.name(),
         "mode": spec.options.mode.as_str(),
@@ -230,8 +288,6 @@ fn json(spec: &LaunchSpec, s: &RunSummary, restarts: &RestartCounts) -> String {
             "safe_stop": s.safe_stops,
         },
         "deadline_misses": s.deadline_misses,
-        "rejected_messages": s.rejected_messages,
-        "sequence_errors": s.sequence_errors,
         "restarts": {
             "plant": restarts.plant(),
             "mpc": restarts.mpc(),
@@ -240,8 +296,12 @@ fn json(spec: &LaunchSpec, s: &RunSummary, restarts: &RestartCounts) -> String {
         },
         // Every stage the text shows, in the shape of all latency reports (docs/json.md).
         "stages": super::latency_json::LatencyFigures::of_summary(s),
-    })
-    .to_string()
+        "killed_episodes": killed,
+    });
+    if let (Some(m), serde_json::Value::Object(f)) = (v.as_object_mut(), faults_json(s)) {
+        m.extend(f);
+    }
+    v.to_string()
 }
 
 fn text(spec: &LaunchSpec, s: &RunSummary) -> String {
@@ -265,9 +325,17 @@ fn text(spec: &LaunchSpec, s: &RunSummary) -> String {
     );
     out += &format!("  deadline misses  {}\n", s.deadline_misses);
     out += &format!(
-        "  rejected msgs    {}, sequence errors {}\n",
-        s.rejected_messages, s.sequence_errors
+        "  rejected msgs    {}, sequence errors {}, clamped inputs {}\n",
+        s.rejected_messages, s.sequence_errors, s.clamped_inputs
     );
+    for (flag, service) in [
+        (RunSummary::FLAG_MPC_REFUSED, "ac3-mpc"),
+        (RunSummary::FLAG_AGENT_REFUSED, "ac3-agent"),
+    ] {
+        if s.flags & flag != 0 {
+            out += &format!("  refused          {service} refused the episode (see its log)\n");
+        }
+    }
     out += "  latency (µs)         p50       p99     p99.9       max   samples\n";
     for stage in Stage::ALL {
         let row = stage.to_wire() as usize;

@@ -169,12 +169,59 @@ pub fn rust_layouts() -> BTreeMap<String, Layout> {
                 deadline_misses,
                 rejected_messages,
                 sequence_errors,
+                clamped_inputs,
                 trajectory_hash,
                 controller,
                 status,
+                flags,
+                reserved,
                 scenario,
                 latency_ns,
                 latency_count,
+                hop.publish_ns,
+                hop.receive_ns,
+            ]
+        ),
+    );
+    m.insert(
+        "MpcReport".into(),
+        layout!(
+            MpcReport,
+            [
+                seq,
+                episode_id,
+                sim_time_s,
+                steps,
+                agent_fallbacks,
+                mpc_fallbacks,
+                safe_stops,
+                rejected_messages,
+                sequence_errors,
+                clamped_inputs,
+                pid,
+                flags,
+                hop.publish_ns,
+                hop.receive_ns,
+            ]
+        ),
+    );
+    m.insert(
+        "AgentReport".into(),
+        layout!(
+            AgentReport,
+            [
+                seq,
+                episode_id,
+                sim_time_s,
+                steps,
+                agent_fallbacks,
+                mpc_fallbacks,
+                safe_stops,
+                rejected_messages,
+                sequence_errors,
+                clamped_inputs,
+                pid,
+                flags,
                 hop.publish_ns,
                 hop.receive_ns,
             ]
@@ -250,6 +297,16 @@ pub fn rust_constants() -> BTreeMap<String, u64> {
         ("Command::FLAG_SAFE_STOP", Command::FLAG_SAFE_STOP),
         ("Command::FLAG_AGENT_ABSENT", Command::FLAG_AGENT_ABSENT),
         ("Command::FLAGS_KNOWN", Command::FLAGS_KNOWN),
+        ("RunSummary::FLAG_MPC_REFUSED", RunSummary::FLAG_MPC_REFUSED),
+        (
+            "RunSummary::FLAG_AGENT_REFUSED",
+            RunSummary::FLAG_AGENT_REFUSED,
+        ),
+        ("RunSummary::FLAG_PARTIAL", RunSummary::FLAG_PARTIAL),
+        ("RunSummary::FLAGS_KNOWN", RunSummary::FLAGS_KNOWN),
+        ("ServiceReport::FLAG_FINAL", MpcReport::FLAG_FINAL),
+        ("ServiceReport::FLAG_REFUSED", MpcReport::FLAG_REFUSED),
+        ("ServiceReport::FLAGS_KNOWN", MpcReport::FLAGS_KNOWN),
     ] {
         put(name, value.into());
     }

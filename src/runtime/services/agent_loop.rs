@@ -22,7 +22,7 @@ use crate::ipc::{
 use crate::rl::checkpoint::Checkpoint;
 
 use crate::runtime::error::RuntimeError;
-use crate::runtime::services::report::Reporter;
+use crate::runtime::services::report::{Part, Reporter};
 use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
@@ -278,9 +278,14 @@ impl AgentLoop {
                     // A Reset this agent cannot serve is refused and reported (the run
                     // summary's AGENT_REFUSED); the agent stays up for the next one.
                     let episode_id = spec.episode_id;
-                    let served = self.prepare_reset(ports, setup, checkpoint, agent, spec);
+                    let uses_agent = spec.controller.uses_agent();
+                    let part = match self.prepare_reset(ports, setup, checkpoint, agent, spec) {
+                        false => Part::Refused,
+                        true if uses_agent => Part::Serves,
+                        true => Part::Idle,
+                    };
                     self.reporter
-                        .begin(episode_id, ports.input_faults(), !served)?;
+                        .begin(episode_id, ports.input_faults(), part)?;
                 }
                 ControlEvent::Stop { episode_id } => {
                     if self

@@ -27,7 +27,7 @@ use crate::ipc::{
 
 use crate::runtime::error::RuntimeError;
 use crate::runtime::services::plant_loop::SAFE_STOP_PARTS;
-use crate::runtime::services::report::Reporter;
+use crate::runtime::services::report::{Part, Reporter};
 use crate::runtime::services::{
     ControlEvent, EpisodeSpec, STOP_POLL, ServiceOptions, drain_control, wait_or_stop,
 };
@@ -330,8 +330,13 @@ impl<'a> MpcLoop<'a> {
                     .map_err(RuntimeError::from);
                     let served =
                         crate::runtime::services::served_or_refused("ac3-mpc", &spec, built);
+                    let part = if served.is_some() {
+                        Part::Serves
+                    } else {
+                        Part::Refused
+                    };
                     self.reporter
-                        .begin(spec.episode_id, own_faults(ports), served.is_none())?;
+                        .begin(spec.episode_id, own_faults(ports), part)?;
                     let Some(controller) = served else {
                         self.active = None;
                         return Ok(());

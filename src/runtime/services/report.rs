@@ -22,6 +22,19 @@ struct Trigger {
     flags: u32,
 }
 
+/// How a service takes part in the episode of a Reset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Part {
+    /// It serves the episode.
+    Serves,
+    /// It has nothing to do in it (the agent in an episode without an agent): it reports the
+    /// messages it refused, not the gaps of streams it does not consume (it reads states only
+    /// to drop them, and a latest-value reader that falls behind sees gaps).
+    Idle,
+    /// It refused the Reset (reported at once, flag REFUSED); otherwise as `Idle`.
+    Refused,
+}
+
 /// One service's report of its current episode, published on its topic.
 pub struct Reporter<const SOURCE: u32> {
     publisher: Publisher<ServiceReport<SOURCE>>,
@@ -30,6 +43,8 @@ pub struct Reporter<const SOURCE: u32> {
     report: ServiceReport<SOURCE>,
     /// This process's input faults at that Reset.
     baseline: InputFaults,
+    /// Whether its sequence errors count (it consumes the streams).
+    consumes: bool,
     /// What the last published report said.
     sent: Option<Trigger>,
 }
@@ -41,6 +56,7 @@ impl<const SOURCE: u32> Reporter<SOURCE> {
             seq: 0,
             report: ServiceReport::default(),
             baseline: InputFaults::default(),
+            consumes: true,
             sent: None,
         }
     }
@@ -50,16 +66,18 @@ impl<const SOURCE: u32> Reporter<SOURCE> {
         self.report.episode_id
     }
 
-    /// A Reset of `episode_id` was accepted (`refused`: the service does not take part in
-    /// it). The previous episode's report is finished first; the refusal is published at
-    /// once, so that the plant and the launcher learn it before the episode's end.
+    /// A Reset of `episode_id` was accepted. The previous episode's report is finished
+    /// first; a refusal is published at once, so that the plant and the launcher learn it
+    /// before the episode's end.
     pub fn begin(
         &mut self,
         episode_id: u64,
         faults: InputFaults,
-        refused: bool,
+        part: Part,
     ) -> Result<(), RuntimeError> {
         self.finish(faults)?;
+        let refused = part == Part::Refused;
+        self.consumes = part == Part::Serves;
         self.report = ServiceReport {
             episode_id,
             pid: std::process::id(),
@@ -118,8 +136,12 @@ impl<const SOURCE: u32> Reporter<SOURCE> {
     }
 
     fn trigger(&self, faults: InputFaults) -> Trigger {
+        let mut faults = faults.since(self.baseline);
+        if !self.consumes {
+            faults.sequence_errors = 0;
+        }
         Trigger {
-            faults: faults.since(self.baseline),
+            faults,
             clamped_inputs: self.report.clamped_inputs,
             flags: self.report.flags,
         }

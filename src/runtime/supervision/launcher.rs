@@ -11,7 +11,9 @@
 //! episode from the episode-control history (the launcher hands it over with
 //! `update_connections`); a restarted plant cannot resume the episode the dead one was running,
 //! so the launcher runs the episode again under a new id. Restarts are counted
-//! ([`Session::restarts`]) and reported on stderr as they happen.
+//! ([`Session::restarts`]) and reported on stderr as they happen. The killed episode is not
+//! lost: before the re-run the launcher assembles its partial summary from the final reports
+//! of the MPC and the agent (`RunSummary::FLAG_PARTIAL`, [`Session::killed_episodes`]).
 
 use std::ffi::OsString;
 use std::path::PathBuf;
@@ -27,6 +29,7 @@ use crate::ipc::{
 
 use crate::runtime::error::RuntimeError;
 use crate::runtime::services::ServiceOptions;
+use crate::runtime::services::report::EpisodeReports;
 use crate::runtime::settings::LoopMode;
 
 /// The three service binaries, in start order.
@@ -168,6 +171,10 @@ pub struct Session<'a> {
     /// Restart policy; `None`: a service that dies is an error.
     supervise: Option<SupervisePolicy>,
     restarts: RestartCounts,
+    /// The MPC's and the agent's reports (for the episodes whose plant died).
+    reports: ServiceReports,
+    /// Partial summaries of the episodes whose plant died, in order.
+    killed: Vec<RunSummary>,
 }
 
 impl<'a> Session<'a> {
@@ -198,6 +205,7 @@ impl<'a> Session<'a> {
                 e => e.into(),
             })?;
         let summaries = node.subscriber::<RunSummary>(WaitSettings::new(wait.mode))?;
+        let reports = ServiceReports::open(&node, wait.mode)?;
         let data_topics = DataTopics::open(&node, wait.mode)?;
         let children = Children::spawn(spec)?;
         let mut session = Self {
@@ -212,6 +220,8 @@ impl<'a> Session<'a> {
             episode_id: 0,
             supervise: None,
             restarts: RestartCounts::default(),
+            reports,
+            killed: Vec::new(),
         };
         if let Err(e) = session.wait_for_services() {
             session.abort();
@@ -228,6 +238,12 @@ impl<'a> Session<'a> {
     /// Restarts so far.
     pub fn restarts(&self) -> RestartCounts {
         self.restarts
+    }
+
+    /// The partial summaries (`RunSummary::FLAG_PARTIAL`) of the episodes whose plant died,
+    /// in order, each taken before its episode was run again.
+    pub fn killed_episodes(&self) -> &[RunSummary] {
+        &self.killed
     }
 
     /// Looks at every child: without supervision a dead one is an error; with it, a dead one is
@@ -363,11 +379,71 @@ impl<'a> Session<'a> {
                 Attempt::Finished(summary) => return Ok(*summary),
                 Attempt::PlantRestarted => {
                     // The new plant must have subscribed before the episode is reset again.
+                    // Its start-up probes are Stops of the killed episode: the MPC and the
+                    // agent answer them with their final reports.
                     self.wait_for_services()?;
+                    let killed = self.killed_episode_summary(scenario_name, seed);
+                    self.killed.push(killed);
                     self.restarts.episodes += 1;
                 }
             }
         }
+    }
+
+    /// The partial summary of the episode whose plant died, from the MPC's and the agent's
+    /// final reports (waited for at most `FINAL_REPORT_WAIT`; a dead MPC or agent leaves its
+    /// last report, or none). Reported on stderr at once, before the episode runs again.
+    fn killed_episode_summary(&mut self, scenario: &str, seed: Option<u64>) -> RunSummary {
+        use crate::runtime::services::plant_loop::FINAL_REPORT_WAIT;
+        let episode_id = self.episode_id;
+        let mut reports = EpisodeReports::new(episode_id);
+        let deadline = Instant::now() + FINAL_REPORT_WAIT;
+        loop {
+            // A receive error leaves what was heard: the summary is partial anyway.
+            let _ = reports.mpc.drain(&self.reports.mpc);
+            let _ = reports.agent.drain(&self.reports.agent);
+            let done = (reports.mpc.is_final() || self.reports.mpc.publisher_count() == 0)
+                && (reports.agent.is_final() || self.reports.agent.publisher_count() == 0);
+            if done || Instant::now() >= deadline {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let mpc = reports.mpc.total();
+        let mut summary = RunSummary {
+            episode_id,
+            sim_time_s: mpc.sim_time_s,
+            steps: mpc.steps,
+            agent_fallbacks: mpc.agent_fallbacks,
+            mpc_fallbacks: mpc.mpc_fallbacks,
+            safe_stops: mpc.safe_stops,
+            controller: self.spec.controller.to_wire(),
+            status: crate::ipc::RunStatus::Failed.to_wire(),
+            flags: RunSummary::FLAG_PARTIAL,
+            scenario: crate::ipc::messages::scenario_name_bytes(scenario).unwrap_or_default(),
+            ..Default::default()
+        };
+        reports.fill_summary(&mut summary);
+        tracing::warn!(
+            "ac3 run: episode {episode_id} ({scenario}, seed {}) lost its plant after {} steps \
+             ({:.1} s simulated; as the MPC saw it): fallbacks agent {}, mpc {}, safe stops {}; \
+             rejected {}, sequence errors {}, clamped {}{}; running it again",
+            seed.map_or_else(|| "of the scenario".to_string(), |s| s.to_string()),
+            summary.steps,
+            summary.sim_time_s,
+            summary.agent_fallbacks,
+            summary.mpc_fallbacks,
+            summary.safe_stops,
+            summary.rejected_messages,
+            summary.sequence_errors,
+            summary.clamped_inputs,
+            if reports.mpc.heard() && reports.agent.heard() {
+                ""
+            } else {
+                " (a service sent no report)"
+            }
+        );
+        summary
     }
 
     fn attempt_episode(
@@ -481,6 +557,21 @@ impl<'a> Session<'a> {
             .iceoryx2_node()
             .blocking_cleanup_dead_nodes(crate::ipc::node::DEFAULT_CLEANUP_TIMEOUT);
         self.node.cleanup_dead_nodes();
+    }
+}
+
+/// The launcher's subscribers of the MPC's and the agent's reports.
+struct ServiceReports {
+    mpc: crate::ipc::Subscriber<crate::ipc::MpcReport>,
+    agent: crate::ipc::Subscriber<crate::ipc::AgentReport>,
+}
+
+impl ServiceReports {
+    fn open(node: &crate::ipc::IpcNode, mode: WaitMode) -> Result<Self, RuntimeError> {
+        Ok(Self {
+            mpc: node.subscriber(WaitSettings::new(mode))?,
+            agent: node.subscriber(WaitSettings::new(mode))?,
+        })
     }
 }
 
