@@ -985,8 +985,9 @@ fn faults_seen_by_a_service_that_publishes_nothing_reach_the_summary() {
         next = at.seq + 15;
         let mut state = at;
         state.hop = Hop::default();
-        // Valid, from another publisher than the plant: refused by the MPC and the agent.
-        injector.states.send_validated(&mut state).unwrap();
+        state.measured_speed_mps = f64::NAN;
+        // Refused by the MPC's and the agent's validate(), whoever the accepted publisher.
+        injector.states.send(&mut state).unwrap();
         forged += 1;
     }
     watcher.until_exit(&mut run);

@@ -14,7 +14,8 @@ use ac3mpc::config::{ConfigError, Format, parse_str};
 use ac3mpc::control::ControllerSettings;
 use ac3mpc::eval::scenario::ScenarioFile;
 use ac3mpc::ipc::messages::{
-    AgentAction, Command, EpisodeControl, Message, MpcPlan, PlantState, RunSummary,
+    AgentAction, AgentReport, Command, EpisodeControl, Message, MpcPlan, MpcReport, PlantState,
+    RunSummary,
 };
 use ac3mpc::ipc::{InstanceName, SeqTracker};
 use ac3mpc::mpc::MpcSettings;
@@ -202,6 +203,8 @@ pub fn message_validate(data: &[u8]) {
     validate_as::<Command>(data);
     validate_as::<EpisodeControl>(data);
     validate_as::<RunSummary>(data);
+    validate_as::<MpcReport>(data);
+    validate_as::<AgentReport>(data);
     if let Ok(name) = std::str::from_utf8(data) {
         if let Ok(n) = InstanceName::new(name) {
             assert_eq!(n.as_str(), name);

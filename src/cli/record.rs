@@ -22,7 +22,7 @@ pub struct Args {
     /// The MCAP file to write (written as FILE.part, renamed when closed).
     #[arg(long, value_name = "FILE.mcap")]
     pub out: PathBuf,
-    /// Topics to record, comma separated (default: all six).
+    /// Topics to record, comma separated (default: all eight).
     #[arg(long, value_delimiter = ',', value_parser = parse_topic,
           value_name = "plant_state,agent_action,mpc_plan,command,episode,summary")]
     pub topics: Vec<Topic>,
