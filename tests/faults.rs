@@ -474,7 +474,11 @@ fn killed_plant_leaves_mpc_and_agent_idle_and_a_new_episode_runs_when_it_returns
     assert_eq!(k["episode_id"], at_kill.episode_id, "{out}");
     assert_eq!(k["partial"], true, "{out}");
     let steps = k["steps"].as_u64().unwrap();
-    assert!(steps >= at_kill.seq, "{steps} steps before the kill at {}: {out}", at_kill.seq);
+    assert!(
+        steps >= at_kill.seq,
+        "{steps} steps before the kill at {}: {out}",
+        at_kill.seq
+    );
     assert!(steps < reference["steps"].as_u64().unwrap(), "{out}");
     assert_eq!(k["fallbacks"]["agent"], 0, "{out}");
     assert_eq!(k["rejected_messages"], 0, "{out}");
@@ -1183,8 +1187,12 @@ fn attack_table() {
             "Stop of the running episode",
             Box::new(move |_, c, w, run| {
                 let s = w.until_seq(run, 20);
-                c.send_validated(&mut control_message(1_000, s.episode_id, EpisodeCommand::Stop))
-                    .unwrap();
+                c.send_validated(&mut control_message(
+                    1_000,
+                    s.episode_id,
+                    EpisodeCommand::Stop,
+                ))
+                .unwrap();
             }),
         ),
         (

@@ -37,8 +37,7 @@ use iceoryx2::prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder}
 use crate::ipc::names::topic_service_name;
 use crate::ipc::{
     AgentAction, AgentReport, Command, EpisodeControl, IpcService, MpcPlan, MpcReport, PlantState,
-    RunSummary, Subscriber,
-    Topic, WaitMode, WaitSettings,
+    RunSummary, Subscriber, Topic, WaitMode, WaitSettings,
 };
 
 use super::codec::Recordable;
@@ -413,14 +412,12 @@ pub fn record(
         writer,
         taps: Vec::new(),
     };
-    let only_control = topics
-        .iter()
-        .all(|t| {
-            matches!(
-                t,
-                Topic::Episode | Topic::Summary | Topic::MpcReport | Topic::AgentReport
-            )
-        });
+    let only_control = topics.iter().all(|t| {
+        matches!(
+            t,
+            Topic::Episode | Topic::Summary | Topic::MpcReport | Topic::AgentReport
+        )
+    });
     let mut episode = None;
     for &topic in topics {
         if topic == Topic::Episode && !only_control {

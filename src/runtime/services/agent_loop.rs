@@ -143,7 +143,9 @@ fn serve(
         if let Some(state) = state {
             agent_loop.step(ports, &state)?;
         }
-        agent_loop.reporter.publish_if_changed(ports.input_faults())?;
+        agent_loop
+            .reporter
+            .publish_if_changed(ports.input_faults())?;
     }
     Ok(())
 }
@@ -349,7 +351,8 @@ impl AgentLoop {
                 spec.controller
             ))),
         };
-        let Some(mut stage) = crate::runtime::services::served_or_refused("ac3-agent", &spec, stage)
+        let Some(mut stage) =
+            crate::runtime::services::served_or_refused("ac3-agent", &spec, stage)
         else {
             self.active = None;
             return false;

@@ -317,6 +317,10 @@ mod tests {
             episode_id: 4,
             ..report(9, 100, 0)
         });
-        assert_eq!(t.faults().rejected, 7, "another episode's report is skipped");
+        assert_eq!(
+            t.faults().rejected,
+            7,
+            "another episode's report is skipped"
+        );
     }
 }
