@@ -41,6 +41,31 @@ macro_rules! layout {
     }};
 }
 
+/// The service report's fields, for either of its aliases ([`MpcReport`], [`AgentReport`]).
+macro_rules! service_report_layout {
+    ($t:ty) => {
+        layout!(
+            $t,
+            [
+                seq,
+                episode_id,
+                sim_time_s,
+                steps,
+                agent_fallbacks,
+                mpc_fallbacks,
+                safe_stops,
+                rejected_messages,
+                sequence_errors,
+                clamped_inputs,
+                pid,
+                flags,
+                hop.publish_ns,
+                hop.receive_ns,
+            ]
+        )
+    };
+}
+
 /// Every message as the compiler laid it out, in the order docs/messages.md documents them:
 /// the one list of fields (in declaration order) that every layout test checks against.
 pub fn rust_layouts_in_order() -> Vec<(&'static str, Layout)> {
@@ -171,9 +196,12 @@ pub fn rust_layouts_in_order() -> Vec<(&'static str, Layout)> {
                     deadline_misses,
                     rejected_messages,
                     sequence_errors,
+                    clamped_inputs,
                     trajectory_hash,
                     controller,
                     status,
+                    flags,
+                    reserved,
                     scenario,
                     latency_ns,
                     latency_count,
@@ -182,15 +210,22 @@ pub fn rust_layouts_in_order() -> Vec<(&'static str, Layout)> {
                 ]
             ),
         ),
+        // One layout, two topics (`mpc_report`, `agent_report`): documented once.
+        ("ServiceReport", service_report_layout!(MpcReport)),
     ]
 }
 
-/// [`rust_layouts_in_order`] by message name.
+/// [`rust_layouts_in_order`] by the names the clients' layout printers use: the service
+/// report under each of its two aliases.
 pub fn rust_layouts() -> BTreeMap<String, Layout> {
-    rust_layouts_in_order()
+    let mut m: BTreeMap<String, Layout> = rust_layouts_in_order()
         .into_iter()
+        .filter(|(name, _)| *name != "ServiceReport")
         .map(|(name, layout)| (name.to_string(), layout))
-        .collect()
+        .collect();
+    m.insert("MpcReport".into(), service_report_layout!(MpcReport));
+    m.insert("AgentReport".into(), service_report_layout!(AgentReport));
+    m
 }
 
 pub fn rust_constants() -> BTreeMap<String, u64> {
