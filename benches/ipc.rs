@@ -18,8 +18,16 @@
 //! short (the driver answers at once), so the state hop is the spinning case, like
 //! `agent_to_mpc`. With T = 0 both hops are the partner-replies-at-once case.
 //!
+//! With the `bridge` feature two more layers run (processes, `events` only): `zenoh`, a bare
+//! Zenoh publish → subscribe hop of the same payloads between two sessions on 127.0.0.1 (each
+//! listens on its own port and connects to the other's, no scouting, the bridge's QoS: express,
+//! real-time priority, drop on congestion), and `bridged`, the ac3 layer between two iceoryx2
+//! domains through two `ac3-bridge` processes over the same kind of endpoints: each hop is
+//! iceoryx2 → bridge → Zenoh → bridge → iceoryx2, all on one host, so its stamps compare.
+//!
 //! ```text
 //! cargo bench --bench ipc                       # everything
+//! cargo bench --bench ipc --features bridge -- --layer zenoh,bridged --topology processes
 //! cargo bench --bench ipc -- --samples 50000 --mode spin --topology processes --layer raw
 //! cargo bench --bench ipc -- --topology processes --layer raw --think-us 0,500
 //! cargo bench --bench ipc -- --json             # one JSON object per row
@@ -53,6 +61,10 @@ enum Topology {
 enum Layer {
     Ac3,
     Raw,
+    /// Bare Zenoh between two sessions (the `bridge` feature).
+    Zenoh,
+    /// The ac3 layer across two domains joined by two `ac3-bridge` processes.
+    Bridged,
 }
 
 impl Layer {
@@ -60,7 +72,24 @@ impl Layer {
         match self {
             Layer::Ac3 => "ac3",
             Layer::Raw => "raw",
+            Layer::Zenoh => "zenoh",
+            Layer::Bridged => "bridged",
         }
+    }
+
+    fn parse(name: &str) -> Layer {
+        match name {
+            "ac3" => Layer::Ac3,
+            "raw" => Layer::Raw,
+            "zenoh" => Layer::Zenoh,
+            "bridged" => Layer::Bridged,
+            other => panic!("--layer raw|ac3|zenoh|bridged, not {other}"),
+        }
+    }
+
+    /// Layers that cross Zenoh run between processes, in `events` mode only.
+    fn networked(self) -> bool {
+        matches!(self, Layer::Zenoh | Layer::Bridged)
     }
 }
 
@@ -74,18 +103,21 @@ struct Job {
     layer: Layer,
     count: u64,
     think_us: u64,
+    /// zenoh: the echo's Zenoh config file; bridged: the echo's iceoryx2 prefix; else `-`.
+    peer: String,
 }
 
 impl Job {
     fn encode(&self) -> String {
         format!(
-            "{} {} {} {} {} {}",
+            "{} {} {} {} {} {} {}",
             self.instance,
             self.prefix,
             self.mode,
             self.layer.name(),
             self.count,
-            self.think_us
+            self.think_us,
+            self.peer
         )
     }
 
@@ -107,13 +139,10 @@ impl Job {
             instance: parts[0].to_string(),
             prefix: parts[1].to_string(),
             mode: parts[2].parse().unwrap(),
-            layer: if parts[3] == "raw" {
-                Layer::Raw
-            } else {
-                Layer::Ac3
-            },
+            layer: Layer::parse(parts[3]),
             count: parts[4].parse().unwrap(),
             think_us: parts[5].parse().unwrap(),
+            peer: parts[6].to_string(),
         }
     }
 
@@ -315,13 +344,238 @@ fn echo(job: &Job, ready: impl FnOnce()) {
     match job.layer {
         Layer::Ac3 => ac3_echo(job, ready),
         Layer::Raw => raw_echo(job, ready),
+        #[cfg(feature = "bridge")]
+        Layer::Zenoh => zenoh_layer::echo(job, ready),
+        // The echo of the bridged layer is the ac3 layer in the other domain.
+        #[cfg(feature = "bridge")]
+        Layer::Bridged => ac3_echo(
+            &Job {
+                prefix: job.peer.clone(),
+                ..job.clone()
+            },
+            ready,
+        ),
+        #[cfg(not(feature = "bridge"))]
+        Layer::Zenoh | Layer::Bridged => panic!("the zenoh layers need --features bridge"),
     }
 }
 
 fn drive(job: &Job, h: &mut Histograms) {
     match job.layer {
-        Layer::Ac3 => ac3_drive(job, h),
+        Layer::Ac3 | Layer::Bridged => ac3_drive(job, h),
         Layer::Raw => raw_drive(job, h),
+        #[cfg(feature = "bridge")]
+        Layer::Zenoh => zenoh_layer::drive(job, h),
+        #[cfg(not(feature = "bridge"))]
+        Layer::Zenoh => panic!("the zenoh layers need --features bridge"),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Bare Zenoh, and the two bridges of the bridged layer (the `bridge` feature).
+
+#[cfg(feature = "bridge")]
+mod zenoh_layer {
+    use std::path::{Path, PathBuf};
+    use std::process::{Child, Command as Process, Stdio};
+
+    use zenoh::Wait;
+    use zenoh::handlers::RingChannel;
+    use zenoh::qos::{CongestionControl, Priority};
+
+    use super::*;
+
+    /// A port nobody listens on now.
+    fn free_port() -> u16 {
+        std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port()
+    }
+
+    fn shipped(name: &str) -> String {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("configs")
+            .join(name);
+        std::fs::read_to_string(path).unwrap()
+    }
+
+    /// The shipped Zenoh configs of both sides with two fresh ports in place of 7447/7448,
+    /// written into `dir`: (driver's, echo's).
+    pub fn configs(dir: &Path) -> (PathBuf, PathBuf) {
+        let (a, b) = (free_port(), free_port());
+        let ports = |text: String| {
+            text.replace("127.0.0.1:7447", &format!("127.0.0.1:{a}"))
+                .replace("127.0.0.1:7448", &format!("127.0.0.1:{b}"))
+        };
+        let driver = dir.join("zenoh-a.json5");
+        let echo = dir.join("zenoh-b.json5");
+        std::fs::write(&driver, ports(shipped("zenoh-plant.json5"))).unwrap();
+        std::fs::write(&echo, ports(shipped("zenoh-controllers.json5"))).unwrap();
+        (driver, echo)
+    }
+
+    fn session(config: &Path) -> zenoh::Session {
+        zenoh::open(zenoh::Config::from_file(config).unwrap())
+            .wait()
+            .unwrap()
+    }
+
+    struct End<Tx: Message> {
+        _session: zenoh::Session,
+        publisher: zenoh::pubsub::Publisher<'static>,
+        subscriber:
+            zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>,
+        _tx: std::marker::PhantomData<Tx>,
+    }
+
+    fn end<Tx: Message>(config: &Path, job: &Job, tx: &str, rx: &str) -> End<Tx> {
+        let session = session(config);
+        let publisher = session
+            .declare_publisher(format!("ac3bench/{}/{tx}", job.instance))
+            .congestion_control(CongestionControl::Drop)
+            .priority(Priority::RealTime)
+            .express(true)
+            .wait()
+            .unwrap();
+        let subscriber = session
+            .declare_subscriber(format!("ac3bench/{}/{rx}", job.instance))
+            .with(RingChannel::new(16))
+            .wait()
+            .unwrap();
+        // Both sides' declarations must have crossed before the first sample.
+        while !publisher.matching_status().wait().unwrap().matching() {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        End {
+            _session: session,
+            publisher,
+            subscriber,
+            _tx: std::marker::PhantomData,
+        }
+    }
+
+    impl<Tx: Message> End<Tx> {
+        fn send(&self, msg: &mut Tx) {
+            msg.hop_mut().publish_ns = monotonic_ns();
+            self.publisher
+                .put(ac3mpc::bridge::wire::encode(msg))
+                .wait()
+                .unwrap();
+        }
+
+        fn receive<Rx: Message>(&self) -> Rx {
+            let sample = self
+                .subscriber
+                .recv_timeout(TIMEOUT)
+                .unwrap()
+                .expect("zenoh: no message within the timeout");
+            let received_ns = monotonic_ns();
+            let bytes = sample.payload().to_bytes();
+            assert_eq!(bytes.len(), std::mem::size_of::<Rx>());
+            // SAFETY: the length is Rx's; every bit pattern is a valid Rx (integers, floats).
+            let mut msg: Rx = unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast()) };
+            msg.hop_mut().receive_ns = received_ns;
+            msg
+        }
+    }
+
+    pub fn echo(job: &Job, ready: impl FnOnce()) {
+        let end = end::<Command>(Path::new(&job.peer), job, "command", "plant_state");
+        ready();
+        for _ in 0..job.count {
+            let state: PlantState = end.receive();
+            job.think(state.hop.receive_ns);
+            end.send(&mut Command {
+                seq: state.seq,
+                mpc_state_hop: state.hop,
+                ..Default::default()
+            });
+        }
+    }
+
+    pub fn drive(job: &Job, h: &mut Histograms) {
+        let config = Path::new(&job.peer).with_file_name("zenoh-a.json5");
+        let end = end::<PlantState>(&config, job, "plant_state", "command");
+        let mut state = PlantState::default();
+        for seq in 0..job.count {
+            state.seq = seq;
+            end.send(&mut state);
+            let command: Command = end.receive();
+            assert_eq!(command.seq, seq);
+            if seq >= WARMUP {
+                h.record(&state, &command);
+            }
+        }
+    }
+
+    /// The two bridges of the bridged layer: the driver's domain (`job.prefix`) exports
+    /// plant_state and imports command, the echo's (`job.peer`) the mirror image.
+    pub struct Bridges(Vec<Child>);
+
+    impl Bridges {
+        pub fn start(job: &Job, dir: &Path) -> Self {
+            let (za, zb) = configs(dir);
+            let mut children = Vec::new();
+            for (prefix, zenoh, topics) in [
+                (
+                    &job.prefix,
+                    &za,
+                    "plant_state = \"export\"\ncommand = \"import\"\n",
+                ),
+                (
+                    &job.peer,
+                    &zb,
+                    "plant_state = \"import\"\ncommand = \"export\"\n",
+                ),
+            ] {
+                let settings = dir.join(format!("bridge-{prefix}.toml"));
+                std::fs::write(
+                    &settings,
+                    format!(
+                        "zenoh_config = {:?}\n[topics]\n{topics}",
+                        zenoh.display().to_string()
+                    ),
+                )
+                .unwrap();
+                let child = Process::new(env!("CARGO_BIN_EXE_ac3-bridge"))
+                    .arg("--config")
+                    .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs"))
+                    .args(["--instance", &job.instance, "--iox-prefix", prefix])
+                    .args(["--wait", job.mode.as_str(), "--settings"])
+                    .arg(&settings)
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::piped())
+                    .spawn()
+                    .unwrap();
+                children.push(child);
+            }
+            // Ready once every topic's ports are open and every export matched.
+            for child in &mut children {
+                let mut line = String::new();
+                let mut err = BufReader::new(child.stderr.take().unwrap());
+                while !line.contains("ac3-bridge: ready") {
+                    line.clear();
+                    assert!(err.read_line(&mut line).unwrap() > 0, "bridge exited");
+                }
+                // The counters at exit go nowhere.
+                std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
+            }
+            Self(children)
+        }
+    }
+
+    impl Drop for Bridges {
+        fn drop(&mut self) {
+            for child in &mut self.0 {
+                // SAFETY: kill(2) on a child of this bench that has not been waited for.
+                unsafe {
+                    libc::kill(child.id() as i32, libc::SIGTERM);
+                }
+                let _ = child.wait();
+            }
+        }
     }
 }
 
@@ -371,6 +625,19 @@ fn run(job: &Job, topology: Topology) -> Histograms {
             drive(job, &mut h);
         }),
         Topology::Processes => {
+            #[cfg(feature = "bridge")]
+            let dir = tempfile::tempdir().unwrap();
+            #[cfg(feature = "bridge")]
+            let mut job = job.clone();
+            #[cfg(feature = "bridge")]
+            if job.layer == Layer::Zenoh {
+                job.peer = zenoh_layer::configs(dir.path())
+                    .1
+                    .to_string_lossy()
+                    .into_owned();
+            }
+            #[cfg(feature = "bridge")]
+            let job = &job;
             let mut child = Process::new(std::env::current_exe().unwrap())
                 .env(CHILD_ENV, job.encode())
                 .stdout(Stdio::piped())
@@ -381,6 +648,9 @@ fn run(job: &Job, topology: Topology) -> Histograms {
                 .read_line(&mut line)
                 .unwrap();
             assert_eq!(line.trim(), "READY", "echo process not ready");
+            #[cfg(feature = "bridge")]
+            let _bridges =
+                (job.layer == Layer::Bridged).then(|| zenoh_layer::Bridges::start(job, dir.path()));
             drive(job, &mut h);
             assert!(child.wait().unwrap().success(), "echo process failed");
         }
@@ -438,10 +708,11 @@ fn main() {
         Some(other) => panic!("--topology threads|processes, not {other}"),
     };
     let layers = match value("--layer").as_deref() {
+        None if cfg!(feature = "bridge") => {
+            vec![Layer::Raw, Layer::Ac3, Layer::Zenoh, Layer::Bridged]
+        }
         None => vec![Layer::Raw, Layer::Ac3],
-        Some("raw") => vec![Layer::Raw],
-        Some("ac3") => vec![Layer::Ac3],
-        Some(other) => panic!("--layer raw|ac3, not {other}"),
+        Some(list) => list.split(',').map(Layer::parse).collect(),
     };
     let thinks: Vec<u64> = value("--think-us").map_or(vec![0], |v| {
         v.split(',')
@@ -458,6 +729,11 @@ fn main() {
         for &mode in &modes {
             for &think_us in &thinks {
                 for &layer in &layers {
+                    if layer.networked()
+                        && (topology == Topology::Threads || mode != WaitMode::Events)
+                    {
+                        continue;
+                    }
                     n += 1;
                     let job = Job {
                         instance: format!("bench-{}-{n}", std::process::id()),
@@ -466,6 +742,11 @@ fn main() {
                         layer,
                         count: samples + WARMUP,
                         think_us,
+                        peer: if layer == Layer::Bridged {
+                            format!("{prefix}peer_")
+                        } else {
+                            "-".into()
+                        },
                     };
                     let h = run(&job, topology);
                     let topology = match topology {
@@ -502,6 +783,7 @@ fn main() {
         }
     }
     remove_domain_counter(&prefix);
+    remove_domain_counter(&format!("{prefix}peer_"));
 }
 
 fn print_header(samples: u64) {

@@ -20,6 +20,7 @@
 //! - [`eval`]: the paper's metrics (δV_rms, average jerk) and the trajectory hash.
 //! - [`cli`]: the `ac3` command line.
 
+pub mod bridge;
 pub mod cli;
 pub mod config;
 pub mod control;

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs the ac3mpc services under systemd (see docs/deployment.md):
 #   binaries     ac3 ac3-plant ac3-mpc ac3-agent  -> <prefix>/usr/local/bin
+#                (and ac3-bridge when built: cargo build --release --features bridge)
 #   configs      configs/*.toml, *.csv, problems/ -> <prefix>/etc/ac3mpc
 #   checkpoints  checkpoints/                     -> <prefix>/usr/local/share/ac3mpc/checkpoints
 #   docs         docs/deployment.md               -> <prefix>/usr/local/share/doc/ac3mpc
@@ -20,7 +21,7 @@ bin_dir="${CARGO_TARGET_DIR:-$repo/target}/release"
 prefix="/"
 dry_run=0
 
-usage() { sed -n '2,14p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,15p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; }
 
 while [[ $# -gt 0 ]]; do
     case "$1" in
@@ -65,6 +66,11 @@ run install -d "$dest_bin" "$dest_etc" "$dest_share" "$dest_doc" "$dest_units"
 for b in "${binaries[@]}"; do
     run install -m 0755 "$bin_dir/$b" "$dest_bin/$b"
 done
+if [[ -x "$bin_dir/ac3-bridge" ]]; then
+    run install -m 0755 "$bin_dir/ac3-bridge" "$dest_bin/ac3-bridge"
+else
+    echo "note: $bin_dir/ac3-bridge not built (cargo build --release --features bridge): ac3-bridge@.service installed without its binary"
+fi
 # Configs: every top-level file and the problem set; systemd/ holds the units, not configs.
 for f in "$repo"/configs/*; do
     name="$(basename "$f")"

@@ -65,6 +65,30 @@ pub struct Args {
     /// Print one JSON object per episode (one per line) instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Services not started here (comma-separated: plant, mpc, agent): they run on another
+    /// host, reached through `ac3-bridge`, and must be up before this run starts (see
+    /// docs/deployment.md, "Two hosts").
+    #[arg(long, value_delimiter = ',', value_name = "SERVICE")]
+    pub remote: Vec<RemoteService>,
+}
+
+/// A service that `ac3 run --remote` does not start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RemoteService {
+    Plant,
+    Mpc,
+    Agent,
+}
+
+impl RemoteService {
+    /// Its index in [`launcher::SERVICE_BINARIES`].
+    pub fn index(self) -> usize {
+        match self {
+            RemoteService::Plant => 0,
+            RemoteService::Mpc => 1,
+            RemoteService::Agent => 2,
+        }
+    }
 }
 
 /// Runs `ac3 run`.
@@ -99,6 +123,18 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         controller,
         args.checkpoint.as_deref(),
     )?;
+    let mut remote = [false; 3];
+    for service in &args.remote {
+        remote[service.index()] = true;
+    }
+    if remote[0] {
+        // The plant publishes the summary this launcher waits for; it must be local.
+        return Err(CliError::Usage(
+            "--remote plant: the plant must run next to `ac3 run` (it reports the episode's \
+             summary); run `ac3 run` on the plant's host"
+                .into(),
+        ));
+    }
     let spec = LaunchSpec {
         options,
         scenario: args.scenario.clone(),
@@ -107,6 +143,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         checkpoint,
         bin_dir: launcher::sibling_bin_dir().map_err(CliError::from)?,
         extra_args: Default::default(),
+        remote,
     };
     let mut session = launcher::Session::start(&spec, &setup).map_err(CliError::from)?;
     if args.supervise {

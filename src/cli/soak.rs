@@ -276,6 +276,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         checkpoint,
         bin_dir: launcher::sibling_bin_dir().map_err(CliError::from)?,
         extra_args: [Vec::<OsString>::new(), Vec::new(), Vec::new()],
+        remote: [false; 3],
     };
     let rate_hz = match spec.options.settings.realtime.rate_hz {
         r if r > 0.0 => r,

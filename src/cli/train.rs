@@ -424,6 +424,7 @@ pub fn train_through_services(args: &Args, ctx: &Context) -> Result<(), CliError
         checkpoint: args.resume.clone(),
         bin_dir: launcher::sibling_bin_dir().map_err(runtime_error)?,
         extra_args: [Vec::new(), Vec::new(), agent_args],
+        remote: [false; 3],
     };
     let t0 = std::time::Instant::now();
     let mut session = Session::start(&spec, &setup).map_err(runtime_error)?;

@@ -269,6 +269,32 @@ impl<M: Message> Publisher<M> {
         Ok(delivered)
     }
 
+    /// Writes `msg` into shared memory as it is (its hops unchanged), delivers it and notifies
+    /// exactly as [`Publisher::send`] does. For a bridge that forwards a message published on
+    /// another host: the stamps are the original publisher's (see `docs/deployment.md`, time
+    /// across hosts). Returns the number of subscribers that received it.
+    pub fn forward(&self, msg: &M) -> Result<usize, IpcError> {
+        let topic = M::TOPIC;
+        let sample = self.port.loan_uninit().map_err(|e| IpcError::Transfer {
+            topic,
+            failure: TransferFailure::Loan(e),
+        })?;
+        let delivered = sample
+            .write_payload(*msg)
+            .send()
+            .map_err(|e| IpcError::Transfer {
+                topic,
+                failure: TransferFailure::Send(e),
+            })?;
+        if let Some(notifier) = &self.notifier {
+            notifier.notify().map_err(|e| IpcError::Transfer {
+                topic,
+                failure: TransferFailure::Notify(e),
+            })?;
+        }
+        Ok(delivered)
+    }
+
     /// Validates `msg` first and refuses to send an invalid one.
     pub fn send_validated(&self, msg: &mut M) -> Result<usize, IpcError> {
         msg.validate().map_err(IpcError::Invalid)?;
@@ -476,6 +502,17 @@ impl<M: Message> Subscriber<M> {
         }
     }
 
+    /// The next buffered sample exactly as it was published, and its publisher: no receive
+    /// stamp, no validation, no sequence check, not counted. For a bridge that forwards the
+    /// topic to another host, where the receiving services do all of that.
+    pub fn try_receive_wire(&self) -> Result<Option<(M, UniquePublisherId)>, IpcError> {
+        let sample = self.port.receive().map_err(|e| IpcError::Transfer {
+            topic: M::TOPIC,
+            failure: TransferFailure::Receive(e),
+        })?;
+        Ok(sample.map(|sample| (*sample, sample.header().publisher_id())))
+    }
+
     /// Drains the buffer and returns the newest valid, fresh message.
     pub fn try_receive_latest(&self) -> Result<Option<M>, IpcError> {
         let mut latest = None;
@@ -652,6 +689,24 @@ impl<M: Message> TopicMonitor<M> {
                 .node_id
                 .pid::<IpcService>()
                 .is_ok_and(|p| u32::try_from(p.value()) == Ok(pid));
+            if found {
+                CallbackProgression::Stop
+            } else {
+                CallbackProgression::Continue
+            }
+        });
+        found
+    }
+
+    /// Whether a process other than those in `pids` has a subscriber on the topic (a bridge
+    /// that forwards it to another host).
+    pub fn has_subscriber_except(&self, pids: &[u32]) -> bool {
+        let mut found = false;
+        self.data.dynamic_config().list_subscribers(|details| {
+            found = details
+                .node_id
+                .pid::<IpcService>()
+                .is_ok_and(|p| u32::try_from(p.value()).is_ok_and(|p| !pids.contains(&p)));
             if found {
                 CallbackProgression::Stop
             } else {

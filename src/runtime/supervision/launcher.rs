@@ -121,6 +121,24 @@ pub struct LaunchSpec {
     /// Further arguments of each service, in [`SERVICE_BINARIES`] order (e.g. the agent's
     /// training options, the plant's latency-log directory).
     pub extra_args: [Vec<OsString>; 3],
+    /// Services, in [`SERVICE_BINARIES`] order, that this launcher does not start: they run on
+    /// another host and are reached through `ac3-bridge` (docs/deployment.md, "Two hosts").
+    /// The start-up handshake then waits for the bridge instead (see [`Session::start`]).
+    pub remote: [bool; 3],
+}
+
+impl LaunchSpec {
+    /// Whether service `index` of [`SERVICE_BINARIES`] is started here.
+    pub fn spawns(&self, index: usize) -> bool {
+        !self.remote[index]
+    }
+
+    /// The episode-control subscribers a Reset must reach: one per service started here,
+    /// plus the bridge that forwards episode control to the remote ones.
+    pub fn control_receivers(&self) -> usize {
+        let local = self.remote.iter().filter(|r| !**r).count();
+        local + usize::from(self.remote.iter().any(|r| *r))
+    }
 }
 
 /// The directory of the running executable, where the service binaries are installed.
@@ -175,7 +193,11 @@ impl<'a> Session<'a> {
     /// them have subscribed to the episode-control service.
     pub fn start(spec: &'a LaunchSpec, setup: &'a Setup) -> Result<Self, RuntimeError> {
         let opts = &spec.options;
-        for bin in SERVICE_BINARIES {
+        let local = SERVICE_BINARIES
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| spec.spawns(*i));
+        for (_, bin) in local {
             let path = spec.bin_dir.join(bin);
             if !path.is_file() {
                 return Err(RuntimeError::Failed(format!(
@@ -240,7 +262,10 @@ impl<'a> Session<'a> {
         };
         let mut plant_restarted = false;
         for (index, name) in SERVICE_BINARIES.into_iter().enumerate() {
-            let Some(status) = self.children.exited(index)? else {
+            if !self.spec.spawns(index) {
+                continue;
+            }
+            let Some(status) = self.children.exited(name)? else {
                 continue;
             };
             let used = self.restarts.services[index];
@@ -310,7 +335,9 @@ impl<'a> Session<'a> {
     /// receive it, and until every data subscriber of every service exists (a service
     /// creates its data subscribers after its control subscriber: an episode started in
     /// between would lose its first state, and the plant would wait for a command that
-    /// never comes).
+    /// never comes). With remote services, the bridge stands in for them: it must receive the
+    /// probe, and subscribe to every local topic a remote service reads (a bridge subscribes
+    /// only once its peer on the other host does, see `bridge::settings`).
     fn wait_for_services(&mut self) -> Result<(), RuntimeError> {
         let opts = &self.spec.options;
         let startup_deadline =
@@ -323,21 +350,24 @@ impl<'a> Session<'a> {
             self.check_services()?;
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
-            let missing = self.data_topics.missing(&self.children);
-            if delivered >= SERVICE_BINARIES.len() && missing.is_none() {
+            let missing = self
+                .data_topics
+                .missing(&self.children)
+                .or_else(|| self.data_topics.missing_bridge(self.spec, &self.children));
+            let receivers = self.spec.control_receivers();
+            if delivered >= receivers && missing.is_none() {
                 return Ok(());
             }
             if Instant::now() >= startup_deadline {
                 let detail = match missing {
-                    Some((service, topic)) if delivered >= SERVICE_BINARIES.len() => {
+                    Some((service, topic)) if delivered >= receivers => {
                         format!(
                             "{service} has not subscribed to ac3/{}/{topic}",
                             opts.instance
                         )
                     }
                     _ => format!(
-                        "only {delivered} of {} services subscribed to ac3/{}/episode",
-                        SERVICE_BINARIES.len(),
+                        "only {delivered} of {receivers} services subscribed to ac3/{}/episode",
                         opts.instance
                     ),
                 };
@@ -386,13 +416,13 @@ impl<'a> Session<'a> {
             let mut reset = self.message(EpisodeCommand::Reset, scenario_name, seed)?;
             self.control.send(&mut reset)?
         };
-        if delivered < SERVICE_BINARIES.len() {
+        let receivers = self.spec.control_receivers();
+        if delivered < receivers {
             if self.check_services()? {
                 return Ok(Attempt::PlantRestarted);
             }
             return Err(RuntimeError::Failed(format!(
-                "episode {episode_id}: only {delivered} of {} services received the reset",
-                SERVICE_BINARIES.len()
+                "episode {episode_id}: only {delivered} of {receivers} services received the reset"
             )));
         }
         let mut start = self.message(EpisodeCommand::Start, scenario_name, seed)?;
@@ -526,6 +556,40 @@ impl DataTopics {
         }
         None
     }
+
+    /// With remote services: the first (remote service, topic) that a local service publishes
+    /// and that no bridge (a subscriber of another process than the local services) reads yet.
+    fn missing_bridge(
+        &self,
+        spec: &LaunchSpec,
+        children: &Children,
+    ) -> Option<(&'static str, Topic)> {
+        let local: Vec<u32> = children.procs.iter().map(|(_, c)| c.id()).collect();
+        // (reader, topic, its publisher) of every data topic, by service index.
+        const READS: [(usize, Topic, usize); 6] = [
+            (0, Topic::Command, 1),
+            (1, Topic::PlantState, 0),
+            (1, Topic::AgentAction, 2),
+            (2, Topic::PlantState, 0),
+            (2, Topic::MpcPlan, 1),
+            (2, Topic::Command, 1),
+        ];
+        for (reader, topic, publisher) in READS {
+            if spec.spawns(reader) || !spec.spawns(publisher) {
+                continue;
+            }
+            let bridged = match topic {
+                Topic::PlantState => self.states.has_subscriber_except(&local),
+                Topic::AgentAction => self.actions.has_subscriber_except(&local),
+                Topic::MpcPlan => self.plans.has_subscriber_except(&local),
+                _ => self.commands.has_subscriber_except(&local),
+            };
+            if !bridged {
+                return Some((SERVICE_BINARIES[reader], topic));
+            }
+        }
+        None
+    }
 }
 
 /// The service processes of one run.
@@ -537,6 +601,9 @@ impl Children {
     fn spawn(spec: &LaunchSpec) -> Result<Self, RuntimeError> {
         let mut children = Self { procs: Vec::new() };
         for (index, name) in SERVICE_BINARIES.into_iter().enumerate() {
+            if !spec.spawns(index) {
+                continue;
+            }
             match spawn_service(spec, index) {
                 Ok(child) => children.procs.push((name, child)),
                 Err(e) => {
@@ -548,18 +615,24 @@ impl Children {
         Ok(children)
     }
 
-    /// The exit status of service `index` if it has exited (and has been reaped).
-    fn exited(&mut self, index: usize) -> Result<Option<ExitStatus>, RuntimeError> {
-        let (name, child) = &mut self.procs[index];
+    /// The exit status of service `name` if it has exited (and has been reaped); `None` also
+    /// for a service not started here.
+    fn exited(&mut self, name: &str) -> Result<Option<ExitStatus>, RuntimeError> {
+        let Some((name, child)) = self.procs.iter_mut().find(|(n, _)| *n == name) else {
+            return Ok(None);
+        };
         child
             .try_wait()
             .map_err(|e| RuntimeError::Failed(format!("{name}: {e}")))
     }
 
-    /// Starts service `index` again in place of its exited process.
+    /// Starts service `index` of [`SERVICE_BINARIES`] again in place of its exited process.
     fn respawn(&mut self, index: usize, spec: &LaunchSpec) -> Result<(), RuntimeError> {
+        let name = SERVICE_BINARIES[index];
         let child = spawn_service(spec, index)?;
-        self.procs[index].1 = child;
+        if let Some(slot) = self.procs.iter_mut().find(|(n, _)| *n == name) {
+            slot.1 = child;
+        }
         Ok(())
     }
 

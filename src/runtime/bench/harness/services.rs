@@ -31,6 +31,7 @@ pub fn run_services(spec: &BenchSpec, prepared: &Prepared) -> Result<BenchReport
             Vec::new(),
             Vec::new(),
         ],
+        remote: [false; 3],
     };
     let mut report = empty_report(spec, prepared, Target::Services, Some(wait));
     let progress = Progress::new(spec.progress, spec.steps, "services");
