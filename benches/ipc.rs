@@ -444,10 +444,6 @@ mod zenoh_layer {
             .with(RingChannel::new(16))
             .wait()
             .unwrap();
-        // Both sides' declarations must have crossed before the first sample.
-        while !publisher.matching_status().wait().unwrap().matching() {
-            std::thread::sleep(Duration::from_millis(10));
-        }
         End {
             _session: session,
             publisher,
@@ -457,6 +453,13 @@ mod zenoh_layer {
     }
 
     impl<Tx: Message> End<Tx> {
+        /// Waits until the other side's subscriber has been declared here.
+        fn wait_matched(&self) {
+            while !self.publisher.matching_status().wait().unwrap().matching() {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+
         fn send(&self, msg: &mut Tx) {
             msg.hop_mut().publish_ns = monotonic_ns();
             self.publisher
@@ -484,8 +487,13 @@ mod zenoh_layer {
     pub fn echo(job: &Job, ready: impl FnOnce()) {
         let end = end::<Command>(Path::new(&job.peer), job, "command", "plant_state");
         ready();
-        for _ in 0..job.count {
+        for n in 0..job.count {
             let state: PlantState = end.receive();
+            if n == 0 {
+                // The driver declared its subscriber before it sent: it is known here by now
+                // or shortly.
+                end.wait_matched();
+            }
             job.think(state.hop.receive_ns);
             end.send(&mut Command {
                 seq: state.seq,
@@ -498,6 +506,7 @@ mod zenoh_layer {
     pub fn drive(job: &Job, h: &mut Histograms) {
         let config = Path::new(&job.peer).with_file_name("zenoh-a.json5");
         let end = end::<PlantState>(&config, job, "plant_state", "command");
+        end.wait_matched();
         let mut state = PlantState::default();
         for seq in 0..job.count {
             state.seq = seq;
