@@ -445,6 +445,7 @@ impl ServicesRun {
             checkpoint: args.resume.clone(),
             bin_dir: launcher::sibling_bin_dir()?,
             extra_args: [Vec::new(), Vec::new(), agent_args],
+            remote: [false; 3],
         };
         Ok(Self {
             kind,

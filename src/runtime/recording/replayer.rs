@@ -338,6 +338,7 @@ pub fn replay(
         checkpoint,
         bin_dir,
         extra_args: Default::default(),
+        remote: [false; 3],
     };
     let mut lockstep = Lockstep::start(&spec)?;
     let outcome: Result<(), RecordError> = (|| {
