@@ -31,11 +31,12 @@ use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::Locality;
 
 use super::counters::TopicCounters;
+use super::error::BridgeError;
 use super::settings::Direction;
 use super::wire;
 use crate::ipc::{
-    AgentAction, Command, EpisodeControl, Message, MpcPlan, PlantState, RunSummary, Topic,
-    names::topic_service_name,
+    AgentAction, AgentReport, Command, EpisodeControl, Message, MpcPlan, MpcReport, PlantState,
+    RunSummary, Topic, names::topic_service_name,
 };
 use crate::runtime::error::RuntimeError;
 use crate::runtime::services::{STOP_POLL, ServiceOptions};
@@ -91,7 +92,10 @@ pub fn spawn(
             let _ = ready.send(topic);
             result
         })
-        .map_err(|e| RuntimeError::Failed(format!("cannot start the {topic} thread: {e}")))?;
+        .map_err(|source| RuntimeError::Thread {
+            what: topic.suffix(),
+            source,
+        })?;
     Ok(TopicThread { counters, handle })
 }
 
@@ -119,6 +123,8 @@ fn run_topic(
         Command => Command,
         Episode => EpisodeControl,
         Summary => RunSummary,
+        MpcReport => MpcReport,
+        AgentReport => AgentReport,
     )
 }
 
@@ -127,16 +133,23 @@ pub fn key_expr<M: Message>(options: &ServiceOptions) -> String {
     topic_service_name(&options.instance, M::TOPIC)
 }
 
-fn zenoh_error(what: &str, key: &str, e: impl std::fmt::Display) -> RuntimeError {
-    RuntimeError::Failed(format!("zenoh: {what} {key}: {e}"))
+fn zenoh_error(what: &'static str, key: &str, source: zenoh::Error) -> RuntimeError {
+    BridgeError::Port {
+        what,
+        key: key.to_string(),
+        source,
+    }
+    .into()
 }
 
-/// Data topics go out as real-time, express (unbatched) messages; episode control and
-/// summaries at the default priority. Congestion drops rather than blocks: a stalled peer must
+/// Data topics go out as real-time, express (unbatched) messages; episode control, summaries
+/// and the services' reports at the default priority. Congestion drops rather than blocks: a stalled peer must
 /// not stall the bridge (the receiving services count the gap).
 fn priority_of(topic: Topic) -> Priority {
     match topic {
-        Topic::Episode | Topic::Summary => Priority::DEFAULT,
+        Topic::Episode | Topic::Summary | Topic::MpcReport | Topic::AgentReport => {
+            Priority::DEFAULT
+        }
         _ => Priority::RealTime,
     }
 }

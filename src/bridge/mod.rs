@@ -15,12 +15,14 @@
 //! counters are always built, so that they are tested by the default test run.
 
 pub mod counters;
+pub mod error;
 #[cfg(feature = "bridge")]
 pub mod forward;
 pub mod settings;
 pub mod wire;
 
 pub use counters::{CountsSnapshot, TopicCounters};
+pub use error::BridgeError;
 pub use settings::{BridgeSettings, Direction, TopicDirections};
 pub use wire::Refusal;
 
@@ -37,6 +39,7 @@ mod run {
 
     use zenoh::Wait;
 
+    use super::error::BridgeError;
     use super::forward::{self, Forwarding, TopicThread};
     use super::settings::BridgeSettings;
     use crate::config::ConfigError;
@@ -61,7 +64,7 @@ mod run {
         let stop = signal::stop_flag()?;
         let session = zenoh::open(config)
             .wait()
-            .map_err(|e| RuntimeError::Failed(format!("zenoh: cannot open the session: {e}")))?;
+            .map_err(|source| BridgeError::Session { source })?;
         let forwarding = Forwarding {
             options: options.clone(),
             session: session.clone(),
@@ -96,10 +99,10 @@ mod run {
                 }
                 Err(_) => {
                     if result.is_ok() {
-                        result = Err(RuntimeError::Failed(format!(
-                            "the {} thread panicked",
-                            counters.topic
-                        )));
+                        result = Err(BridgeError::ThreadPanicked {
+                            topic: counters.topic.suffix(),
+                        }
+                        .into());
                     }
                 }
             }

@@ -43,6 +43,8 @@ pub struct TopicDirections {
     pub command: Option<Direction>,
     pub episode: Option<Direction>,
     pub summary: Option<Direction>,
+    pub mpc_report: Option<Direction>,
+    pub agent_report: Option<Direction>,
 }
 
 impl TopicDirections {
@@ -63,6 +65,8 @@ impl TopicDirections {
             Topic::Command => self.command,
             Topic::Episode => self.episode,
             Topic::Summary => self.summary,
+            Topic::MpcReport => self.mpc_report,
+            Topic::AgentReport => self.agent_report,
         }
     }
 }
@@ -108,7 +112,7 @@ impl Validate for BridgeSettings {
             return Err(check.invalid(
                 "topics",
                 "no topic is bridged: give at least one of plant_state, agent_action, mpc_plan, \
-                 command, episode, summary = \"export\" | \"import\"",
+                 command, episode, summary, mpc_report, agent_report = \"export\" | \"import\"",
             ));
         }
         Ok(())

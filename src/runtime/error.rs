@@ -83,6 +83,9 @@ pub enum RuntimeError {
     /// A generated instance name was refused (exit 1; a user's name is checked when parsed).
     #[error(transparent)]
     InstanceName(#[from] NameError),
+    /// The bridge's Zenoh session or ports failed (exit 1).
+    #[error(transparent)]
+    Bridge(#[from] crate::bridge::BridgeError),
     /// systemd's READY notification could not be sent: under `Type=notify` the unit would
     /// time out starting anyway (exit 1).
     #[error("{service}: systemd READY notification: {source}")]

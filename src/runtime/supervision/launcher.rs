@@ -383,13 +383,11 @@ impl<'a> Session<'a> {
             if Instant::now() >= startup_deadline {
                 let instance = opts.instance.to_string();
                 let waiting_for = match missing {
-                    Some((service, topic)) if delivered >= receivers => {
-                        StartupWait::DataTopic {
-                            service,
-                            instance,
-                            topic,
-                        }
-                    }
+                    Some((service, topic)) if delivered >= receivers => StartupWait::DataTopic {
+                        service,
+                        instance,
+                        topic,
+                    },
                     _ => StartupWait::Control {
                         delivered,
                         of: receivers,
