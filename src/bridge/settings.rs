@@ -156,6 +156,8 @@ mod tests {
                 (Topic::PlantState, Direction::Export),
                 (Topic::Command, Direction::Import),
                 (Topic::Episode, Direction::Export),
+                (Topic::MpcReport, Direction::Import),
+                (Topic::AgentReport, Direction::Import),
             ]
         );
         let controllers = BridgeSettings::load(&dir.join("bridge-controllers.toml")).unwrap();
