@@ -32,7 +32,7 @@ use super::{JSON_ENCODING, RecordError};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
 use crate::runtime::supervision::error::{LaunchError, ServiceExit, StartupWait};
-use crate::runtime::supervision::launcher::{self, LaunchSpec, TERMINATE_GRACE};
+use crate::runtime::supervision::launcher::{self, DataTopics, LaunchSpec, TERMINATE_GRACE};
 use crate::runtime::supervision::signal::stop_requested;
 
 /// One recorded episode.
@@ -363,6 +363,8 @@ struct Lockstep<'a> {
     control: Publisher<EpisodeControl>,
     states: Publisher<PlantState>,
     commands: Subscriber<Command>,
+    /// To see that both services have subscribed to their data topics before an episode.
+    data_topics: DataTopics,
     children: Vec<(&'static str, Child)>,
     control_seq: u64,
 }
@@ -381,12 +383,14 @@ impl<'a> Lockstep<'a> {
         let commands = node
             .subscriber::<Command>(WaitSettings::new(mode))
             .map_err(RuntimeError::from)?;
+        let data_topics = DataTopics::open(&node, mode)?;
         let mut lockstep = Self {
             spec,
             node,
             control,
             states,
             commands,
+            data_topics,
             children: Vec::new(),
             control_seq: 0,
         };
@@ -432,7 +436,9 @@ impl<'a> Lockstep<'a> {
         Ok(())
     }
 
-    /// The launcher's handshake: a harmless Stop of episode 0 until both services receive it.
+    /// The launcher's handshake: a harmless Stop of episode 0 until both services receive it,
+    /// and until each has subscribed to its data topics (a service subscribes to them after
+    /// the episode topic: a state sent in between would be lost to it).
     fn wait_for_services(&mut self, stop: &AtomicBool) -> Result<(), RecordError> {
         let opts = &self.spec.options;
         let deadline = Instant::now() + Duration::from_secs_f64(opts.settings.startup_timeout_s);
@@ -447,16 +453,28 @@ impl<'a> Lockstep<'a> {
             self.check_alive()?;
             let mut probe = self.message(EpisodeCommand::Stop, 0, &probe_reset)?;
             let delivered = self.control.send(&mut probe).map_err(RuntimeError::from)?;
-            if delivered >= self.children.len() {
+            let missing = self.data_topics.missing_of(&self.children);
+            if delivered >= self.children.len() && missing.is_none() {
                 return Ok(());
             }
             if Instant::now() >= deadline {
-                return Err(RuntimeError::from(LaunchError::StartupTimeout {
-                    waiting_for: StartupWait::Control {
+                let instance = opts.instance.to_string();
+                let waiting_for = match missing {
+                    Some((service, topic)) if delivered >= self.children.len() => {
+                        StartupWait::DataTopic {
+                            service,
+                            instance,
+                            topic,
+                        }
+                    }
+                    _ => StartupWait::Control {
                         delivered,
                         of: self.children.len(),
-                        instance: opts.instance.to_string(),
+                        instance,
                     },
+                };
+                return Err(RuntimeError::from(LaunchError::StartupTimeout {
+                    waiting_for,
                     timeout_s: opts.settings.startup_timeout_s,
                 })
                 .into());

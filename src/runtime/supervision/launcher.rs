@@ -493,8 +493,9 @@ impl<'a> Session<'a> {
     }
 }
 
-/// Port-less views of the data topics, and which service subscribes to which.
-struct DataTopics {
+/// Port-less views of the data topics, and which service subscribes to which (the launcher's
+/// and the replayer's start-up handshakes).
+pub(crate) struct DataTopics {
     states: TopicMonitor<PlantState>,
     actions: TopicMonitor<AgentAction>,
     plans: TopicMonitor<MpcPlan>,
@@ -502,7 +503,7 @@ struct DataTopics {
 }
 
 impl DataTopics {
-    fn open(node: &crate::ipc::IpcNode, mode: WaitMode) -> Result<Self, RuntimeError> {
+    pub(crate) fn open(node: &crate::ipc::IpcNode, mode: WaitMode) -> Result<Self, RuntimeError> {
         Ok(Self {
             states: node.monitor(mode)?,
             actions: node.monitor(mode)?,
@@ -515,7 +516,15 @@ impl DataTopics {
     /// [`SERVICE_BINARIES`] order: the plant reads commands; the MPC states and actions; the
     /// agent states, plans and commands.
     fn missing(&self, children: &Children) -> Option<(&'static str, Topic)> {
-        for (name, child) in &children.procs {
+        self.missing_of(&children.procs)
+    }
+
+    /// [`DataTopics::missing`] for the services `procs` (named as in [`SERVICE_BINARIES`]).
+    pub(crate) fn missing_of(
+        &self,
+        procs: &[(&'static str, Child)],
+    ) -> Option<(&'static str, Topic)> {
+        for (name, child) in procs {
             let pid = child.id();
             let needs: &[(Topic, bool)] = match *name {
                 "ac3-plant" => &[(Topic::Command, self.commands.has_subscriber_of(pid))],
