@@ -136,15 +136,6 @@ pub enum CliError {
     /// Recording or replaying failed (exit 2 for a file that is not a valid recording).
     #[error(transparent)]
     Record(#[from] RecordError),
-    /// A file or directory could not be read, written or created (exit 1).
-    #[error("{}: cannot {action}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        /// What was attempted: "read", "write", "create", "copy".
-        action: &'static str,
-        #[source]
-        source: std::io::Error,
-    },
     /// The report could not be written to stdout (exit 1).
     #[error("cannot write the output: {0}")]
     Stdout(#[source] std::io::Error),
@@ -232,8 +223,7 @@ impl CliError {
                 RecordError::Runtime(e) => e.exit_code(),
                 _ => 1,
             },
-            CliError::Io { .. }
-            | CliError::Stdout(_)
+            CliError::Stdout(_)
             | CliError::Json(_)
             | CliError::Toml { .. }
             | CliError::Mpc(_)
@@ -251,13 +241,10 @@ impl CliError {
         }
     }
 
-    /// An I/O error on `path` while attempting `action`.
+    /// An I/O error on `path` while attempting `action` ("read", "write", "create", "copy"):
+    /// [`RuntimeError::Io`], one kind of file error for every layer (exit 1).
     pub fn io(path: impl Into<PathBuf>, action: &'static str, source: std::io::Error) -> Self {
-        Self::Io {
-            path: path.into(),
-            action,
-            source,
-        }
+        Self::Runtime(RuntimeError::io(path, action, source))
     }
 }
 
