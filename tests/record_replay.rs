@@ -115,6 +115,7 @@ fn row(report: &[String], topic: &str) -> Vec<u64> {
 
 #[test]
 fn a_recorded_lockstep_run_replays_with_identical_commands() {
+    const MAX_RECORDINGS: usize = 8;
     let pid = std::process::id();
     let dir = common::shipped_config_copy();
     common::short_courses(dir.path());
@@ -125,7 +126,8 @@ fn a_recorded_lockstep_run_replays_with_identical_commands() {
 
     // The data topics keep one sample per subscriber (latest value): on a contended host a
     // recorder descheduled for longer than one lockstep stage loses a sample, which it counts
-    // and reports. Up to three recordings are made until one is complete.
+    // and reports. Up to MAX_RECORDINGS recordings are made until one is complete (a short
+    // course each: ~1 s).
     let mut attempts = Vec::new();
     let (steps, report) = loop {
         let (steps, report) = record_one_run(dir.path(), &instance, &prefix, &file);
@@ -144,11 +146,18 @@ fn a_recorded_lockstep_run_replays_with_identical_commands() {
             .map(|t| row(&report, t)[1])
             .sum();
         attempts.push(lost);
-        if lost == 0 && row(&report, "episode")[0] >= 2 {
+        // Complete: nothing lost, and every state (the answered steps plus the terminal one),
+        // every command and the summary written.
+        let complete = lost == 0
+            && row(&report, "episode")[0] >= 2
+            && row(&report, "plant_state")[0] == steps + 1
+            && row(&report, "command")[0] == steps
+            && row(&report, "summary")[0] == 1;
+        if complete {
             break (steps, report);
         }
         assert!(
-            attempts.len() < 3,
+            attempts.len() < MAX_RECORDINGS,
             "every recording lost samples: {attempts:?}, last {report:?}"
         );
     };
