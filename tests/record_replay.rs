@@ -36,8 +36,11 @@ fn text(out: &[u8]) -> String {
     String::from_utf8_lossy(out).into_owned()
 }
 
-/// Records one lockstep `ac3 run` of T3_V with AC³MPC into `file`; returns the run's steps and
-/// the recorder's report lines.
+/// Records one realtime `ac3 run` of T3_V with AC³MPC (at the shipped 10 Hz) into `file`;
+/// returns the run's steps and the recorder's report lines. Realtime, as on a rig: a lockstep
+/// loop runs as fast as the CPUs allow (a step in ~100 µs with the active-set RTI backend), and
+/// a recorder that keeps one sample per topic and shares two cores with three services loses
+/// samples to it (counted, and a replay refuses such an episode).
 fn record_one_run(config: &Path, instance: &str, prefix: &str, file: &Path) -> (u64, Vec<String>) {
     let mut recorder = Command::new(AC3)
         .arg("--config")
@@ -62,6 +65,8 @@ fn record_one_run(config: &Path, instance: &str, prefix: &str, file: &Path) -> (
             "T3_V",
             "--controller",
             "ac3mpc",
+            "--mode",
+            "realtime",
             "--json",
         ])
         .args([
@@ -114,7 +119,7 @@ fn row(report: &[String], topic: &str) -> Vec<u64> {
 }
 
 #[test]
-fn a_recorded_lockstep_run_replays_with_identical_commands() {
+fn a_recorded_realtime_run_replays_with_identical_commands() {
     const MAX_RECORDINGS: usize = 8;
     let pid = std::process::id();
     let dir = common::shipped_config_copy();
@@ -124,9 +129,8 @@ fn a_recorded_lockstep_run_replays_with_identical_commands() {
     let out_dir = tempfile::tempdir().unwrap();
     let file = out_dir.path().join("run.mcap");
 
-    // The data topics keep one sample per subscriber (latest value): on a contended host a
-    // recorder descheduled for longer than one lockstep stage loses a sample, which it counts
-    // and reports. Up to MAX_RECORDINGS recordings are made until one is complete (a short
+    // The data topics keep one sample per subscriber (latest value): a recorder descheduled
+    // for longer than one stage loses a sample, which it counts and reports. Up to MAX_RECORDINGS recordings are made until one is complete (a short
     // course each: ~1 s).
     let mut attempts = Vec::new();
     let (steps, report) = loop {

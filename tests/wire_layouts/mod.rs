@@ -295,6 +295,16 @@ pub fn rust_constants() -> BTreeMap<String, u64> {
         ("Command::FLAG_SAFE_STOP", Command::FLAG_SAFE_STOP),
         ("Command::FLAG_AGENT_ABSENT", Command::FLAG_AGENT_ABSENT),
         ("Command::FLAGS_KNOWN", Command::FLAGS_KNOWN),
+        ("RunSummary::FLAG_MPC_REFUSED", RunSummary::FLAG_MPC_REFUSED),
+        (
+            "RunSummary::FLAG_AGENT_REFUSED",
+            RunSummary::FLAG_AGENT_REFUSED,
+        ),
+        ("RunSummary::FLAG_PARTIAL", RunSummary::FLAG_PARTIAL),
+        ("RunSummary::FLAGS_KNOWN", RunSummary::FLAGS_KNOWN),
+        ("ServiceReport::FLAG_FINAL", MpcReport::FLAG_FINAL),
+        ("ServiceReport::FLAG_REFUSED", MpcReport::FLAG_REFUSED),
+        ("ServiceReport::FLAGS_KNOWN", MpcReport::FLAGS_KNOWN),
     ] {
         put(name, value.into());
     }
