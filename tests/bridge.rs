@@ -9,7 +9,7 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -183,7 +183,7 @@ impl TwoHosts {
 
     fn run_json(&self, extra: &[&str]) -> serde_json::Value {
         let mut run = self.spawn_run(extra);
-        summary_json(&mut run).0
+        common::summary_json(&mut run, TEST_LIMIT).0
     }
 
     /// Waits until the MPC and the agent of domain B have subscribed to what they read.
@@ -288,34 +288,6 @@ fn terminate(child: &mut Child) -> ExitStatus {
     let status = child.wait().unwrap();
     assert!(status.success(), "{status:?}");
     status
-}
-
-/// Waits for `run` and returns (exit status, stdout + stderr).
-fn finish(run: &mut Child) -> (ExitStatus, String) {
-    let deadline = Instant::now() + TEST_LIMIT;
-    let status = loop {
-        if let Some(s) = run.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > deadline {
-            let _ = run.kill();
-            break run.wait().unwrap();
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let mut out = String::new();
-    run.stdout.take().unwrap().read_to_string(&mut out).unwrap();
-    out.push_str("\n--- stderr ---\n");
-    run.stderr.take().unwrap().read_to_string(&mut out).unwrap();
-    (status, out)
-}
-
-/// The JSON line of a successful run.
-fn summary_json(run: &mut Child) -> (serde_json::Value, String) {
-    let (status, out) = finish(run);
-    assert!(status.success(), "ac3 run failed ({status:?}): {out}");
-    let line = out.lines().next().unwrap_or_default();
-    (serde_json::from_str(line).unwrap(), out)
 }
 
 fn shipped_checkpoint(kind: ControllerKind) -> PathBuf {
@@ -458,7 +430,11 @@ impl Watcher {
             {
                 return s;
             }
-            assert!(run.try_wait().unwrap().is_none(), "{}", finish(run).1);
+            assert!(
+                run.try_wait().unwrap().is_none(),
+                "{}",
+                common::finish(run, TEST_LIMIT).1
+            );
             assert!(Instant::now() < deadline, "no step {at_least} in time");
         }
     }
@@ -501,7 +477,7 @@ fn a_killed_bridge_is_a_silent_peer_and_its_restart_resumes_the_episode() {
         watcher.watch_for(Duration::from_secs(1));
         bridges[victim] = f.spawn_bridge(victim == 0);
         watcher.until_exit(&mut run);
-        let (v, out) = summary_json(&mut run);
+        let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
         assert_eq!(v["status"], "completed", "{name} bridge: {out}");
         // The controller loss while the bridge was gone, counted and released.
         assert!(

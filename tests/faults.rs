@@ -11,7 +11,7 @@ mod common;
 use common::leftovers;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -185,7 +185,7 @@ impl Watcher {
             assert!(
                 run.try_wait().unwrap().is_none(),
                 "ac3 run ended before step {at_least}: {}",
-                finish(run).1
+                common::finish(run, TEST_LIMIT).1
             );
             assert!(Instant::now() < deadline, "no step {at_least} in time");
         }
@@ -200,34 +200,6 @@ impl Watcher {
         }
         self.poll();
     }
-}
-
-/// Waits for `run` and returns (exit status, stdout + stderr).
-fn finish(run: &mut Child) -> (ExitStatus, String) {
-    let deadline = Instant::now() + TEST_LIMIT;
-    let status = loop {
-        if let Some(s) = run.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > deadline {
-            let _ = run.kill();
-            break run.wait().unwrap();
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let mut out = String::new();
-    run.stdout.take().unwrap().read_to_string(&mut out).unwrap();
-    out.push_str("\n--- stderr ---\n");
-    run.stderr.take().unwrap().read_to_string(&mut out).unwrap();
-    (status, out)
-}
-
-/// The JSON line of a successful run.
-fn summary_json(run: &mut Child) -> (serde_json::Value, String) {
-    let (status, out) = finish(run);
-    assert!(status.success(), "ac3 run failed ({status:?}): {out}");
-    let line = out.lines().next().unwrap_or_default();
-    (serde_json::from_str(line).unwrap(), out)
 }
 
 /// The pid of `parent`'s child process named `comm`.
@@ -308,7 +280,7 @@ fn killed_agent(f: &Fixture, mode: &str, kill_at: u64) {
     let at_kill = watcher.until_seq(&mut run, kill_at);
     kill_service(&run, "ac3-agent");
     watcher.until_exit(&mut run);
-    let (v, out) = summary_json(&mut run);
+    let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     let seen = &watcher.seen;
 
     assert_eq!(v["status"], "completed", "{out}");
@@ -382,7 +354,7 @@ fn killed_mpc(f: &Fixture, mode: &str, kill_at: u64) {
     let at_kill = watcher.until_seq(&mut run, kill_at);
     kill_service(&run, "ac3-mpc");
     watcher.until_exit(&mut run);
-    let (v, out) = summary_json(&mut run);
+    let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     let seen = &watcher.seen;
 
     assert_eq!(v["status"], "completed", "{out}");
@@ -427,7 +399,7 @@ fn killed_plant_leaves_mpc_and_agent_idle_and_a_new_episode_runs_when_it_returns
     // The plant is restarted 3 s after its death: time to measure the others while it is gone.
     let f = Fixture::new("plant", 400.0, 10_000);
     let mut clean = f.spawn_run(&[]);
-    let (reference, _) = summary_json(&mut clean);
+    let (reference, _) = common::summary_json(&mut clean, TEST_LIMIT);
     let node = f.node();
     let mut watcher = Watcher::new(&node);
     let mut run = f.spawn_run(&["--supervise", "--restart-backoff-ms", "3000"]);
@@ -456,7 +428,7 @@ fn killed_plant_leaves_mpc_and_agent_idle_and_a_new_episode_runs_when_it_returns
         "agent used {agent_cpu:?} of CPU in {wall:?}"
     );
     watcher.until_exit(&mut run);
-    let (v, out) = summary_json(&mut run);
+    let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     assert_eq!(v["status"], "completed", "{out}");
     assert_eq!(v["restarts"]["plant"], 1, "{out}");
     assert_eq!(v["restarts"]["episodes"], 1, "{out}");
@@ -610,7 +582,7 @@ fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
     let f = Fixture::new("badin", 300.0, 10_000);
     // The clean run's trajectory is the reference.
     let mut clean = f.spawn_run(&[]);
-    let (reference, out) = summary_json(&mut clean);
+    let (reference, out) = common::summary_json(&mut clean, TEST_LIMIT);
     assert_eq!(reference["status"], "completed", "{out}");
     assert_eq!(reference["rejected_messages"], 0, "{out}");
     assert_eq!(reference["sequence_errors"], 0, "{out}");
@@ -634,7 +606,7 @@ fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
         }
     }
     watcher.until_exit(&mut run);
-    let (v, out) = summary_json(&mut run);
+    let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     assert_eq!(v["status"], "completed", "{out}");
     assert_eq!(v["rejected_messages"], invalid + stale, "{out}");
     assert_eq!(v["sequence_errors"], 0, "{out}");
@@ -658,7 +630,7 @@ fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
 fn forged_messages_of_another_process_are_dropped_counted_and_change_nothing() {
     let f = Fixture::new("forge", 300.0, 10_000);
     let mut clean = f.spawn_run(&[]);
-    let (reference, out) = summary_json(&mut clean);
+    let (reference, out) = common::summary_json(&mut clean, TEST_LIMIT);
     assert_eq!(reference["status"], "completed", "{out}");
 
     let node = f.node();
@@ -713,7 +685,7 @@ fn forged_messages_of_another_process_are_dropped_counted_and_change_nothing() {
         next = s.seq + 1;
     }
     watcher.until_exit(&mut run);
-    let (v, out) = summary_json(&mut run);
+    let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     assert_eq!(v["status"], "completed", "{out}");
     assert_eq!(v["trajectory_hash"], reference["trajectory_hash"], "{out}");
     assert_eq!(v["steps"], reference["steps"], "{out}");
@@ -744,11 +716,11 @@ fn a_second_client_on_a_busy_instance_is_refused_with_exit_2() {
     let mut run = f.spawn_run(&[]);
     watcher.until_seq(&mut run, 10);
     let mut second = f.spawn_run(&[]);
-    let (status, out) = finish(&mut second);
+    let (status, out) = common::finish(&mut second, TEST_LIMIT);
     assert_eq!(status.code(), Some(2), "{out}");
     assert!(out.contains("is busy"), "{out}");
     watcher.until_exit(&mut run);
-    let (v, out) = summary_json(&mut run);
+    let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     assert_eq!(v["status"], "completed", "{out}");
     assert_eq!(v["rejected_messages"], 0, "{out}");
     drop(watcher);
@@ -815,7 +787,7 @@ fn restarts_after_repeated_kill_9_never_fail_on_leftovers() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let (v, out) = summary_json(&mut run);
+    let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     assert_eq!(v["status"], "completed", "{out}");
     f.assert_clean();
 }
@@ -828,7 +800,7 @@ fn supervision_gives_up_after_its_restart_limit() {
     let mut run = f.spawn_run(&["--supervise", "--max-restarts", "0"]);
     watcher.until_seq(&mut run, 10);
     kill_service(&run, "ac3-agent");
-    let (status, out) = finish(&mut run);
+    let (status, out) = common::finish(&mut run, TEST_LIMIT);
     assert_eq!(status.code(), Some(1), "{out}");
     assert!(
         out.contains("ac3-agent exited (signal 9) after 0 restarts; the limit is 0"),
@@ -864,7 +836,7 @@ fn stop_while_the_plant_waits_for_a_command_ends_the_episode_at_once() {
     unsafe {
         assert_eq!(libc::kill(mpc, libc::SIGCONT), 0);
     }
-    let (status, out) = finish(&mut run);
+    let (status, out) = common::finish(&mut run, TEST_LIMIT);
     assert_eq!(status.code(), Some(1), "{out}");
     assert!(out.contains("did not complete: stopped"), "{out}");
     assert!(!out.contains("sent no summary"), "{out}");
@@ -995,7 +967,7 @@ fn faults_seen_by_a_service_that_publishes_nothing_reach_the_summary() {
         forged += 1;
     }
     watcher.until_exit(&mut run);
-    let (v, out) = summary_json(&mut run);
+    let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     assert_eq!(v["status"], "completed", "{out}");
     assert_eq!(v["rejected_messages"], 2 * forged, "{out}");
     assert_eq!(v["sequence_errors"], 0, "{out}");
@@ -1126,7 +1098,7 @@ fn attack_run(
     let mut run = f.spawn_run(&[]);
     attack(&injector, &control, &mut watcher, &mut run);
     watcher.until_exit(&mut run);
-    let result = summary_json(&mut run);
+    let result = common::summary_json(&mut run, TEST_LIMIT);
     drop(watcher);
     drop(control);
     drop(injector);
@@ -1142,7 +1114,7 @@ fn attack_run(
 fn attack_table() {
     let f = Fixture::new("table", 300.0, 10_000);
     let mut clean = f.spawn_run(&[]);
-    let (reference, _) = summary_json(&mut clean);
+    let (reference, _) = common::summary_json(&mut clean, TEST_LIMIT);
     let control_message = |seq, episode_id, command| {
         EpisodeControl::new(
             seq,
@@ -1262,7 +1234,7 @@ fn attack_table() {
     let (v, out) = attack_run(&f, |_, _, w, run| {
         w.until_seq(run, 10);
         let mut other = f.spawn_run(&[]);
-        second_exit = finish(&mut other).0.code();
+        second_exit = common::finish(&mut other, TEST_LIMIT).0.code();
     });
     assert_eq!(v["status"], "completed", "{out}");
     rows.push(row(

@@ -80,3 +80,40 @@ pub fn short_courses(dir: &Path) {
     )
     .unwrap();
 }
+
+/// Waits at most `limit` for `run` (killing it then) and returns (exit status, stdout + stderr).
+#[allow(dead_code)]
+pub fn finish(
+    run: &mut std::process::Child,
+    limit: std::time::Duration,
+) -> (std::process::ExitStatus, String) {
+    use std::io::Read;
+    let deadline = std::time::Instant::now() + limit;
+    let status = loop {
+        if let Some(s) = run.try_wait().unwrap() {
+            break s;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = run.kill();
+            break run.wait().unwrap();
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let mut out = String::new();
+    run.stdout.take().unwrap().read_to_string(&mut out).unwrap();
+    out.push_str("\n--- stderr ---\n");
+    run.stderr.take().unwrap().read_to_string(&mut out).unwrap();
+    (status, out)
+}
+
+/// The JSON line of a successful `ac3 run --json` (see [`finish`]), and its whole output.
+#[allow(dead_code)]
+pub fn summary_json(
+    run: &mut std::process::Child,
+    limit: std::time::Duration,
+) -> (serde_json::Value, String) {
+    let (status, out) = finish(run, limit);
+    assert!(status.success(), "ac3 run failed ({status:?}): {out}");
+    let line = out.lines().next().unwrap_or_default();
+    (serde_json::from_str(line).unwrap(), out)
+}

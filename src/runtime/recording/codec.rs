@@ -276,36 +276,27 @@ json_message!(RunSummary {
     hop,
 });
 
-json_message!(MpcReport {
-    seq,
-    episode_id,
-    sim_time_s,
-    steps,
-    agent_fallbacks,
-    mpc_fallbacks,
-    safe_stops,
-    rejected_messages,
-    sequence_errors,
-    clamped_inputs,
-    pid,
-    flags,
-    hop,
-});
-json_message!(AgentReport {
-    seq,
-    episode_id,
-    sim_time_s,
-    steps,
-    agent_fallbacks,
-    mpc_fallbacks,
-    safe_stops,
-    rejected_messages,
-    sequence_errors,
-    clamped_inputs,
-    pid,
-    flags,
-    hop,
-});
+/// The service report's fields, once for both of its aliases.
+macro_rules! json_service_report {
+    ($($ty:ident),+) => {
+        $(json_message!($ty {
+            seq,
+            episode_id,
+            sim_time_s,
+            steps,
+            agent_fallbacks,
+            mpc_fallbacks,
+            safe_stops,
+            rejected_messages,
+            sequence_errors,
+            clamped_inputs,
+            pid,
+            flags,
+            hop,
+        });)+
+    };
+}
+json_service_report!(MpcReport, AgentReport);
 
 /// A message that can be recorded: its JSON form plus the wire type name it is recorded under.
 pub trait Recordable: Message + JsonField {
