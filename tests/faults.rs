@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use ac3mpc::ipc::{
     AgentAction, ChannelSettings, Command as CommandMsg, ControllerKind, EpisodeCommand,
     EpisodeControl, Hop, InstanceName, IpcNode, IpcSettings, MpcPlan, PlantState, Publisher,
-    RunStatus, RunSummary, Subscriber, WaitMode, WaitSettings,
+    RunStatus, RunSummary, Subscriber, WaitMode, WaitSettings, monotonic_ns,
 };
 
 const AC3: &str = env!("CARGO_BIN_EXE_ac3");
@@ -188,6 +188,26 @@ impl Watcher {
                 common::finish(run, TEST_LIMIT).1
             );
             assert!(Instant::now() < deadline, "no step {at_least} in time");
+        }
+    }
+
+    /// Polls until a state published after `t_ns` (CLOCK_MONOTONIC, comparable between
+    /// processes of one host): a step the loop took after that instant, however late this
+    /// test saw the states before it.
+    fn until_published_after(&mut self, run: &mut Child, t_ns: u64) -> PlantState {
+        let deadline = Instant::now() + TEST_LIMIT;
+        loop {
+            if let Some(s) = self.poll()
+                && s.hop.publish_ns > t_ns
+            {
+                return s;
+            }
+            assert!(
+                run.try_wait().unwrap().is_none(),
+                "ac3 run ended before a step after {t_ns} ns: {}",
+                common::finish(run, TEST_LIMIT).1
+            );
+            assert!(Instant::now() < deadline, "no step after {t_ns} ns in time");
         }
     }
 
@@ -594,16 +614,20 @@ fn bad_and_stale_messages_are_rejected_counted_and_change_nothing() {
     let (mut invalid, mut stale) = (0, 0);
     let mut next = 20;
     for round in 0..6 {
-        // Spaced by 15 steps after the previous round (as seen), so that every subscriber has
-        // taken a round's samples before the next overwrites them (latest-value buffers, one
-        // per publisher), however late this test sees the states.
+        // Each round 15 steps after the first step the loop took once the previous round was
+        // sent, so that every subscriber has taken a round's samples before the next
+        // overwrites them (latest-value buffers, one per publisher). Counting from the step
+        // this test saw before sending is not enough: a test thread descheduled between
+        // seeing a state and sending lets the loop run ahead, and the next round would
+        // follow at once.
         let at = watcher.until_seq(&mut run, next);
-        next = at.seq + 15;
         if round % 2 == 0 {
             invalid += injector.invalid(&at, round / 2);
         } else {
             stale += injector.stale(&at);
         }
+        let sent_ns = monotonic_ns();
+        next = watcher.until_published_after(&mut run, sent_ns).seq + 15;
     }
     watcher.until_exit(&mut run);
     let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
