@@ -120,6 +120,7 @@ pub fn reward(
         a_mpc: parts.a_mpc,
         a_rl: parts.a_rl,
         action_history: &hist[..n],
+        command_change: observer.command_change(),
     };
     match kind {
         ControllerKind::Mpc | ControllerKind::MpcDob => 0.0,

@@ -59,6 +59,9 @@ pub struct Observer {
     /// The command u (saturated) of the last recorded step, which the filter sees acting over
     /// the next period.
     applied_command: f64,
+    /// u_i − u_{i−1} of the last recorded step (u_{−1} = 0: the vehicle starts at rest), for
+    /// the command-rate term of r3.
+    command_change: f64,
 }
 
 impl Observer {
@@ -103,6 +106,7 @@ impl Observer {
             ),
             speeds: kind != ControllerKind::Ac3Mpc || s.ac3mpc.observe_speeds,
             applied_command: 0.0,
+            command_change: 0.0,
         }
     }
 
@@ -167,6 +171,7 @@ impl Observer {
             d.reset();
         }
         self.applied_command = 0.0;
+        self.command_change = 0.0;
     }
 
     /// Writes the observation of step i into `obs` (length [`Observer::dim`]).
@@ -232,8 +237,15 @@ impl Observer {
             // m is state i, reached under the command of step i − 1; the estimate the next
             // observation carries is therefore one period old (the filter settles over ~28).
             d.update(m.speed_mps, self.applied_command);
-            self.applied_command = (a_mpc + action).clamp(-1.0, 1.0);
         }
+        let u = (a_mpc + action).clamp(-1.0, 1.0);
+        self.command_change = u - self.applied_command;
+        self.applied_command = u;
+    }
+
+    /// u_i − u_{i−1} of the last recorded step (the saturated command; 0 after a reset).
+    pub fn command_change(&self) -> f64 {
+        self.command_change
     }
 
     /// The agent's recent actions (for the σ terms of r1 and r2).

@@ -50,11 +50,13 @@ pub struct R2Weights {
 }
 
 /// Weights of r3 (eq. 5):
-/// r3 = −p_c·W31·|v_err|/N_e − (1−p_c)·W32·a_rl² − W33·p33/N_violate − W34·σ(a_rl)/N_σ.
+/// r3 = −p_c·W31·|v_err|/N_e − (1−p_c)·W32·a_rl² − W33·p33/N_violate − W34·σ(a_rl)/N_σ
+///      − W35·|u_i − u_{i−1}|/N_du.
 ///
-/// The last term is not in eq. 5 (W34 = 0 by default gives the paper's r3): it is r1's and
-/// r2's action-smoothness term, available because the agent and the cooperative MPC form a
-/// one-step feedback loop that can lock into a period-2 cycle (docs/controllers.md).
+/// The last two terms are not in eq. 5 (W34 = W35 = 0 by default give the paper's r3). W34 is
+/// r1's and r2's action-smoothness term, available because the agent and the cooperative MPC
+/// form a one-step feedback loop that can lock into a period-2 cycle; W35 scores the change of
+/// the applied command u = sat(a_mpc + a_rl), which drives the jerk (docs/controllers.md).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct R3Weights {
@@ -71,6 +73,12 @@ pub struct R3Weights {
     /// Normaliser N_σ of that spread [command units] (default 0.33, a_rl's bound).
     #[serde(default = "default_r3_n_sigma")]
     pub n_sigma: f64,
+    /// Weight of |u_i − u_{i−1}|, the change of the applied command (not in eq. 5; default 0).
+    #[serde(default)]
+    pub w35: f64,
+    /// Normaliser N_du of that change [command units] (default 0.33).
+    #[serde(default = "default_r3_n_sigma")]
+    pub n_du: f64,
 }
 
 fn default_r3_n_sigma() -> f64 {
@@ -90,6 +98,8 @@ pub struct StepSignals<'a> {
     pub a_rl: f64,
     /// The agent's recent actions, newest last (the history h_a it observes).
     pub action_history: &'a [f64],
+    /// u_i − u_{i−1}: the change of the applied (saturated) command over this step.
+    pub command_change: f64,
 }
 
 /// Actuation bounds of the summed command, `[a_min, a_max]` (the paper's [−1, 1]).
@@ -146,7 +156,10 @@ pub fn r3(w: &R3Weights, bounds: CommandBounds, s: &StepSignals<'_>) -> f64 {
     } else {
         -w.w32 * s.a_rl * s.a_rl
     };
-    tracking - w.w33 * p33 / w.n_violate - w.w34 * std_dev(s.action_history) / w.n_sigma
+    tracking
+        - w.w33 * p33 / w.n_violate
+        - w.w34 * std_dev(s.action_history) / w.n_sigma
+        - w.w35 * s.command_change.abs() / w.n_du
 }
 
 impl Validate for R1Weights {
@@ -176,12 +189,14 @@ impl Validate for R3Weights {
             ("w32", self.w32),
             ("w33", self.w33),
             ("w34", self.w34),
+            ("w35", self.w35),
         ] {
             check.non_negative(name, v)?;
         }
         check.positive("n_e", self.n_e)?;
         check.positive("n_violate", self.n_violate)?;
         check.positive("n_sigma", self.n_sigma)?;
+        check.positive("n_du", self.n_du)?;
         check.range("epsilon", self.epsilon, 0.0, 0.5)
     }
 }
@@ -197,6 +212,7 @@ mod tests {
             a_mpc,
             a_rl,
             action_history: hist,
+            command_change: 0.0,
         }
     }
 
@@ -247,6 +263,8 @@ mod tests {
             epsilon: 0.05,
             w34: 0.0,
             n_sigma: 0.33,
+            w35: 0.0,
+            n_du: 0.33,
         };
         let b = CommandBounds::default();
         // Unsaturated MPC: tracking term only.
@@ -271,5 +289,20 @@ mod tests {
             -0.5,
             "W34 = 0 is eq. 5"
         );
+        // The command-rate term: W35·|Δu|/N_du = 0.4·0.05/0.2 = 0.1, whatever the sign of Δu.
+        let rate = R3Weights {
+            w35: 0.4,
+            n_du: 0.2,
+            ..w
+        };
+        for du in [0.05, -0.05] {
+            let s = StepSignals {
+                command_change: du,
+                ..signals(1.0, 5.0, 0.5, 0.3, &[])
+            };
+            let r = r3(&rate, b, &s);
+            assert!((r - (-0.5 - 0.1)).abs() < 1e-12, "{du}: {r}");
+            assert_eq!(r3(&w, b, &s), -0.5, "W35 = 0 is eq. 5");
+        }
     }
 }

@@ -40,6 +40,16 @@ pub struct ControllerSettings {
 pub struct TrainingSettings {
     /// Terrain preset (or ground name) of `terrains.toml` the agents train on.
     pub terrain: String,
+    /// Not in the paper: further terrains a share of the training episodes run on (default
+    /// none: every episode on `terrain`, the paper's protocol). Which terrain an episode gets is
+    /// a function of its seed ([`TrainingSettings::terrain_for`]), so the in-process trainer
+    /// and the services' `training` scenario agree.
+    #[serde(default)]
+    pub other_terrains: Vec<String>,
+    /// Share of the training episodes on `other_terrains` (each equally likely), in [0, 1];
+    /// default 0.
+    #[serde(default)]
+    pub other_terrain_fraction: f64,
     /// Course length of a training episode [m]: reaching it ends (truncates) the episode.
     pub course_length_m: f64,
     /// Time limit of a training episode [s] (truncation).
@@ -110,6 +120,34 @@ fn default_true() -> bool {
     true
 }
 
+impl TrainingSettings {
+    /// The terrain of the training episode drawn from `seed`: one of `other_terrains` for a
+    /// share `other_terrain_fraction` of the seeds, `terrain` otherwise. A hash of the seed
+    /// decides (not the seed's low bits), independent of the reference drawn from it.
+    pub fn terrain_for(&self, seed: u64) -> &str {
+        self.terrain_index(seed)
+            .map_or(self.terrain.as_str(), |i| self.other_terrains[i].as_str())
+    }
+
+    /// `None` for `terrain`, `Some(i)` for `other_terrains[i]` (see [`Self::terrain_for`]).
+    pub fn terrain_index(&self, seed: u64) -> Option<usize> {
+        if self.other_terrains.is_empty() || self.other_terrain_fraction <= 0.0 {
+            return None;
+        }
+        let mut z = seed ^ 0x6A09_E667_F3BC_C909;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        // 53 high bits as a uniform number in [0, 1).
+        let x = (z >> 11) as f64 / (1u64 << 53) as f64;
+        if x >= self.other_terrain_fraction {
+            return None;
+        }
+        let n = self.other_terrains.len();
+        Some(((x / self.other_terrain_fraction) * n as f64).min(n as f64 - 1.0) as usize)
+    }
+}
+
 impl ControllerSettings {
     /// Loads and checks `controllers.toml`.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -153,6 +191,18 @@ impl Validate for ControllerSettings {
         let c = check.nested("training");
         if self.training.terrain.is_empty() {
             return Err(c.invalid("terrain", "must name a terrain preset"));
+        }
+        c.range(
+            "other_terrain_fraction",
+            self.training.other_terrain_fraction,
+            0.0,
+            1.0,
+        )?;
+        if self.training.other_terrain_fraction > 0.0 && self.training.other_terrains.is_empty() {
+            return Err(c.invalid(
+                "other_terrains",
+                "must name at least one terrain when other_terrain_fraction > 0",
+            ));
         }
         c.range(
             "course_length_m",
@@ -223,6 +273,51 @@ mod tests {
         assert!(
             e.starts_with("controllers.toml: ac3mpc.reward") && e.contains("w3l"),
             "{e}"
+        );
+    }
+
+    #[test]
+    fn training_terrain_mix_follows_the_seed_and_its_share() {
+        let shipped = parse(SHIPPED).unwrap();
+        let mut t = shipped.training.clone();
+        t.other_terrains.clear();
+        t.other_terrain_fraction = 0.0;
+        assert!((0..1000).all(|seed| t.terrain_for(seed) == t.terrain));
+        t.other_terrains = vec!["T0".into(), "T3".into()];
+        t.other_terrain_fraction = 0.25;
+        let n = 20_000u64;
+        let counts = (0..n).fold([0usize; 3], |mut c, seed| {
+            c[t.terrain_index(seed).map_or(0, |i| i + 1)] += 1;
+            c
+        });
+        let share = |k: usize| counts[k] as f64 / n as f64;
+        assert!((share(0) - 0.75).abs() < 0.015, "{counts:?}");
+        assert!((share(1) - 0.125).abs() < 0.01, "{counts:?}");
+        assert!((share(2) - 0.125).abs() < 0.01, "{counts:?}");
+        assert_eq!(t.terrain_for(7), t.terrain_for(7));
+        t.other_terrain_fraction = 1.0;
+        assert!((0..1000).all(|seed| t.terrain_for(seed) != t.terrain));
+    }
+
+    #[test]
+    fn training_terrain_mix_is_checked() {
+        let text = SHIPPED.replacen(
+            "terrain = \"T1\"\n",
+            "terrain = \"T1\"\nother_terrain_fraction = 0.5\n",
+            1,
+        );
+        assert_eq!(
+            parse(&text).unwrap_err().to_string(),
+            "controllers.toml: training.other_terrains: must name at least one terrain when other_terrain_fraction > 0"
+        );
+        let text = SHIPPED.replacen(
+            "terrain = \"T1\"\n",
+            "terrain = \"T1\"\nother_terrains = [\"T0\"]\nother_terrain_fraction = 1.5\n",
+            1,
+        );
+        assert_eq!(
+            parse(&text).unwrap_err().to_string(),
+            "controllers.toml: training.other_terrain_fraction = 1.5 is out of range: must be in [0, 1]"
         );
     }
 

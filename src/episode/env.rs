@@ -67,7 +67,11 @@ pub struct ControllerEnv {
     kind: ControllerKind,
     control: ControlStep,
     observer: Observer,
-    episode: Episode,
+    /// The episode of each training terrain: `[training] terrain` first, then
+    /// `other_terrains` in order; `active` is the one the current episode runs on.
+    episodes: Vec<Episode>,
+    active: usize,
+    training: crate::control::settings::TrainingSettings,
     profile_settings: crate::reference::RandomProfileSettings,
     observation_space: Space,
     action_space: Space,
@@ -80,28 +84,33 @@ impl ControllerEnv {
             return Err(EnvError::NotLearnt(kind));
         }
         let training = &setup.controllers.training;
-        let terrain: TerrainProfile =
-            setup
-                .terrains
-                .profile(&training.terrain)
-                .ok_or_else(|| EnvError::UnknownTerrain {
-                    terrain: training.terrain.clone(),
-                    known: setup.terrains.names().join(", "),
-                })?;
-        let episode = Episode::new(
-            setup.plant(terrain, 0)?,
-            SpeedProfile::Constant { speed_mps: 0.0 },
-            training.course_length_m,
-            training.max_duration_s,
-            setup.control_period_s(),
-        );
+        let mut episodes = Vec::with_capacity(1 + training.other_terrains.len());
+        for name in std::iter::once(&training.terrain).chain(&training.other_terrains) {
+            let terrain: TerrainProfile =
+                setup
+                    .terrains
+                    .profile(name)
+                    .ok_or_else(|| EnvError::UnknownTerrain {
+                        terrain: name.clone(),
+                        known: setup.terrains.names().join(", "),
+                    })?;
+            episodes.push(Episode::new(
+                setup.plant(terrain, 0)?,
+                SpeedProfile::Constant { speed_mps: 0.0 },
+                training.course_length_m,
+                training.max_duration_s,
+                setup.control_period_s(),
+            ));
+        }
         let observer = Observer::new(kind, &setup.controllers, setup.mpc.accel_gain);
         let (observation_space, action_space) = spaces(kind, &setup.controllers);
         Ok(Self {
             kind,
             control: ControlStep::new(kind, &setup.controllers, &setup.mpc)?,
             observer,
-            episode,
+            episodes,
+            active: 0,
+            training: training.clone(),
             profile_settings: training.profile,
             observation_space,
             action_space,
@@ -115,11 +124,11 @@ impl ControllerEnv {
 
     /// The current episode (plant, reference).
     pub fn episode(&self) -> &Episode {
-        &self.episode
+        &self.episodes[self.active]
     }
 
     fn write_observation(&self, obs: &mut [f32]) {
-        let m = self.episode.measurement();
+        let m = self.episode().measurement();
         self.observer
             .observe(&m, self.control.predicted_a_mpc(), obs);
     }
@@ -134,17 +143,21 @@ impl Env for ControllerEnv {
         &self.action_space
     }
 
-    /// A new random smooth reference and sensor noise from `seed`; the vehicle at rest.
+    /// A new random smooth reference, training terrain and sensor noise from `seed`; the
+    /// vehicle at rest.
     fn reset(&mut self, seed: u64, obs: &mut [f32]) {
-        self.episode.profile = SpeedProfile::random_smooth(seed, &self.profile_settings);
-        self.episode.plant.reset(seed);
+        self.active = self.training.terrain_index(seed).map_or(0, |i| i + 1);
+        let episode = &mut self.episodes[self.active];
+        episode.profile = SpeedProfile::random_smooth(seed, &self.profile_settings);
+        episode.plant.reset(seed);
         self.control.reset();
         self.observer.reset();
         self.write_observation(obs);
     }
 
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Transition {
-        let m = self.episode.measurement();
+        let episode = &mut self.episodes[self.active];
+        let m = episode.measurement();
         let out = AgentOutput::from_raw(
             self.kind,
             self.control.settings(),
@@ -153,12 +166,12 @@ impl Env for ControllerEnv {
         );
         let outcome = self
             .control
-            .step(&mut self.episode, &m, out, Some(&mut self.observer));
+            .step(episode, &m, out, Some(&mut self.observer));
         self.write_observation(obs);
         Transition {
             reward: outcome.reward as f32,
             terminated: false,
-            truncated: self.episode.end().is_some(),
+            truncated: self.episode().end().is_some(),
         }
     }
 }

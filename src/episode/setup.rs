@@ -59,15 +59,24 @@ impl Setup {
                 format!("{ts} s must equal mpc.toml ts_s = {} s", setup.mpc.ts_s),
             ));
         }
-        let training = &setup.controllers.training.terrain;
-        if setup.terrains.profile(training).is_none() {
-            return Err(check.nested("training").invalid(
-                "terrain",
-                format!(
-                    "unknown terrain `{training}`; known: {}",
-                    setup.terrains.names().join(", ")
-                ),
-            ));
+        let training = &setup.controllers.training;
+        let named = std::iter::once(("terrain".to_string(), &training.terrain)).chain(
+            training
+                .other_terrains
+                .iter()
+                .enumerate()
+                .map(|(i, t)| (format!("other_terrains[{i}]"), t)),
+        );
+        for (field, terrain) in named {
+            if setup.terrains.profile(terrain).is_none() {
+                return Err(check.nested("training").invalid(
+                    &field,
+                    format!(
+                        "unknown terrain `{terrain}`; known: {}",
+                        setup.terrains.names().join(", ")
+                    ),
+                ));
+            }
         }
         let scenarios_file = dir.join("scenarios.toml");
         let check = Check::new(&scenarios_file);

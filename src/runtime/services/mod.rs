@@ -197,7 +197,7 @@ pub fn scenario_named(setup: &Setup, name: &str, seed: u64) -> Result<Scenario, 
         return Ok(Scenario {
             spec: crate::eval::scenario::ScenarioSpec {
                 name: TRAINING_SCENARIO.to_string(),
-                terrain: t.terrain.clone(),
+                terrain: t.terrain_for(seed).to_string(),
                 reference: "random_smooth".to_string(),
                 course_length_m: t.course_length_m,
                 max_duration_s: t.max_duration_s,
@@ -389,7 +389,26 @@ mod tests {
         .unwrap();
         let t = &setup.controllers.training;
         let a = scenario_named(&setup, TRAINING_SCENARIO, 5).unwrap();
-        assert_eq!(a.spec.terrain, t.terrain);
+        assert_eq!(a.spec.terrain, t.terrain_for(5));
+        // The terrain is drawn from the seed as the in-process env draws it: over many seeds,
+        // every training terrain appears.
+        let drawn: std::collections::BTreeSet<String> = (0..200)
+            .map(|seed| {
+                scenario_named(&setup, TRAINING_SCENARIO, seed)
+                    .unwrap()
+                    .spec
+                    .terrain
+            })
+            .collect();
+        let expected: std::collections::BTreeSet<String> = std::iter::once(&t.terrain)
+            .chain(if t.other_terrain_fraction > 0.0 {
+                &t.other_terrains[..]
+            } else {
+                &[]
+            })
+            .cloned()
+            .collect();
+        assert_eq!(drawn, expected);
         assert_eq!(a.spec.course_length_m, t.course_length_m);
         assert_eq!(a.spec.max_duration_s, t.max_duration_s);
         assert_eq!(

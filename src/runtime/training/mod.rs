@@ -746,13 +746,13 @@ mod tests {
     fn drive(setup: &Setup, learner: &mut Learner, episodes: u64, course_m: f64) -> Vec<f64> {
         let kind = learner.kind();
         let t = &setup.controllers.training;
-        let terrain = setup.terrains.profile(&t.terrain).unwrap();
         let mut control = ControlStep::new(kind, &setup.controllers, &setup.mpc).unwrap();
         let mut totals = Vec::new();
         for k in 0..episodes {
             let seed = episode_seed(11, 0, k);
+            let terrain = setup.terrains.profile(t.terrain_for(seed)).unwrap();
             let mut episode = Episode::new(
-                setup.plant(terrain.clone(), seed).unwrap(),
+                setup.plant(terrain, seed).unwrap(),
                 SpeedProfile::random_smooth(seed, &t.profile),
                 course_m,
                 t.max_duration_s,
