@@ -117,6 +117,30 @@ fn shipped_ac3mpc_is_smooth_on_t3_c_and_does_not_brake_the_start() {
     );
 }
 
+/// The compensation does no harm where the MPC's model is nearly right (issue 15's target: T0_C
+/// settled δV_rms ≤ 1.1 × the MPC's). Measured with `ac3 eval` (shipped checkpoints): AC³MPC
+/// 0.0358 m/s (bias −0.003) against the MPC's 0.0611, 0.59 ×; the AC³MPC trained on T1 only
+/// lagged (0.0847, 1.39 ×, a_rl −0.027 where the cooperative MPC needs ≈ u/2 = +0.043), which
+/// fails here. Asserted: ≤ 1.1 × and a steady a_rl of the sign that ground needs.
+#[test]
+fn shipped_ac3mpc_does_no_harm_on_rigid_ground() {
+    let setup = setup();
+    let scenario = setup.scenarios.get("T0_C").unwrap();
+    let mpc = run_episode(&setup, ControllerKind::Mpc, scenario, None).unwrap();
+    let policy = shipped_policy(&setup, ControllerKind::Ac3Mpc, CheckpointStage::Final);
+    let ac3 = run_episode(&setup, ControllerKind::Ac3Mpc, scenario, Some(policy)).unwrap();
+    assert_eq!(ac3.end, ac3mpc::episode::EpisodeEnd::Finished);
+    let (m, a) = (mpc.metrics.settled_rms_mps(), ac3.metrics.settled_rms_mps());
+    assert!(a <= 1.1 * m, "T0_C settled δV_rms AC³MPC {a} vs MPC {m}");
+    let last = ac3.trace.last().unwrap();
+    assert!(
+        last.a_rl > 0.0 && last.a_rl < last.u,
+        "steady a_rl {} for u {}",
+        last.a_rl,
+        last.u
+    );
+}
+
 #[test]
 fn mpc_tracks_a_constant_reference_on_rigid_ground() {
     let setup = setup();
