@@ -7,6 +7,7 @@ use serde::Deserialize;
 
 use crate::config::{self, Check, ConfigError, Validate};
 use crate::control::disturbance_observer::DisturbanceObserverSettings;
+use crate::control::kind::ControllerKind;
 use crate::control::reward::{R1Weights, R2Weights, R3Weights};
 use crate::reference::RandomProfileSettings;
 
@@ -40,16 +41,6 @@ pub struct ControllerSettings {
 pub struct TrainingSettings {
     /// Terrain preset (or ground name) of `terrains.toml` the agents train on.
     pub terrain: String,
-    /// Not in the paper: further terrains a share of the training episodes run on (default
-    /// none: every episode on `terrain`, the paper's protocol). Which terrain an episode gets is
-    /// a function of its seed ([`TrainingSettings::terrain_for`]), so the in-process trainer
-    /// and the services' `training` scenario agree.
-    #[serde(default)]
-    pub other_terrains: Vec<String>,
-    /// Share of the training episodes on `other_terrains` (each equally likely), in [0, 1];
-    /// default 0.
-    #[serde(default)]
-    pub other_terrain_fraction: f64,
     /// Course length of a training episode [m]: reaching it ends (truncates) the episode.
     pub course_length_m: f64,
     /// Time limit of a training episode [s] (truncation).
@@ -113,24 +104,60 @@ pub struct Ac3MpcSettings {
     /// only to what it measures of the model error (e, a_mpc, a_rl, d̂): docs/controllers.md.
     #[serde(default = "default_true")]
     pub observe_speeds: bool,
+    /// Not in the paper: a share of AC³MPC's training episodes on other terrains than
+    /// `[training] terrain` (`[ac3mpc.training_mix]`; default none, the paper's protocol).
+    #[serde(default)]
+    pub training_mix: TerrainMix,
     pub reward: R3Weights,
+}
+
+/// Further terrains a share of a controller's training episodes run on. Which terrain an
+/// episode gets is a function of its seed ([`TerrainMix::index`]), so the in-process trainer
+/// and the services' `training` scenario agree.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TerrainMix {
+    /// Terrain presets (or ground names) of `terrains.toml`; default none.
+    #[serde(default)]
+    pub other_terrains: Vec<String>,
+    /// Share of the training episodes on `other_terrains` (each equally likely), in [0, 1];
+    /// default 0.
+    #[serde(default)]
+    pub other_terrain_fraction: f64,
 }
 
 fn default_true() -> bool {
     true
 }
 
-impl TrainingSettings {
-    /// The terrain of the training episode drawn from `seed`: one of `other_terrains` for a
-    /// share `other_terrain_fraction` of the seeds, `terrain` otherwise. A hash of the seed
-    /// decides (not the seed's low bits), independent of the reference drawn from it.
-    pub fn terrain_for(&self, seed: u64) -> &str {
-        self.terrain_index(seed)
-            .map_or(self.terrain.as_str(), |i| self.other_terrains[i].as_str())
+impl ControllerSettings {
+    /// The terrain mix of `kind`'s training episodes (only AC³MPC has one; empty otherwise).
+    pub fn training_mix(&self, kind: ControllerKind) -> &TerrainMix {
+        static NONE: TerrainMix = TerrainMix {
+            other_terrains: Vec::new(),
+            other_terrain_fraction: 0.0,
+        };
+        match kind {
+            ControllerKind::Ac3Mpc => &self.ac3mpc.training_mix,
+            _ => &NONE,
+        }
     }
 
-    /// `None` for `terrain`, `Some(i)` for `other_terrains[i]` (see [`Self::terrain_for`]).
-    pub fn terrain_index(&self, seed: u64) -> Option<usize> {
+    /// The terrain of `kind`'s training episode drawn from `seed`: `[training] terrain`, or one
+    /// of the controller's `training_mix` terrains for a share of the seeds.
+    pub fn training_terrain_for(&self, kind: ControllerKind, seed: u64) -> &str {
+        let mix = self.training_mix(kind);
+        mix.index(seed).map_or(self.training.terrain.as_str(), |i| {
+            mix.other_terrains[i].as_str()
+        })
+    }
+}
+
+impl TerrainMix {
+    /// `None` for the `[training] terrain`, `Some(i)` for `other_terrains[i]`: for a share
+    /// `other_terrain_fraction` of the seeds, each of `other_terrains` equally likely. A hash of
+    /// the seed decides (not its low bits), independent of the reference drawn from it.
+    pub fn index(&self, seed: u64) -> Option<usize> {
         if self.other_terrains.is_empty() || self.other_terrain_fraction <= 0.0 {
             return None;
         }
@@ -185,24 +212,26 @@ impl Validate for ControllerSettings {
         history(&c, "predicted_inputs", self.ac3mpc.predicted_inputs, 1)?;
         history(&c, "action_history", self.ac3mpc.action_history, 1)?;
         self.ac3mpc.reward.validate(&c.nested("reward"))?;
+        let mix = &self.ac3mpc.training_mix;
+        let m = c.nested("training_mix");
+        m.range(
+            "other_terrain_fraction",
+            mix.other_terrain_fraction,
+            0.0,
+            1.0,
+        )?;
+        if mix.other_terrain_fraction > 0.0 && mix.other_terrains.is_empty() {
+            return Err(m.invalid(
+                "other_terrains",
+                "must name at least one terrain when other_terrain_fraction > 0",
+            ));
+        }
 
         self.mpc_dob.validate(&check.nested("mpc_dob"))?;
 
         let c = check.nested("training");
         if self.training.terrain.is_empty() {
             return Err(c.invalid("terrain", "must name a terrain preset"));
-        }
-        c.range(
-            "other_terrain_fraction",
-            self.training.other_terrain_fraction,
-            0.0,
-            1.0,
-        )?;
-        if self.training.other_terrain_fraction > 0.0 && self.training.other_terrains.is_empty() {
-            return Err(c.invalid(
-                "other_terrains",
-                "must name at least one terrain when other_terrain_fraction > 0",
-            ));
         }
         c.range(
             "course_length_m",
@@ -278,46 +307,47 @@ mod tests {
 
     #[test]
     fn training_terrain_mix_follows_the_seed_and_its_share() {
-        let shipped = parse(SHIPPED).unwrap();
-        let mut t = shipped.training.clone();
-        t.other_terrains.clear();
-        t.other_terrain_fraction = 0.0;
-        assert!((0..1000).all(|seed| t.terrain_for(seed) == t.terrain));
+        let mut s = parse(SHIPPED).unwrap();
+        let t1 = s.training.terrain.clone();
+        s.ac3mpc.training_mix = TerrainMix::default();
+        let ac3 = ControllerKind::Ac3Mpc;
+        assert!((0..1000).all(|seed| s.training_terrain_for(ac3, seed) == t1));
+        let t = &mut s.ac3mpc.training_mix;
         t.other_terrains = vec!["T0".into(), "T3".into()];
         t.other_terrain_fraction = 0.25;
         let n = 20_000u64;
         let counts = (0..n).fold([0usize; 3], |mut c, seed| {
-            c[t.terrain_index(seed).map_or(0, |i| i + 1)] += 1;
+            c[t.index(seed).map_or(0, |i| i + 1)] += 1;
             c
         });
         let share = |k: usize| counts[k] as f64 / n as f64;
         assert!((share(0) - 0.75).abs() < 0.015, "{counts:?}");
         assert!((share(1) - 0.125).abs() < 0.01, "{counts:?}");
         assert!((share(2) - 0.125).abs() < 0.01, "{counts:?}");
-        assert_eq!(t.terrain_for(7), t.terrain_for(7));
+        assert_eq!(t.index(7), t.index(7));
         t.other_terrain_fraction = 1.0;
-        assert!((0..1000).all(|seed| t.terrain_for(seed) != t.terrain));
+        assert!((0..1000).all(|seed| s.training_terrain_for(ac3, seed) != t1));
+        // Only AC³MPC has a mix: the others train on [training] terrain whatever the seed.
+        for kind in [ControllerKind::Ac, ControllerKind::Ac2Mpc] {
+            assert!((0..1000).all(|seed| s.training_terrain_for(kind, seed) == t1));
+        }
     }
 
     #[test]
     fn training_terrain_mix_is_checked() {
+        let text = SHIPPED.replacen("other_terrains = [\"T0\"]", "other_terrains = []", 1);
+        assert_eq!(
+            parse(&text).unwrap_err().to_string(),
+            "controllers.toml: ac3mpc.training_mix.other_terrains: must name at least one terrain when other_terrain_fraction > 0"
+        );
         let text = SHIPPED.replacen(
-            "terrain = \"T1\"\n",
-            "terrain = \"T1\"\nother_terrain_fraction = 0.5\n",
+            "other_terrain_fraction = 0.25",
+            "other_terrain_fraction = 1.5",
             1,
         );
         assert_eq!(
             parse(&text).unwrap_err().to_string(),
-            "controllers.toml: training.other_terrains: must name at least one terrain when other_terrain_fraction > 0"
-        );
-        let text = SHIPPED.replacen(
-            "terrain = \"T1\"\n",
-            "terrain = \"T1\"\nother_terrains = [\"T0\"]\nother_terrain_fraction = 1.5\n",
-            1,
-        );
-        assert_eq!(
-            parse(&text).unwrap_err().to_string(),
-            "controllers.toml: training.other_terrain_fraction = 1.5 is out of range: must be in [0, 1]"
+            "controllers.toml: ac3mpc.training_mix.other_terrain_fraction = 1.5 is out of range: must be in [0, 1]"
         );
     }
 

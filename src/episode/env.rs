@@ -67,11 +67,12 @@ pub struct ControllerEnv {
     kind: ControllerKind,
     control: ControlStep,
     observer: Observer,
-    /// The episode of each training terrain: `[training] terrain` first, then
-    /// `other_terrains` in order; `active` is the one the current episode runs on.
+    /// The episode of each training terrain: `[training] terrain` first, then the
+    /// controller's `training_mix` terrains in order; `active` is the one the current episode
+    /// runs on.
     episodes: Vec<Episode>,
     active: usize,
-    training: crate::control::settings::TrainingSettings,
+    mix: crate::control::settings::TerrainMix,
     profile_settings: crate::reference::RandomProfileSettings,
     observation_space: Space,
     action_space: Space,
@@ -84,8 +85,9 @@ impl ControllerEnv {
             return Err(EnvError::NotLearnt(kind));
         }
         let training = &setup.controllers.training;
-        let mut episodes = Vec::with_capacity(1 + training.other_terrains.len());
-        for name in std::iter::once(&training.terrain).chain(&training.other_terrains) {
+        let mix = setup.controllers.training_mix(kind).clone();
+        let mut episodes = Vec::with_capacity(1 + mix.other_terrains.len());
+        for name in std::iter::once(&training.terrain).chain(&mix.other_terrains) {
             let terrain: TerrainProfile =
                 setup
                     .terrains
@@ -110,7 +112,7 @@ impl ControllerEnv {
             observer,
             episodes,
             active: 0,
-            training: training.clone(),
+            mix,
             profile_settings: training.profile,
             observation_space,
             action_space,
@@ -146,7 +148,7 @@ impl Env for ControllerEnv {
     /// A new random smooth reference, training terrain and sensor noise from `seed`; the
     /// vehicle at rest.
     fn reset(&mut self, seed: u64, obs: &mut [f32]) {
-        self.active = self.training.terrain_index(seed).map_or(0, |i| i + 1);
+        self.active = self.mix.index(seed).map_or(0, |i| i + 1);
         let episode = &mut self.episodes[self.active];
         episode.profile = SpeedProfile::random_smooth(seed, &self.profile_settings);
         episode.plant.reset(seed);

@@ -59,17 +59,19 @@ impl Setup {
                 format!("{ts} s must equal mpc.toml ts_s = {} s", setup.mpc.ts_s),
             ));
         }
-        let training = &setup.controllers.training;
-        let named = std::iter::once(("terrain".to_string(), &training.terrain)).chain(
-            training
-                .other_terrains
-                .iter()
-                .enumerate()
-                .map(|(i, t)| (format!("other_terrains[{i}]"), t)),
-        );
-        for (field, terrain) in named {
+        let c = &setup.controllers;
+        let named = std::iter::once(("training", "terrain".to_string(), &c.training.terrain))
+            .chain(
+                c.ac3mpc
+                    .training_mix
+                    .other_terrains
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| ("ac3mpc.training_mix", format!("other_terrains[{i}]"), t)),
+            );
+        for (table, field, terrain) in named {
             if setup.terrains.profile(terrain).is_none() {
-                return Err(check.nested("training").invalid(
+                return Err(check.nested(table).invalid(
                     &field,
                     format!(
                         "unknown terrain `{terrain}`; known: {}",

@@ -179,7 +179,7 @@ pub fn decode_control(msg: &EpisodeControl) -> Option<ControlEvent> {
 
 /// The scenario of a Reset with its seed applied, or a usage error naming the known ones.
 pub fn scenario_for(setup: &Setup, spec: &EpisodeSpec) -> Result<Scenario, RuntimeError> {
-    let mut scenario = scenario_named(setup, &spec.scenario, spec.seed)?;
+    let mut scenario = scenario_named(setup, spec.controller, &spec.scenario, spec.seed)?;
     scenario.spec.seed = spec.seed;
     Ok(scenario)
 }
@@ -189,15 +189,24 @@ pub fn scenario_for(setup: &Setup, spec: &EpisodeSpec) -> Result<Scenario, Runti
 /// episodes the in-process trainer uses.
 pub const TRAINING_SCENARIO: &str = "training";
 
-/// A scenario of `scenarios.toml`, or the training episode of `seed` for
-/// [`TRAINING_SCENARIO`]; a usage error naming the known ones otherwise.
-pub fn scenario_named(setup: &Setup, name: &str, seed: u64) -> Result<Scenario, RuntimeError> {
+/// A scenario of `scenarios.toml`, or `controller`'s training episode of `seed` for
+/// [`TRAINING_SCENARIO`] (its terrain drawn from the seed as the in-process env draws it); a
+/// usage error naming the known ones otherwise.
+pub fn scenario_named(
+    setup: &Setup,
+    controller: control::ControllerKind,
+    name: &str,
+    seed: u64,
+) -> Result<Scenario, RuntimeError> {
     if name == TRAINING_SCENARIO {
         let t = &setup.controllers.training;
         return Ok(Scenario {
             spec: crate::eval::scenario::ScenarioSpec {
                 name: TRAINING_SCENARIO.to_string(),
-                terrain: t.terrain_for(seed).to_string(),
+                terrain: setup
+                    .controllers
+                    .training_terrain_for(controller, seed)
+                    .to_string(),
                 reference: "random_smooth".to_string(),
                 course_length_m: t.course_length_m,
                 max_duration_s: t.max_duration_s,
@@ -388,34 +397,41 @@ mod tests {
         )))
         .unwrap();
         let t = &setup.controllers.training;
-        let a = scenario_named(&setup, TRAINING_SCENARIO, 5).unwrap();
-        assert_eq!(a.spec.terrain, t.terrain_for(5));
+        let ac3 = control::ControllerKind::Ac3Mpc;
+        let a = scenario_named(&setup, ac3, TRAINING_SCENARIO, 5).unwrap();
+        assert_eq!(
+            a.spec.terrain,
+            setup.controllers.training_terrain_for(ac3, 5)
+        );
         // The terrain is drawn from the seed as the in-process env draws it: over many seeds,
-        // every training terrain appears.
-        let drawn: std::collections::BTreeSet<String> = (0..200)
-            .map(|seed| {
-                scenario_named(&setup, TRAINING_SCENARIO, seed)
-                    .unwrap()
-                    .spec
-                    .terrain
-            })
-            .collect();
-        let expected: std::collections::BTreeSet<String> = std::iter::once(&t.terrain)
-            .chain(if t.other_terrain_fraction > 0.0 {
-                &t.other_terrains[..]
+        // every training terrain of the controller appears (AC³MPC: T1 and its training_mix;
+        // AC and AC²MPC: T1 only).
+        for kind in control::ControllerKind::LEARNT {
+            let drawn: std::collections::BTreeSet<String> = (0..200)
+                .map(|seed| {
+                    scenario_named(&setup, kind, TRAINING_SCENARIO, seed)
+                        .unwrap()
+                        .spec
+                        .terrain
+                })
+                .collect();
+            let mix = setup.controllers.training_mix(kind);
+            let others: &[String] = if mix.other_terrain_fraction > 0.0 {
+                &mix.other_terrains
             } else {
                 &[]
-            })
-            .cloned()
-            .collect();
-        assert_eq!(drawn, expected);
+            };
+            let expected: std::collections::BTreeSet<String> =
+                std::iter::once(&t.terrain).chain(others).cloned().collect();
+            assert_eq!(drawn, expected, "{kind}");
+        }
         assert_eq!(a.spec.course_length_m, t.course_length_m);
         assert_eq!(a.spec.max_duration_s, t.max_duration_s);
         assert_eq!(
             a.profile,
             crate::reference::SpeedProfile::random_smooth(5, &t.profile)
         );
-        let b = scenario_named(&setup, TRAINING_SCENARIO, 6).unwrap();
+        let b = scenario_named(&setup, ac3, TRAINING_SCENARIO, 6).unwrap();
         assert_ne!(a.profile, b.profile, "the reference is drawn from the seed");
         setup.episode(&a).unwrap();
     }

@@ -491,8 +491,12 @@ impl<'a> Session<'a> {
     ) -> Result<Attempt, RuntimeError> {
         let setup = self.setup;
         let opts = &self.spec.options;
-        let scenario =
-            crate::runtime::services::scenario_named(setup, scenario_name, seed.unwrap_or(0))?;
+        let scenario = crate::runtime::services::scenario_named(
+            setup,
+            self.spec.controller,
+            scenario_name,
+            seed.unwrap_or(0),
+        )?;
         let seed = seed.unwrap_or(scenario.spec.seed);
         self.episode_id += 1;
         let episode_id = self.episode_id;

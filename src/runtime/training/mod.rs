@@ -750,7 +750,10 @@ mod tests {
         let mut totals = Vec::new();
         for k in 0..episodes {
             let seed = episode_seed(11, 0, k);
-            let terrain = setup.terrains.profile(t.terrain_for(seed)).unwrap();
+            let terrain = setup
+                .terrains
+                .profile(setup.controllers.training_terrain_for(kind, seed))
+                .unwrap();
             let mut episode = Episode::new(
                 setup.plant(terrain, seed).unwrap(),
                 SpeedProfile::random_smooth(seed, &t.profile),
