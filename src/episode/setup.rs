@@ -59,15 +59,26 @@ impl Setup {
                 format!("{ts} s must equal mpc.toml ts_s = {} s", setup.mpc.ts_s),
             ));
         }
-        let training = &setup.controllers.training.terrain;
-        if setup.terrains.profile(training).is_none() {
-            return Err(check.nested("training").invalid(
-                "terrain",
-                format!(
-                    "unknown terrain `{training}`; known: {}",
-                    setup.terrains.names().join(", ")
-                ),
-            ));
+        let c = &setup.controllers;
+        let named = std::iter::once(("training", "terrain".to_string(), &c.training.terrain))
+            .chain(
+                c.ac3mpc
+                    .training_mix
+                    .other_terrains
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| ("ac3mpc.training_mix", format!("other_terrains[{i}]"), t)),
+            );
+        for (table, field, terrain) in named {
+            if setup.terrains.profile(terrain).is_none() {
+                return Err(check.nested(table).invalid(
+                    &field,
+                    format!(
+                        "unknown terrain `{terrain}`; known: {}",
+                        setup.terrains.names().join(", ")
+                    ),
+                ));
+            }
         }
         let scenarios_file = dir.join("scenarios.toml");
         let check = Check::new(&scenarios_file);
