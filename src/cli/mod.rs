@@ -218,11 +218,9 @@ impl CliError {
             | CliError::Plant(_)
             | CliError::RateOverride { .. } => 2,
             CliError::Runtime(e) => e.exit_code(),
-            CliError::Record(e) => match e {
-                RecordError::Invalid { .. } => 2,
-                RecordError::Runtime(e) => e.exit_code(),
-                _ => 1,
-            },
+            CliError::Record(RecordError::Runtime(e)) => e.exit_code(),
+            CliError::Record(e) if e.is_bad_input() => 2,
+            CliError::Record(_) => 1,
             CliError::Stdout(_)
             | CliError::Json(_)
             | CliError::Toml { .. }
@@ -310,7 +308,10 @@ pub fn write_atomic(path: &Path, text: &[u8]) -> Result<(), CliError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ipc::Topic;
+    use crate::runtime::recording::{FileOp, McapPart};
     use crate::runtime::supervision::LaunchError;
+    use iceoryx2::waitset::WaitSetAttachmentError;
     use std::error::Error;
 
     /// The messages of the chain below `e`, outermost first.
@@ -411,8 +412,42 @@ mod tests {
         assert_eq!(CliError::from(invalid).exit_code(), 2);
         let usage = RecordError::Runtime(RuntimeError::Usage("busy".into()));
         assert_eq!(CliError::from(usage).exit_code(), 2);
-        let write = RecordError::Write("disk full".into());
-        assert_eq!(CliError::from(write).exit_code(), 1);
+        let write = CliError::from(RecordError::File {
+            path: "runs/x.mcap.part".into(),
+            op: FileOp::Sync,
+            source: std::io::Error::other("disk full"),
+        });
+        assert_eq!(
+            write.to_string(),
+            "runs/x.mcap.part: cannot sync: disk full"
+        );
+        assert_eq!(causes(&write), ["disk full"]);
+        assert_eq!(write.exit_code(), 1);
+        let spawn = RecordError::EpisodeThreadSpawn(std::io::Error::other("no threads"));
+        assert_eq!(causes(&spawn), ["no threads"]);
+        assert_eq!(CliError::from(spawn).exit_code(), 1);
+        let attach = RecordError::WaitSetAttach {
+            topic: Topic::PlantState,
+            source: WaitSetAttachmentError::InsufficientCapacity,
+        };
+        assert!(attach.to_string().contains("plant_state"), "{attach}");
+        assert_eq!(causes(&attach).len(), 1);
+        let footer = RecordError::Unreadable {
+            path: "cut.mcap".into(),
+            part: McapPart::Footer,
+            source: mcap::McapError::BadFooter,
+        };
+        assert!(
+            footer
+                .to_string()
+                .starts_with("cut.mcap: not a complete MCAP file (cannot read its footer): "),
+            "{footer}"
+        );
+        assert_eq!(CliError::from(footer).exit_code(), 2);
+        let not_a_file = RecordError::NotAFile {
+            path: "runs/".into(),
+        };
+        assert_eq!(CliError::from(not_a_file).exit_code(), 2);
         let e = CliError::from("pid".parse::<ControllerKind>().unwrap_err());
         assert_eq!(e.exit_code(), 2);
     }

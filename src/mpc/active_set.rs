@@ -51,6 +51,8 @@
 // Index loops mirror the matrix notation of the algorithm.
 #![allow(clippy::needless_range_loop)]
 
+use std::ops::ControlFlow;
+
 /// Why a solver could not be set up.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ActiveSetError {
@@ -484,25 +486,51 @@ impl ActiveSetSolver {
     /// working set `warm` (row indices; out-of-range, repeated and dependent rows are skipped).
     /// No allocation.
     pub fn solve(&mut self, f: &[f64], b: &[f64], warm: &[usize]) -> ActiveSetStatus {
-        let (n, m) = (self.n, self.m);
         self.iterations = 0;
         self.clear_working_set();
         self.multipliers.fill(0.0);
+        if let Err(status) = self.load(f, b) {
+            return status;
+        }
+        self.hot_start(warm);
+        // Whether the last row of `work` is dependent on the others (not in the factorisation).
+        let mut singular = false;
+        loop {
+            if self.iterations >= self.settings.max_iterations {
+                self.primal();
+                return ActiveSetStatus::MaxIterations;
+            }
+            self.iterations += 1;
+            let k = self.work.len();
+            let next = if singular {
+                self.null_direction_step(k)
+            } else {
+                self.dual_step(k)
+            };
+            match next {
+                ControlFlow::Continue(dependent) => singular = dependent,
+                ControlFlow::Break(status) => return status,
+            }
+        }
+    }
+
+    /// Checks `f` and `b`, scales `b` with the rows and computes v = R⁻ᵀ f.
+    fn load(&mut self, f: &[f64], b: &[f64]) -> Result<(), ActiveSetStatus> {
+        let (n, m) = (self.n, self.m);
         if !self.ready
             || f.len() != n
             || b.len() != m
             || !f.iter().all(|v| v.is_finite())
             || !b.iter().all(|v| v.is_finite())
         {
-            return ActiveSetStatus::InvalidInput;
+            return Err(ActiveSetStatus::InvalidInput);
         }
         for i in 0..m {
             self.b[i] = b[i] * self.row_scale[i];
             if self.row_scale[i] == 0.0 && b[i] < -self.settings.primal_tolerance {
-                return ActiveSetStatus::Infeasible;
+                return Err(ActiveSetStatus::Infeasible);
             }
         }
-        // v = R⁻ᵀ f.
         for j in 0..n {
             let cj = j * n;
             let mut s = f[j];
@@ -511,6 +539,13 @@ impl ActiveSetSolver {
             }
             self.v[j] = s / self.r[cj + j];
         }
+        Ok(())
+    }
+
+    /// Factors the rows of `warm` into the working set with zero multipliers, skipping
+    /// out-of-range, repeated, empty and dependent rows.
+    fn hot_start(&mut self, warm: &[usize]) {
+        let m = self.m;
         for &j in warm {
             if j < m
                 && !self.in_work[j]
@@ -526,127 +561,137 @@ impl ActiveSetSolver {
                 }
             }
         }
-        // Whether the last row of `work` is dependent on the others (not in the factorisation).
-        let mut singular = false;
-        let (ptol, dtol) = (self.settings.primal_tolerance, self.settings.dual_tolerance);
-        loop {
-            if self.iterations >= self.settings.max_iterations {
-                self.primal();
-                return ActiveSetStatus::MaxIterations;
-            }
-            self.iterations += 1;
-            let k = self.work.len();
-            if !singular {
-                // λ* = −M_WW⁻¹ d_W with d_i = b_i + mᵢ·v.
-                for p in 0..k {
-                    let i = self.work[p];
-                    self.t[p] = -(self.b[i] + self.dot_mv(i));
-                }
-                self.ldl_solve(k);
-                let mut blocked = false;
-                for p in 0..k {
-                    self.lambda_star[p] = self.t[p];
-                    if self.t[p] < -dtol {
-                        blocked = true;
-                    }
-                }
-                if !self.lambda_star[..k].iter().all(|v| v.is_finite()) {
-                    self.primal();
-                    return ActiveSetStatus::Numerical;
-                }
-                if !blocked {
-                    for p in 0..k {
-                        self.lambda[p] = self.lambda_star[p].max(0.0);
-                    }
-                    self.primal();
-                    if !self.x.iter().all(|v| v.is_finite()) {
-                        return ActiveSetStatus::Numerical;
-                    }
-                    // Most violated row outside W.
-                    let mut worst = ptol;
-                    let mut add = usize::MAX;
-                    for i in 0..m {
-                        if self.in_work[i] || self.row_scale[i] == 0.0 {
-                            continue;
-                        }
-                        let mut ax = 0.0;
-                        for nz in self.row_ptr[i]..self.row_ptr[i + 1] {
-                            ax += self.val[nz] * self.x[self.col[nz]];
-                        }
-                        let violation = ax - self.b[i];
-                        if violation > worst {
-                            worst = violation;
-                            add = i;
-                        }
-                    }
-                    if add == usize::MAX {
-                        self.finish();
-                        return ActiveSetStatus::Solved;
-                    }
-                    if self.work.len() + 1 > self.cap {
-                        return ActiveSetStatus::Numerical;
-                    }
-                    self.lambda[k] = 0.0;
-                    singular = !self.append(add);
-                } else {
-                    // Step towards λ* until the first multiplier reaches zero; drop it.
-                    let mut alpha = f64::INFINITY;
-                    let mut drop = usize::MAX;
-                    for p in 0..k {
-                        let step = self.lambda_star[p] - self.lambda[p];
-                        if step < 0.0 && self.lambda_star[p] < -dtol {
-                            let a = self.lambda[p] / -step;
-                            if a < alpha {
-                                alpha = a;
-                                drop = p;
-                            }
-                        }
-                    }
-                    let alpha = alpha.min(1.0);
-                    for p in 0..k {
-                        self.lambda[p] += alpha * (self.lambda_star[p] - self.lambda[p]);
-                    }
-                    self.remove(drop);
-                }
-            } else {
-                // The last row j of W is dependent: p = (−M_W'W'⁻¹ M_W'j, 1) is a null
-                // direction of M; moving λ along it lowers the dual objective.
-                let kk = k - 1;
-                let j = self.work[kk];
-                for p in 0..kk {
-                    self.t[p] = -self.dot_mm(self.work[p], j);
-                }
-                self.ldl_solve(kk);
-                let mut alpha = f64::INFINITY;
-                let mut drop = usize::MAX;
-                for p in 0..kk {
-                    if self.t[p] < 0.0 {
-                        let a = self.lambda[p] / -self.t[p];
-                        if a < alpha {
-                            alpha = a;
-                            drop = p;
-                        }
-                    }
-                }
-                if drop == usize::MAX {
-                    self.primal();
-                    return ActiveSetStatus::Infeasible;
-                }
-                for p in 0..kk {
-                    self.lambda[p] += alpha * self.t[p];
-                }
-                self.lambda[kk] += alpha;
-                self.lambda[drop] = 0.0;
-                // Remove the blocking row, then try to factor j in again.
-                let lj = self.lambda[kk];
-                self.work.pop();
-                self.remove(drop);
-                let k2 = self.work.len();
-                self.in_work[j] = false;
-                self.lambda[k2] = lj;
-                singular = !self.append(j);
+    }
+
+    /// One iteration with the `k` rows of W factorised: λ* = −M_WW⁻¹ d_W with
+    /// d_i = b_i + mᵢ·v. If no multiplier of λ* is negative, the primal follows and the most
+    /// violated row outside W is added (none: solved); otherwise λ steps towards λ* until the
+    /// first multiplier reaches zero and that row is dropped. Continues with whether the row
+    /// added is dependent on W; breaks with the final status.
+    fn dual_step(&mut self, k: usize) -> ControlFlow<ActiveSetStatus, bool> {
+        let dtol = self.settings.dual_tolerance;
+        for p in 0..k {
+            let i = self.work[p];
+            self.t[p] = -(self.b[i] + self.dot_mv(i));
+        }
+        self.ldl_solve(k);
+        let mut blocked = false;
+        for p in 0..k {
+            self.lambda_star[p] = self.t[p];
+            if self.t[p] < -dtol {
+                blocked = true;
             }
         }
+        if !self.lambda_star[..k].iter().all(|v| v.is_finite()) {
+            self.primal();
+            return ControlFlow::Break(ActiveSetStatus::Numerical);
+        }
+        if blocked {
+            self.step_to_blocking_multiplier(k, dtol);
+            return ControlFlow::Continue(false);
+        }
+        for p in 0..k {
+            self.lambda[p] = self.lambda_star[p].max(0.0);
+        }
+        self.primal();
+        if !self.x.iter().all(|v| v.is_finite()) {
+            return ControlFlow::Break(ActiveSetStatus::Numerical);
+        }
+        let add = self.most_violated_row();
+        if add == usize::MAX {
+            self.finish();
+            return ControlFlow::Break(ActiveSetStatus::Solved);
+        }
+        if self.work.len() + 1 > self.cap {
+            return ControlFlow::Break(ActiveSetStatus::Numerical);
+        }
+        self.lambda[k] = 0.0;
+        ControlFlow::Continue(!self.append(add))
+    }
+
+    /// The row outside W violated most beyond the primal tolerance at the current primal
+    /// (`usize::MAX` if none is).
+    fn most_violated_row(&self) -> usize {
+        let mut worst = self.settings.primal_tolerance;
+        let mut add = usize::MAX;
+        for i in 0..self.m {
+            if self.in_work[i] || self.row_scale[i] == 0.0 {
+                continue;
+            }
+            let mut ax = 0.0;
+            for nz in self.row_ptr[i]..self.row_ptr[i + 1] {
+                ax += self.val[nz] * self.x[self.col[nz]];
+            }
+            let violation = ax - self.b[i];
+            if violation > worst {
+                worst = violation;
+                add = i;
+            }
+        }
+        add
+    }
+
+    /// Steps λ towards λ* until the first multiplier reaches zero, and drops its row.
+    fn step_to_blocking_multiplier(&mut self, k: usize, dtol: f64) {
+        let mut alpha = f64::INFINITY;
+        let mut drop = usize::MAX;
+        for p in 0..k {
+            let step = self.lambda_star[p] - self.lambda[p];
+            if step < 0.0 && self.lambda_star[p] < -dtol {
+                let a = self.lambda[p] / -step;
+                if a < alpha {
+                    alpha = a;
+                    drop = p;
+                }
+            }
+        }
+        let alpha = alpha.min(1.0);
+        for p in 0..k {
+            self.lambda[p] += alpha * (self.lambda_star[p] - self.lambda[p]);
+        }
+        self.remove(drop);
+    }
+
+    /// One iteration with the last row j of the `k` in W dependent on the others:
+    /// p = (−M_W'W'⁻¹ M_W'j, 1) is a null direction of M, and moving λ along it lowers the
+    /// dual objective until a multiplier of W' reaches zero (none: the QP is infeasible). The
+    /// blocking row is removed and j factored in again; continues with whether j is still
+    /// dependent.
+    fn null_direction_step(&mut self, k: usize) -> ControlFlow<ActiveSetStatus, bool> {
+        let kk = k - 1;
+        let j = self.work[kk];
+        for p in 0..kk {
+            self.t[p] = -self.dot_mm(self.work[p], j);
+        }
+        self.ldl_solve(kk);
+        let mut alpha = f64::INFINITY;
+        let mut drop = usize::MAX;
+        for p in 0..kk {
+            if self.t[p] < 0.0 {
+                let a = self.lambda[p] / -self.t[p];
+                if a < alpha {
+                    alpha = a;
+                    drop = p;
+                }
+            }
+        }
+        if drop == usize::MAX {
+            self.primal();
+            return ControlFlow::Break(ActiveSetStatus::Infeasible);
+        }
+        for p in 0..kk {
+            self.lambda[p] += alpha * self.t[p];
+        }
+        self.lambda[kk] += alpha;
+        self.lambda[drop] = 0.0;
+        // Remove the blocking row, then try to factor j in again.
+        let lj = self.lambda[kk];
+        self.work.pop();
+        self.remove(drop);
+        let k2 = self.work.len();
+        self.in_work[j] = false;
+        self.lambda[k2] = lj;
+        ControlFlow::Continue(!self.append(j))
     }
 
     fn clear_working_set(&mut self) {

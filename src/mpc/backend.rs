@@ -27,6 +27,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::Instant;
 
+use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultInfo, DefaultSettings, DefaultSolver, IPSolver, SolverStatus};
 
 use crate::mpc::active_set::{ActiveSetSettings, ActiveSetSolver, ActiveSetStatus};
@@ -350,11 +351,21 @@ fn compress<T: Copy>(rows: &[Vec<T>]) -> (Vec<usize>, Vec<T>) {
     (ptr, entries)
 }
 
-impl ActiveSetBackend {
-    /// The backend for `qp` (only the sparsity pattern and the constant P are read here).
-    pub fn new(qp: &MpcQp, settings: ActiveSetBackendSettings) -> Self {
-        let (n_var, n_rows) = (qp.a().n, qp.a().m);
-        let (free, dep, slacks, horizon, n_eq) = match qp {
+/// The split of the QP's variables into reduced (free) and eliminated (dependent) ones.
+struct Partition {
+    free: Vec<usize>,
+    dep: Vec<usize>,
+    /// Positions (in `free`) of the slacks.
+    slacks: Vec<usize>,
+    horizon: usize,
+    n_eq: usize,
+}
+
+impl Partition {
+    /// The slacks, then the inputs in stage order, are free; the states (sparse) or the
+    /// kinematic states (condensed) are eliminated by the equality rows in order.
+    fn of(qp: &MpcQp) -> Self {
+        match qp {
             MpcQp::Sparse(s) => {
                 let l = *s.layout();
                 let n = l.horizon();
@@ -367,7 +378,13 @@ impl ActiveSetBackend {
                 let dep = (0..=n)
                     .flat_map(|i| (0..NX).map(move |c| l.x(i) + c))
                     .collect();
-                (free, dep, (0..n).collect::<Vec<_>>(), n, l.n_eq())
+                Partition {
+                    free,
+                    dep,
+                    slacks: (0..n).collect(),
+                    horizon: n,
+                    n_eq: l.n_eq(),
+                }
             }
             MpcQp::Condensed(c) => {
                 let l = *c.layout();
@@ -383,56 +400,88 @@ impl ActiveSetBackend {
                         dep.push(l.state(k, j));
                     }
                 }
-                (free, dep, (0..n).collect::<Vec<_>>(), n, l.n_eq())
-            }
-        };
-        assert_eq!(
-            dep.len(),
-            n_eq,
-            "the equality rows determine the eliminated variables"
-        );
-        assert_eq!(free.len() + dep.len(), n_var);
-        let mut free_pos = vec![usize::MAX; n_var];
-        let mut dep_pos = vec![usize::MAX; n_var];
-        for (p, &v) in free.iter().enumerate() {
-            free_pos[v] = p;
-        }
-        for (p, &v) in dep.iter().enumerate() {
-            dep_pos[v] = p;
-        }
-        let (nf, nd, n_in) = (free.len(), dep.len(), n_rows - n_eq);
-
-        // P in blocks.
-        let pm = qp.p();
-        let (mut p_ff, mut p_fd) = (Vec::new(), Vec::new());
-        let mut pdd_rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nd];
-        for col in 0..pm.n {
-            for nz in pm.colptr[col]..pm.colptr[col + 1] {
-                let (row, v) = (pm.rowval[nz], pm.nzval[nz]);
-                if v == 0.0 {
-                    continue;
-                }
-                match (dep_pos[row], dep_pos[col]) {
-                    (usize::MAX, usize::MAX) => {
-                        let (a, b) = (free_pos[row], free_pos[col]);
-                        p_ff.push((a.min(b), a.max(b), v));
-                    }
-                    (usize::MAX, d) => p_fd.push((free_pos[row], d, v)),
-                    (d, usize::MAX) => p_fd.push((free_pos[col], d, v)),
-                    (d1, d2) => {
-                        pdd_rows[d1].push((d2, v));
-                        if d1 != d2 {
-                            pdd_rows[d2].push((d1, v));
-                        }
-                    }
+                Partition {
+                    free,
+                    dep,
+                    slacks: (0..n).collect(),
+                    horizon: n,
+                    n_eq: l.n_eq(),
                 }
             }
         }
-        let (pdd_ptr, pdd) = compress(&pdd_rows);
-        let (pdd_col, pdd_val) = pdd.into_iter().unzip();
+    }
+}
 
-        // A in blocks (the pattern; values are read from A.nzval at prepare).
-        let a = qp.a();
+/// The position of each variable in `vars` (`usize::MAX` for a variable not in it).
+fn positions(vars: &[usize], n_var: usize) -> Vec<usize> {
+    let mut pos = vec![usize::MAX; n_var];
+    for (p, &v) in vars.iter().enumerate() {
+        pos[v] = p;
+    }
+    pos
+}
+
+/// P in blocks: the upper triangle of P_ff (i ≤ j), the P_fd entries (free, dep), and the rows
+/// of P_dd (both triangles).
+fn split_hessian(
+    pm: &CscMatrix<f64>,
+    free_pos: &[usize],
+    dep_pos: &[usize],
+    nd: usize,
+) -> (
+    Vec<(usize, usize, f64)>,
+    Vec<(usize, usize, f64)>,
+    Vec<Vec<(usize, f64)>>,
+) {
+    let (mut p_ff, mut p_fd) = (Vec::new(), Vec::new());
+    let mut pdd_rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nd];
+    for col in 0..pm.n {
+        for nz in pm.colptr[col]..pm.colptr[col + 1] {
+            let (row, v) = (pm.rowval[nz], pm.nzval[nz]);
+            if v == 0.0 {
+                continue;
+            }
+            match (dep_pos[row], dep_pos[col]) {
+                (usize::MAX, usize::MAX) => {
+                    let (a, b) = (free_pos[row], free_pos[col]);
+                    p_ff.push((a.min(b), a.max(b), v));
+                }
+                (usize::MAX, d) => p_fd.push((free_pos[row], d, v)),
+                (d, usize::MAX) => p_fd.push((free_pos[col], d, v)),
+                (d1, d2) => {
+                    pdd_rows[d1].push((d2, v));
+                    if d1 != d2 {
+                        pdd_rows[d2].push((d1, v));
+                    }
+                }
+            }
+        }
+    }
+    (p_ff, p_fd, pdd_rows)
+}
+
+/// A in blocks, as (position, index in `A.nzval`) lists (the pattern; the values are read
+/// from `A.nzval` at prepare).
+struct ConstraintBlocks {
+    /// E_d by row: strictly lower entries, and the diagonal's index.
+    ed_rows: Vec<Vec<(usize, usize)>>,
+    ed_diag: Vec<usize>,
+    /// E_f by row.
+    ef_rows: Vec<Vec<(usize, usize)>>,
+    /// Inequality rows: entries in free columns (increasing position) and in dependent ones.
+    in_rows: Vec<Vec<(usize, usize)>>,
+    in_dep_rows: Vec<Vec<(usize, usize)>>,
+}
+
+impl ConstraintBlocks {
+    fn of(
+        a: &CscMatrix<f64>,
+        n_eq: usize,
+        free_pos: &[usize],
+        dep_pos: &[usize],
+        n_in: usize,
+    ) -> Self {
+        let nd = n_eq;
         let mut ed_rows: Vec<Vec<(usize, usize)>> = vec![Vec::new(); nd];
         let mut ef_rows: Vec<Vec<(usize, usize)>> = vec![Vec::new(); nd];
         let mut in_rows: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n_in];
@@ -463,39 +512,84 @@ impl ActiveSetBackend {
         for r in &mut in_rows {
             r.sort_unstable();
         }
-        // Windows of T's rows and of P_dd T's rows (the pattern's reach).
-        let (mut t_lo, mut t_hi) = (vec![0usize; nd], vec![0usize; nd]);
-        let widen = |lo: &mut usize, hi: &mut usize, a: usize, b: usize| {
-            if a < b {
-                if *lo >= *hi {
-                    (*lo, *hi) = (a, b);
-                } else {
-                    (*lo, *hi) = ((*lo).min(a), (*hi).max(b));
-                }
-            }
-        };
-        for r in 0..nd {
-            let (mut lo, mut hi) = (0, 0);
-            for &(f, _) in &ef_rows[r] {
-                widen(&mut lo, &mut hi, f, f + 1);
-            }
-            for &(c, _) in &ed_rows[r] {
-                widen(&mut lo, &mut hi, t_lo[c], t_hi[c]);
-            }
-            (t_lo[r], t_hi[r]) = (lo, hi);
+        Self {
+            ed_rows,
+            ed_diag,
+            ef_rows,
+            in_rows,
+            in_dep_rows,
         }
-        let (mut pt_lo, mut pt_hi) = (vec![0usize; nd], vec![0usize; nd]);
-        for r in 0..nd {
-            let (mut lo, mut hi) = (0, 0);
-            for &(c, _) in &pdd_rows[r] {
-                widen(&mut lo, &mut hi, t_lo[c], t_hi[c]);
+    }
+}
+
+/// The windows `lo..hi` of T's rows and of P_dd T's rows (the pattern's reach): row r of T is
+/// nonzero only in the columns of E_f's row r and of the T rows E_d's row r refers to.
+fn row_windows(
+    blocks: &ConstraintBlocks,
+    pdd_rows: &[Vec<(usize, f64)>],
+) -> (Vec<usize>, Vec<usize>, Vec<usize>, Vec<usize>) {
+    let (ed_rows, ef_rows) = (&blocks.ed_rows, &blocks.ef_rows);
+    let nd = ed_rows.len();
+    let (mut t_lo, mut t_hi) = (vec![0usize; nd], vec![0usize; nd]);
+    let widen = |lo: &mut usize, hi: &mut usize, a: usize, b: usize| {
+        if a < b {
+            if *lo >= *hi {
+                (*lo, *hi) = (a, b);
+            } else {
+                (*lo, *hi) = ((*lo).min(a), (*hi).max(b));
             }
-            (pt_lo[r], pt_hi[r]) = (lo, hi);
         }
-        let (ed_ptr, ed_entries) = compress(&ed_rows);
-        let (ef_ptr, ef_entries) = compress(&ef_rows);
-        let (in_ptr, in_entries) = compress(&in_rows);
-        let (in_dep_ptr, in_dep_entries) = compress(&in_dep_rows);
+    };
+    for r in 0..nd {
+        let (mut lo, mut hi) = (0, 0);
+        for &(f, _) in &ef_rows[r] {
+            widen(&mut lo, &mut hi, f, f + 1);
+        }
+        for &(c, _) in &ed_rows[r] {
+            widen(&mut lo, &mut hi, t_lo[c], t_hi[c]);
+        }
+        (t_lo[r], t_hi[r]) = (lo, hi);
+    }
+    let (mut pt_lo, mut pt_hi) = (vec![0usize; nd], vec![0usize; nd]);
+    for r in 0..nd {
+        let (mut lo, mut hi) = (0, 0);
+        for &(c, _) in &pdd_rows[r] {
+            widen(&mut lo, &mut hi, t_lo[c], t_hi[c]);
+        }
+        (pt_lo[r], pt_hi[r]) = (lo, hi);
+    }
+    (t_lo, t_hi, pt_lo, pt_hi)
+}
+
+impl ActiveSetBackend {
+    /// The backend for `qp` (only the sparsity pattern and the constant P are read here).
+    pub fn new(qp: &MpcQp, settings: ActiveSetBackendSettings) -> Self {
+        let (n_var, n_rows) = (qp.a().n, qp.a().m);
+        let Partition {
+            free,
+            dep,
+            slacks,
+            horizon,
+            n_eq,
+        } = Partition::of(qp);
+        assert_eq!(
+            dep.len(),
+            n_eq,
+            "the equality rows determine the eliminated variables"
+        );
+        assert_eq!(free.len() + dep.len(), n_var);
+        let (free_pos, dep_pos) = (positions(&free, n_var), positions(&dep, n_var));
+        let (nf, nd, n_in) = (free.len(), dep.len(), n_rows - n_eq);
+        let (p_ff, p_fd, pdd_rows) = split_hessian(qp.p(), &free_pos, &dep_pos, nd);
+        let (pdd_ptr, pdd) = compress(&pdd_rows);
+        let (pdd_col, pdd_val) = pdd.into_iter().unzip();
+        let blocks = ConstraintBlocks::of(qp.a(), n_eq, &free_pos, &dep_pos, n_in);
+        let (t_lo, t_hi, pt_lo, pt_hi) = row_windows(&blocks, &pdd_rows);
+        let (ed_ptr, ed_entries) = compress(&blocks.ed_rows);
+        let (ef_ptr, ef_entries) = compress(&blocks.ef_rows);
+        let (in_ptr, in_entries) = compress(&blocks.in_rows);
+        let (in_dep_ptr, in_dep_entries) = compress(&blocks.in_dep_rows);
+        let ed_diag = blocks.ed_diag;
         Self {
             settings,
             horizon,
@@ -569,21 +663,11 @@ impl ActiveSetBackend {
         }
         self.warm_len = kept;
     }
-}
 
-impl QpBackend for ActiveSetBackend {
-    fn name(&self) -> &'static str {
-        "active_set"
-    }
-
-    fn prepare(&mut self, qp: &MpcQp, shifted: bool) -> Result<(), QpFailure> {
-        if shifted {
-            self.shift_warm_start();
-        }
+    /// T = −E_d⁻¹E_f, row by row: T_r = (−E_f,r − Σ_c E_d,rc T_c) / E_d,rr over the row's
+    /// window (E_d is lower triangular, so the rows above r are final when row r is built).
+    fn build_elimination_map(&mut self, av: &[f64]) -> Result<(), QpFailure> {
         let (nf, nd) = (self.free.len(), self.dep.len());
-        let n_in = self.solver.m();
-        let av = &qp.a().nzval;
-        // T row by row: T_r = (−E_f,r − Σ_c E_d,rc T_c) / E_d,rr over the row's window.
         for r in 0..nd {
             let (lo, hi) = (self.t_lo[r], self.t_hi[r]);
             let row = r * nf;
@@ -613,7 +697,12 @@ impl QpBackend for ActiveSetBackend {
                 }
             }
         }
-        // P_dd T.
+        Ok(())
+    }
+
+    /// P_dd T, over the windows of its rows.
+    fn build_pdd_t(&mut self) {
+        let (nf, nd) = (self.free.len(), self.dep.len());
         for r in 0..nd {
             let (lo, hi) = (self.pt_lo[r], self.pt_hi[r]);
             let row = r * nf;
@@ -627,8 +716,12 @@ impl QpBackend for ActiveSetBackend {
                 }
             }
         }
-        // H (upper triangle): P_ff, TᵀP_ddT accumulated over the rows of T, the P_fd terms,
-        // the slack regulariser.
+    }
+
+    /// H (upper triangle): P_ff, TᵀP_ddT accumulated over the rows of T, the P_fd terms, the
+    /// slack regulariser.
+    fn build_reduced_hessian(&mut self) {
+        let (nf, nd) = (self.free.len(), self.dep.len());
         self.h.fill(0.0);
         for &(i, j, v) in &self.p_ff {
             self.h[i * nf + j] += v;
@@ -665,7 +758,12 @@ impl QpBackend for ActiveSetBackend {
         for &s in &self.slack_free {
             self.h[s * nf + s] += self.settings.slack_hessian;
         }
-        // C = A_in,f + A_in,d T, compressed by row.
+    }
+
+    /// C = A_in,f + A_in,d T, compressed by row.
+    fn build_reduced_rows(&mut self, av: &[f64]) {
+        let nf = self.free.len();
+        let n_in = self.solver.m();
         let mut nz = 0;
         for r in 0..n_in {
             self.c_ptr[r] = nz;
@@ -698,16 +796,11 @@ impl QpBackend for ActiveSetBackend {
             }
         }
         self.c_ptr[n_in] = nz;
-        self.solver
-            .setup_csr(&self.h, &self.c_ptr, &self.c_col, &self.c_val)
-            .map_err(|_| QpFailure::Numerical)
     }
 
-    fn feedback(&mut self, qp: &MpcQp, limits: &QpSolveLimits) -> Result<SolveStatus, QpFailure> {
-        let (nf, nd, n_eq) = (self.free.len(), self.dep.len(), self.n_eq);
-        let (q, b) = (qp.q(), qp.b());
-        let av = &qp.a().nzval;
-        // t = E_d⁻¹ b_eq (forward substitution).
+    /// t = E_d⁻¹ b_eq (forward substitution).
+    fn eliminate_equalities(&mut self, b: &[f64], av: &[f64]) {
+        let nd = self.dep.len();
         for r in 0..nd {
             let mut s = b[r];
             for &(c, src) in &self.ed_entries[self.ed_ptr[r]..self.ed_ptr[r + 1]] {
@@ -715,7 +808,11 @@ impl QpBackend for ActiveSetBackend {
             }
             self.t_vec[r] = s / av[self.ed_diag[r]];
         }
-        // f = q_f + P_fd t + Tᵀ(q_d + P_dd t).
+    }
+
+    /// f = q_f + P_fd t + Tᵀ(q_d + P_dd t).
+    fn reduce_linear_term(&mut self, q: &[f64]) {
+        let (nf, nd) = (self.free.len(), self.dep.len());
         for r in 0..nd {
             let mut s = q[self.dep[r]];
             for nz in self.pdd_ptr[r]..self.pdd_ptr[r + 1] {
@@ -739,13 +836,22 @@ impl QpBackend for ActiveSetBackend {
                 *f += t * w;
             }
         }
-        // b_in − A_in,d t.
+    }
+
+    /// b_in − A_in,d t.
+    fn reduce_bounds(&mut self, b: &[f64], av: &[f64]) {
+        let n_eq = self.n_eq;
         self.b_red.copy_from_slice(&b[n_eq..]);
         for r in 0..self.b_red.len() {
             for &(d, src) in &self.in_dep_entries[self.in_dep_ptr[r]..self.in_dep_ptr[r + 1]] {
                 self.b_red[r] -= av[src] * self.t_vec[d];
             }
         }
+    }
+
+    /// Solves the reduced QP hot-started from the kept working set, and keeps the new working
+    /// set for the next hot start.
+    fn solve_reduced(&mut self, limits: &QpSolveLimits) -> Result<(), QpFailure> {
         let mut settings = *self.solver.settings();
         settings.max_iterations = limits.max_iterations;
         self.solver.set_settings(settings);
@@ -764,7 +870,12 @@ impl QpBackend for ActiveSetBackend {
         self.warm_len = ws.len();
         self.warm[..ws.len()].copy_from_slice(ws);
         self.active = ws.len();
-        // The full primal: z_f, z_d = t + T z_f.
+        Ok(())
+    }
+
+    /// The full primal: z_f, z_d = t + T z_f.
+    fn recover_primal(&mut self) {
+        let (nf, nd) = (self.free.len(), self.dep.len());
         let x = self.solver.x();
         for i in 0..nf {
             self.z[self.free[i]] = x[i];
@@ -777,8 +888,13 @@ impl QpBackend for ActiveSetBackend {
             }
             self.z[self.dep[k]] = s;
         }
-        // Duals: the inequality rows' from the solver; the equality rows' from stationarity
-        // in the eliminated variables, E_dᵀ y = −(P z + q + A_inᵀ z_in)_d.
+    }
+
+    /// Duals: the inequality rows' from the solver; the equality rows' from stationarity in
+    /// the eliminated variables, E_dᵀ y = −(P z + q + A_inᵀ z_in)_d, by back substitution.
+    fn recover_duals(&mut self, qp: &MpcQp) {
+        let (nd, n_eq) = (self.dep.len(), self.n_eq);
+        let (q, av) = (qp.q(), &qp.a().nzval);
         self.duals[..n_eq].fill(0.0);
         self.duals[n_eq..].copy_from_slice(self.solver.multipliers());
         let (pm, a) = (qp.p(), qp.a());
@@ -812,6 +928,37 @@ impl QpBackend for ActiveSetBackend {
                 self.scratch[c] -= av[src] * y;
             }
         }
+    }
+}
+
+impl QpBackend for ActiveSetBackend {
+    fn name(&self) -> &'static str {
+        "active_set"
+    }
+
+    fn prepare(&mut self, qp: &MpcQp, shifted: bool) -> Result<(), QpFailure> {
+        if shifted {
+            self.shift_warm_start();
+        }
+        let av = &qp.a().nzval;
+        self.build_elimination_map(av)?;
+        self.build_pdd_t();
+        self.build_reduced_hessian();
+        self.build_reduced_rows(av);
+        self.solver
+            .setup_csr(&self.h, &self.c_ptr, &self.c_col, &self.c_val)
+            .map_err(|_| QpFailure::Numerical)
+    }
+
+    fn feedback(&mut self, qp: &MpcQp, limits: &QpSolveLimits) -> Result<SolveStatus, QpFailure> {
+        let (q, b) = (qp.q(), qp.b());
+        let av = &qp.a().nzval;
+        self.eliminate_equalities(b, av);
+        self.reduce_linear_term(q);
+        self.reduce_bounds(b, av);
+        self.solve_reduced(limits)?;
+        self.recover_primal();
+        self.recover_duals(qp);
         if !self.z.iter().all(|v| v.is_finite()) {
             return Err(QpFailure::NonFinite);
         }

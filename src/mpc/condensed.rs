@@ -210,6 +210,125 @@ pub(crate) fn check_model(rk4: &Rk4, keep_sx: bool) -> Result<(), String> {
     Ok(())
 }
 
+/// The dynamics rows of the kinematic states, stage by stage: the Jacobian entries in the
+/// kept states of stage i (none at i = 0, where x0 is a parameter), the input entries through
+/// the next speed and steering angle, and the identity in the next state. Returns each row's
+/// slots (pattern entry ids).
+fn push_dynamics_rows(pb: &mut PatternBuilder, l: &CondensedLayout) -> Vec<DynamicsSlots> {
+    let n = l.horizon();
+    let (pat_a, pat_b, _) = Rk4::sensitivity_pattern();
+    let mut dyn_ids = Vec::with_capacity(n * l.kinematic().len());
+    for i in 0..n {
+        for (jr, &j) in l.kinematic().iter().enumerate() {
+            let row = l.row_dyn(i, jr);
+            let mut ids = DynamicsSlots {
+                current: [ABSENT; NX],
+                next_v: ABSENT,
+                next_delta: ABSENT,
+            };
+            if i >= 1 {
+                for c in 0..NX {
+                    let via_input = (c == V && pat_b[j][A_MPC]) || (c == DELTA && pat_b[j][OMEGA]);
+                    if l.keeps(c) && (pat_a[j][c] || via_input) {
+                        ids.current[c] = pb.push(row, l.state(i, c), 0.0);
+                    }
+                }
+            }
+            if pat_b[j][A_MPC] {
+                ids.next_v = pb.push(row, l.state(i + 1, V), 0.0);
+            }
+            if pat_b[j][OMEGA] {
+                ids.next_delta = pb.push(row, l.state(i + 1, DELTA), 0.0);
+            }
+            pb.push(row, l.state(i + 1, j), 1.0);
+            dyn_ids.push(ids);
+        }
+    }
+    dyn_ids
+}
+
+/// The input bounds as rows in the speed and steering differences: a_mpc = (v_{i+1} − v_i)/kv
+/// and ω = (δ_{i+1} − δ_i)/Ts (v_0, δ_0 are parameters at stage 0), upper then lower.
+fn push_input_rows(pb: &mut PatternBuilder, l: &CondensedLayout, kv: f64, ts: f64) {
+    let n = l.horizon();
+    for i in 0..n {
+        let (v1, d1) = (l.state(i + 1, V), l.state(i + 1, DELTA));
+        pb.push(l.row_input(i, 0), v1, 1.0 / kv);
+        pb.push(l.row_input(i, 1), v1, -1.0 / kv);
+        pb.push(l.row_input(i, 2), d1, 1.0 / ts);
+        pb.push(l.row_input(i, 3), d1, -1.0 / ts);
+        if i >= 1 {
+            let (v0, d0) = (l.state(i, V), l.state(i, DELTA));
+            pb.push(l.row_input(i, 0), v0, -1.0 / kv);
+            pb.push(l.row_input(i, 1), v0, 1.0 / kv);
+            pb.push(l.row_input(i, 2), d0, -1.0 / ts);
+            pb.push(l.row_input(i, 3), d0, 1.0 / ts);
+        }
+    }
+}
+
+/// The soft state constraints of stages 1..=N (six rows per stage, each with the stage's
+/// slack; the coefficients in v and δ of rows 3 and 4 are set at each linearisation). Returns
+/// those varying slots (upper v, upper δ, lower v, lower δ) per stage.
+fn push_soft_state_rows(
+    pb: &mut PatternBuilder,
+    l: &CondensedLayout,
+) -> Vec<(usize, usize, usize, usize)> {
+    let n = l.horizon();
+    (1..=n)
+        .map(|k| {
+            let row = |j| l.row_state(k, j);
+            pb.push_soft_state_stage(row, l.state(k, V), l.state(k, DELTA), l.slack(k))
+        })
+        .collect()
+}
+
+/// P: 2·diag(Q, P) on the kept states, plus the input cost in speed and steering
+/// differences, r·((v_{i+1} − v_i)/(a_gain·Ts))² and r·((δ_{i+1} − δ_i)/Ts)²: constant,
+/// tridiagonal per component. Every diagonal entry is stored (slacks as explicit zeros).
+fn cost_hessian(ocp: &Ocp, l: &CondensedLayout, kv: f64, ts: f64) -> CscMatrix<f64> {
+    let n = l.horizon();
+    let mut entries: BTreeMap<(usize, usize), f64> = BTreeMap::new();
+    for j in 0..l.n_var() {
+        entries.insert((j, j), 0.0);
+    }
+    for k in 1..=n {
+        let w = if k < n { &ocp.q } else { &ocp.p };
+        for c in 0..NX {
+            if l.keeps(c) {
+                *entries.get_mut(&(l.state(k, c), l.state(k, c))).unwrap() += 2.0 * w[c];
+            }
+        }
+    }
+    for (c, scale, r) in [(V, kv, ocp.r[A_MPC]), (DELTA, ts, ocp.r[OMEGA])] {
+        let h = 2.0 * r / (scale * scale);
+        for i in 0..n {
+            let next = l.state(i + 1, c);
+            *entries.get_mut(&(next, next)).unwrap() += h;
+            if i >= 1 {
+                let cur = l.state(i, c);
+                *entries.get_mut(&(cur, cur)).unwrap() += h;
+                *entries.entry((next, cur)).or_insert(0.0) -= h;
+            }
+        }
+    }
+    // BTreeMap order (col, row) is CSC order; (col, row) with row ≤ col is the upper triangle.
+    let nv = l.n_var();
+    let mut colptr = vec![0usize; nv + 1];
+    let mut rowval = Vec::with_capacity(entries.len());
+    let mut nzval = Vec::with_capacity(entries.len());
+    for (&(col, row), &v) in &entries {
+        debug_assert!(row <= col);
+        colptr[col + 1] += 1;
+        rowval.push(row);
+        nzval.push(v);
+    }
+    for j in 0..nv {
+        colptr[j + 1] += colptr[j];
+    }
+    CscMatrix::new(nv, nv, colptr, rowval, nzval)
+}
+
 impl CondensedQp {
     /// The pattern for `ocp` (P constant and filled, A's varying entries zero).
     pub fn new(ocp: &Ocp) -> Result<Self, String> {
@@ -219,69 +338,11 @@ impl CondensedQp {
         let l = CondensedLayout::new(n, keep_sx);
         let ts = ocp.rk4.ts_s();
         let kv = ocp.rk4.model().params().accel_gain * ts;
-        let (pat_a, pat_b, _) = Rk4::sensitivity_pattern();
 
         let mut pb = PatternBuilder::default();
-        let mut dyn_ids = Vec::with_capacity(n * l.kinematic().len());
-        for i in 0..n {
-            for (jr, &j) in l.kinematic().iter().enumerate() {
-                let row = l.row_dyn(i, jr);
-                let mut ids = DynamicsSlots {
-                    current: [ABSENT; NX],
-                    next_v: ABSENT,
-                    next_delta: ABSENT,
-                };
-                if i >= 1 {
-                    for c in 0..NX {
-                        let via_input =
-                            (c == V && pat_b[j][A_MPC]) || (c == DELTA && pat_b[j][OMEGA]);
-                        if l.keeps(c) && (pat_a[j][c] || via_input) {
-                            ids.current[c] = pb.push(row, l.state(i, c), 0.0);
-                        }
-                    }
-                }
-                if pat_b[j][A_MPC] {
-                    ids.next_v = pb.push(row, l.state(i + 1, V), 0.0);
-                }
-                if pat_b[j][OMEGA] {
-                    ids.next_delta = pb.push(row, l.state(i + 1, DELTA), 0.0);
-                }
-                pb.push(row, l.state(i + 1, j), 1.0);
-                dyn_ids.push(ids);
-            }
-        }
-        for i in 0..n {
-            let (v1, d1) = (l.state(i + 1, V), l.state(i + 1, DELTA));
-            pb.push(l.row_input(i, 0), v1, 1.0 / kv);
-            pb.push(l.row_input(i, 1), v1, -1.0 / kv);
-            pb.push(l.row_input(i, 2), d1, 1.0 / ts);
-            pb.push(l.row_input(i, 3), d1, -1.0 / ts);
-            if i >= 1 {
-                let (v0, d0) = (l.state(i, V), l.state(i, DELTA));
-                pb.push(l.row_input(i, 0), v0, -1.0 / kv);
-                pb.push(l.row_input(i, 1), v0, 1.0 / kv);
-                pb.push(l.row_input(i, 2), d0, -1.0 / ts);
-                pb.push(l.row_input(i, 3), d0, 1.0 / ts);
-            }
-        }
-        let mut lat_ids = Vec::with_capacity(n);
-        for k in 1..=n {
-            let (xv, xd, s) = (l.state(k, V), l.state(k, DELTA), l.slack(k));
-            pb.push(l.row_state(k, 0), xv, -1.0);
-            pb.push(l.row_state(k, 0), s, -1.0);
-            pb.push(l.row_state(k, 1), xd, 1.0);
-            pb.push(l.row_state(k, 1), s, -1.0);
-            pb.push(l.row_state(k, 2), xd, -1.0);
-            pb.push(l.row_state(k, 2), s, -1.0);
-            let uv = pb.push(l.row_state(k, 3), xv, 0.0);
-            let ud = pb.push(l.row_state(k, 3), xd, 0.0);
-            pb.push(l.row_state(k, 3), s, -1.0);
-            let lv = pb.push(l.row_state(k, 4), xv, 0.0);
-            let ld = pb.push(l.row_state(k, 4), xd, 0.0);
-            pb.push(l.row_state(k, 4), s, -1.0);
-            pb.push(l.row_state(k, 5), s, -1.0);
-            lat_ids.push((uv, ud, lv, ld));
-        }
+        let dyn_ids = push_dynamics_rows(&mut pb, &l);
+        push_input_rows(&mut pb, &l, kv, ts);
+        let lat_ids = push_soft_state_rows(&mut pb, &l);
         let (a, position) = pb.compress(l.n_rows(), l.n_var());
         let at = |e: usize| if e == ABSENT { ABSENT } else { position[e] };
         let dynamics = dyn_ids
@@ -301,49 +362,8 @@ impl CondensedQp {
                 lower_delta: position[ld],
             })
             .collect();
-
-        // P: 2·diag(Q, P) on the kept states, plus the input cost in speed and steering
-        // differences, r·((v_{i+1} − v_i)/(a_gain·Ts))² and r·((δ_{i+1} − δ_i)/Ts)²: constant,
-        // tridiagonal per component. Every diagonal entry is stored (slacks as explicit zeros).
-        let mut entries: BTreeMap<(usize, usize), f64> = BTreeMap::new();
-        for j in 0..l.n_var() {
-            entries.insert((j, j), 0.0);
-        }
-        for k in 1..=n {
-            let w = if k < n { &ocp.q } else { &ocp.p };
-            for c in 0..NX {
-                if l.keeps(c) {
-                    *entries.get_mut(&(l.state(k, c), l.state(k, c))).unwrap() += 2.0 * w[c];
-                }
-            }
-        }
-        for (c, scale, r) in [(V, kv, ocp.r[A_MPC]), (DELTA, ts, ocp.r[OMEGA])] {
-            let h = 2.0 * r / (scale * scale);
-            for i in 0..n {
-                let next = l.state(i + 1, c);
-                *entries.get_mut(&(next, next)).unwrap() += h;
-                if i >= 1 {
-                    let cur = l.state(i, c);
-                    *entries.get_mut(&(cur, cur)).unwrap() += h;
-                    *entries.entry((next, cur)).or_insert(0.0) -= h;
-                }
-            }
-        }
-        // BTreeMap order (col, row) is CSC order; (col, row) with row ≤ col is the upper triangle.
+        let p = cost_hessian(ocp, &l, kv, ts);
         let nv = l.n_var();
-        let mut colptr = vec![0usize; nv + 1];
-        let mut rowval = Vec::with_capacity(entries.len());
-        let mut nzval = Vec::with_capacity(entries.len());
-        for (&(col, row), &v) in &entries {
-            debug_assert!(row <= col);
-            colptr[col + 1] += 1;
-            rowval.push(row);
-            nzval.push(v);
-        }
-        for j in 0..nv {
-            colptr[j + 1] += colptr[j];
-        }
-        let p = CscMatrix::new(nv, nv, colptr, rowval, nzval);
         let zero_sens = StepSensitivity {
             next: [0.0; NX],
             a: [[0.0; NX]; NX],

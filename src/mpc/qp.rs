@@ -34,6 +34,34 @@ impl PatternBuilder {
         self.rows.len() - 1
     }
 
+    /// The six soft state constraints of one stage (row j at `row(j)`), in the stage's speed
+    /// column `xv`, steering-angle column `xd` and slack column `s`, each row with the slack:
+    /// the speed and steering rows with their constant coefficients, the lateral-acceleration
+    /// rows 3 and 4 with their coefficients in v and δ left zero for the linearisation, and
+    /// the slack's own row. Returns those varying entries (upper v, upper δ, lower v, lower δ).
+    pub(crate) fn push_soft_state_stage(
+        &mut self,
+        row: impl Fn(usize) -> usize,
+        xv: usize,
+        xd: usize,
+        s: usize,
+    ) -> (usize, usize, usize, usize) {
+        self.push(row(0), xv, -1.0);
+        self.push(row(0), s, -1.0);
+        self.push(row(1), xd, 1.0);
+        self.push(row(1), s, -1.0);
+        self.push(row(2), xd, -1.0);
+        self.push(row(2), s, -1.0);
+        let upper_v = self.push(row(3), xv, 0.0);
+        let upper_delta = self.push(row(3), xd, 0.0);
+        self.push(row(3), s, -1.0);
+        let lower_v = self.push(row(4), xv, 0.0);
+        let lower_delta = self.push(row(4), xd, 0.0);
+        self.push(row(4), s, -1.0);
+        self.push(row(5), s, -1.0);
+        (upper_v, upper_delta, lower_v, lower_delta)
+    }
+
     /// The CSC matrix and, for every pushed entry id, its position in `nzval`.
     pub(crate) fn compress(self, m: usize, n: usize) -> (CscMatrix<f64>, Vec<usize>) {
         let mut order: Vec<usize> = (0..self.rows.len()).collect();
@@ -102,67 +130,85 @@ pub struct QpData {
     lateral: Vec<LateralSlots>,
 }
 
+/// The initial-state rows and the dynamics rows of every stage (the Jacobian entries of
+/// [`Rk4::sensitivity_pattern`] left zero for the linearisation, the identity in the next
+/// state). Returns each stage's Jacobian slots (pattern entry ids).
+fn push_dynamics_rows(pb: &mut PatternBuilder, l: &Layout) -> Vec<DynamicsSlots> {
+    let n = l.horizon();
+    let (pat_a, pat_b, _) = Rk4::sensitivity_pattern();
+    let mut dyn_ids = Vec::with_capacity(n);
+    for j in 0..NX {
+        pb.push(l.row_x0(j), l.x(0) + j, 1.0);
+    }
+    for i in 0..n {
+        let mut ids = DynamicsSlots {
+            a: [[ABSENT; NX]; NX],
+            b: [[ABSENT; NU]; NX],
+        };
+        for r in 0..NX {
+            let row = l.row_dyn(i, r);
+            for c in 0..NX {
+                if pat_a[r][c] {
+                    ids.a[r][c] = pb.push(row, l.x(i) + c, 0.0);
+                }
+            }
+            for c in 0..NU {
+                if pat_b[r][c] {
+                    ids.b[r][c] = pb.push(row, l.u(i) + c, 0.0);
+                }
+            }
+            pb.push(row, l.x(i + 1) + r, 1.0);
+        }
+        dyn_ids.push(ids);
+    }
+    dyn_ids
+}
+
+/// The input bounds of every stage: a_mpc upper and lower, ω upper and lower.
+fn push_input_rows(pb: &mut PatternBuilder, l: &Layout) {
+    let n = l.horizon();
+    for i in 0..n {
+        pb.push(l.row_input(i, 0), l.u(i) + A_MPC, 1.0);
+        pb.push(l.row_input(i, 1), l.u(i) + A_MPC, -1.0);
+        pb.push(l.row_input(i, 2), l.u(i) + OMEGA, 1.0);
+        pb.push(l.row_input(i, 3), l.u(i) + OMEGA, -1.0);
+    }
+}
+
+/// P: the constant Gauss–Newton Hessian, diagonal, every diagonal entry stored (slacks carry
+/// explicit zeros so the pattern never depends on the weights).
+fn cost_hessian(ocp: &Ocp, l: &Layout) -> CscMatrix<f64> {
+    let n = l.horizon();
+    let nv = l.n_var();
+    let mut diag = vec![0.0; nv];
+    for i in 0..=n {
+        let w = if i < n { &ocp.q } else { &ocp.p };
+        for j in 0..NX {
+            diag[l.x(i) + j] = 2.0 * w[j];
+        }
+        if i < n {
+            for j in 0..NU {
+                diag[l.u(i) + j] = 2.0 * ocp.r[j];
+            }
+        }
+    }
+    CscMatrix::new(nv, nv, (0..=nv).collect(), (0..nv).collect(), diag)
+}
+
 impl QpData {
     /// The pattern for `ocp`, with the constant entries filled and the varying ones zero.
     pub fn new(ocp: &Ocp) -> Self {
         let l = ocp.layout;
         let n = l.horizon();
-        let mut pb = PatternBuilder {
-            rows: Vec::new(),
-            cols: Vec::new(),
-            values: Vec::new(),
-        };
-        let (pat_a, pat_b, _) = Rk4::sensitivity_pattern();
-        let mut dyn_ids = Vec::with_capacity(n);
-        for j in 0..NX {
-            pb.push(l.row_x0(j), l.x(0) + j, 1.0);
-        }
-        for i in 0..n {
-            let mut ids = DynamicsSlots {
-                a: [[ABSENT; NX]; NX],
-                b: [[ABSENT; NU]; NX],
-            };
-            for r in 0..NX {
-                let row = l.row_dyn(i, r);
-                for c in 0..NX {
-                    if pat_a[r][c] {
-                        ids.a[r][c] = pb.push(row, l.x(i) + c, 0.0);
-                    }
-                }
-                for c in 0..NU {
-                    if pat_b[r][c] {
-                        ids.b[r][c] = pb.push(row, l.u(i) + c, 0.0);
-                    }
-                }
-                pb.push(row, l.x(i + 1) + r, 1.0);
-            }
-            dyn_ids.push(ids);
-        }
-        for i in 0..n {
-            pb.push(l.row_input(i, 0), l.u(i) + A_MPC, 1.0);
-            pb.push(l.row_input(i, 1), l.u(i) + A_MPC, -1.0);
-            pb.push(l.row_input(i, 2), l.u(i) + OMEGA, 1.0);
-            pb.push(l.row_input(i, 3), l.u(i) + OMEGA, -1.0);
-        }
-        let mut lat_ids = Vec::with_capacity(n);
-        for k in 1..=n {
-            let (xv, xd) = (l.x(k) + V, l.x(k) + DELTA);
-            let s = l.slack(k);
-            pb.push(l.row_state(k, 0), xv, -1.0);
-            pb.push(l.row_state(k, 0), s, -1.0);
-            pb.push(l.row_state(k, 1), xd, 1.0);
-            pb.push(l.row_state(k, 1), s, -1.0);
-            pb.push(l.row_state(k, 2), xd, -1.0);
-            pb.push(l.row_state(k, 2), s, -1.0);
-            let upper_v = pb.push(l.row_state(k, 3), xv, 0.0);
-            let upper_delta = pb.push(l.row_state(k, 3), xd, 0.0);
-            pb.push(l.row_state(k, 3), s, -1.0);
-            let lower_v = pb.push(l.row_state(k, 4), xv, 0.0);
-            let lower_delta = pb.push(l.row_state(k, 4), xd, 0.0);
-            pb.push(l.row_state(k, 4), s, -1.0);
-            pb.push(l.row_state(k, 5), s, -1.0);
-            lat_ids.push((upper_v, upper_delta, lower_v, lower_delta));
-        }
+        let mut pb = PatternBuilder::default();
+        let dyn_ids = push_dynamics_rows(&mut pb, &l);
+        push_input_rows(&mut pb, &l);
+        let lat_ids: Vec<_> = (1..=n)
+            .map(|k| {
+                let row = |j| l.row_state(k, j);
+                pb.push_soft_state_stage(row, l.x(k) + V, l.x(k) + DELTA, l.slack(k))
+            })
+            .collect();
         debug_assert_eq!(STATE_ROWS, 6);
         debug_assert_eq!(INPUT_ROWS, 4);
         let (a, position) = pb.compress(l.n_rows(), l.n_var());
@@ -186,22 +232,8 @@ impl QpData {
             })
             .collect();
 
-        // P: the constant Gauss–Newton Hessian, diagonal, every diagonal entry stored (slacks
-        // carry explicit zeros so the pattern never depends on the weights).
         let nv = l.n_var();
-        let mut diag = vec![0.0; nv];
-        for i in 0..=n {
-            let w = if i < n { &ocp.q } else { &ocp.p };
-            for j in 0..NX {
-                diag[l.x(i) + j] = 2.0 * w[j];
-            }
-            if i < n {
-                for j in 0..NU {
-                    diag[l.u(i) + j] = 2.0 * ocp.r[j];
-                }
-            }
-        }
-        let p = CscMatrix::new(nv, nv, (0..=nv).collect(), (0..nv).collect(), diag);
+        let p = cost_hessian(ocp, &l);
 
         Self {
             layout: l,

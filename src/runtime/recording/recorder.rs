@@ -41,7 +41,7 @@ use crate::ipc::{
 };
 
 use super::codec::Recordable;
-use super::{JSON_ENCODING, METADATA_NAME, RecordError, SCHEMA_ENCODING};
+use super::{FileOp, JSON_ENCODING, METADATA_NAME, McapPart, RecordError, SCHEMA_ENCODING};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
 use crate::runtime::supervision::signal::stop_requested;
@@ -119,7 +119,10 @@ impl<M: Recordable> Tap for TopicTap<M> {
             };
             writer
                 .write_to_known_channel(&header, &msg.encode())
-                .map_err(RecordError::write)?;
+                .map_err(|source| RecordError::WriteTopic {
+                    topic: M::TOPIC,
+                    source,
+                })?;
             n += 1;
         }
         self.written.set(self.written.get() + n);
@@ -153,7 +156,7 @@ fn add_channel<M: Recordable>(
 ) -> Result<u16, RecordError> {
     let schema_id = writer
         .add_schema(M::wire_type_name(), SCHEMA_ENCODING, &M::schema_document())
-        .map_err(RecordError::write)?;
+        .map_err(write_topic::<M>)?;
     let metadata = BTreeMap::from([("type_name".to_string(), M::wire_type_name().to_string())]);
     writer
         .add_channel(
@@ -162,7 +165,15 @@ fn add_channel<M: Recordable>(
             JSON_ENCODING,
             &metadata,
         )
-        .map_err(RecordError::write)
+        .map_err(write_topic::<M>)
+}
+
+/// A failure to write `M`'s topic.
+fn write_topic<M: Recordable>(source: mcap::McapError) -> RecordError {
+    RecordError::WriteTopic {
+        topic: M::TOPIC,
+        source,
+    }
 }
 
 fn write_message<M: Recordable>(
@@ -180,7 +191,7 @@ fn write_message<M: Recordable>(
     };
     writer
         .write_to_known_channel(&header, &msg.encode())
-        .map_err(RecordError::write)
+        .map_err(write_topic::<M>)
 }
 
 impl Recorder {
@@ -218,12 +229,15 @@ impl Recorder {
         let waitset = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<IpcService>()
-            .map_err(|e| RecordError::Ipc(format!("cannot create the wait set: {e:?}")))?;
+            .map_err(RecordError::WaitSetCreate)?;
         let mut guards = Vec::new();
         for tap in &self.taps {
             if let Some(listener) = tap.listener() {
-                guards.push(waitset.attach_notification(listener).map_err(|e| {
-                    RecordError::Ipc(format!("cannot attach {}: {e:?}", tap.topic()))
+                guards.push(waitset.attach_notification(listener).map_err(|source| {
+                    RecordError::WaitSetAttach {
+                        topic: tap.topic(),
+                        source,
+                    }
                 })?);
             }
         }
@@ -236,7 +250,7 @@ impl Recorder {
                         |_| CallbackProgression::Continue,
                         STOP_POLL,
                     )
-                    .map_err(|e| RecordError::Ipc(format!("wait set: {e:?}")))?;
+                    .map_err(RecordError::WaitSetRun)?;
                 for tap in &self.taps {
                     if let Some(listener) = tap.listener() {
                         // Notifications only wake; the samples are drained below.
@@ -294,7 +308,7 @@ impl EpisodeTap {
         let thread = std::thread::Builder::new()
             .name("ac3-record-episode".into())
             .spawn(move || episode_thread(&opts, &go, stop, &tx))
-            .map_err(|e| RecordError::Ipc(format!("cannot start the episode thread: {e}")))?;
+            .map_err(RecordError::EpisodeThreadSpawn)?;
         Ok(Self {
             channel_id,
             sequence: 0,
@@ -338,7 +352,7 @@ impl EpisodeTap {
             .take()
             .expect("joined once")
             .join()
-            .map_err(|_| RecordError::Ipc("the episode thread panicked".into()))?;
+            .map_err(|_| RecordError::EpisodeThreadPanicked)?;
         self.drain(writer)?;
         let mut counts = result?;
         counts.written = self.written;
@@ -394,16 +408,21 @@ pub fn record(
     on_ready: impl FnOnce(&Path),
 ) -> Result<RecordReport, RecordError> {
     let part = part_path(out)?;
-    let file = File::create(&part).map_err(|e| RecordError::File {
+    let file = File::create(&part).map_err(|source| RecordError::File {
         path: part.clone(),
-        reason: e.to_string(),
+        op: FileOp::Create,
+        source,
     })?;
     let writer = mcap::WriteOptions::new()
         .compression(None)
         .profile("")
         .library(concat!("ac3mpc ", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::new(file))
-        .map_err(RecordError::write)?;
+        .map_err(|source| RecordError::WriteFile {
+            path: part.clone(),
+            part: McapPart::Header,
+            source,
+        })?;
     let node = opts.open_node(&format!("ac3-record-{}", std::process::id()))?;
     let mut recorder = Recorder {
         node,
@@ -470,18 +489,38 @@ pub fn record(
     recorder
         .writer
         .write_metadata(&metadata)
-        .map_err(RecordError::write)?;
-    recorder.writer.finish().map_err(RecordError::write)?;
+        .map_err(|source| RecordError::WriteFile {
+            path: part.clone(),
+            part: McapPart::Metadata,
+            source,
+        })?;
+    recorder
+        .writer
+        .finish()
+        .map_err(|source| RecordError::WriteFile {
+            path: part.clone(),
+            part: McapPart::Summary,
+            source,
+        })?;
     let Recorder { writer, .. } = recorder;
     let file = writer
         .into_inner()
         .into_inner()
-        .map_err(|e| RecordError::write(e.into_error()))?;
-    file.sync_all().map_err(RecordError::write)?;
+        .map_err(|e| RecordError::File {
+            path: part.clone(),
+            op: FileOp::Flush,
+            source: e.into_error(),
+        })?;
+    file.sync_all().map_err(|source| RecordError::File {
+        path: part.clone(),
+        op: FileOp::Sync,
+        source,
+    })?;
     drop(file);
-    std::fs::rename(&part, out).map_err(|e| RecordError::File {
+    std::fs::rename(&part, out).map_err(|source| RecordError::File {
         path: out.to_path_buf(),
-        reason: format!("cannot rename {} into place: {e}", part.display()),
+        op: FileOp::Rename,
+        source,
     })?;
     Ok(RecordReport {
         topics: counts,
@@ -491,9 +530,8 @@ pub fn record(
 
 /// `<out>.part` in the same directory.
 fn part_path(out: &Path) -> Result<PathBuf, RecordError> {
-    let name = out.file_name().ok_or_else(|| RecordError::File {
+    let name = out.file_name().ok_or_else(|| RecordError::NotAFile {
         path: out.to_path_buf(),
-        reason: "not a file path".into(),
     })?;
     let mut part = name.to_os_string();
     part.push(".part");

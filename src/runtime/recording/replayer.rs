@@ -28,7 +28,7 @@ use crate::ipc::{
 };
 
 use super::codec::Recordable;
-use super::{JSON_ENCODING, RecordError};
+use super::{FileOp, JSON_ENCODING, McapPart, RecordError};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
 use crate::runtime::supervision::error::{LaunchError, ServiceExit, StartupWait};
@@ -115,11 +115,11 @@ fn decode<M: Recordable>(path: &Path, msg: &mcap::Message) -> Result<M, RecordEr
             ),
         ));
     }
-    M::decode(&msg.data).map_err(|e| {
-        invalid(
-            path,
-            format!("message {} on {}: {e}", msg.sequence, msg.channel.topic),
-        )
+    M::decode(&msg.data).map_err(|source| RecordError::BadMessage {
+        path: path.to_path_buf(),
+        sequence: msg.sequence,
+        channel: msg.channel.topic.clone(),
+        source,
     })
 }
 
@@ -127,24 +127,26 @@ impl Recording {
     /// Reads `path`: a complete MCAP file written by `ac3 record`. `instance` picks one
     /// instance when the file holds several.
     pub fn load(path: &Path, instance: Option<&str>) -> Result<Self, RecordError> {
-        let bytes = std::fs::read(path).map_err(|e| RecordError::File {
+        let bytes = std::fs::read(path).map_err(|source| RecordError::File {
             path: path.to_path_buf(),
-            reason: e.to_string(),
+            op: FileOp::Read,
+            source,
         })?;
         // The footer and summary come last: a truncated file (a killed recorder, a cut copy)
         // is refused here rather than replayed in part.
-        mcap::read::footer(&bytes).map_err(|e| {
-            invalid(
-                path,
-                format!("not a complete MCAP file (truncated or not MCAP): {e}"),
-            )
-        })?;
-        let stream = mcap::MessageStream::new(&bytes)
-            .map_err(|e| invalid(path, format!("not an MCAP file: {e}")))?;
+        let unreadable = |part: McapPart| {
+            move |source| RecordError::Unreadable {
+                path: path.to_path_buf(),
+                part,
+                source,
+            }
+        };
+        mcap::read::footer(&bytes).map_err(unreadable(McapPart::Footer))?;
+        let stream = mcap::MessageStream::new(&bytes).map_err(unreadable(McapPart::Messages))?;
         let mut instances = std::collections::BTreeSet::new();
         let mut episodes = Episodes::new();
         for msg in stream {
-            let msg = msg.map_err(|e| invalid(path, format!("corrupt MCAP data: {e}")))?;
+            let msg = msg.map_err(unreadable(McapPart::Messages))?;
             let Some((inst, topic)) = parse_channel(&msg.channel.topic) else {
                 continue;
             };
