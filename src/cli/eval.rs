@@ -18,6 +18,7 @@ use crate::episode::Setup;
 use crate::episode::closed_loop::{EpisodeResult, TraceRow, run_episode};
 use crate::episode::env::spaces;
 use crate::episode::setup::{Episode, EpisodeEnd};
+use crate::eval::figures::FigureError;
 use crate::eval::metrics::{SETTLED_TOLERANCE_MPS, TrackingMetrics};
 use crate::eval::scenario::{CheckpointStage, Scenario};
 use crate::plant::terrain::{Soil, Terrain, TerrainProfile};
@@ -168,7 +169,12 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     }
     match figures {
         Ok(n) => eprintln!("wrote {n} figures to {}", args.out.display()),
-        Err(e) => return Err(CliError::Failed(format!("figures not written: {e}"))),
+        Err(source) => {
+            return Err(CliError::Figures {
+                dir: args.out.clone(),
+                source,
+            });
+        }
     }
     Ok(())
 }
@@ -918,13 +924,13 @@ fn figure_data(rows: &[Row], checkpoints: &Path) -> FigureData {
 }
 
 /// Writes Figs. 2–5 as PNG; returns how many were written.
-fn write_figures(out: &Path, rows: &[Row], checkpoints: &Path) -> Result<usize, String> {
+fn write_figures(out: &Path, rows: &[Row], checkpoints: &Path) -> Result<usize, FigureError> {
     let data = figure_data(rows, checkpoints);
     render_figures(out, &data)
 }
 
 /// Draws the figures with [`crate::eval::figures`]; returns how many were written.
-fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
+fn render_figures(out: &Path, data: &FigureData) -> Result<usize, FigureError> {
     use crate::eval::figures::{
         Bar, BarChart, BarGroup, LinePlot, PanelStyle, Series, grouped_bars_png, line_plot_png,
         stacked_line_plots_png,
@@ -975,8 +981,7 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
                 },
             ),
         ];
-        stacked_line_plots_png(&out.join(format!("fig3_{}.png", fig.scenario)), &panels)
-            .map_err(|e| e.to_string())?;
+        stacked_line_plots_png(&out.join(format!("fig3_{}.png", fig.scenario)), &panels)?;
         written += 1;
     }
     if let Some((lines, finished)) = &data.split {
@@ -992,7 +997,7 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
             y_label: "command [-]",
             series: &series,
         };
-        line_plot_png(&out.join("fig4_split.png"), &plot).map_err(|e| e.to_string())?;
+        line_plot_png(&out.join("fig4_split.png"), &plot)?;
         written += 1;
     }
     if !data.curves.is_empty() {
@@ -1003,7 +1008,7 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
             y_label: "mean episode reward",
             series: &series,
         };
-        line_plot_png(&out.join("fig5a_rewards.png"), &plot).map_err(|e| e.to_string())?;
+        line_plot_png(&out.join("fig5a_rewards.png"), &plot)?;
         written += 1;
     }
     if !data.bars.is_empty() {
@@ -1063,7 +1068,7 @@ fn render_figures(out: &Path, data: &FigureData) -> Result<usize, String> {
                 marked_note: UNFINISHED_NOTE,
                 cut_above: Some(BAR_CUT_MEDIANS * median(&mut values)),
             };
-            grouped_bars_png(&out.join(file), &chart).map_err(|e| e.to_string())?;
+            grouped_bars_png(&out.join(file), &chart)?;
             written += 1;
         }
     }

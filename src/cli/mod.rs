@@ -14,6 +14,7 @@ use crate::control::kind::UnknownController;
 use crate::episode::SetupError;
 use crate::episode::closed_loop::ClosedLoopError;
 use crate::episode::env::EnvError;
+use crate::eval::figures::FigureError;
 use crate::plant::PlantError;
 use crate::rl::RlError;
 use crate::rl::checkpoint::CheckpointError;
@@ -196,10 +197,47 @@ pub enum CliError {
         after: String,
         checkpoint: PathBuf,
     },
-    /// The run finished, and its verdict is a failure (deadline misses, commands that differ,
-    /// an episode that did not complete): there is no error to wrap (exit 1).
-    #[error("{0}")]
-    Failed(String),
+    /// `ac3 eval` ran, and a figure could not be drawn or written (exit 1).
+    #[error("figures not written to {}: {source}", dir.display())]
+    Figures {
+        dir: PathBuf,
+        #[source]
+        source: FigureError,
+    },
+    /// `ac3 eval --compare-backends`: the active-set backend's plans differ from clarabel's
+    /// beyond the bound, or clarabel failed on QPs it was given (exit 1).
+    #[error(
+        "backend comparison: {above_bound} QPs above |du| {bound:e} (max {max_du:.2e}), {reference_failed} clarabel failures"
+    )]
+    BackendsDiffer {
+        above_bound: u64,
+        bound: f64,
+        max_du: f64,
+        reference_failed: u64,
+    },
+    /// An episode of `ac3 run` ended without completing (the first such episode; exit 1).
+    #[error("episode {episode} did not complete: {status}")]
+    EpisodeIncomplete { episode: u64, status: &'static str },
+    /// An episode's run summary carries a status this build does not know (exit 1).
+    #[error("episode {episode}: run summary has unknown status {status}")]
+    UnknownRunStatus { episode: u64, status: u32 },
+    /// `ac3 solve`: the QP failed; the plan printed is the initial guess (exit 1).
+    #[error("solve failed: {status} (the plan printed is the initial guess)")]
+    SolveFailed { status: &'static str },
+    /// `ac3 replay`: replayed commands differ from the recording or are missing (exit 1).
+    #[error(
+        "{}: {differing} replayed command(s) differ from the recording or are missing",
+        file.display()
+    )]
+    ReplayDiffers { file: PathBuf, differing: usize },
+    /// `ac3 soak`: the soak's verdict is a failure, for the reasons listed (RSS growth,
+    /// deadline misses, a failed episode, a failed shutdown, whose error is the source; exit 1).
+    #[error("soak failed: {}", failures.join("; "))]
+    SoakFailed {
+        failures: Vec<String>,
+        #[source]
+        shutdown: Option<RuntimeError>,
+    },
     /// Not built yet: fails loudly rather than pretending (exit 1).
     #[error("`ac3 {0}` is not implemented yet")]
     Unimplemented(&'static str),
@@ -234,7 +272,13 @@ impl CliError {
             | CliError::EpisodeLog { .. }
             | CliError::EpisodeNotLogged { .. }
             | CliError::Interrupted { .. }
-            | CliError::Failed(_)
+            | CliError::Figures { .. }
+            | CliError::BackendsDiffer { .. }
+            | CliError::EpisodeIncomplete { .. }
+            | CliError::UnknownRunStatus { .. }
+            | CliError::SolveFailed { .. }
+            | CliError::ReplayDiffers { .. }
+            | CliError::SoakFailed { .. }
             | CliError::Unimplemented(_) => 1,
         }
     }
@@ -450,5 +494,75 @@ mod tests {
         assert_eq!(CliError::from(not_a_file).exit_code(), 2);
         let e = CliError::from("pid".parse::<ControllerKind>().unwrap_err());
         assert_eq!(e.exit_code(), 2);
+    }
+
+    #[test]
+    fn a_failed_verdict_is_one_line_with_its_context_and_exit_1() {
+        let verdicts = [
+            CliError::EpisodeIncomplete {
+                episode: 3,
+                status: "safe stop",
+            },
+            CliError::UnknownRunStatus {
+                episode: 2,
+                status: 9,
+            },
+            CliError::SolveFailed {
+                status: "max_iterations",
+            },
+            CliError::ReplayDiffers {
+                file: "runs/a.mcap".into(),
+                differing: 4,
+            },
+            CliError::BackendsDiffer {
+                above_bound: 2,
+                bound: 1e-6,
+                max_du: 3e-6,
+                reference_failed: 0,
+            },
+        ];
+        let lines = verdicts.map(|v| {
+            assert_eq!(v.exit_code(), 1, "{v}");
+            v.to_string()
+        });
+        assert_eq!(
+            lines,
+            [
+                "episode 3 did not complete: safe stop",
+                "episode 2: run summary has unknown status 9",
+                "solve failed: max_iterations (the plan printed is the initial guess)",
+                "runs/a.mcap: 4 replayed command(s) differ from the recording or are missing",
+                "backend comparison: 2 QPs above |du| 1e-6 (max 3.00e-6), 0 clarabel failures",
+            ]
+        );
+        let soak = CliError::SoakFailed {
+            failures: vec![
+                "12 deadline misses".into(),
+                "shutdown: mpc did not stop".into(),
+            ],
+            shutdown: Some(RuntimeError::Usage("mpc did not stop".into())),
+        };
+        assert_eq!(
+            soak.to_string(),
+            "soak failed: 12 deadline misses; shutdown: mpc did not stop"
+        );
+        assert_eq!(
+            causes(&soak).first().map(String::as_str),
+            Some("mpc did not stop")
+        );
+        assert_eq!(soak.exit_code(), 1);
+        let figures = CliError::Figures {
+            dir: "runs/eval".into(),
+            source: FigureError::Empty {
+                path: "runs/eval/fig2_rms.png".into(),
+                what: "no rows".into(),
+            },
+        };
+        assert_eq!(
+            figures.to_string(),
+            "figures not written to runs/eval: runs/eval/fig2_rms.png: nothing to plot: no rows"
+        );
+        assert_eq!(causes(&figures).len(), 1);
+        assert_eq!(figures.exit_code(), 1);
     }
 }

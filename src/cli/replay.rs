@@ -91,9 +91,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         )));
     }
     if differing > 0 {
-        return Err(CliError::Failed(format!(
-            "{differing} replayed command(s) differ from the recording or are missing"
-        )));
+        return Err(CliError::ReplayDiffers {
+            file: args.file.clone(),
+            differing,
+        });
     }
     Ok(())
 }

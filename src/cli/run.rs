@@ -215,15 +215,13 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         match summary.status_kind() {
             Ok(RunStatus::Completed) => {}
             Ok(other) => {
-                incomplete.get_or_insert(format!(
-                    "episode {episode} did not complete: {}",
-                    status_name(other)
-                ));
+                incomplete.get_or_insert(CliError::EpisodeIncomplete {
+                    episode,
+                    status: status_name(other),
+                });
             }
             Err(v) => {
-                incomplete.get_or_insert(format!(
-                    "episode {episode}: run summary has unknown status {v}"
-                ));
+                incomplete.get_or_insert(CliError::UnknownRunStatus { episode, status: v });
             }
         }
     }
@@ -233,7 +231,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     session.shutdown().map_err(CliError::from)?;
     match incomplete {
         None => Ok(()),
-        Some(message) => Err(CliError::Failed(message)),
+        Some(verdict) => Err(verdict),
     }
 }
 

@@ -284,7 +284,8 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let mut failures = report.failures();
     failures.extend(sampler_error);
     failures.extend(failure);
-    if let Err(e) = shutdown {
+    let shutdown = shutdown.err();
+    if let Some(e) = &shutdown {
         failures.push(format!("shutdown: {e}"));
     }
     if args.json {
@@ -295,10 +296,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     if failures.is_empty() {
         Ok(())
     } else {
-        Err(CliError::Failed(format!(
-            "soak failed: {}",
-            failures.join("; ")
-        )))
+        Err(CliError::SoakFailed { failures, shutdown })
     }
 }
 

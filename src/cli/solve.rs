@@ -304,10 +304,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     }
     write_stdout(&text)?;
     if solution.status.is_fallback() {
-        return Err(CliError::Failed(format!(
-            "solve failed: {} (the plan printed is the initial guess)",
-            solution.status.as_str()
-        )));
+        return Err(CliError::SolveFailed {
+            status: solution.status.as_str(),
+        });
     }
     Ok(())
 }

@@ -46,10 +46,12 @@ pub(super) fn report(setup: &Setup, out: &Path) -> Result<(), CliError> {
     );
     let judged = setup.mpc.solver.backend == crate::mpc::QpBackendKind::ActiveSet;
     if (judged && c.above_bound > 0) || c.reference_failed > 0 {
-        return Err(CliError::Failed(format!(
-            "backend comparison: {} QPs above |du| {DU_BOUND:e} (max {:.2e}), {} clarabel failures",
-            c.above_bound, c.max_du, c.reference_failed
-        )));
+        return Err(CliError::BackendsDiffer {
+            above_bound: c.above_bound,
+            bound: DU_BOUND,
+            max_du: c.max_du,
+            reference_failed: c.reference_failed,
+        });
     }
     Ok(())
 }
