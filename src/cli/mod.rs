@@ -236,7 +236,7 @@ pub enum CliError {
     SoakFailed {
         failures: Vec<String>,
         #[source]
-        shutdown: Option<RuntimeError>,
+        shutdown: Option<Box<RuntimeError>>,
     },
     /// Not built yet: fails loudly rather than pretending (exit 1).
     #[error("`ac3 {0}` is not implemented yet")]
@@ -540,7 +540,7 @@ mod tests {
                 "12 deadline misses".into(),
                 "shutdown: mpc did not stop".into(),
             ],
-            shutdown: Some(RuntimeError::Usage("mpc did not stop".into())),
+            shutdown: Some(Box::new(RuntimeError::Usage("mpc did not stop".into()))),
         };
         assert_eq!(
             soak.to_string(),

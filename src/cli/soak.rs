@@ -284,7 +284,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let mut failures = report.failures();
     failures.extend(sampler_error);
     failures.extend(failure);
-    let shutdown = shutdown.err();
+    let shutdown = shutdown.err().map(Box::new);
     if let Some(e) = &shutdown {
         failures.push(format!("shutdown: {e}"));
     }
