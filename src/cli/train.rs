@@ -223,32 +223,7 @@ fn train<E: Env>(
     refuse_finished_run(&out, args.resume.as_deref())?;
     std::fs::create_dir_all(&out).map_err(|e| CliError::io(&out, "create", e))?;
 
-    let mut trainer = match &args.resume {
-        None => Trainer::new(env_name, &cfg, args.seed, envs)?,
-        Some(path) => {
-            let ckpt = Checkpoint::load(path).map_err(CliError::Checkpoint)?;
-            if ckpt.env != env_name {
-                return Err(CliError::Usage(format!(
-                    "{}: checkpoint is for env `{}`, not `{env_name}`",
-                    path.display(),
-                    ckpt.env
-                )));
-            }
-            if ckpt.config_hash != cfg.hash() {
-                eprintln!(
-                    "note: {} was trained with other settings (config hash {:016x}, now {:016x}); continuing with {}",
-                    path.display(),
-                    ckpt.config_hash,
-                    cfg.hash(),
-                    cfg_path.display()
-                );
-            }
-            Trainer::resume(env_name, &cfg, args.seed, envs, &ckpt, path).map_err(|e| match e {
-                crate::rl::RlError::Checkpoint(c) => CliError::Checkpoint(c),
-                other => CliError::Training(other),
-            })?
-        }
-    };
+    let mut trainer = open_trainer(args, env_name, &cfg, &cfg_path, envs)?;
     let start = trainer.steps_trained();
     let rollout = cfg.rollout_steps() as u64;
     let target = start + steps.div_ceil(rollout) * rollout;
@@ -258,30 +233,9 @@ fn train<E: Env>(
     let flag = stop.clone();
     let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::Relaxed));
     let mut progress = ConsoleProgress::new(start, target).with_stop_flag(stop.clone());
-    let mut milestones: Vec<u64> = args
-        .save_at
-        .iter()
-        .chain(always_save_at)
-        .copied()
-        .filter(|&m| m > start && m <= target)
-        .collect();
-    milestones.sort_unstable();
-    milestones.dedup();
+    let milestones = milestones(&args.save_at, always_save_at, start, target);
     let t0 = std::time::Instant::now();
-    for m in milestones {
-        if trainer.steps_trained() >= m || progress.should_stop() {
-            continue;
-        }
-        trainer.train(m - trainer.steps_trained(), &mut progress)?;
-        let path = out.join(format!("steps-{}.safetensors", trainer.steps_trained()));
-        trainer
-            .checkpoint()?
-            .save(&path)
-            .map_err(crate::rl::RlError::from)?;
-    }
-    if trainer.steps_trained() < target && !progress.should_stop() {
-        trainer.train(target - trainer.steps_trained(), &mut progress)?;
-    }
+    train_through_milestones(&mut trainer, &milestones, target, &out, &mut progress)?;
     progress.finish();
     let seconds = t0.elapsed().as_secs_f64();
     let done = trainer.steps_trained() - start;
@@ -309,13 +263,108 @@ fn train<E: Env>(
     let mut policy = trainer.policy()?;
     let mut eval_env = eval_env();
     let eval = evaluate(&mut policy, &mut eval_env, cfg.eval_episodes, args.seed);
+    report_trained(
+        args,
+        env_name,
+        &summary,
+        cfg.eval_episodes,
+        eval,
+        &ckpt_path,
+    );
+    Ok(())
+}
+
+/// A new trainer, or one resumed from `--resume` (a checkpoint of the same env; other
+/// settings are noted and the current ones used).
+fn open_trainer<E: Env>(
+    args: &Args,
+    env_name: &str,
+    cfg: &TrainConfig,
+    cfg_path: &Path,
+    envs: Vec<E>,
+) -> Result<Trainer<E>, CliError> {
+    let Some(path) = &args.resume else {
+        return Ok(Trainer::new(env_name, cfg, args.seed, envs)?);
+    };
+    let ckpt = Checkpoint::load(path).map_err(CliError::Checkpoint)?;
+    if ckpt.env != env_name {
+        return Err(CliError::Usage(format!(
+            "{}: checkpoint is for env `{}`, not `{env_name}`",
+            path.display(),
+            ckpt.env
+        )));
+    }
+    if ckpt.config_hash != cfg.hash() {
+        eprintln!(
+            "note: {} was trained with other settings (config hash {:016x}, now {:016x}); continuing with {}",
+            path.display(),
+            ckpt.config_hash,
+            cfg.hash(),
+            cfg_path.display()
+        );
+    }
+    Trainer::resume(env_name, cfg, args.seed, envs, &ckpt, path).map_err(|e| match e {
+        crate::rl::RlError::Checkpoint(c) => CliError::Checkpoint(c),
+        other => CliError::Training(other),
+    })
+}
+
+/// The step counts in `start < m ≤ target` to save a checkpoint at (`--save-at` and the
+/// always-saved ones), sorted, without repeats.
+fn milestones(save_at: &[u64], always_save_at: &[u64], start: u64, target: u64) -> Vec<u64> {
+    let mut milestones: Vec<u64> = save_at
+        .iter()
+        .chain(always_save_at)
+        .copied()
+        .filter(|&m| m > start && m <= target)
+        .collect();
+    milestones.sort_unstable();
+    milestones.dedup();
+    milestones
+}
+
+/// Trains to `target` steps, saving `steps-<n>.safetensors` at each milestone on the way,
+/// until done or stopped.
+fn train_through_milestones<E: Env>(
+    trainer: &mut Trainer<E>,
+    milestones: &[u64],
+    target: u64,
+    out: &Path,
+    progress: &mut ConsoleProgress,
+) -> Result<(), CliError> {
+    for &m in milestones {
+        if trainer.steps_trained() >= m || progress.should_stop() {
+            continue;
+        }
+        trainer.train(m - trainer.steps_trained(), progress)?;
+        let path = out.join(format!("steps-{}.safetensors", trainer.steps_trained()));
+        trainer
+            .checkpoint()?
+            .save(&path)
+            .map_err(crate::rl::RlError::from)?;
+    }
+    if trainer.steps_trained() < target && !progress.should_stop() {
+        trainer.train(target - trainer.steps_trained(), progress)?;
+    }
+    Ok(())
+}
+
+/// The one-line summary on stderr, and with `--json` the documented JSON line on stdout.
+fn report_trained(
+    args: &Args,
+    env_name: &str,
+    summary: &TrainSummary,
+    eval_episodes: usize,
+    eval: f64,
+    ckpt_path: &Path,
+) {
     eprintln!(
         "trained {} steps ({} total) in {:.1} s ({:.0} steps/s); eval mean return over {} episodes: {:.1}; checkpoint {}",
         summary.steps_this_run,
         summary.steps_trained,
         summary.seconds,
         summary.steps_per_s,
-        cfg.eval_episodes,
+        eval_episodes,
         eval,
         ckpt_path.display()
     );
@@ -330,7 +379,6 @@ fn train<E: Env>(
             num(summary.steps_per_s)
         );
     }
-    Ok(())
 }
 
 /// How long `ac3 train --services` waits for the agent to log an episode's return after the
