@@ -177,6 +177,58 @@ pub struct Prepared {
 /// Loads and checks everything a run needs; bad input is [`RuntimeError::Config`] or
 /// [`RuntimeError::Usage`] (exit 2).
 pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
+    check_spec(spec)?;
+    let path = spec.config_dir.join("services.toml");
+    let configured = ServicesSettings::load(&path)?;
+    let setup = Setup::load(&spec.config_dir)?;
+    let scenario = setup
+        .scenarios
+        .get(&spec.scenario)
+        .ok_or_else(|| {
+            RuntimeError::Usage(format!(
+                "unknown scenario `{}`; known: {}",
+                spec.scenario,
+                setup.scenarios.names().join(", ")
+            ))
+        })?
+        .clone();
+    let mut table = read_table(&path)?;
+    let mut notes = Vec::new();
+    let ts = setup.control_period_s();
+    let period = override_rate(spec, &configured, ts, &mut table, &mut notes);
+    table.insert(
+        "mode".into(),
+        toml::Value::String(spec.mode.as_str().into()),
+    );
+    let services_toml = toml::to_string(&table).map_err(|e| ConfigError::Schema {
+        file: path.clone(),
+        field: "(overrides)".into(),
+        message: e.to_string(),
+    })?;
+    let settings: ServicesSettings =
+        config::parse_str(&services_toml, &path, config::Format::Toml)?;
+    settings.check_against_period(&path, ts)?;
+    check_horizon(spec, &setup)?;
+    let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
+        &setup,
+        spec.controller,
+        spec.checkpoint.as_deref(),
+    )?;
+    let os_probe = os_probe_settings(spec, period)?;
+    Ok(Prepared {
+        settings,
+        services_toml,
+        setup,
+        scenario,
+        checkpoint,
+        period,
+        os_probe,
+        notes,
+    })
+}
+
+/// The options that need one another (`--rate-hz` and the OS probe only in realtime).
+fn check_spec(spec: &BenchSpec) -> Result<(), RuntimeError> {
     if spec.steps == 0 {
         return Err(RuntimeError::Usage("--steps must be at least 1".into()));
     }
@@ -197,34 +249,36 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
             "the OS probe options need --mode realtime (lockstep has no deadlines)".into(),
         ));
     }
-    let path = spec.config_dir.join("services.toml");
-    let configured = ServicesSettings::load(&path)?;
-    let setup = Setup::load(&spec.config_dir)?;
-    let scenario = setup
-        .scenarios
-        .get(&spec.scenario)
-        .ok_or_else(|| {
-            RuntimeError::Usage(format!(
-                "unknown scenario `{}`; known: {}",
-                spec.scenario,
-                setup.scenarios.names().join(", ")
-            ))
-        })?
-        .clone();
-    let text = std::fs::read_to_string(&path).map_err(|source| config::ConfigError::Io {
-        file: path.clone(),
+    Ok(())
+}
+
+/// `services.toml` as a TOML table, to carry the run's overrides.
+fn read_table(path: &Path) -> Result<toml::Table, RuntimeError> {
+    let text = std::fs::read_to_string(path).map_err(|source| config::ConfigError::Io {
+        file: path.to_path_buf(),
         source,
     })?;
-    let mut table: toml::Table =
-        text.parse()
-            .map_err(|e: toml::de::Error| ConfigError::Schema {
-                file: path.clone(),
-                field: "(syntax)".into(),
-                message: e.message().trim().replace('\n', " "),
-            })?;
-    let mut notes = Vec::new();
-    let ts = setup.control_period_s();
-    let period = match spec.mode {
+    let table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| ConfigError::Schema {
+            file: path.to_path_buf(),
+            field: "(syntax)".into(),
+            message: e.message().trim().replace('\n', " "),
+        })?;
+    Ok(table)
+}
+
+/// In realtime, the tick period: `--rate-hz`, else `realtime.rate_hz`, else the control rate,
+/// written into `table`; the budgets are scaled into the tick when they do not fit (noted).
+/// None in lockstep.
+fn override_rate(
+    spec: &BenchSpec,
+    configured: &ServicesSettings,
+    ts: f64,
+    table: &mut toml::Table,
+    notes: &mut Vec<String>,
+) -> Option<Duration> {
+    match spec.mode {
         LoopMode::Lockstep => None,
         LoopMode::Realtime => {
             let rate = spec
@@ -234,13 +288,13 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
                 } else {
                     1.0 / ts
                 });
-            sub_table(&mut table, "realtime").insert("rate_hz".into(), toml::Value::Float(rate));
+            sub_table(table, "realtime").insert("rate_hz".into(), toml::Value::Float(rate));
             let period = Duration::from_secs_f64(1.0 / rate);
             let b = configured.budgets;
             if b.e2e() >= period {
                 let factor = SCALED_E2E_SHARE * period.as_secs_f64() * 1e6 / b.e2e_us as f64;
                 let scale = |us: u64| ((us as f64 * factor).floor() as i64).max(1);
-                let budgets = sub_table(&mut table, "budgets");
+                let budgets = sub_table(table, "budgets");
                 for (key, us) in [
                     ("agent_us", b.agent_us),
                     ("mpc_us", b.mpc_us),
@@ -259,19 +313,11 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
             }
             Some(period)
         }
-    };
-    table.insert(
-        "mode".into(),
-        toml::Value::String(spec.mode.as_str().into()),
-    );
-    let services_toml = toml::to_string(&table).map_err(|e| ConfigError::Schema {
-        file: path.clone(),
-        field: "(overrides)".into(),
-        message: e.to_string(),
-    })?;
-    let settings: ServicesSettings =
-        config::parse_str(&services_toml, &path, config::Format::Toml)?;
-    settings.check_against_period(&path, ts)?;
+    }
+}
+
+/// The messages carry a fixed horizon; `mpc.toml` must match it.
+fn check_horizon(spec: &BenchSpec, setup: &Setup) -> Result<(), RuntimeError> {
     if setup.mpc.horizon != ipc::MPC_HORIZON {
         return Err(RuntimeError::Config(
             Check::new(&spec.config_dir.join("mpc.toml")).invalid(
@@ -284,12 +330,15 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
             ),
         ));
     }
-    let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
-        &setup,
-        spec.controller,
-        spec.checkpoint.as_deref(),
-    )?;
-    let os_probe = match period {
+    Ok(())
+}
+
+/// The OS probe's settings for a realtime run with the probe enabled.
+fn os_probe_settings(
+    spec: &BenchSpec,
+    period: Option<Duration>,
+) -> Result<Option<ProbeSettings>, RuntimeError> {
+    Ok(match period {
         Some(tick) if spec.os_probe.enabled => {
             let mut p = ProbeSettings::for_tick(tick);
             p.period = spec.os_probe.period.unwrap_or(p.period);
@@ -299,16 +348,6 @@ pub fn prepare(spec: &BenchSpec) -> Result<Prepared, RuntimeError> {
             Some(p)
         }
         _ => None,
-    };
-    Ok(Prepared {
-        settings,
-        services_toml,
-        setup,
-        scenario,
-        checkpoint,
-        period,
-        os_probe,
-        notes,
     })
 }
 
