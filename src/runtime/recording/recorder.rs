@@ -468,7 +468,18 @@ pub fn record(
         counts.push(c?);
     }
     counts.sort_by_key(|c| c.topic);
-    let metadata = mcap::records::Metadata {
+    let metadata = recording_metadata(opts, &counts);
+    close_recording(recorder, &metadata, &part, out)?;
+    Ok(RecordReport {
+        topics: counts,
+        path: out.to_path_buf(),
+    })
+}
+
+/// The `ac3mpc.recording` metadata record: instance, mode, wait mode, and per topic the
+/// messages written, lost and rejected.
+fn recording_metadata(opts: &ServiceOptions, counts: &[TopicCounts]) -> mcap::records::Metadata {
+    mcap::records::Metadata {
         name: METADATA_NAME.to_string(),
         metadata: BTreeMap::from_iter(
             [
@@ -485,47 +496,49 @@ pub fn record(
                 ]
             })),
         ),
-    };
-    recorder
-        .writer
-        .write_metadata(&metadata)
+    }
+}
+
+/// Writes the metadata and the summary, flushes and syncs `part`, and renames it to `out`.
+fn close_recording(
+    recorder: Recorder,
+    metadata: &mcap::records::Metadata,
+    part: &Path,
+    out: &Path,
+) -> Result<(), RecordError> {
+    let Recorder { mut writer, .. } = recorder;
+    writer
+        .write_metadata(metadata)
         .map_err(|source| RecordError::WriteFile {
-            path: part.clone(),
+            path: part.to_path_buf(),
             part: McapPart::Metadata,
             source,
         })?;
-    recorder
-        .writer
-        .finish()
-        .map_err(|source| RecordError::WriteFile {
-            path: part.clone(),
-            part: McapPart::Summary,
-            source,
-        })?;
-    let Recorder { writer, .. } = recorder;
+    writer.finish().map_err(|source| RecordError::WriteFile {
+        path: part.to_path_buf(),
+        part: McapPart::Summary,
+        source,
+    })?;
     let file = writer
         .into_inner()
         .into_inner()
         .map_err(|e| RecordError::File {
-            path: part.clone(),
+            path: part.to_path_buf(),
             op: FileOp::Flush,
             source: e.into_error(),
         })?;
     file.sync_all().map_err(|source| RecordError::File {
-        path: part.clone(),
+        path: part.to_path_buf(),
         op: FileOp::Sync,
         source,
     })?;
     drop(file);
-    std::fs::rename(&part, out).map_err(|source| RecordError::File {
+    std::fs::rename(part, out).map_err(|source| RecordError::File {
         path: out.to_path_buf(),
         op: FileOp::Rename,
         source,
     })?;
-    Ok(RecordReport {
-        topics: counts,
-        path: out.to_path_buf(),
-    })
+    Ok(())
 }
 
 /// `<out>.part` in the same directory.
