@@ -365,7 +365,7 @@ impl Partition {
     /// The slacks, then the inputs in stage order, are free; the states (sparse) or the
     /// kinematic states (condensed) are eliminated by the equality rows in order.
     fn of(qp: &MpcQp) -> Self {
-        match qp {
+        let (free, dep, horizon, n_eq) = match qp {
             MpcQp::Sparse(s) => {
                 let l = *s.layout();
                 let n = l.horizon();
@@ -378,13 +378,7 @@ impl Partition {
                 let dep = (0..=n)
                     .flat_map(|i| (0..NX).map(move |c| l.x(i) + c))
                     .collect();
-                Partition {
-                    free,
-                    dep,
-                    slacks: (0..n).collect(),
-                    horizon: n,
-                    n_eq: l.n_eq(),
-                }
+                (free, dep, n, l.n_eq())
             }
             MpcQp::Condensed(c) => {
                 let l = *c.layout();
@@ -400,14 +394,15 @@ impl Partition {
                         dep.push(l.state(k, j));
                     }
                 }
-                Partition {
-                    free,
-                    dep,
-                    slacks: (0..n).collect(),
-                    horizon: n,
-                    n_eq: l.n_eq(),
-                }
+                (free, dep, n, l.n_eq())
             }
+        };
+        Partition {
+            free,
+            dep,
+            slacks: (0..horizon).collect(),
+            horizon,
+            n_eq,
         }
     }
 }
