@@ -93,6 +93,61 @@ impl RemoteService {
 
 /// Runs `ac3 run`.
 pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
+    let (spec, setup) = launch_spec(args, ctx)?;
+    let mut session = launcher::Session::start(&spec, &setup).map_err(CliError::from)?;
+    if args.supervise {
+        let initial_backoff = std::time::Duration::from_millis(args.restart_backoff_ms);
+        session.supervise(SupervisePolicy {
+            max_restarts: args.max_restarts,
+            initial_backoff,
+            max_backoff: initial_backoff.max(SupervisePolicy::default().max_backoff),
+        });
+    }
+    let mut incomplete = None;
+    // Partial summaries of episodes whose plant died, reported with the episode run again.
+    let mut killed_reported = 0;
+    let progress = super::progress_bar(args.episodes, args.episodes > 1 && !args.json, "episodes");
+    for episode in 1..=args.episodes {
+        let summary = match session.run_episode(&spec.scenario, spec.seed) {
+            Ok(summary) => summary,
+            Err(e) => {
+                if let Some(bar) = &progress {
+                    bar.finish_and_clear();
+                }
+                session.abort();
+                return Err(CliError::from(e));
+            }
+        };
+        if let Some(bar) = &progress {
+            bar.inc(1);
+        }
+        let restarts = session.restarts();
+        let killed = &session.killed_episodes()[killed_reported..];
+        killed_reported += killed.len();
+        // Reports go to stdout with the bar on stderr hidden meanwhile.
+        let report = || print_episode(args, &spec, episode, &summary, &restarts, killed);
+        match &progress {
+            Some(bar) => bar.suspend(report),
+            None => report(),
+        }
+        if let Some(verdict) = verdict(episode, &summary) {
+            incomplete.get_or_insert(verdict);
+        }
+    }
+    if let Some(bar) = &progress {
+        bar.finish_and_clear();
+    }
+    session.shutdown().map_err(CliError::from)?;
+    match incomplete {
+        None => Ok(()),
+        Some(verdict) => Err(verdict),
+    }
+}
+
+/// The launch of `args` and the setup it was checked against: the services' options, the
+/// scenario (one of the configured ones), the checkpoint and which services run on another
+/// host.
+fn launch_spec(args: &Args, ctx: &Context) -> Result<(LaunchSpec, Setup), CliError> {
     let controller: ControllerKind = args.controller.parse().map_err(CliError::from)?;
     let instance = match &args.instance {
         Some(i) => i.clone(),
@@ -142,96 +197,62 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         extra_args: Default::default(),
         remote,
     };
-    let mut session = launcher::Session::start(&spec, &setup).map_err(CliError::from)?;
+    Ok((spec, setup))
+}
+
+/// Prints one episode's report (JSON or text) to stdout.
+fn print_episode(
+    args: &Args,
+    spec: &LaunchSpec,
+    episode: u64,
+    summary: &RunSummary,
+    restarts: &RestartCounts,
+    killed: &[RunSummary],
+) {
+    if args.json {
+        println!("{}", json(spec, summary, restarts, killed));
+        return;
+    }
+    if args.episodes > 1 {
+        println!("episode {episode} of {}", args.episodes);
+    }
+    print!("{}", text(spec, summary));
+    for k in killed {
+        println!(
+            "  plant lost in episode {} (partial, as the MPC and agent saw it): \
+             {} steps ({:.1} s), fallbacks agent {}, mpc {}, safe stop {}; \
+             rejected {}, sequence errors {}, clamped {}",
+            k.episode_id,
+            k.steps,
+            k.sim_time_s,
+            k.agent_fallbacks,
+            k.mpc_fallbacks,
+            k.safe_stops,
+            k.rejected_messages,
+            k.sequence_errors,
+            k.clamped_inputs
+        );
+    }
     if args.supervise {
-        let initial_backoff = std::time::Duration::from_millis(args.restart_backoff_ms);
-        session.supervise(SupervisePolicy {
-            max_restarts: args.max_restarts,
-            initial_backoff,
-            max_backoff: initial_backoff.max(SupervisePolicy::default().max_backoff),
-        });
+        println!(
+            "  restarts         plant {}, mpc {}, agent {}; episodes run again {}",
+            restarts.plant(),
+            restarts.mpc(),
+            restarts.agent(),
+            restarts.episodes
+        );
     }
-    let mut incomplete = None;
-    // Partial summaries of episodes whose plant died, reported with the episode run again.
-    let mut killed_reported = 0;
-    let progress = super::progress_bar(args.episodes, args.episodes > 1 && !args.json, "episodes");
-    for episode in 1..=args.episodes {
-        let summary = match session.run_episode(&spec.scenario, spec.seed) {
-            Ok(summary) => summary,
-            Err(e) => {
-                if let Some(bar) = &progress {
-                    bar.finish_and_clear();
-                }
-                session.abort();
-                return Err(CliError::from(e));
-            }
-        };
-        if let Some(bar) = &progress {
-            bar.inc(1);
-        }
-        let restarts = session.restarts();
-        let killed = &session.killed_episodes()[killed_reported..];
-        killed_reported += killed.len();
-        // Reports go to stdout with the bar on stderr hidden meanwhile.
-        let report = || {
-            if args.json {
-                println!("{}", json(&spec, &summary, &restarts, killed));
-            } else {
-                if args.episodes > 1 {
-                    println!("episode {episode} of {}", args.episodes);
-                }
-                print!("{}", text(&spec, &summary));
-                for k in killed {
-                    println!(
-                        "  plant lost in episode {} (partial, as the MPC and agent saw it): \
-                         {} steps ({:.1} s), fallbacks agent {}, mpc {}, safe stop {}; \
-                         rejected {}, sequence errors {}, clamped {}",
-                        k.episode_id,
-                        k.steps,
-                        k.sim_time_s,
-                        k.agent_fallbacks,
-                        k.mpc_fallbacks,
-                        k.safe_stops,
-                        k.rejected_messages,
-                        k.sequence_errors,
-                        k.clamped_inputs
-                    );
-                }
-                if args.supervise {
-                    println!(
-                        "  restarts         plant {}, mpc {}, agent {}; episodes run again {}",
-                        restarts.plant(),
-                        restarts.mpc(),
-                        restarts.agent(),
-                        restarts.episodes
-                    );
-                }
-            }
-        };
-        match &progress {
-            Some(bar) => bar.suspend(report),
-            None => report(),
-        }
-        match summary.status_kind() {
-            Ok(RunStatus::Completed) => {}
-            Ok(other) => {
-                incomplete.get_or_insert(CliError::EpisodeIncomplete {
-                    episode,
-                    status: status_name(other),
-                });
-            }
-            Err(v) => {
-                incomplete.get_or_insert(CliError::UnknownRunStatus { episode, status: v });
-            }
-        }
-    }
-    if let Some(bar) = &progress {
-        bar.finish_and_clear();
-    }
-    session.shutdown().map_err(CliError::from)?;
-    match incomplete {
-        None => Ok(()),
-        Some(verdict) => Err(verdict),
+}
+
+/// The verdict on an episode that did not complete (`None` when it did).
+fn verdict(episode: u64, summary: &RunSummary) -> Option<CliError> {
+    match summary.status_kind() {
+        Ok(RunStatus::Completed) => None,
+        Ok(other) => Some(CliError::EpisodeIncomplete {
+            episode,
+            status: status_name(other),
+        }),
+        Err(v) => Some(CliError::UnknownRunStatus { episode, status: v }),
     }
 }
 

@@ -221,7 +221,44 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     }
     let solution = first.expect("at least one solve");
 
-    let problem_json = json!({
+    let mut out = json!({
+        "problem": problem_json(&mpc, &settings, kind, &x0, lambda),
+        "solution": solution_json(&solution),
+    });
+    if args.repeat.is_some() {
+        // The shape of every latency report (docs/json.md); count = the repeats.
+        let stages = super::latency_json::StageFigures::from_iter(
+            super::latency_json::LatencyFigures::from_histogram(&histogram)
+                .map(|f| ("solve".to_string(), f)),
+        );
+        out["stages"] = serde_json::to_value(stages).expect("latency figures serialise");
+    }
+    let text = if args.json {
+        let mut text = serde_json::to_string_pretty(&out).expect("JSON output serialises");
+        text.push('\n');
+        text
+    } else {
+        solution_text(&solution, args.repeat.map(|_| (repeat, &histogram)))
+    };
+    write_stdout(&text)?;
+    if solution.status.is_fallback() {
+        return Err(CliError::SolveFailed {
+            status: solution.status.as_str(),
+        });
+    }
+    Ok(())
+}
+
+/// The problem as solved, in the `--json` output: the OCP, the settings that shaped it, x₀,
+/// λ and the references.
+fn problem_json(
+    mpc: &Mpc,
+    settings: &MpcSettings,
+    kind: OcpKind,
+    x0: &[f64; NX],
+    lambda: f64,
+) -> Value {
+    json!({
         "ocp": match kind { OcpKind::Cooperative => "cooperative", OcpKind::Vanilla => "vanilla" },
         "mode": match settings.solver.mode { SolveMode::Rti => "rti", SolveMode::Sqp => "sqp" },
         "horizon": settings.horizon,
@@ -246,8 +283,12 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         "lambda": lambda,
         "x_ref": rows(mpc.x_ref()),
         "u_ref": rows(mpc.u_ref()),
-    });
-    let solution_json = json!({
+    })
+}
+
+/// The solution in the `--json` output.
+fn solution_json(solution: &Solution) -> Value {
+    json!({
         "status": solution.status.as_str(),
         "cost": solution.cost,
         "u0": solution.u0.to_vec(),
@@ -257,58 +298,43 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         "qp_iterations": solution.qp_iterations,
         "max_slack": solution.max_slack,
         "solve_time_s": solution.solve_time_s,
-    });
-    let mut out = json!({ "problem": problem_json, "solution": solution_json });
-    let percentile = |q: f64| histogram.value_at_quantile(q) as f64 / 1000.0;
-    if args.repeat.is_some() {
-        // The shape of every latency report (docs/json.md); count = the repeats.
-        let stages = super::latency_json::StageFigures::from_iter(
-            super::latency_json::LatencyFigures::from_histogram(&histogram)
-                .map(|f| ("solve".to_string(), f)),
-        );
-        out["stages"] = serde_json::to_value(stages).expect("latency figures serialise");
-    }
+    })
+}
+
+/// The text output: status, u₀, the predicted speeds and, over `repeats` solves, the solve
+/// time percentiles.
+fn solution_text(solution: &Solution, repeats: Option<(u32, &Histogram<u64>)>) -> String {
+    use std::fmt::Write as _;
     let mut text = String::new();
-    if args.json {
-        text.push_str(&serde_json::to_string_pretty(&out).expect("JSON output serialises"));
-        text.push('\n');
-    } else {
-        use std::fmt::Write as _;
+    let _ = writeln!(
+        text,
+        "status {}  cost {:.6}  u0 = [a_mpc {:.6}, omega {:.6} rad/s]  iterations {} (QP iterations {})  solve {:.1} us",
+        solution.status.as_str(),
+        solution.cost,
+        solution.u0[0],
+        solution.u0[1],
+        solution.iterations,
+        solution.qp_iterations,
+        solution.solve_time_s * 1e6
+    );
+    let speeds: Vec<String> = solution
+        .predicted_speed_mps()
+        .iter()
+        .map(|v| format!("{v:.3}"))
+        .collect();
+    let _ = writeln!(text, "predicted speed (m/s): {}", speeds.join(" "));
+    if let Some((repeat, histogram)) = repeats {
+        let percentile = |q: f64| histogram.value_at_quantile(q) as f64 / 1000.0;
         let _ = writeln!(
             text,
-            "status {}  cost {:.6}  u0 = [a_mpc {:.6}, omega {:.6} rad/s]  iterations {} (QP iterations {})  solve {:.1} us",
-            solution.status.as_str(),
-            solution.cost,
-            solution.u0[0],
-            solution.u0[1],
-            solution.iterations,
-            solution.qp_iterations,
-            solution.solve_time_s * 1e6
+            "solve_us over {repeat} solves: p50 {:.1}  p99 {:.1}  p999 {:.1}  max {:.1}",
+            percentile(0.5),
+            percentile(0.99),
+            percentile(0.999),
+            histogram.max() as f64 / 1000.0
         );
-        let speeds: Vec<String> = solution
-            .predicted_speed_mps()
-            .iter()
-            .map(|v| format!("{v:.3}"))
-            .collect();
-        let _ = writeln!(text, "predicted speed (m/s): {}", speeds.join(" "));
-        if args.repeat.is_some() {
-            let _ = writeln!(
-                text,
-                "solve_us over {repeat} solves: p50 {:.1}  p99 {:.1}  p999 {:.1}  max {:.1}",
-                percentile(0.5),
-                percentile(0.99),
-                percentile(0.999),
-                histogram.max() as f64 / 1000.0
-            );
-        }
     }
-    write_stdout(&text)?;
-    if solution.status.is_fallback() {
-        return Err(CliError::SolveFailed {
-            status: solution.status.as_str(),
-        });
-    }
-    Ok(())
+    text
 }
 
 /// Writes the output; a closed pipe (`ac3 solve … | head`) ends the command quietly.
