@@ -24,10 +24,13 @@
 //! real-time priority, drop on congestion), and `bridged`, the ac3 layer between two iceoryx2
 //! domains through two `ac3-bridge` processes over the same kind of endpoints: each hop is
 //! iceoryx2 → bridge → Zenoh → bridge → iceoryx2, all on one host, so its stamps compare.
+//! `--bridge LIST` (default `ring,callback,callback+spin500`) runs the bridged layer once per
+//! bridge setting: `ring` or `callback` is `import_handler`, `+spinN` sets `export_spin_us = N`.
 //!
 //! ```text
 //! cargo bench --bench ipc                       # everything
 //! cargo bench --bench ipc --features bridge -- --layer zenoh,bridged --topology processes
+//! cargo bench --bench ipc --features bridge -- --layer bridged --bridge callback,callback+spin500
 //! cargo bench --bench ipc -- --samples 50000 --mode spin --topology processes --layer raw
 //! cargo bench --bench ipc -- --topology processes --layer raw --think-us 0,500
 //! cargo bench --bench ipc -- --json             # one JSON object per row
@@ -524,7 +527,8 @@ mod zenoh_layer {
     pub struct Bridges(Vec<Child>);
 
     impl Bridges {
-        pub fn start(job: &Job, dir: &Path) -> Self {
+        /// `settings`: the lines of `bridge.toml` above `[topics]` besides `zenoh_config`.
+        pub fn start(job: &Job, dir: &Path, settings_lines: &str) -> Self {
             let (za, zb) = configs(dir);
             let mut children = Vec::new();
             for (prefix, zenoh, topics) in [
@@ -543,7 +547,7 @@ mod zenoh_layer {
                 std::fs::write(
                     &settings,
                     format!(
-                        "zenoh_config = {:?}\n[topics]\n{topics}",
+                        "zenoh_config = {:?}\n{settings_lines}[topics]\n{topics}",
                         zenoh.display().to_string()
                     ),
                 )
@@ -624,7 +628,37 @@ impl Histograms {
     }
 }
 
-fn run(job: &Job, topology: Topology) -> Histograms {
+/// One setting of the bridged layer's bridges (`--bridge`): `ring` | `callback`, then
+/// optionally `+spinN`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct BridgeVariant(String);
+
+impl BridgeVariant {
+    /// The `bridge.toml` lines of this variant.
+    #[cfg_attr(not(feature = "bridge"), allow(dead_code))]
+    fn settings_lines(&self) -> String {
+        let mut parts = self.0.split('+');
+        let handler = parts.next().unwrap_or_default();
+        assert!(
+            matches!(handler, "ring" | "callback"),
+            "--bridge ring|callback[+spinN], not {}",
+            self.0
+        );
+        let mut lines = format!("import_handler = \"{handler}\"\n");
+        for part in parts {
+            let spin_us: u64 = part
+                .strip_prefix("spin")
+                .and_then(|n| n.parse().ok())
+                .unwrap_or_else(|| panic!("--bridge ring|callback[+spinN], not {}", self.0));
+            lines.push_str(&format!("export_spin_us = {spin_us}\n"));
+        }
+        lines
+    }
+}
+
+fn run(job: &Job, topology: Topology, bridge: &BridgeVariant) -> Histograms {
+    #[cfg(not(feature = "bridge"))]
+    let _ = bridge;
     let mut h = Histograms::new();
     match topology {
         Topology::Threads => std::thread::scope(|s| {
@@ -658,8 +692,8 @@ fn run(job: &Job, topology: Topology) -> Histograms {
                 .unwrap();
             assert_eq!(line.trim(), "READY", "echo process not ready");
             #[cfg(feature = "bridge")]
-            let _bridges =
-                (job.layer == Layer::Bridged).then(|| zenoh_layer::Bridges::start(job, dir.path()));
+            let _bridges = (job.layer == Layer::Bridged)
+                .then(|| zenoh_layer::Bridges::start(job, dir.path(), &bridge.settings_lines()));
             drive(job, &mut h);
             assert!(child.wait().unwrap().success(), "echo process failed");
         }
@@ -728,6 +762,11 @@ fn main() {
             .map(|t| t.parse().expect("--think-us T[,T...] (µs)"))
             .collect()
     });
+    let bridges: Vec<BridgeVariant> = value("--bridge")
+        .unwrap_or_else(|| "ring,callback,callback+spin500".into())
+        .split(',')
+        .map(|v| BridgeVariant(v.to_string()))
+        .collect();
     let json = args.iter().any(|a| a == "--json");
     let prefix = format!("ac3b{}_", std::process::id());
     if !json {
@@ -738,54 +777,66 @@ fn main() {
         for &mode in &modes {
             for &think_us in &thinks {
                 for &layer in &layers {
-                    if layer.networked()
-                        && (topology == Topology::Threads || mode != WaitMode::Events)
-                    {
-                        continue;
-                    }
-                    n += 1;
-                    let job = Job {
-                        instance: format!("bench-{}-{n}", std::process::id()),
-                        prefix: prefix.clone(),
-                        mode,
-                        layer,
-                        count: samples + WARMUP,
-                        think_us,
-                        peer: if layer == Layer::Bridged {
-                            format!("{prefix}peer_")
-                        } else {
-                            "-".into()
-                        },
-                    };
-                    let h = run(&job, topology);
-                    let topology = match topology {
-                        Topology::Threads => "threads",
-                        Topology::Processes => "processes",
-                    };
-                    if json {
-                        let record = serde_json::json!({
-                            "layer": layer.name(),
-                            "mode": mode.as_str(),
-                            "topology": topology,
-                            "think_us": think_us,
-                            "hop": percentiles_json(&h.hops),
-                            "state_hop": percentiles_json(&h.state_hops),
-                            "command_hop": percentiles_json(&h.command_hops),
-                            "round_trip": percentiles_json(&h.trips),
-                        });
-                        println!("{record}");
+                    let variants: &[BridgeVariant] = if layer == Layer::Bridged {
+                        &bridges
                     } else {
-                        println!(
-                            "{:<6} {:<7} {:<9} {:>5} | {} | {:>8.2} {:>8.2} | {}   (µs)",
-                            layer.name(),
-                            mode.as_str(),
-                            topology,
+                        &bridges[..1]
+                    };
+                    for bridge in variants {
+                        if layer.networked()
+                            && (topology == Topology::Threads || mode != WaitMode::Events)
+                        {
+                            continue;
+                        }
+                        n += 1;
+                        let job = Job {
+                            instance: format!("bench-{}-{n}", std::process::id()),
+                            prefix: prefix.clone(),
+                            mode,
+                            layer,
+                            count: samples + WARMUP,
                             think_us,
-                            row(&h.hops),
-                            us(h.state_hops.value_at_quantile(0.5)),
-                            us(h.command_hops.value_at_quantile(0.5)),
-                            row(&h.trips)
-                        );
+                            peer: if layer == Layer::Bridged {
+                                format!("{prefix}peer_")
+                            } else {
+                                "-".into()
+                            },
+                        };
+                        let h = run(&job, topology, bridge);
+                        let topology = match topology {
+                            Topology::Threads => "threads",
+                            Topology::Processes => "processes",
+                        };
+                        if json {
+                            let record = serde_json::json!({
+                                "layer": layer.name(),
+                            "bridge": (layer == Layer::Bridged).then(|| bridge.0.clone()),
+                                "mode": mode.as_str(),
+                                "topology": topology,
+                                "think_us": think_us,
+                                "hop": percentiles_json(&h.hops),
+                                "state_hop": percentiles_json(&h.state_hops),
+                                "command_hop": percentiles_json(&h.command_hops),
+                                "round_trip": percentiles_json(&h.trips),
+                            });
+                            println!("{record}");
+                        } else {
+                            println!(
+                                "{:<6} {:<7} {:<9} {:>5} | {} | {:>8.2} {:>8.2} | {}   (µs)",
+                                if layer == Layer::Bridged {
+                                    format!("bridged[{}]", bridge.0)
+                                } else {
+                                    layer.name().to_string()
+                                },
+                                mode.as_str(),
+                                topology,
+                                think_us,
+                                row(&h.hops),
+                                us(h.state_hops.value_at_quantile(0.5)),
+                                us(h.command_hops.value_at_quantile(0.5)),
+                                row(&h.trips)
+                            );
+                        }
                     }
                 }
             }

@@ -101,6 +101,13 @@ impl TwoHosts {
         self.dir.path()
     }
 
+    /// The shipped `services.toml` again: realtime at the control rate (10 Hz) with the
+    /// shipped budgets, instead of the 20 Hz of [`TwoHosts::new`].
+    fn at_control_rate(&self) {
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/services.toml");
+        std::fs::copy(shipped, self.config().join("services.toml")).unwrap();
+    }
+
     fn setup(&self) -> Setup {
         Setup::load(self.config()).unwrap()
     }
@@ -387,6 +394,71 @@ fn lockstep_through_two_bridges_equals_the_in_process_loop_for_every_controller(
     assert_eq!(dropped, 0, "{line}");
     let line = bridge_b.stop("plant_state");
     assert_eq!(counters(&line)[1], 0, "{line}");
+    terminate(&mut mpc);
+    f.assert_clean();
+}
+
+#[test]
+fn realtime_at_10_hz_for_60_s_through_two_bridges_misses_no_deadline_and_reports_every_stage() {
+    // T3_V with a 330 m course: about 630 steps, 63 s at the control rate of 10 Hz, AC³MPC so
+    // that every stage (agent and MPC) runs across the bridges.
+    let f = TwoHosts::new("rt10", 330.0);
+    f.at_control_rate();
+    let kind = ControllerKind::Ac3Mpc;
+    let ckpt = shipped_checkpoint(kind);
+    let ckpt = ckpt.to_str().unwrap();
+    let mut mpc = f.spawn_controller(MPC, "realtime", &[]);
+    let mut agent = f.spawn_controller(AGENT, "realtime", &["--checkpoint", ckpt]);
+    f.wait_for_controllers(&mpc, Some(&agent));
+    let bridge_b = f.spawn_bridge(false);
+    let bridge_a = f.spawn_bridge(true);
+    bridge_b.wait_ready();
+    bridge_a.wait_ready();
+    let mut run = f.spawn_run(&[
+        "--controller",
+        kind.name(),
+        "--checkpoint",
+        ckpt,
+        "--mode",
+        "realtime",
+    ]);
+    // The episode lasts about 63 s; the rest is start-up on a loaded machine.
+    let (v, out) = common::summary_json(&mut run, Duration::from_secs(240));
+    assert_eq!(v["status"], "completed", "{out}");
+    assert_eq!(v["mode"], "realtime", "{v}");
+    let steps = v["steps"].as_u64().unwrap();
+    assert!(steps >= 600, "{steps} steps: not 60 s at 10 Hz: {v}");
+    assert_eq!(v["deadline_misses"], 0, "{v}");
+    for counted in ["agent", "mpc", "safe_stop"] {
+        assert_eq!(v["fallbacks"][counted], 0, "{counted}: {v}");
+    }
+    assert_eq!(v["rejected_messages"], 0, "{v}");
+    assert_eq!(v["sequence_errors"], 0, "{v}");
+    // Every stage, with a figure for (nearly) every step: the remote services' own stages
+    // (agent_compute, mpc_solve, agent_to_mpc) reach the plant's report across the bridges.
+    for stage in [
+        "plant_to_agent",
+        "agent_compute",
+        "agent_to_mpc",
+        "mpc_solve",
+        "mpc_to_plant",
+        "e2e",
+    ] {
+        let s = &v["stages"][stage];
+        let count = s["count"].as_u64().unwrap_or(0);
+        assert!(count + 2 >= steps, "{stage}: {count} of {steps} steps: {v}");
+        assert!(s["p50_us"].as_f64().unwrap() > 0.0, "{stage}: {v}");
+    }
+    // Every command crossed once, nothing was dropped on the way.
+    let line = bridge_a.stop("command");
+    let [forwarded, dropped, ..] = counters(&line);
+    assert!(forwarded + 2 >= steps, "{line}");
+    assert_eq!(dropped, 0, "{line}");
+    let line = bridge_b.stop("plant_state");
+    let [forwarded, dropped, ..] = counters(&line);
+    assert!(forwarded >= steps, "{line}");
+    assert_eq!(dropped, 0, "{line}");
+    terminate(&mut agent);
     terminate(&mut mpc);
     f.assert_clean();
 }

@@ -3,12 +3,16 @@
 //! session.
 //!
 //! - **export**: waits on the local topic as its other subscribers do (the `[wait]` mode of
-//!   `services.toml`), takes each sample exactly as published ([`Subscriber::try_receive_wire`])
-//!   and puts its bytes on `ac3/<instance>/<topic>`, tagged with the layout's type name.
-//! - **import**: takes each Zenoh sample from a small ring (the newest 16), refuses what is
-//!   not exactly one valid message of the topic's layout ([`wire::decode`], counted), and
-//!   publishes the rest locally with [`crate::ipc::Publisher::forward`]: the bytes unchanged
-//!   (hop stamps included), then the topic's event notification, as its own publisher would.
+//!   `services.toml`; a data topic polls first for `export_spin_us`, see [`export_wait`]),
+//!   takes each sample exactly as published ([`Subscriber::try_receive_wire`]) and puts its
+//!   bytes on `ac3/<instance>/<topic>`, tagged with the layout's type name.
+//! - **import**: refuses what is not exactly one valid message of the topic's layout
+//!   ([`wire::decode`], counted), and publishes the rest locally with
+//!   [`crate::ipc::Publisher::forward`]: the bytes unchanged (hop stamps included), then the
+//!   topic's event notification, as its own publisher would. With `import_handler =
+//!   "callback"` (the default) Zenoh's receive task does this itself, the port behind a mutex
+//!   that the topic's thread takes only to connect new subscribers; with `"ring"` the
+//!   receive task leaves the sample in a small ring (the newest 16) for the topic's thread.
 //!
 //! Per sample, the bridge itself allocates nothing: export is a copy out of shared memory and
 //! a slice; import is a borrowed view of the network buffer, one copy onto the stack and an
@@ -18,9 +22,8 @@
 //! the services' real-time path (they never wait on it beyond their budgets), so that is a cost
 //! in latency, measured in `cargo bench --bench ipc --features bridge`, not a risk to a step.
 
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc;
+use std::sync::{Arc, Mutex, PoisonError, mpsc};
 use std::thread;
 use std::time::{Duration, Instant};
 
@@ -28,15 +31,15 @@ use zenoh::Wait;
 use zenoh::bytes::Encoding;
 use zenoh::handlers::RingChannel;
 use zenoh::qos::{CongestionControl, Priority};
-use zenoh::sample::Locality;
+use zenoh::sample::{Locality, Sample};
 
 use super::counters::TopicCounters;
 use super::error::BridgeError;
-use super::settings::Direction;
+use super::settings::{Direction, ImportHandler};
 use super::wire;
 use crate::ipc::{
-    AgentAction, AgentReport, Command, EpisodeControl, Message, MpcPlan, MpcReport, PlantState,
-    RunSummary, Topic, names::topic_service_name,
+    AgentAction, AgentReport, Command, EpisodeControl, IpcNode, Message, MpcPlan, MpcReport,
+    PlantState, Publisher, RunSummary, Topic, WaitMode, WaitSettings, names::topic_service_name,
 };
 use crate::runtime::error::RuntimeError;
 use crate::runtime::services::{STOP_POLL, ServiceOptions};
@@ -55,6 +58,10 @@ pub struct Forwarding {
     pub quit: Arc<AtomicBool>,
     /// How long an export waits for a remote subscriber before it opens its local port.
     pub match_timeout: Duration,
+    /// `bridge.toml`'s `import_handler`.
+    pub import_handler: ImportHandler,
+    /// `bridge.toml`'s `export_spin_us`.
+    pub export_spin: Duration,
 }
 
 impl Forwarding {
@@ -86,7 +93,7 @@ pub fn spawn(
     let handle = thread::Builder::new()
         .name(format!("bridge-{topic}"))
         .spawn(move || {
-            let result = run_topic(&f, topic, direction, &c, &ready);
+            let result = run_topic(&f, topic, direction, c, &ready);
             // A thread that failed before it was ready still reports, so that the main thread
             // never waits for it.
             let _ = ready.send(topic);
@@ -103,15 +110,18 @@ fn run_topic(
     f: &Forwarding,
     topic: Topic,
     direction: Direction,
-    c: &TopicCounters,
+    c: Arc<TopicCounters>,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     macro_rules! dispatch {
         ($($variant:ident => $msg:ty),* $(,)?) => {
             match (topic, direction) {
                 $(
-                    (Topic::$variant, Direction::Export) => export::<$msg>(f, c, ready),
-                    (Topic::$variant, Direction::Import) => import::<$msg>(f, c, ready),
+                    (Topic::$variant, Direction::Export) => export::<$msg>(f, &c, ready),
+                    (Topic::$variant, Direction::Import) => match f.import_handler {
+                        ImportHandler::Callback => import_callback::<$msg>(f, c, ready),
+                        ImportHandler::Ring => import_ring::<$msg>(f, &c, ready),
+                    },
                 )*
             }
         };
@@ -146,11 +156,32 @@ fn zenoh_error(what: &'static str, key: &str, source: zenoh::Error) -> RuntimeEr
 /// and the services' reports at the default priority. Congestion drops rather than blocks: a stalled peer must
 /// not stall the bridge (the receiving services count the gap).
 fn priority_of(topic: Topic) -> Priority {
-    match topic {
-        Topic::Episode | Topic::Summary | Topic::MpcReport | Topic::AgentReport => {
-            Priority::DEFAULT
-        }
-        _ => Priority::RealTime,
+    if is_data(topic) {
+        Priority::RealTime
+    } else {
+        Priority::DEFAULT
+    }
+}
+
+/// The topics of the control loop, one sample per step (the others come a few per episode).
+fn is_data(topic: Topic) -> bool {
+    !matches!(
+        topic,
+        Topic::Episode | Topic::Summary | Topic::MpcReport | Topic::AgentReport
+    )
+}
+
+/// How an export of `topic` waits for its local samples: as the instance's subscribers do,
+/// except that a data topic with a spin budget polls (yielding) for it before it blocks
+/// (`hybrid`, which mixes with `events` on a topic). A `spin` instance stays `spin`: its
+/// publishers do not notify.
+pub fn export_wait(instance_wait: WaitSettings, topic: Topic, spin: Duration) -> WaitSettings {
+    if spin.is_zero() || !is_data(topic) || instance_wait.mode == WaitMode::Spin {
+        return instance_wait;
+    }
+    WaitSettings {
+        mode: WaitMode::Hybrid,
+        hybrid_spin_us: spin.as_micros() as u64,
     }
 }
 
@@ -195,7 +226,7 @@ fn export<M: Message>(
         thread::sleep(Duration::from_millis(20));
     }
     let node = f.options.open_node("ac3-bridge")?;
-    let subscriber = node.subscriber::<M>(f.options.wait)?;
+    let subscriber = node.subscriber::<M>(export_wait(f.options.wait, M::TOPIC, f.export_spin))?;
     let _ = ready.send(M::TOPIC);
     while !f.quitting() {
         let deadline = Instant::now() + STOP_POLL;
@@ -222,18 +253,157 @@ fn export<M: Message>(
     Ok(())
 }
 
-fn import<M: Message>(
+/// An import's local side: the topic's publisher and what a Zenoh sample is checked against.
+struct ImportPort<M: Message> {
+    /// Declared before `node`: dropped first.
+    publisher: Option<Publisher<M>>,
+    node: IpcNode,
+    mode: WaitMode,
+    layout: Encoding,
+    layout_name: &'static str,
+    /// The publisher on the other host whose samples the local port forwards.
+    origin: Option<u128>,
+}
+
+impl<M: Message> ImportPort<M> {
+    fn open(f: &Forwarding) -> Result<Self, RuntimeError> {
+        let node = f.options.open_node("ac3-bridge")?;
+        let publisher = Some(node.publisher::<M>(f.options.wait.mode)?);
+        let layout_name = wire::type_name::<M>();
+        Ok(Self {
+            publisher,
+            node,
+            mode: f.options.wait.mode,
+            layout: layout_encoding(layout_name),
+            layout_name,
+            origin: None,
+        })
+    }
+
+    /// Subscribers that joined since are connected (and get the episode topic's history).
+    fn update_connections(&self) -> Result<(), RuntimeError> {
+        if let Some(p) = &self.publisher {
+            p.update_connections()?;
+        }
+        Ok(())
+    }
+
+    /// Checks one Zenoh sample and publishes it locally, or drops and counts it. Errs only
+    /// when the local port cannot be re-created.
+    fn handle(&mut self, sample: &Sample, c: &TopicCounters) -> Result<(), RuntimeError> {
+        // A borrowed view when Zenoh's buffer is contiguous (one small message always is).
+        let bytes = sample.payload().to_bytes();
+        // Zenoh's public API compares encodings, it does not hand out the schema bytes.
+        let tag = (sample.encoding() == &self.layout).then_some(self.layout_name.as_bytes());
+        let attachment = sample.attachment().map(|a| a.to_bytes());
+        let (msg, from) = match wire::decode::<M>(&bytes, tag, attachment.as_deref()) {
+            Ok(decoded) => decoded,
+            Err(refusal) => {
+                c.count_refused(&refusal);
+                return Ok(());
+            }
+        };
+        if self.origin.is_some_and(|o| o != from) {
+            // A new publisher over there (another launcher, a restarted service): a new one
+            // here, so that the subscribers start its sequence afresh. The topic has one
+            // publisher slot: the old port goes first.
+            drop(self.publisher.take());
+            self.publisher = Some(self.node.publisher::<M>(self.mode)?);
+        }
+        self.origin = Some(from);
+        if let Some(p) = &self.publisher {
+            match p.forward(&msg) {
+                Ok(_) => c.count_forwarded(),
+                Err(_) => c.count_failed(),
+            }
+        }
+        Ok(())
+    }
+}
+
+/// An [`ImportPort`] that Zenoh's receive task may use.
+struct SharedPort<M: Message> {
+    port: ImportPort<M>,
+    /// The first error of the receive task (a port that could not be re-created); the topic's
+    /// thread returns it, and the receive task drops samples meanwhile.
+    error: Option<RuntimeError>,
+}
+
+// SAFETY: iceoryx2's `ipc::Service` ports are neither `Send` nor `Sync` because their shared
+// parts (node, factories, port) are reference-counted without atomics (`Rc`) and are not
+// synchronised internally; they hold no thread-local or thread-bound state. A `SharedPort`
+// owns the whole tree (its own node, the factories and the port: no `Rc` of it is held
+// outside) and lives only inside the `Mutex` of `import_callback`, so every access to it — the
+// receive task's samples, the topic thread's `update_connections`, the final drop — is
+// exclusive and ordered after the previous one by the mutex, which is all that moving a
+// single-threaded value between threads needs.
+unsafe impl<M: Message> Send for SharedPort<M> {}
+
+fn lock<M: Message>(shared: &Mutex<SharedPort<M>>) -> std::sync::MutexGuard<'_, SharedPort<M>> {
+    // A panic in the receive task leaves the port as it was between two samples.
+    shared.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// `import_handler = "callback"`: Zenoh's receive task publishes each sample locally; this
+/// thread connects new local subscribers every [`STOP_POLL`] and watches for quit and errors.
+fn import_callback<M: Message>(
+    f: &Forwarding,
+    c: Arc<TopicCounters>,
+    ready: &mpsc::Sender<ReadySignal>,
+) -> Result<(), RuntimeError> {
+    let key = key_expr::<M>(&f.options);
+    let shared = Arc::new(Mutex::new(SharedPort {
+        port: ImportPort::<M>::open(f)?,
+        error: None,
+    }));
+    let in_task = shared.clone();
+    let subscriber = f
+        .session
+        .declare_subscriber(key.clone())
+        .allowed_origin(Locality::Remote)
+        .callback(move |sample: Sample| {
+            let mut s = lock(&in_task);
+            if s.error.is_some() {
+                c.count_failed();
+                return;
+            }
+            if let Err(e) = s.port.handle(&sample, &c) {
+                c.count_failed();
+                s.error = Some(e);
+            }
+        })
+        .wait()
+        .map_err(|e| zenoh_error("cannot declare the subscriber of", &key, e))?;
+    let _ = ready.send(M::TOPIC);
+    let mut result = Ok(());
+    while !f.quitting() {
+        {
+            let mut s = lock(&shared);
+            if let Some(e) = s.error.take() {
+                result = Err(e);
+                break;
+            }
+            if let Err(e) = s.port.update_connections() {
+                result = Err(e);
+                break;
+            }
+        }
+        thread::sleep(STOP_POLL);
+    }
+    // Undeclared first: the receive task holds no sample of this topic afterwards.
+    drop(subscriber);
+    result
+}
+
+/// `import_handler = "ring"`: the receive task leaves each sample in a ring of
+/// [`IMPORT_RING`]; this thread takes and publishes them.
+fn import_ring<M: Message>(
     f: &Forwarding,
     c: &TopicCounters,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
-    let layout_name = wire::type_name::<M>();
-    let layout = layout_encoding(layout_name);
-    let node = f.options.open_node("ac3-bridge")?;
-    let mut publisher = Some(node.publisher::<M>(f.options.wait.mode)?);
-    // The publisher on the other host whose samples the local port forwards.
-    let mut origin: Option<u128> = None;
+    let mut port = ImportPort::<M>::open(f)?;
     let subscriber = f
         .session
         .declare_subscriber(key.clone())
@@ -243,39 +413,13 @@ fn import<M: Message>(
         .map_err(|e| zenoh_error("cannot declare the subscriber of", &key, e))?;
     let _ = ready.send(M::TOPIC);
     while !f.quitting() {
-        // Subscribers that joined since are connected (and get the episode topic's history).
-        if let Some(p) = &publisher {
-            p.update_connections()?;
-        }
+        port.update_connections()?;
         let sample = match subscriber.recv_timeout(STOP_POLL) {
             Ok(Some(sample)) => sample,
             Ok(None) => continue,
             Err(e) => return Err(zenoh_error("subscriber of", &key, e)),
         };
-        let bytes = sample.payload().to_bytes();
-        // Zenoh's public API compares encodings, it does not hand out the schema bytes.
-        let tag = (sample.encoding() == &layout).then_some(layout_name.as_bytes());
-        let attachment = sample.attachment().map(|a| a.to_bytes());
-        let (msg, from) = match wire::decode::<M>(&bytes, tag, attachment.as_deref()) {
-            Ok(decoded) => decoded,
-            Err(refusal) => {
-                c.count_refused(&refusal);
-                continue;
-            }
-        };
-        if origin.is_some_and(|o| o != from) {
-            // A new publisher over there (another launcher, a restarted service): a new one
-            // here, so that the subscribers start its sequence afresh. The topic has one
-            // publisher slot: the old port goes first.
-            drop(publisher.take());
-            publisher = Some(node.publisher::<M>(f.options.wait.mode)?);
-        }
-        origin = Some(from);
-        let Some(p) = &publisher else { continue };
-        match p.forward(&msg) {
-            Ok(_) => c.count_forwarded(),
-            Err(_) => c.count_failed(),
-        }
+        port.handle(&sample, c)?;
     }
     Ok(())
 }

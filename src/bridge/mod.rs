@@ -23,7 +23,7 @@ pub mod wire;
 
 pub use counters::{CountsSnapshot, TopicCounters};
 pub use error::BridgeError;
-pub use settings::{BridgeSettings, Direction, TopicDirections};
+pub use settings::{BridgeSettings, Direction, ImportHandler, TopicDirections};
 pub use wire::Refusal;
 
 #[cfg(feature = "bridge")]
@@ -70,6 +70,8 @@ mod run {
             session: session.clone(),
             quit: Arc::new(AtomicBool::new(false)),
             match_timeout: Duration::from_secs_f64(settings.match_timeout_s),
+            import_handler: settings.import_handler,
+            export_spin: Duration::from_micros(settings.export_spin_us),
         };
         let topics = settings.topics.bridged();
         let (ready_tx, ready_rx) = mpsc::channel();

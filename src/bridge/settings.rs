@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use crate::config::{self, Check, ConfigError, Validate};
-use crate::ipc::Topic;
+use crate::ipc::{MAX_HYBRID_SPIN_US, Topic};
 
 /// Longest interval between two counter reports, s.
 pub const MAX_REPORT_INTERVAL_S: f64 = 86_400.0;
@@ -29,6 +29,29 @@ impl Direction {
         match self {
             Direction::Export => "export",
             Direction::Import => "import",
+        }
+    }
+}
+
+/// How an import hands a sample from Zenoh to the local topic.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImportHandler {
+    /// Zenoh's receive task checks the sample and publishes it locally itself: no hand-off
+    /// between threads, so no wake-up of the topic's thread per sample.
+    #[default]
+    Callback,
+    /// Zenoh's receive task puts the sample in a ring (the newest 16) and the topic's own
+    /// thread, woken for it, publishes it.
+    Ring,
+}
+
+impl ImportHandler {
+    /// The name used in `bridge.toml`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ImportHandler::Callback => "callback",
+            ImportHandler::Ring => "ring",
         }
     }
 }
@@ -88,6 +111,18 @@ pub struct BridgeSettings {
     /// forwarding as soon as a peer appears. Default 10.
     #[serde(default = "default_match_timeout_s")]
     pub match_timeout_s: f64,
+    /// How imports hand samples from Zenoh to the local topic. Default `callback`.
+    #[serde(default)]
+    pub import_handler: ImportHandler,
+    /// After each forwarded sample, an export of a data topic (plant_state, agent_action,
+    /// mpc_plan, command) polls its local topic for the next one this long, µs, yielding the
+    /// CPU between polls, before it blocks on the topic's event (the `hybrid` wait of
+    /// `services.toml`). It saves the event wake-up of a sample that comes within the budget,
+    /// at the price of a core kept busy for the budget after every sample. 0 (the default):
+    /// block at once, as the `[wait]` mode of the services says. Ignored when that mode is
+    /// `spin` (the export then spins as every subscriber of the instance does).
+    #[serde(default)]
+    pub export_spin_us: u64,
     /// Direction per topic.
     pub topics: TopicDirections,
 }
@@ -105,6 +140,12 @@ impl Validate for BridgeSettings {
             MAX_REPORT_INTERVAL_S,
         )?;
         check.range("match_timeout_s", self.match_timeout_s, 0.0, 3600.0)?;
+        check.range(
+            "export_spin_us",
+            self.export_spin_us as f64,
+            0.0,
+            MAX_HYBRID_SPIN_US as f64,
+        )?;
         if self.zenoh_config.as_os_str().is_empty() {
             return Err(check.invalid("zenoh_config", "must name a Zenoh JSON5 config file"));
         }
@@ -192,6 +233,26 @@ mod tests {
         let ok =
             parse("zenoh_config = \"/etc/z.json5\"\n[topics]\ncommand = \"import\"\n").unwrap();
         assert_eq!(ok.match_timeout_s, 10.0);
+        assert_eq!(ok.import_handler, ImportHandler::Callback);
+        assert_eq!(ok.export_spin_us, 0);
+        let e = parse(
+            "zenoh_config = \"z.json5\"\nexport_spin_us = 20000\n[topics]\ncommand = \"import\"\n",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("export_spin_us = 20000"), "{e}");
+        let e = parse(
+            "zenoh_config = \"z.json5\"\nimport_handler = \"queue\"\n[topics]\ncommand = \"import\"\n",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("import_handler"), "{e}");
+        let ring = parse(
+            "zenoh_config = \"z.json5\"\nimport_handler = \"ring\"\nexport_spin_us = 500\n[topics]\ncommand = \"import\"\n",
+        )
+        .unwrap();
+        assert_eq!(
+            (ring.import_handler, ring.export_spin_us),
+            (ImportHandler::Ring, 500)
+        );
         assert_eq!(
             ok.zenoh_config_path(Path::new("/x/bridge.toml")),
             Path::new("/etc/z.json5")

@@ -57,4 +57,4 @@ pub use names::{InstanceName, NameError, Topic, TopicNames};
 pub use node::{CleanupReport, IpcNode, IpcSettings, init_iceoryx2_logging};
 pub use sequence::{SeqEvent, SeqTracker};
 pub use ticker::{TickStats, run_periodic};
-pub use wait::{UnknownWaitMode, WaitMode, WaitSettings};
+pub use wait::{MAX_HYBRID_SPIN_US, UnknownWaitMode, WaitMode, WaitSettings};
