@@ -14,7 +14,7 @@ use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::{Duration, Instant};
 
 use ac3mpc::control::ControllerKind;
@@ -31,6 +31,18 @@ const AGENT: &str = env!("CARGO_BIN_EXE_ac3-agent");
 const BRIDGE: &str = env!("CARGO_BIN_EXE_ac3-bridge");
 const SCENARIO: &str = "T3_V";
 const TEST_LIMIT: Duration = Duration::from_secs(60);
+
+/// The 10 Hz run measures deadlines: it runs alone; the other tests of this file run side by
+/// side (`cargo test` runs tests in parallel threads).
+static MACHINE: RwLock<()> = RwLock::new(());
+
+fn alone() -> RwLockWriteGuard<'static, ()> {
+    MACHINE.write().unwrap_or_else(|e| e.into_inner())
+}
+
+fn shared() -> RwLockReadGuard<'static, ()> {
+    MACHINE.read().unwrap_or_else(|e| e.into_inner())
+}
 
 /// A port nobody listens on now (the OS's pick, released at once).
 fn free_port() -> u16 {
@@ -342,6 +354,7 @@ fn counters(line: &str) -> [u64; 5] {
 
 #[test]
 fn lockstep_through_two_bridges_equals_the_in_process_loop_for_every_controller() {
+    let _machine = shared();
     let f = TwoHosts::new("ls", 20.0);
     let setup = f.setup();
     let mut mpc = f.spawn_controller(MPC, "lockstep", &[]);
@@ -387,6 +400,24 @@ fn lockstep_through_two_bridges_equals_the_in_process_loop_for_every_controller(
             terminate(agent);
         }
     }
+    // The last launcher has left: the controllers' domain keeps none of its episode control
+    // (a service that starts now must not replay that run's Reset and Start).
+    let node = f.node(&f.prefix_b);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let late: Subscriber<EpisodeControl> = node
+            .subscriber(WaitSettings::new(WaitMode::Events))
+            .unwrap();
+        let replayed = late.wait_for(Duration::from_millis(200)).unwrap();
+        if replayed.is_none() {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the last run's episode control is still replayed: {replayed:?}"
+        );
+    }
+    drop(node);
     // Every command crossed the bridge once (one per step, the terminal state has none).
     let line = bridge_a.stop("command");
     let [forwarded, dropped, ..] = counters(&line);
@@ -400,6 +431,7 @@ fn lockstep_through_two_bridges_equals_the_in_process_loop_for_every_controller(
 
 #[test]
 fn realtime_at_10_hz_for_60_s_through_two_bridges_misses_no_deadline_and_reports_every_stage() {
+    let _machine = alone();
     // T3_V with a 330 m course: about 630 steps, 63 s at the control rate of 10 Hz, AC³MPC so
     // that every stage (agent and MPC) runs across the bridges.
     let f = TwoHosts::new("rt10", 330.0);
@@ -531,6 +563,7 @@ impl Watcher {
 
 #[test]
 fn a_killed_bridge_is_a_silent_peer_and_its_restart_resumes_the_episode() {
+    let _machine = shared();
     // Realtime at 20 Hz: 5 ticks (250 ms) without a command and the plant declares the
     // controller lost; each bridge is restarted 1 s after its death.
     let f = TwoHosts::new("kill", 40.0);
@@ -587,6 +620,7 @@ fn a_killed_bridge_is_a_silent_peer_and_its_restart_resumes_the_episode() {
 
 #[test]
 fn malformed_network_samples_are_dropped_counted_and_never_forwarded() {
+    let _machine = shared();
     use zenoh::Wait;
     use zenoh::bytes::Encoding;
 

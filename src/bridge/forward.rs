@@ -228,16 +228,35 @@ fn export<M: Message>(
     let node = f.options.open_node("ac3-bridge")?;
     let subscriber = node.subscriber::<M>(export_wait(f.options.wait, M::TOPIC, f.export_spin))?;
     let _ = ready.send(M::TOPIC);
+    // The local publisher of the last sample forwarded, until it leaves the topic.
+    let mut last_from = None;
     while !f.quitting() {
         let deadline = Instant::now() + STOP_POLL;
         let received = subscriber
             .waiter()
             .wait_until(deadline, || subscriber.try_receive_wire())?;
         let Some(msg) = received else {
+            // A publisher that left sends nothing: it is looked for only when nothing came.
+            if let Some(from) = last_from
+                && !subscriber.has_publisher(from)
+            {
+                last_from = None;
+                let origin = wire::encode_origin(from.value());
+                if publisher
+                    .put(&[][..])
+                    .encoding(layout_encoding(wire::ORIGIN_LEFT))
+                    .attachment(&origin[..])
+                    .wait()
+                    .is_err()
+                {
+                    c.count_failed();
+                }
+            }
             continue;
         };
         let mut next = Some(msg);
         while let Some((msg, from)) = next {
+            last_from = Some(from);
             let origin = wire::encode_origin(from.value());
             match publisher
                 .put(wire::encode(&msg))
@@ -261,6 +280,8 @@ struct ImportPort<M: Message> {
     mode: WaitMode,
     layout: Encoding,
     layout_name: &'static str,
+    /// The encoding of the "origin left" notice ([`wire::ORIGIN_LEFT`]).
+    origin_left: Encoding,
     /// The publisher on the other host whose samples the local port forwards.
     origin: Option<u128>,
 }
@@ -276,6 +297,7 @@ impl<M: Message> ImportPort<M> {
             mode: f.options.wait.mode,
             layout: layout_encoding(layout_name),
             layout_name,
+            origin_left: layout_encoding(wire::ORIGIN_LEFT),
             origin: None,
         })
     }
@@ -296,6 +318,21 @@ impl<M: Message> ImportPort<M> {
         // Zenoh's public API compares encodings, it does not hand out the schema bytes.
         let tag = (sample.encoding() == &self.layout).then_some(self.layout_name.as_bytes());
         let attachment = sample.attachment().map(|a| a.to_bytes());
+        if sample.encoding() == &self.origin_left {
+            match wire::decode_origin_left(&bytes, attachment.as_deref()) {
+                // The publisher over there left its topic: this port goes too, so that a
+                // service subscribing later gets none of its history (as on one host). The
+                // next sample opens a new one.
+                Ok(from) if self.origin == Some(from) => {
+                    drop(self.publisher.take());
+                    self.origin = None;
+                }
+                // Of a publisher this port no longer forwards.
+                Ok(_) => {}
+                Err(refusal) => c.count_refused(&refusal),
+            }
+            return Ok(());
+        }
         let (msg, from) = match wire::decode::<M>(&bytes, tag, attachment.as_deref()) {
             Ok(decoded) => decoded,
             Err(refusal) => {
@@ -308,6 +345,8 @@ impl<M: Message> ImportPort<M> {
             // here, so that the subscribers start its sequence afresh. The topic has one
             // publisher slot: the old port goes first.
             drop(self.publisher.take());
+        }
+        if self.publisher.is_none() {
             self.publisher = Some(self.node.publisher::<M>(self.mode)?);
         }
         self.origin = Some(from);

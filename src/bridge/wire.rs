@@ -8,6 +8,11 @@
 //! launcher, a restarted service), the importing bridge publishes from a new port too, so the
 //! subscribers see a new publisher and start its sequence afresh, as they do on one host.
 //!
+//! When that publisher leaves its topic (a launcher that exits), the exporting bridge says so
+//! with an empty sample of encoding schema [`ORIGIN_LEFT`] and the same origin, and the
+//! importing bridge closes its port of the topic as well: a service that subscribes later gets
+//! no history of the departed publisher (the last run's Reset and Start), as on one host.
+//!
 //! [`decode`] is the only way from network bytes to a message: the length must be the
 //! layout's size, the tag its type name, the origin present, and the message must pass
 //! `validate()`. Everything else is dropped and counted by its [`Refusal`]; nothing
@@ -27,6 +32,31 @@ pub fn type_name<M: Message>() -> &'static str {
 
 /// Length of a sample's origin: the publisher's iceoryx2 id, a little-endian u128.
 pub const ORIGIN_LEN: usize = 16;
+
+/// The encoding schema of the "origin left" notice: an empty payload, the origin attached.
+pub const ORIGIN_LEFT: &str = "ac3mpc/origin-left/v1";
+
+/// The origin of an "origin left" notice (`bytes`, the attachment `origin`): the payload must
+/// be empty and the origin [`ORIGIN_LEN`] bytes.
+pub fn decode_origin_left(bytes: &[u8], origin: Option<&[u8]>) -> Result<u128, Refusal> {
+    if !bytes.is_empty() {
+        return Err(Refusal::Length {
+            len: bytes.len(),
+            expected: 0,
+        });
+    }
+    decode_origin(origin)
+}
+
+fn decode_origin(origin: Option<&[u8]>) -> Result<u128, Refusal> {
+    let bytes: [u8; ORIGIN_LEN] =
+        origin
+            .and_then(|o| o.try_into().ok())
+            .ok_or(Refusal::Origin {
+                len: origin.map(<[u8]>::len),
+            })?;
+    Ok(u128::from_le_bytes(bytes))
+}
 
 /// The origin attachment of a sample published by `publisher_id`.
 pub fn encode_origin(publisher_id: u128) -> [u8; ORIGIN_LEN] {
@@ -87,18 +117,13 @@ pub fn decode<M: Message>(
             expected: size_of::<M>(),
         });
     }
-    let origin: [u8; ORIGIN_LEN] =
-        origin
-            .and_then(|o| o.try_into().ok())
-            .ok_or(Refusal::Origin {
-                len: origin.map(<[u8]>::len),
-            })?;
+    let origin = decode_origin(origin)?;
     // SAFETY: the length was checked; every bit pattern is a valid `M` (integers, floats and
     // integer arrays only: enums travel as u32 and are checked by `validate`); the read is
     // unaligned because the network buffer is.
     let msg: M = unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<M>()) };
     msg.validate().map_err(Refusal::Invalid)?;
-    Ok((msg, u128::from_le_bytes(origin)))
+    Ok((msg, origin))
 }
 
 #[cfg(test)]
@@ -188,5 +213,22 @@ mod tests {
             decode::<PlantState>(encode(&nan), tag, o),
             Err(Refusal::Invalid(_))
         ));
+    }
+
+    #[test]
+    fn an_origin_left_notice_is_an_empty_payload_with_its_origin() {
+        let origin = encode_origin(0xfeed);
+        assert_eq!(decode_origin_left(&[], Some(&origin)), Ok(0xfeed));
+        assert_eq!(
+            decode_origin_left(&[0], Some(&origin)),
+            Err(Refusal::Length {
+                len: 1,
+                expected: 0
+            })
+        );
+        assert_eq!(
+            decode_origin_left(&[], None),
+            Err(Refusal::Origin { len: None })
+        );
     }
 }

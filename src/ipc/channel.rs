@@ -626,6 +626,13 @@ impl<M: Message> Subscriber<M> {
         found
     }
 
+    /// Whether the publisher `id` is still registered on the topic (a process that died
+    /// stays registered until its resources are cleaned). For a bridge, which tells the other
+    /// host when the publisher it forwarded has left (see `bridge::wire`).
+    pub fn has_publisher(&self, id: UniquePublisherId) -> bool {
+        self.publisher_registered(id)
+    }
+
     /// The publisher whose samples this subscriber accepts, once one was seen.
     pub fn accepted_publisher(&self) -> Option<UniquePublisherId> {
         self.publisher.get()
