@@ -524,7 +524,26 @@ mod zenoh_layer {
 
     /// The two bridges of the bridged layer: the driver's domain (`job.prefix`) exports
     /// plant_state and imports command, the echo's (`job.peer`) the mirror image.
-    pub struct Bridges(Vec<Child>);
+    pub struct Bridges(Vec<Child>, std::time::Instant);
+
+    /// User + system CPU time of process `pid` so far, s (`/proc/<pid>/stat`).
+    fn cpu_s(pid: u32) -> f64 {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+        // The fields after the command name (which is in parentheses).
+        let fields: Vec<&str> = stat
+            .rsplit_once(')')
+            .map_or(vec![], |(_, rest)| rest.split_whitespace().collect());
+        let ticks = |i: usize| {
+            fields
+                .get(i)
+                .and_then(|v| v.parse::<f64>().ok())
+                .unwrap_or(0.0)
+        };
+        // SAFETY: sysconf has no preconditions.
+        let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+        // utime and stime are fields 14 and 15 of stat(5), 12 and 13 after the name.
+        (ticks(11) + ticks(12)) / hz
+    }
 
     impl Bridges {
         /// `settings`: the lines of `bridge.toml` above `[topics]` besides `zenoh_config`.
@@ -575,12 +594,20 @@ mod zenoh_layer {
                 // The counters at exit go nowhere.
                 std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
             }
-            Self(children)
+            Self(children, std::time::Instant::now())
         }
     }
 
     impl Drop for Bridges {
         fn drop(&mut self) {
+            // What keeping the bridges' waits short costs: their CPU per second of the row
+            // (1.0 = one core busy), on stderr next to the row.
+            let wall_s = self.1.elapsed().as_secs_f64();
+            let cpu: f64 = self.0.iter().map(|c| cpu_s(c.id())).sum();
+            eprintln!(
+                "bridges: {cpu:.2} s CPU in {wall_s:.2} s ({:.2} cores)",
+                cpu / wall_s
+            );
             for child in &mut self.0 {
                 // SAFETY: kill(2) on a child of this bench that has not been waited for.
                 unsafe {
