@@ -524,7 +524,12 @@ mod zenoh_layer {
 
     /// The two bridges of the bridged layer: the driver's domain (`job.prefix`) exports
     /// plant_state and imports command, the echo's (`job.peer`) the mirror image.
-    pub struct Bridges(Vec<Child>, std::time::Instant);
+    pub struct Bridges {
+        children: Vec<Child>,
+        /// When both were ready, and their CPU time by then, s.
+        ready_at: std::time::Instant,
+        cpu_at_ready_s: f64,
+    }
 
     /// User + system CPU time of process `pid` so far, s (`/proc/<pid>/stat`).
     fn cpu_s(pid: u32) -> f64 {
@@ -594,21 +599,26 @@ mod zenoh_layer {
                 // The counters at exit go nowhere.
                 std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
             }
-            Self(children, std::time::Instant::now())
+            Self {
+                cpu_at_ready_s: children.iter().map(|c| cpu_s(c.id())).sum(),
+                ready_at: std::time::Instant::now(),
+                children,
+            }
         }
     }
 
     impl Drop for Bridges {
         fn drop(&mut self) {
-            // What keeping the bridges' waits short costs: their CPU per second of the row
-            // (1.0 = one core busy), on stderr next to the row.
-            let wall_s = self.1.elapsed().as_secs_f64();
-            let cpu: f64 = self.0.iter().map(|c| cpu_s(c.id())).sum();
+            // What the bridges cost: their CPU (both processes, from ready to the end of the
+            // row) per second of the row (1.0 = one core busy), on stderr next to the row.
+            let wall_s = self.ready_at.elapsed().as_secs_f64();
+            let cpu: f64 =
+                self.children.iter().map(|c| cpu_s(c.id())).sum::<f64>() - self.cpu_at_ready_s;
             eprintln!(
                 "bridges: {cpu:.2} s CPU in {wall_s:.2} s ({:.2} cores)",
                 cpu / wall_s
             );
-            for child in &mut self.0 {
+            for child in &mut self.children {
                 // SAFETY: kill(2) on a child of this bench that has not been waited for.
                 unsafe {
                     libc::kill(child.id() as i32, libc::SIGTERM);
