@@ -58,14 +58,6 @@ fn allocations() -> u64 {
 }
 
 const AC3: &str = env!("CARGO_BIN_EXE_ac3");
-const ALL_STAGES: [&str; 6] = [
-    "plant_to_agent",
-    "agent_compute",
-    "agent_to_mpc",
-    "mpc_solve",
-    "mpc_to_plant",
-    "e2e",
-];
 const HOPS: [&str; 3] = ["plant_to_agent", "agent_to_mpc", "mpc_to_plant"];
 
 struct Fixture {
@@ -161,7 +153,7 @@ fn compare_reports_every_stage_on_the_services_and_the_compute_stages_in_process
     assert_eq!(services["wait"], "events");
     assert_eq!(services["controller"], "ac3mpc");
     assert!(services["rate_hz"].is_null());
-    for stage in ALL_STAGES {
+    for stage in common::STAGE_NAMES {
         assert!(count(services, stage) > 0, "services {stage}: {services}");
         for key in ["p50_us", "p90_us", "p99_us", "p999_us", "max_us"] {
             assert!(
@@ -195,7 +187,7 @@ fn compare_reports_every_stage_on_the_services_and_the_compute_stages_in_process
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(written, v);
     let episodes = services["episodes"].as_u64().unwrap() as usize;
-    for stage in ALL_STAGES {
+    for stage in common::STAGE_NAMES {
         let log = out.join("services").join(format!("{stage}.hlog"));
         let lines = intervals(&log);
         assert_eq!(lines.len(), episodes, "{}", log.display());

@@ -468,14 +468,7 @@ fn realtime_at_10_hz_for_60_s_through_two_bridges_misses_no_deadline_and_reports
     assert_eq!(v["sequence_errors"], 0, "{v}");
     // Every stage, with a figure for (nearly) every step: the remote services' own stages
     // (agent_compute, mpc_solve, agent_to_mpc) reach the plant's report across the bridges.
-    for stage in [
-        "plant_to_agent",
-        "agent_compute",
-        "agent_to_mpc",
-        "mpc_solve",
-        "mpc_to_plant",
-        "e2e",
-    ] {
+    for stage in common::STAGE_NAMES {
         let s = &v["stages"][stage];
         let count = s["count"].as_u64().unwrap_or(0);
         assert!(count + 2 >= steps, "{stage}: {count} of {steps} steps: {v}");

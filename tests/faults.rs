@@ -175,39 +175,38 @@ impl Watcher {
 
     /// Polls until a state with `seq >= at_least` of the first episode (or any later one).
     fn until_seq(&mut self, run: &mut Child, at_least: u64) -> PlantState {
-        let deadline = Instant::now() + TEST_LIMIT;
-        loop {
-            if let Some(s) = self.poll()
-                && s.seq >= at_least
-            {
-                return s;
-            }
-            assert!(
-                run.try_wait().unwrap().is_none(),
-                "ac3 run ended before step {at_least}: {}",
-                common::finish(run, TEST_LIMIT).1
-            );
-            assert!(Instant::now() < deadline, "no step {at_least} in time");
-        }
+        self.until(run, &format!("step {at_least}"), |s| s.seq >= at_least)
     }
 
     /// Polls until a state published after `t_ns` (CLOCK_MONOTONIC, comparable between
     /// processes of one host): a step the loop took after that instant, however late this
     /// test saw the states before it.
     fn until_published_after(&mut self, run: &mut Child, t_ns: u64) -> PlantState {
+        self.until(run, &format!("a step after {t_ns} ns"), |s| {
+            s.hop.publish_ns > t_ns
+        })
+    }
+
+    /// Polls until the newest state seen satisfies `reached` (`what` names it in failures).
+    fn until(
+        &mut self,
+        run: &mut Child,
+        what: &str,
+        reached: impl Fn(&PlantState) -> bool,
+    ) -> PlantState {
         let deadline = Instant::now() + TEST_LIMIT;
         loop {
             if let Some(s) = self.poll()
-                && s.hop.publish_ns > t_ns
+                && reached(&s)
             {
                 return s;
             }
             assert!(
                 run.try_wait().unwrap().is_none(),
-                "ac3 run ended before a step after {t_ns} ns: {}",
+                "ac3 run ended before {what}: {}",
                 common::finish(run, TEST_LIMIT).1
             );
-            assert!(Instant::now() < deadline, "no step after {t_ns} ns in time");
+            assert!(Instant::now() < deadline, "no {what} in time");
         }
     }
 

@@ -117,3 +117,15 @@ pub fn summary_json(
     let line = out.lines().next().unwrap_or_default();
     (serde_json::from_str(line).unwrap(), out)
 }
+
+/// The latency stages of every report (`docs/json.md`), in report order: the test's own copy
+/// of the names a user's scripts read, so that a renamed stage fails here.
+#[allow(dead_code)]
+pub const STAGE_NAMES: [&str; 6] = [
+    "plant_to_agent",
+    "agent_compute",
+    "agent_to_mpc",
+    "mpc_solve",
+    "mpc_to_plant",
+    "e2e",
+];
