@@ -267,14 +267,18 @@ fn sigterm_mid_training_leaves_a_complete_checkpoint() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Mid-training: a few episodes and updates done, the next episode running.
+    // Mid-training: a few episodes and several updates (1,000 steps: five 200-step rollouts)
+    // done, the next episode running. Counted in steps, not episodes: the episodes' lengths
+    // depend on the terrain each one draws.
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
-        let logged = std::fs::read_to_string(out.join("episodes.csv"))
+        let (logged, steps) = std::fs::read_to_string(out.join("episodes.csv"))
             .ok()
             .and_then(|t| parse_episode_log(&t).ok())
-            .map_or(0, |rows| rows.len());
-        if logged >= 8 {
+            .map_or((0, 0), |rows| {
+                (rows.len(), rows.last().map_or(0, |r| r.steps))
+            });
+        if logged >= 8 && steps > 1000 {
             break;
         }
         assert!(
