@@ -69,19 +69,7 @@ impl TwoHosts {
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let pid = std::process::id();
         let dir = common::shipped_config_copy();
-        let scenarios = dir.path().join("scenarios.toml");
-        let text = std::fs::read_to_string(&scenarios).unwrap();
-        let t3v = "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
-                   course_length_m = 200.0\nmax_duration_s = 120.0\n";
-        assert!(text.contains(t3v), "scenarios.toml changed shape");
-        let text = text.replace(
-            t3v,
-            &format!(
-                "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
-                 course_length_m = {course_m:.1}\nmax_duration_s = {course_m:.1}\n"
-            ),
-        );
-        std::fs::write(&scenarios, text).unwrap();
+        common::t3v_course(dir.path(), course_m);
         common::realtime_at_20_hz(dir.path());
         let (port_a, port_b) = (free_port(), free_port());
         let patch = |from: &str, to: &str, edit: &dyn Fn(String) -> String| {

@@ -44,20 +44,7 @@ impl Fixture {
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let pid = std::process::id();
         let dir = common::shipped_config_copy();
-        let scenarios = dir.path().join("scenarios.toml");
-        let text = std::fs::read_to_string(&scenarios).unwrap();
-        let t3v = "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
-                   course_length_m = 200.0\nmax_duration_s = 120.0\n";
-        assert!(text.contains(t3v), "scenarios.toml changed shape");
-        let text = text.replace(
-            t3v,
-            &format!(
-                "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
-                 course_length_m = {course_m:.1}\nmax_duration_s = {:.1}\n",
-                course_m
-            ),
-        );
-        std::fs::write(&scenarios, text).unwrap();
+        common::t3v_course(dir.path(), course_m);
         let services = dir.path().join("services.toml");
         let text = std::fs::read_to_string(&services).unwrap();
         let text = text.replace(

@@ -254,28 +254,10 @@ impl<M: Message> Publisher<M> {
     /// Stamps `msg.hop` (publish = now, receive = 0), writes it into shared memory, delivers
     /// it and notifies. Returns the number of subscribers that received it.
     pub fn send(&self, msg: &mut M) -> Result<usize, IpcError> {
-        let topic = M::TOPIC;
-        let sample = self.port.loan_uninit().map_err(|e| IpcError::Transfer {
-            topic,
-            failure: TransferFailure::Loan(e),
-        })?;
         let hop = msg.hop_mut();
         hop.receive_ns = 0;
         hop.publish_ns = monotonic_ns();
-        let delivered = sample
-            .write_payload(*msg)
-            .send()
-            .map_err(|e| IpcError::Transfer {
-                topic,
-                failure: TransferFailure::Send(e),
-            })?;
-        if let Some(notifier) = &self.notifier {
-            notifier.notify().map_err(|e| IpcError::Transfer {
-                topic,
-                failure: TransferFailure::Notify(e),
-            })?;
-        }
-        Ok(delivered)
+        self.forward(msg)
     }
 
     /// Writes `msg` into shared memory as it is (its hops unchanged), delivers it and notifies

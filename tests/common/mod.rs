@@ -129,3 +129,22 @@ pub const STAGE_NAMES: [&str; 6] = [
     "mpc_to_plant",
     "e2e",
 ];
+
+/// Patches `scenarios.toml` in `dir` so that T3_V's course is `course_m` long with a time
+/// limit of 1 s per m.
+#[allow(dead_code)]
+pub fn t3v_course(dir: &Path, course_m: f64) {
+    let scenarios = dir.join("scenarios.toml");
+    let text = std::fs::read_to_string(&scenarios).unwrap();
+    let t3v = "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
+               course_length_m = 200.0\nmax_duration_s = 120.0\n";
+    assert!(text.contains(t3v), "scenarios.toml changed shape");
+    let text = text.replace(
+        t3v,
+        &format!(
+            "name = \"T3_V\"\nterrain = \"T3\"\nreference = \"varying\"\n\
+             course_length_m = {course_m:.1}\nmax_duration_s = {course_m:.1}\n"
+        ),
+    );
+    std::fs::write(&scenarios, text).unwrap();
+}
