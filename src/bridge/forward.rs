@@ -35,6 +35,7 @@ use zenoh::sample::{Locality, Sample};
 
 use super::counters::TopicCounters;
 use super::error::BridgeError;
+use super::heartbeat::Heartbeat;
 use super::settings::{Direction, ImportHandler};
 use super::wire;
 use crate::ipc::{
@@ -76,6 +77,8 @@ pub type ReadySignal = Topic;
 /// A running forwarding thread.
 pub struct TopicThread {
     pub counters: Arc<TopicCounters>,
+    /// Beaten on every pass of the thread's loop (at least every [`STOP_POLL`]).
+    pub heartbeat: Arc<Heartbeat>,
     pub handle: thread::JoinHandle<Result<(), RuntimeError>>,
 }
 
@@ -88,12 +91,14 @@ pub fn spawn(
     ready: mpsc::Sender<ReadySignal>,
 ) -> Result<TopicThread, RuntimeError> {
     let counters = Arc::new(TopicCounters::new(topic, direction));
+    let heartbeat = Arc::new(Heartbeat::new());
     let f = forwarding.clone();
     let c = counters.clone();
+    let beat = heartbeat.clone();
     let handle = thread::Builder::new()
         .name(format!("bridge-{topic}"))
         .spawn(move || {
-            let result = run_topic(&f, topic, direction, c, &ready);
+            let result = run_topic(&f, topic, direction, c, &beat, &ready);
             // A thread that failed before it was ready still reports, so that the main thread
             // never waits for it.
             let _ = ready.send(topic);
@@ -103,7 +108,11 @@ pub fn spawn(
             what: topic.suffix(),
             source,
         })?;
-    Ok(TopicThread { counters, handle })
+    Ok(TopicThread {
+        counters,
+        heartbeat,
+        handle,
+    })
 }
 
 fn run_topic(
@@ -111,16 +120,17 @@ fn run_topic(
     topic: Topic,
     direction: Direction,
     c: Arc<TopicCounters>,
+    beat: &Heartbeat,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     macro_rules! dispatch {
         ($($variant:ident => $msg:ty),* $(,)?) => {
             match (topic, direction) {
                 $(
-                    (Topic::$variant, Direction::Export) => export::<$msg>(f, &c, ready),
+                    (Topic::$variant, Direction::Export) => export::<$msg>(f, &c, beat, ready),
                     (Topic::$variant, Direction::Import) => match f.import_handler {
-                        ImportHandler::Callback => import_callback::<$msg>(f, c, ready),
-                        ImportHandler::Ring => import_ring::<$msg>(f, &c, ready),
+                        ImportHandler::Callback => import_callback::<$msg>(f, c, beat, ready),
+                        ImportHandler::Ring => import_ring::<$msg>(f, &c, beat, ready),
                     },
                 )*
             }
@@ -193,6 +203,7 @@ pub fn layout_encoding(type_name: &str) -> Encoding {
 fn export<M: Message>(
     f: &Forwarding,
     c: &TopicCounters,
+    beat: &Heartbeat,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
@@ -213,6 +224,7 @@ fn export<M: Message>(
             .wait()
             .map_err(|e| zenoh_error("matching status of", &key, e))?
             .matching();
+        beat.beat();
         if matched || f.quitting() {
             break;
         }
@@ -231,6 +243,7 @@ fn export<M: Message>(
     // The local publisher of the last sample forwarded, until it leaves the topic.
     let mut last_from = None;
     while !f.quitting() {
+        beat.beat();
         let deadline = Instant::now() + STOP_POLL;
         let received = subscriber
             .waiter()
@@ -388,6 +401,7 @@ fn lock<M: Message>(shared: &Mutex<SharedPort<M>>) -> std::sync::MutexGuard<'_, 
 fn import_callback<M: Message>(
     f: &Forwarding,
     c: Arc<TopicCounters>,
+    beat: &Heartbeat,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
@@ -416,6 +430,7 @@ fn import_callback<M: Message>(
     let _ = ready.send(M::TOPIC);
     let mut result = Ok(());
     while !f.quitting() {
+        // Beaten after the lock: a receive task hung inside the port stalls this thread too.
         {
             let mut s = lock(&shared);
             if let Some(e) = s.error.take() {
@@ -427,6 +442,7 @@ fn import_callback<M: Message>(
                 break;
             }
         }
+        beat.beat();
         thread::sleep(STOP_POLL);
     }
     // Undeclared first: the receive task holds no sample of this topic afterwards.
@@ -439,6 +455,7 @@ fn import_callback<M: Message>(
 fn import_ring<M: Message>(
     f: &Forwarding,
     c: &TopicCounters,
+    beat: &Heartbeat,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
@@ -452,6 +469,7 @@ fn import_ring<M: Message>(
         .map_err(|e| zenoh_error("cannot declare the subscriber of", &key, e))?;
     let _ = ready.send(M::TOPIC);
     while !f.quitting() {
+        beat.beat();
         port.update_connections()?;
         let sample = match subscriber.recv_timeout(STOP_POLL) {
             Ok(Some(sample)) => sample,

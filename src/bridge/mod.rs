@@ -18,11 +18,13 @@ pub mod counters;
 pub mod error;
 #[cfg(feature = "bridge")]
 pub mod forward;
+pub mod heartbeat;
 pub mod settings;
 pub mod wire;
 
 pub use counters::{CountsSnapshot, TopicCounters};
 pub use error::BridgeError;
+pub use heartbeat::{Heartbeat, first_stalled};
 pub use settings::{BridgeSettings, Direction, ImportHandler, TopicDirections};
 pub use wire::Refusal;
 
@@ -41,6 +43,7 @@ mod run {
 
     use super::error::BridgeError;
     use super::forward::{self, Forwarding, TopicThread};
+    use super::heartbeat::first_stalled;
     use super::settings::BridgeSettings;
     use crate::config::ConfigError;
     use crate::runtime::error::RuntimeError;
@@ -147,8 +150,35 @@ mod run {
         let interval = (settings.report_interval_s > 0.0)
             .then(|| Duration::from_secs_f64(settings.report_interval_s));
         let mut next_report = interval.map(|d| Instant::now() + d);
+        let stall_limit = Duration::from_secs_f64(settings.thread_stall_limit_s);
+        let mut stalled = None;
         loop {
-            dog.keep_alive();
+            // The keep-alive says every forwarding thread is alive, not only this one.
+            let now = Instant::now();
+            let beats = threads.iter().map(|t| {
+                let name = (t.counters.topic, t.counters.direction.as_str());
+                (name, &*t.heartbeat)
+            });
+            match first_stalled(beats, now, stall_limit) {
+                None => {
+                    if let Some((topic, direction)) = stalled.take() {
+                        eprintln!("ac3-bridge: {topic} {direction}: forwarding thread alive again");
+                    }
+                    dog.keep_alive();
+                }
+                Some((name, silence)) => {
+                    if stalled.is_none() {
+                        let (topic, direction) = name;
+                        eprintln!(
+                            "ac3-bridge: {topic} {direction}: forwarding thread silent for {:.1} s (thread_stall_limit_s = {}): \
+                             the watchdog keep-alive is withheld",
+                            silence.as_secs_f64(),
+                            settings.thread_stall_limit_s
+                        );
+                    }
+                    stalled = Some(name);
+                }
+            }
             if signal::stop_requested(stop) {
                 systemd::notify_or_warn("ac3-bridge", "STOPPING", systemd::notify_stopping());
                 return Ok(());

@@ -123,12 +123,22 @@ pub struct BridgeSettings {
     /// `spin` (the export then spins as every subscriber of the instance does).
     #[serde(default)]
     pub export_spin_us: u64,
+    /// A forwarding thread passes through its loop at least every 50 ms, samples or not; one
+    /// silent for longer than this, s, is taken as hung and the systemd watchdog keep-alive is
+    /// withheld until it beats again (see [`super::heartbeat`]). Default 1 (twenty passes), at
+    /// least 0.5, at most 3600.
+    #[serde(default = "default_thread_stall_limit_s")]
+    pub thread_stall_limit_s: f64,
     /// Direction per topic.
     pub topics: TopicDirections,
 }
 
 fn default_match_timeout_s() -> f64 {
     10.0
+}
+
+fn default_thread_stall_limit_s() -> f64 {
+    1.0
 }
 
 impl Validate for BridgeSettings {
@@ -140,6 +150,12 @@ impl Validate for BridgeSettings {
             MAX_REPORT_INTERVAL_S,
         )?;
         check.range("match_timeout_s", self.match_timeout_s, 0.0, 3600.0)?;
+        check.range(
+            "thread_stall_limit_s",
+            self.thread_stall_limit_s,
+            0.5,
+            3600.0,
+        )?;
         check.range(
             "export_spin_us",
             self.export_spin_us as f64,
@@ -235,6 +251,12 @@ mod tests {
         assert_eq!(ok.match_timeout_s, 10.0);
         assert_eq!(ok.import_handler, ImportHandler::Callback);
         assert_eq!(ok.export_spin_us, 0);
+        assert_eq!(ok.thread_stall_limit_s, 1.0);
+        let e = parse(
+            "zenoh_config = \"z.json5\"\nthread_stall_limit_s = 0.1\n[topics]\ncommand = \"import\"\n",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("thread_stall_limit_s = 0.1"), "{e}");
         let e = parse(
             "zenoh_config = \"z.json5\"\nexport_spin_us = 20000\n[topics]\ncommand = \"import\"\n",
         )
