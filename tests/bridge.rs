@@ -3,7 +3,9 @@
 //! Zenoh on 127.0.0.1 with explicit endpoints (no scouting). Lockstep trajectories through the
 //! bridges equal the in-process ones; a bridge killed with SIGKILL mid-episode is a silent peer
 //! (the plant's controller-loss fallback fires and is counted) and its restart resumes the
-//! episode; malformed network samples are dropped and counted; nothing is left in /dev/shm.
+//! episode; malformed network samples are dropped and counted; over the shipped mutual-TLS
+//! configs the trajectories are the same and a peer without the site CA's certificate is
+//! refused; nothing is left in /dev/shm.
 //!
 //! Needs the `bridge` feature: `cargo test --release --features bridge --test bridge`.
 
@@ -59,12 +61,28 @@ struct TwoHosts {
     instance: String,
     prefix_a: String,
     prefix_b: String,
+    /// Where bridge A listens.
+    port_a: u16,
 }
+
+/// The shipped Zenoh configs of the plant's and the controllers' bridge.
+const PLAIN: [&str; 2] = ["zenoh-plant.json5", "zenoh-controllers.json5"];
+/// Their mutual-TLS versions.
+const TLS: [&str; 2] = ["zenoh-plant-tls.json5", "zenoh-controllers-tls.json5"];
+/// Where the TLS configs read their certificates (replaced by the test's own directory).
+const SHIPPED_TLS_DIR: &str = "/etc/ac3mpc/tls/";
 
 impl TwoHosts {
     /// Shipped configs with T3_V's course set to `course_m` (time limit 1 s per m), realtime at
-    /// 20 Hz, and the shipped bridge and Zenoh configs with free ports in place of 7447/7448.
+    /// 20 Hz, and the shipped bridge and plain Zenoh configs with free ports in place of
+    /// 7447/7448.
     fn new(tag: &str, course_m: f64) -> Self {
+        Self::with_zenoh(tag, course_m, PLAIN)
+    }
+
+    /// [`TwoHosts::new`] with the Zenoh configs `zenoh` (plant's, controllers'), their
+    /// certificate directory moved into the test's own.
+    fn with_zenoh(tag: &str, course_m: f64, zenoh: [&str; 2]) -> Self {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let pid = std::process::id();
@@ -76,13 +94,15 @@ impl TwoHosts {
             let text = std::fs::read_to_string(dir.path().join(from)).unwrap();
             std::fs::write(dir.path().join(to), edit(text)).unwrap();
         };
+        let tls_dir = format!("{}/tls/", dir.path().display());
         let ports = |text: String| {
             assert!(text.contains("127.0.0.1:7447") && text.contains("127.0.0.1:7448"));
             text.replace("127.0.0.1:7447", &format!("127.0.0.1:{port_a}"))
                 .replace("127.0.0.1:7448", &format!("127.0.0.1:{port_b}"))
+                .replace(SHIPPED_TLS_DIR, &tls_dir)
         };
-        patch("zenoh-plant.json5", "zenoh-a.json5", &ports);
-        patch("zenoh-controllers.json5", "zenoh-b.json5", &ports);
+        patch(zenoh[0], "zenoh-a.json5", &ports);
+        patch(zenoh[1], "zenoh-b.json5", &ports);
         patch("bridge.toml", "bridge-a.toml", &|t| {
             t.replace("\"zenoh-plant.json5\"", "\"zenoh-a.json5\"")
         });
@@ -94,7 +114,47 @@ impl TwoHosts {
             instance: format!("{tag}-{pid}-{n}"),
             prefix_a: format!("ac3ba{pid}x{n}_"),
             prefix_b: format!("ac3bb{pid}x{n}_"),
+            port_a,
         }
+    }
+
+    /// Certificates made by the shipped `configs/tls/make-certs.sh`: in `tls/`, the site CA
+    /// and `plant`, `controllers` and `observer` signed by it; in `tls-rogue/`, another CA and
+    /// `rogue` signed by that one. All for 127.0.0.1.
+    fn make_certificates(&self) {
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tls/make-certs.sh");
+        let san = "=IP:127.0.0.1";
+        for (sub, names) in [
+            ("tls", &["plant", "controllers", "observer"][..]),
+            ("tls-rogue", &["rogue"][..]),
+        ] {
+            let out = Command::new("sh")
+                .arg(&script)
+                .arg(self.config().join(sub))
+                .args(names.iter().map(|n| format!("{n}{san}")))
+                .output()
+                .unwrap();
+            assert!(out.status.success(), "make-certs.sh: {out:?}");
+        }
+    }
+
+    /// A Zenoh session of domain A's config that only connects (to bridge B), presenting
+    /// `name`'s certificate from `sub`, and trusting `sub`'s CA.
+    fn tls_observer(&self, sub: &str, name: &str) -> zenoh::Session {
+        use zenoh::Wait;
+        let text = std::fs::read_to_string(self.config().join("zenoh-a.json5")).unwrap();
+        let own = format!("{}/tls/", self.config().display());
+        let listen = format!("\"tls/127.0.0.1:{}\"", self.port_a);
+        assert!(text.contains(&listen) && text.contains(&own));
+        let text = text
+            .replace(&listen, "")
+            .replace(&format!("{own}plant."), &format!("{own}{name}."))
+            .replace(&own, &format!("{}/{sub}/", self.config().display()));
+        let path = self.config().join(format!("zenoh-{name}.json5"));
+        std::fs::write(&path, text).unwrap();
+        zenoh::open(zenoh::Config::from_file(&path).unwrap())
+            .wait()
+            .unwrap()
     }
 
     fn config(&self) -> &Path {
@@ -675,5 +735,84 @@ fn malformed_network_samples_are_dropped_counted_and_never_forwarded() {
     let line = bridge_b.stop("plant_state");
     assert_eq!(counters(&line), [1, 6, 2, 3, 1], "{line}");
     session.close().wait().unwrap();
+    f.assert_clean();
+}
+
+#[test]
+fn over_mutual_tls_the_episode_is_unchanged_and_a_peer_of_another_ca_is_refused() {
+    let _machine = shared();
+    use zenoh::Wait;
+
+    let f = TwoHosts::with_zenoh("tls", 20.0, TLS);
+    f.make_certificates();
+    let setup = f.setup();
+    let mut mpc = f.spawn_controller(MPC, "lockstep", &[]);
+    let bridge_b = f.spawn_bridge(false);
+    let bridge_a = f.spawn_bridge(true);
+    bridge_b.wait_ready();
+    bridge_a.wait_ready();
+    // Two more peers of bridge B, over TLS: one with a certificate of the site CA, one with a
+    // certificate of another CA. Each counts the commands bridge B exports.
+    let trusted = f.tls_observer("tls", "observer");
+    let rogue = f.tls_observer("tls-rogue", "rogue");
+    let key = format!("ac3/{}/command", f.instance);
+    let counted = |session: &zenoh::Session| {
+        let n = Arc::new(AtomicU64::new(0));
+        let m = n.clone();
+        let sub = session
+            .declare_subscriber(key.clone())
+            .callback(move |_| {
+                m.fetch_add(1, Ordering::Relaxed);
+            })
+            .wait()
+            .unwrap();
+        (n, sub)
+    };
+    let (via_trusted, _sub_t) = counted(&trusted);
+    let (via_rogue, _sub_r) = counted(&rogue);
+    let peers = |s: &zenoh::Session| s.info().peers_zid().wait().count();
+    let deadline = Instant::now() + TEST_LIMIT;
+    while peers(&trusted) == 0 {
+        assert!(
+            Instant::now() < deadline,
+            "the trusted peer never connected"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let ckpt = shipped_checkpoint(ControllerKind::Ac3Mpc);
+    let mut agent = None;
+    let mut steps_total = 0;
+    for kind in [ControllerKind::Mpc, ControllerKind::Ac3Mpc] {
+        let mut extra = vec!["--controller", kind.name()];
+        if kind.uses_agent() {
+            extra.extend(["--checkpoint", ckpt.to_str().unwrap()]);
+            agent = Some(f.spawn_controller(AGENT, "lockstep", &extra[2..]));
+        }
+        f.wait_for_controllers(&mpc, agent.as_ref());
+        let v = f.run_json(&extra);
+        let (hash, steps) = in_process_hash(&setup, kind);
+        assert_eq!(
+            hash_of(&v),
+            hash,
+            "{kind}: over TLS {v} vs in-process {hash:016x}"
+        );
+        assert_eq!(v["steps"].as_u64().unwrap(), steps, "{kind}");
+        assert_eq!(v["fallbacks"]["safe_stop"], 0, "{kind}: {v}");
+        steps_total += steps;
+    }
+    // The trusted peer saw the commands; the other CA's never got a session.
+    std::thread::sleep(Duration::from_millis(200));
+    let seen = via_trusted.load(Ordering::Relaxed);
+    assert!(seen >= steps_total - 4, "{seen} of {steps_total} commands");
+    assert_eq!(via_rogue.load(Ordering::Relaxed), 0);
+    assert_eq!(peers(&rogue), 0, "a peer of another CA connected");
+    trusted.close().wait().unwrap();
+    rogue.close().wait().unwrap();
+    terminate(agent.as_mut().unwrap());
+    let line = bridge_a.stop("command");
+    assert_eq!(counters(&line)[1], 0, "{line}");
+    let line = bridge_b.stop("plant_state");
+    assert_eq!(counters(&line)[1], 0, "{line}");
+    terminate(&mut mpc);
     f.assert_clean();
 }

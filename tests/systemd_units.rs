@@ -235,6 +235,8 @@ fn install_into_a_prefix_places_every_file() {
         "usr/local/bin/ac3-agent",
         "etc/ac3mpc/services.toml",
         "etc/ac3mpc/mpc.toml",
+        "etc/ac3mpc/zenoh-plant-tls.json5",
+        "etc/ac3mpc/tls/make-certs.sh",
         "etc/systemd/system/ac3-plant@.service",
         "etc/systemd/system/ac3-mpc@.service",
         "etc/systemd/system/ac3-agent@.service",
