@@ -24,8 +24,9 @@
 //! real-time priority, drop on congestion), and `bridged`, the ac3 layer between two iceoryx2
 //! domains through two `ac3-bridge` processes over the same kind of endpoints: each hop is
 //! iceoryx2 → bridge → Zenoh → bridge → iceoryx2, all on one host, so its stamps compare.
-//! `--bridge LIST` (default `ring,callback,callback+spin500`) runs the bridged layer once per
-//! bridge setting: `ring` or `callback` is `import_handler`, `+spinN` sets `export_spin_us = N`.
+//! `--bridge LIST` (default `callback+window0,callback,callback+spin500+window0`) runs the bridged layer once per
+//! bridge setting: `ring` or `callback` is `import_handler`, `+spinN` sets `export_spin_us = N`,
+//! `+windowN` sets `export_spin_window_us = N` (otherwise the shipped defaults hold).
 //!
 //! ```text
 //! cargo bench --bench ipc                       # everything
@@ -666,7 +667,7 @@ impl Histograms {
 }
 
 /// One setting of the bridged layer's bridges (`--bridge`): `ring` | `callback`, then
-/// optionally `+spinN`.
+/// optionally `+spinN` and `+windowN`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct BridgeVariant(String);
 
@@ -678,16 +679,21 @@ impl BridgeVariant {
         let handler = parts.next().unwrap_or_default();
         assert!(
             matches!(handler, "ring" | "callback"),
-            "--bridge ring|callback[+spinN], not {}",
+            "--bridge ring|callback[+spinN][+windowN], not {}",
             self.0
         );
         let mut lines = format!("import_handler = \"{handler}\"\n");
+        let usage = || -> ! { panic!("--bridge ring|callback[+spinN][+windowN], not {}", self.0) };
         for part in parts {
-            let spin_us: u64 = part
-                .strip_prefix("spin")
-                .and_then(|n| n.parse().ok())
-                .unwrap_or_else(|| panic!("--bridge ring|callback[+spinN], not {}", self.0));
-            lines.push_str(&format!("export_spin_us = {spin_us}\n"));
+            let (key, n) = if let Some(n) = part.strip_prefix("spin") {
+                ("export_spin_us", n)
+            } else if let Some(n) = part.strip_prefix("window") {
+                ("export_spin_window_us", n)
+            } else {
+                usage()
+            };
+            let us: u64 = n.parse().unwrap_or_else(|_| usage());
+            lines.push_str(&format!("{key} = {us}\n"));
         }
         lines
     }
@@ -800,7 +806,7 @@ fn main() {
             .collect()
     });
     let bridges: Vec<BridgeVariant> = value("--bridge")
-        .unwrap_or_else(|| "ring,callback,callback+spin500".into())
+        .unwrap_or_else(|| "callback+window0,callback,callback+spin500+window0".into())
         .split(',')
         .map(|v| BridgeVariant(v.to_string()))
         .collect();

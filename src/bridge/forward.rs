@@ -3,7 +3,9 @@
 //! session.
 //!
 //! - **export**: waits on the local topic as its other subscribers do (the `[wait]` mode of
-//!   `services.toml`; a data topic polls first for `export_spin_us`, see [`export_wait`]),
+//!   `services.toml`), except that a data topic polls through a window around its next
+//!   sample's predicted time (`export_spin_window_us`, [`super::due`]) and, with
+//!   `export_spin_us`, after each sample ([`export_wait`]);
 //!   takes each sample exactly as published ([`Subscriber::try_receive_wire`]) and puts its
 //!   bytes on `ac3/<instance>/<topic>`, tagged with the layout's type name.
 //! - **import**: refuses what is not exactly one valid message of the topic's layout
@@ -34,6 +36,7 @@ use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::{Locality, Sample};
 
 use super::counters::TopicCounters;
+use super::due::DuePredictor;
 use super::error::BridgeError;
 use super::heartbeat::Heartbeat;
 use super::settings::{Direction, ImportHandler};
@@ -63,6 +66,9 @@ pub struct Forwarding {
     pub import_handler: ImportHandler,
     /// `bridge.toml`'s `export_spin_us`.
     pub export_spin: Duration,
+    /// `bridge.toml`'s `export_spin_window_us`: half the polling window around a data
+    /// topic's next sample.
+    pub export_window_half: Duration,
 }
 
 impl Forwarding {
@@ -242,12 +248,23 @@ fn export<M: Message>(
     let _ = ready.send(M::TOPIC);
     // The local publisher of the last sample forwarded, until it leaves the topic.
     let mut last_from = None;
+    let mut due = DuePredictor::new();
+    let window_half = if is_data(M::TOPIC) {
+        f.export_window_half
+    } else {
+        Duration::ZERO
+    };
     while !f.quitting() {
         beat.beat();
-        let deadline = Instant::now() + STOP_POLL;
-        let received = subscriber
-            .waiter()
-            .wait_until(deadline, || subscriber.try_receive_wire())?;
+        let now = Instant::now();
+        let deadline = now + STOP_POLL;
+        let poll = || subscriber.try_receive_wire();
+        let received = match due.window(now, window_half) {
+            Some((from, end)) => subscriber
+                .waiter()
+                .wait_in_window(from, end, deadline, poll)?,
+            None => subscriber.waiter().wait_until(deadline, poll)?,
+        };
         let Some(msg) = received else {
             // A publisher that left sends nothing: it is looked for only when nothing came.
             if let Some(from) = last_from
@@ -267,6 +284,7 @@ fn export<M: Message>(
             }
             continue;
         };
+        due.arrived(Instant::now());
         let mut next = Some(msg);
         while let Some((msg, from)) = next {
             last_from = Some(from);

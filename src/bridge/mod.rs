@@ -15,6 +15,7 @@
 //! counters are always built, so that they are tested by the default test run.
 
 pub mod counters;
+pub mod due;
 pub mod error;
 #[cfg(feature = "bridge")]
 pub mod forward;
@@ -23,6 +24,7 @@ pub mod settings;
 pub mod wire;
 
 pub use counters::{CountsSnapshot, TopicCounters};
+pub use due::DuePredictor;
 pub use error::BridgeError;
 pub use heartbeat::{Heartbeat, first_stalled};
 pub use settings::{BridgeSettings, Direction, ImportHandler, TopicDirections};
@@ -75,6 +77,7 @@ mod run {
             match_timeout: Duration::from_secs_f64(settings.match_timeout_s),
             import_handler: settings.import_handler,
             export_spin: Duration::from_micros(settings.export_spin_us),
+            export_window_half: Duration::from_micros(settings.export_spin_window_us),
         };
         let topics = settings.topics.bridged();
         let (ready_tx, ready_rx) = mpsc::channel();

@@ -123,6 +123,14 @@ pub struct BridgeSettings {
     /// `spin` (the export then spins as every subscriber of the instance does).
     #[serde(default)]
     pub export_spin_us: u64,
+    /// An export of a data topic predicts when its next sample is due (the median of the last
+    /// intervals, see [`super::due`]) and polls its local topic, yielding, from this long
+    /// before that time to this long after it, µs; outside the window it blocks on the
+    /// topic's event. It saves the event wake-up of a sample that comes in the window, at a
+    /// CPU cost of twice this per sample (0.6 % of a core at 10 Hz, 6 % at 100 Hz with 300).
+    /// 0: no window. Default 300. Ignored when the `[wait]` mode is `spin`.
+    #[serde(default = "default_export_spin_window_us")]
+    pub export_spin_window_us: u64,
     /// A forwarding thread passes through its loop at least every 50 ms, samples or not; one
     /// silent for longer than this, s, is taken as hung and the systemd watchdog keep-alive is
     /// withheld until it beats again (see [`super::heartbeat`]). Default 1 (twenty passes), at
@@ -135,6 +143,10 @@ pub struct BridgeSettings {
 
 fn default_match_timeout_s() -> f64 {
     10.0
+}
+
+fn default_export_spin_window_us() -> u64 {
+    300
 }
 
 fn default_thread_stall_limit_s() -> f64 {
@@ -159,6 +171,12 @@ impl Validate for BridgeSettings {
         check.range(
             "export_spin_us",
             self.export_spin_us as f64,
+            0.0,
+            MAX_HYBRID_SPIN_US as f64,
+        )?;
+        check.range(
+            "export_spin_window_us",
+            self.export_spin_window_us as f64,
             0.0,
             MAX_HYBRID_SPIN_US as f64,
         )?;
@@ -252,6 +270,15 @@ mod tests {
         assert_eq!(ok.import_handler, ImportHandler::Callback);
         assert_eq!(ok.export_spin_us, 0);
         assert_eq!(ok.thread_stall_limit_s, 1.0);
+        assert_eq!(ok.export_spin_window_us, 300);
+        let e = parse(
+            "zenoh_config = \"z.json5\"\nexport_spin_window_us = 10001\n[topics]\ncommand = \"import\"\n",
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("export_spin_window_us = 10001"),
+            "{e}"
+        );
         let e = parse(
             "zenoh_config = \"z.json5\"\nthread_stall_limit_s = 0.1\n[topics]\ncommand = \"import\"\n",
         )

@@ -390,6 +390,50 @@ impl Waiter {
                 }
             }
         }
+        self.block_until(deadline, &mut poll)
+    }
+
+    /// Like [`Waiter::wait_until`], but polls (yielding) only between `spin_from` and
+    /// `spin_end`: it blocks on the topic's event until `spin_from`, polls until `spin_end`,
+    /// then blocks again until `deadline`. For a receiver that knows when the next sample is
+    /// due (a periodic topic): a window around that time catches the sample without an event
+    /// wake-up, and the CPU is spent only in the window, not after every sample. Without a
+    /// listener (`spin` mode) it is [`Waiter::wait_until`].
+    pub fn wait_in_window<T, F>(
+        &self,
+        spin_from: Instant,
+        spin_end: Instant,
+        deadline: Instant,
+        mut poll: F,
+    ) -> Result<Option<T>, IpcError>
+    where
+        F: FnMut() -> Result<Option<T>, IpcError>,
+    {
+        if self.listener.is_none() {
+            return self.wait_until(deadline, poll);
+        }
+        if let Some(v) = poll()? {
+            return Ok(Some(v));
+        }
+        if let Some(v) = self.block_until(spin_from.min(deadline), &mut poll)? {
+            return Ok(Some(v));
+        }
+        let spin_end = spin_end.min(deadline);
+        while Instant::now() < spin_end {
+            std::thread::yield_now();
+            if let Some(v) = poll()? {
+                return Ok(Some(v));
+            }
+        }
+        self.block_until(deadline, &mut poll)
+    }
+
+    /// Blocks on the event listener until `poll` yields or `deadline` passes (`None` at once
+    /// without a listener). `poll` is called after each wake-up.
+    fn block_until<T, F>(&self, deadline: Instant, poll: &mut F) -> Result<Option<T>, IpcError>
+    where
+        F: FnMut() -> Result<Option<T>, IpcError>,
+    {
         let Some(listener) = &self.listener else {
             return Ok(None);
         };
