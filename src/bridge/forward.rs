@@ -3,7 +3,9 @@
 //! session.
 //!
 //! - **export**: waits on the local topic as its other subscribers do (the `[wait]` mode of
-//!   `services.toml`; a data topic polls first for `export_spin_us`, see [`export_wait`]),
+//!   `services.toml`), except that a data topic polls through a window around its next
+//!   sample's predicted time (`export_spin_window_us`, [`super::due`]) and, with
+//!   `export_spin_us`, after each sample ([`export_wait`]);
 //!   takes each sample exactly as published ([`Subscriber::try_receive_wire`]) and puts its
 //!   bytes on `ac3/<instance>/<topic>`, tagged with the layout's type name.
 //! - **import**: refuses what is not exactly one valid message of the topic's layout
@@ -34,7 +36,9 @@ use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::{Locality, Sample};
 
 use super::counters::TopicCounters;
+use super::due::DuePredictor;
 use super::error::BridgeError;
+use super::heartbeat::Heartbeat;
 use super::settings::{Direction, ImportHandler};
 use super::wire;
 use crate::ipc::{
@@ -62,6 +66,9 @@ pub struct Forwarding {
     pub import_handler: ImportHandler,
     /// `bridge.toml`'s `export_spin_us`.
     pub export_spin: Duration,
+    /// `bridge.toml`'s `export_spin_window_us`: half the polling window around a data
+    /// topic's next sample.
+    pub export_window_half: Duration,
 }
 
 impl Forwarding {
@@ -76,6 +83,8 @@ pub type ReadySignal = Topic;
 /// A running forwarding thread.
 pub struct TopicThread {
     pub counters: Arc<TopicCounters>,
+    /// Beaten on every pass of the thread's loop (at least every [`STOP_POLL`]).
+    pub heartbeat: Arc<Heartbeat>,
     pub handle: thread::JoinHandle<Result<(), RuntimeError>>,
 }
 
@@ -88,12 +97,14 @@ pub fn spawn(
     ready: mpsc::Sender<ReadySignal>,
 ) -> Result<TopicThread, RuntimeError> {
     let counters = Arc::new(TopicCounters::new(topic, direction));
+    let heartbeat = Arc::new(Heartbeat::new());
     let f = forwarding.clone();
     let c = counters.clone();
+    let beat = heartbeat.clone();
     let handle = thread::Builder::new()
         .name(format!("bridge-{topic}"))
         .spawn(move || {
-            let result = run_topic(&f, topic, direction, c, &ready);
+            let result = run_topic(&f, topic, direction, c, &beat, &ready);
             // A thread that failed before it was ready still reports, so that the main thread
             // never waits for it.
             let _ = ready.send(topic);
@@ -103,7 +114,11 @@ pub fn spawn(
             what: topic.suffix(),
             source,
         })?;
-    Ok(TopicThread { counters, handle })
+    Ok(TopicThread {
+        counters,
+        heartbeat,
+        handle,
+    })
 }
 
 fn run_topic(
@@ -111,16 +126,17 @@ fn run_topic(
     topic: Topic,
     direction: Direction,
     c: Arc<TopicCounters>,
+    beat: &Heartbeat,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     macro_rules! dispatch {
         ($($variant:ident => $msg:ty),* $(,)?) => {
             match (topic, direction) {
                 $(
-                    (Topic::$variant, Direction::Export) => export::<$msg>(f, &c, ready),
+                    (Topic::$variant, Direction::Export) => export::<$msg>(f, &c, beat, ready),
                     (Topic::$variant, Direction::Import) => match f.import_handler {
-                        ImportHandler::Callback => import_callback::<$msg>(f, c, ready),
-                        ImportHandler::Ring => import_ring::<$msg>(f, &c, ready),
+                        ImportHandler::Callback => import_callback::<$msg>(f, c, beat, ready),
+                        ImportHandler::Ring => import_ring::<$msg>(f, &c, beat, ready),
                     },
                 )*
             }
@@ -193,6 +209,7 @@ pub fn layout_encoding(type_name: &str) -> Encoding {
 fn export<M: Message>(
     f: &Forwarding,
     c: &TopicCounters,
+    beat: &Heartbeat,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
@@ -213,6 +230,7 @@ fn export<M: Message>(
             .wait()
             .map_err(|e| zenoh_error("matching status of", &key, e))?
             .matching();
+        beat.beat();
         if matched || f.quitting() {
             break;
         }
@@ -230,11 +248,23 @@ fn export<M: Message>(
     let _ = ready.send(M::TOPIC);
     // The local publisher of the last sample forwarded, until it leaves the topic.
     let mut last_from = None;
+    let mut due = DuePredictor::new();
+    let window_half = if is_data(M::TOPIC) {
+        f.export_window_half
+    } else {
+        Duration::ZERO
+    };
     while !f.quitting() {
-        let deadline = Instant::now() + STOP_POLL;
-        let received = subscriber
-            .waiter()
-            .wait_until(deadline, || subscriber.try_receive_wire())?;
+        beat.beat();
+        let now = Instant::now();
+        let deadline = now + STOP_POLL;
+        let poll = || subscriber.try_receive_wire();
+        let received = match due.window(now, window_half) {
+            Some((from, end)) => subscriber
+                .waiter()
+                .wait_in_window(from, end, deadline, poll)?,
+            None => subscriber.waiter().wait_until(deadline, poll)?,
+        };
         let Some(msg) = received else {
             // A publisher that left sends nothing: it is looked for only when nothing came.
             if let Some(from) = last_from
@@ -254,6 +284,7 @@ fn export<M: Message>(
             }
             continue;
         };
+        due.arrived(Instant::now());
         let mut next = Some(msg);
         while let Some((msg, from)) = next {
             last_from = Some(from);
@@ -388,6 +419,7 @@ fn lock<M: Message>(shared: &Mutex<SharedPort<M>>) -> std::sync::MutexGuard<'_, 
 fn import_callback<M: Message>(
     f: &Forwarding,
     c: Arc<TopicCounters>,
+    beat: &Heartbeat,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
@@ -416,6 +448,7 @@ fn import_callback<M: Message>(
     let _ = ready.send(M::TOPIC);
     let mut result = Ok(());
     while !f.quitting() {
+        // Beaten after the lock: a receive task hung inside the port stalls this thread too.
         {
             let mut s = lock(&shared);
             if let Some(e) = s.error.take() {
@@ -427,6 +460,7 @@ fn import_callback<M: Message>(
                 break;
             }
         }
+        beat.beat();
         thread::sleep(STOP_POLL);
     }
     // Undeclared first: the receive task holds no sample of this topic afterwards.
@@ -439,6 +473,7 @@ fn import_callback<M: Message>(
 fn import_ring<M: Message>(
     f: &Forwarding,
     c: &TopicCounters,
+    beat: &Heartbeat,
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
@@ -452,6 +487,7 @@ fn import_ring<M: Message>(
         .map_err(|e| zenoh_error("cannot declare the subscriber of", &key, e))?;
     let _ = ready.send(M::TOPIC);
     while !f.quitting() {
+        beat.beat();
         port.update_connections()?;
         let sample = match subscriber.recv_timeout(STOP_POLL) {
             Ok(Some(sample)) => sample,
