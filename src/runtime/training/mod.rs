@@ -806,14 +806,18 @@ mod tests {
     fn learner_scores_like_the_training_env_updates_and_saves_deterministically() {
         let setup = setup();
         let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
+        // One rollout of the shipped [ac3mpc] section: n_envs × n_steps transitions.
+        let ppo_path = setup.dir.join("ppo.toml");
+        let file = PpoFile::load(&ppo_path).unwrap();
+        let cfg = file.section(&ppo_path, "ac3mpc").unwrap();
+        let rollout = (cfg.n_envs * cfg.n_steps) as u64;
         let mut logs = Vec::new();
         for dir in &dirs {
             let mut l = learner(&setup, dir.path());
             let totals = drive(&setup, &mut l, 12, 60.0);
             let stats = l.shutdown().unwrap();
-            // One rollout of the shipped [ac3mpc] section: 4 × 250 = 1,000 transitions.
-            assert!(stats.steps_trained > 1000, "{stats:?}");
-            assert_eq!(stats.updates, stats.steps_trained / 1000);
+            assert!(stats.steps_trained > rollout.max(1000), "{stats:?}");
+            assert_eq!(stats.updates, stats.steps_trained / rollout);
             assert_eq!(stats.episodes, 12);
             let text = std::fs::read_to_string(dir.path().join(EPISODES_FILE)).unwrap();
             let rows: Vec<&str> = text.lines().skip(1).collect();
