@@ -63,30 +63,28 @@ impl Fixture {
             ],
         );
         // The [ac3mpc] section: one instance, shorter rollouts, a small network, constant lr.
+        // Each key is set whatever its shipped value (the first line of the section with it).
         let ppo = dir.path().join("ppo.toml");
         let text = std::fs::read_to_string(&ppo).unwrap();
         let at = text.find("[ac3mpc]").unwrap();
         let (head, tail) = text.split_at(at);
-        let mut tail = tail.to_string();
-        for (from, to) in [
-            ("n_envs = 4 ", "n_envs = 1 ".to_string()),
-            ("n_steps = 250 ", format!("n_steps = {n_steps} ")),
-            (
-                "batch_size = 250 ",
-                format!("batch_size = {} ", n_steps.min(100)),
-            ),
-            ("learning_rate = 3e-4 ", "learning_rate = 1e-3 ".to_string()),
-            (
-                "lr_schedule = \"linear\"",
-                "lr_schedule = \"constant\"".to_string(),
-            ),
-            (
-                "hidden_sizes = [64, 64]",
-                "hidden_sizes = [32, 32]".to_string(),
-            ),
+        let mut lines: Vec<String> = tail.lines().map(str::to_string).collect();
+        for (key, value) in [
+            ("n_envs", "1".to_string()),
+            ("n_steps", n_steps.to_string()),
+            ("batch_size", n_steps.min(100).to_string()),
+            ("n_epochs", "10".to_string()),
+            ("learning_rate", "1e-3".to_string()),
+            ("lr_schedule", "\"constant\"".to_string()),
+            ("hidden_sizes", "[32, 32]".to_string()),
         ] {
-            tail = tail.replacen(from, &to, 1);
+            let line = lines
+                .iter_mut()
+                .find(|l| l.split('=').next().is_some_and(|k| k.trim() == key))
+                .unwrap_or_else(|| panic!("ppo.toml [ac3mpc] has no {key}"));
+            *line = format!("{key} = {value}");
         }
+        let tail = lines.join("\n") + "\n";
         std::fs::write(&ppo, format!("{head}{tail}")).unwrap();
         // Shorter evaluation courses for `ac3 run` with the trained checkpoint.
         let scenarios = dir.path().join("scenarios.toml");
