@@ -381,6 +381,27 @@ fn hash_of(v: &serde_json::Value) -> u64 {
     u64::from_str_radix(v["trajectory_hash"].as_str().unwrap(), 16).unwrap()
 }
 
+/// `ac3 run` of `kind` across the bridges (`extra`: its `--controller` and `--checkpoint`),
+/// checked against the in-process loop: the same trajectory hash and steps. `over` names the
+/// transport in the failure message. Returns the run's summary and its steps.
+fn bridged_run_equals_in_process(
+    f: &TwoHosts,
+    setup: &Setup,
+    kind: ControllerKind,
+    extra: &[&str],
+    over: &str,
+) -> (serde_json::Value, u64) {
+    let v = f.run_json(extra);
+    let (hash, steps) = in_process_hash(setup, kind);
+    assert_eq!(
+        hash_of(&v),
+        hash,
+        "{kind}: {over} {v} vs in-process {hash:016x}"
+    );
+    assert_eq!(v["steps"].as_u64().unwrap(), steps, "{kind}");
+    (v, steps)
+}
+
 /// The counters of a bridge's exit line: (forwarded, dropped, length, layout, invalid).
 fn counters(line: &str) -> [u64; 5] {
     let words: Vec<&str> = line
@@ -429,14 +450,7 @@ fn lockstep_through_two_bridges_equals_the_in_process_loop_for_every_controller(
         }
         // Each run is a new launcher: a new episode-control publisher over there, which the
         // importing bridge must pass on as a new publisher here (its sequence starts again).
-        let v = f.run_json(&extra);
-        let (hash, steps) = in_process_hash(&setup, kind);
-        assert_eq!(
-            hash_of(&v),
-            hash,
-            "{kind}: bridged {v} vs in-process {hash:016x}"
-        );
-        assert_eq!(v["steps"].as_u64().unwrap(), steps, "{kind}");
+        let (v, steps) = bridged_run_equals_in_process(&f, &setup, kind, &extra, "bridged");
         for counted in ["agent", "mpc", "safe_stop"] {
             assert_eq!(v["fallbacks"][counted], 0, "{kind}: {v}");
         }
@@ -789,14 +803,7 @@ fn over_mutual_tls_the_episode_is_unchanged_and_a_peer_of_another_ca_is_refused(
             agent = Some(f.spawn_controller(AGENT, "lockstep", &extra[2..]));
         }
         f.wait_for_controllers(&mpc, agent.as_ref());
-        let v = f.run_json(&extra);
-        let (hash, steps) = in_process_hash(&setup, kind);
-        assert_eq!(
-            hash_of(&v),
-            hash,
-            "{kind}: over TLS {v} vs in-process {hash:016x}"
-        );
-        assert_eq!(v["steps"].as_u64().unwrap(), steps, "{kind}");
+        let (v, steps) = bridged_run_equals_in_process(&f, &setup, kind, &extra, "over TLS");
         assert_eq!(v["fallbacks"]["safe_stop"], 0, "{kind}: {v}");
         steps_total += steps;
     }

@@ -127,7 +127,8 @@ pub struct BridgeSettings {
     /// intervals, see [`super::due`]) and polls its local topic, yielding, from this long
     /// before that time to this long after it, µs; outside the window it blocks on the
     /// topic's event. It saves the event wake-up of a sample that comes in the window, at a
-    /// CPU cost of twice this per sample (0.6 % of a core at 10 Hz, 6 % at 100 Hz with 300).
+    /// CPU cost of at most twice this per sample (the poll ends with the sample; with 300: at
+    /// most 0.6 % of a core at 10 Hz, 6 % at 100 Hz).
     /// 0: no window. Default 300. Ignored when the `[wait]` mode is `spin`.
     #[serde(default = "default_export_spin_window_us")]
     pub export_spin_window_us: u64,
@@ -221,6 +222,15 @@ mod tests {
         parse_str(text, Path::new("bridge.toml"), Format::Toml)
     }
 
+    /// The error of a minimal file with the one extra `line`.
+    fn refused(line: &str) -> String {
+        parse(&format!(
+            "zenoh_config = \"z.json5\"\n{line}\n[topics]\ncommand = \"import\"\n"
+        ))
+        .unwrap_err()
+        .to_string()
+    }
+
     #[test]
     fn the_shipped_files_parse_with_their_topics() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
@@ -259,11 +269,8 @@ mod tests {
         assert!(e.to_string().contains("topics.command"), "{e}");
         let e = parse("zenoh_config = \"z.json5\"\n[topics]\nstate = \"export\"\n").unwrap_err();
         assert!(e.to_string().contains("state"), "{e}");
-        let e = parse(
-            "zenoh_config = \"z.json5\"\nreport_interval_s = -1.0\n[topics]\ncommand = \"import\"\n",
-        )
-        .unwrap_err();
-        assert!(e.to_string().contains("report_interval_s = -1"), "{e}");
+        let e = refused("report_interval_s = -1.0");
+        assert!(e.contains("report_interval_s = -1"), "{e}");
         let ok =
             parse("zenoh_config = \"/etc/z.json5\"\n[topics]\ncommand = \"import\"\n").unwrap();
         assert_eq!(ok.match_timeout_s, 10.0);
@@ -271,29 +278,14 @@ mod tests {
         assert_eq!(ok.export_spin_us, 0);
         assert_eq!(ok.thread_stall_limit_s, 1.0);
         assert_eq!(ok.export_spin_window_us, 300);
-        let e = parse(
-            "zenoh_config = \"z.json5\"\nexport_spin_window_us = 10001\n[topics]\ncommand = \"import\"\n",
-        )
-        .unwrap_err();
-        assert!(
-            e.to_string().contains("export_spin_window_us = 10001"),
-            "{e}"
-        );
-        let e = parse(
-            "zenoh_config = \"z.json5\"\nthread_stall_limit_s = 0.1\n[topics]\ncommand = \"import\"\n",
-        )
-        .unwrap_err();
-        assert!(e.to_string().contains("thread_stall_limit_s = 0.1"), "{e}");
-        let e = parse(
-            "zenoh_config = \"z.json5\"\nexport_spin_us = 20000\n[topics]\ncommand = \"import\"\n",
-        )
-        .unwrap_err();
-        assert!(e.to_string().contains("export_spin_us = 20000"), "{e}");
-        let e = parse(
-            "zenoh_config = \"z.json5\"\nimport_handler = \"queue\"\n[topics]\ncommand = \"import\"\n",
-        )
-        .unwrap_err();
-        assert!(e.to_string().contains("import_handler"), "{e}");
+        let e = refused("export_spin_window_us = 10001");
+        assert!(e.contains("export_spin_window_us = 10001"), "{e}");
+        let e = refused("thread_stall_limit_s = 0.1");
+        assert!(e.contains("thread_stall_limit_s = 0.1"), "{e}");
+        let e = refused("export_spin_us = 20000");
+        assert!(e.contains("export_spin_us = 20000"), "{e}");
+        let e = refused("import_handler = \"queue\"");
+        assert!(e.contains("import_handler"), "{e}");
         let ring = parse(
             "zenoh_config = \"z.json5\"\nimport_handler = \"ring\"\nexport_spin_us = 500\n[topics]\ncommand = \"import\"\n",
         )

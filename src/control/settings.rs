@@ -282,6 +282,13 @@ mod tests {
         config::parse_str(text, Path::new("controllers.toml"), config::Format::Toml)
     }
 
+    /// The error of the shipped file with its first `from` replaced by `to`.
+    fn refused(from: &str, to: &str) -> String {
+        parse(&SHIPPED.replacen(from, to, 1))
+            .unwrap_err()
+            .to_string()
+    }
+
     #[test]
     fn shipped_file_is_valid() {
         let s = parse(SHIPPED).unwrap();
@@ -291,14 +298,12 @@ mod tests {
 
     #[test]
     fn bad_history_names_the_field_and_bound() {
-        let text = SHIPPED.replacen("predicted_inputs = 5", "predicted_inputs = 40", 1);
-        let e = parse(&text).unwrap_err().to_string();
+        let e = refused("predicted_inputs = 5", "predicted_inputs = 40");
         assert_eq!(
             e,
             "controllers.toml: ac3mpc.predicted_inputs = 40 is out of range: must be in [1, 16]"
         );
-        let text = SHIPPED.replacen("w31 =", "w3l =", 1);
-        let e = parse(&text).unwrap_err().to_string();
+        let e = refused("w31 =", "w3l =");
         assert!(
             e.starts_with("controllers.toml: ac3mpc.reward") && e.contains("w3l"),
             "{e}"
@@ -335,18 +340,15 @@ mod tests {
 
     #[test]
     fn training_terrain_mix_is_checked() {
-        let text = SHIPPED.replacen("other_terrains = [\"T0\"]", "other_terrains = []", 1);
         assert_eq!(
-            parse(&text).unwrap_err().to_string(),
+            refused("other_terrains = [\"T0\"]", "other_terrains = []"),
             "controllers.toml: ac3mpc.training_mix.other_terrains: must name at least one terrain when other_terrain_fraction > 0"
         );
-        let text = SHIPPED.replacen(
-            "other_terrain_fraction = 0.25",
-            "other_terrain_fraction = 1.5",
-            1,
-        );
         assert_eq!(
-            parse(&text).unwrap_err().to_string(),
+            refused(
+                "other_terrain_fraction = 0.25",
+                "other_terrain_fraction = 1.5"
+            ),
             "controllers.toml: ac3mpc.training_mix.other_terrain_fraction = 1.5 is out of range: must be in [0, 1]"
         );
     }
@@ -362,13 +364,8 @@ mod tests {
         let without = format!("{}{}", &SHIPPED[..start], &SHIPPED[end..]);
         assert!(!without.contains("mpc_dob"));
         assert_eq!(parse(&without).unwrap().mpc_dob, shipped.mpc_dob);
-        let text = SHIPPED.replacen(
-            "measurement_noise_mps = 0.05",
-            "measurement_noise_mps = 0",
-            1,
-        );
         assert_eq!(
-            parse(&text).unwrap_err().to_string(),
+            refused("measurement_noise_mps = 0.05", "measurement_noise_mps = 0"),
             "controllers.toml: mpc_dob.measurement_noise_mps = 0 is out of range: must be in [0.0001, 10]"
         );
     }
