@@ -36,10 +36,14 @@ TS_S = 0.1
 
 
 def read_trace(path: str) -> list[dict[str, float]]:
-    """One `ac3 eval` or `ac3 sim` CSV trace as rows of floats."""
+    """One `ac3 eval` or `ac3 sim` CSV trace as rows of floats (an empty cell, such as the
+    `d_hat` of a controller without the disturbance observer, reads as NaN)."""
     try:
         with open(path, newline="", encoding="utf-8") as fh:
-            return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+            return [
+                {k: float(v) if v != "" else math.nan for k, v in row.items()}
+                for row in csv.DictReader(fh)
+            ]
     except OSError as e:
         sys.exit(f"tracking_bound.py: error: {path}: {e.strerror} (run `ac3 eval` first?)")
 

@@ -6,9 +6,10 @@
 //! - AC³MPC: `[v, v_ref, e, a_rl, MPC command history (k), predicted MPC commands û_mpc,i+1..i+k,
 //!   action history (h_a)]` — the augmented state plus the cooperative information (the
 //!   paper's layout). Shipped (not in the paper): without v and v_ref (`observe_speeds =
-//!   false`) and with d̂ last (`observe_disturbance = true`), the disturbance observer's
-//!   estimate of the MPC's model error (`control::disturbance_observer`, the `[mpc_dob]`
-//!   settings), which the agent runs itself on the measured speed and the applied command.
+//!   false`), with d̂ (`observe_disturbance = true`), the disturbance observer's estimate
+//!   of the MPC's model error (`control::disturbance_observer`, the `[mpc_dob]` settings),
+//!   which the agent runs itself on the measured speed and the applied command, and with the
+//!   measured acceleration a last (`observe_accel = true`).
 //!
 //! with v the measured speed, e = v − v_ref, a the measured acceleration; speeds are divided by
 //! `speed_scale_mps`, accelerations by `accel_scale_mps2`, commands are unscaled.
@@ -56,6 +57,8 @@ pub struct Observer {
     /// Whether v and v_ref lead the observation (false only for AC³MPC with
     /// `observe_speeds = false`).
     speeds: bool,
+    /// Whether the measured acceleration is the last entry (AC³MPC with `observe_accel`).
+    accel: bool,
     /// The command u (saturated) of the last recorded step, which the filter sees acting over
     /// the next period.
     applied_command: f64,
@@ -105,6 +108,7 @@ impl Observer {
                 },
             ),
             speeds: kind != ControllerKind::Ac3Mpc || s.ac3mpc.observe_speeds,
+            accel: kind == ControllerKind::Ac3Mpc && s.ac3mpc.observe_accel,
             applied_command: 0.0,
             command_change: 0.0,
         }
@@ -153,6 +157,9 @@ impl Observer {
         hist(&mut names, "action", &Some(self.actions));
         if self.disturbance.is_some() {
             names.push("d_hat".into());
+        }
+        if self.accel {
+            names.push("accel".into());
         }
         names
     }
@@ -217,8 +224,13 @@ impl Observer {
             n += 1;
         }
         self.actions.write_scaled(&mut obs[n..], 1.0);
+        n += self.actions.len();
         if let Some(d) = &self.disturbance {
-            obs[n + self.actions.len()] = d.disturbance() as f32;
+            obs[n] = d.disturbance() as f32;
+            n += 1;
+        }
+        if self.accel {
+            obs[n] = (m.accel_mps2 / self.accel_scale) as f32;
         }
     }
 
@@ -323,18 +335,50 @@ mod tests {
     }
 
     #[test]
-    fn shipped_ac3mpc_layout_has_d_hat_and_no_speeds() {
+    fn shipped_ac3mpc_layout_has_d_hat_and_accel_and_no_speeds() {
         let s = settings();
         let names = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN).names();
         assert_eq!(names[..2], ["speed_error", "a_rl"]);
-        assert_eq!(names.last().map(String::as_str), Some("d_hat"));
+        assert_eq!(names[names.len() - 2..], ["d_hat", "accel"]);
         assert_eq!(
             names.len(),
-            3 + s.ac3mpc.mpc_history + s.ac3mpc.predicted_inputs + s.ac3mpc.action_history
+            4 + s.ac3mpc.mpc_history + s.ac3mpc.predicted_inputs + s.ac3mpc.action_history
         );
         // AC and AC²MPC keep v and v_ref.
         let ac2 = Observer::new(ControllerKind::Ac2Mpc, &s, GAIN).names();
         assert_eq!(ac2[..2], ["speed", "ref_speed"]);
+    }
+
+    #[test]
+    fn observed_acceleration_is_the_last_entry_scaled_like_acs() {
+        let mut s = settings();
+        s.ac3mpc.observe_accel = false;
+        let without = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
+        assert!(!without.names().contains(&"accel".to_string()));
+        s.ac3mpc.observe_accel = true;
+        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
+        let names = o.names();
+        assert_eq!(names.len(), without.dim() + 1);
+        assert_eq!(names[names.len() - 2..], ["d_hat", "accel"]);
+        let m = Measurement {
+            speed_mps: 5.0,
+            ref_speed_mps: 8.0,
+            accel_mps2: -1.5,
+        };
+        o.record(&m, 0.5, 0.1);
+        let mut obs = vec![0.0f32; o.dim()];
+        o.observe(&m, &[], &mut obs);
+        assert_eq!(obs[o.dim() - 1], (-1.5 / s.accel_scale_mps2) as f32);
+        // d_hat keeps its place before it.
+        let mut short = vec![0.0f32; without.dim()];
+        let mut w = without.clone();
+        w.record(&m, 0.5, 0.1);
+        w.observe(&m, &[], &mut short);
+        assert_eq!(obs[..without.dim()], short[..]);
+        // AC and AC²MPC are not affected by the AC³MPC setting.
+        let ac = Observer::new(ControllerKind::Ac, &s, GAIN).names();
+        assert_eq!(ac.iter().filter(|n| *n == "accel").count(), 1);
+        assert!(!Observer::new(ControllerKind::Ac2Mpc, &s, GAIN).names().contains(&"accel".to_string()));
     }
 
     #[test]

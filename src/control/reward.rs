@@ -79,6 +79,11 @@ pub struct R3Weights {
     /// Normaliser N_du of that change [command units] (default 0.33).
     #[serde(default = "default_r3_n_sigma")]
     pub n_du: f64,
+    /// Weight of ((u_i − u_{i−1}) / N_du)², the squared change of the applied command (not in
+    /// eq. 5; default 0): large steps (the MPC's ringing after the start and at gear changes)
+    /// cost much, the small corrections of settled tracking little.
+    #[serde(default)]
+    pub w36: f64,
 }
 
 fn default_r3_n_sigma() -> f64 {
@@ -160,6 +165,7 @@ pub fn r3(w: &R3Weights, bounds: CommandBounds, s: &StepSignals<'_>) -> f64 {
         - w.w33 * p33 / w.n_violate
         - w.w34 * std_dev(s.action_history) / w.n_sigma
         - w.w35 * s.command_change.abs() / w.n_du
+        - w.w36 * (s.command_change / w.n_du).powi(2)
 }
 
 impl Validate for R1Weights {
@@ -190,6 +196,7 @@ impl Validate for R3Weights {
             ("w33", self.w33),
             ("w34", self.w34),
             ("w35", self.w35),
+            ("w36", self.w36),
         ] {
             check.non_negative(name, v)?;
         }
@@ -264,6 +271,7 @@ mod tests {
             w34: 0.0,
             n_sigma: 0.33,
             w35: 0.0,
+            w36: 0.0,
             n_du: 0.33,
         };
         let b = CommandBounds::default();
@@ -292,6 +300,7 @@ mod tests {
         // The command-rate term: W35·|Δu|/N_du = 0.4·0.05/0.2 = 0.1, whatever the sign of Δu.
         let rate = R3Weights {
             w35: 0.4,
+            w36: 0.0,
             n_du: 0.2,
             ..w
         };
@@ -303,6 +312,22 @@ mod tests {
             let r = r3(&rate, b, &s);
             assert!((r - (-0.5 - 0.1)).abs() < 1e-12, "{du}: {r}");
             assert_eq!(r3(&w, b, &s), -0.5, "W35 = 0 is eq. 5");
+        }
+        // The squared command-rate term: W36·(Δu/N_du)² = 0.5·(0.1/0.2)² = 0.125, either sign;
+        // a step of a tenth the size costs a hundredth.
+        let squared = R3Weights {
+            w36: 0.5,
+            n_du: 0.2,
+            ..w
+        };
+        for (du, cost) in [(0.1, 0.125), (-0.1, 0.125), (0.01, 0.00125)] {
+            let s = StepSignals {
+                command_change: du,
+                ..signals(1.0, 5.0, 0.5, 0.3, &[])
+            };
+            let r = r3(&squared, b, &s);
+            assert!((r - (-0.5 - cost)).abs() < 1e-12, "{du}: {r}");
+            assert_eq!(r3(&w, b, &s), -0.5, "W36 = 0 is eq. 5");
         }
     }
 }

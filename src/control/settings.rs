@@ -104,6 +104,10 @@ pub struct Ac3MpcSettings {
     /// only to what it measures of the model error (e, a_mpc, a_rl, d̂): docs/controllers.md.
     #[serde(default = "default_true")]
     pub observe_speeds: bool,
+    /// Not in the paper: the observation also carries the measured longitudinal acceleration
+    /// a (divided by `accel_scale_mps2`, as AC's), last. Default false: the paper's layout.
+    #[serde(default)]
+    pub observe_accel: bool,
     /// Not in the paper: a share of AC³MPC's training episodes on other terrains than
     /// `[training] terrain` (`[ac3mpc.training_mix]`; default none, the paper's protocol).
     #[serde(default)]
