@@ -288,6 +288,7 @@ mod tests {
         // The paper's AC³MPC layout; the shipped one is checked below.
         s.ac3mpc.observe_speeds = true;
         s.ac3mpc.observe_disturbance = false;
+        s.ac3mpc.observe_accel = false;
         let ac3 = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
         let names = ac3.names();
         assert_eq!(names[..4], ["speed", "ref_speed", "speed_error", "a_rl"]);
@@ -310,6 +311,7 @@ mod tests {
         let mut s = settings();
         s.ac3mpc.observe_speeds = true;
         s.ac3mpc.observe_disturbance = false;
+        s.ac3mpc.observe_accel = false;
         let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
         let m = Measurement {
             speed_mps: 5.0,
@@ -378,7 +380,11 @@ mod tests {
         // AC and AC²MPC are not affected by the AC³MPC setting.
         let ac = Observer::new(ControllerKind::Ac, &s, GAIN).names();
         assert_eq!(ac.iter().filter(|n| *n == "accel").count(), 1);
-        assert!(!Observer::new(ControllerKind::Ac2Mpc, &s, GAIN).names().contains(&"accel".to_string()));
+        assert!(
+            !Observer::new(ControllerKind::Ac2Mpc, &s, GAIN)
+                .names()
+                .contains(&"accel".to_string())
+        );
     }
 
     #[test]
@@ -386,6 +392,7 @@ mod tests {
         let mut s = settings();
         s.ac3mpc.observe_speeds = true;
         s.ac3mpc.observe_disturbance = false;
+        s.ac3mpc.observe_accel = false;
         assert!(
             !Observer::new(ControllerKind::Ac3Mpc, &s, GAIN)
                 .names()
