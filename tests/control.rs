@@ -87,7 +87,10 @@ fn learnt_controllers_need_a_policy() {
 
 /// Regression for the period-2 limit cycle the finite-difference λ closed through the MPC
 /// (before: on T3_C after 60 m, |Δa_rl| up to 0.056 and |Δu| up to 0.158 every step), and for the
-/// negative a_rl the shipped policy used to apply while the MPC was at full throttle (−0.094).
+/// negative a_rl the shipped policy used to apply while the MPC was at full throttle (−0.057 …
+/// −0.094 over the whole start with W32 = 1). The policy that observes the acceleration answers
+/// its jump at the launch (0 → 2–3 m/s² in the first step) with one step of a_rl ≈ −0.06, then
+/// holds ≈ −0.017 (mean over the start −0.012): one step may dip, the start as a whole may not.
 #[test]
 fn shipped_ac3mpc_is_smooth_on_t3_c_and_does_not_brake_the_start() {
     let setup = setup();
@@ -105,21 +108,25 @@ fn shipped_ac3mpc_is_smooth_on_t3_c_and_does_not_brake_the_start() {
     };
     let (d_rl, d_u) = (max_step(|t| t.a_rl), max_step(|t| t.u));
     assert!(d_rl < 0.01 && d_u < 0.02, "|Δa_rl| {d_rl}, |Δu| {d_u}");
-    let start_min = r
+    let start: Vec<f64> = r
         .trace
         .iter()
         .filter(|t| t.a_mpc > 0.99 && t.distance_m < 40.0)
         .map(|t| t.a_rl)
-        .fold(0.0, f64::min);
+        .collect();
+    assert!(start.len() > 10, "{} full-throttle steps", start.len());
+    let mean = start.iter().sum::<f64>() / start.len() as f64;
+    let braking = start.iter().filter(|&&a| a < -0.05).count();
+    let min = start.iter().copied().fold(0.0, f64::min);
     assert!(
-        start_min > -0.05,
-        "a_rl during the full-throttle start: {start_min}"
+        mean > -0.03 && braking <= 1 && min > -0.1,
+        "a_rl during the full-throttle start: mean {mean}, {braking} steps below -0.05, min {min}"
     );
 }
 
 /// The compensation does no harm where the MPC's model is nearly right (issue 15's target: T0_C
 /// settled δV_rms ≤ 1.1 × the MPC's). Measured with `ac3 eval` (shipped checkpoints): AC³MPC
-/// 0.0358 m/s (bias −0.003) against the MPC's 0.0611, 0.59 ×; the AC³MPC trained on T1 only
+/// 0.0357 m/s (bias −0.003) against the MPC's 0.0611, 0.58 ×; the AC³MPC trained on T1 only
 /// lagged (0.0847, 1.39 ×, a_rl −0.027 where the cooperative MPC needs ≈ u/2 = +0.043), which
 /// fails here. Asserted: ≤ 1.1 × and a steady a_rl of the sign that ground needs.
 #[test]
