@@ -935,6 +935,104 @@ fn wait_returns_none_at_the_deadline() {
     fixture.finish();
 }
 
+/// `Waiter::wait_in_window` (the bridge's export of a periodic topic): it blocks on the event
+/// before the window, polls only inside it, blocks again after it, and returns at the deadline.
+/// Only lower bounds on time are asserted (a stalled vCPU delays, never hastens, a wake-up).
+#[test]
+fn wait_in_window_polls_only_inside_its_window_and_wakes_on_an_event_outside_it() {
+    let fixture = Fixture::new("window");
+    {
+        let node = fixture.node("ac3-test");
+        let subscriber = node
+            .subscriber::<AgentAction>(WaitSettings::new(WaitMode::Events))
+            .unwrap();
+        // Nothing is sent: polls at the start, in [spin_from, spin_end], at the deadline.
+        let start = Instant::now();
+        let (spin_from, spin_end, deadline) = (
+            start + Duration::from_millis(50),
+            start + Duration::from_millis(250),
+            start + Duration::from_millis(300),
+        );
+        let mut polls = Vec::with_capacity(1 << 16);
+        let got = subscriber
+            .waiter()
+            .wait_in_window(spin_from, spin_end, deadline, || {
+                if polls.len() < polls.capacity() {
+                    polls.push(Instant::now());
+                }
+                subscriber.try_receive()
+            })
+            .unwrap();
+        assert_eq!(got, None);
+        assert!(Instant::now() >= deadline);
+        assert!(polls.len() >= 3, "{} polls", polls.len());
+        // No poll between the first one and the window: the wait blocked on the event.
+        assert!(
+            polls[1] >= spin_from,
+            "polled {:?} before the window",
+            polls[1] - start
+        );
+        let in_window = polls
+            .iter()
+            .filter(|&&t| t >= spin_from && t <= spin_end)
+            .count();
+        assert!(in_window >= 2, "{in_window} polls in the window");
+        // After the window (allowing a poll that had begun in it) only the one at the deadline.
+        let after = spin_end + Duration::from_millis(20);
+        assert!(
+            polls.iter().all(|&t| t <= after || t >= deadline),
+            "polled between the window and the deadline"
+        );
+
+        // A sample sent before the window is taken on its event, long before the window opens.
+        // (The sender's ports live until the sample was taken: a departed publisher's samples
+        // go with it.)
+        let start = Instant::now();
+        std::thread::scope(|s| {
+            let sender_fixture = &fixture;
+            let (taken_tx, taken_rx) = std::sync::mpsc::channel::<()>();
+            let sender = s.spawn(move || {
+                let node = sender_fixture.node("ac3-test-sender");
+                let publisher = node.publisher::<AgentAction>(WaitMode::Events).unwrap();
+                std::thread::sleep(Duration::from_millis(20));
+                publisher.send(&mut valid_action()).unwrap();
+                let _ = taken_rx.recv_timeout(TIMEOUT);
+            });
+            let got = subscriber
+                .waiter()
+                .wait_in_window(
+                    start + Duration::from_millis(2_000),
+                    start + Duration::from_millis(2_100),
+                    start + Duration::from_millis(3_000),
+                    || subscriber.try_receive(),
+                )
+                .unwrap();
+            let waited = start.elapsed();
+            taken_tx.send(()).unwrap();
+            sender.join().unwrap();
+            assert!(got.is_some(), "{:?}", subscriber.stats());
+            assert!(
+                waited >= Duration::from_millis(20) && waited < Duration::from_millis(2_000),
+                "{waited:?}"
+            );
+        });
+
+        // Without a listener (spin mode) it is `wait_until`: None at the deadline.
+        let spinning = node
+            .subscriber::<Command>(WaitSettings::new(WaitMode::Spin))
+            .unwrap();
+        let start = Instant::now();
+        let deadline = start + Duration::from_millis(30);
+        let got = spinning
+            .waiter()
+            .wait_in_window(start, start, deadline, || spinning.try_receive())
+            .unwrap();
+        assert_eq!(got, None);
+        assert!(Instant::now() >= deadline);
+    }
+    fixture.finish();
+}
+
 #[test]
 fn spin_endpoints_cannot_be_mixed_with_notifying_ones() {
     let fixture = Fixture::new("mixed");
