@@ -901,10 +901,13 @@ fn is_zombie(pid: i32) -> bool {
 
 /// Regression: a Reset for a controller the agent's checkpoint does not fit made `ac3-agent`
 /// exit 2 (and systemd then kept it down). It is refused, and the agent serves the next one.
+/// The agent runs as under systemd (`JOURNAL_STREAM` set): its warning carries the journal's
+/// priority prefix.
 #[test]
 fn an_agent_refuses_a_reset_it_cannot_serve_and_stays_up() {
     let f = Fixture::new("refuse", 20.0, 10_000);
     let mut agent = Command::new(AGENT)
+        .env("JOURNAL_STREAM", "8:4242")
         .arg("--config")
         .arg(f.config())
         .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
@@ -949,6 +952,12 @@ fn an_agent_refuses_a_reset_it_cannot_serve_and_stays_up() {
         "{err}"
     );
     assert!(!err.contains("episode 2 refused"), "{err}");
+    // sd-daemon(3) warning priority, no time stamp of its own.
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with("<4> WARN ac3-agent: episode 1 refused (T3_V ac2mpc): ")),
+        "{err}"
+    );
     drop(control);
     drop(node);
     f.assert_clean();
