@@ -1,6 +1,5 @@
 //! The forwarding threads of `ac3-bridge`: one per bridged topic, each with its own iceoryx2
-//! node (ports are single-threaded) and its own Zenoh publisher or subscriber on the shared
-//! session.
+//! node and its own Zenoh publisher or subscriber on the shared session.
 //!
 //! - **export**: waits on the local topic as its other subscribers do (the `[wait]` mode of
 //!   `services.toml`), except that a data topic polls through a window around its next
@@ -13,8 +12,10 @@
 //!   [`crate::ipc::Publisher::forward`]: the bytes unchanged (hop stamps included), then the
 //!   topic's event notification, as its own publisher would. With `import_handler =
 //!   "callback"` (the default) Zenoh's receive task does this itself, the port behind a mutex
-//!   that the topic's thread takes only to connect new subscribers; with `"ring"` the
-//!   receive task leaves the sample in a small ring (the newest 16) for the topic's thread.
+//!   that the topic's thread takes only to connect new subscribers (its node and port are of
+//!   iceoryx2's thread-safe flavour, [`ThreadSafeService`], so that they may move between the
+//!   two threads); with `"ring"` the receive task leaves the sample in a small ring (the
+//!   newest 16) for the topic's thread.
 //!
 //! Per sample, the bridge itself allocates nothing: export is a copy out of shared memory and
 //! a slice; import is a borrowed view of the network buffer, one copy onto the stack and an
@@ -29,6 +30,7 @@ use std::sync::{Arc, Mutex, PoisonError, mpsc};
 use std::thread;
 use std::time::{Duration, Instant};
 
+use iceoryx2::service::Service;
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
 use zenoh::handlers::RingChannel;
@@ -42,8 +44,9 @@ use super::heartbeat::Heartbeat;
 use super::settings::{Direction, ImportHandler};
 use super::wire;
 use crate::ipc::{
-    AgentAction, AgentReport, Command, EpisodeControl, IpcNode, Message, MpcPlan, MpcReport,
-    PlantState, Publisher, RunSummary, Topic, WaitMode, WaitSettings, names::topic_service_name,
+    AgentAction, AgentReport, Command, EpisodeControl, IpcNode, IpcService, Message, MpcPlan,
+    MpcReport, PlantState, Publisher, RunSummary, Topic, WaitMode, WaitSettings,
+    names::topic_service_name,
 };
 use crate::runtime::error::RuntimeError;
 use crate::runtime::services::{STOP_POLL, ServiceOptions};
@@ -51,6 +54,12 @@ use crate::runtime::services::{STOP_POLL, ServiceOptions};
 /// Samples an import keeps while its thread is busy; older ones are dropped first (the data
 /// topics are latest-value anyway, and episode control comes a few messages at a time).
 pub const IMPORT_RING: usize = 16;
+
+/// The iceoryx2 flavour of the `import_handler = "callback"` port, which Zenoh's receive task
+/// and the topic's thread share: [`IpcService`] with mutex-protected instead of single-threaded
+/// internals, so its node and ports are `Send`. Same shared-memory resources, so it talks to
+/// the services' [`IpcService`] ports as any other process does.
+pub type ThreadSafeService = iceoryx2::service::ipc_threadsafe::Service;
 
 /// What every forwarding thread shares.
 #[derive(Clone)]
@@ -304,10 +313,10 @@ fn export<M: Message>(
 }
 
 /// An import's local side: the topic's publisher and what a Zenoh sample is checked against.
-struct ImportPort<M: Message> {
+struct ImportPort<M: Message, S: Service = IpcService> {
     /// Declared before `node`: dropped first.
-    publisher: Option<Publisher<M>>,
-    node: IpcNode,
+    publisher: Option<Publisher<M, S>>,
+    node: IpcNode<S>,
     mode: WaitMode,
     layout: Encoding,
     layout_name: &'static str,
@@ -317,9 +326,9 @@ struct ImportPort<M: Message> {
     origin: Option<u128>,
 }
 
-impl<M: Message> ImportPort<M> {
+impl<M: Message, S: Service> ImportPort<M, S> {
     fn open(f: &Forwarding) -> Result<Self, RuntimeError> {
-        let node = f.options.open_node("ac3-bridge")?;
+        let node = IpcNode::<S>::open_flavour(&f.options.ipc_settings("ac3-bridge")?)?;
         let publisher = Some(node.publisher::<M>(f.options.wait.mode)?);
         let layout_name = wire::type_name::<M>();
         Ok(Self {
@@ -391,23 +400,14 @@ impl<M: Message> ImportPort<M> {
     }
 }
 
-/// An [`ImportPort`] that Zenoh's receive task may use.
+/// An [`ImportPort`] that Zenoh's receive task may use: `Send` because its node and port are
+/// of the thread-safe flavour.
 struct SharedPort<M: Message> {
-    port: ImportPort<M>,
+    port: ImportPort<M, ThreadSafeService>,
     /// The first error of the receive task (a port that could not be re-created); the topic's
     /// thread returns it, and the receive task drops samples meanwhile.
     error: Option<RuntimeError>,
 }
-
-// SAFETY: iceoryx2's `ipc::Service` ports are neither `Send` nor `Sync` because their shared
-// parts (node, factories, port) are reference-counted without atomics (`Rc`) and are not
-// synchronised internally; they hold no thread-local or thread-bound state. A `SharedPort`
-// owns the whole tree (its own node, the factories and the port: no `Rc` of it is held
-// outside) and lives only inside the `Mutex` of `import_callback`, so every access to it — the
-// receive task's samples, the topic thread's `update_connections`, the final drop — is
-// exclusive and ordered after the previous one by the mutex, which is all that moving a
-// single-threaded value between threads needs.
-unsafe impl<M: Message> Send for SharedPort<M> {}
 
 fn lock<M: Message>(shared: &Mutex<SharedPort<M>>) -> std::sync::MutexGuard<'_, SharedPort<M>> {
     // A panic in the receive task leaves the port as it was between two samples.
@@ -424,7 +424,7 @@ fn import_callback<M: Message>(
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
     let shared = Arc::new(Mutex::new(SharedPort {
-        port: ImportPort::<M>::open(f)?,
+        port: ImportPort::<M, ThreadSafeService>::open(f)?,
         error: None,
     }));
     let in_task = shared.clone();
@@ -477,7 +477,7 @@ fn import_ring<M: Message>(
     ready: &mpsc::Sender<ReadySignal>,
 ) -> Result<(), RuntimeError> {
     let key = key_expr::<M>(&f.options);
-    let mut port = ImportPort::<M>::open(f)?;
+    let mut port = ImportPort::<M, IpcService>::open(f)?;
     let subscriber = f
         .session
         .declare_subscriber(key.clone())

@@ -24,7 +24,8 @@
 
 use std::cell::Cell;
 use std::hint;
-use std::rc::Rc;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::identifiers::UniquePublisherId;
@@ -34,6 +35,7 @@ use iceoryx2::port::publisher::{Publisher as RawPublisher, PublisherCreateError}
 use iceoryx2::port::subscriber::Subscriber as RawSubscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::{AttributeVerifier, CallbackProgression, Node, PortFactory};
+use iceoryx2::service::Service;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
@@ -126,8 +128,34 @@ pub struct EpisodeEpoch {
     pub episode_id: u64,
 }
 
-/// The [`EpisodeEpoch`] of one node (its ports are single-threaded).
-pub(super) type SharedEpoch = Rc<Cell<EpisodeEpoch>>;
+/// The [`EpisodeEpoch`] of one node, shared by its subscribers. Atomic so that a node of a
+/// thread-safe service flavour stays `Send`; read once per message, written at a Reset. With
+/// subscribers of one node on several threads a reader may pair a generation with a newer
+/// episode id, and then re-pins at the next message: no Reset is lost.
+#[derive(Debug, Clone, Default)]
+pub(super) struct SharedEpoch(Arc<EpochCell>);
+
+#[derive(Debug, Default)]
+struct EpochCell {
+    generation: AtomicU64,
+    episode_id: AtomicU64,
+}
+
+impl SharedEpoch {
+    fn get(&self) -> EpisodeEpoch {
+        let generation = self.0.generation.load(Ordering::Acquire);
+        EpisodeEpoch {
+            generation,
+            episode_id: self.0.episode_id.load(Ordering::Relaxed),
+        }
+    }
+
+    /// A Reset of `episode_id` was accepted: the next generation.
+    fn advance(&self, episode_id: u64) {
+        self.0.episode_id.store(episode_id, Ordering::Relaxed);
+        self.0.generation.fetch_add(1, Ordering::Release);
+    }
+}
 
 /// Whether a topic's sequence restarts at every episode Reset: the data topics.
 const fn follows_resets(topic: Topic) -> bool {
@@ -137,15 +165,17 @@ const fn follows_resets(topic: Topic) -> bool {
     )
 }
 
-type DataFactory<M> = publish_subscribe::PortFactory<IpcService, M, ()>;
-type EventFactory = event::PortFactory<IpcService>;
+type DataFactory<M, S> = publish_subscribe::PortFactory<S, M, ()>;
+type EventFactory<S> = event::PortFactory<S>;
+/// A topic's names and its two services.
+type OpenedTopic<M, S> = (TopicNames, DataFactory<M, S>, EventFactory<S>);
 
-fn open_topic<M: Message>(
-    node: &Node<IpcService>,
+fn open_topic<M: Message, S: Service>(
+    node: &Node<S>,
     instance: &InstanceName,
     mode: WaitMode,
     settings: ChannelSettings,
-) -> Result<(TopicNames, DataFactory<M>, EventFactory), IpcError> {
+) -> Result<OpenedTopic<M, S>, IpcError> {
     let names = TopicNames::new(instance, M::TOPIC)?;
     let data = node
         .service_builder(&names.data)
@@ -198,22 +228,22 @@ fn open_topic<M: Message>(
 
 /// Publishes `M` on its topic and wakes the subscribers.
 #[derive(Debug)]
-pub struct Publisher<M: Message> {
-    port: RawPublisher<IpcService, M, ()>,
-    notifier: Option<Notifier<IpcService>>,
+pub struct Publisher<M: Message, S: Service = IpcService> {
+    port: RawPublisher<S, M, ()>,
+    notifier: Option<Notifier<S>>,
     names: TopicNames,
-    _data: DataFactory<M>,
-    _event: EventFactory,
+    _data: DataFactory<M, S>,
+    _event: EventFactory<S>,
 }
 
-impl<M: Message> Publisher<M> {
+impl<M: Message, S: Service> Publisher<M, S> {
     pub(super) fn create(
-        node: &Node<IpcService>,
+        node: &Node<S>,
         instance: &InstanceName,
         mode: WaitMode,
         settings: ChannelSettings,
     ) -> Result<Self, IpcError> {
-        let (names, data, event) = open_topic::<M>(node, instance, mode, settings)?;
+        let (names, data, event) = open_topic::<M, S>(node, instance, mode, settings)?;
         let port = data
             .publisher_builder()
             .max_loaned_samples(1)
@@ -336,13 +366,13 @@ pub struct ReceiveStats {
 
 /// Blocks, spins or both until a poll succeeds or a deadline passes.
 #[derive(Debug)]
-pub struct Waiter {
+pub struct Waiter<S: Service = IpcService> {
     settings: WaitSettings,
-    listener: Option<Listener<IpcService>>,
+    listener: Option<Listener<S>>,
     topic: Topic,
 }
 
-impl Waiter {
+impl<S: Service> Waiter<S> {
     /// The wait settings.
     pub fn settings(&self) -> WaitSettings {
         self.settings
@@ -350,7 +380,7 @@ impl Waiter {
 
     /// The topic's event listener (events and hybrid modes), so that one iceoryx2 `WaitSet`
     /// can wait on several topics at once (the recorder of `ac3 record`).
-    pub fn listener(&self) -> Option<&Listener<IpcService>> {
+    pub fn listener(&self) -> Option<&Listener<S>> {
         self.listener.as_ref()
     }
 
@@ -459,9 +489,9 @@ impl Waiter {
 
 /// Receives `M` from its topic: validated, sequence-checked, stamped copies.
 #[derive(Debug)]
-pub struct Subscriber<M: Message> {
-    port: RawSubscriber<IpcService, M, ()>,
-    waiter: Waiter,
+pub struct Subscriber<M: Message, S: Service = IpcService> {
+    port: RawSubscriber<S, M, ()>,
+    waiter: Waiter<S>,
     stats: Cell<ReceiveStats>,
     /// The node's episode Resets, and the generation this subscriber last followed.
     epoch: SharedEpoch,
@@ -469,19 +499,19 @@ pub struct Subscriber<M: Message> {
     /// The publisher of the stream being tracked: another one starts a new sequence.
     publisher: Cell<Option<UniquePublisherId>>,
     names: TopicNames,
-    _data: DataFactory<M>,
-    _event: EventFactory,
+    _data: DataFactory<M, S>,
+    _event: EventFactory<S>,
 }
 
-impl<M: Message> Subscriber<M> {
+impl<M: Message, S: Service> Subscriber<M, S> {
     pub(super) fn create(
-        node: &Node<IpcService>,
+        node: &Node<S>,
         instance: &InstanceName,
         wait: WaitSettings,
         epoch: SharedEpoch,
     ) -> Result<Self, IpcError> {
         let settings = ChannelSettings::for_topic(M::TOPIC);
-        let (names, data, event) = open_topic::<M>(node, instance, wait.mode, settings)?;
+        let (names, data, event) = open_topic::<M, S>(node, instance, wait.mode, settings)?;
         let port = data
             .subscriber_builder()
             .buffer_size(settings.buffer_size)
@@ -607,7 +637,7 @@ impl<M: Message> Subscriber<M> {
     }
 
     /// The waiter (mode and listener) of this subscriber.
-    pub fn waiter(&self) -> &Waiter {
+    pub fn waiter(&self) -> &Waiter<S> {
         &self.waiter
     }
 
@@ -691,11 +721,7 @@ impl<M: Message> Subscriber<M> {
                 if event.is_fresh() {
                     stats.accepted += 1;
                     if msg.starts_episode() {
-                        let epoch = self.epoch.get();
-                        self.epoch.set(EpisodeEpoch {
-                            generation: epoch.generation.wrapping_add(1),
-                            episode_id: msg.episode_id(),
-                        });
+                        self.epoch.advance(msg.episode_id());
                     }
                 }
                 event.is_fresh()
@@ -710,19 +736,19 @@ impl<M: Message> Subscriber<M> {
 /// launcher's start-up handshake: an episode starts only once every service's subscribers
 /// exist, so that no first message can be missed).
 #[derive(Debug)]
-pub struct TopicMonitor<M: Message> {
-    data: DataFactory<M>,
-    _event: EventFactory,
+pub struct TopicMonitor<M: Message, S: Service = IpcService> {
+    data: DataFactory<M, S>,
+    _event: EventFactory<S>,
 }
 
-impl<M: Message> TopicMonitor<M> {
+impl<M: Message, S: Service> TopicMonitor<M, S> {
     pub(super) fn open(
-        node: &Node<IpcService>,
+        node: &Node<S>,
         instance: &InstanceName,
         mode: WaitMode,
     ) -> Result<Self, IpcError> {
         let (_, data, event) =
-            open_topic::<M>(node, instance, mode, ChannelSettings::for_topic(M::TOPIC))?;
+            open_topic::<M, S>(node, instance, mode, ChannelSettings::for_topic(M::TOPIC))?;
         Ok(Self {
             data,
             _event: event,
@@ -735,7 +761,7 @@ impl<M: Message> TopicMonitor<M> {
         self.data.dynamic_config().list_subscribers(|details| {
             found = details
                 .node_id
-                .pid::<IpcService>()
+                .pid::<S>()
                 .is_ok_and(|p| u32::try_from(p.value()) == Ok(pid));
             if found {
                 CallbackProgression::Stop
@@ -753,7 +779,7 @@ impl<M: Message> TopicMonitor<M> {
         self.data.dynamic_config().list_subscribers(|details| {
             found = details
                 .node_id
-                .pid::<IpcService>()
+                .pid::<S>()
                 .is_ok_and(|p| u32::try_from(p.value()).is_ok_and(|p| !pids.contains(&p)));
             if found {
                 CallbackProgression::Stop
@@ -778,7 +804,7 @@ pub struct InputFaults {
 
 impl InputFaults {
     /// The lifetime counts of one subscriber.
-    pub fn of<M: Message>(sub: &Subscriber<M>) -> Self {
+    pub fn of<M: Message, S: Service>(sub: &Subscriber<M, S>) -> Self {
         let stats = sub.stats();
         Self {
             rejected: stats.rejected,
@@ -789,7 +815,7 @@ impl InputFaults {
     /// The counts of an episode-control subscriber: its rejections (invalid messages, and
     /// control from another publisher than the launcher's: a forged Stop or Reset). Its gaps
     /// are left out: a slow service may let start-up probes overflow its queue, harmlessly.
-    pub fn of_control<M: Message>(sub: &Subscriber<M>) -> Self {
+    pub fn of_control<M: Message, S: Service>(sub: &Subscriber<M, S>) -> Self {
         Self {
             rejected: sub.stats().rejected,
             sequence_errors: 0,

@@ -9,7 +9,26 @@
 //! Ports use iceoryx2's single-threaded flavour ([`IpcService`]): they are neither `Send` nor
 //! `Sync`, so each thread that talks to other processes opens its own node and ports (the
 //! real-time loop owns its ports; a background training thread exchanges data with it in
-//! memory, not through these ports).
+//! memory, not through these ports). [`IpcNode`], [`Publisher`], [`Subscriber`], [`Waiter`]
+//! and [`TopicMonitor`] take the flavour as a type parameter that defaults to [`IpcService`]:
+//! a port that must move between threads is opened with iceoryx2's thread-safe flavour
+//! instead (`IpcNode::<iceoryx2::service::ipc_threadsafe::Service>::open_flavour`). That
+//! flavour differs only in its internals (mutex-protected instead of single-threaded), so it
+//! uses the same shared-memory resources and talks to the single-threaded ports of other
+//! processes, and its node and ports are `Send`. The one such port is the bridge's
+//! `import_handler = "callback"` port, shared by Zenoh's receive task and the topic's thread
+//! (`bridge::forward`).
+//!
+//! The services keep the single-threaded flavour because the other one costs on the spin
+//! path: its internals are locked in every loan, send and receive. Measured with
+//! `cargo bench --bench ipc --features bridge -- --samples 20000 --layer raw,ac3`, the bench
+//! built once with each flavour as [`IpcService`], the two binaries run alternately (three
+//! pairs, 2 cores, load average 1.5–1.7, part of it the bench's own spinning): the ac3 spin
+//! hop p50 goes from 1.15–1.23 µs to 1.44–1.56 µs (×1.23 between threads, ×1.25 between
+//! processes, median of the pairs; p99 ×1.30 and ×1.20), while the events hop (14 µs) moves
+//! by a few per cent at most (p50 ×1.06 and ×1.02) and the raw iceoryx2 spin hop, stamped
+//! after the loan, barely (×1.01, ×1.02). Four pairs at 5 000 samples gave the same picture
+//! (ac3 spin ×1.34 and ×1.26, events ×1.02).
 //!
 //! ```no_run
 //! use std::time::Duration;
@@ -37,8 +56,9 @@ pub mod sequence;
 pub mod ticker;
 pub mod wait;
 
-/// The iceoryx2 service flavour used by every ac3mpc process: inter-process, single-threaded
-/// ports (each port is used by one thread).
+/// The iceoryx2 service flavour of every ac3mpc service process: inter-process,
+/// single-threaded ports (each port is used by one thread). The default flavour of the channel
+/// types; see the module docs for the thread-safe one.
 pub type IpcService = iceoryx2::service::ipc::Service;
 
 pub use channel::{

@@ -9,6 +9,7 @@ use std::time::Duration;
 use iceoryx2::config::Config;
 use iceoryx2::prelude::{FileName, FilePath, NodeBuilder, NodeName, SignalHandlingMode};
 use iceoryx2::prelude::{Node, SemanticString};
+use iceoryx2::service::Service;
 
 use super::IpcService;
 use super::channel::{ChannelSettings, Publisher, Subscriber, TopicMonitor};
@@ -132,10 +133,12 @@ pub struct CleanupReport {
 }
 
 /// A process's connection to its instance: the iceoryx2 node, and the factory of its
-/// publishers and subscribers.
+/// publishers and subscribers. `S` is the iceoryx2 service flavour of the node and of every
+/// port it creates: [`IpcService`] (single-threaded) unless a caller needs ports it can
+/// move between threads (see the module docs of [`super`]).
 #[derive(Debug)]
-pub struct IpcNode {
-    node: Node<IpcService>,
+pub struct IpcNode<S: Service = IpcService> {
+    node: Node<S>,
     instance: InstanceName,
     startup_cleanup: CleanupReport,
     /// The episode Resets this node's subscribers accepted (see `channel::EpisodeEpoch`).
@@ -145,6 +148,15 @@ pub struct IpcNode {
 impl IpcNode {
     /// Creates the node (signal handling disabled) and removes the resources of dead nodes.
     pub fn open(settings: &IpcSettings) -> Result<Self, IpcError> {
+        Self::open_flavour(settings)
+    }
+}
+
+impl<S: Service> IpcNode<S> {
+    /// [`IpcNode::open`] with the service flavour `S`, e.g.
+    /// `IpcNode::<iceoryx2::service::ipc_threadsafe::Service>::open_flavour`: its ports are
+    /// `Send` and talk to the [`IpcService`] ports of other processes (same shared memory).
+    pub fn open_flavour(settings: &IpcSettings) -> Result<Self, IpcError> {
         let node_error = |reason: String| IpcError::Node {
             name: settings.node_name.clone(),
             reason,
@@ -161,7 +173,7 @@ impl IpcNode {
             .name(&name)
             .config(&config)
             .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<IpcService>()
+            .create::<S>()
             .map_err(|e| node_error(format!("{e:?}")))?;
         let state = node.blocking_cleanup_dead_nodes(settings.cleanup_timeout);
         Ok(Self {
@@ -197,7 +209,7 @@ impl IpcNode {
 
     /// A publisher of `M` on `ac3/<instance>/<M::TOPIC>`. `mode` must match the topic's
     /// subscribers (`spin` publishers do not notify).
-    pub fn publisher<M: Message>(&self, mode: WaitMode) -> Result<Publisher<M>, IpcError> {
+    pub fn publisher<M: Message>(&self, mode: WaitMode) -> Result<Publisher<M, S>, IpcError> {
         Publisher::create(
             &self.node,
             &self.instance,
@@ -214,22 +226,22 @@ impl IpcNode {
         &self,
         mode: WaitMode,
         settings: ChannelSettings,
-    ) -> Result<Publisher<M>, IpcError> {
+    ) -> Result<Publisher<M, S>, IpcError> {
         Publisher::create(&self.node, &self.instance, mode, settings)
     }
 
     /// A subscriber of `M` that waits as `wait` says.
-    pub fn subscriber<M: Message>(&self, wait: WaitSettings) -> Result<Subscriber<M>, IpcError> {
+    pub fn subscriber<M: Message>(&self, wait: WaitSettings) -> Result<Subscriber<M, S>, IpcError> {
         Subscriber::create(&self.node, &self.instance, wait, self.epoch.clone())
     }
 
     /// A port-less view of `M`'s topic (who is subscribed); creates the topic if needed.
-    pub fn monitor<M: Message>(&self, mode: WaitMode) -> Result<TopicMonitor<M>, IpcError> {
+    pub fn monitor<M: Message>(&self, mode: WaitMode) -> Result<TopicMonitor<M, S>, IpcError> {
         TopicMonitor::open(&self.node, &self.instance, mode)
     }
 
     /// The underlying iceoryx2 node, for patterns this module does not wrap.
-    pub fn iceoryx2_node(&self) -> &Node<IpcService> {
+    pub fn iceoryx2_node(&self) -> &Node<S> {
         &self.node
     }
 }
