@@ -28,7 +28,13 @@
 //! processes, median of the pairs; p99 ×1.30 and ×1.20), while the events hop (14 µs) moves
 //! by a few per cent at most (p50 ×1.06 and ×1.02) and the raw iceoryx2 spin hop, stamped
 //! after the loan, barely (×1.01, ×1.02). Four pairs at 5 000 samples gave the same picture
-//! (ac3 spin ×1.34 and ×1.26, events ×1.02).
+//! (ac3 spin ×1.34 and ×1.26, events ×1.02). The type parameter itself costs nothing
+//! measurable with the default flavour (nor does the node's episode counter, two atomics that
+//! a subscriber loads once per message): the same bench before and after the change, run
+//! alternately (three pairs, load average 1.0–1.1), ac3 spin hop over the raw spin hop of the
+//! same run 1.34–1.44 before and 1.39–1.44 after between threads, 1.39–1.65 and 1.34–1.61
+//! between processes (the absolute spin p50s of both builds jump between ~0.4 and ~0.9 µs from
+//! run to run, hence the ratio to the raw hop measured beside it).
 //!
 //! ```no_run
 //! use std::time::Duration;
