@@ -271,7 +271,7 @@ fn raw_end<Tx: Message, Rx: Message>(
 impl<Tx: Message, Rx: Message> RawEnd<Tx, Rx> {
     fn send(&self, msg: &mut Tx) {
         // Stamped after the loan. The channel layer (`Publisher::send`) stamps before it, so an
-        // ac3 hop also contains the loan (a fraction of a µs; it shows in the spin hops only).
+        // ac3 hop also contains the loan (a fraction of a µs).
         let sample = self.publisher.loan_uninit().unwrap();
         msg.hop_mut().publish_ns = monotonic_ns();
         sample.write_payload(*msg).send().unwrap();
