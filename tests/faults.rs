@@ -988,9 +988,11 @@ fn faults_seen_by_a_service_that_publishes_nothing_reach_the_summary() {
     watcher.until_exit(&mut run);
     let (v, out) = common::summary_json(&mut run, TEST_LIMIT);
     assert_eq!(v["status"], "completed", "{out}");
-    // Each forged state is refused by the MPC and by the agent, unless the plant's next state
-    // overwrites it in a service's latest-value slot first (seen once in a loaded test run: 7
-    // of 8). The MPC alone can count at most `forged`: more proves the agent's count arrived.
+    // Each forged state is refused by the MPC and by the agent, unless a service has not taken
+    // it before the next forged one replaces it in the injector's latest-value slot (one per
+    // publisher): the agent of an MPC-only episode is not in the loop, so nothing paces it
+    // (seen once in a loaded test run: 7 of 8). The MPC alone can count at most `forged`: more
+    // proves that the agent's count arrived.
     let rejected = v["rejected_messages"].as_u64().unwrap();
     assert!(rejected > forged && rejected <= 2 * forged, "{out}");
     assert_eq!(v["sequence_errors"], 0, "{out}");
