@@ -5,6 +5,7 @@
 //! `_Static_assert`s fail the compilation on a wrong offset; this test also catches a field or
 //! constant that is missing, renamed or reordered on either side.
 
+#[allow(dead_code)]
 mod wire_layouts;
 
 use std::path::Path;

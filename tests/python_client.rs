@@ -202,6 +202,7 @@ fn python_layouts_match_the_rust_messages() {
     assert!(out.status.success(), "print_layout.py: {out:?}");
     let printed = wire_layouts::parse(&String::from_utf8(out.stdout).unwrap());
     wire_layouts::assert_matches_rust("Python", &printed);
+    wire_layouts::assert_channels_match_rust("Python", &printed);
 }
 
 #[test]

@@ -217,18 +217,23 @@ AgentReport = _service_report("AgentReport", "agent_report", "The agent's report
 MESSAGES = [PlantState, AgentAction, MpcPlan, Command, EpisodeControl, RunSummary, MpcReport,
             AgentReport]
 
-# Publish-subscribe settings per topic: subscriber buffer, history, max publishers, max
-# subscribers, max nodes. Every endpoint must request the same (docs/messages.md).
-# One publisher per topic (the owner; subscribers also drop samples of any other publisher).
+# Samples a recorder's subscriber may queue on a data topic (the service's largest subscriber
+# buffer); consumers keep the latest value.
+RECORDER_BUFFER = 1024
+
+# Publish-subscribe settings per topic: subscriber buffer, largest subscriber buffer (the
+# service's subscriber_max_buffer_size), history, max publishers, max subscribers, max nodes.
+# Every endpoint must request the same (docs/messages.md). One publisher per topic (the owner;
+# subscribers also drop samples of any other publisher).
 CHANNEL_SETTINGS = {
-    "plant_state": (1, 0, 1, 4, 8),
-    "agent_action": (1, 0, 1, 4, 8),
-    "mpc_plan": (1, 0, 1, 4, 8),
-    "command": (1, 0, 1, 4, 8),
-    "episode": (8, 4, 1, 8, 8),
-    "summary": (4, 1, 1, 4, 8),
-    "mpc_report": (4, 0, 1, 4, 8),
-    "agent_report": (4, 0, 1, 4, 8),
+    "plant_state": (1, RECORDER_BUFFER, 0, 1, 4, 8),
+    "agent_action": (1, RECORDER_BUFFER, 0, 1, 4, 8),
+    "mpc_plan": (1, RECORDER_BUFFER, 0, 1, 4, 8),
+    "command": (1, RECORDER_BUFFER, 0, 1, 4, 8),
+    "episode": (8, 8, 4, 1, 8, 8),
+    "summary": (4, 4, 1, 1, 4, 8),
+    "mpc_report": (4, 4, 0, 1, 4, 8),
+    "agent_report": (4, 4, 0, 1, 4, 8),
 }
 
 
@@ -294,12 +299,13 @@ class Node:
         self._endpoints = []
 
     def _open(self, message):
-        buffer, history, publishers, subscribers, nodes = CHANNEL_SETTINGS[message.TOPIC]
+        buffer, max_buffer, history, publishers, subscribers, nodes = \
+            CHANNEL_SETTINGS[message.TOPIC]
         data = (
             self.node.service_builder(iox2.ServiceName.new(service_name(self.instance, message.TOPIC)))
             .publish_subscribe(message)
             .enable_safe_overflow(True)
-            .subscriber_max_buffer_size(buffer)
+            .subscriber_max_buffer_size(max_buffer)
             .history_size(history)
             .subscriber_max_borrowed_samples(1)
             .max_publishers(publishers)

@@ -1,7 +1,9 @@
 #!/usr/bin/env python3
 """Prints the layout of every message in ac3mpc.py as ctypes laid it out, in the format of
 clients/c/print_layout.c, so that tests/python_client.rs can compare it with the Rust
-definitions (nested hops are expanded to `hop.publish_ns`, ...)."""
+definitions (nested hops are expanded to `hop.publish_ns`, ...), followed by the services'
+sizing per topic (`channel <topic> <buffer> <max buffer> <history> <publishers> <subscribers>
+<nodes>`), which only this client prints."""
 
 import ctypes
 
@@ -86,6 +88,8 @@ def main():
         names[f"Topic::{topic}"] = message.TOPIC
     for name, value in names.items():
         print(f"name {name} {value}")
+    for topic, settings in wire.CHANNEL_SETTINGS.items():
+        print(f"channel {topic} " + " ".join(str(v) for v in settings))
 
 
 if __name__ == "__main__":

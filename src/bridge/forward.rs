@@ -49,7 +49,7 @@ use crate::ipc::{
     names::topic_service_name,
 };
 use crate::runtime::error::RuntimeError;
-use crate::runtime::services::{STOP_POLL, ServiceOptions};
+use crate::runtime::services::{STOP_POLL, ServiceOptions, interruptible};
 
 /// Samples an import keeps while its thread is busy; older ones are dropped first (the data
 /// topics are latest-value anyway, and episode control comes a few messages at a time).
@@ -268,12 +268,13 @@ fn export<M: Message>(
         let now = Instant::now();
         let deadline = now + STOP_POLL;
         let poll = || subscriber.try_receive_wire();
-        let received = match due.window(now, window_half) {
+        // A signal (SIGCONT after a SIGSTOP) is a wake-up, not an error.
+        let received = interruptible(match due.window(now, window_half) {
             Some((from, end)) => subscriber
                 .waiter()
-                .wait_in_window(from, end, deadline, poll)?,
-            None => subscriber.waiter().wait_until(deadline, poll)?,
-        };
+                .wait_in_window(from, end, deadline, poll),
+            None => subscriber.waiter().wait_until(deadline, poll),
+        })?;
         let Some(msg) = received else {
             // A publisher that left sends nothing: it is looked for only when nothing came.
             if let Some(from) = last_from

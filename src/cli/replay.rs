@@ -70,15 +70,20 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let bin_dir = crate::runtime::supervision::launcher::sibling_bin_dir()?;
     let results = replayer::replay(&recording, &options, checkpoint, bin_dir, stop)?;
     println!(
-        "ac3 replay: {} (instance {}, {} episode(s))",
+        "ac3 replay: {} (instance {}, {} episode(s){})",
         args.file.display(),
         recording.instance,
-        results.len()
+        results.len(),
+        match results.iter().map(|r| r.run).max() {
+            Some(last) if last > 0 => format!(" of {} runs", last + 1),
+            _ => String::new(),
+        }
     );
     let mut differing = 0usize;
     let mut replayed = 0usize;
+    let multi_run = results.iter().any(|r| r.run > 0);
     for r in &results {
-        print!("{}", episode_text(r, args.per_step));
+        print!("{}", episode_text(r, multi_run, args.per_step));
         if r.skipped.is_none() {
             replayed += 1;
             differing += r.steps.iter().filter(|s| !s.identical()).count();
@@ -99,10 +104,16 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     Ok(())
 }
 
-fn episode_text(r: &EpisodeReplay, per_step: bool) -> String {
+fn episode_text(r: &EpisodeReplay, multi_run: bool, per_step: bool) -> String {
     let controller = r.controller.map_or("?", |c| c.name());
+    // Runs are told apart only when the file has several (`RecordedEpisode::run`).
+    let run = if multi_run {
+        format!("run {} ", r.run + 1)
+    } else {
+        String::new()
+    };
     let mut out = format!(
-        "  episode {} ({}, {controller}): ",
+        "  {run}episode {} ({}, {controller}): ",
         r.episode_id, r.scenario
     );
     if let Some(reason) = &r.skipped {

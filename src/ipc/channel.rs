@@ -55,12 +55,26 @@ pub const NOTIFY_ATTRIBUTE: &str = "ac3.notify";
 /// Reset and Start behind a few start-up probes (see `runtime::supervision::launcher`).
 pub const EPISODE_HISTORY: usize = 4;
 
+/// Samples a recorder's subscriber buffers on a data topic ([`ChannelSettings::max_buffer_size`]):
+/// a recorder descheduled for up to this many steps of the loop loses nothing. 1024 steps are
+/// 10 s at the realtime 100 Hz, and 0.1–0.3 s of a lockstep loop (a step in ~100–250 µs on
+/// two cores), longer than the VM's 5–14 ms vCPU stalls by an order of magnitude. What it
+/// costs is shared memory: each publisher holds (buffer + 1 borrowed) samples per subscriber
+/// slot, 4 × 1025 × 592 bytes = 2.4 MB for the largest message (`MpcPlan`).
+pub const RECORDER_BUFFER: usize = 1024;
+
 /// Sizing of a topic's services. Every endpoint of a topic uses the same values (iceoryx2
 /// refuses to open a service with smaller limits than requested).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ChannelSettings {
-    /// Samples buffered per subscriber; 1 = latest value.
+    /// Samples buffered per consumer's subscriber; 1 = latest value (the services act on the
+    /// newest state, plan or command, never on a queue of old ones).
     pub buffer_size: usize,
+    /// The largest buffer a subscriber may ask for (the service's
+    /// `subscriber_max_buffer_size`): [`RECORDER_BUFFER`] on the data topics, so that a
+    /// recorder ([`super::IpcNode::recording_subscriber`]) queues what it has not written yet
+    /// while the consumers keep their latest value; `buffer_size` elsewhere.
+    pub max_buffer_size: usize,
     /// Samples a late subscriber receives on connection.
     pub history_size: usize,
     /// Publishers per topic: 1, the owner. A restarted or replacement process (a HIL
@@ -80,6 +94,7 @@ impl ChannelSettings {
         match topic {
             Topic::PlantState | Topic::AgentAction | Topic::MpcPlan | Topic::Command => Self {
                 buffer_size: 1,
+                max_buffer_size: RECORDER_BUFFER,
                 history_size: 0,
                 max_publishers: 1,
                 max_subscribers: 4,
@@ -89,6 +104,7 @@ impl ChannelSettings {
             // mid-episode (after a crash) re-joins the running episode.
             Topic::Episode => Self {
                 buffer_size: 8,
+                max_buffer_size: 8,
                 history_size: EPISODE_HISTORY,
                 max_publishers: 1,
                 max_subscribers: 8,
@@ -97,6 +113,7 @@ impl ChannelSettings {
             // One retained summary lets a launcher that connects late still read the result.
             Topic::Summary => Self {
                 buffer_size: 4,
+                max_buffer_size: 4,
                 history_size: 1,
                 max_publishers: 1,
                 max_subscribers: 4,
@@ -106,6 +123,7 @@ impl ChannelSettings {
             // queue keeps a dead process's last one behind its successor's first.
             Topic::MpcReport | Topic::AgentReport => Self {
                 buffer_size: 4,
+                max_buffer_size: 4,
                 history_size: 0,
                 max_publishers: 1,
                 max_subscribers: 4,
@@ -181,7 +199,7 @@ fn open_topic<M: Message, S: Service>(
         .service_builder(&names.data)
         .publish_subscribe::<M>()
         .enable_safe_overflow(true)
-        .subscriber_max_buffer_size(settings.buffer_size)
+        .subscriber_max_buffer_size(settings.max_buffer_size)
         .history_size(settings.history_size)
         .subscriber_max_borrowed_samples(1)
         .max_publishers(settings.max_publishers)
@@ -504,17 +522,19 @@ pub struct Subscriber<M: Message, S: Service = IpcService> {
 }
 
 impl<M: Message, S: Service> Subscriber<M, S> {
+    /// `buffer`: samples queued for this subscriber, at most the topic's `max_buffer_size`.
     pub(super) fn create(
         node: &Node<S>,
         instance: &InstanceName,
         wait: WaitSettings,
         epoch: SharedEpoch,
+        buffer: usize,
     ) -> Result<Self, IpcError> {
         let settings = ChannelSettings::for_topic(M::TOPIC);
         let (names, data, event) = open_topic::<M, S>(node, instance, wait.mode, settings)?;
         let port = data
             .subscriber_builder()
-            .buffer_size(settings.buffer_size)
+            .buffer_size(buffer)
             .create()
             .map_err(|e| IpcError::Port {
                 service: names.data.to_string(),
@@ -911,5 +931,18 @@ mod tests {
             ChannelSettings::for_topic(Topic::PlantState).history_size,
             0
         );
+    }
+
+    #[test]
+    fn consumers_keep_the_latest_value_and_only_data_topics_queue_for_a_recorder() {
+        for topic in Topic::ALL {
+            let s = ChannelSettings::for_topic(topic);
+            assert!(s.buffer_size <= s.max_buffer_size, "{topic:?}");
+            if follows_resets(topic) {
+                assert_eq!((s.buffer_size, s.max_buffer_size), (1, RECORDER_BUFFER));
+            } else {
+                assert_eq!(s.buffer_size, s.max_buffer_size, "{topic:?}");
+            }
+        }
     }
 }

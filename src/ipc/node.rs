@@ -230,9 +230,24 @@ impl<S: Service> IpcNode<S> {
         Publisher::create(&self.node, &self.instance, mode, settings)
     }
 
-    /// A subscriber of `M` that waits as `wait` says.
+    /// A subscriber of `M` that waits as `wait` says and keeps the topic's `buffer_size`
+    /// samples (the latest value on the data topics): what a consumer acts on.
     pub fn subscriber<M: Message>(&self, wait: WaitSettings) -> Result<Subscriber<M, S>, IpcError> {
-        Subscriber::create(&self.node, &self.instance, wait, self.epoch.clone())
+        let buffer = ChannelSettings::for_topic(M::TOPIC).buffer_size;
+        Subscriber::create(&self.node, &self.instance, wait, self.epoch.clone(), buffer)
+    }
+
+    /// A subscriber of `M` that queues up to the topic's `max_buffer_size` samples
+    /// ([`super::RECORDER_BUFFER`] on the data topics): a recorder, which must write every
+    /// sample, drains the queue when it gets the CPU back instead of finding only the newest.
+    /// The publishers still never wait (safe overflow): past that many samples the oldest is
+    /// replaced and the loss is counted from the sequence numbers.
+    pub fn recording_subscriber<M: Message>(
+        &self,
+        wait: WaitSettings,
+    ) -> Result<Subscriber<M, S>, IpcError> {
+        let buffer = ChannelSettings::for_topic(M::TOPIC).max_buffer_size;
+        Subscriber::create(&self.node, &self.instance, wait, self.epoch.clone(), buffer)
     }
 
     /// A port-less view of `M`'s topic (who is subscribed); creates the topic if needed.

@@ -328,6 +328,9 @@ pub struct Printed {
     pub layouts: BTreeMap<String, Layout>,
     pub constants: BTreeMap<String, u64>,
     pub names: BTreeMap<String, String>,
+    /// Per topic suffix: subscriber buffer, largest subscriber buffer, history, publishers,
+    /// subscribers, nodes (only clients that open services print them).
+    pub channels: BTreeMap<String, Vec<u64>>,
 }
 
 pub fn parse(stdout: &str) -> Printed {
@@ -363,13 +366,45 @@ pub fn parse(stdout: &str) -> Printed {
             ["name", name, value] => {
                 p.names.insert(name.to_string(), value.to_string());
             }
+            ["channel", topic, values @ ..] if values.len() == 6 => {
+                let values = values.iter().map(|v| number(v, line)).collect();
+                p.channels.insert(topic.to_string(), values);
+            }
             _ => panic!("unexpected line from a layout printer: `{line}`"),
         }
     }
     p
 }
 
-/// Equal maps, or a failure listing only the entries that differ.
+/// The services' sizing per topic suffix, in the order of [`Printed::channels`].
+pub fn rust_channels() -> BTreeMap<String, Vec<u64>> {
+    Topic::ALL
+        .iter()
+        .map(|&topic| {
+            let s = ChannelSettings::for_topic(topic);
+            let values = [
+                s.buffer_size,
+                s.max_buffer_size,
+                s.history_size,
+                s.max_publishers,
+                s.max_subscribers,
+                s.max_nodes,
+            ];
+            (
+                topic.suffix().to_string(),
+                values.iter().map(|&v| v as u64).collect(),
+            )
+        })
+        .collect()
+}
+
+/// Asserts that a client opens every topic's services with the Rust sizing (iceoryx2 refuses
+/// to open a service with larger limits than it was created with, so a client that asks for
+/// less works beside the services only while it is not the first to create a topic).
+pub fn assert_channels_match_rust(client: &str, printed: &Printed) {
+    assert_same(client, "channel setting", &printed.channels, &rust_channels());
+}
+
 /// Asserts that a client printed exactly the Rust layouts, constants and names.
 pub fn assert_matches_rust(client: &str, printed: &Printed) {
     let rust = rust_layouts();
@@ -395,6 +430,7 @@ pub fn assert_matches_rust(client: &str, printed: &Printed) {
     assert_same(client, "service name", &printed.names, &rust_names());
 }
 
+/// Equal maps, or a failure listing only the entries that differ.
 pub fn assert_same<V: PartialEq + std::fmt::Debug>(
     client: &str,
     what: &str,

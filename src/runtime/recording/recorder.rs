@@ -4,12 +4,14 @@
 //! The recorder only subscribes. Every topic's service is created with safe overflow, so a
 //! publisher overwrites the oldest sample in a full subscriber buffer instead of waiting for it
 //! (iceoryx2's `RetryUntilDelivered` back-pressure applies only without safe overflow): a slow,
-//! stalled or killed recorder never delays a publisher. The price is the topic contract's
-//! "latest value" buffer of one sample: a recorder that is descheduled for longer than one
-//! pipeline stage loses a sample, which its sequence tracker counts and the report (and the
-//! file's `ac3mpc.recording` metadata) states per topic. The recorder wakes on every topic's
-//! event (one iceoryx2 WaitSet over the listeners), so in practice it keeps up with lockstep
-//! runs and realtime loops alike.
+//! stalled or killed recorder never delays a publisher. The consumers keep the topic
+//! contract's "latest value" buffer of one sample; the recorder's subscribers queue up to
+//! [`crate::ipc::RECORDER_BUFFER`] samples per data topic (`IpcNode::recording_subscriber`),
+//! so a recorder descheduled for up to that many steps writes every sample when it runs
+//! again, in lockstep runs (which go as fast as the CPUs allow) as in realtime loops. Past
+//! that the oldest queued sample is replaced: its sequence tracker counts the loss, and the
+//! report (and the file's `ac3mpc.recording` metadata) states it per topic. The recorder
+//! wakes on every topic's event (one iceoryx2 WaitSet over the listeners).
 //!
 //! The episode-control topic is subscribed only once the first data sample has been seen: the
 //! launcher's start-up handshake counts the subscribers of that topic, and an early recorder
@@ -44,6 +46,7 @@ use super::codec::Recordable;
 use super::{FileOp, JSON_ENCODING, METADATA_NAME, McapPart, RecordError, SCHEMA_ENCODING};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
+use crate::runtime::services::interruptible;
 use crate::runtime::supervision::signal::stop_requested;
 
 /// How long one wait of the recorder lasts before it looks at its stop flag.
@@ -198,7 +201,7 @@ impl Recorder {
     fn add<M: Recordable>(&mut self) -> Result<(), RecordError> {
         let sub = self
             .node
-            .subscriber::<M>(self.wait)
+            .recording_subscriber::<M>(self.wait)
             .map_err(RuntimeError::from)?;
         let channel_id = add_channel::<M>(&mut self.writer, &self.instance)?;
         self.taps.push(Box::new(TopicTap {
@@ -384,7 +387,8 @@ fn episode_thread(
         .map_err(RuntimeError::from)?;
     tracing::debug!("subscribed to the episode-control topic");
     while !stop_requested(stop) {
-        if let Some(msg) = sub.wait_for(STOP_POLL).map_err(RuntimeError::from)? {
+        // A signal (SIGCONT after a SIGSTOP, a terminal's job control) is a wake-up.
+        if let Some(msg) = interruptible(sub.wait_for(STOP_POLL)).map_err(RuntimeError::from)? {
             let _ = tx.send(msg);
         }
     }

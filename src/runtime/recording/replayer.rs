@@ -31,6 +31,7 @@ use super::codec::Recordable;
 use super::{FileOp, JSON_ENCODING, McapPart, RecordError};
 use crate::runtime::RuntimeError;
 use crate::runtime::ServiceOptions;
+use crate::runtime::services::interruptible;
 use crate::runtime::supervision::error::{LaunchError, ServiceExit, StartupWait};
 use crate::runtime::supervision::launcher::{self, DataTopics, LaunchSpec, TERMINATE_GRACE};
 use crate::runtime::supervision::signal::stop_requested;
@@ -38,6 +39,10 @@ use crate::runtime::supervision::signal::stop_requested;
 /// One recorded episode.
 #[derive(Debug, Clone)]
 pub struct RecordedEpisode {
+    /// Which launcher session of the instance it belongs to, counted from 0 in recording
+    /// order: every `ac3 run` numbers its episodes from 1, so a recorder left running across
+    /// several runs sees the same episode ids again (see [`RunCounter`]).
+    pub run: u32,
     pub episode_id: u64,
     /// The Reset that started it (scenario, controller, seed).
     pub reset: Option<EpisodeControl>,
@@ -145,6 +150,12 @@ impl Recording {
         let stream = mcap::MessageStream::new(&bytes).map_err(unreadable(McapPart::Messages))?;
         let mut instances = std::collections::BTreeSet::new();
         let mut episodes = Episodes::new();
+        let mut runs: BTreeMap<(String, Topic), RunCounter> = BTreeMap::new();
+        let mut run_of = |inst: &str, topic: Topic, episode_id: u64, seq: u64| {
+            runs.entry((inst.to_string(), topic))
+                .or_default()
+                .run_of(episode_id, seq)
+        };
         for msg in stream {
             let msg = msg.map_err(unreadable(McapPart::Messages))?;
             let Some((inst, topic)) = parse_channel(&msg.channel.topic) else {
@@ -158,18 +169,22 @@ impl Recording {
             match topic {
                 Topic::PlantState => {
                     let s: PlantState = decode(path, &msg)?;
-                    entry(&mut episodes, inst, s.episode_id).states.push(s);
+                    let run = run_of(inst, topic, s.episode_id, s.seq);
+                    entry(&mut episodes, inst, run, s.episode_id).states.push(s);
                 }
                 Topic::Command => {
                     let c: Command = decode(path, &msg)?;
-                    entry(&mut episodes, inst, c.episode_id)
+                    let run = run_of(inst, topic, c.episode_id, c.seq);
+                    entry(&mut episodes, inst, run, c.episode_id)
                         .commands
                         .insert(c.seq, c);
                 }
                 Topic::Episode => {
                     let m: EpisodeControl = decode(path, &msg)?;
-                    if m.episode_command() == Ok(EpisodeCommand::Reset) {
-                        entry(&mut episodes, inst, m.episode_id).reset = Some(m);
+                    if m.episode_command() == Ok(EpisodeCommand::Reset) && m.episode_id != 0 {
+                        // Resets only: each starts its episode at seq 0 of its run.
+                        let run = run_of(inst, topic, m.episode_id, 0);
+                        entry(&mut episodes, inst, run, m.episode_id).reset = Some(m);
                     }
                 }
                 _ => {}
@@ -177,7 +192,7 @@ impl Recording {
         }
         let chosen = match instance {
             Some(want) => {
-                if !episodes.keys().any(|(i, _)| i == want) {
+                if !episodes.keys().any(|(i, _, _)| i == want) {
                     return Err(invalid(
                         path,
                         format!(
@@ -190,7 +205,7 @@ impl Recording {
             }
             None => {
                 let with_data: std::collections::BTreeSet<&String> =
-                    episodes.keys().map(|(i, _)| i).collect();
+                    episodes.keys().map(|(i, _, _)| i).collect();
                 match with_data.len() {
                     0 => return Err(invalid(path, "no recorded episode")),
                     1 => with_data.into_iter().next().unwrap().clone(),
@@ -208,7 +223,7 @@ impl Recording {
         };
         let episodes = episodes
             .into_iter()
-            .filter(|((i, id), _)| *i == chosen && *id != 0)
+            .filter(|((i, _, id), _)| *i == chosen && *id != 0)
             .map(|(_, mut e)| {
                 e.states.sort_by_key(|s| s.seq);
                 e.states.dedup_by_key(|s| s.seq);
@@ -223,17 +238,46 @@ impl Recording {
     }
 }
 
-type Episodes = BTreeMap<(String, u64), RecordedEpisode>;
+/// Episodes by instance, run and id: in recording order.
+type Episodes = BTreeMap<(String, u32, u64), RecordedEpisode>;
 
-fn entry<'m>(episodes: &'m mut Episodes, instance: &str, id: u64) -> &'m mut RecordedEpisode {
+fn entry<'m>(
+    episodes: &'m mut Episodes,
+    instance: &str,
+    run: u32,
+    id: u64,
+) -> &'m mut RecordedEpisode {
     episodes
-        .entry((instance.to_string(), id))
+        .entry((instance.to_string(), run, id))
         .or_insert_with(|| RecordedEpisode {
+            run,
             episode_id: id,
             reset: None,
             states: Vec::new(),
             commands: BTreeMap::new(),
         })
+}
+
+/// Tells the launcher sessions of one topic's recorded stream apart. Within a session a
+/// stream only moves forward: episode ids grow, and seq grows within an episode (the
+/// subscriber already dropped duplicates and reordered samples). A message that goes back,
+/// to an earlier episode id or to an earlier seq of the same episode, therefore starts the
+/// next session: a new `ac3 run` (or launcher) numbering its episodes from 1 again. Resets
+/// are counted with seq 0, so that a repeated Reset of one id is a new session too.
+#[derive(Debug, Default, Clone, Copy)]
+struct RunCounter {
+    last: Option<(u64, u64)>,
+    run: u32,
+}
+
+impl RunCounter {
+    fn run_of(&mut self, episode_id: u64, seq: u64) -> u32 {
+        if self.last.is_some_and(|last| (episode_id, seq) <= last) {
+            self.run += 1;
+        }
+        self.last = Some((episode_id, seq));
+        self.run
+    }
 }
 
 fn names(set: &std::collections::BTreeSet<String>) -> String {
@@ -283,6 +327,8 @@ impl StepComparison {
 /// What replaying one episode gave.
 #[derive(Debug, Clone)]
 pub struct EpisodeReplay {
+    /// The recorded episode's session and id ([`RecordedEpisode`]).
+    pub run: u32,
     pub episode_id: u64,
     pub scenario: String,
     pub controller: Option<ControllerKind>,
@@ -305,6 +351,7 @@ pub fn replay(
         .episodes
         .iter()
         .map(|e| EpisodeReplay {
+            run: e.run,
             episode_id: e.episode_id,
             scenario: e
                 .reset
@@ -370,6 +417,8 @@ struct Lockstep<'a> {
     data_topics: DataTopics,
     children: Vec<(&'static str, Child)>,
     control_seq: u64,
+    /// Episodes replayed so far (the id of the last one).
+    episodes: u64,
 }
 
 impl<'a> Lockstep<'a> {
@@ -396,6 +445,7 @@ impl<'a> Lockstep<'a> {
             data_topics,
             children: Vec::new(),
             control_seq: 0,
+            episodes: 0,
         };
         // Indices 1 and 2 of the launcher's services: ac3-mpc and ac3-agent.
         for index in [1, 2] {
@@ -492,7 +542,11 @@ impl<'a> Lockstep<'a> {
         stop: &AtomicBool,
     ) -> Result<Vec<StepComparison>, RecordError> {
         let reset = episode.reset.expect("complete episodes have a Reset");
-        let id = episode.episode_id;
+        // The services see the replayed episodes numbered 1, 2, ... whatever their recorded
+        // ids: a recording of several runs repeats ids, and the services' sequence trackers
+        // would drop an episode whose id is not above the last one's.
+        self.episodes += 1;
+        let id = self.episodes;
         let mut m = self.message(EpisodeCommand::Reset, id, &reset)?;
         let delivered = self.control.send(&mut m).map_err(RuntimeError::from)?;
         if delivered < self.children.len() {
@@ -516,7 +570,10 @@ impl<'a> Lockstep<'a> {
                 .into());
             }
             let recorded = episode.commands.get(&state.seq).copied();
-            let mut msg = *state;
+            let mut msg = PlantState {
+                episode_id: id,
+                ..*state
+            };
             self.states.send(&mut msg).map_err(RuntimeError::from)?;
             let terminal = state.flags & PlantState::FLAG_TERMINAL != 0;
             if terminal && recorded.is_none() {
@@ -547,9 +604,7 @@ impl<'a> Lockstep<'a> {
         let deadline = Instant::now() + timeout;
         while Instant::now() < deadline && !stop_requested(stop) {
             let slice = (Instant::now() + Duration::from_millis(50)).min(deadline);
-            if let Some(c) = self
-                .commands
-                .wait_until(slice)
+            if let Some(c) = interruptible(self.commands.wait_until(slice))
                 .map_err(RuntimeError::from)?
                 && c.episode_id() == episode_id
                 && c.seq() == seq
@@ -607,6 +662,7 @@ mod tests {
             ..Default::default()
         };
         let mut e = RecordedEpisode {
+            run: 0,
             episode_id: 1,
             reset: Some(reset),
             states: vec![state(0), state(1), state(2)],
@@ -619,5 +675,21 @@ mod tests {
         assert!(e.incomplete().unwrap().contains("starts at step 2"));
         e.reset = None;
         assert!(e.incomplete().unwrap().contains("Reset"));
+    }
+
+    #[test]
+    fn a_stream_that_goes_back_starts_the_next_run() {
+        let mut c = RunCounter::default();
+        // Run 0: episodes 1 and 2; run 1 starts over at episode 1; run 2 repeats its id 1
+        // from seq 0 (a third `ac3 run` of one episode).
+        let runs: Vec<u32> = [(1, 0), (1, 1), (1, 5), (2, 0), (2, 3), (1, 0), (1, 1), (1, 0)]
+            .into_iter()
+            .map(|(e, s)| c.run_of(e, s))
+            .collect();
+        assert_eq!(runs, [0, 0, 0, 0, 0, 1, 1, 2]);
+        // Resets (seq 0): 1, 2, then 1 again.
+        let mut r = RunCounter::default();
+        let runs: Vec<u32> = [1, 2, 1, 1].into_iter().map(|e| r.run_of(e, 0)).collect();
+        assert_eq!(runs, [0, 0, 1, 2]);
     }
 }
