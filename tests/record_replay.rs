@@ -1,7 +1,7 @@
 //! `ac3 record` beside an `ac3 run`, then `ac3 replay` of the file: identical commands; a
-//! lockstep run is recorded whole by a recorder that was stopped throughout it; a truncated
-//! or garbage file is refused with exit 2; a subscriber that never reads does not hold up a
-//! publisher.
+//! lockstep run is recorded whole by a recorder that was stopped in it; a recording of two
+//! runs replays each on its own; a truncated or garbage file is refused with exit 2; a
+//! subscriber that never reads does not hold up a publisher.
 //!
 //! Every test uses its own instance name, iceoryx2 resource prefix (a private domain) and a
 //! copy of the shipped configs (with 20 m courses where the run is realtime).
@@ -83,22 +83,22 @@ impl Recorder {
             );
             std::thread::sleep(Duration::from_millis(20));
         };
-        let report: Vec<String> = self.lines.map(Result::unwrap).collect();
+        let report: Vec<String> = self.lines.by_ref().map(Result::unwrap).collect();
         assert!(status.success(), "{status}: {report:?}");
         assert!(file.is_file(), "{report:?}");
         report
     }
 }
 
-/// `ac3 run` of T3_V with AC³MPC in `mode`, one JSON line per episode on stdout.
-fn run_command(config: &Path, instance: &str, prefix: &str, mode: &str) -> Command {
+/// `ac3 run` of `scenario` with AC³MPC in `mode`, one JSON line per episode on stdout.
+fn run_command(config: &Path, instance: &str, prefix: &str, mode: &str, scenario: &str) -> Command {
     let mut run = Command::new(AC3);
     run.arg("--config")
         .arg(config)
         .args([
             "run",
             "--scenario",
-            "T3_V",
+            scenario,
             "--controller",
             "ac3mpc",
             "--mode",
@@ -130,9 +130,11 @@ fn run_steps(stdout: &[u8]) -> Vec<u64> {
     steps
 }
 
-/// One `ac3 run` in `mode`; returns its steps.
+/// One `ac3 run` of T3_V in `mode`; returns its steps.
 fn run_once(config: &Path, instance: &str, prefix: &str, mode: &str) -> Vec<u64> {
-    let run = run_command(config, instance, prefix, mode).output().unwrap();
+    let run = run_command(config, instance, prefix, mode, "T3_V")
+        .output()
+        .unwrap();
     assert!(run.status.success(), "{}", text(&run.stderr));
     // The last samples (summary) are in flight for a moment after `ac3 run` returns.
     std::thread::sleep(Duration::from_millis(300));
@@ -155,7 +157,11 @@ fn assert_complete(report: &[String], steps: &[u64]) {
         let r = row(report, topic);
         assert_eq!((r[1], r[2]), (0, 0), "{topic} lost, rejected: {report:?}");
     }
-    assert_eq!(row(report, "plant_state")[0], steps + episodes, "{report:?}");
+    assert_eq!(
+        row(report, "plant_state")[0],
+        steps + episodes,
+        "{report:?}"
+    );
     for topic in ["agent_action", "mpc_plan", "command"] {
         assert_eq!(row(report, topic)[0], steps, "{topic}: {report:?}");
     }
@@ -163,9 +169,9 @@ fn assert_complete(report: &[String], steps: &[u64]) {
     assert_eq!(row(report, "summary")[0], episodes, "{report:?}");
 }
 
-/// Replays `file` and asserts that every command of its episodes (of `steps` steps) is
-/// identical.
-fn assert_replays_identically(config: &Path, file: &Path, prefix: &str, steps: &[u64]) {
+/// Replays `file` and asserts that every command of its episodes is identical: `runs` holds
+/// each recorded `ac3 run`'s scenario and the steps of its episodes, in order.
+fn assert_replays_identically(config: &Path, file: &Path, prefix: &str, runs: &[(&str, &[u64])]) {
     let replayed = replay(config, file, prefix, &["--per-step"]);
     let stdout = text(&replayed.stdout);
     assert!(
@@ -173,12 +179,35 @@ fn assert_replays_identically(config: &Path, file: &Path, prefix: &str, steps: &
         "{stdout}\n{}",
         text(&replayed.stderr)
     );
-    for (i, n) in steps.iter().enumerate() {
-        let line = format!("episode {}", i + 1);
-        assert!(
-            stdout.contains(&format!("{line} (T3_V, ac3mpc): {n} steps, {n} identical, 0 differ")),
-            "{stdout}"
-        );
+    let episodes: usize = runs.iter().map(|(_, steps)| steps.len()).sum();
+    assert!(
+        stdout.contains(&format!("{episodes} episode(s)")),
+        "{stdout}"
+    );
+    for (r, (scenario, steps)) in runs.iter().enumerate() {
+        // `ac3 replay` names the run only when the file holds several.
+        let run = if runs.len() > 1 {
+            format!("run {} ", r + 1)
+        } else {
+            String::new()
+        };
+        for (i, n) in steps.iter().enumerate() {
+            let line = format!("  {run}episode {} ({scenario}, ac3mpc): ", i + 1);
+            assert!(
+                stdout.contains(&format!("{line}{n} steps, {n} identical, 0 differ")),
+                "{stdout}"
+            );
+        }
+    }
+}
+
+impl Drop for Recorder {
+    /// A failed test does not leave its recorder running.
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
     }
 }
 
@@ -209,7 +238,12 @@ fn a_recorded_realtime_run_replays_with_identical_commands() {
     let steps = run_once(dir.path(), &instance, &prefix, "realtime");
     let report = recorder.stop(&file);
     assert_complete(&report, &steps);
-    assert_replays_identically(dir.path(), &file, &format!("ac3r{pid}x1_"), &steps);
+    assert_replays_identically(
+        dir.path(),
+        &file,
+        &format!("ac3r{pid}x1_"),
+        &[("T3_V", &steps)],
+    );
 
     // A truncated copy (as a killed recorder or a cut transfer leaves) is refused.
     let bytes = std::fs::read(&file).unwrap();
@@ -263,7 +297,7 @@ fn a_lockstep_run_is_recorded_whole_by_a_recorder_that_was_stopped_in_it() {
         let states = node
             .subscriber::<PlantState>(WaitSettings::default())
             .unwrap();
-        let run = run_command(dir.path(), &instance, &prefix, "lockstep")
+        let run = run_command(dir.path(), &instance, &prefix, "lockstep", "T3_V")
             .args(["--episodes", &EPISODES.to_string()])
             .stdout(Stdio::piped())
             .spawn()
@@ -287,21 +321,65 @@ fn a_lockstep_run_is_recorded_whole_by_a_recorder_that_was_stopped_in_it() {
         recorder.signal(libc::SIGSTOP);
         std::thread::sleep(Duration::from_millis(60));
         // Still running: the episode count says how far (the last episode's id is EPISODES).
-        let during = states.try_receive_latest().unwrap().map(|s| (s.episode_id, s.seq));
+        let during = states
+            .try_receive_latest()
+            .unwrap()
+            .map(|s| (s.episode_id, s.seq));
         recorder.signal(libc::SIGCONT);
         let out = run.wait_with_output().unwrap();
         assert!(out.status.success(), "{out:?}");
         let mid_run = during.is_some_and(|(episode, _)| episode < EPISODES);
-        assert!(mid_run, "the run ended before the recorder was continued: {during:?}");
+        assert!(
+            mid_run,
+            "the run ended before the recorder was continued: {during:?}"
+        );
         let steps = run_steps(&out.stdout);
         assert_eq!(steps.len() as u64, EPISODES, "{out:?}");
         std::thread::sleep(Duration::from_millis(300));
         let report = recorder.stop(&file);
         assert_complete(&report, &steps);
-        assert_replays_identically(dir.path(), &file, &format!("ac3r{pid}z1_"), &steps);
+        assert_replays_identically(
+            dir.path(),
+            &file,
+            &format!("ac3r{pid}z1_"),
+            &[("T3_V", &steps)],
+        );
     }
     for n in 0..2 {
         common::assert_domain_clean(&format!("ac3r{pid}z{n}_"));
+    }
+}
+
+/// One recorder left running across two `ac3 run`s of one instance: both number their episodes
+/// from 1, and the replay keeps them apart (it used to merge the runs' episodes by id, and
+/// replayed a mixture of both).
+#[test]
+fn a_recording_of_two_runs_replays_each_run_on_its_own() {
+    let pid = std::process::id();
+    let dir = common::shipped_config_copy();
+    let instance = format!("recm-{pid}");
+    let prefix = format!("ac3r{pid}w0_");
+    let out_dir = tempfile::tempdir().unwrap();
+    let file = out_dir.path().join("two-runs.mcap");
+
+    let recorder = Recorder::start(dir.path(), &instance, &prefix, &file);
+    let mut runs: Vec<(&str, Vec<u64>)> = Vec::new();
+    for (scenario, episodes) in [("T3_V", "2"), ("T1_C", "1")] {
+        let run = run_command(dir.path(), &instance, &prefix, "lockstep", scenario)
+            .args(["--episodes", episodes])
+            .output()
+            .unwrap();
+        assert!(run.status.success(), "{}", text(&run.stderr));
+        std::thread::sleep(Duration::from_millis(300));
+        runs.push((scenario, run_steps(&run.stdout)));
+    }
+    let report = recorder.stop(&file);
+    let all: Vec<u64> = runs.iter().flat_map(|(_, s)| s.iter().copied()).collect();
+    assert_complete(&report, &all);
+    let runs: Vec<(&str, &[u64])> = runs.iter().map(|(s, n)| (*s, n.as_slice())).collect();
+    assert_replays_identically(dir.path(), &file, &format!("ac3r{pid}w1_"), &runs);
+    for n in 0..2 {
+        common::assert_domain_clean(&format!("ac3r{pid}w{n}_"));
     }
 }
 

@@ -68,8 +68,8 @@ pub mod wait;
 pub type IpcService = iceoryx2::service::ipc::Service;
 
 pub use channel::{
-    ChannelSettings, EPISODE_HISTORY, EpisodeEpoch, InputFaults, Publisher, RECORDER_BUFFER, ReceiveStats,
-    Subscriber, TopicMonitor, Waiter,
+    ChannelSettings, EPISODE_HISTORY, EpisodeEpoch, InputFaults, Publisher, RECORDER_BUFFER,
+    ReceiveStats, Subscriber, TopicMonitor, Waiter,
 };
 pub use clock::{elapsed_ns, monotonic_ns};
 pub use error::{IpcError, TransferFailure};

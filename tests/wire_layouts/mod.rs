@@ -402,7 +402,12 @@ pub fn rust_channels() -> BTreeMap<String, Vec<u64>> {
 /// to open a service with larger limits than it was created with, so a client that asks for
 /// less works beside the services only while it is not the first to create a topic).
 pub fn assert_channels_match_rust(client: &str, printed: &Printed) {
-    assert_same(client, "channel setting", &printed.channels, &rust_channels());
+    assert_same(
+        client,
+        "channel setting",
+        &printed.channels,
+        &rust_channels(),
+    );
 }
 
 /// Asserts that a client printed exactly the Rust layouts, constants and names.

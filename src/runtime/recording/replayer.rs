@@ -604,8 +604,8 @@ impl<'a> Lockstep<'a> {
         let deadline = Instant::now() + timeout;
         while Instant::now() < deadline && !stop_requested(stop) {
             let slice = (Instant::now() + Duration::from_millis(50)).min(deadline);
-            if let Some(c) = interruptible(self.commands.wait_until(slice))
-                .map_err(RuntimeError::from)?
+            if let Some(c) =
+                interruptible(self.commands.wait_until(slice)).map_err(RuntimeError::from)?
                 && c.episode_id() == episode_id
                 && c.seq() == seq
             {
@@ -682,10 +682,19 @@ mod tests {
         let mut c = RunCounter::default();
         // Run 0: episodes 1 and 2; run 1 starts over at episode 1; run 2 repeats its id 1
         // from seq 0 (a third `ac3 run` of one episode).
-        let runs: Vec<u32> = [(1, 0), (1, 1), (1, 5), (2, 0), (2, 3), (1, 0), (1, 1), (1, 0)]
-            .into_iter()
-            .map(|(e, s)| c.run_of(e, s))
-            .collect();
+        let runs: Vec<u32> = [
+            (1, 0),
+            (1, 1),
+            (1, 5),
+            (2, 0),
+            (2, 3),
+            (1, 0),
+            (1, 1),
+            (1, 0),
+        ]
+        .into_iter()
+        .map(|(e, s)| c.run_of(e, s))
+        .collect();
         assert_eq!(runs, [0, 0, 0, 0, 0, 1, 1, 2]);
         // Resets (seq 0): 1, 2, then 1 again.
         let mut r = RunCounter::default();
