@@ -135,7 +135,12 @@ fn run_once(config: &Path, instance: &str, prefix: &str, mode: &str) -> Vec<u64>
     let run = run_command(config, instance, prefix, mode, "T3_V")
         .output()
         .unwrap();
-    assert!(run.status.success(), "{}", text(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{}\n{}",
+        text(&run.stdout),
+        text(&run.stderr)
+    );
     // The last samples (summary) are in flight for a moment after `ac3 run` returns.
     std::thread::sleep(Duration::from_millis(300));
     run_steps(&run.stdout)
@@ -369,7 +374,12 @@ fn a_recording_of_two_runs_replays_each_run_on_its_own() {
             .args(["--episodes", episodes])
             .output()
             .unwrap();
-        assert!(run.status.success(), "{}", text(&run.stderr));
+        assert!(
+            run.status.success(),
+            "{scenario}: {}\n{}",
+            text(&run.stdout),
+            text(&run.stderr)
+        );
         std::thread::sleep(Duration::from_millis(300));
         runs.push((scenario, run_steps(&run.stdout)));
     }

@@ -465,6 +465,37 @@ fn sigterm_to_ac3_run_mid_episode_stops_the_services_cleanly() {
     f.assert_clean();
 }
 
+/// `ac3 run … | head -1`: the reader goes away after the first report. The run ends at the
+/// next report with exit 0 and its services shut down (`println!` panicked there, exit 101).
+#[test]
+fn a_reader_that_goes_away_ends_ac3_run_cleanly() {
+    use std::io::{BufRead, BufReader};
+    let f = Fixture::new("runpipe");
+    let mut run = Command::new(AC3)
+        .arg("--config")
+        .arg(f.config())
+        .args(["run", "--scenario", SCENARIO, "--controller", "mpc"])
+        .args(["--mode", "lockstep", "--episodes", "50", "--json"])
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    {
+        let mut reader = BufReader::new(run.stdout.take().unwrap());
+        reader.read_line(&mut first).unwrap();
+    }
+    let v: serde_json::Value = serde_json::from_str(first.trim()).unwrap();
+    assert_eq!(v["status"], "completed", "{first}");
+    let status = wait_exit(&mut run, Duration::from_secs(60));
+    let out = run.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(status.success(), "{status}: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    f.assert_clean();
+}
+
 #[test]
 fn bad_services_config_exits_2_naming_the_field() {
     let f = Fixture::new("badcfg");

@@ -310,6 +310,18 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
     }
 }
 
+/// Writes `text` to stdout, flushed. `Ok(false)` when the reader has gone (`ac3 … | head`):
+/// the caller ends quietly, as a Unix filter does, where `println!` would panic.
+pub(crate) fn write_stdout(text: &str) -> Result<bool, CliError> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
+        Ok(()) => Ok(true),
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(false),
+        Err(e) => Err(CliError::Stdout(e)),
+    }
+}
+
 /// A progress bar on stderr over `len` items, or `None` when `wanted` is false or stderr is
 /// not a terminal (a log file, a pipe, journald, `--json` runs).
 pub fn progress_bar(len: u64, wanted: bool, unit: &str) -> Option<indicatif::ProgressBar> {

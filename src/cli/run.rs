@@ -125,13 +125,23 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         let killed = &session.killed_episodes()[killed_reported..];
         killed_reported += killed.len();
         // Reports go to stdout with the bar on stderr hidden meanwhile.
-        let report = || print_episode(args, &spec, episode, &summary, &restarts, killed);
-        match &progress {
-            Some(bar) => bar.suspend(report),
-            None => report(),
-        }
+        let text = episode_report(args, &spec, episode, &summary, &restarts, killed);
+        let written = match &progress {
+            Some(bar) => bar.suspend(|| super::write_stdout(&text)),
+            None => super::write_stdout(&text),
+        };
         if let Some(verdict) = verdict(episode, &summary) {
             incomplete.get_or_insert(verdict);
+        }
+        match written {
+            Ok(true) => {}
+            // Nobody reads the reports any more (`ac3 run … | head -1`): the run ends
+            // cleanly here, the services shut down, and the verdict so far stands.
+            Ok(false) => break,
+            Err(e) => {
+                session.abort();
+                return Err(e);
+            }
         }
     }
     if let Some(bar) = &progress {
@@ -200,25 +210,27 @@ fn launch_spec(args: &Args, ctx: &Context) -> Result<(LaunchSpec, Setup), CliErr
     Ok((spec, setup))
 }
 
-/// Prints one episode's report (JSON or text) to stdout.
-fn print_episode(
+/// One episode's report (JSON or text), as printed to stdout.
+fn episode_report(
     args: &Args,
     spec: &LaunchSpec,
     episode: u64,
     summary: &RunSummary,
     restarts: &RestartCounts,
     killed: &[RunSummary],
-) {
+) -> String {
+    use std::fmt::Write;
     if args.json {
-        println!("{}", json(spec, summary, restarts, killed));
-        return;
+        return format!("{}\n", json(spec, summary, restarts, killed));
     }
+    let mut out = String::new();
     if args.episodes > 1 {
-        println!("episode {episode} of {}", args.episodes);
+        let _ = writeln!(out, "episode {episode} of {}", args.episodes);
     }
-    print!("{}", text(spec, summary));
+    out.push_str(&text(spec, summary));
     for k in killed {
-        println!(
+        let _ = writeln!(
+            out,
             "  plant lost in episode {} (partial, as the MPC and agent saw it): \
              {} steps ({:.1} s), fallbacks agent {}, mpc {}, safe stop {}; \
              rejected {}, sequence errors {}, clamped {}",
@@ -234,7 +246,8 @@ fn print_episode(
         );
     }
     if args.supervise {
-        println!(
+        let _ = writeln!(
+            out,
             "  restarts         plant {}, mpc {}, agent {}; episodes run again {}",
             restarts.plant(),
             restarts.mpc(),
@@ -242,6 +255,7 @@ fn print_episode(
             restarts.episodes
         );
     }
+    out
 }
 
 /// The verdict on an episode that did not complete (`None` when it did).

@@ -240,7 +240,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     } else {
         solution_text(&solution, args.repeat.map(|_| (repeat, &histogram)))
     };
-    write_stdout(&text)?;
+    super::write_stdout(&text)?;
     if solution.status.is_fallback() {
         return Err(CliError::SolveFailed {
             status: solution.status.as_str(),
@@ -335,17 +335,6 @@ fn solution_text(solution: &Solution, repeats: Option<(u32, &Histogram<u64>)>) -
         );
     }
     text
-}
-
-/// Writes the output; a closed pipe (`ac3 solve … | head`) ends the command quietly.
-fn write_stdout(text: &str) -> Result<(), CliError> {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
-        Ok(()) => Ok(()),
-        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
-        Err(e) => Err(CliError::Stdout(e)),
-    }
 }
 
 #[cfg(test)]
