@@ -279,8 +279,6 @@ fn a_recorded_realtime_run_replays_with_identical_commands() {
 /// (a few hundred samples per topic, fewer than `RECORDER_BUFFER`), so it writes every sample,
 /// and the SIGCONT that wakes its waits is not an error. With the consumers' latest-value
 /// buffer it lost all but one sample of each topic in that window, and the SIGCONT ended it.
-/// (The second episode, not the first: the recorder subscribes to the episode topic once data
-/// flows, see `docs/recording.md`, and a recorder stopped before that misses the first Reset.)
 #[test]
 fn a_lockstep_run_is_recorded_whole_by_a_recorder_that_was_stopped_in_it() {
     use ac3mpc::ipc::{InstanceName, IpcNode, IpcSettings, PlantState, WaitSettings};

@@ -13,11 +13,11 @@
 //! report (and the file's `ac3mpc.recording` metadata) states it per topic. The recorder
 //! wakes on every topic's event (one iceoryx2 WaitSet over the listeners).
 //!
-//! The episode-control topic is subscribed only once the first data sample has been seen: the
-//! launcher's start-up handshake counts the subscribers of that topic, and an early recorder
-//! would be counted as a service. The topic's history (the last Reset and Start) reaches the
-//! recorder anyway. That subscription is made and served by a thread of its own (own node,
-//! own port; messages handed over in memory), so opening it never stalls the data topics.
+//! The episode-control topic is subscribed before the recorder reports ready, so a run started
+//! after that has every Reset and Start recorded. The launcher's start-up handshake looks up
+//! each service's own subscribers by process id, so the recorder's subscriber is never taken
+//! for a service's. That subscription is served by a thread of its own (own node, own port;
+//! messages handed over in memory).
 //!
 //! The file is written as `<out>.part` and renamed to `<out>` when the recorder closes it
 //! (SIGINT, SIGTERM or the end of the stream): a file under the final name is always a
@@ -30,7 +30,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, mpsc};
+use std::sync::mpsc;
 use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
@@ -261,10 +261,7 @@ impl Recorder {
                     }
                 }
             }
-            let data = drain_taps(&self.taps, &mut self.writer)?;
-            if data > 0 {
-                episode.start();
-            }
+            drain_taps(&self.taps, &mut self.writer)?;
             episode.drain(&mut self.writer)?;
             if stop_requested(stop) {
                 return Ok(());
@@ -273,53 +270,53 @@ impl Recorder {
     }
 }
 
-fn drain_taps(taps: &[Box<dyn Tap>], writer: &mut McapWriter) -> Result<u64, RecordError> {
-    let mut data = 0;
+fn drain_taps(taps: &[Box<dyn Tap>], writer: &mut McapWriter) -> Result<(), RecordError> {
     for tap in taps {
-        let n = tap.drain(writer)?;
-        if !matches!(
-            tap.topic(),
-            Topic::Episode | Topic::Summary | Topic::MpcReport | Topic::AgentReport
-        ) {
-            data += n;
-        }
+        tap.drain(writer)?;
     }
-    Ok(data)
+    Ok(())
 }
 
-/// The episode-control topic, subscribed by a thread of its own once data flows.
+/// The episode-control topic, subscribed by a thread of its own.
 struct EpisodeTap {
     channel_id: u16,
     sequence: u32,
     written: u64,
-    start: Arc<AtomicBool>,
     messages: mpsc::Receiver<EpisodeControl>,
     thread: Option<std::thread::JoinHandle<Result<TopicCounts, RecordError>>>,
 }
 
 impl EpisodeTap {
+    /// Starts the thread and returns once its subscriber exists (or with the error that
+    /// kept it from subscribing).
     fn spawn(
         opts: &ServiceOptions,
         writer: &mut McapWriter,
         stop: &'static AtomicBool,
     ) -> Result<Self, RecordError> {
         let channel_id = add_channel::<EpisodeControl>(writer, &opts.instance)?;
-        let start = Arc::new(AtomicBool::new(false));
         let (tx, messages) = mpsc::channel();
+        let (subscribed_tx, subscribed) = mpsc::sync_channel(1);
         let opts = opts.clone();
-        let go = Arc::clone(&start);
         let thread = std::thread::Builder::new()
             .name("ac3-record-episode".into())
-            .spawn(move || episode_thread(&opts, &go, stop, &tx))
+            .spawn(move || episode_thread(&opts, stop, &subscribed_tx, &tx))
             .map_err(RecordError::EpisodeThreadSpawn)?;
-        Ok(Self {
+        let tap = Self {
             channel_id,
             sequence: 0,
             written: 0,
-            start,
             messages,
             thread: Some(thread),
-        })
+        };
+        if subscribed.recv().is_err() {
+            // The thread ended before it subscribed: its error (or panic) says why.
+            return match tap.finish(writer) {
+                Err(e) => Err(e),
+                Ok(_) => unreachable!("the episode thread returns Ok only after subscribing"),
+            };
+        }
+        Ok(tap)
     }
 
     /// A tap that never receives (the episode topic is not recorded).
@@ -329,14 +326,9 @@ impl EpisodeTap {
             channel_id: 0,
             sequence: 0,
             written: 0,
-            start: Arc::new(AtomicBool::new(false)),
             messages,
             thread: None,
         }
-    }
-
-    fn start(&self) {
-        self.start.store(true, Ordering::Relaxed);
     }
 
     fn drain(&mut self, writer: &mut McapWriter) -> Result<(), RecordError> {
@@ -365,8 +357,8 @@ impl EpisodeTap {
 
 fn episode_thread(
     opts: &ServiceOptions,
-    start: &AtomicBool,
     stop: &AtomicBool,
+    subscribed: &mpsc::SyncSender<()>,
     tx: &mpsc::Sender<EpisodeControl>,
 ) -> Result<TopicCounts, RecordError> {
     let mut counts = TopicCounts {
@@ -375,17 +367,12 @@ fn episode_thread(
         lost: 0,
         rejected: 0,
     };
-    while !start.load(Ordering::Relaxed) {
-        if stop_requested(stop) {
-            return Ok(counts);
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
     let node = opts.open_node(&format!("ac3-record-{}-episode", std::process::id()))?;
     let sub = node
         .subscriber::<EpisodeControl>(opts.wait)
         .map_err(RuntimeError::from)?;
     tracing::debug!("subscribed to the episode-control topic");
+    let _ = subscribed.send(());
     while !stop_requested(stop) {
         // A signal (SIGCONT after a SIGSTOP, a terminal's job control) is a wake-up.
         if let Some(msg) = interruptible(sub.wait_for(STOP_POLL)).map_err(RuntimeError::from)? {

@@ -352,10 +352,11 @@ impl<'a> Session<'a> {
 
     /// Start-up handshake: a subscriber count is only known to the publisher on delivery, so
     /// a harmless Stop of episode 0 (no episode has that id) is sent until all three services
-    /// receive it, and until every data subscriber of every service exists (a service
-    /// creates its data subscribers after its control subscriber: an episode started in
-    /// between would lose its first state, and the plant would wait for a command that
-    /// never comes). With remote services, the bridge stands in for them: it must receive the
+    /// receive it, and until every service's own control and data subscribers exist, looked
+    /// up by process id ([`DataTopics::missing`]): an episode started before a service's
+    /// control subscriber existed would never reach it, one started before its data
+    /// subscribers would lose its first state, and the plant would wait for a command that
+    /// never comes. With remote services, the bridge stands in for them: it must receive the
     /// probe, and subscribe to every local topic a remote service reads (a bridge subscribes
     /// only once its peer on the other host does, see `bridge::settings`).
     fn wait_for_services(&mut self) -> Result<(), RuntimeError> {
@@ -618,13 +619,14 @@ impl ServiceReports {
     }
 }
 
-/// Port-less views of the data topics, and which service subscribes to which (the launcher's
-/// and the replayer's start-up handshakes).
+/// Port-less views of the data topics and of the episode-control topic, and which service
+/// subscribes to which (the launcher's and the replayer's start-up handshakes).
 pub(crate) struct DataTopics {
     states: TopicMonitor<PlantState>,
     actions: TopicMonitor<AgentAction>,
     plans: TopicMonitor<MpcPlan>,
     commands: TopicMonitor<Command>,
+    control: TopicMonitor<EpisodeControl>,
 }
 
 impl DataTopics {
@@ -634,12 +636,16 @@ impl DataTopics {
             actions: node.monitor(mode)?,
             plans: node.monitor(mode)?,
             commands: node.monitor(mode)?,
+            control: node.monitor(mode)?,
         })
     }
 
     /// The first (service, topic) whose subscriber does not exist yet, in
-    /// [`SERVICE_BINARIES`] order: the plant reads commands; the MPC states and actions; the
-    /// agent states, plans and commands.
+    /// [`SERVICE_BINARIES`] order: every service reads the episode topic; the plant reads
+    /// commands; the MPC states and actions; the agent states, plans and commands. Looked up
+    /// by process id: a count of the episode topic's subscribers would include a recorder's
+    /// (`ac3 record` stays subscribed between runs) or a test's, and a Reset sent while a
+    /// service's own subscriber did not exist yet never reached it.
     fn missing(&self, children: &Children) -> Option<(&'static str, Topic)> {
         self.missing_of(&children.procs)
     }
@@ -651,6 +657,9 @@ impl DataTopics {
     ) -> Option<(&'static str, Topic)> {
         for (name, child) in procs {
             let pid = child.id();
+            if !self.control.has_subscriber_of(pid) {
+                return Some((name, Topic::Episode));
+            }
             let needs: &[(Topic, bool)] = match *name {
                 "ac3-plant" => &[(Topic::Command, self.commands.has_subscriber_of(pid))],
                 "ac3-mpc" => &[
