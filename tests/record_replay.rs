@@ -130,11 +130,9 @@ fn run_steps(stdout: &[u8]) -> Vec<u64> {
     steps
 }
 
-/// One `ac3 run` of T3_V in `mode`; returns its steps.
-fn run_once(config: &Path, instance: &str, prefix: &str, mode: &str) -> Vec<u64> {
-    let run = run_command(config, instance, prefix, mode, "T3_V")
-        .output()
-        .unwrap();
+/// Runs `run` (a [`run_command`]) to its end; returns the steps of its episodes.
+fn run_once(run: &mut Command) -> Vec<u64> {
+    let run = run.output().unwrap();
     assert!(
         run.status.success(),
         "{}\n{}",
@@ -240,7 +238,13 @@ fn a_recorded_realtime_run_replays_with_identical_commands() {
 
     // Realtime, as on a rig (the shipped 10 Hz, a 20 m course): one recording, complete.
     let recorder = Recorder::start(dir.path(), &instance, &prefix, &file);
-    let steps = run_once(dir.path(), &instance, &prefix, "realtime");
+    let steps = run_once(&mut run_command(
+        dir.path(),
+        &instance,
+        &prefix,
+        "realtime",
+        "T3_V",
+    ));
     let report = recorder.stop(&file);
     assert_complete(&report, &steps);
     assert_replays_identically(
@@ -368,18 +372,11 @@ fn a_recording_of_two_runs_replays_each_run_on_its_own() {
     let recorder = Recorder::start(dir.path(), &instance, &prefix, &file);
     let mut runs: Vec<(&str, Vec<u64>)> = Vec::new();
     for (scenario, episodes) in [("T3_V", "2"), ("T1_C", "1")] {
-        let run = run_command(dir.path(), &instance, &prefix, "lockstep", scenario)
-            .args(["--episodes", episodes])
-            .output()
-            .unwrap();
-        assert!(
-            run.status.success(),
-            "{scenario}: {}\n{}",
-            text(&run.stdout),
-            text(&run.stderr)
+        let steps = run_once(
+            run_command(dir.path(), &instance, &prefix, "lockstep", scenario)
+                .args(["--episodes", episodes]),
         );
-        std::thread::sleep(Duration::from_millis(300));
-        runs.push((scenario, run_steps(&run.stdout)));
+        runs.push((scenario, steps));
     }
     let report = recorder.stop(&file);
     let all: Vec<u64> = runs.iter().flat_map(|(_, s)| s.iter().copied()).collect();

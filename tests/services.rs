@@ -58,16 +58,30 @@ impl Fixture {
         Setup::load(self.config()).unwrap()
     }
 
-    /// `ac3 run` with this fixture's config, instance and domain, plus `extra`.
-    fn run(&self, instance: &str, extra: &[&str]) -> Output {
-        Command::new(AC3)
-            .arg("--config")
+    /// `ac3 run` with this fixture's config, `instance` and domain, plus `extra`.
+    fn run_command(&self, instance: &str, extra: &[&str]) -> Command {
+        let mut run = Command::new(AC3);
+        run.arg("--config")
             .arg(self.config())
             .args(["run", "--scenario", SCENARIO, "--json"])
             .args(["--instance", instance, "--iox-prefix", &self.prefix])
             .args(extra)
-            .env("RAYON_NUM_THREADS", "1")
-            .output()
+            .env("RAYON_NUM_THREADS", "1");
+        run
+    }
+
+    /// [`Fixture::run_command`], run to its end.
+    fn run(&self, instance: &str, extra: &[&str]) -> Output {
+        self.run_command(instance, extra).output().unwrap()
+    }
+
+    /// [`Fixture::run_command`] of this fixture's instance, started with stdout and stderr
+    /// piped.
+    fn spawn_run(&self, extra: &[&str]) -> Child {
+        self.run_command(&self.instance, extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
             .unwrap()
     }
 
@@ -440,16 +454,7 @@ fn a_run_after_a_killed_service_cleans_its_leftovers() {
 #[test]
 fn sigterm_to_ac3_run_mid_episode_stops_the_services_cleanly() {
     let f = Fixture::new("runterm");
-    let mut run = Command::new(AC3)
-        .arg("--config")
-        .arg(f.config())
-        .args(["run", "--scenario", SCENARIO, "--controller", "mpc"])
-        .args(["--mode", "realtime", "--json"])
-        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut run = f.spawn_run(&["--controller", "mpc", "--mode", "realtime"]);
     // The 20 m course takes about 2.5 s at 20 Hz: stop it in the middle.
     std::thread::sleep(Duration::from_millis(1500));
     sigterm(&run);
@@ -471,16 +476,14 @@ fn sigterm_to_ac3_run_mid_episode_stops_the_services_cleanly() {
 fn a_reader_that_goes_away_ends_ac3_run_cleanly() {
     use std::io::{BufRead, BufReader};
     let f = Fixture::new("runpipe");
-    let mut run = Command::new(AC3)
-        .arg("--config")
-        .arg(f.config())
-        .args(["run", "--scenario", SCENARIO, "--controller", "mpc"])
-        .args(["--mode", "lockstep", "--episodes", "50", "--json"])
-        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut run = f.spawn_run(&[
+        "--controller",
+        "mpc",
+        "--mode",
+        "lockstep",
+        "--episodes",
+        "50",
+    ]);
     let mut first = String::new();
     {
         let mut reader = BufReader::new(run.stdout.take().unwrap());

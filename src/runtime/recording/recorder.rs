@@ -87,8 +87,8 @@ type McapWriter = mcap::Writer<BufWriter<File>>;
 trait Tap {
     fn topic(&self) -> Topic;
     fn listener(&self) -> Option<&Listener<IpcService>>;
-    /// Writes every buffered sample; returns how many.
-    fn drain(&self, writer: &mut McapWriter) -> Result<u64, RecordError>;
+    /// Writes every buffered sample (counted in [`Tap::counts`]).
+    fn drain(&self, writer: &mut McapWriter) -> Result<(), RecordError>;
     fn counts(&self) -> TopicCounts;
 }
 
@@ -108,7 +108,7 @@ impl<M: Recordable> Tap for TopicTap<M> {
         self.sub.waiter().listener()
     }
 
-    fn drain(&self, writer: &mut McapWriter) -> Result<u64, RecordError> {
+    fn drain(&self, writer: &mut McapWriter) -> Result<(), RecordError> {
         let mut n = 0;
         while let Some(msg) = self.sub.try_receive().map_err(RuntimeError::from)? {
             let hop = *msg.hop();
@@ -129,7 +129,7 @@ impl<M: Recordable> Tap for TopicTap<M> {
             n += 1;
         }
         self.written.set(self.written.get() + n);
-        Ok(n)
+        Ok(())
     }
 
     fn counts(&self) -> TopicCounts {
