@@ -206,3 +206,55 @@ fn compare_backends_sees_clarabels_rti_tolerance() {
     assert!(c["compared_qps"].as_u64().unwrap() > 500, "{c}");
     assert!(c["max_du"].as_f64().unwrap() > 1e-9, "{c}");
 }
+
+/// Runs `ac3 <args>` with a stdout whose reader has already gone (the pipe's read end closed
+/// before the first write, as `ac3 … | head -0` does): (exit code, stderr).
+fn with_closed_stdout(args: &[&str]) -> (Option<i32>, String) {
+    use std::io::Read;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ac3"))
+        .args(args)
+        .current_dir(root())
+        .env("RAYON_NUM_THREADS", "1")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("ac3 runs");
+    drop(child.stdout.take());
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    (child.wait().unwrap().code(), stderr)
+}
+
+/// A reader that goes away ends the report, not the command: `ac3 eval` still writes every
+/// file it writes with a reader (the same bytes), and the quick commands exit 0 (each
+/// panicked at its first `println!` before, exit 101).
+#[test]
+fn a_reader_that_goes_away_ends_the_report_not_the_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let (with_reader, without) = (dir.path().join("read"), dir.path().join("gone"));
+    eval_json("T1_C", &with_reader);
+    let out = without.to_str().unwrap();
+    let (code, stderr) = with_closed_stdout(&["eval", "--scenarios", "T1_C", "--out", out]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    for file in ["table.csv", "table.json", "table.md", "traces/T1_C_ac3mpc.csv"] {
+        let read = std::fs::read(with_reader.join(file)).unwrap();
+        assert_eq!(read, std::fs::read(without.join(file)).unwrap(), "{file}");
+    }
+    assert!(without.join("fig2_settled_rms.png").is_file());
+    for args in [
+        &["terrain", "--soil", "heavy_clay_25"][..],
+        &["sim", "--duration-s", "1"],
+        &["sim", "--duration-s", "1", "--json"],
+    ] {
+        let (code, stderr) = with_closed_stdout(args);
+        assert_eq!(code, Some(0), "ac3 {args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "ac3 {args:?}: {stderr}");
+    }
+}

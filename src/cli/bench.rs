@@ -122,11 +122,11 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             super::write_atomic(&dir.join("summary.json"), all.to_string().as_bytes())?;
         }
         if args.json {
-            println!("{}", compare_json(&services, &in_process, &ratios));
+            outln!("{}", compare_json(&services, &in_process, &ratios))?;
         } else {
-            print!("{}", in_process.text());
-            print!("{}", services.text());
-            print!("{}", ratios.text());
+            super::report(&in_process.text())?;
+            super::report(&services.text())?;
+            super::report(&ratios.text())?;
         }
         return Ok(());
     }
@@ -140,14 +140,14 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         write_outputs(&report, dir)?;
     }
     if args.json {
-        println!("{}", report_json(&report));
+        outln!("{}", report_json(&report))?;
     } else {
-        print!("{}", report.text());
+        super::report(&report.text())?;
         if let Some(dir) = &args.hdr_out {
-            println!(
+            outln!(
                 "  hdr logs         {}/<stage>.hlog, summary.json",
                 dir.display()
-            );
+            )?;
         }
     }
     Ok(())

@@ -84,34 +84,34 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             result,
         };
         let text = serde_json::to_string_pretty(&report)?;
-        println!("{text}");
+        outln!("{text}")?;
     } else {
-        println!(
+        outln!(
             "terrain {}: {} commands x {} speeds over [{}, {}] m/s",
             args.terrain,
             settings.commands,
             settings.speeds,
             settings.speed_min_mps,
             settings.speed_max_mps
-        );
-        println!("  u      mean accel over the band [m/s^2]");
+        )?;
+        outln!("  u      mean accel over the band [m/s^2]")?;
         for k in 0..settings.commands {
             let row = &result.samples[k * settings.speeds..(k + 1) * settings.speeds];
             let mean = row.iter().map(|s| s.accel_mps2).sum::<f64>() / row.len() as f64;
-            println!("  {:.2}   {:7.3}", row[0].command, mean);
+            outln!("  {:.2}   {:7.3}", row[0].command, mean)?;
         }
-        println!(
+        outln!(
             "accel_gain = {:.4} m/s^2 per unit command",
             result.accel_gain
-        );
-        println!(
+        )?;
+        outln!(
             "residual (RMS of a - gain*u) = {:.4} m/s^2",
             result.residual_rms_mps2
-        );
-        println!(
+        )?;
+        outln!(
             "put it in configs/mpc.toml:  accel_gain = {:.4}",
             result.accel_gain
-        );
+        )?;
     }
     Ok(())
 }

@@ -151,9 +151,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let figures = write_figures(&args.out, &rows, &checkpoints);
 
     if args.json {
-        println!("{json}");
+        outln!("{json}")?;
     } else {
-        print!("{markdown}");
+        super::report(&markdown)?;
     }
     let fallbacks: u64 = rows.iter().map(|r| r.result.mpc_fallbacks).sum();
     let (as_solves, as_caps, as_failures) = crate::mpc::process_active_set_counts();

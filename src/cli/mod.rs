@@ -21,6 +21,14 @@ use crate::rl::checkpoint::CheckpointError;
 use crate::runtime::RuntimeError;
 use crate::runtime::recording::RecordError;
 
+/// `println!` for a command's report on stdout, through [`report`]: evaluates to
+/// `Result<(), CliError>`, so a call site writes `outln!(…)?`.
+macro_rules! outln {
+    ($($arg:tt)*) => {
+        $crate::cli::report(&format!("{}\n", format_args!($($arg)*)))
+    };
+}
+
 pub mod bench;
 pub mod calibrate;
 pub mod eval;
@@ -310,16 +318,35 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
     }
 }
 
+/// Set once stdout's reader has gone: every later report is dropped without a write.
+static STDOUT_GONE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 /// Writes `text` to stdout, flushed. `Ok(false)` when the reader has gone (`ac3 … | head`):
-/// the caller ends quietly, as a Unix filter does, where `println!` would panic.
+/// the caller ends quietly, as a Unix filter does, where `println!` would panic. Every later
+/// call returns `Ok(false)` at once.
 pub(crate) fn write_stdout(text: &str) -> Result<bool, CliError> {
     use std::io::Write;
+    use std::sync::atomic::Ordering;
+    if STDOUT_GONE.load(Ordering::Relaxed) {
+        return Ok(false);
+    }
     let mut out = std::io::stdout().lock();
     match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
         Ok(()) => Ok(true),
-        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(false),
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+            STDOUT_GONE.store(true, Ordering::Relaxed);
+            Ok(false)
+        }
         Err(e) => Err(CliError::Stdout(e)),
     }
+}
+
+/// Writes a report to stdout ([`write_stdout`]). A reader that went away is not an error
+/// here: the command still finishes its work (files, checkpoints and recordings are written
+/// in full) and exits with its own code; only the rest of the report is dropped. Any other
+/// write error is [`CliError::Stdout`] (exit 1).
+pub(crate) fn report(text: &str) -> Result<(), CliError> {
+    write_stdout(text).map(|_| ())
 }
 
 /// A progress bar on stderr over `len` items, or `None` when `wanted` is false or stderr is

@@ -64,30 +64,32 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     topics.dedup();
     let stop = crate::runtime::supervision::signal::stop_flag()?;
     let report = recorder::record(&options, &topics, &args.out, stop, |part| {
-        use std::io::Write;
-        // One line when the subscribers are in place, for scripts that start a run next.
-        println!(
-            "ac3 record: recording ac3/{} to {}",
+        // One line when the subscribers are in place, for scripts that start a run next (and
+        // may close the pipe once they have read it: the recording goes on).
+        let line = format!(
+            "ac3 record: recording ac3/{} to {}\n",
             options.instance,
             part.display()
         );
-        let _ = std::io::stdout().flush();
+        if let Err(e) = super::report(&line) {
+            tracing::warn!("{e}; recording goes on");
+        }
     })?;
-    println!(
+    outln!(
         "ac3 record: closed {} ({} topic(s) of ac3/{})",
         report.path.display(),
         topics.len(),
         options.instance
-    );
-    println!("  topic              written      lost  rejected");
+    )?;
+    outln!("  topic              written      lost  rejected")?;
     for c in &report.topics {
-        println!(
+        outln!(
             "  {:<16}{:>10}{:>10}{:>10}",
             c.topic.suffix(),
             c.written,
             c.lost,
             c.rejected
-        );
+        )?;
     }
     if report.lost() > 0 {
         tracing::warn!(

@@ -69,7 +69,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     let stop = crate::runtime::supervision::signal::stop_flag()?;
     let bin_dir = crate::runtime::supervision::launcher::sibling_bin_dir()?;
     let results = replayer::replay(&recording, &options, checkpoint, bin_dir, stop)?;
-    println!(
+    outln!(
         "ac3 replay: {} (instance {}, {} episode(s){})",
         args.file.display(),
         recording.instance,
@@ -78,12 +78,12 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             Some(last) if last > 0 => format!(" of {} runs", last + 1),
             _ => String::new(),
         }
-    );
+    )?;
     let mut differing = 0usize;
     let mut replayed = 0usize;
     let multi_run = results.iter().any(|r| r.run > 0);
     for r in &results {
-        print!("{}", episode_text(r, multi_run, args.per_step));
+        super::report(&episode_text(r, multi_run, args.per_step))?;
         if r.skipped.is_none() {
             replayed += 1;
             differing += r.steps.iter().filter(|s| !s.identical()).count();

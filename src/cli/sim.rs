@@ -124,10 +124,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             summary,
         };
         let text = serde_json::to_string_pretty(&report)?;
-        println!("{text}");
+        outln!("{text}")?;
     } else {
         let s = &summary;
-        println!(
+        outln!(
             "terrain {} ({}), u = {}, {:.1} s at a {} s control period",
             args.terrain,
             catalog
@@ -136,15 +136,15 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             s.command,
             s.duration_s,
             s.control_period_s
-        );
-        println!(
+        )?;
+        outln!(
             "  final speed       {:8.3} m/s (max {:.3} m/s, gear {})",
             s.final_speed_mps, s.max_speed_mps, s.final_gear
-        );
-        println!("  distance          {:8.2} m", s.distance_m);
-        println!("  mean acceleration {:8.3} m/s^2", s.mean_accel_mps2);
-        println!("  mean slip         {:8.4}", s.mean_slip);
-        println!("  mean sinkage      {:8.4} m", s.mean_sinkage_m);
+        )?;
+        outln!("  distance          {:8.2} m", s.distance_m)?;
+        outln!("  mean acceleration {:8.3} m/s^2", s.mean_accel_mps2)?;
+        outln!("  mean slip         {:8.4}", s.mean_slip)?;
+        outln!("  mean sinkage      {:8.4} m", s.mean_sinkage_m)?;
     }
     Ok(())
 }

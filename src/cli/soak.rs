@@ -289,9 +289,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         failures.push(format!("shutdown: {e}"));
     }
     if args.json {
-        println!("{}", report.json(&failures));
+        outln!("{}", report.json(&failures))?;
     } else {
-        print!("{}", report.text(&failures));
+        super::report(&report.text(&failures))?;
     }
     if failures.is_empty() {
         Ok(())

@@ -100,21 +100,21 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     };
     if args.json {
         let text = serde_json::to_string_pretty(&report)?;
-        println!("{text}");
+        outln!("{text}")?;
     } else {
-        println!(
+        outln!(
             "soil {} (n {}, k_c {} N/m^(n+1), k_phi {} N/m^(n+2), c {} Pa, phi {} deg, K {} m)",
             args.soil, soil.n, soil.k_c, soil.k_phi, soil.c_pa, soil.phi_deg, soil.k_shear_m
-        );
-        println!(
+        )?;
+        outln!(
             "wheel r = {r} m, b = {b} m, load {load:.1} N, slip {}",
             args.slip
-        );
-        println!("  sinkage               {:10.5} m", z0);
-        println!("  compaction resistance {:10.2} N", r_c);
-        println!("  contact length        {:10.5} m", l);
-        println!("  gross traction        {:10.2} N", h);
-        println!("  drawbar pull          {:10.2} N", h - r_c);
+        )?;
+        outln!("  sinkage               {:10.5} m", z0)?;
+        outln!("  compaction resistance {:10.2} N", r_c)?;
+        outln!("  contact length        {:10.5} m", l)?;
+        outln!("  gross traction        {:10.2} N", h)?;
+        outln!("  drawbar pull          {:10.2} N", h - r_c)?;
     }
     Ok(())
 }

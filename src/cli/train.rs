@@ -270,8 +270,7 @@ fn train<E: Env>(
         cfg.eval_episodes,
         eval,
         &ckpt_path,
-    );
-    Ok(())
+    )
 }
 
 /// A new trainer, or one resumed from `--resume` (a checkpoint of the same env; other
@@ -357,7 +356,7 @@ fn report_trained(
     eval_episodes: usize,
     eval: f64,
     ckpt_path: &Path,
-) {
+) -> Result<(), CliError> {
     eprintln!(
         "trained {} steps ({} total) in {:.1} s ({:.0} steps/s); eval mean return over {} episodes: {:.1}; checkpoint {}",
         summary.steps_this_run,
@@ -371,14 +370,15 @@ fn report_trained(
     if args.json {
         // Fixed key order and spacing, as documented; numbers through serde_json (NaN → null).
         let num = |x: f64| serde_json::to_string(&x).unwrap_or_else(|_| "null".into());
-        println!(
+        outln!(
             "{{\"env\": \"{env_name}\", \"steps\": {}, \"seed\": {}, \"final_eval_mean_return\": {}, \"steps_per_s\": {}}}",
             summary.steps_trained,
             args.seed,
             num(eval),
             num(summary.steps_per_s)
-        );
+        )?;
     }
+    Ok(())
 }
 
 /// How long `ac3 train --services` waits for the agent to log an episode's return after the
@@ -534,14 +534,14 @@ impl ServicesRun {
                 }
                 None => "return not logged (stopped before its last state)".to_string(),
             };
-            println!(
+            outln!(
                 "episode {}/{}  seed {seed:#018x}  {episode_return}  rms {:.4} m/s  deadline misses {}  {}",
                 k + 1,
                 self.episodes,
                 summary.rms_speed_error_mps,
                 summary.deadline_misses,
                 status_name(&summary)
-            );
+            )?;
             if stopped {
                 return Ok(EpisodesOutcome {
                     returns,
@@ -599,7 +599,7 @@ impl ServicesRun {
         }
         if args.json {
             let num = |x: f64| serde_json::to_string(&x).unwrap_or_else(|_| "null".into());
-            println!(
+            outln!(
                 "{{\"controller\": \"{}\", \"mode\": \"{}\", \"episodes\": {}, \"steps\": {}, \"seed\": {}, \"first_mean_return\": {}, \"last_mean_return\": {}, \"steps_per_s\": {}}}",
                 self.kind,
                 args.mode.as_str(),
@@ -609,7 +609,7 @@ impl ServicesRun {
                 num(first),
                 num(last),
                 num(steps_per_s)
-            );
+            )?;
         }
         Ok(())
     }
