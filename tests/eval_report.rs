@@ -243,7 +243,12 @@ fn a_reader_that_goes_away_ends_the_report_not_the_command() {
     let (code, stderr) = with_closed_stdout(&["eval", "--scenarios", "T1_C", "--out", out]);
     assert_eq!(code, Some(0), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
-    for file in ["table.csv", "table.json", "table.md", "traces/T1_C_ac3mpc.csv"] {
+    for file in [
+        "table.csv",
+        "table.json",
+        "table.md",
+        "traces/T1_C_ac3mpc.csv",
+    ] {
         let read = std::fs::read(with_reader.join(file)).unwrap();
         assert_eq!(read, std::fs::read(without.join(file)).unwrap(), "{file}");
     }

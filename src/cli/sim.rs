@@ -139,7 +139,9 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
         )?;
         outln!(
             "  final speed       {:8.3} m/s (max {:.3} m/s, gear {})",
-            s.final_speed_mps, s.max_speed_mps, s.final_gear
+            s.final_speed_mps,
+            s.max_speed_mps,
+            s.final_gear
         )?;
         outln!("  distance          {:8.2} m", s.distance_m)?;
         outln!("  mean acceleration {:8.3} m/s^2", s.mean_accel_mps2)?;

@@ -104,7 +104,13 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     } else {
         outln!(
             "soil {} (n {}, k_c {} N/m^(n+1), k_phi {} N/m^(n+2), c {} Pa, phi {} deg, K {} m)",
-            args.soil, soil.n, soil.k_c, soil.k_phi, soil.c_pa, soil.phi_deg, soil.k_shear_m
+            args.soil,
+            soil.n,
+            soil.k_c,
+            soil.k_phi,
+            soil.c_pa,
+            soil.phi_deg,
+            soil.k_shear_m
         )?;
         outln!(
             "wheel r = {r} m, b = {b} m, load {load:.1} N, slip {}",
