@@ -955,7 +955,7 @@ fn an_agent_refuses_a_reset_it_cannot_serve_and_stays_up() {
     // sd-daemon(3) warning priority, no time stamp of its own.
     assert!(
         err.lines()
-            .any(|l| l.starts_with("<4> WARN ac3-agent: episode 1 refused (T3_V ac2mpc): ")),
+            .any(|l| l.starts_with("<4>WARN ac3-agent: episode 1 refused (T3_V ac2mpc): ")),
         "{err}"
     );
     drop(control);

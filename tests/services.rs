@@ -499,6 +499,178 @@ fn a_reader_that_goes_away_ends_ac3_run_cleanly() {
     f.assert_clean();
 }
 
+/// `ac3 run` of the fixture's instance with `extra`, killed (and the test failed) if it has
+/// not ended within `limit`.
+fn run_within(f: &Fixture, extra: &[&str], limit: Duration) -> Output {
+    let mut run = f.spawn_run(extra);
+    let deadline = Instant::now() + limit;
+    while run.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            let _ = run.kill();
+            let out = run.wait_with_output().unwrap();
+            panic!(
+                "ac3 run {extra:?} did not end within {limit:?}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    run.wait_with_output().unwrap()
+}
+
+/// The agent as a systemd unit starts it: with a checkpoint of its own.
+fn spawn_agent(f: &Fixture, checkpoint: &Path) -> Child {
+    Command::new(AGENT)
+        .arg("--config")
+        .arg(f.config())
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+        .args(["--mode", "lockstep", "--checkpoint"])
+        .arg(checkpoint)
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap()
+}
+
+/// `ac3 run --attach` drives services that run on their own (as systemd runs its units) and
+/// leaves them running. Client after client, every run equals the in-process loop: clients
+/// used to number their episodes from 1 on long-lived services, and from the second client
+/// on the agent met the earlier client's last samples as its own (a 10 s stall; from the
+/// third client, two sequence errors per step and another trajectory). A Reset the agent's
+/// checkpoint does not fit ends at once with exit 2, and the next client is not disturbed
+/// by it (it was: the MPC still waited out its timeout for the refused episode's action).
+#[test]
+fn attached_clients_one_after_another_equal_the_in_process_step() {
+    let f = Fixture::new("attach");
+    // A stall on a missed message then costs 1 s, not the shipped 10 s: a regression fails
+    // the comparisons below instead of holding the test up.
+    let services_toml = f.config().join("services.toml");
+    let text = std::fs::read_to_string(&services_toml).unwrap();
+    let short = text.replace(
+        "lockstep_timeout_ms = 10000 ",
+        "lockstep_timeout_ms = 1000 ",
+    );
+    assert_ne!(
+        short, text,
+        "services.toml has no lockstep_timeout_ms = 10000"
+    );
+    std::fs::write(&services_toml, short).unwrap();
+    let checkpoint = shipped_checkpoint(ControllerKind::Ac3Mpc);
+    let mut services = vec![
+        spawn_service(&f, PLANT, "lockstep"),
+        spawn_service(&f, MPC, "lockstep"),
+        spawn_agent(&f, &checkpoint),
+    ];
+    let (hash, steps) = in_process_hash(&f.setup(), ControllerKind::Ac3Mpc, Some(&checkpoint));
+    let attach = ["--attach", "--mode", "lockstep"];
+    let assert_equal = |v: &serde_json::Value, client: &str| {
+        assert_clean_run(v);
+        assert_eq!(v["sequence_errors"], 0, "{client}: {v}");
+        assert_eq!(v["rejected_messages"], 0, "{client}: {v}");
+        assert_eq!(hash_of(v), hash, "{client}: {v} vs in-process {hash:016x}");
+        assert_eq!(v["steps"].as_u64().unwrap(), steps, "{client}: {v}");
+    };
+    // Each client's lockstep run takes well under a second here; a minute is a hang.
+    let limit = Duration::from_secs(60);
+    for client in ["first", "second", "third"] {
+        assert_equal(&parse_run(&run_within(&f, &attach, limit)), client);
+    }
+    let refused = run_within(
+        &f,
+        &["--attach", "--mode", "lockstep", "--controller", "ac2mpc"],
+        limit,
+    );
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("episode 1 was refused by ac3-agent"),
+        "{stderr}"
+    );
+    let out = run_within(
+        &f,
+        &["--attach", "--mode", "lockstep", "--episodes", "2"],
+        limit,
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for line in stdout.lines() {
+        assert_equal(
+            &serde_json::from_str(line).unwrap(),
+            "after the refused one",
+        );
+    }
+    assert_eq!(stdout.lines().count(), 2, "{stdout}");
+    for service in &mut services {
+        assert!(
+            service.try_wait().unwrap().is_none(),
+            "a client stopped a service"
+        );
+        sigterm(service);
+    }
+    for service in &mut services {
+        let status = wait_exit(service, Duration::from_secs(5));
+        assert!(status.success(), "{status:?}");
+    }
+    f.assert_clean();
+}
+
+/// `--attach` names the instance and its mode, takes no policy of its own and says which
+/// service is missing when nothing runs.
+#[test]
+fn attach_without_its_arguments_or_services_says_what_is_missing() {
+    let f = Fixture::new("attach-bad");
+    let ac3 = |args: &[&str]| {
+        let out = Command::new(AC3)
+            .arg("--config")
+            .arg(f.config())
+            .arg("run")
+            .args(["--iox-prefix", &f.prefix])
+            .args(args)
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, err) = ac3(&["--attach", "--mode", "lockstep"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("--attach needs --instance NAME"), "{err}");
+    let (code, err) = ac3(&["--attach", "--instance", &f.instance]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("--attach needs --mode"), "{err}");
+    let (code, err) = ac3(&[
+        "--attach",
+        "--instance",
+        &f.instance,
+        "--mode",
+        "lockstep",
+        "--checkpoint",
+        "x.safetensors",
+    ]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("'--attach' cannot be used with '--checkpoint"),
+        "{err}"
+    );
+    let services = f.config().join("services.toml");
+    let text = std::fs::read_to_string(&services).unwrap();
+    let short = text.replace("startup_timeout_s = 20.0", "startup_timeout_s = 0.5");
+    assert_ne!(short, text, "services.toml has no startup_timeout_s = 20.0");
+    std::fs::write(&services, short).unwrap();
+    let (code, err) = ac3(&["--attach", "--instance", &f.instance, "--mode", "lockstep"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains(&format!("no ac3-plant runs on instance {}", f.instance)),
+        "{err}"
+    );
+    f.assert_clean();
+}
+
 #[test]
 fn bad_services_config_exits_2_naming_the_field() {
     let f = Fixture::new("badcfg");

@@ -226,6 +226,13 @@ pub enum CliError {
     /// An episode of `ac3 run` ended without completing (the first such episode; exit 1).
     #[error("episode {episode} did not complete: {status}")]
     EpisodeIncomplete { episode: u64, status: &'static str },
+    /// A service refused an episode's Reset, which then ended at once (exit 2: the request
+    /// does not fit the service, e.g. a controller its checkpoint was not trained for).
+    #[error(
+        "episode {episode} was refused by {services}; the service's log says why (its stderr, \
+         or `journalctl -u 'ac3-*@INSTANCE.service'` for the systemd units)"
+    )]
+    EpisodeRefused { episode: u64, services: String },
     /// An episode's run summary carries a status this build does not know (exit 1).
     #[error("episode {episode}: run summary has unknown status {status}")]
     UnknownRunStatus { episode: u64, status: u32 },
@@ -262,7 +269,8 @@ impl CliError {
             | CliError::Checkpoint(_)
             | CliError::PolicyCheckpoint { .. }
             | CliError::Plant(_)
-            | CliError::RateOverride { .. } => 2,
+            | CliError::RateOverride { .. }
+            | CliError::EpisodeRefused { .. } => 2,
             CliError::Runtime(e) => e.exit_code(),
             CliError::Record(RecordError::Runtime(e)) => e.exit_code(),
             CliError::Record(e) if e.is_bad_input() => 2,

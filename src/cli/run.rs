@@ -27,9 +27,10 @@ pub struct Args {
     /// Controller: mpc, ac, ac2mpc, ac3mpc or mpc_dob (MPC+DOB, no agent).
     #[arg(long, default_value = "ac3mpc")]
     pub controller: String,
-    /// lockstep (simulated time, bit-identical) or realtime (wall clock).
-    #[arg(long, default_value = "lockstep", value_name = "lockstep|realtime")]
-    pub mode: LoopMode,
+    /// lockstep (simulated time, bit-identical) or realtime (wall clock) [default: lockstep].
+    /// With --attach: the mode the attached services run in (the systemd units: realtime).
+    #[arg(long, value_name = "lockstep|realtime")]
+    pub mode: Option<LoopMode>,
     /// How the services wait for messages (default: services.toml `[wait] mode`).
     #[arg(long, value_name = "events|spin|hybrid")]
     pub wait: Option<WaitMode>,
@@ -70,6 +71,11 @@ pub struct Args {
     /// docs/deployment.md, "Two hosts").
     #[arg(long, value_delimiter = ',', value_name = "SERVICE")]
     pub remote: Vec<RemoteService>,
+    /// Drive the services of `--instance` that already run on this host (the systemd units
+    /// of docs/deployment.md, or services started by hand): start none, stop none. Needs
+    /// --instance and --mode; the agent uses the checkpoint it was started with.
+    #[arg(long, conflicts_with_all = ["supervise", "remote", "checkpoint"])]
+    pub attach: bool,
 }
 
 /// A service that `ac3 run --remote` does not start.
@@ -161,13 +167,31 @@ fn launch_spec(args: &Args, ctx: &Context) -> Result<(LaunchSpec, Setup), CliErr
     let controller: ControllerKind = args.controller.parse().map_err(CliError::from)?;
     let instance = match &args.instance {
         Some(i) => i.clone(),
+        None if args.attach => {
+            return Err(CliError::Usage(
+                "--attach needs --instance NAME: the instance the running services serve \
+                 (the systemd units' ac3-plant@NAME)"
+                    .into(),
+            ));
+        }
         None => InstanceName::new(&format!("run-{}", std::process::id()))
             .map_err(crate::runtime::RuntimeError::from)?,
+    };
+    let mode = match args.mode {
+        Some(mode) => mode,
+        None if args.attach => {
+            return Err(CliError::Usage(
+                "--attach needs --mode lockstep|realtime: the mode the running services were \
+                 started in (the systemd units: realtime)"
+                    .into(),
+            ));
+        }
+        None => LoopMode::Lockstep,
     };
     let service_args = ServiceArgs {
         config: Some(ctx.config_dir.clone()),
         instance: Some(instance),
-        mode: Some(args.mode),
+        mode: Some(mode),
         wait: args.wait,
         iox_prefix: args.iox_prefix.clone(),
     };
@@ -180,11 +204,16 @@ fn launch_spec(args: &Args, ctx: &Context) -> Result<(LaunchSpec, Setup), CliErr
             setup.scenarios.names().join(", ")
         )));
     }
-    let checkpoint = crate::runtime::services::agent_loop::resolve_checkpoint(
-        &setup,
-        controller,
-        args.checkpoint.as_deref(),
-    )?;
+    // An attached agent has loaded its own checkpoint (and refuses a Reset it does not fit).
+    let checkpoint = if args.attach {
+        None
+    } else {
+        crate::runtime::services::agent_loop::resolve_checkpoint(
+            &setup,
+            controller,
+            args.checkpoint.as_deref(),
+        )?
+    };
     let mut remote = [false; 3];
     for service in &args.remote {
         remote[service.index()] = true;
@@ -206,6 +235,7 @@ fn launch_spec(args: &Args, ctx: &Context) -> Result<(LaunchSpec, Setup), CliErr
         bin_dir: launcher::sibling_bin_dir().map_err(CliError::from)?,
         extra_args: Default::default(),
         remote,
+        attached: args.attach,
     };
     Ok((spec, setup))
 }
@@ -260,6 +290,21 @@ fn episode_report(
 
 /// The verdict on an episode that did not complete (`None` when it did).
 fn verdict(episode: u64, summary: &RunSummary) -> Option<CliError> {
+    let refused_by =
+        |flag: u32, service: &'static str| (summary.flags & flag != 0).then_some(service);
+    let refused: Vec<&'static str> = [
+        refused_by(RunSummary::FLAG_MPC_REFUSED, "ac3-mpc"),
+        refused_by(RunSummary::FLAG_AGENT_REFUSED, "ac3-agent"),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    if !refused.is_empty() {
+        return Some(CliError::EpisodeRefused {
+            episode,
+            services: refused.join(" and "),
+        });
+    }
     match summary.status_kind() {
         Ok(RunStatus::Completed) => None,
         Ok(other) => Some(CliError::EpisodeIncomplete {

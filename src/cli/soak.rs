@@ -367,6 +367,7 @@ impl SoakPlan {
             bin_dir: launcher::sibling_bin_dir()?,
             extra_args: [Vec::<OsString>::new(), Vec::new(), Vec::new()],
             remote: [false; 3],
+            attached: false,
         };
         let rate_hz = match spec.options.settings.realtime.rate_hz {
             r if r > 0.0 => r,

@@ -494,6 +494,7 @@ impl ServicesRun {
             bin_dir: launcher::sibling_bin_dir()?,
             extra_args: [Vec::new(), Vec::new(), agent_args],
             remote: [false; 3],
+            attached: false,
         };
         Ok(Self {
             kind,

@@ -792,6 +792,24 @@ impl<M: Message, S: Service> TopicMonitor<M, S> {
         found
     }
 
+    /// The process ids of the topic's publishers (a handshake with services this process did
+    /// not start finds them so).
+    pub fn publisher_pids(&self) -> Vec<u32> {
+        let mut pids = Vec::new();
+        self.data.dynamic_config().list_publishers(|details| {
+            if let Some(pid) = details
+                .node_id
+                .pid::<S>()
+                .ok()
+                .and_then(|p| u32::try_from(p.value()).ok())
+            {
+                pids.push(pid);
+            }
+            CallbackProgression::Continue
+        });
+        pids
+    }
+
     /// Whether a process other than those in `pids` has a subscriber on the topic (a bridge
     /// that forwards it to another host).
     pub fn has_subscriber_except(&self, pids: &[u32]) -> bool {

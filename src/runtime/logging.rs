@@ -112,7 +112,12 @@ where
         event: &Event<'_>,
     ) -> fmt::Result {
         write!(writer, "<{}>", syslog_priority(*event.metadata().level()))?;
-        self.0.format_event(ctx, writer, event)
+        // The level is right-aligned (" WARN"); journald strips the prefix and would keep
+        // the space at the start of the message. Logging is off the step path: a String is
+        // fine here.
+        let mut line = String::new();
+        self.0.format_event(ctx, Writer::new(&mut line), event)?;
+        writer.write_str(line.trim_start())
     }
 }
 
@@ -160,8 +165,8 @@ mod tests {
         let l = lines(Output::Journal, "debug");
         assert_eq!(l.len(), 4, "{l:?}");
         assert_eq!(l[0], "<3>ERROR plant lost");
-        assert_eq!(l[1], "<4> WARN episode refused episode=7");
-        assert_eq!(l[2], "<6> INFO ready");
+        assert_eq!(l[1], "<4>WARN episode refused episode=7");
+        assert_eq!(l[2], "<6>INFO ready");
         assert_eq!(l[3], "<7>DEBUG detail");
     }
 

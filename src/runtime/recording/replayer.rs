@@ -388,6 +388,7 @@ pub fn replay(
         bin_dir,
         extra_args: Default::default(),
         remote: [false; 3],
+        attached: false,
     };
     let mut lockstep = Lockstep::start(&spec)?;
     let outcome: Result<(), RecordError> = (|| {

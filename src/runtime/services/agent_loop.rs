@@ -79,6 +79,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         training,
         learner: None,
         reporter: Reporter::new(node.publisher::<AgentReport>(opts.wait.mode)?),
+        refused: None,
     };
     systemd::watchdog();
     systemd::service_ready(
@@ -259,6 +260,10 @@ struct AgentLoop {
     learner: Option<Learner>,
     /// This process's figures of the last Reset's episode (served, refused or not its own).
     reporter: Reporter<{ report_source::AGENT }>,
+    /// The episode of the last Reset when this agent refused it: its states are answered
+    /// with fallback actions, so that the MPC runs MPC-only steps at once instead of
+    /// waiting out its timeout for an action that never comes.
+    refused: Option<u64>,
 }
 
 /// What training mode needs to build its learner.
@@ -288,6 +293,7 @@ impl AgentLoop {
                         true if uses_agent => Part::Serves,
                         true => Part::Idle,
                     };
+                    self.refused = (part == Part::Refused).then_some(episode_id);
                     self.reporter
                         .begin(episode_id, ports.input_faults(), part)?;
                 }
@@ -410,10 +416,21 @@ impl AgentLoop {
 
     fn step(&mut self, ports: &AgentPorts, state: &PlantState) -> Result<(), RuntimeError> {
         let received_ns = state.hop.receive_ns;
+        let ended = state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0;
         let Some(active) = self.active.as_mut() else {
+            if self.refused == Some(state.episode_id) && !ended {
+                let mut fallback = AgentAction {
+                    seq: state.seq,
+                    episode_id: state.episode_id,
+                    sim_time_s: state.sim_time_s,
+                    flags: AgentAction::FLAG_FALLBACK,
+                    state_hop: state.hop,
+                    ..Default::default()
+                };
+                ports.actions.send(&mut fallback)?;
+            }
             return Ok(());
         };
-        let ended = state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0;
         // A frozen policy has nothing to do with the last state; the learner scores it.
         if state.episode_id != active.spec.episode_id || (ended && active.stage.is_some()) {
             return Ok(());

@@ -90,6 +90,11 @@ pub fn run_plant_with(opts: &ServiceOptions, plant: &PlantOptions) -> Result<(),
     let mut summary_seq = 0u64;
     while !stop_requested(stop) {
         watchdog.keep_alive();
+        // A client that joins between episodes gets the last summary from the topic's
+        // history (iceoryx2 hands it over from the publisher's side) and numbers its episodes
+        // after it: one whose ids repeat those of an earlier client would meet that client's
+        // last samples as if they were its own.
+        ports.summaries.update_connections()?;
         let Some(msg) = interruptible(ports.control.wait_for(STOP_POLL))? else {
             continue;
         };

@@ -82,6 +82,14 @@ pub enum StartupWait {
         instance: String,
         topic: Topic,
     },
+    /// `ac3 run --attach`: the topic that `service` alone publishes had `publishers`
+    /// publishers, not one (0: the service is not running).
+    Attached {
+        service: &'static str,
+        instance: String,
+        topic: Topic,
+        publishers: usize,
+    },
 }
 
 impl fmt::Display for StartupWait {
@@ -100,6 +108,27 @@ impl fmt::Display for StartupWait {
                 instance,
                 topic,
             } => write!(f, "{service} has not subscribed to ac3/{instance}/{topic}"),
+            StartupWait::Attached {
+                service,
+                instance,
+                topic,
+                publishers: 0,
+            } => write!(
+                f,
+                "no {service} runs on instance {instance} (nothing publishes \
+                 ac3/{instance}/{topic}); start the instance's services first, e.g. \
+                 `systemctl start ac3@{instance}.target`, with the same iceoryx2 root and prefix"
+            ),
+            StartupWait::Attached {
+                service,
+                instance,
+                topic,
+                publishers,
+            } => write!(
+                f,
+                "ac3/{instance}/{topic} has {publishers} publishers, where only {service} \
+                 should publish: another process created the topic with spare slots"
+            ),
         }
     }
 }

@@ -48,6 +48,11 @@ pub const ABORT_GRACE: Duration = Duration::from_secs(1);
 /// services that (re)joined.
 const POLL: Duration = Duration::from_millis(100);
 
+/// How long an attached launcher waits for the plant's retained summary (four of the idle
+/// plant's wait slices, in which it hands the summary over; nothing comes from a plant that
+/// has summarised no episode yet).
+const RETAINED_SUMMARY_WAIT: Duration = Duration::from_millis(200);
+
 /// Restart policy of a supervised session.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SupervisePolicy {
@@ -131,17 +136,25 @@ pub struct LaunchSpec {
     /// another host and are reached through `ac3-bridge` (docs/deployment.md, "Two hosts").
     /// The start-up handshake then waits for the bridge instead (see [`Session::start`]).
     pub remote: [bool; 3],
+    /// The three services already run on this host (systemd units, or started by hand):
+    /// this launcher starts none, stops none and only drives their episodes (`ac3 run
+    /// --attach`). The handshake finds each by the publisher of the topic it alone publishes
+    /// ([`DataTopics::missing_attached`]).
+    pub attached: bool,
 }
 
 impl LaunchSpec {
     /// Whether service `index` of [`SERVICE_BINARIES`] is started here.
     pub fn spawns(&self, index: usize) -> bool {
-        !self.remote[index]
+        !self.attached && !self.remote[index]
     }
 
-    /// The episode-control subscribers a Reset must reach: one per service started here,
-    /// plus the bridge that forwards episode control to the remote ones.
+    /// The episode-control subscribers a Reset must reach: one per service started here or
+    /// attached to, plus the bridge that forwards episode control to the remote ones.
     pub fn control_receivers(&self) -> usize {
+        if self.attached {
+            return SERVICE_BINARIES.len();
+        }
         let local = self.remote.iter().filter(|r| !**r).count();
         local + usize::from(self.remote.iter().any(|r| *r))
     }
@@ -192,8 +205,11 @@ pub struct Session<'a> {
     /// Restart policy; `None`: a service that dies is an error.
     supervise: Option<SupervisePolicy>,
     restarts: RestartCounts,
-    /// The MPC's and the agent's reports (for the episodes whose plant died).
+    /// The MPC's and the agent's reports: a refused Reset ends the episode at once, and
+    /// they make the summary of an episode whose plant died.
     reports: ServiceReports,
+    /// What the MPC and the agent reported of the current episode so far.
+    tally: EpisodeReports,
     /// Partial summaries of the episodes whose plant died, in order.
     killed: Vec<RunSummary>,
 }
@@ -243,13 +259,41 @@ impl<'a> Session<'a> {
             supervise: None,
             restarts: RestartCounts::default(),
             reports,
+            tally: EpisodeReports::default(),
             killed: Vec::new(),
         };
+        if spec.attached {
+            session.episode_id = session.last_retained_episode();
+        }
         if let Err(e) = session.wait_for_services() {
             session.abort();
             return Err(e);
         }
         Ok(session)
+    }
+
+    /// Attached services have served other clients before this one: the id of the last
+    /// episode the plant summarised (the summary topic retains it; an idle plant hands it to
+    /// a new subscriber within [`STOP_POLL`]), or 0. This launcher's probes are Stops of that
+    /// episode and its first Reset the next id: the services' sequence trackers then see a
+    /// newer episode, and the last samples of the earlier client's episode (still in the
+    /// services' latest-value slots) are leftovers, not a reference that would make every
+    /// message of a repeated id look stale.
+    fn last_retained_episode(&self) -> u64 {
+        use crate::runtime::services::STOP_POLL;
+        let deadline = Instant::now() + RETAINED_SUMMARY_WAIT;
+        let mut last = 0;
+        while Instant::now() < deadline {
+            // A receive error leaves the count at what was seen (0: number from 1).
+            while let Ok(Some(summary)) = self.summaries.try_receive() {
+                last = last.max(summary.episode_id);
+            }
+            if last > 0 {
+                break;
+            }
+            std::thread::sleep(STOP_POLL / 5);
+        }
+        last
     }
 
     /// Restarts services that die from now on, as `policy` says (see the module docs).
@@ -373,22 +417,27 @@ impl<'a> Session<'a> {
             self.check_services()?;
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
-            let missing = self
-                .data_topics
-                .missing(&self.children)
-                .or_else(|| self.data_topics.missing_bridge(self.spec, &self.children));
+            let instance = opts.instance.to_string();
+            let missing = if self.spec.attached {
+                self.data_topics.missing_attached(&instance)
+            } else {
+                self.data_topics
+                    .missing(&self.children)
+                    .or_else(|| self.data_topics.missing_bridge(self.spec, &self.children))
+                    .map(|(service, topic)| StartupWait::DataTopic {
+                        service,
+                        instance: instance.clone(),
+                        topic,
+                    })
+            };
             let receivers = self.spec.control_receivers();
             if delivered >= receivers && missing.is_none() {
                 return Ok(());
             }
             if Instant::now() >= startup_deadline {
-                let instance = opts.instance.to_string();
                 let waiting_for = match missing {
-                    Some((service, topic)) if delivered >= receivers => StartupWait::DataTopic {
-                        service,
-                        instance,
-                        topic,
-                    },
+                    Some(wait) if delivered >= receivers => wait,
+                    Some(wait @ StartupWait::Attached { .. }) => wait,
                     _ => StartupWait::Control {
                         delivered,
                         of: receivers,
@@ -435,7 +484,7 @@ impl<'a> Session<'a> {
     fn killed_episode_summary(&mut self, scenario: &str, seed: Option<u64>) -> RunSummary {
         use crate::runtime::services::plant_loop::FINAL_REPORT_WAIT;
         let episode_id = self.episode_id;
-        let mut reports = EpisodeReports::new(episode_id);
+        let mut reports = self.tally;
         let deadline = Instant::now() + FINAL_REPORT_WAIT;
         loop {
             // A receive error leaves what was heard: the summary is partial anyway.
@@ -501,6 +550,7 @@ impl<'a> Session<'a> {
         let seed = seed.unwrap_or(scenario.spec.seed);
         self.episode_id += 1;
         let episode_id = self.episode_id;
+        self.tally = EpisodeReports::new(episode_id);
         let delivered = {
             let mut reset = self.message(EpisodeCommand::Reset, scenario_name, seed)?;
             self.control.send(&mut reset)?
@@ -537,6 +587,16 @@ impl<'a> Session<'a> {
             if stop_sent.is_none() && crate::runtime::supervision::signal::stop_requested(stop) {
                 // SIGINT/SIGTERM: ask the plant to end the episode (it brakes to standstill
                 // and publishes a summary with status Stopped), then shut the services down.
+                let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
+                self.control.send(&mut m)?;
+                stop_sent = Some(Instant::now());
+            }
+            // A service that refused the Reset (a checkpoint that does not fit the
+            // controller, a bad MPC config) cannot serve the episode: it ends now, with the
+            // refusal in its summary, rather than in a safe stop after every step's timeout.
+            let _ = self.tally.mpc.drain(&self.reports.mpc);
+            let _ = self.tally.agent.drain(&self.reports.agent);
+            if stop_sent.is_none() && (self.tally.mpc.refused() || self.tally.agent.refused()) {
                 let mut m = self.message(EpisodeCommand::Stop, scenario_name, seed)?;
                 self.control.send(&mut m)?;
                 stop_sent = Some(Instant::now());
@@ -655,12 +715,53 @@ impl DataTopics {
         &self,
         procs: &[(&'static str, Child)],
     ) -> Option<(&'static str, Topic)> {
-        for (name, child) in procs {
-            let pid = child.id();
+        self.missing_of_pids(procs.iter().map(|(name, child)| (*name, child.id())))
+    }
+
+    /// Attached services ([`LaunchSpec::attached`]): each is the process of the one
+    /// publisher of the topic that service alone publishes (the plant's states, the MPC's
+    /// commands, the agent's actions), then looked up as [`DataTopics::missing_of`] does.
+    /// A topic with no publisher (the service is not running) or with more than one (a
+    /// topic created with spare slots by another process: which one is the service is not
+    /// known) is what the start-up waits for.
+    fn missing_attached(&self, instance: &str) -> Option<StartupWait> {
+        let publishers = [
+            (Topic::PlantState, self.states.publisher_pids()),
+            (Topic::Command, self.commands.publisher_pids()),
+            (Topic::AgentAction, self.actions.publisher_pids()),
+        ];
+        let mut procs = Vec::with_capacity(SERVICE_BINARIES.len());
+        for (service, (topic, pids)) in SERVICE_BINARIES.into_iter().zip(publishers) {
+            match pids[..] {
+                [pid] => procs.push((service, pid)),
+                _ => {
+                    return Some(StartupWait::Attached {
+                        service,
+                        instance: instance.to_string(),
+                        topic,
+                        publishers: pids.len(),
+                    });
+                }
+            }
+        }
+        self.missing_of_pids(procs)
+            .map(|(service, topic)| StartupWait::DataTopic {
+                service,
+                instance: instance.to_string(),
+                topic,
+            })
+    }
+
+    /// [`DataTopics::missing_of`] for (service, process id) pairs.
+    fn missing_of_pids(
+        &self,
+        procs: impl IntoIterator<Item = (&'static str, u32)>,
+    ) -> Option<(&'static str, Topic)> {
+        for (name, pid) in procs {
             if !self.control.has_subscriber_of(pid) {
                 return Some((name, Topic::Episode));
             }
-            let needs: &[(Topic, bool)] = match *name {
+            let needs: &[(Topic, bool)] = match name {
                 "ac3-plant" => &[(Topic::Command, self.commands.has_subscriber_of(pid))],
                 "ac3-mpc" => &[
                     (Topic::PlantState, self.states.has_subscriber_of(pid)),

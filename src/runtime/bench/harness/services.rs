@@ -90,6 +90,7 @@ fn launch_spec(
             Vec::new(),
         ],
         remote: [false; 3],
+        attached: false,
     };
     Ok((launch, setup))
 }
