@@ -418,15 +418,19 @@ fn sigterm_stops_each_service_with_exit_0_and_no_shared_memory_left() {
         .collect();
     // Let them open their nodes and ports (and, for a slow start, block in a wait).
     std::thread::sleep(Duration::from_millis(800));
-    for child in &children {
-        assert!(child.id() > 0);
-        sigterm(child);
+    stop_all(&mut children);
+    f.assert_clean();
+}
+
+/// SIGTERM to every service, then each must exit 0 within 5 s.
+fn stop_all(services: &mut [Child]) {
+    for service in services.iter() {
+        sigterm(service);
     }
-    for child in &mut children {
-        let status = wait_exit(child, Duration::from_secs(5));
+    for service in services.iter_mut() {
+        let status = wait_exit(service, Duration::from_secs(5));
         assert!(status.success(), "{status:?}");
     }
-    f.assert_clean();
 }
 
 #[test]
@@ -609,12 +613,8 @@ fn attached_clients_one_after_another_equal_the_in_process_step() {
             service.try_wait().unwrap().is_none(),
             "a client stopped a service"
         );
-        sigterm(service);
     }
-    for service in &mut services {
-        let status = wait_exit(service, Duration::from_secs(5));
-        assert!(status.success(), "{status:?}");
-    }
+    stop_all(&mut services);
     f.assert_clean();
 }
 
