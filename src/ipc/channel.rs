@@ -28,7 +28,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use iceoryx2::identifiers::UniquePublisherId;
+use iceoryx2::identifiers::{UniqueNodeId, UniquePublisherId};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::{Publisher as RawPublisher, PublisherCreateError};
@@ -779,10 +779,7 @@ impl<M: Message, S: Service> TopicMonitor<M, S> {
     pub fn has_subscriber_of(&self, pid: u32) -> bool {
         let mut found = false;
         self.data.dynamic_config().list_subscribers(|details| {
-            found = details
-                .node_id
-                .pid::<S>()
-                .is_ok_and(|p| u32::try_from(p.value()) == Ok(pid));
+            found = process_of::<S>(&details.node_id) == Some(pid);
             if found {
                 CallbackProgression::Stop
             } else {
@@ -797,14 +794,7 @@ impl<M: Message, S: Service> TopicMonitor<M, S> {
     pub fn publisher_pids(&self) -> Vec<u32> {
         let mut pids = Vec::new();
         self.data.dynamic_config().list_publishers(|details| {
-            if let Some(pid) = details
-                .node_id
-                .pid::<S>()
-                .ok()
-                .and_then(|p| u32::try_from(p.value()).ok())
-            {
-                pids.push(pid);
-            }
+            pids.extend(process_of::<S>(&details.node_id));
             CallbackProgression::Continue
         });
         pids
@@ -815,10 +805,7 @@ impl<M: Message, S: Service> TopicMonitor<M, S> {
     pub fn has_subscriber_except(&self, pids: &[u32]) -> bool {
         let mut found = false;
         self.data.dynamic_config().list_subscribers(|details| {
-            found = details
-                .node_id
-                .pid::<S>()
-                .is_ok_and(|p| u32::try_from(p.value()).is_ok_and(|p| !pids.contains(&p)));
+            found = process_of::<S>(&details.node_id).is_some_and(|p| !pids.contains(&p));
             if found {
                 CallbackProgression::Stop
             } else {
@@ -827,6 +814,13 @@ impl<M: Message, S: Service> TopicMonitor<M, S> {
         });
         found
     }
+}
+
+/// The process id of a port's node (`None` when iceoryx2 cannot tell it).
+fn process_of<S: Service>(node: &UniqueNodeId) -> Option<u32> {
+    node.pid::<S>()
+        .ok()
+        .and_then(|p| u32::try_from(p.value()).ok())
 }
 
 /// Per-episode tally of what a process's subscribers refused: validation rejections and

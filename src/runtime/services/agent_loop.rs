@@ -79,7 +79,6 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         training,
         learner: None,
         reporter: Reporter::new(node.publisher::<AgentReport>(opts.wait.mode)?),
-        refused: None,
     };
     systemd::watchdog();
     systemd::service_ready(
@@ -260,10 +259,6 @@ struct AgentLoop {
     learner: Option<Learner>,
     /// This process's figures of the last Reset's episode (served, refused or not its own).
     reporter: Reporter<{ report_source::AGENT }>,
-    /// The episode of the last Reset when this agent refused it: its states are answered
-    /// with fallback actions, so that the MPC runs MPC-only steps at once instead of
-    /// waiting out its timeout for an action that never comes.
-    refused: Option<u64>,
 }
 
 /// What training mode needs to build its learner.
@@ -293,7 +288,6 @@ impl AgentLoop {
                         true if uses_agent => Part::Serves,
                         true => Part::Idle,
                     };
-                    self.refused = (part == Part::Refused).then_some(episode_id);
                     self.reporter
                         .begin(episode_id, ports.input_faults(), part)?;
                 }
@@ -418,7 +412,10 @@ impl AgentLoop {
         let received_ns = state.hop.receive_ns;
         let ended = state.flags & (PlantState::FLAG_TERMINAL | PlantState::FLAG_SAFE_STOP) != 0;
         let Some(active) = self.active.as_mut() else {
-            if self.refused == Some(state.episode_id) && !ended {
+            // A refused episode's states are answered with fallback actions, so that the MPC
+            // runs MPC-only steps at once instead of waiting out its timeout for an action
+            // that never comes.
+            if self.reporter.refused_episode() == Some(state.episode_id) && !ended {
                 let mut fallback = AgentAction {
                     seq: state.seq,
                     episode_id: state.episode_id,

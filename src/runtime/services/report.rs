@@ -66,6 +66,12 @@ impl<const SOURCE: u32> Reporter<SOURCE> {
         self.report.episode_id
     }
 
+    /// The last Reset's episode, when this process refused it.
+    pub fn refused_episode(&self) -> Option<u64> {
+        (self.report.flags & ServiceReport::<SOURCE>::FLAG_REFUSED != 0)
+            .then_some(self.report.episode_id)
+    }
+
     /// A Reset of `episode_id` was accepted. The previous episode's report is finished
     /// first; a refusal is published at once, so that the plant and the launcher learn it
     /// before the episode's end.

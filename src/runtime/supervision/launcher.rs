@@ -408,6 +408,7 @@ impl<'a> Session<'a> {
         let startup_deadline =
             Instant::now() + Duration::from_secs_f64(opts.settings.startup_timeout_s);
         let stop = crate::runtime::supervision::signal::stop_flag()?;
+        let instance = opts.instance.to_string();
         loop {
             if crate::runtime::supervision::signal::stop_requested(stop) {
                 return Err(RuntimeError::Interrupted {
@@ -417,7 +418,6 @@ impl<'a> Session<'a> {
             self.check_services()?;
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
-            let instance = opts.instance.to_string();
             let missing = if self.spec.attached {
                 self.data_topics.missing_attached(&instance)
             } else {
