@@ -546,19 +546,7 @@ fn spawn_agent(f: &Fixture, checkpoint: &Path) -> Child {
 #[test]
 fn attached_clients_one_after_another_equal_the_in_process_step() {
     let f = Fixture::new("attach");
-    // A stall on a missed message then costs 1 s, not the shipped 10 s: a regression fails
-    // the comparisons below instead of holding the test up.
-    let services_toml = f.config().join("services.toml");
-    let text = std::fs::read_to_string(&services_toml).unwrap();
-    let short = text.replace(
-        "lockstep_timeout_ms = 10000 ",
-        "lockstep_timeout_ms = 1000 ",
-    );
-    assert_ne!(
-        short, text,
-        "services.toml has no lockstep_timeout_ms = 10000"
-    );
-    std::fs::write(&services_toml, short).unwrap();
+    short_lockstep_timeout(&f);
     let checkpoint = shipped_checkpoint(ControllerKind::Ac3Mpc);
     let mut services = vec![
         spawn_service(&f, PLANT, "lockstep"),
@@ -615,6 +603,157 @@ fn attached_clients_one_after_another_equal_the_in_process_step() {
         );
     }
     stop_all(&mut services);
+    f.assert_clean();
+}
+
+/// A stall on a missed message then costs 1 s, not the shipped 10 s: a regression fails a
+/// test's comparisons instead of holding it up.
+fn short_lockstep_timeout(f: &Fixture) {
+    let services_toml = f.config().join("services.toml");
+    let text = std::fs::read_to_string(&services_toml).unwrap();
+    let short = text.replace(
+        "lockstep_timeout_ms = 10000 ",
+        "lockstep_timeout_ms = 1000 ",
+    );
+    assert_ne!(
+        short, text,
+        "services.toml has no lockstep_timeout_ms = 10000"
+    );
+    std::fs::write(&services_toml, short).unwrap();
+}
+
+/// Episode ids only grow on long-lived services. After the plant restarted (it retains no
+/// summary then), `ac3 run --attach` numbers after the MPC's and the agent's retained reports:
+/// before they were retained it numbered from 1 again and stalled on the lockstep timeout. A
+/// client that numbers from 1 anyway is refused by both (their logs say why) and its episode
+/// ends at once in a safe stop, instead of the earlier episodes' last samples passing for its
+/// own; the services serve the next client.
+#[test]
+fn episode_ids_only_grow_on_long_lived_services() {
+    use ac3mpc::ipc::{
+        EpisodeCommand, EpisodeControl, InstanceName, IpcNode, IpcSettings, PlantState,
+        Subscriber, WaitMode, WaitSettings,
+    };
+    use std::io::Read;
+    let f = Fixture::new("ids");
+    short_lockstep_timeout(&f);
+    let checkpoint = shipped_checkpoint(ControllerKind::Ac3Mpc);
+    let logged = |mut command: Command| {
+        command
+            .arg("--config")
+            .arg(f.config())
+            .args(["--instance", &f.instance, "--iox-prefix", &f.prefix])
+            .args(["--mode", "lockstep"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let mut agent_command = Command::new(AGENT);
+    agent_command.arg("--checkpoint").arg(&checkpoint);
+    let mut services = vec![
+        spawn_service(&f, PLANT, "lockstep"),
+        logged(Command::new(MPC)),
+        logged(agent_command),
+    ];
+    let (hash, steps) = in_process_hash(&f.setup(), ControllerKind::Ac3Mpc, Some(&checkpoint));
+    let limit = Duration::from_secs(60);
+    let attach = |episodes: &str| {
+        let out = run_within(
+            &f,
+            &["--attach", "--mode", "lockstep", "--episodes", episodes],
+            limit,
+        );
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let runs: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        for v in &runs {
+            assert_clean_run(v);
+            assert_eq!(v["sequence_errors"], 0, "{v}");
+            assert_eq!(hash_of(v), hash, "{v} vs in-process {hash:016x}");
+            assert_eq!(v["steps"].as_u64().unwrap(), steps, "{v}");
+        }
+        runs.iter()
+            .map(|v| v["episode_id"].as_u64().unwrap())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(attach("2"), [1, 2]);
+    sigterm(&services[0]);
+    assert!(wait_exit(&mut services[0], Duration::from_secs(5)).success());
+    services[0] = spawn_service(&f, PLANT, "lockstep");
+    assert_eq!(attach("1"), [3], "numbered after the services' reports");
+
+    // A client of its own that numbers from 1 again.
+    ac3mpc::ipc::init_iceoryx2_logging();
+    let settings = IpcSettings::new(InstanceName::new(&f.instance).unwrap(), "ac3-ids-test")
+        .with_resource_prefix(&f.prefix)
+        .unwrap();
+    let node = IpcNode::open(&settings).unwrap();
+    let control = node.publisher::<EpisodeControl>(WaitMode::Events).unwrap();
+    let states: Subscriber<PlantState> = node
+        .subscriber(WaitSettings::new(WaitMode::Events))
+        .unwrap();
+    let message = |seq: u64, episode_id: u64, command: EpisodeCommand| {
+        EpisodeControl::new(seq, episode_id, command, ControllerKind::Ac3Mpc, 1, SCENARIO)
+            .unwrap()
+    };
+    let deadline = Instant::now() + limit;
+    // Until all three services have subscribed (a probe of episode 0 reaches each).
+    let mut seq = 1;
+    while control
+        .send(&mut message(seq, 0, EpisodeCommand::Stop))
+        .unwrap()
+        < 3
+    {
+        assert!(Instant::now() < deadline, "the services did not subscribe");
+        std::thread::sleep(Duration::from_millis(20));
+        seq += 1;
+    }
+    for command in [EpisodeCommand::Reset, EpisodeCommand::Start] {
+        seq += 1;
+        control.send(&mut message(seq, 1, command)).unwrap();
+    }
+    // The MPC answers the refused episode's states with safe stops: the plant, at rest,
+    // ends it at once.
+    let last = loop {
+        assert!(Instant::now() < deadline, "the repeated episode did not end");
+        if let Some(s) = states.wait_for(Duration::from_millis(20)).unwrap()
+            && s.episode_id == 1
+            && s.flags & PlantState::FLAG_TERMINAL != 0
+        {
+            break s;
+        }
+    };
+    assert_ne!(last.flags & PlantState::FLAG_SAFE_STOP, 0, "{last:?}");
+    assert!(last.seq < 5, "{last:?}");
+    drop((control, states, node));
+    // The services stay up, and the next client numbers after the newest episode.
+    assert_eq!(attach("1"), [4]);
+    for service in &mut services {
+        assert!(service.try_wait().unwrap().is_none(), "a service exited");
+    }
+    stop_all(&mut services);
+    for (service, name) in services[1..].iter_mut().zip(["ac3-mpc", "ac3-agent"]) {
+        let mut err = String::new();
+        service
+            .stderr
+            .take()
+            .unwrap()
+            .read_to_string(&mut err)
+            .unwrap();
+        let refusal = format!(
+            "{name}: episode 1 refused (T3_V ac3mpc): episode id 1 does not follow episode 3, \
+             which this process began before"
+        );
+        assert!(err.contains(&refusal), "{err}");
+        assert_eq!(err.matches("refused").count(), 1, "{err}");
+    }
     f.assert_clean();
 }
 

@@ -232,8 +232,8 @@ CHANNEL_SETTINGS = {
     "command": (1, RECORDER_BUFFER, 0, 1, 4, 8),
     "episode": (8, 8, 4, 1, 8, 8),
     "summary": (4, 4, 1, 1, 4, 8),
-    "mpc_report": (4, 4, 0, 1, 4, 8),
-    "agent_report": (4, 4, 0, 1, 4, 8),
+    "mpc_report": (4, 4, 1, 1, 4, 8),
+    "agent_report": (4, 4, 1, 1, 4, 8),
 }
 
 

@@ -386,6 +386,7 @@ fn json(
         })
         .collect();
     let mut v = serde_json::json!({
+        "episode_id": s.episode_id,
         "scenario": spec.scenario,
         "controller": spec.controller.name(),
         "mode": spec.options.mode.as_str(),

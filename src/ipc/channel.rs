@@ -120,11 +120,13 @@ impl ChannelSettings {
                 max_nodes: 8,
             },
             // Reports are cumulative: a reader needs the newest of each process; a short
-            // queue keeps a dead process's last one behind its successor's first.
+            // queue keeps a dead process's last one behind its successor's first. The last
+            // one is retained: it tells a client of long-lived services (whose plant may have
+            // restarted without its summary) which episode the service began last.
             Topic::MpcReport | Topic::AgentReport => Self {
                 buffer_size: 4,
                 max_buffer_size: 4,
-                history_size: 0,
+                history_size: 1,
                 max_publishers: 1,
                 max_subscribers: 4,
                 max_nodes: 8,

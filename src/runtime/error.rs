@@ -26,6 +26,14 @@ pub enum RuntimeError {
     /// Bad input that is not a file's field (exit 2).
     #[error("{0}")]
     Usage(String),
+    /// A Reset repeats an episode id this long-lived service has begun before (or goes back
+    /// before it): its samples could pass for the earlier episode's (exit 2).
+    #[error(
+        "episode id {episode_id} does not follow episode {last}, which this process began \
+         before: a client of long-lived services numbers its episodes after the last one \
+         (the plant's retained summary and the services' retained reports, docs/services.md)"
+    )]
+    RepeatedEpisode { episode_id: u64, last: u64 },
     /// The instance already has a client that drives its episodes (exit 2).
     #[error("instance {instance} is busy: another client drives its episodes ({source})")]
     Busy {
@@ -133,6 +141,7 @@ impl RuntimeError {
         match self {
             RuntimeError::Config(_)
             | RuntimeError::Usage(_)
+            | RuntimeError::RepeatedEpisode { .. }
             | RuntimeError::Busy { .. }
             | RuntimeError::ConfiguredInstance { .. }
             | RuntimeError::Checkpoint(_)

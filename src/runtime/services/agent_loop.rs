@@ -140,8 +140,9 @@ fn serve(
             other => other,
         };
         agent_loop.handle_control(ports, setup, checkpoint, agent)?;
-        if let Some(state) = state {
-            agent_loop.step(ports, &state)?;
+        match state {
+            Some(state) => agent_loop.step(ports, &state)?,
+            None => agent_loop.reporter.update_connections_while_idle()?,
         }
         agent_loop
             .reporter
@@ -282,6 +283,18 @@ impl AgentLoop {
                     // A Reset this agent cannot serve is refused and reported (the run
                     // summary's AGENT_REFUSED); the agent stays up for the next one.
                     let episode_id = spec.episode_id;
+                    if crate::runtime::services::refused_as_repeat(
+                        "ac3-agent",
+                        &spec,
+                        &mut self.reporter,
+                        ports.input_faults(),
+                    )? {
+                        if let Some(learner) = self.learner.as_mut() {
+                            learner.abandon_episode();
+                        }
+                        self.active = None;
+                        return Ok(());
+                    }
                     let uses_agent = spec.controller.uses_agent();
                     let part = match self.prepare_reset(ports, setup, checkpoint, agent, spec) {
                         false => Part::Refused,

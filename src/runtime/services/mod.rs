@@ -224,6 +224,27 @@ pub fn scenario_named(
     })
 }
 
+/// Refuses a Reset whose episode id repeats one this process began (or goes back before
+/// it; [`report::Reporter::repeated_by`]): prints why and finishes the current episode's
+/// report. True when it refused; the caller then leaves its episode.
+pub fn refused_as_repeat<const SOURCE: u32>(
+    service: &str,
+    spec: &EpisodeSpec,
+    reporter: &mut report::Reporter<SOURCE>,
+    faults: crate::ipc::InputFaults,
+) -> Result<bool, RuntimeError> {
+    let Some(last) = reporter.repeated_by(spec.episode_id) else {
+        return Ok(false);
+    };
+    let repeated = Err::<(), _>(RuntimeError::RepeatedEpisode {
+        episode_id: spec.episode_id,
+        last,
+    });
+    served_or_refused(service, spec, repeated);
+    reporter.finish(faults)?;
+    Ok(true)
+}
+
 /// The episode a service prepared for a Reset, or `None` after printing why it refuses the
 /// Reset (one line on stderr, naming the episode): a bad Reset from a client must not take a
 /// long-lived service down, since a restart could not serve it either.

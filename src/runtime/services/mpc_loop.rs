@@ -75,8 +75,9 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     while !stop_requested(stop) {
         let state = wait_or_stop(&ports.states, Instant::now() + STOP_POLL, stop)?;
         mpc_loop.handle_control(&ports, &setup)?;
-        if let Some(state) = state {
-            mpc_loop.step(&ports, &state, stop)?;
+        match state {
+            Some(state) => mpc_loop.step(&ports, &state, stop)?,
+            None => mpc_loop.reporter.update_connections_while_idle()?,
         }
         mpc_loop.reporter.publish_if_changed(own_faults(&ports))?;
     }
@@ -216,6 +217,10 @@ struct MpcLoop<'a> {
     agent: AgentLink,
     /// This process's figures of the last Reset's episode (served or refused).
     reporter: Reporter<{ crate::ipc::messages::report_source::MPC }>,
+    /// The episode of the last Reset, when this MPC refused it: its states are answered
+    /// with safe-stop commands, so the plant ends it at once instead of waiting for a
+    /// controller (a client need not read the reports to see the episode end).
+    refused: Option<u64>,
 }
 
 impl<'a> MpcLoop<'a> {
@@ -230,6 +235,7 @@ impl<'a> MpcLoop<'a> {
             active: None,
             agent: AgentLink::new(),
             reporter,
+            refused: None,
         }
     }
 
@@ -320,7 +326,18 @@ impl<'a> MpcLoop<'a> {
                             mpc_budget: self.opts.settings.budgets.mpc(),
                         },
                     };
-                    // A Reset this MPC cannot serve is refused and reported; the MPC stays up.
+                    // A Reset that repeats an episode id, or one this MPC cannot serve, is
+                    // refused and reported; the MPC stays up.
+                    self.refused = Some(spec.episode_id);
+                    if crate::runtime::services::refused_as_repeat(
+                        "ac3-mpc",
+                        &spec,
+                        &mut self.reporter,
+                        own_faults(ports),
+                    )? {
+                        self.active = None;
+                        return Ok(());
+                    }
                     let built = ControllerStep::new(
                         spec.controller,
                         &setup.controllers,
@@ -341,6 +358,7 @@ impl<'a> MpcLoop<'a> {
                         self.active = None;
                         return Ok(());
                     };
+                    self.refused = None;
                     ports.actions.reset_sequence();
                     self.agent = AgentLink::new();
                     self.active = Some(Active {
@@ -358,6 +376,9 @@ impl<'a> MpcLoop<'a> {
                         .is_some_and(|a| a.spec.episode_id == episode_id)
                     {
                         self.active = None;
+                    }
+                    if self.refused == Some(episode_id) {
+                        self.refused = None;
                     }
                     if self.reporter.episode_id() == episode_id {
                         self.reporter.finish(own_faults(ports))?;
@@ -418,6 +439,13 @@ impl<'a> MpcLoop<'a> {
             self.reporter.finish(own_faults(ports))?;
         }
         let Some(active) = self.active.as_ref() else {
+            if self.refused == Some(state.episode_id)
+                && state.flags & PlantState::FLAG_TERMINAL == 0
+            {
+                let mut command =
+                    wire::command_message(state, &SAFE_STOP_PARTS, Command::FLAG_SAFE_STOP);
+                ports.commands.send(&mut command)?;
+            }
             return Ok(());
         };
         // States of another episode and terminal states are not answered. A state flagged

@@ -72,6 +72,35 @@ impl<const SOURCE: u32> Reporter<SOURCE> {
             .then_some(self.report.episode_id)
     }
 
+    /// The newest episode this process began, when a Reset of `episode_id` would repeat it
+    /// or go back before it. Such a Reset is refused without a report of its own: the
+    /// sequence tracking of every report subscriber would drop a report of an older episode
+    /// than one it has seen, and the topic keeps retaining the newest episode's report, after
+    /// which a client numbers. Episode ids only grow on long-lived services: the last samples of
+    /// an earlier episode stay in the latest-value slots, and under the same id (or the one
+    /// before it, which the sequence trackers take as "the next") they would pass for the
+    /// new episode's. A second Reset of the episode still running is not a repeat (it only
+    /// restarts the report).
+    pub fn repeated_by(&self, episode_id: u64) -> Option<u64> {
+        let last = self.report.episode_id;
+        let ended = self.report.flags & ServiceReport::<SOURCE>::FLAG_FINAL != 0;
+        repeats_episode(last, ended, episode_id).then_some(last)
+    }
+
+    /// Hands the last report to subscribers that joined since (the topic's history of 1),
+    /// while no episode runs for this service (none begun, or its final report sent): a
+    /// client of long-lived services numbers its episodes after it, also when the plant
+    /// (and its retained summary) was restarted. Never during an episode, so the step path
+    /// does not connect ports.
+    pub fn update_connections_while_idle(&self) -> Result<(), RuntimeError> {
+        if self.report.episode_id == 0
+            || self.report.flags & ServiceReport::<SOURCE>::FLAG_FINAL != 0
+        {
+            self.publisher.update_connections()?;
+        }
+        Ok(())
+    }
+
     /// A Reset of `episode_id` was accepted. The previous episode's report is finished
     /// first; a refusal is published at once, so that the plant and the launcher learn it
     /// before the episode's end.
@@ -166,6 +195,12 @@ impl<const SOURCE: u32> Reporter<SOURCE> {
         self.sent = Some(trigger);
         Ok(())
     }
+}
+
+/// Whether a Reset of `episode_id` repeats (or goes back before) `last`, the episode a
+/// process began last (0: none), which has `last_ended` (see [`Reporter::repeated_by`]).
+fn repeats_episode(last: u64, last_ended: bool, episode_id: u64) -> bool {
+    last != 0 && (episode_id < last || (episode_id == last && last_ended))
 }
 
 /// The reports of one service for one episode: the newest of the current process, and the
@@ -307,6 +342,16 @@ mod tests {
             flags,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_reset_that_repeats_or_goes_back_before_the_last_episode_is_a_repeat() {
+        assert!(!repeats_episode(0, false, 1), "nothing begun yet");
+        assert!(!repeats_episode(3, false, 3), "a second Reset of the running episode");
+        assert!(!repeats_episode(3, false, 4) && !repeats_episode(3, true, 4));
+        assert!(repeats_episode(3, false, 2), "back before the running episode");
+        assert!(repeats_episode(3, true, 3), "the ended episode's id again");
+        assert!(repeats_episode(3, true, 1));
     }
 
     #[test]

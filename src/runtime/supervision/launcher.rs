@@ -48,10 +48,10 @@ pub const ABORT_GRACE: Duration = Duration::from_secs(1);
 /// services that (re)joined.
 const POLL: Duration = Duration::from_millis(100);
 
-/// How long an attached launcher waits for the plant's retained summary (four of the idle
-/// plant's wait slices, in which it hands the summary over; nothing comes from a plant that
-/// has summarised no episode yet).
-const RETAINED_SUMMARY_WAIT: Duration = Duration::from_millis(200);
+/// How long an attached launcher waits for the retained summary and reports (four of the
+/// idle services' wait slices, in which they hand them over; nothing comes from a service
+/// that has begun no episode yet).
+const RETAINED_EPISODE_WAIT: Duration = Duration::from_millis(200);
 
 /// Restart policy of a supervised session.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -273,27 +273,34 @@ impl<'a> Session<'a> {
     }
 
     /// Attached services have served other clients before this one: the id of the last
-    /// episode the plant summarised (the summary topic retains it; an idle plant hands it to
-    /// a new subscriber within [`STOP_POLL`]), or 0. This launcher's probes are Stops of that
-    /// episode and its first Reset the next id: the services' sequence trackers then see a
-    /// newer episode, and the last samples of the earlier client's episode (still in the
-    /// services' latest-value slots) are leftovers, not a reference that would make every
-    /// message of a repeated id look stale.
+    /// episode any of them began, or 0. The plant's summary topic retains its last summary,
+    /// the MPC's and the agent's report topics their last report (idle services hand them to
+    /// a new subscriber within [`STOP_POLL`]); the reports also cover a plant restarted
+    /// since, which retains nothing. This launcher's probes are Stops of that episode and its
+    /// first Reset the next id: the MPC and the agent refuse a Reset that repeats an id they
+    /// began (its samples could pass for the earlier episode's, still in the services'
+    /// latest-value slots), and the sequence trackers see a newer episode.
     fn last_retained_episode(&self) -> u64 {
         use crate::runtime::services::STOP_POLL;
-        let deadline = Instant::now() + RETAINED_SUMMARY_WAIT;
-        let mut last = 0;
+        let deadline = Instant::now() + RETAINED_EPISODE_WAIT;
+        let (mut summary, mut mpc, mut agent) = (0, 0, 0);
         while Instant::now() < deadline {
             // A receive error leaves the count at what was seen (0: number from 1).
-            while let Ok(Some(summary)) = self.summaries.try_receive() {
-                last = last.max(summary.episode_id);
+            while let Ok(Some(s)) = self.summaries.try_receive() {
+                summary = summary.max(s.episode_id);
             }
-            if last > 0 {
+            while let Ok(Some(r)) = self.reports.mpc.try_receive() {
+                mpc = mpc.max(r.episode_id);
+            }
+            while let Ok(Some(r)) = self.reports.agent.try_receive() {
+                agent = agent.max(r.episode_id);
+            }
+            if summary > 0 && mpc > 0 && agent > 0 {
                 break;
             }
             std::thread::sleep(STOP_POLL / 5);
         }
-        last
+        summary.max(mpc).max(agent)
     }
 
     /// Restarts services that die from now on, as `policy` says (see the module docs).
