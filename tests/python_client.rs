@@ -210,25 +210,32 @@ fn python_bridge_drives_mpc_and_agent_in_lockstep() {
     let Some(python) = python() else { return };
     let mut f = Fixture::new("py-ls");
     f.start_services("ac3mpc", "lockstep");
-    let v = f.bridge(
-        &python,
-        &[
-            "--controller",
-            "ac3mpc",
-            "--mode",
-            "lockstep",
-            "--duration-s",
-            "20",
-        ],
-    );
-    // Every state got its command, in order, with the agent in the loop.
-    assert_eq!(u64_of(&v, "states"), 200, "{v}");
-    assert_eq!(u64_of(&v, "commands"), 200, "{v}");
-    assert_eq!(u64_of(&v, "missed"), 0, "{v}");
-    assert_eq!(u64_of(&v, "out_of_order"), 0, "{v}");
-    assert_eq!(u64_of(&v, "agent_fallbacks"), 0, "{v}");
-    assert!(f64_of(&v, "max_abs_a_rl_cmd") > 0.0, "no compensation: {v}");
-    assert_tracks(&v);
+    // Two bridges one after another on the same services, as a rig's runs: the second
+    // numbers its episode after the services' retained reports (the services refuse a
+    // repeated id).
+    for episode_id in [1, 2] {
+        let v = f.bridge(
+            &python,
+            &[
+                "--controller",
+                "ac3mpc",
+                "--mode",
+                "lockstep",
+                "--duration-s",
+                "20",
+            ],
+        );
+        assert_eq!(u64_of(&v, "episode_id"), episode_id, "{v}");
+        // Every state got its command, in order, with the agent in the loop.
+        assert_eq!(u64_of(&v, "states"), 200, "{v}");
+        assert_eq!(u64_of(&v, "commands"), 200, "{v}");
+        assert_eq!(u64_of(&v, "missed"), 0, "{v}");
+        assert_eq!(u64_of(&v, "out_of_order"), 0, "{v}");
+        assert_eq!(u64_of(&v, "agent_fallbacks"), 0, "{v}");
+        assert_eq!(u64_of(&v, "safe_stops"), 0, "{v}");
+        assert!(f64_of(&v, "max_abs_a_rl_cmd") > 0.0, "no compensation: {v}");
+        assert_tracks(&v);
+    }
     f.shutdown_clean();
 }
 

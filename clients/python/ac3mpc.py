@@ -440,15 +440,37 @@ class Launcher:
     a harmless Stop of episode 0 until every expected service receives it (a publisher learns
     of subscribers only on delivery), then Reset (episode id, seed, scenario, controller) and
     Start; Stop ends the episode. The services act on a Reset when their next PlantState
-    arrives, so a bridge publishes state 0 right after Start."""
+    arrives, so a bridge publishes state 0 right after Start.
+
+    Episode ids only grow on long-lived services (the MPC and the agent refuse a Reset that
+    repeats one they began, docs/services.md): `follow_retained` numbers this launcher's
+    episodes after the last one the services report."""
 
     def __init__(self, node, controller):
         if controller not in CONTROLLERS:
             raise ValueError(f"controller {controller!r}: one of {', '.join(CONTROLLERS)}")
         self.controller = CONTROLLERS[controller]
         self.publisher = node.publisher(EpisodeControl)
+        self.reports = [node.subscriber(MpcReport), node.subscriber(AgentReport)]
         self.seq = 0
         self.episode_id = 0
+
+    def follow_retained(self, wait_s=0.2):
+        """Numbers the next episode after the newest one the MPC and the agent began: their
+        report topics retain their last report, which an idle service hands to a new
+        subscriber within 50 ms. Waits up to `wait_s` for both (services that have run no
+        episode retain nothing); returns the id followed (0: none)."""
+        deadline = time.monotonic() + wait_s
+        seen = [0, 0]
+        while time.monotonic() < deadline and not all(seen):
+            for i, sub in enumerate(self.reports):
+                msg = sub.try_receive()
+                while msg is not None:
+                    seen[i] = max(seen[i], msg.episode_id)
+                    msg = sub.try_receive()
+            time.sleep(0.01)
+        self.episode_id = max(self.episode_id, *seen)
+        return self.episode_id
 
     def _send(self, command, episode_id, scenario="", seed=0):
         self.seq += 1
@@ -458,10 +480,12 @@ class Launcher:
         return self.publisher.send(msg)
 
     def wait_for_services(self, expected, timeout_s, ready=lambda: True):
-        """Probes until `expected` services receive control messages and `ready()` holds."""
+        """Probes until `expected` services receive control messages and `ready()` holds. The
+        probes are Stops of the last episode id (0 before any), which keeps the next Reset
+        within the services' jump bound of them."""
         deadline = time.monotonic() + timeout_s
         while True:
-            delivered = self._send(EPISODE_STOP, 0)
+            delivered = self._send(EPISODE_STOP, self.episode_id)
             if delivered >= expected and ready():
                 return
             if time.monotonic() > deadline:

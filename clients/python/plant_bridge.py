@@ -3,9 +3,9 @@
 `ac3-agent`, with a simple vehicle model of its own where a rig would read its sensors and
 drive its actuators.
 
-It is also the launcher (Stop 0 -> Reset -> Start, as `ac3 run` does), runs one episode and
-prints one JSON object with what happened: every state published, every command received or
-missed, the tracking error.
+It is also the launcher (Stop -> Reset -> Start, as `ac3 run --attach` does, numbered after
+the services' last episode), runs one episode and prints one JSON object with what happened:
+every state published, every command received or missed, the tracking error.
 
   lockstep: state i is published, the bridge waits for Command[i] (up to --command-timeout-s),
             applies it for one control period of simulated time, publishes state i + 1.
@@ -132,6 +132,8 @@ class Bridge:
     def run(self):
         a = self.args
         expected = 1 if a.controller == "mpc" else 2
+        # Services that ran other clients' episodes refuse a repeated id.
+        self.launcher.follow_retained()
         # Every controller process subscribes to the states and the MPC publishes commands
         # before its first state can be answered.
         self.launcher.wait_for_services(
