@@ -631,8 +631,8 @@ fn short_lockstep_timeout(f: &Fixture) {
 #[test]
 fn episode_ids_only_grow_on_long_lived_services() {
     use ac3mpc::ipc::{
-        EpisodeCommand, EpisodeControl, InstanceName, IpcNode, IpcSettings, PlantState,
-        Subscriber, WaitMode, WaitSettings,
+        EpisodeCommand, EpisodeControl, InstanceName, IpcNode, IpcSettings, PlantState, Subscriber,
+        WaitMode, WaitSettings,
     };
     use std::io::Read;
     let f = Fixture::new("ids");
@@ -700,8 +700,15 @@ fn episode_ids_only_grow_on_long_lived_services() {
         .subscriber(WaitSettings::new(WaitMode::Events))
         .unwrap();
     let message = |seq: u64, episode_id: u64, command: EpisodeCommand| {
-        EpisodeControl::new(seq, episode_id, command, ControllerKind::Ac3Mpc, 1, SCENARIO)
-            .unwrap()
+        EpisodeControl::new(
+            seq,
+            episode_id,
+            command,
+            ControllerKind::Ac3Mpc,
+            1,
+            SCENARIO,
+        )
+        .unwrap()
     };
     let deadline = Instant::now() + limit;
     // Until all three services have subscribed (a probe of episode 0 reaches each).
@@ -722,7 +729,10 @@ fn episode_ids_only_grow_on_long_lived_services() {
     // The MPC answers the refused episode's states with safe stops: the plant, at rest,
     // ends it at once.
     let last = loop {
-        assert!(Instant::now() < deadline, "the repeated episode did not end");
+        assert!(
+            Instant::now() < deadline,
+            "the repeated episode did not end"
+        );
         if let Some(s) = states.wait_for(Duration::from_millis(20)).unwrap()
             && s.episode_id == 1
             && s.flags & PlantState::FLAG_TERMINAL != 0

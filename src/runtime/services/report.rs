@@ -347,9 +347,15 @@ mod tests {
     #[test]
     fn a_reset_that_repeats_or_goes_back_before_the_last_episode_is_a_repeat() {
         assert!(!repeats_episode(0, false, 1), "nothing begun yet");
-        assert!(!repeats_episode(3, false, 3), "a second Reset of the running episode");
+        assert!(
+            !repeats_episode(3, false, 3),
+            "a second Reset of the running episode"
+        );
         assert!(!repeats_episode(3, false, 4) && !repeats_episode(3, true, 4));
-        assert!(repeats_episode(3, false, 2), "back before the running episode");
+        assert!(
+            repeats_episode(3, false, 2),
+            "back before the running episode"
+        );
         assert!(repeats_episode(3, true, 3), "the ended episode's id again");
         assert!(repeats_episode(3, true, 1));
     }

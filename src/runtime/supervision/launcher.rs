@@ -152,11 +152,14 @@ impl LaunchSpec {
     /// The episode-control subscribers a Reset must reach: one per service started here or
     /// attached to, plus the bridge that forwards episode control to the remote ones.
     pub fn control_receivers(&self) -> usize {
-        if self.attached {
-            return SERVICE_BINARIES.len();
-        }
         let local = self.remote.iter().filter(|r| !**r).count();
         local + usize::from(self.remote.iter().any(|r| *r))
+    }
+
+    /// Whether some service outlives this launcher (attached or remote): it may have served
+    /// other clients' episodes, after which this launcher numbers its own.
+    pub fn has_long_lived_services(&self) -> bool {
+        self.attached || self.remote.iter().any(|r| *r)
     }
 }
 
@@ -262,7 +265,7 @@ impl<'a> Session<'a> {
             tally: EpisodeReports::default(),
             killed: Vec::new(),
         };
-        if spec.attached {
+        if spec.has_long_lived_services() {
             session.episode_id = session.last_retained_episode();
         }
         if let Err(e) = session.wait_for_services() {
@@ -272,14 +275,17 @@ impl<'a> Session<'a> {
         Ok(session)
     }
 
-    /// Attached services have served other clients before this one: the id of the last
-    /// episode any of them began, or 0. The plant's summary topic retains its last summary,
-    /// the MPC's and the agent's report topics their last report (idle services hand them to
-    /// a new subscriber within [`STOP_POLL`]); the reports also cover a plant restarted
-    /// since, which retains nothing. This launcher's probes are Stops of that episode and its
-    /// first Reset the next id: the MPC and the agent refuse a Reset that repeats an id they
-    /// began (its samples could pass for the earlier episode's, still in the services'
-    /// latest-value slots), and the sequence trackers see a newer episode.
+    /// Attached or remote services may have served other clients before this one: the id
+    /// of the last episode any of them began, or 0. The plant's summary topic retains its
+    /// last summary, the MPC's and the agent's report topics their last report (idle
+    /// services, and a bridge's imported topics, hand them to a new subscriber within
+    /// [`STOP_POLL`]); the reports also cover a plant restarted since, which retains nothing,
+    /// and a plant started by this launcher. It waits until both reports are there (services
+    /// that have run no episode retain nothing: then the whole wait). This launcher's probes
+    /// are Stops of that episode and its first Reset the next id: the MPC and the agent
+    /// refuse a Reset that repeats an id they began (its samples could pass for the earlier
+    /// episode's, still in the services' latest-value slots), and the sequence trackers see
+    /// a newer episode.
     fn last_retained_episode(&self) -> u64 {
         use crate::runtime::services::STOP_POLL;
         let deadline = Instant::now() + RETAINED_EPISODE_WAIT;
@@ -295,7 +301,7 @@ impl<'a> Session<'a> {
             while let Ok(Some(r)) = self.reports.agent.try_receive() {
                 agent = agent.max(r.episode_id);
             }
-            if summary > 0 && mpc > 0 && agent > 0 {
+            if mpc > 0 && agent > 0 {
                 break;
             }
             std::thread::sleep(STOP_POLL / 5);
@@ -426,7 +432,7 @@ impl<'a> Session<'a> {
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
             let missing = if self.spec.attached {
-                self.data_topics.missing_attached(&instance)
+                self.data_topics.missing_attached(self.spec, &instance)
             } else {
                 self.data_topics
                     .missing(&self.children)
@@ -731,14 +737,20 @@ impl DataTopics {
     /// A topic with no publisher (the service is not running) or with more than one (a
     /// topic created with spare slots by another process: which one is the service is not
     /// known) is what the start-up waits for.
-    fn missing_attached(&self, instance: &str) -> Option<StartupWait> {
+    fn missing_attached(&self, spec: &LaunchSpec, instance: &str) -> Option<StartupWait> {
         let publishers = [
             (Topic::PlantState, self.states.publisher_pids()),
             (Topic::Command, self.commands.publisher_pids()),
             (Topic::AgentAction, self.actions.publisher_pids()),
         ];
         let mut procs = Vec::with_capacity(SERVICE_BINARIES.len());
-        for (service, (topic, pids)) in SERVICE_BINARIES.into_iter().zip(publishers) {
+        for (index, (service, (topic, pids))) in
+            SERVICE_BINARIES.into_iter().zip(publishers).enumerate()
+        {
+            // A remote service's topics here are the bridge's (below).
+            if spec.remote[index] {
+                continue;
+            }
             match pids[..] {
                 [pid] => procs.push((service, pid)),
                 _ => {
@@ -751,7 +763,9 @@ impl DataTopics {
                 }
             }
         }
+        let local: Vec<u32> = procs.iter().map(|(_, pid)| *pid).collect();
         self.missing_of_pids(procs)
+            .or_else(|| self.missing_bridge_of(spec, &local))
             .map(|(service, topic)| StartupWait::DataTopic {
                 service,
                 instance: instance.to_string(),
@@ -795,6 +809,11 @@ impl DataTopics {
         children: &Children,
     ) -> Option<(&'static str, Topic)> {
         let local: Vec<u32> = children.procs.iter().map(|(_, c)| c.id()).collect();
+        self.missing_bridge_of(spec, &local)
+    }
+
+    /// [`DataTopics::missing_bridge`] with the local services' process ids `local`.
+    fn missing_bridge_of(&self, spec: &LaunchSpec, local: &[u32]) -> Option<(&'static str, Topic)> {
         // (reader, topic, its publisher) of every data topic, by service index.
         const READS: [(usize, Topic, usize); 6] = [
             (0, Topic::Command, 1),
@@ -805,14 +824,15 @@ impl DataTopics {
             (2, Topic::Command, 1),
         ];
         for (reader, topic, publisher) in READS {
-            if spec.spawns(reader) || !spec.spawns(publisher) {
+            // A local reader, or a remote publisher: nothing to bridge from here.
+            if !spec.remote[reader] || spec.remote[publisher] {
                 continue;
             }
             let bridged = match topic {
-                Topic::PlantState => self.states.has_subscriber_except(&local),
-                Topic::AgentAction => self.actions.has_subscriber_except(&local),
-                Topic::MpcPlan => self.plans.has_subscriber_except(&local),
-                _ => self.commands.has_subscriber_except(&local),
+                Topic::PlantState => self.states.has_subscriber_except(local),
+                Topic::AgentAction => self.actions.has_subscriber_except(local),
+                Topic::MpcPlan => self.plans.has_subscriber_except(local),
+                _ => self.commands.has_subscriber_except(local),
             };
             if !bridged {
                 return Some((SERVICE_BINARIES[reader], topic));
