@@ -27,7 +27,8 @@ pub enum RuntimeError {
     #[error("{0}")]
     Usage(String),
     /// A Reset repeats an episode id this long-lived service has begun before (or goes back
-    /// before it): its samples could pass for the earlier episode's (exit 2).
+    /// before it): its samples could pass for the earlier episode's. The service refuses the
+    /// Reset with this message and stays up (exit 2 where it ends a command).
     #[error(
         "episode id {episode_id} does not follow episode {last}, which this process began \
          before: a client of long-lived services numbers its episodes after the last one \

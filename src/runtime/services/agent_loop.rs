@@ -280,8 +280,9 @@ impl AgentLoop {
         drain_control(&ports.control, |event| {
             match event {
                 ControlEvent::Reset(spec) => {
-                    // A Reset this agent cannot serve is refused and reported (the run
-                    // summary's AGENT_REFUSED); the agent stays up for the next one.
+                    // A Reset that repeats an episode id is refused (logged), one this
+                    // agent cannot serve refused and reported (the run summary's
+                    // AGENT_REFUSED); the agent stays up for the next one.
                     let episode_id = spec.episode_id;
                     if crate::runtime::services::refused_as_repeat(
                         "ac3-agent",

@@ -326,8 +326,9 @@ impl<'a> MpcLoop<'a> {
                             mpc_budget: self.opts.settings.budgets.mpc(),
                         },
                     };
-                    // A Reset that repeats an episode id, or one this MPC cannot serve, is
-                    // refused and reported; the MPC stays up.
+                    // A Reset that repeats an episode id is refused (logged), one this MPC
+                    // cannot serve refused and reported; either way the MPC stays up and
+                    // answers the episode's states with safe stops.
                     self.refused = Some(spec.episode_id);
                     if crate::runtime::services::refused_as_repeat(
                         "ac3-mpc",

@@ -73,14 +73,14 @@ impl<const SOURCE: u32> Reporter<SOURCE> {
     }
 
     /// The newest episode this process began, when a Reset of `episode_id` would repeat it
-    /// or go back before it. Such a Reset is refused without a report of its own: the
-    /// sequence tracking of every report subscriber would drop a report of an older episode
-    /// than one it has seen, and the topic keeps retaining the newest episode's report, after
-    /// which a client numbers. Episode ids only grow on long-lived services: the last samples of
-    /// an earlier episode stay in the latest-value slots, and under the same id (or the one
-    /// before it, which the sequence trackers take as "the next") they would pass for the
-    /// new episode's. A second Reset of the episode still running is not a repeat (it only
-    /// restarts the report).
+    /// (once it has ended) or go back before it; a second Reset of the episode still running
+    /// is not a repeat. Episode ids only grow on long-lived services: the last samples of an
+    /// earlier episode stay in the latest-value slots, and under the same id (or under the
+    /// next one, which a tracker pinned to the repeated id accepts too) they would pass for
+    /// the new episode's. Such a Reset is refused without a report of its own: every report
+    /// subscriber's sequence tracking drops a report of an older episode than one it has
+    /// seen, and the topic keeps retaining the newest episode's report, after which a client
+    /// numbers.
     pub fn repeated_by(&self, episode_id: u64) -> Option<u64> {
         let last = self.report.episode_id;
         let ended = self.report.flags & ServiceReport::<SOURCE>::FLAG_FINAL != 0;
