@@ -767,6 +767,121 @@ fn episode_ids_only_grow_on_long_lived_services() {
     f.assert_clean();
 }
 
+/// Across a bridge an episode's first state can come before its Reset (they travel on
+/// different Zenoh keys). The MPC and the agent hold that state until the Reset arrives and
+/// then answer it as usual; they used to drop it, and the plant waited for a command until
+/// its controller-loss hold. Here the test is the plant and the launcher, and publishes
+/// state 0 of episode 1 a while before the Reset.
+#[test]
+fn an_episodes_first_state_that_overtakes_its_reset_is_answered() {
+    use ac3mpc::ipc::{
+        AgentAction, Command as CommandMsg, EpisodeCommand, EpisodeControl, HORIZON_POINTS,
+        InstanceName, IpcNode, IpcSettings, PlantState, Subscriber, WaitMode, WaitSettings,
+    };
+    let f = Fixture::new("overtake");
+    let checkpoint = shipped_checkpoint(ControllerKind::Ac3Mpc);
+    let mut services = vec![
+        spawn_service(&f, MPC, "lockstep"),
+        spawn_agent(&f, &checkpoint),
+    ];
+    ac3mpc::ipc::init_iceoryx2_logging();
+    let settings = IpcSettings::new(InstanceName::new(&f.instance).unwrap(), "ac3-overtake")
+        .with_resource_prefix(&f.prefix)
+        .unwrap();
+    let node = IpcNode::open(&settings).unwrap();
+    let control = node.publisher::<EpisodeControl>(WaitMode::Events).unwrap();
+    let states = node.publisher::<PlantState>(WaitMode::Events).unwrap();
+    let wait = WaitSettings::new(WaitMode::Events);
+    let commands: Subscriber<CommandMsg> = node.subscriber(wait).unwrap();
+    let actions: Subscriber<AgentAction> = node.subscriber(wait).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let message = |seq: u64, episode_id: u64, command: EpisodeCommand| {
+        EpisodeControl::new(
+            seq,
+            episode_id,
+            command,
+            ControllerKind::Ac3Mpc,
+            1,
+            SCENARIO,
+        )
+        .unwrap()
+    };
+    // Until both services have subscribed to control (a probe of episode 0 reaches each)
+    // and to the states (each creates its state subscriber last).
+    let mut seq = 1;
+    loop {
+        let reached = control
+            .send(&mut message(seq, 0, EpisodeCommand::Stop))
+            .unwrap();
+        states.update_connections().unwrap();
+        if reached >= 2 && states.subscriber_count() >= 2 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the services did not subscribe");
+        std::thread::sleep(Duration::from_millis(20));
+        seq += 1;
+    }
+    // State 0 of episode 1, as the plant publishes it.
+    let setup = f.setup();
+    let scenario = setup.scenarios.get(SCENARIO).unwrap().clone();
+    let episode = setup.episode(&scenario).unwrap();
+    let (s, m) = (*episode.state(), episode.measurement());
+    let mut state = PlantState {
+        seq: 0,
+        episode_id: 1,
+        sim_time_s: s.time_s,
+        state: [s.x_m, s.y_m, s.yaw_rad, s.steer_rad, s.speed_mps],
+        measured_speed_mps: s.measured_speed_mps,
+        accel_mps2: s.accel_mps2,
+        distance_m: s.distance_m,
+        ref_speed_mps: m.ref_speed_mps,
+        flags: PlantState::FLAG_RESET,
+        ..Default::default()
+    };
+    episode.reference_horizon(&mut state.ref_speed_horizon_mps[..HORIZON_POINTS]);
+    assert_eq!(states.send(&mut state).unwrap(), 2);
+    // Both services have received the state and looked for a Reset before it comes.
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(commands.try_receive().unwrap().is_none(), "answered before its Reset");
+    for command in [EpisodeCommand::Reset, EpisodeCommand::Start] {
+        seq += 1;
+        control.send(&mut message(seq, 1, command)).unwrap();
+    }
+    let answer = |what: &str| {
+        assert!(Instant::now() < deadline, "state 0 was not answered: no {what}");
+    };
+    let action = loop {
+        answer("action");
+        if let Some(a) = actions.wait_for(Duration::from_millis(20)).unwrap() {
+            break a;
+        }
+    };
+    assert_eq!((action.episode_id, action.seq), (1, 0), "{action:?}");
+    assert_ne!(action.flags & AgentAction::FLAG_VALID, 0, "{action:?}");
+    let command = loop {
+        answer("command");
+        if let Some(c) = commands.wait_for(Duration::from_millis(20)).unwrap() {
+            break c;
+        }
+    };
+    assert_eq!((command.episode_id, command.seq), (1, 0), "{command:?}");
+    let fallback = CommandMsg::FLAG_SAFE_STOP
+        | CommandMsg::FLAG_AGENT_FALLBACK
+        | CommandMsg::FLAG_MPC_FALLBACK;
+    assert_eq!(command.flags & fallback, 0, "{command:?}");
+    assert_eq!(command.a_rl_cmd, action.a_rl_cmd, "{command:?} {action:?}");
+    seq += 1;
+    control
+        .send(&mut message(seq, 1, EpisodeCommand::Stop))
+        .unwrap();
+    drop((control, states, commands, actions, node));
+    for service in &mut services {
+        assert!(service.try_wait().unwrap().is_none(), "a service exited");
+    }
+    stop_all(&mut services);
+    f.assert_clean();
+}
+
 /// `--attach` names the instance and its mode, takes no policy of its own and says which
 /// service is missing when nothing runs.
 #[test]

@@ -91,6 +91,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         &setup,
         checkpoint.as_ref(),
         agent,
+        opts.reset_wait(),
         stop,
     );
     systemd::notify_or_warn("ac3-agent", "STOPPING", systemd::notify_stopping());
@@ -120,6 +121,7 @@ fn serve(
     setup: &Setup,
     checkpoint: Option<&Checkpoint>,
     agent: &AgentOptions,
+    reset_wait: std::time::Duration,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<(), RuntimeError> {
     while !stop_requested(stop) {
@@ -141,7 +143,22 @@ fn serve(
         };
         agent_loop.handle_control(ports, setup, checkpoint, agent)?;
         match state {
-            Some(state) => agent_loop.step(ports, &state)?,
+            Some(state) => {
+                // An episode's first state that came before its Reset (across a bridge):
+                // the Reset is awaited, within the configured bound, then the state answered.
+                if crate::runtime::services::awaits_reset(&state, agent_loop.reporter.episode_id())
+                {
+                    let deadline = Instant::now() + reset_wait;
+                    crate::runtime::services::await_reset(
+                        &ports.control,
+                        state.episode_id,
+                        deadline,
+                        stop,
+                        |event| agent_loop.on_control(ports, setup, checkpoint, agent, event),
+                    )?;
+                }
+                agent_loop.step(ports, &state)?;
+            }
             None => agent_loop.reporter.update_connections_while_idle()?,
         }
         agent_loop
@@ -278,52 +295,63 @@ impl AgentLoop {
         agent: &AgentOptions,
     ) -> Result<(), RuntimeError> {
         drain_control(&ports.control, |event| {
-            match event {
-                ControlEvent::Reset(spec) => {
-                    // A Reset that repeats an episode id is refused (logged), one this
-                    // agent cannot serve refused and reported (the run summary's
-                    // AGENT_REFUSED); the agent stays up for the next one.
-                    let episode_id = spec.episode_id;
-                    if crate::runtime::services::refused_as_repeat(
-                        "ac3-agent",
-                        &spec,
-                        &mut self.reporter,
-                        ports.input_faults(),
-                    )? {
-                        if let Some(learner) = self.learner.as_mut() {
-                            learner.abandon_episode();
-                        }
-                        self.active = None;
-                        return Ok(());
-                    }
-                    let uses_agent = spec.controller.uses_agent();
-                    let part = match self.prepare_reset(ports, setup, checkpoint, agent, spec) {
-                        false => Part::Refused,
-                        true if uses_agent => Part::Serves,
-                        true => Part::Idle,
-                    };
-                    self.reporter
-                        .begin(episode_id, ports.input_faults(), part)?;
-                }
-                ControlEvent::Stop { episode_id } => {
-                    if self
-                        .active
-                        .as_ref()
-                        .is_some_and(|a| a.spec.episode_id == episode_id)
-                    {
-                        if let Some(learner) = self.learner.as_mut() {
-                            learner.abandon_episode();
-                        }
-                        self.active = None;
-                    }
-                    if self.reporter.episode_id() == episode_id {
-                        self.reporter.finish(ports.input_faults())?;
-                    }
-                }
-                ControlEvent::Start { .. } => {}
-            }
-            Ok(())
+            self.on_control(ports, setup, checkpoint, agent, event)
         })
+    }
+
+    fn on_control(
+        &mut self,
+        ports: &AgentPorts,
+        setup: &Setup,
+        checkpoint: Option<&Checkpoint>,
+        agent: &AgentOptions,
+        event: ControlEvent,
+    ) -> Result<(), RuntimeError> {
+        match event {
+            ControlEvent::Reset(spec) => {
+                // A Reset that repeats an episode id is refused (logged), one this
+                // agent cannot serve refused and reported (the run summary's
+                // AGENT_REFUSED); the agent stays up for the next one.
+                let episode_id = spec.episode_id;
+                if crate::runtime::services::refused_as_repeat(
+                    "ac3-agent",
+                    &spec,
+                    &mut self.reporter,
+                    ports.input_faults(),
+                )? {
+                    if let Some(learner) = self.learner.as_mut() {
+                        learner.abandon_episode();
+                    }
+                    self.active = None;
+                    return Ok(());
+                }
+                let uses_agent = spec.controller.uses_agent();
+                let part = match self.prepare_reset(ports, setup, checkpoint, agent, spec) {
+                    false => Part::Refused,
+                    true if uses_agent => Part::Serves,
+                    true => Part::Idle,
+                };
+                self.reporter
+                    .begin(episode_id, ports.input_faults(), part)?;
+            }
+            ControlEvent::Stop { episode_id } => {
+                if self
+                    .active
+                    .as_ref()
+                    .is_some_and(|a| a.spec.episode_id == episode_id)
+                {
+                    if let Some(learner) = self.learner.as_mut() {
+                        learner.abandon_episode();
+                    }
+                    self.active = None;
+                }
+                if self.reporter.episode_id() == episode_id {
+                    self.reporter.finish(ports.input_faults())?;
+                }
+            }
+            ControlEvent::Start { .. } => {}
+        }
+        Ok(())
     }
 
     /// Prepares the episode of a Reset: false when the agent refuses it. An episode whose

@@ -135,6 +135,17 @@ impl ServiceOptions {
         })
     }
 
+    /// How long the MPC or the agent holds an episode's first state for its Reset
+    /// ([`awaits_reset`]): in lockstep the liveness timeout, which the plant waits for a
+    /// command anyway; in realtime the end-to-end budget, after which the command would be
+    /// late.
+    pub fn reset_wait(&self) -> Duration {
+        match self.mode {
+            LoopMode::Lockstep => self.settings.fallback.lockstep_timeout(),
+            LoopMode::Realtime => self.settings.budgets.e2e(),
+        }
+    }
+
     /// Opens this process's node (signal handling disabled, dead nodes cleaned).
     pub fn open_node(&self, node_name: &str) -> Result<IpcNode, RuntimeError> {
         Ok(IpcNode::open(&self.ipc_settings(node_name)?)?)
@@ -317,6 +328,44 @@ pub fn interruptible<T>(result: Result<Option<T>, IpcError>) -> Result<Option<T>
     }
 }
 
+/// Whether a controller service must wait for the Reset of `state`'s episode before it can
+/// answer `state`: the episode's first state (FLAG_RESET) of an episode newer than
+/// `last_reset`, the episode of the last Reset this process handled. Locally a Reset always
+/// reaches the MPC and the agent before the plant can publish the episode's first state; across
+/// `ac3-bridge` the two travel on different Zenoh keys (the state at real-time priority), and
+/// the state may come first. Dropped, it would leave the plant waiting for a command until its
+/// controller-loss hold. Later states of an episode follow a command of it, so they cannot
+/// overtake its Reset; a restarted service meets the running episode at a later state and
+/// learns its Reset from the topic's history, as before.
+pub fn awaits_reset(state: &ipc::PlantState, last_reset: u64) -> bool {
+    state.flags & ipc::PlantState::FLAG_RESET != 0
+        && state.flags & ipc::PlantState::FLAG_TERMINAL == 0
+        && state.episode_id > last_reset
+}
+
+/// Handles episode-control messages as they arrive (`on_event`) until one is the Reset of
+/// `episode_id`, the deadline passes or a stop is requested. True once that Reset was handled.
+/// The wait is bounded by the caller's budget ([`ServiceOptions::reset_wait`]).
+pub fn await_reset(
+    sub: &Subscriber<EpisodeControl>,
+    episode_id: u64,
+    deadline: Instant,
+    stop: &AtomicBool,
+    mut on_event: impl FnMut(ControlEvent) -> Result<(), RuntimeError>,
+) -> Result<bool, RuntimeError> {
+    while let Some(msg) = wait_or_stop(sub, deadline, stop)? {
+        let Some(event) = decode_control(&msg) else {
+            continue;
+        };
+        let awaited = matches!(&event, ControlEvent::Reset(spec) if spec.episode_id == episode_id);
+        on_event(event)?;
+        if awaited {
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
 /// Receives every pending control message published at or after `after_ns`
 /// (CLOCK_MONOTONIC); older ones (the topic's history, replayed to a new subscriber) are
 /// dropped.
@@ -375,6 +424,26 @@ mod tests {
         let mut bad = msg;
         bad.command = 0;
         assert_eq!(decode_control(&bad), None);
+    }
+
+    #[test]
+    fn only_a_first_state_of_a_newer_episode_awaits_its_reset() {
+        let state = |episode_id: u64, seq: u64, flags: u32| ipc::PlantState {
+            episode_id,
+            seq,
+            flags,
+            ..Default::default()
+        };
+        let first = ipc::PlantState::FLAG_RESET;
+        assert!(awaits_reset(&state(3, 0, first), 2));
+        assert!(awaits_reset(&state(1, 0, first), 0), "a fresh process");
+        // Its Reset was handled, or a later one (a leftover of an older episode).
+        assert!(!awaits_reset(&state(3, 0, first), 3));
+        assert!(!awaits_reset(&state(2, 0, first), 3));
+        // A later state: a restarted service meets the running episode there.
+        assert!(!awaits_reset(&state(3, 7, 0), 0));
+        let terminal = first | ipc::PlantState::FLAG_TERMINAL;
+        assert!(!awaits_reset(&state(3, 0, terminal), 2));
     }
 
     #[test]

@@ -76,7 +76,10 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
         let state = wait_or_stop(&ports.states, Instant::now() + STOP_POLL, stop)?;
         mpc_loop.handle_control(&ports, &setup)?;
         match state {
-            Some(state) => mpc_loop.step(&ports, &state, stop)?,
+            Some(state) => {
+                mpc_loop.await_reset_of(&ports, &setup, &state, stop)?;
+                mpc_loop.step(&ports, &state, stop)?;
+            }
             None => mpc_loop.reporter.update_connections_while_idle()?,
         }
         mpc_loop.reporter.publish_if_changed(own_faults(&ports))?;
@@ -317,78 +320,104 @@ impl<'a> MpcLoop<'a> {
     }
 
     fn handle_control(&mut self, ports: &MpcPorts, setup: &Setup) -> Result<(), RuntimeError> {
-        drain_control(&ports.control, |event| {
-            match event {
-                ControlEvent::Reset(spec) => {
-                    let timing = match self.opts.mode {
-                        LoopMode::Lockstep => Timing::Lockstep,
-                        LoopMode::Realtime => Timing::Realtime {
-                            mpc_budget: self.opts.settings.budgets.mpc(),
-                        },
-                    };
-                    // A Reset that repeats an episode id is refused (logged), one this MPC
-                    // cannot serve refused and reported; either way the MPC stays up and
-                    // answers the episode's states with safe stops.
-                    self.refused = Some(spec.episode_id);
-                    if crate::runtime::services::refused_as_repeat(
-                        "ac3-mpc",
-                        &spec,
-                        &mut self.reporter,
-                        own_faults(ports),
-                    )? {
-                        self.active = None;
-                        return Ok(());
-                    }
-                    let built = ControllerStep::new(
-                        spec.controller,
-                        &setup.controllers,
-                        &setup.mpc,
-                        timing,
-                    )
-                    .map_err(RuntimeError::from);
-                    let served =
-                        crate::runtime::services::served_or_refused("ac3-mpc", &spec, built);
-                    let part = if served.is_some() {
-                        Part::Serves
-                    } else {
-                        Part::Refused
-                    };
-                    self.reporter
-                        .begin(spec.episode_id, own_faults(ports), part)?;
-                    let Some(controller) = served else {
-                        self.active = None;
-                        return Ok(());
-                    };
-                    self.refused = None;
-                    ports.actions.reset_sequence();
-                    self.agent = AgentLink::new();
-                    self.active = Some(Active {
-                        spec,
-                        controller,
-                        consecutive_misses: 0,
-                        safe_stop: false,
-                        faults_baseline: own_faults(ports),
-                    });
+        drain_control(&ports.control, |event| self.on_control(ports, setup, event))
+    }
+
+    /// An episode's first state that came before its Reset (across a bridge): handles the
+    /// control messages as they arrive until that Reset, within [`ServiceOptions::reset_wait`]
+    /// ([`crate::runtime::services::awaits_reset`]); the state is then answered as usual.
+    fn await_reset_of(
+        &mut self,
+        ports: &MpcPorts,
+        setup: &Setup,
+        state: &PlantState,
+        stop: &AtomicBool,
+    ) -> Result<(), RuntimeError> {
+        if !crate::runtime::services::awaits_reset(state, self.reporter.episode_id()) {
+            return Ok(());
+        }
+        let deadline = Instant::now() + self.opts.reset_wait();
+        crate::runtime::services::await_reset(
+            &ports.control,
+            state.episode_id,
+            deadline,
+            stop,
+            |event| self.on_control(ports, setup, event),
+        )?;
+        Ok(())
+    }
+
+    fn on_control(
+        &mut self,
+        ports: &MpcPorts,
+        setup: &Setup,
+        event: ControlEvent,
+    ) -> Result<(), RuntimeError> {
+        match event {
+            ControlEvent::Reset(spec) => {
+                let timing = match self.opts.mode {
+                    LoopMode::Lockstep => Timing::Lockstep,
+                    LoopMode::Realtime => Timing::Realtime {
+                        mpc_budget: self.opts.settings.budgets.mpc(),
+                    },
+                };
+                // A Reset that repeats an episode id is refused (logged), one this MPC
+                // cannot serve refused and reported; either way the MPC stays up and
+                // answers the episode's states with safe stops.
+                self.refused = Some(spec.episode_id);
+                if crate::runtime::services::refused_as_repeat(
+                    "ac3-mpc",
+                    &spec,
+                    &mut self.reporter,
+                    own_faults(ports),
+                )? {
+                    self.active = None;
+                    return Ok(());
                 }
-                ControlEvent::Stop { episode_id } => {
-                    if self
-                        .active
-                        .as_ref()
-                        .is_some_and(|a| a.spec.episode_id == episode_id)
-                    {
-                        self.active = None;
-                    }
-                    if self.refused == Some(episode_id) {
-                        self.refused = None;
-                    }
-                    if self.reporter.episode_id() == episode_id {
-                        self.reporter.finish(own_faults(ports))?;
-                    }
-                }
-                ControlEvent::Start { .. } => {}
+                let built =
+                    ControllerStep::new(spec.controller, &setup.controllers, &setup.mpc, timing)
+                        .map_err(RuntimeError::from);
+                let served = crate::runtime::services::served_or_refused("ac3-mpc", &spec, built);
+                let part = if served.is_some() {
+                    Part::Serves
+                } else {
+                    Part::Refused
+                };
+                self.reporter
+                    .begin(spec.episode_id, own_faults(ports), part)?;
+                let Some(controller) = served else {
+                    self.active = None;
+                    return Ok(());
+                };
+                self.refused = None;
+                ports.actions.reset_sequence();
+                self.agent = AgentLink::new();
+                self.active = Some(Active {
+                    spec,
+                    controller,
+                    consecutive_misses: 0,
+                    safe_stop: false,
+                    faults_baseline: own_faults(ports),
+                });
             }
-            Ok(())
-        })
+            ControlEvent::Stop { episode_id } => {
+                if self
+                    .active
+                    .as_ref()
+                    .is_some_and(|a| a.spec.episode_id == episode_id)
+                {
+                    self.active = None;
+                }
+                if self.refused == Some(episode_id) {
+                    self.refused = None;
+                }
+                if self.reporter.episode_id() == episode_id {
+                    self.reporter.finish(own_faults(ports))?;
+                }
+            }
+            ControlEvent::Start { .. } => {}
+        }
+        Ok(())
     }
 
     /// The agent's input for `state`: its action, or a counted fallback (see the module docs).
