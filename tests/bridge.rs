@@ -28,6 +28,7 @@ use ac3mpc::ipc::{
 use ac3mpc::rl::checkpoint::Checkpoint;
 
 const AC3: &str = env!("CARGO_BIN_EXE_ac3");
+const PLANT: &str = env!("CARGO_BIN_EXE_ac3-plant");
 const MPC: &str = env!("CARGO_BIN_EXE_ac3-mpc");
 const AGENT: &str = env!("CARGO_BIN_EXE_ac3-agent");
 const BRIDGE: &str = env!("CARGO_BIN_EXE_ac3-bridge");
@@ -487,6 +488,90 @@ fn lockstep_through_two_bridges_equals_the_in_process_loop_for_every_controller(
     assert_eq!(dropped, 0, "{line}");
     let line = bridge_b.stop("plant_state");
     assert_eq!(counters(&line)[1], 0, "{line}");
+    terminate(&mut mpc);
+    f.assert_clean();
+}
+
+/// The plant as a unit of the vehicle's host (started by hand in domain A), the MPC and the
+/// agent as units of the controllers' host (domain B): `ac3 run --attach --remote mpc,agent`
+/// drives them through the bridges, client after client, each run equal to the in-process
+/// loop and numbered after the services' last episode (the remote MPC and agent refuse a
+/// repeated id; their reports come back through the bridges).
+#[test]
+fn attached_to_a_plant_and_remote_controllers_equals_the_in_process_loop() {
+    let _machine = shared();
+    let f = TwoHosts::new("attach", 20.0);
+    let setup = f.setup();
+    let kind = ControllerKind::Ac3Mpc;
+    let ckpt = shipped_checkpoint(kind);
+    let mut mpc = f.spawn_controller(MPC, "lockstep", &[]);
+    let mut agent =
+        f.spawn_controller(AGENT, "lockstep", &["--checkpoint", ckpt.to_str().unwrap()]);
+    f.wait_for_controllers(&mpc, Some(&agent));
+    let bridge_b = f.spawn_bridge(false);
+    let bridge_a = f.spawn_bridge(true);
+    bridge_b.wait_ready();
+    bridge_a.wait_ready();
+    let mut plant = Command::new(PLANT)
+        .arg("--config")
+        .arg(f.config())
+        .args(["--instance", &f.instance, "--iox-prefix", &f.prefix_a])
+        .args(["--mode", "lockstep"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let (hash, steps) = in_process_hash(&setup, kind);
+    for (client, episodes) in [(1, "2"), (2, "1")] {
+        let mut run = Command::new(AC3)
+            .arg("--config")
+            .arg(f.config())
+            .args(["run", "--scenario", SCENARIO, "--json", "--attach"])
+            .args(["--remote", "mpc,agent", "--mode", "lockstep"])
+            .args(["--episodes", episodes])
+            .args(["--instance", &f.instance, "--iox-prefix", &f.prefix_a])
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let deadline = Instant::now() + TEST_LIMIT;
+        while run.try_wait().unwrap().is_none() {
+            assert!(Instant::now() < deadline, "client {client} hung");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let out = run.wait_with_output().unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "client {client}: {stdout} {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let ids: Vec<u64> = stdout
+            .lines()
+            .map(|line| {
+                let v: serde_json::Value = serde_json::from_str(line).unwrap();
+                assert_eq!(hash_of(&v), hash, "client {client}: {v} vs {hash:016x}");
+                assert_eq!(v["steps"].as_u64().unwrap(), steps, "client {client}: {v}");
+                assert_eq!(v["sequence_errors"], 0, "client {client}: {v}");
+                assert_eq!(v["deadline_misses"], 0, "client {client}: {v}");
+                v["episode_id"].as_u64().unwrap()
+            })
+            .collect();
+        let expected: &[u64] = if client == 1 { &[1, 2] } else { &[3] };
+        assert_eq!(ids, expected, "client {client}");
+    }
+    assert!(
+        plant.try_wait().unwrap().is_none(),
+        "a client stopped the plant"
+    );
+    terminate(&mut plant);
+    let line = bridge_a.stop("command");
+    assert_eq!(counters(&line)[1], 0, "{line}");
+    let line = bridge_b.stop("plant_state");
+    assert_eq!(counters(&line)[1], 0, "{line}");
+    terminate(&mut agent);
     terminate(&mut mpc);
     f.assert_clean();
 }

@@ -73,8 +73,9 @@ pub struct Args {
     pub remote: Vec<RemoteService>,
     /// Drive the services of `--instance` that already run on this host (the systemd units
     /// of docs/deployment.md, or services started by hand): start none, stop none. Needs
-    /// --instance and --mode; the agent uses the checkpoint it was started with.
-    #[arg(long, conflicts_with_all = ["supervise", "remote", "checkpoint"])]
+    /// --instance and --mode; the agent uses the checkpoint it was started with. With
+    /// --remote mpc,agent: the plant runs here, the MPC and the agent on another host.
+    #[arg(long, conflicts_with_all = ["supervise", "checkpoint"])]
     pub attach: bool,
 }
 

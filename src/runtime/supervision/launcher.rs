@@ -432,7 +432,7 @@ impl<'a> Session<'a> {
             let mut probe = self.message(EpisodeCommand::Stop, &self.spec.scenario.clone(), 0)?;
             let delivered = self.control.send(&mut probe)?;
             let missing = if self.spec.attached {
-                self.data_topics.missing_attached(&instance)
+                self.data_topics.missing_attached(self.spec, &instance)
             } else {
                 self.data_topics
                     .missing(&self.children)
@@ -737,14 +737,20 @@ impl DataTopics {
     /// A topic with no publisher (the service is not running) or with more than one (a
     /// topic created with spare slots by another process: which one is the service is not
     /// known) is what the start-up waits for.
-    fn missing_attached(&self, instance: &str) -> Option<StartupWait> {
+    fn missing_attached(&self, spec: &LaunchSpec, instance: &str) -> Option<StartupWait> {
         let publishers = [
             (Topic::PlantState, self.states.publisher_pids()),
             (Topic::Command, self.commands.publisher_pids()),
             (Topic::AgentAction, self.actions.publisher_pids()),
         ];
         let mut procs = Vec::with_capacity(SERVICE_BINARIES.len());
-        for (service, (topic, pids)) in SERVICE_BINARIES.into_iter().zip(publishers) {
+        for (index, (service, (topic, pids))) in
+            SERVICE_BINARIES.into_iter().zip(publishers).enumerate()
+        {
+            // A remote service's topics here are the bridge's (below).
+            if spec.remote[index] {
+                continue;
+            }
             match pids[..] {
                 [pid] => procs.push((service, pid)),
                 _ => {
@@ -757,7 +763,9 @@ impl DataTopics {
                 }
             }
         }
+        let local: Vec<u32> = procs.iter().map(|(_, pid)| *pid).collect();
         self.missing_of_pids(procs)
+            .or_else(|| self.missing_bridge_of(spec, &local))
             .map(|(service, topic)| StartupWait::DataTopic {
                 service,
                 instance: instance.to_string(),
