@@ -842,13 +842,19 @@ fn an_episodes_first_state_that_overtakes_its_reset_is_answered() {
     assert_eq!(states.send(&mut state).unwrap(), 2);
     // Both services have received the state and looked for a Reset before it comes.
     std::thread::sleep(Duration::from_millis(300));
-    assert!(commands.try_receive().unwrap().is_none(), "answered before its Reset");
+    assert!(
+        commands.try_receive().unwrap().is_none(),
+        "answered before its Reset"
+    );
     for command in [EpisodeCommand::Reset, EpisodeCommand::Start] {
         seq += 1;
         control.send(&mut message(seq, 1, command)).unwrap();
     }
     let answer = |what: &str| {
-        assert!(Instant::now() < deadline, "state 0 was not answered: no {what}");
+        assert!(
+            Instant::now() < deadline,
+            "state 0 was not answered: no {what}"
+        );
     };
     let action = loop {
         answer("action");
