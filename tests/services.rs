@@ -622,6 +622,42 @@ fn short_lockstep_timeout(f: &Fixture) {
     std::fs::write(&services_toml, short).unwrap();
 }
 
+/// A client of the fixture's domain that the test drives itself (node `name`), with its
+/// episode-control publisher.
+fn test_client(
+    f: &Fixture,
+    name: &str,
+) -> (
+    ac3mpc::ipc::IpcNode,
+    ac3mpc::ipc::Publisher<ac3mpc::ipc::EpisodeControl>,
+) {
+    use ac3mpc::ipc::{InstanceName, IpcNode, IpcSettings, WaitMode};
+    ac3mpc::ipc::init_iceoryx2_logging();
+    let settings = IpcSettings::new(InstanceName::new(&f.instance).unwrap(), name)
+        .with_resource_prefix(&f.prefix)
+        .unwrap();
+    let node = IpcNode::open(&settings).unwrap();
+    let control = node.publisher(WaitMode::Events).unwrap();
+    (node, control)
+}
+
+/// An AC³MPC episode-control message of [`SCENARIO`], seed 1.
+fn control_message(
+    seq: u64,
+    episode_id: u64,
+    command: ac3mpc::ipc::EpisodeCommand,
+) -> ac3mpc::ipc::EpisodeControl {
+    ac3mpc::ipc::EpisodeControl::new(
+        seq,
+        episode_id,
+        command,
+        ControllerKind::Ac3Mpc,
+        1,
+        SCENARIO,
+    )
+    .unwrap()
+}
+
 /// Episode ids only grow on long-lived services. After the plant restarted (it retains no
 /// summary then), `ac3 run --attach` numbers after the MPC's and the agent's retained reports:
 /// before they were retained it numbered from 1 again and stalled on the lockstep timeout. A
@@ -630,10 +666,7 @@ fn short_lockstep_timeout(f: &Fixture) {
 /// own; the services serve the next client.
 #[test]
 fn episode_ids_only_grow_on_long_lived_services() {
-    use ac3mpc::ipc::{
-        EpisodeCommand, EpisodeControl, InstanceName, IpcNode, IpcSettings, PlantState, Subscriber,
-        WaitMode, WaitSettings,
-    };
+    use ac3mpc::ipc::{EpisodeCommand, PlantState, Subscriber, WaitMode, WaitSettings};
     use std::io::Read;
     let f = Fixture::new("ids");
     short_lockstep_timeout(&f);
@@ -690,26 +723,11 @@ fn episode_ids_only_grow_on_long_lived_services() {
     assert_eq!(attach("1"), [3], "numbered after the services' reports");
 
     // A client of its own that numbers from 1 again.
-    ac3mpc::ipc::init_iceoryx2_logging();
-    let settings = IpcSettings::new(InstanceName::new(&f.instance).unwrap(), "ac3-ids-test")
-        .with_resource_prefix(&f.prefix)
-        .unwrap();
-    let node = IpcNode::open(&settings).unwrap();
-    let control = node.publisher::<EpisodeControl>(WaitMode::Events).unwrap();
+    let (node, control) = test_client(&f, "ac3-ids-test");
     let states: Subscriber<PlantState> = node
         .subscriber(WaitSettings::new(WaitMode::Events))
         .unwrap();
-    let message = |seq: u64, episode_id: u64, command: EpisodeCommand| {
-        EpisodeControl::new(
-            seq,
-            episode_id,
-            command,
-            ControllerKind::Ac3Mpc,
-            1,
-            SCENARIO,
-        )
-        .unwrap()
-    };
+    let message = control_message;
     let deadline = Instant::now() + limit;
     // Until all three services have subscribed (a probe of episode 0 reaches each).
     let mut seq = 1;
@@ -775,8 +793,8 @@ fn episode_ids_only_grow_on_long_lived_services() {
 #[test]
 fn an_episodes_first_state_that_overtakes_its_reset_is_answered() {
     use ac3mpc::ipc::{
-        AgentAction, Command as CommandMsg, EpisodeCommand, EpisodeControl, HORIZON_POINTS,
-        InstanceName, IpcNode, IpcSettings, PlantState, Subscriber, WaitMode, WaitSettings,
+        AgentAction, Command as CommandMsg, EpisodeCommand, PlantState, Subscriber, WaitMode,
+        WaitSettings,
     };
     let f = Fixture::new("overtake");
     let checkpoint = shipped_checkpoint(ControllerKind::Ac3Mpc);
@@ -784,28 +802,13 @@ fn an_episodes_first_state_that_overtakes_its_reset_is_answered() {
         spawn_service(&f, MPC, "lockstep"),
         spawn_agent(&f, &checkpoint),
     ];
-    ac3mpc::ipc::init_iceoryx2_logging();
-    let settings = IpcSettings::new(InstanceName::new(&f.instance).unwrap(), "ac3-overtake")
-        .with_resource_prefix(&f.prefix)
-        .unwrap();
-    let node = IpcNode::open(&settings).unwrap();
-    let control = node.publisher::<EpisodeControl>(WaitMode::Events).unwrap();
+    let (node, control) = test_client(&f, "ac3-overtake");
     let states = node.publisher::<PlantState>(WaitMode::Events).unwrap();
     let wait = WaitSettings::new(WaitMode::Events);
     let commands: Subscriber<CommandMsg> = node.subscriber(wait).unwrap();
     let actions: Subscriber<AgentAction> = node.subscriber(wait).unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
-    let message = |seq: u64, episode_id: u64, command: EpisodeCommand| {
-        EpisodeControl::new(
-            seq,
-            episode_id,
-            command,
-            ControllerKind::Ac3Mpc,
-            1,
-            SCENARIO,
-        )
-        .unwrap()
-    };
+    let message = control_message;
     // Until both services have subscribed to control (a probe of episode 0 reaches each)
     // and to the states (each creates its state subscriber last).
     let mut seq = 1;
@@ -823,22 +826,10 @@ fn an_episodes_first_state_that_overtakes_its_reset_is_answered() {
     }
     // State 0 of episode 1, as the plant publishes it.
     let setup = f.setup();
-    let scenario = setup.scenarios.get(SCENARIO).unwrap().clone();
-    let episode = setup.episode(&scenario).unwrap();
-    let (s, m) = (*episode.state(), episode.measurement());
-    let mut state = PlantState {
-        seq: 0,
-        episode_id: 1,
-        sim_time_s: s.time_s,
-        state: [s.x_m, s.y_m, s.yaw_rad, s.steer_rad, s.speed_mps],
-        measured_speed_mps: s.measured_speed_mps,
-        accel_mps2: s.accel_mps2,
-        distance_m: s.distance_m,
-        ref_speed_mps: m.ref_speed_mps,
-        flags: PlantState::FLAG_RESET,
-        ..Default::default()
-    };
-    episode.reference_horizon(&mut state.ref_speed_horizon_mps[..HORIZON_POINTS]);
+    let episode = setup
+        .episode(setup.scenarios.get(SCENARIO).unwrap())
+        .unwrap();
+    let mut state = ac3mpc::runtime::wire::state_message(&episode, 0, 1, PlantState::FLAG_RESET);
     assert_eq!(states.send(&mut state).unwrap(), 2);
     // Both services have received the state and looked for a Reset before it comes.
     std::thread::sleep(Duration::from_millis(300));

@@ -8,6 +8,7 @@ use crate::control::mpc_stage::MeasuredState;
 use crate::control::observation::Measurement;
 use crate::control::step::{Decision, PlanSource};
 use crate::control::{QpFailure, SolveStatus};
+use crate::episode::Episode;
 use crate::ipc::{AgentAction, Command, PlanStatus, PlantState};
 
 /// The MPC's measured state of a state message: position, yaw and steering angle with the
@@ -45,6 +46,27 @@ pub fn command_parts(c: &Command) -> CommandParts {
         a_rl: c.a_rl_cmd,
         saturated: c.flags & Command::FLAG_SATURATED != 0,
     }
+}
+
+/// The state message of step `seq` of `episode`'s episode `episode_id` (what the plant
+/// publishes, and what a test standing in for the plant sends).
+pub fn state_message(episode: &Episode, seq: u64, episode_id: u64, flags: u32) -> PlantState {
+    let s = *episode.state();
+    let m = episode.measurement();
+    let mut msg = PlantState {
+        seq,
+        episode_id,
+        sim_time_s: s.time_s,
+        state: [s.x_m, s.y_m, s.yaw_rad, s.steer_rad, s.speed_mps],
+        measured_speed_mps: s.measured_speed_mps,
+        accel_mps2: s.accel_mps2,
+        distance_m: s.distance_m,
+        ref_speed_mps: m.ref_speed_mps,
+        flags,
+        ..Default::default()
+    };
+    episode.reference_horizon(&mut msg.ref_speed_horizon_mps);
+    msg
 }
 
 /// The command message of step `state.seq`.

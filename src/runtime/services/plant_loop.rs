@@ -25,7 +25,7 @@ use std::time::Instant;
 
 use crate::control::command::CommandParts;
 use crate::episode::Setup;
-use crate::episode::setup::{self, Episode, EpisodeEnd};
+use crate::episode::setup::{Episode, EpisodeEnd};
 use crate::eval::metrics::TrackingMetrics;
 use crate::eval::trajectory_hash::TrajectoryHash;
 use crate::ipc::messages::scenario_name_bytes;
@@ -616,22 +616,12 @@ impl<'a> PlantRun<'a> {
     }
 
     fn publish_state(&mut self, ports: &PlantPorts, flags: u32) -> Result<(), RuntimeError> {
-        let s = *self.episode.state();
-        let m = setup::measurement(&s, &self.episode.profile);
-        let mut msg = PlantState {
-            seq: self.seq,
-            episode_id: self.spec.episode_id,
-            sim_time_s: s.time_s,
-            state: [s.x_m, s.y_m, s.yaw_rad, s.steer_rad, s.speed_mps],
-            measured_speed_mps: s.measured_speed_mps,
-            accel_mps2: s.accel_mps2,
-            distance_m: s.distance_m,
-            ref_speed_mps: m.ref_speed_mps,
+        let mut msg = crate::runtime::wire::state_message(
+            &self.episode,
+            self.seq,
+            self.spec.episode_id,
             flags,
-            ..Default::default()
-        };
-        self.episode
-            .reference_horizon(&mut msg.ref_speed_horizon_mps);
+        );
         ports.states.send(&mut msg)?;
         Ok(())
     }
