@@ -492,6 +492,50 @@ fn lockstep_through_two_bridges_equals_the_in_process_loop_for_every_controller(
     f.assert_clean();
 }
 
+/// With the MPC and the agent on another host, the launcher here sees the bridge's ports, not
+/// the services: only their announcements, handed on by the bridges, show that they run. A
+/// missing remote service is named at start-up (it used to be taken for running, and the
+/// episode waited for a command that never came), and the agent is needed only by a
+/// controller that uses it.
+#[test]
+fn a_remote_controller_that_does_not_run_is_named_at_start_up() {
+    let _machine = shared();
+    let f = TwoHosts::new("absent", 20.0);
+    let services_toml = f.config().join("services.toml");
+    let text = std::fs::read_to_string(&services_toml).unwrap();
+    let short = text.replace("startup_timeout_s = 20.0 ", "startup_timeout_s = 3.0 ");
+    assert_ne!(short, text, "services.toml has no startup_timeout_s = 20.0");
+    std::fs::write(&services_toml, short).unwrap();
+    let bridge_b = f.spawn_bridge(false);
+    let bridge_a = f.spawn_bridge(true);
+    bridge_b.wait_ready();
+    bridge_a.wait_ready();
+    let refused = |extra: &[&str], service: &str| {
+        let started = Instant::now();
+        let out = f.spawn_run(extra).wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        let named = format!(
+            "the remote {service} of instance {} (start it and ac3-bridge on the \
+             controllers' host first) has not reported",
+            f.instance
+        );
+        assert!(err.contains(&named), "{err}");
+        assert!(started.elapsed() < TEST_LIMIT, "{err}");
+    };
+    refused(&["--controller", "mpc"], "ac3-mpc");
+    let mut mpc = f.spawn_controller(MPC, "lockstep", &[]);
+    refused(&["--controller", "ac3mpc"], "ac3-agent");
+    // The MPC alone is enough for a controller without an agent.
+    let v = f.run_json(&["--controller", "mpc"]);
+    assert_eq!(v["status"], "completed", "{v}");
+    assert_eq!(v["fallbacks"]["safe_stop"], 0, "{v}");
+    terminate(&mut mpc);
+    bridge_a.stop("command");
+    bridge_b.stop("plant_state");
+    f.assert_clean();
+}
+
 /// The plant as a unit of the vehicle's host (started by hand in domain A), the MPC and the
 /// agent as units of the controllers' host (domain B): `ac3 run --attach --remote mpc,agent`
 /// drives them through the bridges, client after client, each run equal to the in-process

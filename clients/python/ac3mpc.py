@@ -457,19 +457,19 @@ class Launcher:
 
     def follow_retained(self, wait_s=0.2):
         """Numbers the next episode after the newest one the MPC and the agent began: their
-        report topics retain their last report, which an idle service hands to a new
-        subscriber within 50 ms. Waits up to `wait_s` for both (services that have run no
-        episode retain nothing); returns the id followed (0: none)."""
+        report topics retain their last report (a service that has run no episode, its
+        announcement of episode 0), which an idle service hands to a new subscriber within
+        50 ms. Waits up to `wait_s` for both; returns the id followed (0: none)."""
         deadline = time.monotonic() + wait_s
-        seen = [0, 0]
-        while time.monotonic() < deadline and not all(seen):
+        seen = [None, None]
+        while time.monotonic() < deadline and None in seen:
             for i, sub in enumerate(self.reports):
                 msg = sub.try_receive()
                 while msg is not None:
-                    seen[i] = max(seen[i], msg.episode_id)
+                    seen[i] = max(seen[i] or 0, msg.episode_id)
                     msg = sub.try_receive()
             time.sleep(0.01)
-        self.episode_id = max(self.episode_id, *seen)
+        self.episode_id = max(self.episode_id, *(s or 0 for s in seen))
         return self.episode_id
 
     def _send(self, command, episode_id, scenario="", seed=0):

@@ -80,6 +80,7 @@ pub fn run_agent(opts: &ServiceOptions, agent: &AgentOptions) -> Result<(), Runt
         learner: None,
         reporter: Reporter::new(node.publisher::<AgentReport>(opts.wait.mode)?),
     };
+    agent_loop.reporter.announce()?;
     systemd::watchdog();
     systemd::service_ready(
         "ac3-agent",

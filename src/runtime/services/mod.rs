@@ -344,15 +344,16 @@ pub fn awaits_reset(state: &ipc::PlantState, last_reset: u64) -> bool {
 }
 
 /// Handles episode-control messages as they arrive (`on_event`) until one is the Reset of
-/// `episode_id`, the deadline passes or a stop is requested. True once that Reset was handled.
-/// The wait is bounded by the caller's budget ([`ServiceOptions::reset_wait`]).
+/// `episode_id`, the deadline passes or a stop is requested. The wait is bounded by the
+/// caller's budget ([`ServiceOptions::reset_wait`]); without the Reset the caller drops the
+/// state as before.
 pub fn await_reset(
     sub: &Subscriber<EpisodeControl>,
     episode_id: u64,
     deadline: Instant,
     stop: &AtomicBool,
     mut on_event: impl FnMut(ControlEvent) -> Result<(), RuntimeError>,
-) -> Result<bool, RuntimeError> {
+) -> Result<(), RuntimeError> {
     while let Some(msg) = wait_or_stop(sub, deadline, stop)? {
         let Some(event) = decode_control(&msg) else {
             continue;
@@ -360,10 +361,10 @@ pub fn await_reset(
         let awaited = matches!(&event, ControlEvent::Reset(spec) if spec.episode_id == episode_id);
         on_event(event)?;
         if awaited {
-            return Ok(true);
+            break;
         }
     }
-    Ok(false)
+    Ok(())
 }
 
 /// Receives every pending control message published at or after `after_ns`

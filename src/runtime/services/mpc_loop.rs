@@ -67,6 +67,7 @@ pub fn run_mpc(opts: &ServiceOptions) -> Result<(), RuntimeError> {
     };
     let reporter = Reporter::new(node.publisher::<MpcReport>(opts.wait.mode)?);
     let mut mpc_loop = MpcLoop::new(opts, &node, reporter);
+    mpc_loop.reporter.announce()?;
     systemd::watchdog();
     systemd::service_ready(
         "ac3-mpc",
@@ -343,8 +344,7 @@ impl<'a> MpcLoop<'a> {
             deadline,
             stop,
             |event| self.on_control(ports, setup, event),
-        )?;
-        Ok(())
+        )
     }
 
     fn on_control(

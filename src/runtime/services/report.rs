@@ -61,6 +61,20 @@ impl<const SOURCE: u32> Reporter<SOURCE> {
         }
     }
 
+    /// Announces this process before its first Reset: a final report of episode 0 (no
+    /// episode has that id), which the topic retains. A launcher whose MPC and agent run on
+    /// another host sees the bridge's ports, not the services; the announcement, handed on by
+    /// the bridges, tells it that each service runs (a service creates its subscribers before
+    /// its report publisher). Every episode's tally ignores it (another episode).
+    pub fn announce(&mut self) -> Result<(), RuntimeError> {
+        self.report = ServiceReport {
+            pid: std::process::id(),
+            flags: ServiceReport::<SOURCE>::FLAG_FINAL,
+            ..Default::default()
+        };
+        self.publish(InputFaults::default())
+    }
+
     /// The episode being reported (0 before the first Reset).
     pub fn episode_id(&self) -> u64 {
         self.report.episode_id

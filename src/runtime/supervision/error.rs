@@ -82,6 +82,12 @@ pub enum StartupWait {
         instance: String,
         topic: Topic,
     },
+    /// A remote `service` (behind `ac3-bridge`) had not reported: neither its announcement
+    /// nor a report of an earlier episode came back through the bridges.
+    RemoteReport {
+        service: &'static str,
+        instance: String,
+    },
     /// `ac3 run --attach`: the topic that `service` alone publishes had `publishers`
     /// publishers, not one (0: the service is not running).
     Attached {
@@ -108,6 +114,17 @@ impl fmt::Display for StartupWait {
                 instance,
                 topic,
             } => write!(f, "{service} has not subscribed to ac3/{instance}/{topic}"),
+            StartupWait::RemoteReport { service, instance } => write!(
+                f,
+                "the remote {service} of instance {instance} (start it and ac3-bridge on \
+                 the controllers' host first) has not reported on ac3/{instance}/{} through \
+                 ac3-bridge",
+                if *service == "ac3-mpc" {
+                    Topic::MpcReport
+                } else {
+                    Topic::AgentReport
+                }
+            ),
             StartupWait::Attached {
                 service,
                 instance,
@@ -270,5 +287,17 @@ mod tests {
                 .starts_with("ac3-mpc has not subscribed to ac3/x/")
         );
         assert!(e.to_string().ends_with(" within 10 s"), "{e}");
+        let e = LaunchError::StartupTimeout {
+            waiting_for: StartupWait::RemoteReport {
+                service: "ac3-agent",
+                instance: "car1".into(),
+            },
+            timeout_s: 20.0,
+        };
+        assert_eq!(
+            e.to_string(),
+            "the remote ac3-agent of instance car1 (start it and ac3-bridge on the controllers' \
+             host first) has not reported on ac3/car1/agent_report through ac3-bridge within 20 s"
+        );
     }
 }

@@ -286,27 +286,43 @@ impl<'a> Session<'a> {
     /// refuse a Reset that repeats an id they began (its samples could pass for the earlier
     /// episode's, still in the services' latest-value slots), and the sequence trackers see
     /// a newer episode.
-    fn last_retained_episode(&self) -> u64 {
+    fn last_retained_episode(&mut self) -> u64 {
         use crate::runtime::services::STOP_POLL;
         let deadline = Instant::now() + RETAINED_EPISODE_WAIT;
-        let (mut summary, mut mpc, mut agent) = (0, 0, 0);
+        let mut summary = 0;
         while Instant::now() < deadline {
             // A receive error leaves the count at what was seen (0: number from 1).
             while let Ok(Some(s)) = self.summaries.try_receive() {
                 summary = summary.max(s.episode_id);
             }
-            while let Ok(Some(r)) = self.reports.mpc.try_receive() {
-                mpc = mpc.max(r.episode_id);
-            }
-            while let Ok(Some(r)) = self.reports.agent.try_receive() {
-                agent = agent.max(r.episode_id);
-            }
-            if mpc > 0 && agent > 0 {
+            self.reports.take_retained();
+            if self.reports.heard(1) && self.reports.heard(2) {
                 break;
             }
             std::thread::sleep(STOP_POLL / 5);
         }
-        summary.max(mpc).max(agent)
+        summary.max(self.reports.newest_episode())
+    }
+
+    /// With a remote MPC or agent (the agent only for a controller that uses it; it idles
+    /// otherwise): the first one not heard of yet. The bridge's ports stand in for a remote
+    /// service here, so only its announcement (or a report of an earlier episode), handed on
+    /// by the bridges, shows that it runs. A report that comes later than
+    /// [`Session::last_retained_episode`] waited still moves this launcher's numbering.
+    fn missing_remote_report(&mut self, instance: &str) -> Option<StartupWait> {
+        let needed = [false, true, self.spec.controller.uses_agent()];
+        let unheard = |reports: &ServiceReports| {
+            (1..SERVICE_BINARIES.len()).find(|&service| {
+                self.spec.remote[service] && needed[service] && !reports.heard(service)
+            })
+        };
+        unheard(&self.reports)?;
+        self.reports.take_retained();
+        self.episode_id = self.episode_id.max(self.reports.newest_episode());
+        unheard(&self.reports).map(|service| StartupWait::RemoteReport {
+            service: SERVICE_BINARIES[service],
+            instance: instance.to_string(),
+        })
     }
 
     /// Restarts services that die from now on, as `policy` says (see the module docs).
@@ -442,6 +458,10 @@ impl<'a> Session<'a> {
                         instance: instance.clone(),
                         topic,
                     })
+            };
+            let missing = match missing {
+                None => self.missing_remote_report(&instance),
+                some => some,
             };
             let receivers = self.spec.control_receivers();
             if delivered >= receivers && missing.is_none() {
@@ -681,6 +701,10 @@ impl<'a> Session<'a> {
 struct ServiceReports {
     mpc: crate::ipc::Subscriber<crate::ipc::MpcReport>,
     agent: crate::ipc::Subscriber<crate::ipc::AgentReport>,
+    /// The newest episode each of the MPC and the agent reported before this launcher's
+    /// first episode (0: the announcement of a service that has run none); `None` while
+    /// nothing of it was heard.
+    retained: [Option<u64>; 2],
 }
 
 impl ServiceReports {
@@ -688,7 +712,30 @@ impl ServiceReports {
         Ok(Self {
             mpc: node.subscriber(WaitSettings::new(mode))?,
             agent: node.subscriber(WaitSettings::new(mode))?,
+            retained: [None, None],
         })
+    }
+
+    /// Takes the reports retained for this launcher (before its first episode only: later
+    /// reports are the episode tally's). A receive error leaves what was heard.
+    fn take_retained(&mut self) {
+        let [mpc, agent] = &mut self.retained;
+        while let Ok(Some(r)) = self.mpc.try_receive() {
+            *mpc = Some(mpc.unwrap_or(0).max(r.episode_id));
+        }
+        while let Ok(Some(r)) = self.agent.try_receive() {
+            *agent = Some(agent.unwrap_or(0).max(r.episode_id));
+        }
+    }
+
+    /// Whether `service` (1: the MPC, 2: the agent, as in [`SERVICE_BINARIES`]) was heard.
+    fn heard(&self, service: usize) -> bool {
+        self.retained[service - 1].is_some()
+    }
+
+    /// The newest episode the MPC or the agent reported (0: none).
+    fn newest_episode(&self) -> u64 {
+        self.retained.iter().flatten().copied().max().unwrap_or(0)
     }
 }
 
