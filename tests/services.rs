@@ -339,40 +339,62 @@ fn two_instances_side_by_side_do_not_interfere() {
     f.assert_clean();
 }
 
+/// An agent that is late every step: the MPC runs counted MPC-only steps and, after
+/// `consecutive_misses_to_safe_stop` (5) in a row, a safe stop. The agent is held with SIGSTOP
+/// once it has announced itself (its ports exist, so the episode still starts), and continued
+/// once the MPC commands the safe stop. (A 1 µs agent budget made it late only by timing: on a
+/// loaded machine the MPC woke after the agent had answered, and the episode completed.)
 #[test]
 fn a_late_agent_gives_counted_mpc_only_steps_then_a_safe_stop() {
+    use ac3mpc::ipc::{AgentReport, Command as CommandMsg, Subscriber, WaitMode, WaitSettings};
     let f = Fixture::new("late");
-    let services = f.config().join("services.toml");
-    let text = std::fs::read_to_string(&services).unwrap();
-    // A 1 µs agent budget is met only when the action happens to be there before the MPC looks:
-    // most steps fall back to MPC-only, and 5 in a row end in a safe stop.
-    std::fs::write(
-        &services,
-        text.replace("agent_us = 20000 ", "agent_us = 1 "),
-    )
-    .unwrap();
+    let node = test_node(&f, "ac3-late-test");
+    let wait = WaitSettings::new(WaitMode::Events);
+    let reports: Subscriber<AgentReport> = node.subscriber(wait).unwrap();
+    let commands: Subscriber<CommandMsg> = node.subscriber(wait).unwrap();
     let ckpt = f.checkpoint(ControllerKind::Ac3Mpc);
-    let out = f.run(
-        &f.instance,
-        &[
-            "--controller",
-            "ac3mpc",
-            "--mode",
-            "realtime",
-            "--checkpoint",
-            ckpt.to_str().unwrap(),
-        ],
-    );
-    assert_eq!(out.status.code(), Some(1));
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("did not complete: safe stop"), "{stderr}");
-    let v: serde_json::Value =
-        serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    let mut run = f.spawn_run(&[
+        "--controller",
+        "ac3mpc",
+        "--mode",
+        "realtime",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+    ]);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let agent = loop {
+        assert!(
+            Instant::now() < deadline,
+            "the agent did not announce itself"
+        );
+        if let Some(r) = reports.wait_for(Duration::from_millis(20)).unwrap()
+            && r.episode_id == 0
+        {
+            break r.pid as libc::pid_t;
+        }
+    };
+    // SAFETY: kill(2) on the agent process that `ac3 run` started for this test.
+    assert_eq!(unsafe { libc::kill(agent, libc::SIGSTOP) }, 0);
+    loop {
+        assert!(Instant::now() < deadline, "the MPC commanded no safe stop");
+        if let Some(c) = commands.wait_for(Duration::from_millis(20)).unwrap()
+            && c.flags & CommandMsg::FLAG_SAFE_STOP != 0
+        {
+            break;
+        }
+    }
+    // SAFETY: as above.
+    assert_eq!(unsafe { libc::kill(agent, libc::SIGCONT) }, 0);
+    let (status, out) = common::finish(&mut run, Duration::from_secs(60));
+    assert_eq!(status.code(), Some(1), "{out}");
+    assert!(out.contains("did not complete: safe stop"), "{out}");
+    let v: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
     assert_eq!(v["status"], "safe stop", "{v}");
     // services.toml: consecutive_misses_to_safe_stop = 5.
     assert!(v["fallbacks"]["agent"].as_u64().unwrap() >= 5, "{v}");
     assert_eq!(v["fallbacks"]["mpc"], 0, "{v}");
     assert_eq!(v["fallbacks"]["safe_stop"], 1, "{v}");
+    drop((reports, commands, node));
     f.assert_clean();
 }
 
@@ -631,14 +653,19 @@ fn test_client(
     ac3mpc::ipc::IpcNode,
     ac3mpc::ipc::Publisher<ac3mpc::ipc::EpisodeControl>,
 ) {
-    use ac3mpc::ipc::{InstanceName, IpcNode, IpcSettings, WaitMode};
+    let node = test_node(f, name);
+    let control = node.publisher(ac3mpc::ipc::WaitMode::Events).unwrap();
+    (node, control)
+}
+
+/// A node of the fixture's domain for the test itself (named `name`).
+fn test_node(f: &Fixture, name: &str) -> ac3mpc::ipc::IpcNode {
+    use ac3mpc::ipc::{InstanceName, IpcNode, IpcSettings};
     ac3mpc::ipc::init_iceoryx2_logging();
     let settings = IpcSettings::new(InstanceName::new(&f.instance).unwrap(), name)
         .with_resource_prefix(&f.prefix)
         .unwrap();
-    let node = IpcNode::open(&settings).unwrap();
-    let control = node.publisher(WaitMode::Events).unwrap();
-    (node, control)
+    IpcNode::open(&settings).unwrap()
 }
 
 /// An AC³MPC episode-control message of [`SCENARIO`], seed 1.
