@@ -269,7 +269,8 @@ typedef struct ac3mpc_run_summary {
 } ac3mpc_run_summary;
 
 /* MPC or agent -> plant, launcher: the service's own figures of one episode (cumulative from
- * its Reset, per process), on mpc_report / agent_report. */
+ * its Reset, per process), on mpc_report / agent_report. episode_id 0 is a service's
+ * announcement at start, before its first Reset (FINAL, all counts 0). */
 typedef struct ac3mpc_service_report {
     uint64_t seq;
     uint64_t episode_id;
