@@ -685,6 +685,26 @@ fn control_message(
     .unwrap()
 }
 
+/// Probes with Stops of episode 0 (`seq` counts the control messages sent) until `receivers`
+/// services take them and `ready()` holds, within `deadline`.
+fn probe_until_subscribed(
+    control: &ac3mpc::ipc::Publisher<ac3mpc::ipc::EpisodeControl>,
+    seq: &mut u64,
+    receivers: usize,
+    deadline: Instant,
+    ready: impl Fn() -> bool,
+) {
+    loop {
+        *seq += 1;
+        let probe = &mut control_message(*seq, 0, ac3mpc::ipc::EpisodeCommand::Stop);
+        if control.send(probe).unwrap() >= receivers && ready() {
+            return;
+        }
+        assert!(Instant::now() < deadline, "the services did not subscribe");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Episode ids only grow on long-lived services. After the plant restarted (it retains no
 /// summary then), `ac3 run --attach` numbers after the MPC's and the agent's retained reports:
 /// before they were retained it numbered from 1 again and stalled on the lockstep timeout. A
@@ -754,22 +774,13 @@ fn episode_ids_only_grow_on_long_lived_services() {
     let states: Subscriber<PlantState> = node
         .subscriber(WaitSettings::new(WaitMode::Events))
         .unwrap();
-    let message = control_message;
     let deadline = Instant::now() + limit;
     // Until all three services have subscribed (a probe of episode 0 reaches each).
-    let mut seq = 1;
-    while control
-        .send(&mut message(seq, 0, EpisodeCommand::Stop))
-        .unwrap()
-        < 3
-    {
-        assert!(Instant::now() < deadline, "the services did not subscribe");
-        std::thread::sleep(Duration::from_millis(20));
-        seq += 1;
-    }
+    let mut seq = 0;
+    probe_until_subscribed(&control, &mut seq, 3, deadline, || true);
     for command in [EpisodeCommand::Reset, EpisodeCommand::Start] {
         seq += 1;
-        control.send(&mut message(seq, 1, command)).unwrap();
+        control.send(&mut control_message(seq, 1, command)).unwrap();
     }
     // The MPC answers the refused episode's states with safe stops: the plant, at rest,
     // ends it at once.
@@ -835,22 +846,13 @@ fn an_episodes_first_state_that_overtakes_its_reset_is_answered() {
     let commands: Subscriber<CommandMsg> = node.subscriber(wait).unwrap();
     let actions: Subscriber<AgentAction> = node.subscriber(wait).unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
-    let message = control_message;
     // Until both services have subscribed to control (a probe of episode 0 reaches each)
     // and to the states (each creates its state subscriber last).
-    let mut seq = 1;
-    loop {
-        let reached = control
-            .send(&mut message(seq, 0, EpisodeCommand::Stop))
-            .unwrap();
+    let mut seq = 0;
+    probe_until_subscribed(&control, &mut seq, 2, deadline, || {
         states.update_connections().unwrap();
-        if reached >= 2 && states.subscriber_count() >= 2 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the services did not subscribe");
-        std::thread::sleep(Duration::from_millis(20));
-        seq += 1;
-    }
+        states.subscriber_count() >= 2
+    });
     // State 0 of episode 1, as the plant publishes it.
     let setup = f.setup();
     let episode = setup
@@ -866,7 +868,7 @@ fn an_episodes_first_state_that_overtakes_its_reset_is_answered() {
     );
     for command in [EpisodeCommand::Reset, EpisodeCommand::Start] {
         seq += 1;
-        control.send(&mut message(seq, 1, command)).unwrap();
+        control.send(&mut control_message(seq, 1, command)).unwrap();
     }
     let answer = |what: &str| {
         assert!(
@@ -896,7 +898,7 @@ fn an_episodes_first_state_that_overtakes_its_reset_is_answered() {
     assert_eq!(command.a_rl_cmd, action.a_rl_cmd, "{command:?} {action:?}");
     seq += 1;
     control
-        .send(&mut message(seq, 1, EpisodeCommand::Stop))
+        .send(&mut control_message(seq, 1, EpisodeCommand::Stop))
         .unwrap();
     drop((control, states, commands, actions, node));
     for service in &mut services {

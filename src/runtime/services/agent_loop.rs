@@ -145,19 +145,16 @@ fn serve(
         agent_loop.handle_control(ports, setup, checkpoint, agent)?;
         match state {
             Some(state) => {
-                // An episode's first state that came before its Reset (across a bridge):
-                // the Reset is awaited, within the configured bound, then the state answered.
-                if crate::runtime::services::awaits_reset(&state, agent_loop.reporter.episode_id())
-                {
-                    let deadline = Instant::now() + reset_wait;
-                    crate::runtime::services::await_reset(
-                        &ports.control,
-                        state.episode_id,
-                        deadline,
-                        stop,
-                        |event| agent_loop.on_control(ports, setup, checkpoint, agent, event),
-                    )?;
-                }
+                // An episode's first state that came before its Reset (across a bridge) is
+                // held until that Reset, then answered.
+                crate::runtime::services::await_reset(
+                    &ports.control,
+                    &state,
+                    agent_loop.reporter.episode_id(),
+                    reset_wait,
+                    stop,
+                    |event| agent_loop.on_control(ports, setup, checkpoint, agent, event),
+                )?;
                 agent_loop.step(ports, &state)?;
             }
             None => agent_loop.reporter.update_connections_while_idle()?,

@@ -343,22 +343,28 @@ pub fn awaits_reset(state: &ipc::PlantState, last_reset: u64) -> bool {
         && state.episode_id > last_reset
 }
 
-/// Handles episode-control messages as they arrive (`on_event`) until one is the Reset of
-/// `episode_id`, the deadline passes or a stop is requested. The wait is bounded by the
-/// caller's budget ([`ServiceOptions::reset_wait`]); without the Reset the caller drops the
-/// state as before.
+/// Holds `state` for its Reset when it [`awaits_reset`] after `last_reset`: handles
+/// episode-control messages as they arrive (`on_event`) until one is the Reset of `state`'s
+/// episode, `wait` has passed ([`ServiceOptions::reset_wait`]) or a stop is requested.
+/// Without the Reset the caller drops the state as before.
 pub fn await_reset(
     sub: &Subscriber<EpisodeControl>,
-    episode_id: u64,
-    deadline: Instant,
+    state: &ipc::PlantState,
+    last_reset: u64,
+    wait: Duration,
     stop: &AtomicBool,
     mut on_event: impl FnMut(ControlEvent) -> Result<(), RuntimeError>,
 ) -> Result<(), RuntimeError> {
+    if !awaits_reset(state, last_reset) {
+        return Ok(());
+    }
+    let deadline = Instant::now() + wait;
     while let Some(msg) = wait_or_stop(sub, deadline, stop)? {
         let Some(event) = decode_control(&msg) else {
             continue;
         };
-        let awaited = matches!(&event, ControlEvent::Reset(spec) if spec.episode_id == episode_id);
+        let awaited =
+            matches!(&event, ControlEvent::Reset(spec) if spec.episode_id == state.episode_id);
         on_event(event)?;
         if awaited {
             break;

@@ -324,9 +324,8 @@ impl<'a> MpcLoop<'a> {
         drain_control(&ports.control, |event| self.on_control(ports, setup, event))
     }
 
-    /// An episode's first state that came before its Reset (across a bridge): handles the
-    /// control messages as they arrive until that Reset, within [`ServiceOptions::reset_wait`]
-    /// ([`crate::runtime::services::awaits_reset`]); the state is then answered as usual.
+    /// An episode's first state that came before its Reset (across a bridge) is held until
+    /// that Reset ([`crate::runtime::services::await_reset`]), then answered as usual.
     fn await_reset_of(
         &mut self,
         ports: &MpcPorts,
@@ -334,14 +333,11 @@ impl<'a> MpcLoop<'a> {
         state: &PlantState,
         stop: &AtomicBool,
     ) -> Result<(), RuntimeError> {
-        if !crate::runtime::services::awaits_reset(state, self.reporter.episode_id()) {
-            return Ok(());
-        }
-        let deadline = Instant::now() + self.opts.reset_wait();
         crate::runtime::services::await_reset(
             &ports.control,
-            state.episode_id,
-            deadline,
+            state,
+            self.reporter.episode_id(),
+            self.opts.reset_wait(),
             stop,
             |event| self.on_control(ports, setup, event),
         )

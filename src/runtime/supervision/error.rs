@@ -87,6 +87,7 @@ pub enum StartupWait {
     RemoteReport {
         service: &'static str,
         instance: String,
+        topic: Topic,
     },
     /// `ac3 run --attach`: the topic that `service` alone publishes had `publishers`
     /// publishers, not one (0: the service is not running).
@@ -114,16 +115,15 @@ impl fmt::Display for StartupWait {
                 instance,
                 topic,
             } => write!(f, "{service} has not subscribed to ac3/{instance}/{topic}"),
-            StartupWait::RemoteReport { service, instance } => write!(
+            StartupWait::RemoteReport {
+                service,
+                instance,
+                topic,
+            } => write!(
                 f,
                 "the remote {service} of instance {instance} (start it and ac3-bridge on \
-                 the controllers' host first) has not reported on ac3/{instance}/{} through \
-                 ac3-bridge",
-                if *service == "ac3-mpc" {
-                    Topic::MpcReport
-                } else {
-                    Topic::AgentReport
-                }
+                 the controllers' host first) has not reported on ac3/{instance}/{topic} \
+                 through ac3-bridge"
             ),
             StartupWait::Attached {
                 service,
@@ -291,6 +291,7 @@ mod tests {
             waiting_for: StartupWait::RemoteReport {
                 service: "ac3-agent",
                 instance: "car1".into(),
+                topic: Topic::AgentReport,
             },
             timeout_s: 20.0,
         };

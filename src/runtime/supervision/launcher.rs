@@ -322,6 +322,7 @@ impl<'a> Session<'a> {
         unheard(&self.reports).map(|service| StartupWait::RemoteReport {
             service: SERVICE_BINARIES[service],
             instance: instance.to_string(),
+            topic: [Topic::MpcReport, Topic::AgentReport][service - 1],
         })
     }
 
