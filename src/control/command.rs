@@ -121,6 +121,7 @@ pub fn reward(
         a_rl: parts.a_rl,
         action_history: &hist[..n],
         command_change: observer.command_change(),
+        accel_change_mps2: m.accel_mps2 - observer.recorded_accel_mps2(),
     };
     match kind {
         ControllerKind::Mpc | ControllerKind::MpcDob => 0.0,
@@ -200,5 +201,27 @@ mod tests {
         let expected = -w.w31 * 2.0 / w.n_e - w.w34 * 0.05 / w.n_sigma;
         assert!((r - expected).abs() < 1e-12, "{r} vs {expected}");
         assert_eq!(reward(ControllerKind::Mpc, &s, &m, &parts, &o), 0.0);
+    }
+
+    #[test]
+    fn the_acceleration_change_is_that_of_the_step_scored() {
+        // W38 alone: the reward is −W38·|a_(i+1) − a_i|/N_da, a_i from the state the step was
+        // decided on (recorded) and a_(i+1) from the state it led to (scored).
+        let mut s = settings();
+        let w = &mut s.ac3mpc.reward;
+        (w.w31, w.w34, w.w38, w.n_da) = (0.0, 0.0, 0.5, 2.0);
+        let at = |accel_mps2| Measurement {
+            speed_mps: 4.0,
+            ref_speed_mps: 4.0,
+            accel_mps2,
+        };
+        let parts = compose(ControllerKind::Ac3Mpc, 0.5, 0.0, 0.0);
+        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, 4.0325);
+        o.record(&at(1.0), parts.a_mpc, parts.a_rl);
+        assert_eq!(o.recorded_accel_mps2(), 1.0);
+        let r = reward(ControllerKind::Ac3Mpc, &s, &at(-0.2), &parts, &o);
+        assert!((r + 0.5 * 1.2 / 2.0).abs() < 1e-12, "{r}");
+        o.reset();
+        assert_eq!(o.recorded_accel_mps2(), 0.0);
     }
 }

@@ -65,6 +65,9 @@ pub struct Observer {
     /// u_i − u_{i−1} of the last recorded step (u_{−1} = 0: the vehicle starts at rest), for
     /// the command-rate term of r3.
     command_change: f64,
+    /// The measured mean acceleration of the last recorded state (that of step i − 1) [m/s²],
+    /// for the acceleration-change term of r3.
+    recorded_accel_mps2: f64,
 }
 
 impl Observer {
@@ -111,6 +114,7 @@ impl Observer {
             accel: kind == ControllerKind::Ac3Mpc && s.ac3mpc.observe_accel,
             applied_command: 0.0,
             command_change: 0.0,
+            recorded_accel_mps2: 0.0,
         }
     }
 
@@ -179,6 +183,7 @@ impl Observer {
         }
         self.applied_command = 0.0;
         self.command_change = 0.0;
+        self.recorded_accel_mps2 = 0.0;
     }
 
     /// Writes the observation of step i into `obs` (length [`Observer::dim`]).
@@ -253,6 +258,12 @@ impl Observer {
         let u = (a_mpc + action).clamp(-1.0, 1.0);
         self.command_change = u - self.applied_command;
         self.applied_command = u;
+        self.recorded_accel_mps2 = m.accel_mps2;
+    }
+
+    /// The measured mean acceleration of the last recorded state [m/s²] (0 after a reset).
+    pub fn recorded_accel_mps2(&self) -> f64 {
+        self.recorded_accel_mps2
     }
 
     /// u_i − u_{i−1} of the last recorded step (the saturated command; 0 after a reset).

@@ -84,6 +84,29 @@ pub struct R3Weights {
     /// cost much, the small corrections of settled tracking little.
     #[serde(default)]
     pub w36: f64,
+    /// Weight of max(|u_i − u_{i−1}| − du_free, 0) / N_du, the part of the command's change
+    /// beyond a free band (not in eq. 5; default 0): the steps of the MPC's ringing cost, the
+    /// corrections of settled tracking inside the band do not.
+    #[serde(default)]
+    pub w37: f64,
+    /// The free band of W37 [command units] (default 0.05: 0.2 m/s² at the MPC's accel_gain).
+    #[serde(default = "default_du_free")]
+    pub du_free: f64,
+    /// Weight of |a_i − a_{i−1}| / N_da, the change of the measured mean acceleration over the
+    /// step (not in eq. 5; default 0): the jerk the metric counts, rocks included.
+    #[serde(default)]
+    pub w38: f64,
+    /// Normaliser N_da of that change [m/s²] (default 1).
+    #[serde(default = "default_n_da")]
+    pub n_da: f64,
+}
+
+fn default_du_free() -> f64 {
+    0.05
+}
+
+fn default_n_da() -> f64 {
+    1.0
 }
 
 fn default_r3_n_sigma() -> f64 {
@@ -105,6 +128,8 @@ pub struct StepSignals<'a> {
     pub action_history: &'a [f64],
     /// u_i − u_{i−1}: the change of the applied (saturated) command over this step.
     pub command_change: f64,
+    /// a_i − a_{i−1}: the change of the measured mean acceleration over this step [m/s²].
+    pub accel_change_mps2: f64,
 }
 
 /// Actuation bounds of the summed command, `[a_min, a_max]` (the paper's [−1, 1]).
@@ -166,6 +191,8 @@ pub fn r3(w: &R3Weights, bounds: CommandBounds, s: &StepSignals<'_>) -> f64 {
         - w.w34 * std_dev(s.action_history) / w.n_sigma
         - w.w35 * s.command_change.abs() / w.n_du
         - w.w36 * (s.command_change / w.n_du).powi(2)
+        - w.w37 * (s.command_change.abs() - w.du_free).max(0.0) / w.n_du
+        - w.w38 * s.accel_change_mps2.abs() / w.n_da
 }
 
 impl Validate for R1Weights {
@@ -197,6 +224,9 @@ impl Validate for R3Weights {
             ("w34", self.w34),
             ("w35", self.w35),
             ("w36", self.w36),
+            ("w37", self.w37),
+            ("w38", self.w38),
+            ("du_free", self.du_free),
         ] {
             check.non_negative(name, v)?;
         }
@@ -204,6 +234,7 @@ impl Validate for R3Weights {
         check.positive("n_violate", self.n_violate)?;
         check.positive("n_sigma", self.n_sigma)?;
         check.positive("n_du", self.n_du)?;
+        check.positive("n_da", self.n_da)?;
         check.range("epsilon", self.epsilon, 0.0, 0.5)
     }
 }
@@ -220,6 +251,7 @@ mod tests {
             a_rl,
             action_history: hist,
             command_change: 0.0,
+            accel_change_mps2: 0.0,
         }
     }
 
@@ -273,6 +305,10 @@ mod tests {
             w35: 0.0,
             w36: 0.0,
             n_du: 0.33,
+            w37: 0.0,
+            du_free: 0.05,
+            w38: 0.0,
+            n_da: 1.0,
         };
         let b = CommandBounds::default();
         // Unsaturated MPC: tracking term only.
@@ -328,6 +364,38 @@ mod tests {
             let r = r3(&squared, b, &s);
             assert!((r - (-0.5 - cost)).abs() < 1e-12, "{du}: {r}");
             assert_eq!(r3(&w, b, &s), -0.5, "W36 = 0 is eq. 5");
+        }
+        // The banded command-rate term: W37·max(|Δu| − du_free, 0)/N_du = 0.5·(0.1 − 0.05)/0.2
+        // = 0.125 for a step beyond the band, nothing inside it.
+        let banded = R3Weights {
+            w37: 0.5,
+            du_free: 0.05,
+            n_du: 0.2,
+            ..w
+        };
+        for (du, cost) in [(0.1, 0.125), (-0.1, 0.125), (0.04, 0.0), (-0.05, 0.0)] {
+            let s = StepSignals {
+                command_change: du,
+                ..signals(1.0, 5.0, 0.5, 0.3, &[])
+            };
+            let r = r3(&banded, b, &s);
+            assert!((r - (-0.5 - cost)).abs() < 1e-12, "{du}: {r}");
+            assert_eq!(r3(&w, b, &s), -0.5, "W37 = 0 is eq. 5");
+        }
+        // The acceleration-change term: W38·|Δa|/N_da = 0.2·1.5/2 = 0.15, either sign.
+        let jerk = R3Weights {
+            w38: 0.2,
+            n_da: 2.0,
+            ..w
+        };
+        for da in [1.5, -1.5] {
+            let s = StepSignals {
+                accel_change_mps2: da,
+                ..signals(1.0, 5.0, 0.5, 0.3, &[])
+            };
+            let r = r3(&jerk, b, &s);
+            assert!((r - (-0.5 - 0.15)).abs() < 1e-12, "{da}: {r}");
+            assert_eq!(r3(&w, b, &s), -0.5, "W38 = 0 is eq. 5");
         }
     }
 }
