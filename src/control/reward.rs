@@ -51,12 +51,15 @@ pub struct R2Weights {
 
 /// Weights of r3 (eq. 5):
 /// r3 = −p_c·W31·|v_err|/N_e − (1−p_c)·W32·a_rl² − W33·p33/N_violate − W34·σ(a_rl)/N_σ
-///      − W35·|u_i − u_{i−1}|/N_du.
+///      − W35·|Δu|/N_du − W36·(Δu/N_du)² − W37·max(|Δu| − du_free, 0)/N_du − W38·|Δa|/N_da,
+/// with Δu = u_i − u_{i−1} and Δa = a_i − a_{i−1}.
 ///
-/// The last two terms are not in eq. 5 (W34 = W35 = 0 by default give the paper's r3). W34 is
+/// The terms after W33 are not in eq. 5 (W34 … W38 = 0 by default give the paper's r3). W34 is
 /// r1's and r2's action-smoothness term, available because the agent and the cooperative MPC
-/// form a one-step feedback loop that can lock into a period-2 cycle; W35 scores the change of
-/// the applied command u = sat(a_mpc + a_rl), which drives the jerk (docs/controllers.md).
+/// form a one-step feedback loop that can lock into a period-2 cycle; W35 … W37 score the change
+/// of the applied command u = sat(a_mpc + a_rl), which drives the jerk, and W38 the change of
+/// the measured acceleration the jerk metric counts (docs/controllers.md: each lowers the jerk
+/// only by giving up settled tracking, so the shipped file sets W35 = 0 and leaves out the rest).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct R3Weights {
