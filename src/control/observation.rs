@@ -59,6 +59,9 @@ pub struct Observer {
     speeds: bool,
     /// Whether the measured acceleration is the last entry (AC³MPC with `observe_accel`).
     accel: bool,
+    /// The measured accelerations of the last recorded states, before the current one (AC³MPC
+    /// with `accel_history` > 0).
+    accels: Option<History>,
     /// The command u (saturated) of the last recorded step, which the filter sees acting over
     /// the next period.
     applied_command: f64,
@@ -112,6 +115,10 @@ impl Observer {
             ),
             speeds: kind != ControllerKind::Ac3Mpc || s.ac3mpc.observe_speeds,
             accel: kind == ControllerKind::Ac3Mpc && s.ac3mpc.observe_accel,
+            accels: (kind == ControllerKind::Ac3Mpc
+                && s.ac3mpc.observe_accel
+                && s.ac3mpc.accel_history > 0)
+                .then(|| History::new(s.ac3mpc.accel_history)),
             applied_command: 0.0,
             command_change: 0.0,
             recorded_accel_mps2: 0.0,
@@ -162,6 +169,7 @@ impl Observer {
         if self.disturbance.is_some() {
             names.push("d_hat".into());
         }
+        hist(&mut names, "accel", &self.accels);
         if self.accel {
             names.push("accel".into());
         }
@@ -170,7 +178,7 @@ impl Observer {
 
     /// Back to the start of an episode: histories zero.
     pub fn reset(&mut self) {
-        for h in [&mut self.errors, &mut self.mpc_commands]
+        for h in [&mut self.errors, &mut self.mpc_commands, &mut self.accels]
             .into_iter()
             .flatten()
         {
@@ -234,6 +242,10 @@ impl Observer {
             obs[n] = d.disturbance() as f32;
             n += 1;
         }
+        if let Some(h) = &self.accels {
+            h.write_scaled(&mut obs[n..], self.accel_scale);
+            n += h.len();
+        }
         if self.accel {
             obs[n] = (m.accel_mps2 / self.accel_scale) as f32;
         }
@@ -247,6 +259,9 @@ impl Observer {
         }
         if let Some(h) = &mut self.mpc_commands {
             h.push(a_mpc);
+        }
+        if let Some(h) = &mut self.accels {
+            h.push(m.accel_mps2);
         }
         self.actions.push(action);
         self.last_action = action;
@@ -395,6 +410,46 @@ mod tests {
             !Observer::new(ControllerKind::Ac2Mpc, &s, GAIN)
                 .names()
                 .contains(&"accel".to_string())
+        );
+    }
+
+    #[test]
+    fn past_accelerations_lead_the_current_one_oldest_first() {
+        let mut s = settings();
+        s.ac3mpc.accel_history = 2;
+        let mut o = Observer::new(ControllerKind::Ac3Mpc, &s, GAIN);
+        let names = o.names();
+        assert_eq!(
+            names[names.len() - 4..],
+            ["d_hat", "accel[-2]", "accel[-1]", "accel"]
+        );
+        let at = |accel_mps2| Measurement {
+            speed_mps: 5.0,
+            ref_speed_mps: 5.0,
+            accel_mps2,
+        };
+        for a in [0.3, -0.6, 1.2] {
+            o.record(&at(a), 0.0, 0.0);
+        }
+        let mut obs = vec![0.0f32; o.dim()];
+        o.observe(&at(0.9), &[], &mut obs);
+        let k = s.accel_scale_mps2;
+        assert_eq!(
+            obs[o.dim() - 3..],
+            [(-0.6 / k) as f32, (1.2 / k) as f32, (0.9 / k) as f32]
+        );
+        o.reset();
+        o.observe(&at(0.9), &[], &mut obs);
+        assert_eq!(obs[o.dim() - 3..o.dim() - 1], [0.0, 0.0]);
+        // Without the current acceleration there is nothing for them to lead: refused.
+        s.ac3mpc.observe_accel = false;
+        let check = crate::config::Check::new(std::path::Path::new("controllers.toml"));
+        let err = crate::config::Validate::validate(&s, &check)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("ac3mpc.accel_history") && err.contains("observe_accel"),
+            "{err}"
         );
     }
 

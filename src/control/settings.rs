@@ -108,6 +108,10 @@ pub struct Ac3MpcSettings {
     /// a (divided by `accel_scale_mps2`, as AC's), last. Default false: the paper's layout.
     #[serde(default)]
     pub observe_accel: bool,
+    /// Not in the paper: with `observe_accel`, also the k measured accelerations before the
+    /// current one (a_{i−k} … a_{i−1}, scaled alike) just before it. Default 0: none.
+    #[serde(default)]
+    pub accel_history: usize,
     /// Not in the paper: a share of AC³MPC's training episodes on other terrains than
     /// `[training] terrain` (`[ac3mpc.training_mix]`; default none, the paper's protocol).
     #[serde(default)]
@@ -215,6 +219,13 @@ impl Validate for ControllerSettings {
         history(&c, "mpc_history", self.ac3mpc.mpc_history, 1)?;
         history(&c, "predicted_inputs", self.ac3mpc.predicted_inputs, 1)?;
         history(&c, "action_history", self.ac3mpc.action_history, 1)?;
+        history(&c, "accel_history", self.ac3mpc.accel_history, 0)?;
+        if self.ac3mpc.accel_history > 0 && !self.ac3mpc.observe_accel {
+            return Err(c.invalid(
+                "accel_history",
+                "needs observe_accel = true (the past accelerations lead the current one)",
+            ));
+        }
         self.ac3mpc.reward.validate(&c.nested("reward"))?;
         let mix = &self.ac3mpc.training_mix;
         let m = c.nested("training_mix");
