@@ -7,19 +7,22 @@
 #
 #   sudo benches/two_hosts.sh [--mode lockstep|realtime] [--rate none|RATE] [--clients N]
 #                             [--episodes N] [--scenario NAME] [--bin DIR] [--out DIR]
+#                             [--outage-at-s T --outage-s D]
 #
-# RATE is a tc rate (`1mbit`, `64kbit`). Each client is `ac3 run --attach --remote mpc,agent`
-# (AC3MPC, the shipped policy); one JSON summary per episode goes to OUT/clientK.json, the
-# services' and bridges' logs next to them, and one line per episode to stdout. Needs root,
-# iproute2 and a build with the bridge: `cargo build --release --features bridge --bins`.
+# RATE is a tc rate (`1mbit`, `64kbit`). With --outage-s, the link goes down T seconds after
+# the first client starts (default 10), for D seconds (a cable pulled and put back). Each
+# client is `ac3 run --attach --remote mpc,agent` (AC3MPC, the shipped policy); one JSON
+# summary per episode goes to OUT/clientK.json, the services' and bridges' logs next to them,
+# and one line per episode to stdout. Needs root, iproute2 and a build with the bridge:
+# `cargo build --release --features bridge --bins`.
 # Everything it creates (two namespaces, the veth pair, the processes, OUT/configs) is removed
 # or stopped on exit, also on Ctrl-C; OUT keeps the logs.
 set -euo pipefail
 
-mode=lockstep rate=none clients=2 episodes=1 scenario=T3_V
+mode=lockstep rate=none clients=2 episodes=1 scenario=T3_V outage_at=10 outage=0
 root=$(cd "$(dirname "$0")/.." && pwd)
 bin=$root/target/release out=$root/runs/two_hosts
-usage() { sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit "${1:-2}"; }
+usage() { sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit "${1:-2}"; }
 while [ $# -gt 0 ]; do
   case $1 in
     --mode) mode=$2; shift 2 ;;
@@ -29,6 +32,8 @@ while [ $# -gt 0 ]; do
     --scenario) scenario=$2; shift 2 ;;
     --bin) bin=$2; shift 2 ;;
     --out) out=$2; shift 2 ;;
+    --outage-at-s) outage_at=$2; shift 2 ;;
+    --outage-s) outage=$2; shift 2 ;;
     -h|--help) usage 0 ;;
     *) echo "two_hosts.sh: unknown argument '$1'" >&2; usage ;;
   esac
@@ -37,6 +42,8 @@ fail() { echo "two_hosts.sh: $*" >&2; exit 2; }
 case $mode in lockstep|realtime) ;; *) fail "--mode must be lockstep or realtime, not '$mode'" ;; esac
 [[ $clients =~ ^[1-9][0-9]*$ ]] || fail "--clients must be a whole number >= 1, not '$clients'"
 [[ $episodes =~ ^[1-9][0-9]*$ ]] || fail "--episodes must be a whole number >= 1, not '$episodes'"
+[[ $outage_at =~ ^[0-9]+(\.[0-9]+)?$ ]] || fail "--outage-at-s must be a number of seconds >= 0, not '$outage_at'"
+[[ $outage =~ ^[0-9]+(\.[0-9]+)?$ ]] || fail "--outage-s must be a number of seconds >= 0, not '$outage'"
 [ "$(id -u)" = 0 ] || fail "needs root (it creates network namespaces with ip netns)"
 command -v ip > /dev/null || fail "needs ip (iproute2)"
 for b in ac3 ac3-plant ac3-mpc ac3-agent ac3-bridge; do
@@ -107,6 +114,17 @@ sleep 3
 sleep 2
 
 echo "mode $mode, link rate $rate, $clients client(s) x $episodes episode(s) of $scenario, load $(cut -d' ' -f1-3 /proc/loadavg)"
+if [ "$outage" != 0 ]; then
+  (
+    sleep "$outage_at"
+    ip -n "$veh" link set "$if_veh" down
+    echo "link down at $(date +%T.%N | cut -c1-12) for $outage s"
+    sleep "$outage"
+    ip -n "$veh" link set "$if_veh" up
+    echo "link up at $(date +%T.%N | cut -c1-12)"
+  ) &
+  pids+=($!)
+fi
 status=0
 for k in $(seq 1 "$clients"); do
   rc=0
