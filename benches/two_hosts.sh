@@ -23,7 +23,9 @@ mode=lockstep rate=none clients=2 episodes=1 scenario=T3_V outage_at=10 outage=0
 root=$(cd "$(dirname "$0")/.." && pwd)
 bin=$root/target/release out=$root/runs/two_hosts
 usage() { sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit "${1:-2}"; }
+fail() { echo "two_hosts.sh: $*" >&2; exit 2; }
 while [ $# -gt 0 ]; do
+  case $1 in -h|--help) ;; -*) [ $# -ge 2 ] || fail "$1 needs a value" ;; esac
   case $1 in
     --mode) mode=$2; shift 2 ;;
     --rate) rate=$2; shift 2 ;;
@@ -38,7 +40,6 @@ while [ $# -gt 0 ]; do
     *) echo "two_hosts.sh: unknown argument '$1'" >&2; usage ;;
   esac
 done
-fail() { echo "two_hosts.sh: $*" >&2; exit 2; }
 case $mode in lockstep|realtime) ;; *) fail "--mode must be lockstep or realtime, not '$mode'" ;; esac
 [[ $clients =~ ^[1-9][0-9]*$ ]] || fail "--clients must be a whole number >= 1, not '$clients'"
 [[ $episodes =~ ^[1-9][0-9]*$ ]] || fail "--episodes must be a whole number >= 1, not '$episodes'"
@@ -56,7 +57,7 @@ veh=ac3veh$$ ctl=ac3ctl$$ if_veh=ac3v$$ if_ctl=ac3c$$
 addr_veh=10.231.0.1 addr_ctl=10.231.0.2 instance=car1
 # iceoryx2 domains of this run only, so that services of the machine itself are not touched.
 pre_veh=veh$$_ pre_ctl=ctl$$_
-cfg=$out/configs
+cfg=  # set once this run has made its copy of the configs, which cleanup then removes
 pids=()
 cleanup() {
   for p in "${pids[@]}"; do kill -TERM "$p" 2> /dev/null || true; done
@@ -74,12 +75,17 @@ cleanup() {
   rm -f /dev/shm/"$pre_veh"* /dev/shm/"$pre_ctl"* /tmp/iceoryx2/"$pre_veh"* /tmp/iceoryx2/"$pre_ctl"*
   ip netns del "$veh" 2> /dev/null || true
   ip netns del "$ctl" 2> /dev/null || true
-  rm -rf "$cfg"
+  if [ -n "$cfg" ]; then rm -rf "$cfg"; fi
 }
 trap cleanup EXIT
 trap 'exit 130' INT TERM
 
-rm -rf "$out"; mkdir -p "$out"; cp -r "$root/configs" "$cfg"
+# OUT is replaced only when an earlier run of this script wrote it (its marker file).
+if [ -e "$out" ] && [ -n "$(ls -A "$out")" ] && [ ! -f "$out/.two_hosts" ]; then
+  fail "$out exists and was not written by this script: choose another --out"
+fi
+rm -rf "$out"; mkdir -p "$out"; touch "$out/.two_hosts"
+cfg=$out/configs; cp -r "$root/configs" "$cfg"
 # The shipped Zenoh files listen on and connect to 127.0.0.1; each host gets its own address.
 sed -i "s#tcp/127.0.0.1:7447#tcp/$addr_veh:7447#; s#tcp/127.0.0.1:7448#tcp/$addr_ctl:7448#" \
   "$cfg/zenoh-plant.json5" "$cfg/zenoh-controllers.json5"
