@@ -134,9 +134,14 @@ fi
 status=0
 for k in $(seq 1 "$clients"); do
   rc=0
+  # In the background and waited for, so that a SIGTERM to this script is handled at once
+  # (bash runs a trap only after a foreground child has exited); cleanup stops the client.
   "${in_veh[@]}" "$bin/ac3" --config "$cfg" run --instance "$instance" --iox-prefix "$pre_veh" --attach \
     --remote mpc,agent --mode "$mode" --scenario "$scenario" --episodes "$episodes" --json \
-    > "$out/client$k.json" 2> "$out/client$k.err" || rc=$?
+    > "$out/client$k.json" 2> "$out/client$k.err" &
+  client=$!
+  pids+=($client)
+  wait "$client" || rc=$?
   [ "$rc" = 0 ] || { status=1; echo "client $k: exit $rc (see $out/client$k.err)"; }
   python3 - "$out/client$k.json" "$k" << 'PY' || echo "client $k: no summary (see $out/client$k.err)"
 import json, sys
