@@ -310,7 +310,8 @@ pub(crate) fn escape_controls(s: String) -> String {
         .collect()
 }
 
-fn one_line(message: &str) -> String {
+/// `message` on one line: runs of whitespace, newlines included, become one space.
+pub(crate) fn one_line(message: &str) -> String {
     message.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 

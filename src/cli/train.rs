@@ -70,7 +70,8 @@ pub struct Args {
     /// saves `steps-5000.safetensors`, the under-trained checkpoint).
     #[arg(long, value_enum)]
     pub controller: Option<ControllerName>,
-    /// Env steps to train (rounded up to whole rollouts of n_envs × n_steps).
+    /// Env steps to train (rounded up to whole rollouts of n_envs × n_steps); with a
+    /// fine-tuning phase (`[ac3mpc.fine_tune]`), the steps of the first phase.
     #[arg(
         long,
         required_unless_present = "services",
@@ -89,6 +90,10 @@ pub struct Args {
     /// Continue training from this checkpoint.
     #[arg(long, value_name = "CKPT")]
     pub resume: Option<PathBuf>,
+    /// With --controller: train the first phase only, without the fine-tuning phase of
+    /// controllers.toml (`[ac3mpc.fine_tune]`).
+    #[arg(long, requires = "controller", conflicts_with = "services")]
+    pub no_fine_tune: bool,
     /// Also save a checkpoint `steps-<N>.safetensors` as soon as N total steps are reached
     /// (comma-separated, e.g. `--save-at 5000`; N is rounded up to whole rollouts).
     #[arg(
@@ -167,7 +172,7 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     match (args.env, args.controller) {
         (Some(EnvName::Pendulum), _) => {
             let envs = vec![Pendulum::new(); ppo_section(ctx, "pendulum")?.n_envs];
-            train(args, ctx, "pendulum", envs, &[], Pendulum::new)
+            train(args, ctx, "pendulum", envs, &[], Pendulum::new, None)
         }
         (None, Some(c)) => {
             let kind = c.kind();
@@ -175,8 +180,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
             let make = || ControllerEnv::new(&setup, kind).map_err(CliError::from);
             let n = ppo_section(ctx, kind.name())?.n_envs;
             let envs = (0..n).map(|_| make()).collect::<Result<Vec<_>, _>>()?;
-            let eval_env = make()?;
-            let mut eval_env = Some(eval_env);
+            let fine_tune = fine_tune_phase(args, ctx, &setup, kind)?;
+            // The final evaluation scores the policy with the reward it was trained on last.
+            let eval_setup = fine_tune.as_ref().map_or(&setup, |(s, _)| s);
+            let mut eval_env = Some(ControllerEnv::new(eval_setup, kind)?);
             train(
                 args,
                 ctx,
@@ -184,12 +191,45 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
                 envs,
                 &[UNDER_TRAINED_STEPS],
                 move || eval_env.take().expect("one evaluation env"),
+                fine_tune.map(|(_, phase)| phase),
             )
         }
         (None, None) => Err(CliError::Usage(
             "give --env pendulum or --controller ac|ac2mpc|ac3mpc".into(),
         )),
     }
+}
+
+/// The controller's fine-tuning phase, unless it has none (`[ac3mpc.fine_tune] steps = 0`) or
+/// `--no-fine-tune`: the setup whose reward weights are the phase's, and the phase.
+fn fine_tune_phase(
+    args: &Args,
+    ctx: &Context,
+    setup: &Setup,
+    kind: ControllerKind,
+) -> Result<Option<(Setup, FineTunePhase<ControllerEnv>)>, CliError> {
+    let settings = &setup.controllers.ac3mpc;
+    if kind != ControllerKind::Ac3Mpc || settings.fine_tune.steps == 0 || args.no_fine_tune {
+        return Ok(None);
+    }
+    let mut phase_setup = setup.clone();
+    // Validated with the file; an error here is a setup built in code.
+    phase_setup.controllers.ac3mpc.reward = settings
+        .fine_tune_reward()
+        .map_err(|m| CliError::Usage(format!("ac3mpc.fine_tune.reward: {m}")))?;
+    let mut cfg = ppo_section(ctx, kind.name())?;
+    if let Some(lr) = settings.fine_tune.learning_rate {
+        cfg.learning_rate = lr;
+    }
+    let envs = (0..cfg.n_envs)
+        .map(|_| ControllerEnv::new(&phase_setup, kind))
+        .collect::<Result<Vec<_>, _>>()?;
+    let phase = FineTunePhase {
+        envs,
+        cfg,
+        steps: settings.fine_tune.steps,
+    };
+    Ok(Some((phase_setup, phase)))
 }
 
 /// The checkpoint the paper's under-trained scenarios use (`steps-5000.safetensors`), always
@@ -202,6 +242,17 @@ fn ppo_section(ctx: &Context, name: &str) -> Result<TrainConfig, CliError> {
     Ok(file.section(&cfg_path, name)?.clone())
 }
 
+/// A second training phase (`[ac3mpc.fine_tune]`): its env instances (scored with the phase's
+/// reward weights), its PPO settings and its steps.
+struct FineTunePhase<E> {
+    envs: Vec<E>,
+    cfg: TrainConfig,
+    steps: u64,
+}
+
+/// The checkpoint of the first phase of a run with a fine-tuning phase.
+pub const PHASE1_CHECKPOINT: &str = "phase1.safetensors";
+
 fn train<E: Env>(
     args: &Args,
     ctx: &Context,
@@ -209,6 +260,7 @@ fn train<E: Env>(
     envs: Vec<E>,
     always_save_at: &[u64],
     eval_env: impl FnOnce() -> E,
+    fine_tune: Option<FineTunePhase<E>>,
 ) -> Result<(), CliError> {
     single_threaded_candle();
     let steps = args
@@ -225,17 +277,30 @@ fn train<E: Env>(
 
     let mut trainer = open_trainer(args, env_name, &cfg, &cfg_path, envs)?;
     let start = trainer.steps_trained();
-    let rollout = cfg.rollout_steps() as u64;
-    let target = start + steps.div_ceil(rollout) * rollout;
+    let target = start + steps.div_ceil(cfg.rollout_steps() as u64) * cfg.rollout_steps() as u64;
+    let fine_tune_target = fine_tune.as_ref().map(|p| {
+        let rollout = p.cfg.rollout_steps() as u64;
+        target + p.steps.div_ceil(rollout) * rollout
+    });
     trainer.set_lr_horizon(start, target);
     // Ctrl-C / SIGTERM stop after the current rollout; what was trained is still saved.
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let flag = stop.clone();
     let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::Relaxed));
-    let mut progress = ConsoleProgress::new(start, target).with_stop_flag(stop.clone());
+    let mut progress = ConsoleProgress::new(start, fine_tune_target.unwrap_or(target))
+        .with_stop_flag(stop.clone());
     let milestones = milestones(&args.save_at, always_save_at, start, target);
     let t0 = std::time::Instant::now();
     train_through_milestones(&mut trainer, &milestones, target, &out, &mut progress)?;
+    let mut curve = trainer.curve_csv();
+    let mut episodes = trainer.episodes_csv();
+    if let (Some(phase), Some(end)) = (fine_tune, fine_tune_target)
+        && !progress.should_stop()
+    {
+        trainer = fine_tuned(trainer, phase, end, args.seed, &out, &mut progress)?;
+        append_rows(&mut curve, &trainer.curve_csv());
+        append_rows(&mut episodes, &trainer.episodes_csv());
+    }
     progress.finish();
     let seconds = t0.elapsed().as_secs_f64();
     let done = trainer.steps_trained() - start;
@@ -251,8 +316,8 @@ fn train<E: Env>(
         .checkpoint()?
         .save(&ckpt_path)
         .map_err(crate::rl::RlError::from)?;
-    write_atomic(&out.join("episodes.csv"), trainer.episodes_csv().as_bytes())?;
-    write_atomic(&out.join("curve.csv"), trainer.curve_csv().as_bytes())?;
+    write_atomic(&out.join("episodes.csv"), episodes.as_bytes())?;
+    write_atomic(&out.join("curve.csv"), curve.as_bytes())?;
     if progress.should_stop() {
         return Err(CliError::Interrupted {
             after: format!("{} steps", trainer.steps_trained()),
@@ -271,6 +336,38 @@ fn train<E: Env>(
         eval,
         &ckpt_path,
     )
+}
+
+/// Runs the fine-tuning phase to `end` total steps on top of `first`: the first phase is saved
+/// as [`PHASE1_CHECKPOINT`] and the phase continues from that file, exactly as
+/// `ac3 train --resume` of it with the phase's settings would.
+fn fine_tuned<E: Env>(
+    first: Trainer<E>,
+    phase: FineTunePhase<E>,
+    end: u64,
+    seed: u64,
+    out: &Path,
+    progress: &mut ConsoleProgress,
+) -> Result<Trainer<E>, CliError> {
+    let path = out.join(PHASE1_CHECKPOINT);
+    first
+        .checkpoint()?
+        .save(&path)
+        .map_err(crate::rl::RlError::from)?;
+    drop(first);
+    let ckpt = Checkpoint::load(&path).map_err(CliError::Checkpoint)?;
+    let mut trainer = Trainer::resume(&ckpt.env, &phase.cfg, seed, phase.envs, &ckpt, &path)?;
+    let start = trainer.steps_trained();
+    trainer.set_lr_horizon(start, end);
+    train_through_milestones(&mut trainer, &[], end, out, progress)?;
+    Ok(trainer)
+}
+
+/// Appends the rows of the CSV text `more` (its header line left out) to `csv`.
+fn append_rows(csv: &mut String, more: &str) {
+    if let Some((_header, rows)) = more.split_once('\n') {
+        csv.push_str(rows);
+    }
 }
 
 /// A new trainer, or one resumed from `--resume` (a checkpoint of the same env; other
@@ -457,6 +554,12 @@ impl ServicesRun {
         })?;
         let setup = options.load_setup()?;
         ppo_section(ctx, kind.name())?;
+        if kind == ControllerKind::Ac3Mpc && setup.controllers.ac3mpc.fine_tune.steps > 0 {
+            eprintln!(
+                "note: the services train one phase; [ac3mpc.fine_tune] of controllers.toml is \
+                 run only by in-process training (ac3 train without --services)"
+            );
+        }
         let resumed_steps = match &args.resume {
             Some(path) => resumed_steps(path, kind)?,
             None => 0,

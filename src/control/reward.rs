@@ -4,7 +4,7 @@
 //! in-process and through the services. Weights and normalisers are data (`configs/`), named as
 //! in the paper: `w11` is W₁₁, `n_e` is N_e, and so on.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::{Check, ConfigError, Validate};
 
@@ -60,7 +60,7 @@ pub struct R2Weights {
 /// of the applied command u = sat(a_mpc + a_rl), which drives the jerk, and W38 the change of
 /// the measured acceleration the jerk metric counts (docs/controllers.md: each lowers the jerk
 /// only by giving up settled tracking, so the shipped file sets W35 = 0 and leaves out the rest).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct R3Weights {
     pub w31: f64,

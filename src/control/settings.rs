@@ -117,6 +117,54 @@ pub struct Ac3MpcSettings {
     #[serde(default)]
     pub training_mix: TerrainMix,
     pub reward: R3Weights,
+    /// Not in the paper: a second training phase after the first (`[ac3mpc.fine_tune]`;
+    /// default none, one phase as in the paper).
+    #[serde(default)]
+    pub fine_tune: FineTune,
+}
+
+/// A second training phase that `ac3 train --controller` runs after the `--steps` of the
+/// first, from the first phase's weights, optimiser state and normalisers: `steps` more env
+/// steps, PPO starting again from `learning_rate` (decayed over this phase as `ppo.toml`'s
+/// schedule says), with the reward weights of `reward` in place of those of `[reward]`.
+///
+/// Why a phase and not the same weights from the start: a jerk term in r3 from step 0 is
+/// learnt together with the compensation and costs the settled tracking; added once the
+/// compensation is learnt, at a small learning rate, it smooths the policy and keeps the
+/// tracking (docs/controllers.md, "A fine-tuning phase for the jerk").
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FineTune {
+    /// Env steps of the phase (rounded up to whole rollouts); default 0: no second phase.
+    #[serde(default)]
+    pub steps: u64,
+    /// PPO's initial learning rate in the phase; default: `ppo.toml`'s.
+    #[serde(default)]
+    pub learning_rate: Option<f64>,
+    /// Reward weights of the phase that differ from `[reward]` (any of its keys); default none.
+    #[serde(default)]
+    pub reward: toml::Table,
+}
+
+/// Most env steps a fine-tuning phase may run (10⁹: days of training on these machines).
+pub const MAX_FINE_TUNE_STEPS: u64 = 1_000_000_000;
+
+impl Ac3MpcSettings {
+    /// The reward weights of the fine-tuning phase: `[reward]` with the keys of
+    /// `fine_tune.reward` replaced. The error names the key that is not a weight or not a
+    /// number.
+    pub fn fine_tune_reward(&self) -> Result<R3Weights, String> {
+        let mut table = toml::Table::try_from(self.reward).map_err(|e| e.to_string())?;
+        for (key, value) in &self.fine_tune.reward {
+            if !table.contains_key(key) {
+                return Err(format!("`{key}` is not a key of [ac3mpc.reward]"));
+            }
+            table.insert(key.clone(), value.clone());
+        }
+        toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| config::one_line(e.message()))
+    }
 }
 
 /// Further terrains a share of a controller's training episodes run on. Which terrain an
@@ -241,6 +289,23 @@ impl Validate for ControllerSettings {
                 "must name at least one terrain when other_terrain_fraction > 0",
             ));
         }
+        let fine_tune = &self.ac3mpc.fine_tune;
+        let f = c.nested("fine_tune");
+        if fine_tune.steps > MAX_FINE_TUNE_STEPS {
+            return Err(f.out_of_range(
+                "steps",
+                fine_tune.steps,
+                format!("in [0, {MAX_FINE_TUNE_STEPS}]"),
+            ));
+        }
+        if let Some(lr) = fine_tune.learning_rate {
+            f.range("learning_rate", lr, 1e-8, 1.0)?;
+        }
+        let weights = self
+            .ac3mpc
+            .fine_tune_reward()
+            .map_err(|m| f.invalid("reward", m))?;
+        weights.validate(&f.nested("reward"))?;
 
         self.mpc_dob.validate(&check.nested("mpc_dob"))?;
 
