@@ -449,4 +449,55 @@ mod tests {
             "controllers.toml: mpc_dob.measurement_noise_mps = 0 is out of range: must be in [0.0001, 10]"
         );
     }
+
+    #[test]
+    fn fine_tune_reward_replaces_only_its_keys() {
+        let s = parse(SHIPPED).unwrap();
+        let phase = &s.ac3mpc.fine_tune;
+        assert_eq!((phase.steps, phase.learning_rate), (100_000, Some(1e-4)));
+        let w = s.ac3mpc.fine_tune_reward().unwrap();
+        assert_eq!(w.w38, 0.12);
+        assert_eq!(s.ac3mpc.reward.w38, 0.0, "the first phase keeps [reward]");
+        assert_eq!(R3Weights { w38: 0.0, ..w }, s.ac3mpc.reward);
+
+        // Without the table: one phase, the [reward] weights.
+        let start = SHIPPED.find("[ac3mpc.fine_tune]").unwrap();
+        let end = start + SHIPPED[start..].find("\n# MPC+DOB").unwrap();
+        let without = parse(&format!("{}{}", &SHIPPED[..start], &SHIPPED[end..])).unwrap();
+        assert_eq!(without.ac3mpc.fine_tune, FineTune::default());
+        assert_eq!(
+            without.ac3mpc.fine_tune_reward().unwrap(),
+            without.ac3mpc.reward
+        );
+    }
+
+    #[test]
+    fn bad_fine_tune_names_the_field_and_bound() {
+        assert_eq!(
+            refused("w38 = 0.12", "w38 = -0.1"),
+            "controllers.toml: ac3mpc.fine_tune.reward.w38 = -0.1 is out of range: must be a finite number >= 0"
+        );
+        assert_eq!(
+            refused("w38 = 0.12", "w83 = 0.1"),
+            "controllers.toml: ac3mpc.fine_tune.reward: `w83` is not a key of [ac3mpc.reward]"
+        );
+        let e = refused("w38 = 0.12", "w38 = \"a lot\"");
+        assert!(
+            e.starts_with("controllers.toml: ac3mpc.fine_tune.reward: invalid type: string"),
+            "{e}"
+        );
+        assert_eq!(
+            refused("learning_rate = 1e-4", "learning_rate = 0"),
+            "controllers.toml: ac3mpc.fine_tune.learning_rate = 0 is out of range: must be in [0.00000001, 1]"
+        );
+        assert_eq!(
+            refused("steps = 100000", "steps = 2000000000"),
+            "controllers.toml: ac3mpc.fine_tune.steps = 2000000000 is out of range: must be in [0, 1000000000]"
+        );
+        let e = refused("steps = 100000", "stpes = 100000");
+        assert!(
+            e.starts_with("controllers.toml: ac3mpc.fine_tune") && e.contains("stpes"),
+            "{e}"
+        );
+    }
 }
