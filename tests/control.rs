@@ -488,6 +488,25 @@ fn edited_configs(edits: &[(&str, &str, &str)]) -> tempfile::TempDir {
     dir
 }
 
+/// `ac3 --config CONFIG train --controller ac3mpc --seed 2 --out OUT` with `args` (and the
+/// stderr on failure).
+fn train_ac3mpc(config: &Path, out: &Path, args: &[&str]) {
+    let mut all = vec![
+        "--config",
+        config.to_str().unwrap(),
+        "train",
+        "--controller",
+        "ac3mpc",
+        "--seed",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    all.extend_from_slice(args);
+    let o = ac3(&all);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 #[test]
 fn ac3mpc_fine_tuning_phase_continues_the_first_as_a_resume_would() {
     let params = |p: &Path| format!("{:?}", Checkpoint::load(p).unwrap().params);
@@ -495,20 +514,7 @@ fn ac3mpc_fine_tuning_phase_continues_the_first_as_a_resume_would() {
     let two = edited_configs(&[("controllers.toml", "steps = 100000", "steps = 400")]);
     let runs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
     for out in &runs {
-        let o = ac3(&[
-            "--config",
-            two.path().to_str().unwrap(),
-            "train",
-            "--controller",
-            "ac3mpc",
-            "--steps",
-            "400",
-            "--seed",
-            "2",
-            "--out",
-            out.path().to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        train_ac3mpc(two.path(), out.path(), &["--steps", "400"]);
     }
     let phase1 = runs[0].path().join("phase1.safetensors");
     let fin = runs[0].path().join("final.safetensors");
@@ -524,42 +530,18 @@ fn ac3mpc_fine_tuning_phase_continues_the_first_as_a_resume_would() {
         .collect();
     assert_eq!(steps, ["200", "400", "600", "800"], "{curve}");
     assert_eq!(curve, read(runs[1].path(), "curve.csv"));
-    assert_eq!(
-        params(&fin),
-        params(&runs[1].path().join("final.safetensors"))
-    );
+    assert_eq!(params(&fin), params(&runs[1].path().join("final.safetensors")));
 
     // `--no-fine-tune`: the first phase alone, the same weights.
     let first = tempfile::tempdir().unwrap();
-    let o = ac3(&[
-        "--config",
-        two.path().to_str().unwrap(),
-        "train",
-        "--controller",
-        "ac3mpc",
-        "--steps",
-        "400",
-        "--seed",
-        "2",
-        "--no-fine-tune",
-        "--out",
-        first.path().to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    train_ac3mpc(two.path(), first.path(), &["--steps", "400", "--no-fine-tune"]);
     assert!(!first.path().join("phase1.safetensors").exists());
-    assert_eq!(
-        params(&first.path().join("final.safetensors")),
-        params(&phase1)
-    );
+    assert_eq!(params(&first.path().join("final.safetensors")), params(&phase1));
 
     // The second phase is `--resume` of the first with the phase's reward and learning rate.
     let phase_settings = edited_configs(&[
         ("controllers.toml", "steps = 100000", "steps = 0"),
-        (
-            "controllers.toml",
-            "[ac3mpc.reward]\n",
-            "[ac3mpc.reward]\nw38 = 0.12\n",
-        ),
+        ("controllers.toml", "[ac3mpc.reward]\n", "[ac3mpc.reward]\nw38 = 0.12\n"),
         (
             "ppo.toml",
             "learning_rate = 3e-4       # SB3: 3e-4\nlr_schedule = \"linear\"     # SB3: constant\nclip_range = 0.3",
@@ -567,24 +549,7 @@ fn ac3mpc_fine_tuning_phase_continues_the_first_as_a_resume_would() {
         ),
     ]);
     let resumed = tempfile::tempdir().unwrap();
-    let o = ac3(&[
-        "--config",
-        phase_settings.path().to_str().unwrap(),
-        "train",
-        "--controller",
-        "ac3mpc",
-        "--resume",
-        phase1.to_str().unwrap(),
-        "--steps",
-        "400",
-        "--seed",
-        "2",
-        "--out",
-        resumed.path().to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(
-        params(&resumed.path().join("final.safetensors")),
-        params(&fin)
-    );
+    let resume = ["--resume", phase1.to_str().unwrap(), "--steps", "400"];
+    train_ac3mpc(phase_settings.path(), resumed.path(), &resume);
+    assert_eq!(params(&resumed.path().join("final.safetensors")), params(&fin));
 }

@@ -59,7 +59,9 @@ pub struct R2Weights {
 /// form a one-step feedback loop that can lock into a period-2 cycle; W35 … W37 score the change
 /// of the applied command u = sat(a_mpc + a_rl), which drives the jerk, and W38 the change of
 /// the measured acceleration the jerk metric counts (docs/controllers.md: each lowers the jerk
-/// only by giving up settled tracking, so the shipped file sets W35 = 0 and leaves out the rest).
+/// only by giving up settled tracking when learnt from the start, so the shipped `[reward]` sets
+/// W35 = 0 and leaves out the rest; W38 is the reward of the fine-tuning phase,
+/// `[ac3mpc.fine_tune]`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct R3Weights {
