@@ -530,18 +530,32 @@ fn ac3mpc_fine_tuning_phase_continues_the_first_as_a_resume_would() {
         .collect();
     assert_eq!(steps, ["200", "400", "600", "800"], "{curve}");
     assert_eq!(curve, read(runs[1].path(), "curve.csv"));
-    assert_eq!(params(&fin), params(&runs[1].path().join("final.safetensors")));
+    assert_eq!(
+        params(&fin),
+        params(&runs[1].path().join("final.safetensors"))
+    );
 
     // `--no-fine-tune`: the first phase alone, the same weights.
     let first = tempfile::tempdir().unwrap();
-    train_ac3mpc(two.path(), first.path(), &["--steps", "400", "--no-fine-tune"]);
+    train_ac3mpc(
+        two.path(),
+        first.path(),
+        &["--steps", "400", "--no-fine-tune"],
+    );
     assert!(!first.path().join("phase1.safetensors").exists());
-    assert_eq!(params(&first.path().join("final.safetensors")), params(&phase1));
+    assert_eq!(
+        params(&first.path().join("final.safetensors")),
+        params(&phase1)
+    );
 
     // The second phase is `--resume` of the first with the phase's reward and learning rate.
     let phase_settings = edited_configs(&[
         ("controllers.toml", "steps = 100000", "steps = 0"),
-        ("controllers.toml", "[ac3mpc.reward]\n", "[ac3mpc.reward]\nw38 = 0.12\n"),
+        (
+            "controllers.toml",
+            "[ac3mpc.reward]\n",
+            "[ac3mpc.reward]\nw38 = 0.12\n",
+        ),
         (
             "ppo.toml",
             "learning_rate = 3e-4       # SB3: 3e-4\nlr_schedule = \"linear\"     # SB3: constant\nclip_range = 0.3",
@@ -551,5 +565,8 @@ fn ac3mpc_fine_tuning_phase_continues_the_first_as_a_resume_would() {
     let resumed = tempfile::tempdir().unwrap();
     let resume = ["--resume", phase1.to_str().unwrap(), "--steps", "400"];
     train_ac3mpc(phase_settings.path(), resumed.path(), &resume);
-    assert_eq!(params(&resumed.path().join("final.safetensors")), params(&fin));
+    assert_eq!(
+        params(&resumed.path().join("final.safetensors")),
+        params(&fin)
+    );
 }

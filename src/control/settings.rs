@@ -475,15 +475,34 @@ mod tests {
     fn bad_fine_tune_names_the_field_and_bound() {
         let f = "controllers.toml: ac3mpc.fine_tune";
         for (from, to, error) in [
-            ("w38 = 0.12", "w38 = -0.1", ".reward.w38 = -0.1 is out of range: must be a finite number >= 0"),
-            ("w38 = 0.12", "w83 = 0.1", ".reward: `w83` is not a key of [ac3mpc.reward]"),
-            ("learning_rate = 1e-4", "learning_rate = 0", ".learning_rate = 0 is out of range: must be in [0.00000001, 1]"),
-            ("steps = 100000", "steps = 2000000000", ".steps = 2000000000 is out of range: must be in [0, 1000000000]"),
+            (
+                "w38 = 0.12",
+                "w38 = -0.1",
+                ".reward.w38 = -0.1 is out of range: must be a finite number >= 0",
+            ),
+            (
+                "w38 = 0.12",
+                "w83 = 0.1",
+                ".reward: `w83` is not a key of [ac3mpc.reward]",
+            ),
+            (
+                "learning_rate = 1e-4",
+                "learning_rate = 0",
+                ".learning_rate = 0 is out of range: must be in [0.00000001, 1]",
+            ),
+            (
+                "steps = 100000",
+                "steps = 2000000000",
+                ".steps = 2000000000 is out of range: must be in [0, 1000000000]",
+            ),
         ] {
             assert_eq!(refused(from, to), format!("{f}{error}"));
         }
         let e = refused("w38 = 0.12", "w38 = \"a lot\"");
-        assert!(e.starts_with(&format!("{f}.reward: invalid type: string")), "{e}");
+        assert!(
+            e.starts_with(&format!("{f}.reward: invalid type: string")),
+            "{e}"
+        );
         let e = refused("steps = 100000", "stpes = 100000");
         assert!(e.starts_with(f) && e.contains("stpes"), "{e}");
     }
