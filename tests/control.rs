@@ -569,4 +569,21 @@ fn ac3mpc_fine_tuning_phase_continues_the_first_as_a_resume_would() {
         params(&resumed.path().join("final.safetensors")),
         params(&fin)
     );
+
+    // `--steps 0 --resume` of the first phase runs the fine-tuning phase alone, the same way
+    // (how a run interrupted in that phase is run again); without --resume it is refused.
+    let again = tempfile::tempdir().unwrap();
+    let alone = ["--resume", phase1.to_str().unwrap(), "--steps", "0"];
+    train_ac3mpc(two.path(), again.path(), &alone);
+    assert_eq!(
+        params(&again.path().join("final.safetensors")),
+        params(&fin)
+    );
+    let o = ac3(&["train", "--controller", "ac3mpc", "--steps", "0"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--steps must be > 0 (0 only with --resume"),
+        "{err}"
+    );
 }

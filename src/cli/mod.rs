@@ -199,11 +199,13 @@ pub enum CliError {
         timeout: std::time::Duration,
     },
     /// Training was stopped by SIGINT/SIGTERM; what was trained is saved (exit 1).
-    #[error("interrupted after {after}; checkpoint saved to {} (continue with --resume)", checkpoint.display())]
+    #[error("interrupted after {after}; checkpoint saved to {} ({next})", checkpoint.display())]
     Interrupted {
         /// "1200 steps", "3 episodes".
         after: String,
         checkpoint: PathBuf,
+        /// How to go on: "continue with --resume", or how to run an unfinished phase again.
+        next: String,
     },
     /// `ac3 eval` ran, and a figure could not be drawn or written (exit 1).
     #[error("figures not written to {}: {source}", dir.display())]

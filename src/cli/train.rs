@@ -71,7 +71,8 @@ pub struct Args {
     #[arg(long, value_enum)]
     pub controller: Option<ControllerName>,
     /// Env steps to train (rounded up to whole rollouts of n_envs × n_steps); with a
-    /// fine-tuning phase (`[ac3mpc.fine_tune]`), the steps of the first phase.
+    /// fine-tuning phase (`[ac3mpc.fine_tune]`), the steps of the first phase (0 with
+    /// --resume: the fine-tuning phase alone, from the resumed first phase).
     #[arg(
         long,
         required_unless_present = "services",
@@ -166,8 +167,10 @@ pub fn run(args: &Args, ctx: &Context) -> Result<(), CliError> {
     if args.services {
         return train_through_services(args, ctx);
     }
-    if args.steps == Some(0) {
-        return Err(CliError::Usage("--steps must be > 0".into()));
+    if args.steps == Some(0) && (args.resume.is_none() || args.no_fine_tune) {
+        return Err(CliError::Usage(
+            "--steps must be > 0 (0 only with --resume, to run the fine-tuning phase alone)".into(),
+        ));
     }
     match (args.env, args.controller) {
         (Some(EnvName::Pendulum), _) => {
@@ -294,12 +297,34 @@ fn train<E: Env>(
     train_through_milestones(&mut trainer, &milestones, target, &out, &mut progress)?;
     let mut curve = trainer.curve_csv();
     let mut episodes = trainer.episodes_csv();
+    let mut next = "continue with --resume".to_string();
     if let (Some(phase), Some(end)) = (fine_tune, fine_tune_target)
         && !progress.should_stop()
     {
-        trainer = fine_tuned(trainer, phase, end, args.seed, &out, &mut progress)?;
+        let first_phase = out.join(PHASE1_CHECKPOINT);
+        match (&args.resume, steps) {
+            // The fine-tuning phase alone: the resumed checkpoint is the first phase, as is.
+            (Some(resumed), 0) => copy_unless_same(resumed, &first_phase)?,
+            _ => trainer
+                .checkpoint()?
+                .save(&first_phase)
+                .map_err(crate::rl::RlError::from)?,
+        }
+        drop(trainer);
+        trainer = fine_tuned(&first_phase, phase, end, args.seed, &out, &mut progress)?;
         append_rows(&mut curve, &trainer.curve_csv());
         append_rows(&mut episodes, &trainer.episodes_csv());
+        next = format!(
+            "the fine-tuning phase did not finish: run it again from the first phase with \
+             --resume {} --steps 0 and another --out",
+            out.join(PHASE1_CHECKPOINT).display()
+        );
+    } else if steps == 0 {
+        return Err(CliError::Usage(
+            "--steps 0 runs the fine-tuning phase alone, and controllers.toml has none \
+             for this controller ([ac3mpc.fine_tune] steps = 0)"
+                .into(),
+        ));
     }
     progress.finish();
     let seconds = t0.elapsed().as_secs_f64();
@@ -322,6 +347,7 @@ fn train<E: Env>(
         return Err(CliError::Interrupted {
             after: format!("{} steps", trainer.steps_trained()),
             checkpoint: ckpt_path,
+            next,
         });
     }
 
@@ -338,29 +364,32 @@ fn train<E: Env>(
     )
 }
 
-/// Runs the fine-tuning phase to `end` total steps on top of `first`: the first phase is saved
-/// as [`PHASE1_CHECKPOINT`] and the phase continues from that file, exactly as
-/// `ac3 train --resume` of it with the phase's settings would.
+/// Runs the fine-tuning phase to `end` total steps from the first phase's checkpoint
+/// (`first_phase`, [`PHASE1_CHECKPOINT`]), exactly as `ac3 train --resume` of it with the
+/// phase's settings would.
 fn fine_tuned<E: Env>(
-    first: Trainer<E>,
+    first_phase: &Path,
     phase: FineTunePhase<E>,
     end: u64,
     seed: u64,
     out: &Path,
     progress: &mut ConsoleProgress,
 ) -> Result<Trainer<E>, CliError> {
-    let path = out.join(PHASE1_CHECKPOINT);
-    first
-        .checkpoint()?
-        .save(&path)
-        .map_err(crate::rl::RlError::from)?;
-    drop(first);
-    let ckpt = Checkpoint::load(&path).map_err(CliError::Checkpoint)?;
-    let mut trainer = Trainer::resume(&ckpt.env, &phase.cfg, seed, phase.envs, &ckpt, &path)?;
+    let ckpt = Checkpoint::load(first_phase).map_err(CliError::Checkpoint)?;
+    let mut trainer = Trainer::resume(&ckpt.env, &phase.cfg, seed, phase.envs, &ckpt, first_phase)?;
     let start = trainer.steps_trained();
     trainer.set_lr_horizon(start, end);
     train_through_milestones(&mut trainer, &[], end, out, progress)?;
     Ok(trainer)
+}
+
+/// Copies `from` to `to`, unless both name the same file (a copy onto itself would empty it).
+fn copy_unless_same(from: &Path, to: &Path) -> Result<(), CliError> {
+    let same = std::fs::canonicalize(from).ok() == std::fs::canonicalize(to).ok();
+    if !same {
+        std::fs::copy(from, to).map_err(|e| CliError::io(to, "write", e))?;
+    }
+    Ok(())
 }
 
 /// Appends the rows of the CSV text `more` (its header line left out) to `csv`.
@@ -699,6 +728,7 @@ impl ServicesRun {
             return Err(CliError::Interrupted {
                 after: format!("{} episodes", returns.len()),
                 checkpoint: ckpt_path.clone(),
+                next: "continue with --resume".into(),
             });
         }
         if args.json {
