@@ -269,6 +269,13 @@ fn train<E: Env>(
     let steps = args
         .steps
         .expect("clap requires --steps without --services");
+    if steps == 0 && fine_tune.is_none() {
+        return Err(CliError::Usage(
+            "--steps 0 runs the fine-tuning phase alone, and this run has none (only AC3MPC \
+             has one: controllers.toml [ac3mpc.fine_tune] with steps > 0)"
+                .into(),
+        ));
+    }
     let cfg_path = ctx.config_file("ppo.toml");
     let cfg = ppo_section(ctx, env_name)?;
     let out = args
@@ -280,7 +287,8 @@ fn train<E: Env>(
 
     let mut trainer = open_trainer(args, env_name, &cfg, &cfg_path, envs)?;
     let start = trainer.steps_trained();
-    let target = start + steps.div_ceil(cfg.rollout_steps() as u64) * cfg.rollout_steps() as u64;
+    let rollout = cfg.rollout_steps() as u64;
+    let target = start + steps.div_ceil(rollout) * rollout;
     let fine_tune_target = fine_tune.as_ref().map(|p| {
         let rollout = p.cfg.rollout_steps() as u64;
         target + p.steps.div_ceil(rollout) * rollout
@@ -319,12 +327,6 @@ fn train<E: Env>(
              --resume {} --steps 0 and another --out",
             out.join(PHASE1_CHECKPOINT).display()
         );
-    } else if steps == 0 {
-        return Err(CliError::Usage(
-            "--steps 0 runs the fine-tuning phase alone, and controllers.toml has none \
-             for this controller ([ac3mpc.fine_tune] steps = 0)"
-                .into(),
-        ));
     }
     progress.finish();
     let seconds = t0.elapsed().as_secs_f64();
